@@ -1,0 +1,7 @@
+"""Seeded target generators: uniform in a box, and the thesis's tall-spindle apple tree."""
+
+from marl_harvest.generators.apple_tree import AppleTreeGenerator
+from marl_harvest.generators.base import TargetGenerator, TargetSample
+from marl_harvest.generators.uniform import UniformBoxGenerator
+
+__all__ = ["AppleTreeGenerator", "TargetGenerator", "TargetSample", "UniformBoxGenerator"]
