@@ -270,6 +270,10 @@ class HarvestSim:
 
     # ------------------------------------------------------------------ views
 
+    def actor_position(self) -> Tensor:
+        """(B, 3): where the arm that decides now stands."""
+        return self.pos[self._ar, self.actor]
+
     def target_status(self) -> tuple[Tensor, Tensor, Tensor]:
         """(free, being_picked, picked) bool (B, n)."""
         claimed = self.claimed[:, : self.n]

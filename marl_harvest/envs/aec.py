@@ -1,0 +1,176 @@
+"""harvest_v0: multi-arm apple harvesting as a PettingZoo AEC environment.
+
+Each arm of the platform is an agent (``arm_0`` is the lowest). The agent to act is
+the idle arm whose clock is earliest (ties by arm index): an arm picks its next apple
+when it becomes idle, or WAITs until the next moment some arm finishes an action.
+The rules (SPEC.md sections 3 and 4) come from :class:`marl_harvest.sim.HarvestSim`.
+
+=================  ==========================================================
+Import             ``from marl_harvest import harvest_v0``
+Actions            Discrete(n + 1): target index 0..n-1, or WAIT = n
+Agents             ``arm_0`` .. ``arm_{m-1}``
+Observation        dict: ``observation`` Box(6n + 7m + 1), ``action_mask`` int8
+State              Box(6n + 8m + 1) for centralised critics (``state()``)
+Reward             team reward, minus the growth of the makespan: return = -makespan
+=================  ==========================================================
+
+Observation (float32, same layout for every arm): per target x, y, z, free, being
+picked, picked; per arm in index order x, y, z, zone low, zone high, busy until;
+a one-hot of the observing arm; the current time. ``action_mask`` (1 = legal) is
+the arm's legal targets and WAIT when it is the agent to act, all zeros otherwise.
+State: targets and arms as in the observation, then which arms are waiting, a
+one-hot of the agent to act, and the time.
+
+The episode ends for all arms at once when the last target has been started
+(``terminations``), or with ``truncations`` when ``max_cycles`` decisions have been
+made or (only possible with ``margin > 0``) no arm can move any more. ``infos``
+hold ``makespan`` and, at the end, the SPEC ``plan``.
+
+An illegal action raises ValueError naming the arm, the action and why, and leaves
+the episode unchanged.
+
+Arguments: ``scenario`` (a Scenario, a TOML path, or None for SPEC's default with
+10 targets and 2 arms), ``render_mode`` (``"ansi"``), ``max_cycles`` (decisions
+before truncation, None = no limit). ``reset(seed, options={"instance": Instance})``
+plays a given instance instead of drawing one.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import AECEnv
+from pettingzoo.utils import wrappers
+
+from marl_harvest.envs.episode import Episode, resolve_scenario
+from marl_harvest.scenario import Scenario
+from marl_harvest.sim import observation_dim, state_dim
+
+
+def observation_space_for(n: int, m: int) -> spaces.Dict:
+    return spaces.Dict(
+        {
+            "observation": spaces.Box(-np.inf, np.inf, (observation_dim(n, m),), np.float32),
+            "action_mask": spaces.Box(0, 1, (n + 1,), np.int8),
+        }
+    )
+
+
+class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
+    metadata = {"name": "harvest_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | os.PathLike | None = None,
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+    ) -> None:
+        super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
+        self.scenario = resolve_scenario(scenario)
+        self.render_mode = render_mode
+        self.max_cycles = max_cycles
+        n, m = self.scenario.targets, self.scenario.arms
+        self.possible_agents = [f"arm_{k}" for k in range(m)]
+        self._index = {a: k for k, a in enumerate(self.possible_agents)}
+        self._obs_space = observation_space_for(n, m)
+        self._act_space = spaces.Discrete(n + 1)
+        self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        self._episode = Episode(self.scenario)
+        self._zeros = np.zeros(n + 1, dtype=np.int8)
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019 (spaces are cached per PettingZoo habit)
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_space
+
+    # ------------------------------------------------------------------ API
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
+        self._episode.reset(seed, (options or {}).get("instance"))
+        self.agents = self.possible_agents[:]
+        self.rewards = dict.fromkeys(self.agents, 0.0)
+        self._cumulative_rewards = dict.fromkeys(self.agents, 0.0)
+        self.terminations = dict.fromkeys(self.agents, False)
+        self.truncations = dict.fromkeys(self.agents, False)
+        self.infos = {a: {"makespan": 0.0} for a in self.agents}
+        self.num_steps = 0
+        self.agent_selection = self.possible_agents[self._episode.actor]
+
+    def observe(self, agent: str) -> dict[str, np.ndarray]:
+        ep = self._episode
+        k = self._index[agent]
+        acting = not ep.done and agent == self.agent_selection and agent in self.agents
+        return {
+            "observation": ep.obs[k],
+            "action_mask": ep.mask(k) if acting else self._zeros.copy(),
+        }
+
+    def state(self) -> np.ndarray:
+        return self._episode.state()
+
+    def step(self, action: int | None) -> None:
+        agent = self.agent_selection
+        if self.terminations[agent] or self.truncations[agent]:
+            self._was_dead_step(action)
+            return
+        if action is None:
+            raise ValueError(f"arm {self._index[agent]} ({agent}): action None for a live agent")
+        ep = self._episode
+        try:
+            r = ep.step(int(action))
+        except (TypeError, OverflowError):
+            raise ValueError(f"arm {self._index[agent]}: action {action!r} is not an integer") from None
+        self.num_steps += 1
+        self._cumulative_rewards[agent] = 0.0
+        for a in self.agents:
+            self.rewards[a] = r
+            self.infos[a] = {"makespan": float(ep.sim.makespan[0])}
+        truncate = ep.truncated or (
+            self.max_cycles is not None and self.num_steps >= self.max_cycles and not ep.done
+        )
+        if ep.done or truncate:
+            plan = ep.plan()
+            for a in self.agents:
+                self.terminations[a] = ep.done and not ep.truncated
+                self.truncations[a] = truncate
+                self.infos[a]["plan"] = plan
+        self.agent_selection = self.possible_agents[ep.actor]
+        self._accumulate_rewards()
+        if self.render_mode == "ansi":
+            print(self.render())
+
+    def render(self) -> str | None:
+        if self.render_mode is None:
+            return None
+        return self._episode.status_line()
+
+    def close(self) -> None:
+        pass
+
+    # ------------------------------------------------------------------ extras
+
+    @property
+    def instance(self):
+        """The instance being played."""
+        return self._episode.instance
+
+    @property
+    def simulator(self):
+        """The underlying batch-of-one HarvestSim (read it, do not step it)."""
+        return self._episode.sim
+
+
+def env(**kwargs: Any) -> AECEnv:
+    """The AEC environment with PettingZoo's order-enforcing wrapper."""
+    return wrappers.OrderEnforcingWrapper(raw_env(**kwargs))

@@ -1,0 +1,101 @@
+"""One episode on a batch-of-one HarvestSim, with numpy views cached per decision.
+
+The AEC, parallel and Gymnasium environments are thin API layers over this class;
+the rules themselves stay in :class:`marl_harvest.sim.HarvestSim`.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+
+from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.scenario import Scenario, load_scenario
+from marl_harvest.sim import HarvestSim
+
+
+def resolve_scenario(scenario: Scenario | str | os.PathLike | None) -> Scenario:
+    if scenario is None:
+        return Scenario()
+    if isinstance(scenario, Scenario):
+        return scenario
+    return load_scenario(scenario)
+
+
+class Episode:
+    """Holds the simulator of the current instance and its per-decision numpy arrays."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.n, self.m = scenario.targets, scenario.arms
+        self._rng = np.random.default_rng()
+        self.instance: Instance | None = None
+        self.sim: HarvestSim | None = None
+
+    def reset(self, seed: int | None = None, instance: Instance | None = None) -> None:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        if instance is None:
+            instance = self.scenario.generate(1, int(self._rng.integers(2**63 - 1)))[0]
+        elif (instance.n_arms, instance.n_targets) != (self.m, self.n):
+            raise HarvestError(
+                f"options['instance'] has {instance.n_arms} arms and {instance.n_targets} "
+                f"targets; this environment was built for {self.m} arms and {self.n} targets"
+            )
+        self.instance = instance
+        self.sim = HarvestSim.from_instances([instance])
+        self._refresh()
+
+    def _refresh(self) -> None:
+        sim = self.sim
+        legal, wait_ok = sim.masks()
+        self.legal = legal[0].numpy()  # (m, n) bool
+        self.wait_ok = wait_ok[0].numpy()  # (m,)
+        self.obs = sim.observations()[0].to(torch.float32).numpy()  # (m, obs_dim)
+        self.actor = int(sim.actor[0])
+        self.done = bool(sim.done[0])
+        self.truncated = bool(sim.truncated[0])
+        self.now = float(sim.now[0])
+
+    def mask(self, arm: int) -> np.ndarray:
+        """(n + 1,) int8: arm's legal targets and WAIT, 1 = legal."""
+        out = np.zeros(self.n + 1, dtype=np.int8)
+        out[: self.n] = self.legal[arm]
+        out[self.n] = self.wait_ok[arm]
+        return out
+
+    def step(self, action: int, arm: int | None = None) -> float:
+        """Check, then apply one decision; return its reward. Raises ValueError if illegal."""
+        k = self.actor if arm is None else arm
+        a = int(action)
+        if not (0 <= a <= self.n and (self.legal[k, a] if a < self.n else self.wait_ok[k])):
+            raise ValueError(self.sim.explain(0, k, a).removeprefix("instance 0: "))
+        r = self.sim.step(torch.tensor([a]), None if arm is None else torch.tensor([k]))
+        self._refresh()
+        return float(r[0])
+
+    def state(self) -> np.ndarray:
+        return self.sim.state()[0].to(torch.float32).numpy()
+
+    def plan(self) -> Plan:
+        return self.sim.plans()[0]
+
+    def status_line(self) -> str:
+        sim = self.sim
+        parts = [f"t={self.now:.3f}"]
+        busy, lo, hi = (x[0] for x in sim.zones())
+        arm_of = sim.target_arm[0, : self.n]
+        for k in range(self.m):
+            picks = int((arm_of == k).sum())
+            if bool(busy[k]):
+                st = f"busy->{float(sim.clock[0, k]):.3f} zone[{float(lo[k]):.2f},{float(hi[k]):.2f}]"
+            elif bool(sim.waiting[0, k]):
+                st = f"waiting z={float(lo[k]):.2f}"
+            else:
+                st = f"idle z={float(lo[k]):.2f}"
+            parts.append(f"arm_{k}: {st} picks={picks}")
+        left = int(sim.n_left[0])
+        parts.append(f"claimed {self.n - left}/{self.n} makespan={float(sim.makespan[0]):.3f}")
+        return " | ".join(parts)

@@ -1,0 +1,126 @@
+"""harvest_v0 as a PettingZoo ParallelEnv, for algorithms that only speak the parallel API.
+
+Every live arm sends an action each step, but one step is one decision of the AEC
+environment: the arm whose turn it is (the idle arm with the earliest clock, ties
+by index) sends a target or WAIT; every other arm must send WAIT, and its
+``action_mask`` says so (only WAIT is 1). Because arms that become idle at the same
+instant decide one after another (SPEC section 4), the lower-index arm's choice is
+already in the masks of the next step. Observations, state, rewards and endings are
+those of :mod:`marl_harvest.envs.aec`.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from marl_harvest.envs.aec import observation_space_for
+from marl_harvest.envs.episode import Episode, resolve_scenario
+from marl_harvest.scenario import Scenario
+from marl_harvest.sim import state_dim
+
+
+class HarvestParallelEnv(ParallelEnv):
+    metadata = {"name": "harvest_v0", "render_modes": ["ansi"]}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | os.PathLike | None = None,
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
+        self.scenario = resolve_scenario(scenario)
+        self.render_mode = render_mode
+        self.max_cycles = max_cycles
+        n, m = self.scenario.targets, self.scenario.arms
+        self.possible_agents = [f"arm_{k}" for k in range(m)]
+        self.agents: list[str] = []
+        self._obs_space = observation_space_for(n, m)
+        self._act_space = spaces.Discrete(n + 1)
+        self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        self._episode = Episode(self.scenario)
+        self._wait_only = np.zeros(n + 1, dtype=np.int8)
+        self._wait_only[n] = 1
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_space
+
+    def _observations(self) -> dict[str, dict[str, np.ndarray]]:
+        ep = self._episode
+        return {
+            a: {
+                "observation": ep.obs[k],
+                "action_mask": ep.mask(k) if k == ep.actor else self._wait_only.copy(),
+            }
+            for k, a in enumerate(self.possible_agents)
+            if a in self.agents
+        }
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict, dict]:
+        self._episode.reset(seed, (options or {}).get("instance"))
+        self.agents = self.possible_agents[:]
+        self.num_steps = 0
+        return self._observations(), {a: {"makespan": 0.0} for a in self.agents}
+
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        ep = self._episode
+        n = ep.n
+        for k, a in enumerate(self.agents):
+            if a not in actions:
+                raise ValueError(f"arm {k} ({a}): no action given; every live arm must act")
+            if k != ep.actor and int(actions[a]) != n:
+                raise ValueError(
+                    f"arm {k} ({a}): action {actions[a]} is illegal: it is arm {ep.actor}'s turn, "
+                    f"every other arm must send WAIT ({n})"
+                )
+        r = ep.step(int(actions[self.possible_agents[ep.actor]]))
+        self.num_steps += 1
+        agents = self.agents
+        truncate = ep.truncated or (
+            self.max_cycles is not None and self.num_steps >= self.max_cycles and not ep.done
+        )
+        term = ep.done and not ep.truncated
+        info: dict[str, Any] = {"makespan": float(ep.sim.makespan[0])}
+        if ep.done or truncate:
+            info["plan"] = ep.plan()
+        obs = self._observations()
+        rewards = dict.fromkeys(agents, r)
+        terminations = dict.fromkeys(agents, term)
+        truncations = dict.fromkeys(agents, truncate)
+        infos = {a: dict(info) for a in agents}
+        if term or truncate:
+            self.agents = []
+        if self.render_mode == "ansi":
+            print(self.render())
+        return obs, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        return self._episode.state()
+
+    def render(self) -> str | None:
+        if self.render_mode is None:
+            return None
+        return self._episode.status_line()
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def instance(self):
+        return self._episode.instance

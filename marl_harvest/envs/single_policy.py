@@ -1,0 +1,131 @@
+"""``marl_harvest/Harvest-v0``: the thesis's single-policy formulation as a Gymnasium env.
+
+One central policy sees the global state and, at each decision, chooses an
+(arm, target) pair among the idle arms that have not yet decided at this instant,
+or WAIT. Action ``k * n + j`` starts arm k on target j; action ``m * n`` is WAIT:
+every idle arm that has not decided waits until the next moment an action ends
+(legal when some arm is busy, or when no pair is legal). Letting the policy pick
+the arm reaches the same plans as SPEC's arm-index order (see
+:mod:`marl_harvest.sim.simulator`).
+
+Observation: dict with ``observation`` = the state vector of
+:meth:`HarvestSim.state` and ``action_mask`` (m * n + 1,) int8, 1 = legal; also
+``action_masks()`` for libraries that ask for it. Reward: minus the growth of the
+makespan, so the return is ``-makespan``; ``info["plan"]`` holds the SPEC plan at
+the end. Arguments as for harvest_v0 (``scenario``, ``render_mode="ansi"``,
+``max_cycles``), plus ``illegal_action``: ``"raise"`` (default) raises ValueError
+saying why; ``"truncate"`` ends the episode instead (``truncated=True``, reward 0,
+``info["illegal_action"]`` says why), for learners that do not use the mask and for
+Gymnasium's ``check_env``, which steps unmasked random actions.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from marl_harvest.envs.episode import Episode, resolve_scenario
+from marl_harvest.scenario import Scenario
+from marl_harvest.sim import state_dim
+
+
+class HarvestSingleEnv(gym.Env):
+    metadata = {"render_modes": ["ansi"]}
+
+    def __init__(
+        self,
+        scenario: Scenario | str | os.PathLike | None = None,
+        render_mode: str | None = None,
+        max_cycles: int | None = None,
+        illegal_action: str = "raise",
+    ) -> None:
+        if illegal_action not in ("raise", "truncate"):
+            raise ValueError(f"illegal_action must be 'raise' or 'truncate', got {illegal_action!r}")
+        self.illegal_action = illegal_action
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
+        self.scenario = resolve_scenario(scenario)
+        self.render_mode = render_mode
+        self.max_cycles = max_cycles
+        self.n, self.m = self.scenario.targets, self.scenario.arms
+        self.wait_action = self.n * self.m
+        self.action_space = spaces.Discrete(self.n * self.m + 1)
+        self.observation_space = spaces.Dict(
+            {
+                "observation": spaces.Box(
+                    -np.inf, np.inf, (state_dim(self.n, self.m),), np.float32
+                ),
+                "action_mask": spaces.Box(0, 1, (self.n * self.m + 1,), np.int8),
+            }
+        )
+        self._episode = Episode(self.scenario)
+
+    def action_masks(self) -> np.ndarray:
+        """(m * n + 1,) bool: legal pairs, then WAIT."""
+        ep = self._episode
+        out = np.zeros(self.n * self.m + 1, dtype=bool)
+        if ep.done:
+            return out
+        out[: self.wait_action] = ep.legal.reshape(-1)
+        busy = ep.sim.zones()[0][0].numpy()
+        out[self.wait_action] = bool(busy.any()) or not out[: self.wait_action].any()
+        return out
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        return {
+            "observation": self._episode.state(),
+            "action_mask": self.action_masks().astype(np.int8),
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        self._episode.reset(seed, (options or {}).get("instance"))
+        self.num_steps = 0
+        return self._obs(), {"makespan": 0.0}
+
+    def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
+        ep = self._episode
+        a = int(action)
+        mask = self.action_masks()
+        if not (0 <= a <= self.wait_action) or not mask[a]:
+            if 0 <= a < self.wait_action:
+                why = ep.sim.explain(0, a // self.n, a % self.n).removeprefix("instance 0: ")
+            elif a == self.wait_action:
+                why = "WAIT is illegal: no arm is busy and some idle arm has a legal target"
+            else:
+                why = f"action {a} is out of range 0..{self.wait_action}"
+            msg = f"single policy: action {a}: {why}"
+            if self.illegal_action == "raise":
+                raise ValueError(msg)
+            return self._obs(), 0.0, False, True, {"illegal_action": msg}
+        if a < self.wait_action:
+            reward = ep.step(a % self.n, arm=a // self.n)
+        else:
+            reward, t0 = 0.0, ep.now
+            while not ep.done and ep.now == t0:
+                reward += ep.step(self.n)  # the next undecided idle arm waits
+        self.num_steps += 1
+        truncated = ep.truncated or (
+            self.max_cycles is not None and self.num_steps >= self.max_cycles and not ep.done
+        )
+        terminated = ep.done and not ep.truncated
+        info: dict[str, Any] = {"makespan": float(ep.sim.makespan[0])}
+        if terminated or truncated:
+            info["plan"] = ep.plan()
+        if self.render_mode == "ansi":
+            print(self.render())
+        return self._obs(), reward, terminated, truncated, info
+
+    def state(self) -> np.ndarray:
+        return self._episode.state()
+
+    def render(self) -> str | None:
+        if self.render_mode is None:
+            return None
+        return self._episode.status_line()

@@ -1,0 +1,196 @@
+"""Scenarios: TOML files that say how to generate instances (arms, targets, distribution, timing).
+
+Example (``scenarios/cube10_2arm.toml``)::
+
+    name = "cube10_2arm"
+    arms = 2
+    targets = 10
+    velocity = 1.0
+    grasp_time = 1.0
+    margin = 0.0
+    # homes = [[0.5, 0.0, 0.25], [0.5, 0.0, 0.75]]   # default: SPEC, z = (k + 0.5) / arms
+
+    [distribution]
+    kind = "uniform"          # or "apple_tree"
+    low = [0.0, 0.0, 0.0]
+    high = [1.0, 1.0, 1.0]
+
+Instance ``i`` of ``generate(count, seed)`` depends only on ``(seed, i)``, so the first
+10 of 100 instances equal the 10 of a shorter run.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_harvest.generators import AppleTreeGenerator, TargetGenerator, UniformBoxGenerator
+from marl_harvest.problem import HarvestError, Instance, default_homes
+
+
+class ScenarioError(HarvestError):
+    """A scenario file with an unknown key, a wrong type or an impossible value."""
+
+
+_TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution"}
+_DIST_KEYS = {
+    "uniform": {"kind", "low", "high"},
+    "apple_tree": {"kind", "offset", "apple_radius"},
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """How to draw instances. The defaults are SPEC's default scenario with 10 targets, 2 arms."""
+
+    name: str = "cube10_2arm"
+    arms: int = 2
+    targets: int = 10
+    velocity: float = 1.0
+    grasp_time: float = 1.0
+    margin: float = 0.0
+    homes: np.ndarray | None = None
+    generator: TargetGenerator = field(default_factory=UniformBoxGenerator)
+
+    def __post_init__(self) -> None:
+        homes = default_homes(self.arms) if self.homes is None else np.asarray(self.homes, float)
+        object.__setattr__(self, "homes", homes)
+        # Reuse the instance checks on a dummy target so the rules are stated once.
+        Instance(homes, np.zeros((1, 3)), self.velocity, self.grasp_time, self.margin)
+
+    def generate(self, count: int, seed: int) -> list[Instance]:
+        """``count`` instances; instance i is drawn from its own stream of ``seed``."""
+        seqs = np.random.SeedSequence(seed).spawn(count)
+        out = []
+        for s in seqs:
+            sample = self.generator.sample(np.random.default_rng(s), self.targets)
+            out.append(
+                Instance(
+                    homes=self.homes,
+                    targets=sample.targets,
+                    velocity=self.velocity,
+                    grasp_time=self.grasp_time,
+                    margin=self.margin,
+                    skeleton=sample.skeleton,
+                )
+            )
+        return out
+
+
+def _err(path: str, key: str, msg: str) -> ScenarioError:
+    return ScenarioError(f"{path}: key '{key}': {msg}")
+
+
+def _get_int(path: str, d: dict[str, Any], key: str, default: int, low: int) -> int:
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _err(path, key, f"expected an integer >= {low}, got {v!r}")
+    if v < low:
+        raise _err(path, key, f"must be an integer >= {low}, got {v}")
+    return v
+
+
+def _get_float(path: str, d: dict[str, Any], key: str, default: float, strict: bool) -> float:
+    v = d.get(key, default)
+    allowed = "a number > 0" if strict else "a number >= 0"
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise _err(path, key, f"expected {allowed}, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v) or v < 0 or (strict and v == 0):
+        raise _err(path, key, f"must be {allowed}, got {v}")
+    return v
+
+
+def _get_point(path: str, key: str, v: Any) -> tuple[float, float, float]:
+    if (
+        not isinstance(v, list)
+        or len(v) != 3
+        or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+    ):
+        raise _err(path, key, f"expected a list of 3 numbers [x, y, z], got {v!r}")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _generator(path: str, d: Any) -> TargetGenerator:
+    if d is None:
+        return UniformBoxGenerator()
+    if not isinstance(d, dict):
+        raise _err(path, "distribution", "expected a table [distribution] with a 'kind'")
+    kind = d.get("kind", "uniform")
+    if kind not in _DIST_KEYS:
+        raise _err(path, "distribution.kind", f"must be one of {sorted(_DIST_KEYS)}, got {kind!r}")
+    unknown = set(d) - _DIST_KEYS[kind]
+    if unknown:
+        raise _err(
+            path,
+            f"distribution.{sorted(unknown)[0]}",
+            f"unknown key for kind {kind!r}; allowed: {sorted(_DIST_KEYS[kind])}",
+        )
+    if kind == "uniform":
+        low = _get_point(path, "distribution.low", d.get("low", [0.0, 0.0, 0.0]))
+        high = _get_point(path, "distribution.high", d.get("high", [1.0, 1.0, 1.0]))
+        if any(h < lo for lo, h in zip(low, high, strict=True)):
+            raise _err(path, "distribution.high", f"must be >= low in every axis ({low} > {high})")
+        return UniformBoxGenerator(low=low, high=high)
+    offset = _get_point(path, "distribution.offset", d.get("offset", [0.0, 0.0, 0.0]))
+    radius = _get_float(path, d, "apple_radius", 0.04, strict=False)
+    return AppleTreeGenerator(offset=offset, apple_radius=radius)
+
+
+def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
+    unknown = set(d) - _TOP_KEYS
+    if unknown:
+        raise _err(path, sorted(unknown)[0], f"unknown key; allowed keys: {sorted(_TOP_KEYS)}")
+    name = d.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name:
+        raise _err(path, "name", f"expected a non-empty string, got {name!r}")
+    arms = _get_int(path, d, "arms", 2, 1)
+    n = _get_int(path, d, "targets", 10, 1)
+    velocity = _get_float(path, d, "velocity", 1.0, strict=True)
+    grasp = _get_float(path, d, "grasp_time", 1.0, strict=False)
+    margin = _get_float(path, d, "margin", 0.0, strict=False)
+    homes = None
+    if "homes" in d:
+        raw = d["homes"]
+        if not isinstance(raw, list) or len(raw) != arms:
+            raise _err(path, "homes", f"expected a list of {arms} points [x, y, z] (one per arm)")
+        homes = np.array([_get_point(path, f"homes[{k}]", p) for k, p in enumerate(raw)])
+        z = homes[:, 2]
+        if np.any(np.diff(z) <= 0):
+            raise _err(path, "homes", f"z must be strictly increasing by arm, got {z.tolist()}")
+        if np.any(np.diff(z) <= margin):
+            raise _err(path, "homes", f"neighbouring z must be more than margin={margin} apart")
+    try:
+        return Scenario(
+            name=name,
+            arms=arms,
+            targets=n,
+            velocity=velocity,
+            grasp_time=grasp,
+            margin=margin,
+            homes=homes,
+            generator=_generator(path, d.get("distribution")),
+        )
+    except ScenarioError:
+        raise
+    except (HarvestError, ValueError) as e:
+        raise ScenarioError(f"{path}: {e}") from None
+
+
+def load_scenario(path: str | os.PathLike) -> Scenario:
+    """Read a scenario TOML file; errors name the file, the key and what is allowed."""
+    p = str(path)
+    try:
+        with open(p, "rb") as f:
+            d = tomllib.load(f)
+    except FileNotFoundError:
+        raise ScenarioError(f"{p}: file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{p}: not valid TOML ({e})") from None
+    return scenario_from_dict(d, p)
