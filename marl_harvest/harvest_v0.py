@@ -1,4 +1,4 @@
-"""PettingZoo entry point: ``harvest_v0.env()``, ``harvest_v0.raw_env``, ``harvest_v0.parallel_env()``."""
+"""PettingZoo entry point: ``env()``, ``raw_env`` and ``parallel_env()`` of harvest_v0."""
 
 from __future__ import annotations
 

@@ -64,7 +64,9 @@ class Instance:
 
     def duration(self, p: np.ndarray, q: np.ndarray) -> float:
         """SPEC section 3: the time of an action from point ``p`` to target ``q``."""
-        return float(np.linalg.norm(np.asarray(q) - np.asarray(p)) / self.velocity + self.grasp_time)
+        return float(
+            np.linalg.norm(np.asarray(q) - np.asarray(p)) / self.velocity + self.grasp_time
+        )
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -152,7 +154,9 @@ def _tol(t: float) -> float:
     return TIME_TOL * max(1.0, abs(t))
 
 
-def arm_timeline(inst: Instance, arm: int, route: Sequence[Pick]) -> list[tuple[float, float, float, float]]:
+def arm_timeline(
+    inst: Instance, arm: int, route: Sequence[Pick]
+) -> list[tuple[float, float, float, float]]:
     """Arm ``arm``'s zones over time as (t0, t1, z_lo, z_hi), half-open in time [t0, t1).
 
     An action occupies [start, end) with its closed height interval; between actions
@@ -198,13 +202,16 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
         for i, pick in enumerate(route):
             if not (0 <= pick.target < n):
                 out.append(
-                    Violation("target", f"arm {k} pick {i}: target {pick.target} is not in 0..{n - 1}")
+                    Violation(
+                        "target", f"arm {k} pick {i}: target {pick.target} is not in 0..{n - 1}"
+                    )
                 )
             elif pick.target in seen:
                 out.append(
                     Violation(
                         "duplicate",
-                        f"target {pick.target} is picked twice (arm {seen[pick.target]} and arm {k})",
+                        f"target {pick.target} is picked twice "
+                        f"(arm {seen[pick.target]} and arm {k})",
                     )
                 )
             else:

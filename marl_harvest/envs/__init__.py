@@ -1,1 +1,1 @@
-"""The environment APIs (PettingZoo AEC and parallel, Gymnasium single policy) over the simulator."""
+"""Environment APIs over the simulator: PettingZoo AEC and parallel, Gymnasium single policy."""

@@ -86,11 +86,11 @@ class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
         self._episode = Episode(self.scenario)
         self._zeros = np.zeros(n + 1, dtype=np.int8)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 (spaces are cached per PettingZoo habit)
+    @functools.cache  # noqa: B019 (spaces are cached per PettingZoo habit)
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
         return self._act_space
 
@@ -130,7 +130,9 @@ class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
         try:
             r = ep.step(int(action))
         except (TypeError, OverflowError):
-            raise ValueError(f"arm {self._index[agent]}: action {action!r} is not an integer") from None
+            raise ValueError(
+                f"arm {self._index[agent]}: action {action!r} is not an integer"
+            ) from None
         self.num_steps += 1
         self._cumulative_rewards[agent] = 0.0
         for a in self.agents:

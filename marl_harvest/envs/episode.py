@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import torch
 
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.scenario import Scenario, load_scenario
@@ -45,19 +44,26 @@ class Episode:
                 f"targets; this environment was built for {self.m} arms and {self.n} targets"
             )
         self.instance = instance
-        self.sim = HarvestSim.from_instances([instance])
+        self.sim = HarvestSim.from_instances([instance], backend="numpy")
         self._refresh()
 
     def _refresh(self) -> None:
         sim = self.sim
         legal, wait_ok = sim.masks()
-        self.legal = legal[0].numpy()  # (m, n) bool
-        self.wait_ok = wait_ok[0].numpy()  # (m,)
-        self.obs = sim.observations()[0].to(torch.float32).numpy()  # (m, obs_dim)
+        self.legal = legal[0]  # (m, n) bool
+        self.wait_ok = wait_ok[0]  # (m,)
+        self._obs: np.ndarray | None = None
         self.actor = int(sim.actor[0])
         self.done = bool(sim.done[0])
         self.truncated = bool(sim.truncated[0])
         self.now = float(sim.now[0])
+
+    @property
+    def obs(self) -> np.ndarray:
+        """(m, obs_dim) float32, computed on first use after each decision."""
+        if self._obs is None:
+            self._obs = self.sim.observations()[0].astype(np.float32)
+        return self._obs
 
     def mask(self, arm: int) -> np.ndarray:
         """(n + 1,) int8: arm's legal targets and WAIT, 1 = legal."""
@@ -72,12 +78,12 @@ class Episode:
         a = int(action)
         if not (0 <= a <= self.n and (self.legal[k, a] if a < self.n else self.wait_ok[k])):
             raise ValueError(self.sim.explain(0, k, a).removeprefix("instance 0: "))
-        r = self.sim.step(torch.tensor([a]), None if arm is None else torch.tensor([k]))
+        r = self.sim.step(np.array([a]), None if arm is None else np.array([k]))
         self._refresh()
         return float(r[0])
 
     def state(self) -> np.ndarray:
-        return self.sim.state()[0].to(torch.float32).numpy()
+        return self.sim.state()[0].astype(np.float32)
 
     def plan(self) -> Plan:
         return self.sim.plans()[0]
@@ -86,11 +92,12 @@ class Episode:
         sim = self.sim
         parts = [f"t={self.now:.3f}"]
         busy, lo, hi = (x[0] for x in sim.zones())
-        arm_of = sim.target_arm[0, : self.n]
+        picks_of = sim.picks_per_arm()[0].tolist()
         for k in range(self.m):
-            picks = int((arm_of == k).sum())
+            picks = picks_of[k]
             if bool(busy[k]):
-                st = f"busy->{float(sim.clock[0, k]):.3f} zone[{float(lo[k]):.2f},{float(hi[k]):.2f}]"
+                zone = f"[{float(lo[k]):.2f},{float(hi[k]):.2f}]"
+                st = f"busy->{float(sim.clock[0, k]):.3f} zone{zone}"
             elif bool(sim.waiting[0, k]):
                 st = f"waiting z={float(lo[k]):.2f}"
             else:

@@ -51,11 +51,11 @@ class HarvestParallelEnv(ParallelEnv):
         self._wait_only = np.zeros(n + 1, dtype=np.int8)
         self._wait_only[n] = 1
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
         return self._act_space
 

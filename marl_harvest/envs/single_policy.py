@@ -44,7 +44,9 @@ class HarvestSingleEnv(gym.Env):
         illegal_action: str = "raise",
     ) -> None:
         if illegal_action not in ("raise", "truncate"):
-            raise ValueError(f"illegal_action must be 'raise' or 'truncate', got {illegal_action!r}")
+            raise ValueError(
+                f"illegal_action must be 'raise' or 'truncate', got {illegal_action!r}"
+            )
         self.illegal_action = illegal_action
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
@@ -71,7 +73,7 @@ class HarvestSingleEnv(gym.Env):
         if ep.done:
             return out
         out[: self.wait_action] = ep.legal.reshape(-1)
-        busy = ep.sim.zones()[0][0].numpy()
+        busy = ep.sim.zones()[0][0]
         out[self.wait_action] = bool(busy.any()) or not out[: self.wait_action].any()
         return out
 

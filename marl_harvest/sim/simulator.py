@@ -25,18 +25,24 @@ Choices where SPEC is silent, made explicit here:
   an incomplete plan.
 * A zero-duration action (target at the arm's point, ``g = 0``) leaves the arm
   idle and undecided at the same instant; it decides again.
+
+``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` runs the same
+code on numpy arrays, which is faster for the batch-of-one environments (see
+:mod:`marl_harvest.sim.backend`). Parity tests run both.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from marl_harvest.problem import HarvestError, Instance, Pick, Plan
+from marl_harvest.sim.backend import Array, get_ops
 
-Tensor = torch.Tensor
+Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
 
 #: Target features in observations: x, y, z, free, being picked, picked.
 TARGET_FEATURES = 6
@@ -54,22 +60,30 @@ class HarvestSim:
         velocity: Tensor,
         grasp_time: Tensor,
         margin: Tensor,
+        backend: str = "torch",
+        dtype: Any = None,
+        device: str | torch.device = "cpu",
     ) -> None:
+        self.ops = ops = get_ops(backend, dtype, device)
+        self.backend = backend
+        self.xp = torch if backend == "torch" else np  # where/minimum/maximum/amin/argmin/isinf
+        self.dtype = ops.float
         self.B, self.n, _ = targets.shape
         self.m = homes.shape[1]
-        self.dtype = targets.dtype
-        self.device = targets.device
-        dev, dt = self.device, self.dtype
         # Static data. Row n of the padded targets is a dummy slot that WAIT writes into.
-        self.targets = targets
-        self._targets_pad = torch.cat([targets, torch.zeros(self.B, 1, 3, dtype=dt, device=dev)], 1)
-        self.homes = homes
-        self.velocity = velocity
-        self.grasp_time = grasp_time
-        self.margin = margin
-        self._ar = torch.arange(self.B, device=dev)
-        self._eye = torch.eye(self.m, dtype=torch.bool, device=dev)
-        self._inf = torch.tensor(float("inf"), dtype=dt, device=dev)
+        self.targets = ops.asarray(targets)
+        self._targets_pad = ops.cat([self.targets, ops.zeros((self.B, 1, 3))], 1)
+        self.homes = ops.asarray(homes)
+        self.velocity = ops.asarray(velocity)
+        self.grasp_time = ops.asarray(grasp_time)
+        self.margin = ops.asarray(margin)
+        self._tz = ops.copy(self.targets[:, None, :, 2])  # (B, 1, n), contiguous for the masks
+        self._ar = ops.arange(self.B)
+        self._target_ids = ops.arange(self.n)[None, None, :]
+        self._arm_ids = ops.arange(self.m)[None, :]
+        self._eye = ops.asarray(np.eye(self.m))
+        self._inf = ops.full((self.B, 1), float("inf"), ops.float)
+        self._nan = ops.full((1, 1, 1), float("nan"), ops.float)
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -78,7 +92,8 @@ class HarvestSim:
     def from_instances(
         cls,
         instances: Sequence[Instance],
-        dtype: torch.dtype = torch.float64,
+        backend: str = "torch",
+        dtype: Any = None,
         device: str | torch.device = "cpu",
     ) -> HarvestSim:
         if not instances:
@@ -91,80 +106,103 @@ class HarvestSim:
                     f"needs the same shape as instance 0 ({m} arms, {n} targets)"
                 )
 
-        def t(x: np.ndarray) -> Tensor:
-            return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
-
         return cls(
-            targets=t(np.stack([i.targets for i in instances])),
-            homes=t(np.stack([i.homes for i in instances])),
-            velocity=t([i.velocity for i in instances]),
-            grasp_time=t([i.grasp_time for i in instances]),
-            margin=t([i.margin for i in instances]),
+            targets=np.stack([i.targets for i in instances]),
+            homes=np.stack([i.homes for i in instances]),
+            velocity=np.array([i.velocity for i in instances]),
+            grasp_time=np.array([i.grasp_time for i in instances]),
+            margin=np.array([i.margin for i in instances]),
+            backend=backend,
+            dtype=dtype,
+            device=device,
         )
 
     def reset(self) -> None:
-        B, m, n, dev, dt = self.B, self.m, self.n, self.device, self.dtype
-        self.pos = self.homes.clone()  # (B, m, 3): end point of each arm's last action
-        self.zone_lo = self.homes[..., 2].clone()  # (B, m): zone of the current action
-        self.zone_hi = self.homes[..., 2].clone()
-        self.clock = torch.zeros(B, m, dtype=dt, device=dev)  # when each arm is next idle
-        self.waiting = torch.zeros(B, m, dtype=torch.bool, device=dev)
-        self.now = torch.zeros(B, dtype=dt, device=dev)
-        self.makespan = torch.zeros(B, dtype=dt, device=dev)
-        self.actor = torch.zeros(B, dtype=torch.long, device=dev)
-        self.done = torch.zeros(B, dtype=torch.bool, device=dev)
-        self.truncated = torch.zeros(B, dtype=torch.bool, device=dev)
-        self.n_left = torch.full((B,), n, dtype=torch.long, device=dev)
-        self.steps = torch.zeros(B, dtype=torch.long, device=dev)
-        # Per target (+ the WAIT dummy column n): who picks it, when, in which decision.
-        self.claimed = torch.zeros(B, n + 1, dtype=torch.bool, device=dev)
-        self.target_arm = torch.full((B, n + 1), -1, dtype=torch.long, device=dev)
-        self.target_start = torch.zeros(B, n + 1, dtype=dt, device=dev)
-        self.target_end = torch.zeros(B, n + 1, dtype=dt, device=dev)
-        self.target_seq = torch.zeros(B, n + 1, dtype=torch.long, device=dev)
+        B, m, n, ops = self.B, self.m, self.n, self.ops
+        # (B, m, 6) per arm: x, y, z of the end of its last action, that action's zone low and
+        # high, and the time the arm is next idle. One tensor, so a decision is one update.
+        self.arms = ops.cat(
+            [self.homes, self.homes[..., 2:], self.homes[..., 2:], 0 * self.homes[..., :1]], 2
+        )
+        self.waiting = ops.zeros((B, m), ops.bool)
+        self.current = ops.full((B, m), n, ops.long)  # the arm's last target (n: none yet)
+        self.now = ops.zeros((B,))
+        self.makespan = ops.zeros((B,))
+        self.actor = ops.zeros((B,), ops.long)
+        self.done = ops.zeros((B,), ops.bool)
+        self.truncated = ops.zeros((B,), ops.bool)
+        self.n_left = ops.full((B,), n, ops.long)
+        self.claimed = ops.zeros((B, n), ops.bool)
+        # Decision log, one column per step: who decided, what (n = WAIT, -1 = episode over), when.
+        self.max_steps = n + m * (n + 2) + 1
+        self.log_arm = ops.full((B, self.max_steps), -1, ops.long)
+        self.log_action = ops.full((B, self.max_steps), -1, ops.long)
+        self.log_time = ops.zeros((B, self.max_steps))
+        self.t = 0  # decisions so far (the same for every row; done rows log -1)
         self._masks: tuple[Tensor, Tensor] | None = None
 
     # ------------------------------------------------------------------ rules
+
+    @property
+    def pos(self) -> Tensor:
+        """(B, m, 3): where each arm is, or will be when its current action ends."""
+        return self.arms[..., :3]
+
+    @property
+    def zone_lo(self) -> Tensor:
+        return self.arms[..., 3]
+
+    @property
+    def zone_hi(self) -> Tensor:
+        return self.arms[..., 4]
+
+    @property
+    def clock(self) -> Tensor:
+        """(B, m): when each arm is next idle."""
+        return self.arms[..., 5]
 
     def zones(self) -> tuple[Tensor, Tensor, Tensor]:
         """(busy, lo, hi), each (B, m): busy arms occupy their action's interval, others a point."""
         z = self.pos[..., 2]
         busy = self.clock > self.now[:, None]
-        return busy, torch.where(busy, self.zone_lo, z), torch.where(busy, self.zone_hi, z)
+        w = self.xp.where
+        return busy, w(busy, self.zone_lo, z), w(busy, self.zone_hi, z)
 
     def masks(self) -> tuple[Tensor, Tensor]:
         """(legal (B, m, n), wait_ok (B, m)) for every arm at the current decision.
 
-        ``legal[b, a, j]``: arm a is idle and undecided, target j is unclaimed and the zone
-        from a's height to j's height is more than margin from every other arm's zone.
+        ``legal[b, a, j]``: arm a is idle and undecided, target j is unclaimed, and the zone
+        from a's height to j's is more than margin from every other arm's zone. Zones are
+        disjoint and ordered by arm at all times (SPEC section 4: arms never pass), so only
+        the two neighbours can block: j's height must lie more than margin above the zone of
+        arm a-1 and more than margin below the zone of arm a+1. (The threshold is formed as
+        ``hi + margin``, which may differ from the validator's ``z - hi > margin`` in the
+        last bit when margin > 0; with margin 0 the two are identical.)
         ``wait_ok[b, a]``: arm a may WAIT (SPEC section 4).
         """
         if self._masks is None:
             busy, lo, hi = self.zones()
-            z = self.pos[..., 2]
-            tz = self.targets[..., 2]
-            clo = torch.minimum(z[:, :, None], tz[:, None, :])  # (B, a, n)
-            chi = torch.maximum(z[:, :, None], tz[:, None, :])
-            sep = torch.maximum(
-                clo[:, :, None, :] - hi[:, None, :, None], lo[:, None, :, None] - chi[:, :, None, :]
-            )  # (B, a, c, n)
-            clear = ((sep > self.margin[:, None, None, None]) | self._eye[None, :, :, None]).all(2)
-            free = ~self.claimed[:, None, : self.n]
+            cat, pad, w, ops = self.ops.cat, self._inf, self.xp.where, self.ops
             idle = ~busy & ~self.waiting & ~self.done[:, None]
-            can = clear & free
-            has = can.any(-1)
-            ready = idle & has
-            others_busy = busy.sum(1, keepdim=True) - busy.long()
-            others_ready = ready.sum(1, keepdim=True) - ready.long()
-            wait_ok = idle & (~has | (others_busy > 0) | (others_ready > 0))
-            self._masks = (can & idle[:, :, None], wait_ok)
+            # Height window (above, below) open to each arm; shut for arms that cannot act.
+            margin = self.margin[:, None]
+            above = w(idle, cat([-pad, hi[:, :-1]], 1) + margin, pad)[:, :, None]  # (B, m, 1)
+            below = cat([lo[:, 1:], pad], 1)[:, :, None] - margin[:, :, None]
+            # Claimed targets' heights become NaN, which compares False: one op less per decision.
+            tz = w(self.claimed[:, None, :], self._nan, self._tz)
+            legal = (tz > above) & (tz < below)
+            ready = legal.any(-1)
+            others_busy = ops.sum_keep(busy, 1) - ops.to_long(busy)
+            others_ready = ops.sum_keep(ready, 1) - ops.to_long(ready)
+            wait_ok = idle & (~ready | (others_busy > 0) | (others_ready > 0))
+            self._masks = (legal, wait_ok)
         return self._masks
 
     def action_mask(self, arm: Tensor | None = None) -> Tensor:
         """(B, n + 1) bool: the legal actions (targets, then WAIT) of ``arm`` (default: actor)."""
         legal, wait_ok = self.masks()
         k = self.actor if arm is None else arm
-        return torch.cat([legal[self._ar, k], wait_ok[self._ar, k, None]], 1)
+        return self.ops.cat([legal[self._ar, k], wait_ok[self._ar, k, None]], 1)
 
     def step(self, action: Tensor, arm: Tensor | None = None) -> Tensor:
         """Apply one decision per instance; return the reward (B,). Done rows are left as they are.
@@ -172,43 +210,47 @@ class HarvestSim:
         Actions are not checked here (that would need a host sync): call :meth:`check` first
         when they come from outside (the environments do).
         """
-        ar, n = self._ar, self.n
+        if self.t >= self.max_steps:
+            raise RuntimeError(f"more than {self.max_steps} decisions: actions were not checked")
+        ar, n, xp, ops = self._ar, self.n, self.xp, self.ops
+        w = xp.where
         k = self.actor if arm is None else arm
         active = ~self.done
-        is_wait = (action >= n) | ~active
-        idx = torch.where(is_wait, n, action)
-        p = self.pos[ar, k]
+        move = active & (action < n)
+        idx = w(move, action, n)
+        sel = self._arm_ids == k[:, None]  # (B, m) one-hot of the deciding arm
+        msel = sel & move[:, None]
+        p = self.arms[ar, k, :3]
         q = self._targets_pad[ar, idx]
-        dur = torch.linalg.vector_norm(q - p, dim=-1) / self.velocity + self.grasp_time
-        end = self.now + dur
-        move = ~is_wait
-        self.pos[ar, k] = torch.where(move[:, None], q, p)
-        self.zone_lo[ar, k] = torch.where(move, torch.minimum(p[:, 2], q[:, 2]), self.zone_lo[ar, k])
-        self.zone_hi[ar, k] = torch.where(move, torch.maximum(p[:, 2], q[:, 2]), self.zone_hi[ar, k])
-        self.clock[ar, k] = torch.where(move, end, self.clock[ar, k])
-        self.waiting[ar, k] = self.waiting[ar, k] | (is_wait & active)
-        self.claimed[ar, idx] = True
-        self.target_arm[ar, idx] = k
-        self.target_start[ar, idx] = self.now
-        self.target_end[ar, idx] = end
-        self.target_seq[ar, idx] = self.steps
-        new_ms = torch.where(move, torch.maximum(self.makespan, end), self.makespan)
+        end = self.now + ops.norm(q - p) / self.velocity + self.grasp_time
+        pz, qz = p[:, 2:], q[:, 2:]
+        new = ops.cat([q, xp.minimum(pz, qz), xp.maximum(pz, qz), end[:, None]], 1)
+        arms = w(msel[:, :, None], new[:, None, :], self.arms)
+        self.current = w(msel, idx[:, None], self.current)
+        waiting = self.waiting | (sel & (active & ~move)[:, None])
+        j = xp.where(move, action, 0)
+        self.claimed[ar, j] = self.claimed[ar, j] | move
+        self.log_arm[:, self.t] = w(active, k, -1)
+        self.log_action[:, self.t] = w(active, action, -1)
+        self.log_time[:, self.t] = self.now
+        self.t += 1
+        new_ms = w(move, xp.maximum(self.makespan, end), self.makespan)
         reward = self.makespan - new_ms
         self.makespan = new_ms
-        self.n_left = self.n_left - move.long()
-        self.steps = self.steps + active.long()
+        self.n_left = self.n_left - ops.to_long(move)
         finished = self.n_left == 0
-        # Advance: the instant ends once no idle arm is undecided.
-        key = torch.where(self.waiting, self._inf, self.clock)
-        tmin = key.min(1).values
+        # Advance: the instant ends once no idle arm is undecided; arms that waited wake up.
+        clock = arms[..., 5]
+        tmin = xp.amin(w(waiting, self._inf, clock), 1)
         advance = (tmin > self.now) & active & ~finished
-        stuck = advance & torch.isinf(tmin)
-        new_now = torch.where(advance & ~stuck, tmin, self.now)
-        woke = self.waiting & (advance & ~stuck)[:, None]
-        self.clock = torch.where(woke, new_now[:, None], self.clock)
-        self.waiting = self.waiting & ~woke
-        self.now = new_now
-        self.actor = torch.where(self.waiting, self._inf, self.clock).argmin(1)
+        stuck = advance & xp.isinf(tmin)
+        go = advance & ~stuck
+        self.now = w(go, tmin, self.now)
+        woke = waiting & go[:, None]
+        arms[..., 5] = clock = w(woke, self.now[:, None], clock)
+        self.arms = arms
+        self.waiting = waiting & ~woke
+        self.actor = xp.argmin(w(self.waiting, self._inf, clock), 1)
         self.truncated = self.truncated | stuck
         self.done = self.done | finished | stuck
         self._masks = None
@@ -220,18 +262,20 @@ class HarvestSim:
         """Raise ValueError naming instance, arm, action and why, if any action is illegal."""
         k = self.actor if arm is None else arm
         mask = self.action_mask(k)
-        a = action.to(torch.long)
+        a = self.ops.to_long(action)
         in_range = (a >= 0) & (a <= self.n)
-        ok = in_range & mask[self._ar, a.clamp(0, self.n)] | self.done
-        if bool(ok.all()):
-            return
-        b = int((~ok).nonzero()[0, 0])
-        raise ValueError(self.explain(b, int(k[b]), int(a[b])))
+        ok = (in_range & mask[self._ar, self.xp.clip(a, 0, self.n)]) | self.done
+        bad = self.ops.flatnonzero(~ok)
+        if bad:
+            b = bad[0]
+            raise ValueError(self.explain(b, int(k[b]), int(a[b])))
 
     def explain(self, b: int, arm: int, action: int) -> str:
         """A readable reason why ``action`` of ``arm`` is illegal in instance ``b`` now."""
         n, now = self.n, float(self.now[b])
         head = f"instance {b}: arm {arm}: action {action}"
+        if not 0 <= arm < self.m:
+            return f"instance {b}: arm {arm} does not exist (arms 0..{self.m - 1})"
         if not 0 <= action <= n:
             return f"{head} is out of range (targets 0..{n - 1}, WAIT = {n})"
         busy, lo, hi = (x[b] for x in self.zones())
@@ -239,19 +283,22 @@ class HarvestSim:
         if bool(self.done[b]):
             return f"{head}: the episode is over"
         if bool(busy[arm]):
-            return f"{head}: the arm is busy until t={float(self.clock[b, arm]):.6g} (now {now:.6g})"
+            return (
+                f"{head}: the arm is busy until t={float(self.clock[b, arm]):.6g} (now {now:.6g})"
+            )
         if bool(self.waiting[b, arm]):
             return f"{head}: the arm already chose WAIT at t={now:.6g}"
         if action == n:
             if bool(wait_ok[arm]):
                 return f"{head}: WAIT is legal"
-            targets = legal[arm].nonzero().flatten().tolist()
+            targets = self.ops.flatnonzero(legal[arm])
             return (
                 f"{head} (WAIT) is illegal: no other arm is busy and no other idle arm has a legal "
                 f"target, so this arm must take one of its legal targets {targets}"
             )
         if bool(self.claimed[b, action]):
-            who = int(self.target_arm[b, action])
+            taken = self.ops.flatnonzero(self.log_action[b, : self.t] == action)
+            who = int(self.log_arm[b, taken[0]])
             return f"{head}: target {action} was already taken by arm {who}"
         z = float(self.pos[b, arm, 2])
         tz = float(self.targets[b, action, 2])
@@ -270,42 +317,50 @@ class HarvestSim:
 
     # ------------------------------------------------------------------ views
 
+    def picks_per_arm(self) -> Tensor:
+        """(B, m) long: how many targets each arm has started so far."""
+        a, act = self.log_arm[:, : self.t], self.log_action[:, : self.t]
+        moved = (act >= 0) & (act < self.n)
+        return ((a[:, :, None] == self._arm_ids[:, None, :]) & moved[:, :, None]).sum(1)
+
     def actor_position(self) -> Tensor:
         """(B, 3): where the arm that decides now stands."""
         return self.pos[self._ar, self.actor]
 
     def target_status(self) -> tuple[Tensor, Tensor, Tensor]:
         """(free, being_picked, picked) bool (B, n)."""
-        claimed = self.claimed[:, : self.n]
-        picked = claimed & (self.target_end[:, : self.n] <= self.now[:, None])
-        return ~claimed, claimed & ~picked, picked
+        claimed = self.claimed
+        busy = self.clock > self.now[:, None]
+        on = self.xp.where(busy, self.current, self.n)  # (B, m): target of each busy arm
+        picking = (on[:, :, None] == self._target_ids).any(1)
+        return ~claimed, picking, claimed & ~picking
 
     def _shared_features(self) -> tuple[Tensor, Tensor]:
         free, picking, picked = self.target_status()
-        dt = self.dtype
-        tf = torch.cat(
-            [self.targets, free[..., None].to(dt), picking[..., None].to(dt), picked[..., None].to(dt)],
-            -1,
-        )  # (B, n, 6)
+        f = self.ops.to_float
+        cat = self.ops.cat
+        tf = cat(
+            [self.targets, f(free[..., None]), f(picking[..., None]), f(picked[..., None])], -1
+        )
         _, lo, hi = self.zones()
-        busy_until = torch.maximum(self.clock, self.now[:, None])
-        af = torch.cat([self.pos, lo[..., None], hi[..., None], busy_until[..., None]], -1)
-        return tf, af  # (B, m, 6)
+        busy_until = self.xp.maximum(self.clock, self.now[:, None])
+        af = cat([self.pos, lo[..., None], hi[..., None], busy_until[..., None]], -1)
+        return tf.reshape(self.B, -1), af.reshape(self.B, -1)
 
     def observations(self) -> Tensor:
-        """(B, m, obs_dim) float: what each arm sees (see :func:`observation_layout`).
+        """(B, m, obs_dim) float: what each arm sees (the same layout for every arm).
 
         Targets (x, y, z, free, being picked, picked), then every arm in index order
         (x, y, z, zone lo, zone hi, busy until), then a one-hot of the observing arm, then now.
         """
         tf, af = self._shared_features()
-        B, m = self.B, self.m
-        shared = torch.cat([tf.reshape(B, -1), af.reshape(B, -1)], 1)
-        return torch.cat(
+        B, m, ops = self.B, self.m, self.ops
+        shared = ops.cat([tf, af], 1)
+        return ops.cat(
             [
-                shared[:, None, :].expand(B, m, shared.shape[1]),
-                self._eye.to(self.dtype)[None].expand(B, m, m),
-                self.now[:, None, None].expand(B, m, 1),
+                ops.broadcast(shared[:, None, :], (B, m, shared.shape[1])),
+                ops.broadcast(self._eye[None], (B, m, m)),
+                ops.broadcast(self.now[:, None, None], (B, m, 1)),
             ],
             2,
         )
@@ -316,27 +371,22 @@ class HarvestSim:
         Targets (6 features), arms (6 features), arms waiting (m), one-hot of the actor (m), now.
         """
         tf, af = self._shared_features()
-        dt = self.dtype
-        actor = torch.nn.functional.one_hot(self.actor, self.m).to(dt)
-        return torch.cat(
-            [tf.reshape(self.B, -1), af.reshape(self.B, -1), self.waiting.to(dt), actor, self.now[:, None]],
-            1,
-        )
+        f = self.ops.to_float
+        return self.ops.cat([tf, af, f(self.waiting), self._eye[self.actor], self.now[:, None]], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
         """The SPEC plan of each instance so far (routes in pick order, with start times)."""
-        arm = self.target_arm[:, : self.n].cpu().numpy()
-        start = self.target_start[:, : self.n].cpu().numpy()
-        seq = self.target_seq[:, : self.n].cpu().numpy()
-        ms = self.makespan.cpu().numpy()
+        np_ = self.ops.numpy
+        arm = np_(self.log_arm[:, : self.t])
+        act = np_(self.log_action[:, : self.t])
+        when = np_(self.log_time[:, : self.t])
+        ms = np_(self.makespan)
         times = [solve_time_s] * self.B if isinstance(solve_time_s, int | float) else solve_time_s
         out = []
         for b in range(self.B):
-            routes = []
-            for k in range(self.m):
-                js = np.flatnonzero(arm[b] == k)
-                js = js[np.argsort(seq[b, js], kind="stable")]
-                routes.append([Pick(int(j), float(start[b, j])) for j in js])
+            routes: list[list[Pick]] = [[] for _ in range(self.m)]
+            for i in np.flatnonzero((act[b] >= 0) & (act[b] < self.n)):
+                routes[arm[b, i]].append(Pick(int(act[b, i]), float(when[b, i])))
             out.append(Plan(routes=routes, makespan=float(ms[b]), solve_time_s=float(times[b])))
         return out
 

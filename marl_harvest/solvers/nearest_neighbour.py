@@ -1,4 +1,4 @@
-"""``nearest_neighbour``: the arm idle earliest takes its nearest legal target; WAIT only if none."""
+"""``nearest_neighbour``: the arm idle earliest takes its nearest legal target, else WAITs."""
 
 from __future__ import annotations
 

@@ -1,0 +1,116 @@
+"""``marl-harvest bench``: throughput of the batched simulator and of the AEC environment.
+
+Figures, not tests: the machine is shared and noisy, so each figure is the best of a
+few repeats, and the batched figure is printed beside the AEC one from the same run.
+An agent-step is one decision of one arm in one instance (a target or WAIT), with the
+legal-action mask computed for the next decision.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from marl_harvest.scenario import Scenario
+
+
+@dataclass
+class BenchResult:
+    name: str
+    steps: int
+    seconds: float
+
+    @property
+    def rate(self) -> float:
+        return self.steps / self.seconds
+
+
+def _scored_rule(sim):
+    """A cheap deterministic rule: the legal action with the highest fixed per-target score."""
+    scores = sim.targets[..., 0] * 7.31 % 1.0  # a fixed, instance-dependent order of targets
+    scores = torch.cat([scores, torch.full_like(scores[:, :1], -1.0)], 1)
+
+    def decide(s) -> torch.Tensor:
+        return torch.where(s.action_mask(), scores, -2.0).argmax(1)
+
+    return decide
+
+
+def bench_batched(
+    batch: int = 1024,
+    n: int = 20,
+    m: int = 2,
+    repeats: int = 5,
+    dtype: torch.dtype = torch.float64,
+    threads: int = 1,
+) -> BenchResult:
+    """Agent-steps per second of HarvestSim over whole episodes at batch size ``batch``."""
+    from marl_harvest.sim import HarvestSim
+
+    torch.set_num_threads(threads)
+    insts = Scenario(name="bench", arms=m, targets=n).generate(batch, seed=0)
+    best = None
+    for _ in range(repeats):
+        sim = HarvestSim.from_instances(insts, dtype=dtype)
+        decide = _scored_rule(sim)
+        steps = 0
+        t0 = time.perf_counter()
+        while not bool(sim.done.all()):
+            active = int((~sim.done).sum())
+            sim.step(decide(sim))
+            steps += active
+        dt = time.perf_counter() - t0
+        name = f"batched B={batch} n={n} m={m} {str(dtype).removeprefix('torch.')} {threads}thr"
+        r = BenchResult(name, steps, dt)
+        best = r if best is None or r.rate > best.rate else best
+    return best
+
+
+def bench_aec(n: int = 20, m: int = 2, episodes: int = 30, repeats: int = 3) -> BenchResult:
+    """AEC ``env.step`` calls per second (random legal actions, ``observe`` via ``last()``)."""
+    from marl_harvest import harvest_v0
+
+    env = harvest_v0.env(scenario=Scenario(name="bench", arms=m, targets=n))
+    rng = np.random.default_rng(0)
+    best = None
+    for _ in range(repeats):
+        steps = 0
+        t0 = time.perf_counter()
+        for ep in range(episodes):
+            env.reset(seed=ep)
+            for _agent in env.agent_iter():
+                obs, _, term, trunc, _ = env.last()
+                if term or trunc:
+                    env.step(None)
+                    continue
+                legal = np.flatnonzero(obs["action_mask"])
+                env.step(int(legal[rng.integers(len(legal))]))
+                steps += 1
+        dt = time.perf_counter() - t0
+        r = BenchResult(f"AEC env n={n} m={m}", steps, dt)
+        best = r if best is None or r.rate > best.rate else best
+    return best
+
+
+def main(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list[BenchResult]:
+    """Print the figures; the first line is the headline (float64, one thread)."""
+    results = []
+    with torch.inference_mode():
+        for dtype, threads in ((torch.float64, 1), (torch.float32, 1), (torch.float64, 2)):
+            r = bench_batched(batch, n, m, dtype=dtype, threads=threads)
+            results.append(r)
+            _print(r)
+        torch.set_num_threads(1)
+        results.append(bench_aec(n, m, episodes))
+        _print(results[-1])
+    return results
+
+
+def _print(r: BenchResult) -> None:
+    print(
+        f"{r.name:<38} {r.rate:>12,.0f} steps/s  ({r.steps:,} steps in {r.seconds:.3f} s)",
+        flush=True,
+    )

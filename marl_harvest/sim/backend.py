@@ -1,0 +1,134 @@
+"""The few array operations the simulator needs, for torch tensors and for numpy arrays.
+
+The rules are written once against this interface. Torch runs the large batches
+(training, baselines); numpy runs the batch-of-one environments, where torch's
+per-call overhead (a few microseconds per operation) would dominate.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+Array = Any  # torch.Tensor or np.ndarray, by backend
+
+
+class TorchOps:
+    name = "torch"
+
+    def __init__(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"):
+        self.float, self.long, self.bool = dtype, torch.long, torch.bool
+        self.device = torch.device(device)
+
+    def asarray(self, x: Any, dtype: Any = None) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=self.float if dtype is None else dtype, device=self.device)
+
+    def zeros(self, shape: tuple[int, ...], dtype: Any = None) -> torch.Tensor:
+        return torch.zeros(shape, dtype=self.float if dtype is None else dtype, device=self.device)
+
+    def full(self, shape: tuple[int, ...], value: Any, dtype: Any) -> torch.Tensor:
+        return torch.full(shape, value, dtype=dtype, device=self.device)
+
+    def arange(self, n: int) -> torch.Tensor:
+        return torch.arange(n, device=self.device)
+
+    @staticmethod
+    def cat(xs: list[torch.Tensor], axis: int) -> torch.Tensor:
+        return torch.cat(xs, axis)
+
+    @staticmethod
+    def norm(x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.vector_norm(x, dim=-1)
+
+    @staticmethod
+    def sum_keep(x: torch.Tensor, axis: int) -> torch.Tensor:
+        return x.sum(axis, keepdim=True)
+
+    def to_long(self, x: torch.Tensor) -> torch.Tensor:
+        return x.long()
+
+    def to_float(self, x: torch.Tensor) -> torch.Tensor:
+        return x.to(self.float)
+
+    @staticmethod
+    def copy(x: torch.Tensor) -> torch.Tensor:
+        return x.clone()
+
+    @staticmethod
+    def broadcast(x: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+        return x.expand(shape)
+
+    @staticmethod
+    def flatnonzero(x: torch.Tensor) -> list[int]:
+        return x.flatten().nonzero().flatten().tolist()
+
+    @staticmethod
+    def numpy(x: torch.Tensor) -> np.ndarray:
+        return x.detach().cpu().numpy()
+
+
+class NumpyOps:
+    name = "numpy"
+
+    def __init__(self, dtype: Any = np.float64):
+        self.float, self.long, self.bool = np.dtype(dtype), np.dtype(np.int64), np.dtype(bool)
+
+    def asarray(self, x: Any, dtype: Any = None) -> np.ndarray:
+        if isinstance(x, torch.Tensor):
+            x = x.detach().cpu().numpy()
+        return np.array(x, dtype=self.float if dtype is None else dtype)
+
+    def zeros(self, shape: tuple[int, ...], dtype: Any = None) -> np.ndarray:
+        return np.zeros(shape, dtype=self.float if dtype is None else dtype)
+
+    @staticmethod
+    def full(shape: tuple[int, ...], value: Any, dtype: Any) -> np.ndarray:
+        return np.full(shape, value, dtype=dtype)
+
+    @staticmethod
+    def arange(n: int) -> np.ndarray:
+        return np.arange(n)
+
+    @staticmethod
+    def cat(xs: list[np.ndarray], axis: int) -> np.ndarray:
+        return np.concatenate(xs, axis)
+
+    @staticmethod
+    def norm(x: np.ndarray) -> np.ndarray:
+        return np.sqrt((x * x).sum(-1))
+
+    @staticmethod
+    def sum_keep(x: np.ndarray, axis: int) -> np.ndarray:
+        return x.sum(axis, keepdims=True)
+
+    def to_long(self, x: np.ndarray) -> np.ndarray:
+        return x.astype(self.long)
+
+    def to_float(self, x: np.ndarray) -> np.ndarray:
+        return x.astype(self.float)
+
+    @staticmethod
+    def copy(x: np.ndarray) -> np.ndarray:
+        return x.copy()
+
+    @staticmethod
+    def broadcast(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        return np.broadcast_to(x, shape)
+
+    @staticmethod
+    def flatnonzero(x: np.ndarray) -> list[int]:
+        return np.flatnonzero(x).tolist()
+
+    @staticmethod
+    def numpy(x: np.ndarray) -> np.ndarray:
+        return x
+
+
+def get_ops(backend: str, dtype: Any = None, device: str | torch.device = "cpu") -> Any:
+    if backend == "torch":
+        return TorchOps(torch.float64 if dtype is None else dtype, device)
+    if backend == "numpy":
+        return NumpyOps(np.float64 if dtype is None else dtype)
+    raise ValueError(f"backend must be 'torch' or 'numpy', got {backend!r}")
