@@ -337,8 +337,8 @@ def instance_from_json(d: Any, where: str = "instance") -> Instance:
         )
     except FormatError:
         raise
-    except HarvestError as e:
-        raise FormatError(str(e)) from None
+    except HarvestError as e:  # check_instance names the key after "instance: "
+        raise FormatError(f"{where}{str(e).removeprefix('instance')}") from None
 
 
 def read_instances(path: str | os.PathLike) -> list[Instance]:

@@ -1,0 +1,195 @@
+"""``marl-harvest``: the command line.
+
+  marl-harvest run                      the main job: plan the default scenario, validate, report
+  marl-harvest generate --scenario S --count N --seed K --out FILE
+  marl-harvest solve --instances F --method M [--seed K] --out FILE
+  marl-harvest validate --instances F --plans P
+  marl-harvest bench                    simulator and environment throughput
+
+Bad input (a file, key, instance, arm or action) prints one line naming it and exits 2;
+an invalid plan under ``validate`` exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from marl_harvest.problem import (
+    HarvestError,
+    Instance,
+    Plan,
+    read_instances,
+    read_plans,
+    validate,
+    write_instances,
+    write_plans,
+)
+from marl_harvest.scenario import Scenario, load_scenario
+from marl_harvest.solvers import SOLVERS, get_solver
+
+#: The best method available so far; ``run`` uses it.
+BEST_METHOD = "nearest_neighbour"
+
+
+def _scenario(path: str | None) -> Scenario:
+    return Scenario() if path is None else load_scenario(path)
+
+
+def _summary(instances: Sequence[Instance], plans: Sequence[Plan]) -> dict[str, float]:
+    ms = np.array([p.makespan for p in plans])
+    bad = sum(1 for i, p in zip(instances, plans, strict=True) if validate(i, p))
+    return {
+        "mean": float(ms.mean()),
+        "std": float(ms.std()),
+        "min": float(ms.min()),
+        "max": float(ms.max()),
+        "invalid": bad,
+        "time_ms": 1e3 * float(np.mean([p.solve_time_s for p in plans])),
+    }
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    scenario = _scenario(args.scenario)
+    t0 = time.perf_counter()
+    instances = scenario.generate(args.count, args.seed)
+    out = Path(args.out_dir)
+    write_instances(out / "instances.json", instances)
+    print(
+        f"scenario {scenario.name}: {scenario.arms} arms, {scenario.targets} targets, "
+        f"v={scenario.velocity:g} m/s, g={scenario.grasp_time:g} s; "
+        f"{args.count} instances, seed {args.seed}"
+    )
+    head = f"{'makespan mean ± std':>22} {'min':>7} {'max':>7} {'valid':>9} {'ms/inst':>8}"
+    print(f"{'method':<20} {head}")
+    results = {}
+    for method in dict.fromkeys([args.method, "random"]):
+        plans = get_solver(method).solve(instances, seed=args.seed)
+        write_plans(out / f"plans_{method}.json", method, plans)
+        s = _summary(instances, plans)
+        results[method] = (plans, s)
+        valid = f"{args.count - s['invalid']}/{args.count}"
+        print(
+            f"{method:<20} {s['mean']:>13.3f} ± {s['std']:<6.3f} {s['min']:>7.3f} "
+            f"{s['max']:>7.3f} {valid:>9} {s['time_ms']:>8.3f}"
+        )
+    plans, s = results[args.method]
+    p0 = plans[0]
+    print(f"\ninstance 0 with {args.method}: makespan {p0.makespan:.3f} s")
+    for k, route in enumerate(p0.routes):
+        picks = " ".join(f"{p.target}@{p.start:.2f}" for p in route)
+        print(f"  arm_{k}: {picks}")
+    if "random" in results and args.method != "random":
+        gain = 1 - s["mean"] / results["random"][1]["mean"]
+        print(f"{args.method} finishes {100 * gain:.1f}% sooner than random on average")
+    print(f"files in {out}/ ({time.perf_counter() - t0:.2f} s)")
+    return 0 if s["invalid"] == 0 else 1
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    if args.count < 1:
+        raise HarvestError(f"--count must be >= 1, got {args.count}")
+    instances = scenario.generate(args.count, args.seed)
+    write_instances(args.out, instances)
+    print(f"wrote {len(instances)} instances of {scenario.name} (seed {args.seed}) to {args.out}")
+    return 0
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    instances = read_instances(args.instances)
+    plans = get_solver(args.method).solve(instances, seed=args.seed)
+    write_plans(args.out, args.method, plans)
+    s = _summary(instances, plans)
+    print(
+        f"{args.method}: {len(plans)} plans, makespan {s['mean']:.4f} ± {s['std']:.4f}, "
+        f"{len(plans) - s['invalid']}/{len(plans)} valid, wrote {args.out}"
+    )
+    return 0 if s["invalid"] == 0 else 1
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    instances = read_instances(args.instances)
+    method, plans = read_plans(args.plans)
+    if len(plans) != len(instances):
+        raise HarvestError(
+            f"{args.plans}: has {len(plans)} plans, {args.instances} has {len(instances)} instances"
+        )
+    bad = 0
+    for i, (inst, plan) in enumerate(zip(instances, plans, strict=True)):
+        violations = validate(inst, plan)
+        if violations:
+            bad += 1
+            for v in violations:
+                print(f"plan {i}: {v}")
+    ms = np.mean([p.makespan for p in plans])
+    print(
+        f"{args.plans} ({method or 'unnamed method'}): {len(plans) - bad}/{len(plans)} valid, "
+        f"mean makespan {ms:.4f}"
+    )
+    return 0 if bad == 0 else 1
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from marl_harvest import benchmark
+
+    benchmark.main(batch=args.batch, n=args.targets, m=args.arms, episodes=args.episodes)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="plan the default scenario, validate and report (main job)")
+    r.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
+    r.add_argument("--count", type=int, default=100, help="instances (default 100)")
+    r.add_argument("--seed", type=int, default=0, help="seed of instances and methods (default 0)")
+    r.add_argument("--method", default=BEST_METHOD, choices=sorted(SOLVERS))
+    r.add_argument("--out-dir", default="logs/run", help="where instances and plans go")
+    r.set_defaults(func=cmd_run)
+
+    g = sub.add_parser("generate", help="write a SPEC instances file from a scenario")
+    g.add_argument("--scenario", required=True, help="scenario TOML file")
+    g.add_argument("--count", type=int, required=True)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True, help="instances JSON to write")
+    g.set_defaults(func=cmd_generate)
+
+    s = sub.add_parser("solve", help="plan every instance of a file with one method")
+    s.add_argument("--instances", required=True)
+    s.add_argument("--method", required=True, choices=sorted(SOLVERS))
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="plans JSON to write")
+    s.set_defaults(func=cmd_solve)
+
+    v = sub.add_parser("validate", help="check plans against their instances (exit 1 if invalid)")
+    v.add_argument("--instances", required=True)
+    v.add_argument("--plans", required=True)
+    v.set_defaults(func=cmd_validate)
+
+    b = sub.add_parser("bench", help="print simulator and AEC environment throughput")
+    b.add_argument("--batch", type=int, default=1024)
+    b.add_argument("--targets", type=int, default=20)
+    b.add_argument("--arms", type=int, default=2)
+    b.add_argument("--episodes", type=int, default=30, help="AEC episodes per repeat")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (HarvestError, OSError) as e:
+        print(f"marl-harvest {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
