@@ -180,7 +180,7 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
     except ScenarioError:
         raise
     except (HarvestError, ValueError) as e:
-        raise ScenarioError(f"{path}: {e}") from None
+        raise ScenarioError(f"{path}: {str(e).removeprefix('instance: ')}") from None
 
 
 def load_scenario(path: str | os.PathLike) -> Scenario:

@@ -37,7 +37,6 @@ plays a given instance instead of drawing one.
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Any
 
@@ -78,21 +77,18 @@ class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
         n, m = self.scenario.targets, self.scenario.arms
         self.possible_agents = [f"arm_{k}" for k in range(m)]
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
-        self._obs_space = observation_space_for(n, m)
-        self._act_space = spaces.Discrete(n + 1)
         self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
-        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
-        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        # One space object per agent, so each can be seeded on its own.
+        self.observation_spaces = {a: observation_space_for(n, m) for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Discrete(n + 1) for a in self.possible_agents}
         self._episode = Episode(self.scenario)
         self._zeros = np.zeros(n + 1, dtype=np.int8)
 
-    @functools.cache  # noqa: B019 (spaces are cached per PettingZoo habit)
     def observation_space(self, agent: str) -> spaces.Space:
-        return self._obs_space
+        return self.observation_spaces[agent]
 
-    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
-        return self._act_space
+        return self.action_spaces[agent]
 
     # ------------------------------------------------------------------ API
 

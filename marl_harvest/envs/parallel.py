@@ -11,7 +11,6 @@ those of :mod:`marl_harvest.envs.aec`.
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Any
 
@@ -42,22 +41,19 @@ class HarvestParallelEnv(ParallelEnv):
         n, m = self.scenario.targets, self.scenario.arms
         self.possible_agents = [f"arm_{k}" for k in range(m)]
         self.agents: list[str] = []
-        self._obs_space = observation_space_for(n, m)
-        self._act_space = spaces.Discrete(n + 1)
         self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
-        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
-        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        # One space object per agent, so each can be seeded on its own.
+        self.observation_spaces = {a: observation_space_for(n, m) for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Discrete(n + 1) for a in self.possible_agents}
         self._episode = Episode(self.scenario)
         self._wait_only = np.zeros(n + 1, dtype=np.int8)
         self._wait_only[n] = 1
 
-    @functools.cache  # noqa: B019
     def observation_space(self, agent: str) -> spaces.Space:
-        return self._obs_space
+        return self.observation_spaces[agent]
 
-    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
-        return self._act_space
+        return self.action_spaces[agent]
 
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:
         ep = self._episode

@@ -14,9 +14,9 @@ Observation: dict with ``observation`` = the state vector of
 makespan, so the return is ``-makespan``; ``info["plan"]`` holds the SPEC plan at
 the end. Arguments as for harvest_v0 (``scenario``, ``render_mode="ansi"``,
 ``max_cycles``), plus ``illegal_action``: ``"raise"`` (default) raises ValueError
-saying why; ``"truncate"`` ends the episode instead (``truncated=True``, reward 0,
-``info["illegal_action"]`` says why), for learners that do not use the mask and for
-Gymnasium's ``check_env``, which steps unmasked random actions.
+saying why; ``"noop"`` leaves the state as it is instead (reward 0, the step counts
+towards ``max_cycles``, ``info["illegal_action"]`` says why), for learners that do not
+use the mask and for Gymnasium's ``check_env``, which steps unmasked random actions.
 """
 
 from __future__ import annotations
@@ -43,10 +43,8 @@ class HarvestSingleEnv(gym.Env):
         max_cycles: int | None = None,
         illegal_action: str = "raise",
     ) -> None:
-        if illegal_action not in ("raise", "truncate"):
-            raise ValueError(
-                f"illegal_action must be 'raise' or 'truncate', got {illegal_action!r}"
-            )
+        if illegal_action not in ("raise", "noop"):
+            raise ValueError(f"illegal_action must be 'raise' or 'noop', got {illegal_action!r}")
         self.illegal_action = illegal_action
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
@@ -105,7 +103,9 @@ class HarvestSingleEnv(gym.Env):
             msg = f"single policy: action {a}: {why}"
             if self.illegal_action == "raise":
                 raise ValueError(msg)
-            return self._obs(), 0.0, False, True, {"illegal_action": msg}
+            self.num_steps += 1
+            truncated = self.max_cycles is not None and self.num_steps >= self.max_cycles
+            return self._obs(), 0.0, False, truncated, {"illegal_action": msg}
         if a < self.wait_action:
             reward = ep.step(a % self.n, arm=a // self.n)
         else:

@@ -1,0 +1,49 @@
+"""Shared test helpers: hypothesis strategies for instances and random legal drivers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from hypothesis import strategies as st
+
+from marl_harvest.problem import Instance, default_homes
+
+#: Copied from ../shared/vectors (SPEC section 6) so a clean clone can run the tests.
+VECTORS = Path(__file__).resolve().parent / "vectors"
+SCENARIOS_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+VECTOR_SETS = ["n6_m2", "n8_m2", "n6_m3", "n7_m1"]
+
+
+@st.composite
+def instances(draw, max_n: int = 7, max_m: int = 3, allow_margin: bool = True) -> Instance:
+    """Small instances whose heights lie on a coarse grid, so exact ties (a target at another
+    arm's height, two targets at one height) happen often and the boundaries get tested."""
+    m = draw(st.integers(1, max_m))
+    n = draw(st.integers(1, max_n))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    grid = draw(st.sampled_from([4, 8, 1000]))
+    targets = rng.integers(0, grid + 1, size=(n, 3)) / grid
+    homes = default_homes(m)
+    if draw(st.booleans()):  # some targets exactly at a home (zero-length moves when g = 0)
+        k = rng.integers(0, m, size=n)
+        pick = rng.random(n) < 0.3
+        targets[pick] = homes[k[pick]]
+    margin = 0.0
+    if allow_margin and m > 1 and draw(st.booleans()):
+        margin = draw(st.sampled_from([0.05, 0.1, 0.2]))
+    return Instance(
+        homes=homes,
+        targets=targets,
+        velocity=draw(st.sampled_from([0.5, 1.0, 2.0])),
+        grasp_time=draw(st.sampled_from([0.0, 0.5, 1.0])),
+        margin=margin,
+    )
+
+
+def random_legal(mask: np.ndarray, rng: np.random.Generator) -> int:
+    """A uniformly random legal action of a (n + 1,) 0/1 mask."""
+    legal = np.flatnonzero(mask)
+    assert legal.size > 0, "the agent to act must always have a legal action"
+    return int(legal[rng.integers(legal.size)])

@@ -1,0 +1,102 @@
+"""Tiny end-to-end runs of every command, through the installed console script's entry point."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from helpers import SCENARIOS_DIR, VECTORS
+
+from marl_harvest.cli import main
+from marl_harvest.problem import read_instances, read_plans, validate
+
+
+def test_generate_writes_a_spec_instances_file(tmp_path, capsys):
+    out = tmp_path / "i.json"
+    args = ["generate", "--scenario", str(SCENARIOS_DIR / "cube10_2arm.toml")]
+    assert main([*args, "--count", "100", "--seed", "0", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "marl-harvest/instances@1" and len(doc["instances"]) == 100
+    assert "wrote 100 instances" in capsys.readouterr().out
+    out2 = tmp_path / "j.json"
+    main([*args, "--count", "100", "--seed", "0", "--out", str(out2)])
+    assert out.read_bytes() == out2.read_bytes()  # same seed, same file
+
+
+@pytest.mark.parametrize("method", ["random", "nearest_neighbour"])
+def test_solve_then_validate(tmp_path, method):
+    plans = tmp_path / "p.json"
+    inst = VECTORS / "n8_m2_instances.json"
+    assert main(["solve", "--instances", str(inst), "--method", method, "--out", str(plans)]) == 0
+    name, ps = read_plans(plans)
+    assert name == method
+    assert all(validate(i, p) == [] for i, p in zip(read_instances(inst), ps, strict=True))
+    assert main(["validate", "--instances", str(inst), "--plans", str(plans)]) == 0
+
+
+def test_validate_reports_invalid_plans_with_exit_1(tmp_path, capsys):
+    data = json.loads((VECTORS / "n6_m2_invalid_plans.json").read_text())
+    entry = next(e for e in data["plans"] if e["breaks"] == "collision")
+    insts = json.loads((VECTORS / "n6_m2_instances.json").read_text())
+    one = tmp_path / "i.json"
+    one.write_text(json.dumps(insts | {"instances": [insts["instances"][entry["instance_index"]]]}))
+    plans = tmp_path / "p.json"
+    plans.write_text(json.dumps({"format": "marl-harvest/plans@1", "plans": [entry["plan"]]}))
+    assert main(["validate", "--instances", str(one), "--plans", str(plans)]) == 1
+    out = capsys.readouterr().out
+    assert "plan 0: collision: arms 0 and 1" in out and "0/1 valid" in out
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["generate", "--scenario", "missing.toml", "--count", "1", "--out", "x"], "missing.toml"),
+        (["solve", "--instances", "nope.json", "--method", "random", "--out", "x"], "nope.json"),
+        (["generate", "--scenario", str(SCENARIOS_DIR / "cube10_2arm.toml"), "--count", "0",
+          "--out", "x"], "--count"),
+    ],
+)  # fmt: skip
+def test_bad_input_exits_2_with_a_message(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and message in err
+
+
+def test_bad_instance_file_exits_2_naming_instance_and_key(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    doc = {
+        "format": "marl-harvest/instances@1",
+        "instances": [
+            {"homes": [[0, 0, 0.5]], "targets": [[0, 0, 0]], "velocity": -1, "grasp_time": 1}
+        ],
+    }
+    bad.write_text(json.dumps(doc))  # fmt: skip
+    out = tmp_path / "p.json"
+    assert main(["solve", "--instances", str(bad), "--method", "random", "--out", str(out)]) == 2
+    assert "instance 0: key 'velocity'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_run_is_the_main_job(tmp_path, capsys):
+    assert main(["run", "--count", "5", "--out-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "nearest_neighbour" in out and "5/5" in out and "arm_1:" in out
+    insts = read_instances(tmp_path / "instances.json")
+    _, plans = read_plans(tmp_path / "plans_nearest_neighbour.json")
+    assert all(validate(i, p) == [] for i, p in zip(insts, plans, strict=True))
+
+
+def test_bench_prints_figures(capsys):
+    assert main(["bench", "--batch", "16", "--targets", "5", "--episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "batched B=16" in out and "AEC env" in out and "steps/s" in out
+
+
+def test_console_script_and_module_run(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "marl_harvest.cli", "validate", "--instances", "x", "--plans", "y"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode == 2 and "x: file not found" in r.stderr

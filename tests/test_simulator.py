@@ -1,0 +1,287 @@
+"""The batched simulator: rule tables, reference vectors, and parity with the validator."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from helpers import VECTOR_SETS, VECTORS, instances, random_legal
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from marl_harvest.problem import Instance, Pick, Plan, default_homes, read_instances, read_plans
+from marl_harvest.problem import validate as validate_plan
+from marl_harvest.sim import HarvestSim, follow_plans
+
+BACKENDS = ["torch", "numpy"]
+
+
+def sim_of(targets_z, m=2, margin=0.0, g=1.0, backend="numpy", targets=None) -> HarvestSim:
+    if targets is None:
+        targets = [[0.5, 0.0, z] for z in targets_z]
+    inst = Instance(default_homes(m), np.array(targets, float), grasp_time=g, margin=margin)
+    return HarvestSim.from_instances([inst], backend=backend)
+
+
+def step(sim: HarvestSim, action: int, arm: int | None = None) -> float:
+    a = sim.ops.asarray([action], sim.ops.long)
+    k = None if arm is None else sim.ops.asarray([arm], sim.ops.long)
+    sim.check(a, k)
+    return float(sim.step(a, k)[0])
+
+
+def mask(sim: HarvestSim) -> list[int]:
+    return [int(x) for x in np.asarray(sim.action_mask()[0])]
+
+
+# ---------------------------------------------------------------- rule table
+# Homes at z = 0.25 (arm 0) and 0.75 (arm 1). Each row: targets' heights, the decisions made
+# before (action, arm or None for the actor), who decides now, its expected mask (targets, WAIT).
+W = None
+RULES = [
+    ("start: below, between, above", [0.1, 0.5, 0.9], [], 0, [1, 1, 0, 1]),
+    ("arm 1 after arm 0 waited must move", [0.1, 0.5, 0.9], [(3, W)], 1, [0, 1, 1, 0]),
+    ("arm 1 after arm 0 took the middle", [0.1, 0.5, 0.9], [(1, W)], 1, [0, 0, 1, 1]),
+    ("a target at the other arm's height", [0.75, 0.25], [], 0, [0, 1, 1]),
+    ("the other arm may take its own height", [0.75, 0.25], [(2, W)], 1, [1, 0, 0]),
+    ("touching the other arm's zone is illegal", [0.5, 0.5], [(0, W)], 1, [0, 0, 1]),
+    ("just above the other arm's zone is legal", [0.5, 0.5000001], [(0, W)], 1, [0, 1, 1]),
+    ("only WAIT when nothing is reachable", [0.6, 0.55], [(0, W)], 1, [0, 0, 1]),
+]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name,zs,before,actor,expected", RULES, ids=[r[0] for r in RULES])
+def test_rule_table(backend, name, zs, before, actor, expected):
+    sim = sim_of(zs, backend=backend)
+    for a, k in before:
+        step(sim, a, k)
+    assert int(sim.actor[0]) == actor
+    assert mask(sim) == expected
+
+
+def test_wait_is_illegal_when_nobody_else_can_move():
+    sim = sim_of([0.1, 0.2], m=2)  # arm 1 cannot reach anything below arm 0's zone
+    assert mask(sim) == [1, 1, 0]  # arm 0 must move: arm 1 has nothing legal, nobody is busy
+    with pytest.raises(ValueError, match=r"arm 0: action 2 \(WAIT\) is illegal.*\[0, 1\]"):
+        step(sim, 2)
+
+
+def test_single_arm_never_waits_while_targets_remain():
+    sim = sim_of([0.1, 0.9, 0.5], m=1)
+    for _ in range(3):
+        assert mask(sim)[-1] == 0
+        step(sim, mask(sim).index(1))
+    assert bool(sim.done[0])
+
+
+def test_a_waiting_arm_wakes_when_the_next_action_ends():
+    sim = sim_of([0.1, 0.9])
+    step(sim, 2)  # arm 0 waits
+    step(sim, 1)  # arm 1 to 0.9: 0.15 m + 1 s
+    assert float(sim.now[0]) == pytest.approx(1.15)
+    # Both idle at 1.15; arm 0 decides first and must move: arm 1 cannot reach 0.1.
+    assert int(sim.actor[0]) == 0 and mask(sim) == [1, 0, 0]
+
+
+def test_ties_decide_in_arm_index_order_and_see_earlier_choices():
+    sim = sim_of([0.5, 0.45, 0.9, 0.1])
+    step(sim, 0)  # arm 0 takes 0.5: zone [0.25, 0.5]
+    assert int(sim.actor[0]) == 1 and float(sim.now[0]) == 0.0
+    assert mask(sim) == [0, 0, 1, 0, 1]  # 0.45 is now inside arm 0's zone
+
+
+def test_deadlock_with_margin_truncates():
+    sim = sim_of([0.5], margin=0.3)  # both arms are within 0.3 of the other when at 0.5
+    assert mask(sim) == [0, 1]
+    step(sim, 1)
+    step(sim, 1)
+    assert bool(sim.done[0]) and bool(sim.truncated[0])
+    assert sim.plans()[0].routes == [[], []]
+
+
+def test_zero_duration_action_decides_again_at_the_same_instant():
+    sim = sim_of(None, g=0.0, targets=[[0.5, 0.0, 0.25], [0.5, 0.0, 0.1]])
+    step(sim, 0)  # target at arm 0's home: takes no time
+    assert int(sim.actor[0]) == 0 and float(sim.now[0]) == 0.0
+    assert mask(sim) == [0, 1, 0]  # arm 1 cannot reach 0.1 and nobody is busy: no WAIT
+
+
+@pytest.mark.parametrize(
+    "before,action,arm,match",
+    [
+        ([], 5, None, "out of range"),
+        ([(0, W)], 0, None, "already taken by arm 0"),
+        ([(0, W)], 2, None, r"target 2's zone \[0.45, 0.75\] is within margin 0 of arm 0's zone"),
+        ([(0, W)], 1, 0, "busy until"),
+        ([(4, W)], 1, 0, "already chose WAIT"),
+    ],
+)
+def test_illegal_actions_are_explained(before, action, arm, match):
+    sim = sim_of([0.5, 0.1, 0.45, 0.9])
+    for a, k in before:
+        step(sim, a, k)
+    with pytest.raises(ValueError, match=match):
+        step(sim, action, arm)
+
+
+def test_rewards_sum_to_minus_makespan_and_are_never_positive():
+    sim = sim_of([0.1, 0.9, 0.5, 0.3])
+    rng = np.random.default_rng(0)
+    rewards = []
+    while not bool(sim.done[0]):
+        rewards.append(step(sim, random_legal(np.array(mask(sim)), rng)))
+    assert all(r <= 0 for r in rewards)
+    assert sum(rewards) == pytest.approx(-float(sim.makespan[0]), abs=1e-12)
+
+
+# ---------------------------------------------------------------- reference vectors
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", VECTOR_SETS)
+def test_replaying_optimal_plans_reproduces_their_start_times(backend, name):
+    insts = read_instances(VECTORS / f"{name}_instances.json")
+    _, plans = read_plans(VECTORS / f"{name}_optimal_plans.json")
+    optimum = json.loads((VECTORS / f"{name}_optimum.json").read_text())["optimum"]
+    sim = HarvestSim.from_instances(insts, backend=backend)
+    ret = np.asarray(follow_plans(sim, plans))
+    np.testing.assert_allclose(-ret, optimum, rtol=1e-12)
+    for got, want, inst in zip(sim.plans(), plans, insts, strict=True):
+        assert validate_plan(inst, got) == []
+        for r_got, r_want in zip(got.routes, want.routes, strict=True):
+            assert [p.target for p in r_got] == [p.target for p in r_want]
+            np.testing.assert_allclose(
+                [p.start for p in r_got], [p.start for p in r_want], rtol=0, atol=1e-12
+            )
+
+
+# ---------------------------------------------------------------- properties
+
+
+@st.composite
+def batches(draw, size: int = 3):
+    """A batch of instances of one shape (n, m), each with its own targets, timing and margin."""
+    first = draw(instances())
+    out = [first]
+    for _ in range(size - 1):
+        o = draw(instances())
+        margin = o.margin if first.n_arms > 1 else 0.0
+        targets = np.resize(o.targets, first.targets.shape)
+        out.append(Instance(first.homes, targets, o.velocity, o.grasp_time, margin))
+    return out
+
+
+def assert_same_plan(a: Plan, b: Plan) -> None:
+    """Same picks in the same order; times equal up to rounding (torch may fuse multiply-adds)."""
+    assert [[p.target for p in r] for r in a.routes] == [[p.target for p in r] for r in b.routes]
+    starts = [[p.start for p in r] for r in a.routes], [[p.start for p in r] for r in b.routes]
+    for x, y in zip(*starts, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+    assert a.makespan == pytest.approx(b.makespan, rel=1e-12, abs=1e-12)
+
+
+def drive(sim: HarvestSim, rng: np.random.Generator) -> tuple[list[np.ndarray], np.ndarray]:
+    """Random legal actions for every row until all are done; returns the actions and return."""
+    actions, total = [], np.zeros(sim.B)
+    while not bool(sim.done.all()):
+        m = np.asarray(sim.action_mask())
+        a = np.array([random_legal(row, rng) if row.any() else sim.n for row in m])
+        actions.append(a)
+        sim.check(sim.ops.asarray(a, sim.ops.long))
+        total += np.asarray(sim.step(sim.ops.asarray(a, sim.ops.long)))
+    return actions, total
+
+
+def replay(sim: HarvestSim, actions: list[np.ndarray]) -> np.ndarray:
+    total = np.zeros(sim.B)
+    for a in actions:
+        total += np.asarray(sim.step(sim.ops.asarray(a, sim.ops.long)))
+    return total
+
+
+@settings(max_examples=60, deadline=None)
+@given(batch=batches(), seed=st.integers(0, 2**32 - 1))
+def test_random_legal_play_gives_valid_plans_on_both_backends_and_alone(batch, seed):
+    sim = HarvestSim.from_instances(batch, backend="torch")
+    actions, ret = drive(sim, np.random.default_rng(seed))
+    plans = sim.plans()
+    for b, (inst, plan) in enumerate(zip(batch, plans, strict=True)):
+        if bool(sim.truncated[b]):  # margin > 0 deadlock: incomplete, but never a collision
+            assert all(v.rule == "missing" for v in validate_plan(inst, plan))
+            continue
+        assert validate_plan(inst, plan) == []
+        assert plan.makespan == pytest.approx(-ret[b], abs=1e-12)
+    # The numpy backend and each instance on its own make the same decisions and plans.
+    np_sim = HarvestSim.from_instances(batch, backend="numpy")
+    np.testing.assert_allclose(replay(np_sim, actions), ret, atol=1e-12)
+    for got, want in zip(np_sim.plans(), plans, strict=True):
+        assert_same_plan(got, want)
+    for b, inst in enumerate(batch):
+        alone = HarvestSim.from_instances([inst])
+        live = int((np.asarray(sim.log_arm[b]) >= 0).sum())  # row b's steps before it was done
+        replay(alone, [a[b : b + 1] for a in actions[:live]])
+        assert_same_plan(alone.plans()[0], plans[b])
+
+
+@settings(max_examples=40, deadline=None)
+@given(inst=instances(max_n=6), seed=st.integers(0, 2**32 - 1))
+def test_mask_agrees_with_the_validator(inst, seed):
+    """A target is legal now exactly when starting it now adds no collision to the plan so far."""
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    rng = np.random.default_rng(seed)
+    while not bool(sim.done[0]):
+        so_far = sim.plans()[0]
+        k, now = int(sim.actor[0]), float(sim.now[0])
+        mk = np.asarray(sim.action_mask()[0])
+        free = ~np.asarray(sim.claimed[0])
+        for j in np.flatnonzero(free):
+            routes = [list(r) for r in so_far.routes]
+            routes[k].append(Pick(int(j), now))
+            trial = Plan(routes=routes, makespan=0.0)
+            rules = {v.rule for v in validate_plan(inst, trial)}
+            assert "early_start" not in rules
+            assert bool(mk[j]) == ("collision" not in rules), (j, k, now, rules)
+        a = random_legal(mk, rng)
+        sim.step(np.array([a]))
+
+
+def test_done_rows_ignore_actions():
+    insts = read_instances(VECTORS / "n6_m2_instances.json")[:2]
+    sim = HarvestSim.from_instances(insts)
+    rng = np.random.default_rng(1)
+    while not bool(sim.done[0]):
+        m = np.asarray(sim.action_mask())
+        a = [random_legal(row, rng) if row.any() else sim.n for row in m]
+        sim.step(torch.tensor(a))
+    frozen = sim.plans()[0].to_json()
+    ms = float(sim.makespan[0])
+    while not bool(sim.done.all()):
+        m = np.asarray(sim.action_mask())
+        assert not m[0].any()  # a done row has no legal action
+        a = [0, random_legal(m[1], rng) if m[1].any() else sim.n]
+        assert float(sim.step(torch.tensor(a))[0]) == 0.0
+    assert sim.plans()[0].to_json() == frozen and float(sim.makespan[0]) == ms
+
+
+def test_observation_and_state_layout():
+    sim = sim_of([0.1, 0.9, 0.5])
+    step(sim, 2)  # arm 0 to 0.5: busy until 1.25
+    step(sim, 1)  # arm 1 to 0.9: idle again at 1.15, the next instant
+    assert float(sim.now[0]) == pytest.approx(1.15)
+    obs = np.asarray(sim.observations())[0]
+    n, m = 3, 2
+    assert obs.shape == (m, 6 * n + 7 * m + 1)
+    t = obs[0, : 6 * n].reshape(n, 6)
+    np.testing.assert_allclose(t[:, 2], [0.1, 0.9, 0.5])
+    assert [t[j, 3:].tolist() for j in range(n)] == [[1, 0, 0], [0, 0, 1], [0, 1, 0]]
+    arms = obs[0, 6 * n : 6 * n + 6 * m].reshape(m, 6)
+    np.testing.assert_allclose(arms[0], [0.5, 0.0, 0.5, 0.25, 0.5, 1.25])  # busy, its zone
+    np.testing.assert_allclose(arms[1], [0.5, 0.0, 0.9, 0.9, 0.9, 1.15])  # idle: a point
+    assert obs[0, -1] == pytest.approx(1.15)
+    assert obs[:, 6 * n + 6 * m : 6 * n + 7 * m].tolist() == [[1, 0], [0, 1]]  # who observes
+    state = np.asarray(sim.state())[0]
+    assert state.shape == (6 * n + 8 * m + 1,)
+    np.testing.assert_array_equal(state[: 6 * n + 6 * m], obs[0, : 6 * n + 6 * m])
