@@ -33,8 +33,8 @@ def _scored_rule(sim):
     scores = sim.targets[..., 0] * 7.31 % 1.0  # a fixed, instance-dependent order of targets
     scores = torch.cat([scores, torch.full_like(scores[:, :1], -1.0)], 1)
 
-    def decide(s) -> torch.Tensor:
-        return torch.where(s.action_mask(), scores, -2.0).argmax(1)
+    def decide(mask: torch.Tensor) -> torch.Tensor:
+        return torch.where(mask, scores, -2.0).argmax(1)
 
     return decide
 
@@ -46,27 +46,38 @@ def bench_batched(
     repeats: int = 5,
     dtype: torch.dtype = torch.float64,
     threads: int = 1,
-) -> BenchResult:
-    """Agent-steps per second of HarvestSim over whole episodes at batch size ``batch``."""
+) -> tuple[BenchResult, BenchResult]:
+    """Agent-steps per second of HarvestSim over whole episodes at batch size ``batch``.
+
+    Returns two figures from the same runs: time in the simulator alone (``step`` and the
+    next ``action_mask``), and end to end with a cheap decision rule in the loop.
+    """
     from marl_harvest.sim import HarvestSim
 
     torch.set_num_threads(threads)
     insts = Scenario(name="bench", arms=m, targets=n).generate(batch, seed=0)
-    best = None
+    best_sim = best_all = None
+    label = f"B={batch} n={n} m={m} {str(dtype).removeprefix('torch.')} {threads}thr"
     for _ in range(repeats):
         sim = HarvestSim.from_instances(insts, dtype=dtype)
         decide = _scored_rule(sim)
-        steps = 0
+        steps, t_sim = 0, 0.0
         t0 = time.perf_counter()
+        mask = sim.action_mask()
+        t_sim += time.perf_counter() - t0
         while not bool(sim.done.all()):
-            active = int((~sim.done).sum())
-            sim.step(decide(sim))
-            steps += active
-        dt = time.perf_counter() - t0
-        name = f"batched B={batch} n={n} m={m} {str(dtype).removeprefix('torch.')} {threads}thr"
-        r = BenchResult(name, steps, dt)
-        best = r if best is None or r.rate > best.rate else best
-    return best
+            steps += int((~sim.done).sum())
+            action = decide(mask)
+            t1 = time.perf_counter()
+            sim.step(action)
+            mask = sim.action_mask()
+            t_sim += time.perf_counter() - t1
+        t_all = time.perf_counter() - t0
+        r_sim = BenchResult(f"simulator  {label}", steps, t_sim)
+        r_all = BenchResult(f"with rule  {label}", steps, t_all)
+        best_sim = r_sim if best_sim is None or r_sim.rate > best_sim.rate else best_sim
+        best_all = r_all if best_all is None or r_all.rate > best_all.rate else best_all
+    return best_sim, best_all
 
 
 def bench_aec(n: int = 20, m: int = 2, episodes: int = 30, repeats: int = 3) -> BenchResult:
@@ -96,13 +107,13 @@ def bench_aec(n: int = 20, m: int = 2, episodes: int = 30, repeats: int = 3) -> 
 
 
 def main(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list[BenchResult]:
-    """Print the figures; the first line is the headline (float64, one thread)."""
+    """Print the figures; the first line is the headline (simulator, float64, one thread)."""
     results = []
     with torch.inference_mode():
         for dtype, threads in ((torch.float64, 1), (torch.float32, 1), (torch.float64, 2)):
-            r = bench_batched(batch, n, m, dtype=dtype, threads=threads)
-            results.append(r)
-            _print(r)
+            for r in bench_batched(batch, n, m, dtype=dtype, threads=threads):
+                results.append(r)
+                _print(r)
         torch.set_num_threads(1)
         results.append(bench_aec(n, m, episodes))
         _print(results[-1])

@@ -80,7 +80,7 @@ def test_max_cycles_truncates_every_arm_at_once(max_cycles):
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     decisions = 0
-    for agent in env.agent_iter():
+    for _agent in env.agent_iter():
         obs, _, term, trunc, _ = env.last()
         if term or trunc:
             assert not term and all(env.truncations[a] for a in env.agents)

@@ -1,4 +1,4 @@
-"""Scenario files: the shipped ones load, bad ones are rejected naming file, key and what is allowed."""
+"""Scenario files: shipped ones load; bad ones are rejected naming file, key and what is allowed."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ def test_tree_scenario_carries_the_skeleton():
 def test_generation_is_reproducible_and_prefix_stable():
     sc = Scenario()
     a, b = sc.generate(10, seed=3), sc.generate(100, seed=3)
-    assert all(np.array_equal(x.targets, y.targets) for x, y in zip(a, b[:10]))
+    assert all(np.array_equal(x.targets, y.targets) for x, y in zip(a, b[:10], strict=False))
     assert not np.array_equal(sc.generate(1, seed=4)[0].targets, a[0].targets)
 
 

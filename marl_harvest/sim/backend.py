@@ -115,7 +115,10 @@ class NumpyOps:
 
     @staticmethod
     def broadcast(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-        return np.broadcast_to(x, shape)
+        for axis, (have, want) in enumerate(zip(x.shape, shape, strict=True)):
+            if have != want:  # np.repeat is much cheaper than np.broadcast_to for tiny arrays
+                x = np.repeat(x, want, axis=axis)
+        return x
 
     @staticmethod
     def flatnonzero(x: np.ndarray) -> list[int]:
