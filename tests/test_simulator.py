@@ -285,3 +285,26 @@ def test_observation_and_state_layout():
     state = np.asarray(sim.state())[0]
     assert state.shape == (6 * n + 8 * m + 1,)
     np.testing.assert_array_equal(state[: 6 * n + 6 * m], obs[0, : 6 * n + 6 * m])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_snapshot_restore_and_take(backend):
+    insts = read_instances(VECTORS / "n6_m3_instances.json")[:3]
+    sim = HarvestSim.from_instances(insts, backend=backend)
+    rng = np.random.default_rng(0)
+    step_rand = lambda s: s.step(  # noqa: E731
+        s.ops.asarray([random_legal(r, rng) for r in np.asarray(s.action_mask())], s.ops.long)
+    )
+    step_rand(sim)
+    snap = sim.snapshot()
+    before = [p.to_json() for p in sim.plans()]
+    mask = np.asarray(sim.action_mask()).copy()
+    step_rand(sim)
+    sim.restore(snap)
+    assert [p.to_json() for p in sim.plans()] == before
+    np.testing.assert_array_equal(np.asarray(sim.action_mask()), mask)
+    sub = sim.take(sim.ops.asarray([2, 2, 0], sim.ops.long))
+    assert sub.B == 3
+    np.testing.assert_array_equal(np.asarray(sub.action_mask()), mask[[2, 2, 0]])
+    follow_plans(sub, [sim.plans()[2]] * 2 + [sim.plans()[0]])  # stepping the copy...
+    assert [p.to_json() for p in sim.plans()] == before  # ...leaves the original untouched

@@ -141,6 +141,41 @@ class HarvestSim:
         self.t = 0  # decisions so far (the same for every row; done rows log -1)
         self._masks: tuple[Tensor, Tensor] | None = None
 
+    #: The attributes that change as the episode goes on (``snapshot`` and ``take`` copy them).
+    _DYNAMIC = (
+        "arms", "waiting", "current", "now", "makespan", "actor", "done", "truncated", "n_left",
+        "claimed", "log_arm", "log_action", "log_time",
+    )  # fmt: skip
+    _STATIC = ("targets", "_targets_pad", "_tz", "homes", "velocity", "grasp_time", "margin")
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy of the episode state, for search: ``restore`` returns to it."""
+        snap = {k: self.ops.copy(getattr(self, k)) for k in self._DYNAMIC}
+        snap["t"] = self.t
+        return snap
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        for k in self._DYNAMIC:
+            setattr(self, k, self.ops.copy(snap[k]))
+        self.t = snap["t"]
+        self._masks = None
+
+    def take(self, rows: Tensor) -> HarvestSim:
+        """A new simulator holding copies of the given rows (repeats allowed), state included.
+
+        For search and multi-start decoding: e.g. ``sim.take(rows)`` with each row repeated
+        once per candidate action, then one batched ``step``.
+        """
+        new = object.__new__(HarvestSim)
+        new.__dict__.update(self.__dict__)
+        for k in self._STATIC + self._DYNAMIC:
+            setattr(new, k, self.ops.copy(getattr(self, k)[rows]))
+        new.B = int(len(rows))
+        new._ar = self.ops.arange(new.B)
+        new._inf = self.ops.full((new.B, 1), float("inf"), self.ops.float)
+        new._masks = None
+        return new
+
     # ------------------------------------------------------------------ rules
 
     @property

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from marl_harvest.problem import HarvestError
 from marl_harvest.solvers.base import Solver
+from marl_harvest.solvers.divide import DivideSolver
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver
 from marl_harvest.solvers.random_choice import RandomSolver
 
 SOLVERS: dict[str, type] = {
     "random": RandomSolver,
+    "divide": DivideSolver,
     "nearest_neighbour": NearestNeighbourSolver,
 }
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import torch
@@ -23,6 +23,20 @@ def target_or_wait(sim: HarvestSim, choice: torch.Tensor, has_target: torch.Tens
     return torch.where(has_target, choice, sim.n)
 
 
+def solve_by_shape(
+    instances: Sequence[Instance], solve_batch: Callable[[Sequence[Instance]], list[Plan]]
+) -> list[Plan]:
+    """Run ``solve_batch`` once per group of instances with the same (arms, targets) shape."""
+    plans: list[Plan | None] = [None] * len(instances)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, inst in enumerate(instances):
+        groups.setdefault((inst.n_arms, inst.n_targets), []).append(i)
+    for idx in groups.values():
+        for i, plan in zip(idx, solve_batch([instances[i] for i in idx]), strict=True):
+            plans[i] = plan
+    return [p for p in plans if p is not None]
+
+
 class BatchedRuleSolver:
     """A method that is a batched decision rule: all instances of one shape step together.
 
@@ -35,16 +49,12 @@ class BatchedRuleSolver:
         raise NotImplementedError
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
-        plans: list[Plan | None] = [None] * len(instances)
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, inst in enumerate(instances):
-            groups.setdefault((inst.n_arms, inst.n_targets), []).append(i)
         gen = torch.Generator().manual_seed(seed)
-        for idx in groups.values():
+
+        def batch(group: Sequence[Instance]) -> list[Plan]:
             t0 = time.perf_counter()
-            sim = HarvestSim.from_instances([instances[i] for i in idx])
+            sim = HarvestSim.from_instances(group)
             rollout(sim, lambda s: self.decide(s, gen))
-            dt = (time.perf_counter() - t0) / len(idx)
-            for i, plan in zip(idx, sim.plans(dt), strict=True):
-                plans[i] = plan
-        return [p for p in plans if p is not None]
+            return sim.plans((time.perf_counter() - t0) / len(group))
+
+        return solve_by_shape(instances, batch)
