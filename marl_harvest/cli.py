@@ -2,7 +2,8 @@
 
   marl-harvest run                      the main job: plan the default scenario, validate, report
   marl-harvest generate --scenario S --count N --seed K --out FILE
-  marl-harvest solve --instances F --method M [--seed K] --out FILE
+  marl-harvest solve --instances F --method M [--time-limit S] [--improve] [--seed K] --out FILE
+  marl-harvest evaluate --scenario S [--count 100] [--seed K] [--methods a,b,c]
   marl-harvest validate --instances F --plans P
   marl-harvest bench                    simulator and environment throughput
 
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
 from marl_harvest.problem import (
     HarvestError,
     Instance,
@@ -102,15 +104,58 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
+    method = args.method + ("+ls" if args.improve and not args.method.endswith("+ls") else "")
+    solver = get_solver(method, args.time_limit)  # an unknown method fails before any work
     instances = read_instances(args.instances)
-    plans = get_solver(args.method).solve(instances, seed=args.seed)
-    write_plans(args.out, args.method, plans)
+    plans = solve_with_progress(solver, instances, seed=args.seed)
+    write_plans(args.out, method, plans)
     s = _summary(instances, plans)
     print(
-        f"{args.method}: {len(plans)} plans, makespan {s['mean']:.4f} ± {s['std']:.4f}, "
-        f"{len(plans) - s['invalid']}/{len(plans)} valid, wrote {args.out}"
+        f"{method}: {len(plans)} plans, makespan {s['mean']:.4f} ± {s['std']:.4f}, "
+        f"{len(plans) - s['invalid']}/{len(plans)} valid, {s['time_ms']:.2f} ms/instance, "
+        f"wrote {args.out}"
     )
-    return 0 if s["invalid"] == 0 else 1
+    return 0 if s["invalid"] == 0 or not getattr(solver, "valid_plans", True) else 1
+
+
+#: Methods of ``evaluate`` by default; the exact ones only where they are fast enough.
+DEFAULT_METHODS = ["random", "divide", "nearest_neighbour", "ortools", "ortools_relaxed"]
+
+
+def default_methods(n: int, m: int) -> list[str]:
+    out = [k for k in DEFAULT_METHODS if k in SOLVERS]
+    if "exact" in SOLVERS and n <= 10 and m <= 2:
+        out.append("exact")
+    if "relaxed_bound" in SOLVERS and n <= 16 and m <= 2:
+        out.append("relaxed_bound")
+    return out
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.instances:
+        instances = read_instances(args.instances)
+        name = Path(args.instances).stem
+    else:
+        scenario = _scenario(args.scenario)
+        instances = scenario.generate(args.count, args.seed)
+        name = f"{scenario.name}_n{args.count}_s{args.seed}"
+    n, m = instances[0].n_targets, instances[0].n_arms
+    methods = args.methods.split(",") if args.methods else default_methods(n, m)
+    for k in methods:
+        get_solver(k)  # fail early on an unknown name
+    t0 = time.perf_counter()
+    rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
+    out = Path(args.out_dir) / name
+    meta = {"test_set": name, "instances": len(instances), "arms": m, "targets": n,
+            "seed": args.seed, "methods": methods, "time_limit": args.time_limit,
+            "reference": ref, "command": " ".join(["marl-harvest", *sys.argv[1:]])}  # fmt: skip
+    write_results(out, instances, rows, plans, meta)
+    print(f"{name}: {len(instances)} instances, {m} arms, {n} targets, seed {args.seed}")
+    print(format_table(rows, ref))
+    print(
+        f"wrote {out}/summary.json, summary.csv, makespans.csv ({time.perf_counter() - t0:.1f} s)"
+    )
+    return 0 if all(r.valid in ("yes", "bound") for r in rows) else 1
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -150,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
     r.add_argument("--count", type=int, default=100, help="instances (default 100)")
     r.add_argument("--seed", type=int, default=0, help="seed of instances and methods (default 0)")
-    r.add_argument("--method", default=BEST_METHOD, choices=sorted(SOLVERS))
+    r.add_argument("--method", default=BEST_METHOD, help="a method of 'solve'")
     r.add_argument("--out-dir", default="logs/run", help="where instances and plans go")
     r.set_defaults(func=cmd_run)
 
@@ -161,12 +206,25 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="instances JSON to write")
     g.set_defaults(func=cmd_generate)
 
+    methods = ", ".join(sorted(SOLVERS))
     s = sub.add_parser("solve", help="plan every instance of a file with one method")
     s.add_argument("--instances", required=True)
-    s.add_argument("--method", required=True, choices=sorted(SOLVERS))
+    s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
+    s.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    s.add_argument("--improve", action="store_true", help="pass the plans through local search")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="plans JSON to write")
     s.set_defaults(func=cmd_solve)
+
+    e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
+    e.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
+    e.add_argument("--instances", help="read the test set from a file instead of generating it")
+    e.add_argument("--count", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--methods", help="comma-separated (default: all that are fast enough)")
+    e.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    e.add_argument("--out-dir", default="logs/evaluate")
+    e.set_defaults(func=cmd_evaluate)
 
     v = sub.add_parser("validate", help="check plans against their instances (exit 1 if invalid)")
     v.add_argument("--instances", required=True)

@@ -1,24 +1,56 @@
-"""Planning methods behind one interface: ``get_solver(name).solve(instances, seed)``."""
+"""Planning methods behind one interface: ``get_solver(name).solve(instances, seed)``.
+
+Every method returns SPEC plans made through the one simulator, except the two whose
+``valid_plans`` is False: ``ortools_relaxed`` and ``relaxed_bound`` ignore the collision
+rule and serve as references. ``<method>+ls`` passes a method's plans through the local
+search (:mod:`marl_harvest.solvers.local_search`).
+"""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 from marl_harvest.problem import HarvestError
 from marl_harvest.solvers.base import Solver
 from marl_harvest.solvers.divide import DivideSolver
+from marl_harvest.solvers.local_search import ImprovedSolver
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver
 from marl_harvest.solvers.random_choice import RandomSolver
 
-SOLVERS: dict[str, type] = {
-    "random": RandomSolver,
-    "divide": DivideSolver,
-    "nearest_neighbour": NearestNeighbourSolver,
+
+def _lazy(module: str, cls: str, timed: bool) -> Callable[[float | None], Solver]:
+    def make(time_limit: float | None) -> Solver:
+        import importlib
+
+        klass = getattr(importlib.import_module(f"marl_harvest.solvers.{module}"), cls)
+        return klass(time_limit=time_limit) if timed and time_limit is not None else klass()
+
+    return make
+
+
+#: name -> factory(time_limit); time_limit applies to the methods that search.
+SOLVERS: dict[str, Callable[[float | None], Solver]] = {
+    "random": lambda _: RandomSolver(),
+    "divide": lambda _: DivideSolver(),
+    "nearest_neighbour": lambda _: NearestNeighbourSolver(),
 }
 
 
-def get_solver(name: str) -> Solver:
-    if name not in SOLVERS:
-        raise HarvestError(f"unknown method {name!r}; available: {sorted(SOLVERS)}")
-    return SOLVERS[name]()
+def get_solver(name: str, time_limit: float | None = None) -> Solver:
+    """A solver by name; ``time_limit`` (seconds per instance) for ortools, exact and ``+ls``."""
+    base = name.removesuffix("+ls")
+    if base not in SOLVERS:
+        known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)]
+        raise HarvestError(f"unknown method {name!r}; available: {', '.join(known)}")
+    solver = SOLVERS[base](time_limit if base != name else None)
+    if base != name:
+        return ImprovedSolver(solver, time_limit=1.0 if time_limit is None else time_limit)
+    return solver
 
 
-__all__ = ["SOLVERS", "Solver", "get_solver"]
+def is_valid_plan_method(solver: Solver) -> bool:
+    """False for the references that ignore the collision rule."""
+    return bool(getattr(solver, "valid_plans", True))
+
+
+__all__ = ["SOLVERS", "Solver", "get_solver", "is_valid_plan_method"]

@@ -44,6 +44,7 @@ class BatchedRuleSolver:
     """
 
     name = "rule"
+    batched = True  # all instances of one shape step together
 
     def decide(self, sim: HarvestSim, gen: torch.Generator) -> torch.Tensor:
         raise NotImplementedError

@@ -22,6 +22,7 @@ def divide_routes(inst: Instance) -> Routes:
 
 class DivideSolver:
     name = "divide"
+    batched = True
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
         def batch(group: Sequence[Instance]) -> list[Plan]:

@@ -1,0 +1,164 @@
+"""Compare methods on one test set the way the thesis's Tables 5 and 6 do.
+
+For each method: mean ± std makespan, the mean gap to the reference (``exact`` when it is
+in the table, else ``relaxed_bound``), the mean gap to the best valid plan in the table
+for each instance, mean solve time, and whether every plan is valid. Results are written
+as JSON and CSV (atomically) beside the plans.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from marl_harvest.problem import Instance, Plan, validate, write_instances, write_plans
+from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
+
+
+def solve_with_progress(
+    solver: Solver, instances: Sequence[Instance], seed: int = 0, desc: str | None = None
+) -> list[Plan]:
+    """``solver.solve`` in chunks, with a progress bar on stderr (hidden when not a terminal).
+
+    Batched methods (``solver.batched``) get all instances in one call, so their per-instance
+    time is what a batch costs, as the user would run them.
+    """
+    chunk = len(instances) if getattr(solver, "batched", False) else max(1, len(instances) // 20)
+    plans: list[Plan] = []
+    with tqdm(
+        total=len(instances),
+        desc=desc or solver.name,
+        unit="inst",
+        file=sys.stderr,
+        disable=not sys.stderr.isatty(),
+        leave=False,
+    ) as bar:
+        for i in range(0, len(instances), chunk):
+            plans += solver.solve(instances[i : i + chunk], seed=seed + i)
+            bar.update(min(chunk, len(instances) - i))
+    return plans
+
+
+@dataclass
+class MethodResult:
+    method: str
+    mean: float
+    std: float
+    gap_ref_pct: float | None
+    gap_best_pct: float
+    time_s: float
+    valid: str  # "yes", "no (k)", or "bound" for references that ignore the collision rule
+
+
+def evaluate(
+    instances: Sequence[Instance],
+    methods: Sequence[str],
+    seed: int = 0,
+    time_limit: float | None = None,
+) -> tuple[list[MethodResult], dict[str, list[Plan]], str | None]:
+    """Run every method; return the rows, the plans by method, and the reference's name."""
+    plans: dict[str, list[Plan]] = {}
+    valid_kind: dict[str, bool] = {}
+    for name in methods:
+        solver = get_solver(name, time_limit)
+        plans[name] = solve_with_progress(solver, instances, seed, desc=name)
+        valid_kind[name] = is_valid_plan_method(solver)
+    ms = {k: np.array([p.makespan for p in v]) for k, v in plans.items()}
+    ref = "exact" if "exact" in ms else ("relaxed_bound" if "relaxed_bound" in ms else None)
+    valid_methods = [k for k in methods if valid_kind[k]]
+    best = np.min([ms[k] for k in valid_methods], axis=0) if valid_methods else None
+    rows = []
+    for name in methods:
+        if valid_kind[name]:
+            bad = sum(1 for i, p in zip(instances, plans[name], strict=True) if validate(i, p))
+            valid = "yes" if bad == 0 else f"no ({bad})"
+        else:
+            valid = "bound"
+        rows.append(
+            MethodResult(
+                method=name,
+                mean=float(ms[name].mean()),
+                std=float(ms[name].std()),
+                gap_ref_pct=None if ref is None else float(100 * (ms[name] / ms[ref] - 1).mean()),
+                gap_best_pct=float("nan")
+                if best is None
+                else float(100 * (ms[name] / best - 1).mean()),
+                time_s=float(np.mean([p.solve_time_s for p in plans[name]])),
+                valid=valid,
+            )
+        )
+    return rows, plans, ref
+
+
+def format_table(rows: Sequence[MethodResult], ref: str | None) -> str:
+    """A Markdown table, ready for the README."""
+    ref_col = f"gap to {ref}" if ref else "gap to ref"
+    lines = [
+        f"| method | makespan (mean ± std) | {ref_col} | gap to best | time / instance | valid |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        gap = "–" if r.gap_ref_pct is None else f"{r.gap_ref_pct:+.2f} %"
+        lines.append(
+            f"| {r.method} | {r.mean:.3f} ± {r.std:.3f} | {gap} | {r.gap_best_pct:+.2f} % "
+            f"| {_fmt_time(r.time_s)} | {r.valid} |"
+        )
+    return "\n".join(lines)
+
+
+def _fmt_time(t: float) -> str:
+    return f"{t * 1e3:.2f} ms" if t < 1 else f"{t:.2f} s"
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_results(
+    out: Path,
+    instances: Sequence[Instance],
+    rows: Sequence[MethodResult],
+    plans: dict[str, list[Plan]],
+    meta: dict,
+) -> None:
+    """summary.json, summary.csv, makespans.csv (instance x method), instances and plans."""
+    out.mkdir(parents=True, exist_ok=True)
+    write_instances(out / "instances.json", instances)
+    for name, ps in plans.items():
+        write_plans(out / f"plans_{name}.json", name, ps)
+    summary = {
+        **meta,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "rows": [asdict(r) for r in rows],
+    }
+    _atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(asdict(rows[0])))
+    w.writeheader()
+    w.writerows(asdict(r) for r in rows)
+    _atomic_text(out / "summary.csv", buf.getvalue())
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["instance", *plans])
+    for i in range(len(instances)):
+        w.writerow([i, *(f"{plans[k][i].makespan:.9g}" for k in plans)])
+    _atomic_text(out / "makespans.csv", buf.getvalue())
