@@ -91,7 +91,7 @@ def test_run_is_the_main_job(tmp_path, capsys):
 def test_bench_prints_figures(capsys):
     assert main(["bench", "--batch", "16", "--targets", "5", "--episodes", "2"]) == 0
     out = capsys.readouterr().out
-    assert "batched B=16" in out and "AEC env" in out and "steps/s" in out
+    assert "simulator  B=16" in out and "with rule" in out and "AEC env" in out
 
 
 def test_console_script_and_module_run(tmp_path):
