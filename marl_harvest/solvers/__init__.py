@@ -33,6 +33,7 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
     "random": lambda _: RandomSolver(),
     "divide": lambda _: DivideSolver(),
     "nearest_neighbour": lambda _: NearestNeighbourSolver(),
+    "relaxed_bound": _lazy("relaxed_bound", "RelaxedBoundSolver", timed=False),
 }
 
 

@@ -1,0 +1,129 @@
+"""The classical methods: valid plans for any arm count, route execution, repair, local search."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from helpers import VECTORS, instances
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from marl_harvest.cli import main
+from marl_harvest.problem import HarvestError, Instance, default_homes, read_instances, validate
+from marl_harvest.scenario import Scenario
+from marl_harvest.solvers import get_solver
+from marl_harvest.solvers.divide import divide_routes
+from marl_harvest.solvers.local_search import improve, neighbours, plan_routes
+from marl_harvest.solvers.routes import execute_routes
+
+FAST = ["random", "divide", "nearest_neighbour"]
+
+
+@pytest.mark.parametrize("method", FAST)
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+def test_every_method_gives_valid_plans_for_any_arm_count(method, m):
+    insts = Scenario(arms=m, targets=12).generate(20, seed=m)
+    plans = get_solver(method).solve(insts, seed=0)
+    assert all(validate(i, p) == [] for i, p in zip(insts, plans, strict=True))
+    assert all(p.solve_time_s > 0 for p in plans)
+
+
+@settings(max_examples=40, deadline=None)
+@given(inst=instances(max_n=7, max_m=4, allow_margin=False), seed=st.integers(0, 1000))
+def test_methods_on_random_instances(inst, seed):
+    for method in FAST:
+        (plan,) = get_solver(method).solve([inst], seed=seed)
+        assert validate(inst, plan) == [], method
+
+
+def test_random_is_reproducible_under_a_seed_and_differs_across_seeds():
+    insts = Scenario().generate(10, seed=0)
+    a, b, c = (get_solver("random").solve(insts, seed=s) for s in (1, 1, 2))
+    assert [p.routes for p in a] == [p.routes for p in b] != [p.routes for p in c]
+
+
+def test_divide_bands_by_height_bottom_arm_lowest():
+    inst = Instance(default_homes(2), np.array([[0, 0, z] for z in (0.9, 0.1, 0.5, 0.3)]))
+    assert divide_routes(inst) == [[1, 3], [2, 0]]
+
+
+def test_methods_land_near_the_thesis_table():
+    """Sanity only: the thesis's 100 instances (other homes) gave 8.36 / 8.10 for 10 targets."""
+    insts = Scenario().generate(100, seed=0)
+    nn = np.mean([p.makespan for p in get_solver("nearest_neighbour").solve(insts)])
+    rnd = np.mean([p.makespan for p in get_solver("random").solve(insts)])
+    assert 7.0 < nn < 9.0 and nn < rnd
+
+
+def test_blocked_routes_are_repaired_into_valid_plans():
+    # Arm 0 (z = 0.25) is given the apple at 0.9, beyond arm 1 resting at 0.75 or above.
+    inst = Instance(default_homes(2), np.array([[0.5, 0, 0.9], [0.5, 0, 0.8], [0.5, 0, 0.1]]))
+    plans, repairs = execute_routes([inst], [[[0, 2], [1]]])
+    assert repairs[0] >= 1 and validate(inst, plans[0]) == []
+    assert 0 in [p.target for p in plans[0].routes[1]]  # the blocked apple went to arm 1
+
+
+def test_unblocked_routes_are_kept_in_order():
+    inst = read_instances(VECTORS / "n6_m2_instances.json")[0]
+    routes = divide_routes(inst)
+    plans, repairs = execute_routes([inst], [routes])
+    assert repairs[0] == 0 and plan_routes(plans[0]) == routes
+
+
+def test_neighbourhood():
+    rs = [[0, 1, 2], [3]]
+    nb = neighbours(rs)
+    assert rs not in nb and len({json.dumps(x) for x in nb}) == len(nb)
+    assert [[0, 2, 1], [3]] in nb  # swap / 2-opt
+    assert [[0, 1], [2, 3]] in nb  # relocate to the other arm
+    assert all(sorted(sum(x, [])) == [0, 1, 2, 3] for x in nb)
+
+
+def test_local_search_never_worsens_and_stays_valid():
+    insts = Scenario(arms=2, targets=10).generate(5, seed=3)
+    for inst, plan in zip(insts, get_solver("nearest_neighbour").solve(insts), strict=True):
+        better = improve(inst, plan, time_limit=0.1, rng=np.random.default_rng(0))
+        assert validate(inst, better) == [] and better.makespan <= plan.makespan + 1e-12
+
+
+def test_improved_solver_by_name():
+    insts = Scenario().generate(3, seed=0)
+    solver = get_solver("divide+ls", time_limit=0.05)
+    assert solver.name == "divide+ls"
+    base = get_solver("divide").solve(insts)
+    for inst, p, b in zip(insts, solver.solve(insts), base, strict=True):
+        assert validate(inst, p) == [] and p.makespan <= b.makespan + 1e-12
+
+
+def test_unknown_method():
+    with pytest.raises(HarvestError, match="unknown method 'magic'"):
+        get_solver("magic")
+
+
+def test_evaluate_writes_table_json_and_csv(tmp_path, capsys):
+    args = ["evaluate", "--count", "6", "--methods", "random,divide,nearest_neighbour"]
+    assert main([*args, "--out-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| nearest_neighbour |" in out and "| yes |" in out
+    d = tmp_path / "cube10_2arm_n6_s0"
+    summary = json.loads((d / "summary.json").read_text())
+    assert [r["method"] for r in summary["rows"]] == ["random", "divide", "nearest_neighbour"]
+    assert (d / "summary.csv").read_text().startswith("method,mean,std")
+    lines = (d / "makespans.csv").read_text().splitlines()
+    assert lines[0] == "instance,random,divide,nearest_neighbour" and len(lines) == 7
+
+
+def test_solve_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "p.json"
+    inst = VECTORS / "n6_m2_instances.json"
+    assert main(["solve", "--instances", str(inst), "--method", "magic", "--out", str(out)]) == 2
+    nan = tmp_path / "nan.json"
+    doc = json.loads(inst.read_text())
+    doc["instances"][3]["targets"][0][1] = float("nan")
+    nan.write_text(json.dumps(doc))
+    assert main(["solve", "--instances", str(nan), "--method", "divide", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown method 'magic'" in err and "instance 3: key 'targets'" in err
+    assert not out.exists()
