@@ -120,6 +120,56 @@ def main(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list
     return results
 
 
+#: Where each exact method still runs in reasonable time (largest n at m = 2).
+SOLVER_LIMITS = {"exact": 10, "relaxed_bound": 16}
+
+
+def bench_solvers(
+    ns: tuple[int, ...] = (10, 20, 50, 100),
+    m: int = 2,
+    count: int = 10,
+    methods: tuple[str, ...] = (
+        "random",
+        "divide",
+        "nearest_neighbour",
+        "ortools",
+        "exact",
+        "relaxed_bound",
+    ),  # fmt: skip
+    time_limit: float | None = None,
+) -> str:
+    """Mean solve time per instance of each method for each n, in one run, as a Markdown table.
+
+    Batched methods solve the ``count`` instances in one batch (time / count); the others
+    one by one. Methods missing from this build are left out.
+    """
+    from marl_harvest.solvers import SOLVERS, get_solver
+
+    torch.set_num_threads(1)
+    methods = tuple(k for k in methods if k.removesuffix("+ls") in SOLVERS)
+    rows = {k: {} for k in methods}
+    for n in ns:
+        insts = Scenario(name="bench", arms=m, targets=n).generate(count, seed=0)
+        for k in methods:
+            if n > SOLVER_LIMITS.get(k, 10**9):
+                continue
+            solver = get_solver(k, time_limit)
+            if getattr(solver, "batched", False):
+                solver.solve(insts[:1], seed=0)  # warm-up: first calls pay for imports, caches
+            plans = solver.solve(insts, seed=0)
+            rows[k][n] = float(np.mean([p.solve_time_s for p in plans]))
+    head = "| method | " + " | ".join(f"n = {n}" for n in ns) + " |"
+    lines = [head, "|---|" + "---|" * len(ns)]
+    for k in methods:
+        cells = [_ms(rows[k][n]) if n in rows[k] else "–" for n in ns]
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _ms(t: float) -> str:
+    return f"{t * 1e3:.3g} ms" if t < 1 else f"{t:.2f} s"
+
+
 def _print(r: BenchResult) -> None:
     print(
         f"{r.name:<38} {r.rate:>12,.0f} steps/s  ({r.steps:,} steps in {r.seconds:.3f} s)",

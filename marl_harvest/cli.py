@@ -183,6 +183,13 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from marl_harvest import benchmark
 
+    if args.solvers:
+        ns = tuple(int(x) for x in args.solvers.split(","))
+        print(f"solve time per instance, m = {args.arms}, {args.count} instances per n, 1 thread")
+        print(
+            benchmark.bench_solvers(ns, m=args.arms, count=args.count, time_limit=args.time_limit)
+        )
+        return 0
     benchmark.main(batch=args.batch, n=args.targets, m=args.arms, episodes=args.episodes)
     return 0
 
@@ -236,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--targets", type=int, default=20)
     b.add_argument("--arms", type=int, default=2)
     b.add_argument("--episodes", type=int, default=30, help="AEC episodes per repeat")
+    b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
+    b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
+    b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
     b.set_defaults(func=cmd_bench)
     return p
 
