@@ -260,7 +260,8 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
                             )
                         )
     true_ms = plan_makespan(inst, plan)
-    if abs(plan.makespan - true_ms) > MAKESPAN_RTOL * max(abs(true_ms), 1e-12):
+    off = abs(plan.makespan - true_ms) > MAKESPAN_RTOL * max(abs(true_ms), 1e-12)
+    if off or not math.isfinite(plan.makespan):
         out.append(
             Violation(
                 "makespan", f"plan says makespan {plan.makespan:.9g}, recomputed {true_ms:.9g}"
@@ -314,8 +315,8 @@ def _points(where: str, key: str, value: Any, allow_empty: bool = False) -> np.n
 
 
 def _number(where: str, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise FormatError(f"{where}: key '{key}': expected a number, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise FormatError(f"{where}: key '{key}': expected a finite number, got {value!r}")
     return float(value)
 
 

@@ -156,12 +156,13 @@ def test_aec_parallel_gym_and_simulator_agree(inst, seed):
         )
     assert par.agents == [] and _close(next(iter(infos.values()))["plan"], plan)
 
-    # The single policy: moves of one instant as (arm, target) pairs, then one WAIT if any waited.
+    # The single policy: the moves of one instant as (arm, target) pairs, then one WAIT for the
+    # arms still undecided if the instant has not ended by itself.
     if truncated:
         return
     gym_env = HarvestSingleEnv(scenario=scenario)
     gym_env.reset(options={"instance": inst})
-    total, i = 0.0, 0
+    total, i, term = 0.0, 0, False
     while i < len(decisions):
         now = decisions[i][2]
         group = []
@@ -172,7 +173,7 @@ def test_aec_parallel_gym_and_simulator_agree(inst, seed):
             if a < n:
                 _, r, term, trunc, ginfo = gym_env.step(arm * n + a)
                 total += r
-        if any(a == n for _, a, _ in group) and not term:
+        if not term and float(gym_env.simulator.now[0]) == now:
             _, r, term, trunc, ginfo = gym_env.step(gym_env.wait_action)
             total += r
     assert term and not trunc and _close(ginfo["plan"], plan)

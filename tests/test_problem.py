@@ -234,3 +234,12 @@ def test_writes_are_atomic(tmp_path):
 def test_instance_errors_are_harvest_errors():
     with pytest.raises(HarvestError, match="velocity"):
         Instance(default_homes(1), np.zeros((1, 3)), velocity=0.0)
+
+
+def test_non_finite_makespan_is_rejected():
+    inst = two_arm(TARGETS)
+    p = plan([[(0, 0.0), (2, 1.15)], [(1, 0.0)]], inst)
+    p.makespan = float("nan")
+    assert [v.rule for v in validate(inst, p)] == ["makespan"]
+    with pytest.raises(FormatError, match="key 'makespan': expected a finite number"):
+        plan_from_json({"routes": [[]], "makespan": float("nan")})

@@ -154,7 +154,7 @@ def test_replaying_optimal_plans_reproduces_their_start_times(backend, name):
         for r_got, r_want in zip(got.routes, want.routes, strict=True):
             assert [p.target for p in r_got] == [p.target for p in r_want]
             np.testing.assert_allclose(
-                [p.start for p in r_got], [p.start for p in r_want], rtol=0, atol=1e-12
+                [p.start for p in r_got], [p.start for p in r_want], rtol=1e-11, atol=1e-12
             )
 
 
@@ -209,6 +209,7 @@ def test_random_legal_play_gives_valid_plans_on_both_backends_and_alone(batch, s
     actions, ret = drive(sim, np.random.default_rng(seed))
     plans = sim.plans()
     for b, (inst, plan) in enumerate(zip(batch, plans, strict=True)):
+        assert not (bool(sim.truncated[b]) and inst.margin == 0)  # SPEC: margin 0 never deadlocks
         if bool(sim.truncated[b]):  # margin > 0 deadlock: incomplete, but never a collision
             assert all(v.rule == "missing" for v in validate_plan(inst, plan))
             continue
@@ -308,3 +309,53 @@ def test_snapshot_restore_and_take(backend):
     np.testing.assert_array_equal(np.asarray(sub.action_mask()), mask[[2, 2, 0]])
     follow_plans(sub, [sim.plans()[2]] * 2 + [sim.plans()[0]])  # stepping the copy...
     assert [p.to_json() for p in sim.plans()] == before  # ...leaves the original untouched
+
+
+# ---------------------------------------------------------------- regressions (review findings)
+
+
+def test_a_zero_duration_action_wakes_the_arms_that_waited():
+    inst = Instance(default_homes(2), np.array([[0.5, 0, 0.75], [0.5, 0.5, 0.1]]), grasp_time=0.0)
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    step(sim, 2)  # arm 0 waits (arm 1 has a target)
+    step(sim, 0)  # arm 1 takes the apple at its own point: ends at once, arm 0 wakes...
+    assert int(sim.actor[0]) == 0 and mask(sim) == [0, 1, 0]  # ...and must take the last one
+    step(sim, 1)
+    assert bool(sim.done[0]) and not bool(sim.truncated[0])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_margin_comparisons_match_the_validator_to_the_last_bit(backend):
+    z = np.nextafter(0.18, 1)  # 0.18 - 0.05 > 0.13 holds, 0.05 + 0.13 < z does not
+    inst = Instance(np.array([[0, 0, 0.05], [0, 0, 1.0]]), np.array([[0, 0, z], [0, 0, 0]]),
+                    margin=0.13)  # fmt: skip
+    sim = HarvestSim.from_instances([inst], backend=backend)
+    rng = np.random.default_rng(0)
+    while not bool(sim.done[0]):
+        legal = np.asarray(sim.action_mask()[0])
+        for a in range(3):  # the mask and the explanation of an illegal action agree
+            if not legal[a]:
+                with pytest.raises(ValueError):
+                    sim.check(sim.ops.asarray([a], sim.ops.long))
+        sim.step(sim.ops.asarray([random_legal(legal, rng)], sim.ops.long))
+    if not bool(sim.truncated[0]):
+        assert validate_plan(inst, sim.plans()[0]) == []
+
+
+def test_both_backends_compute_the_same_durations_up_to_rounding():
+    from marl_harvest.sim.backend import NumpyOps, TorchOps
+
+    x = np.random.default_rng(0).random((2000, 3))
+    a, b = NumpyOps().norm(x), TorchOps().norm(torch.as_tensor(x)).numpy()
+    np.testing.assert_allclose(a, b, rtol=1e-15, atol=0)  # torch's sqrt may differ by an ulp
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_actions_ending_within_rounding_end_at_the_same_instant(backend):
+    # Arm 1's move is 1e-14 m longer than arm 0's: both must be idle at the next instant.
+    sim = sim_of([0.1, 0.9 + 1e-14, 0.5], backend=backend)
+    step(sim, 0)
+    step(sim, 1)
+    busy, _, _ = sim.zones()
+    assert float(sim.now[0]) == pytest.approx(1.15) and not np.asarray(busy).any()
+    assert int(sim.actor[0]) == 0 and mask(sim) == [0, 0, 1, 1]

@@ -127,6 +127,11 @@ class HarvestSingleEnv(gym.Env):
     def state(self) -> np.ndarray:
         return self._episode.state()
 
+    @property
+    def simulator(self):
+        """The underlying batch-of-one HarvestSim (read it, do not step it)."""
+        return self._episode.sim
+
     def render(self) -> str | None:
         if self.render_mode is None:
             return None

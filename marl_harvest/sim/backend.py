@@ -40,7 +40,9 @@ class TorchOps:
 
     @staticmethod
     def norm(x: torch.Tensor) -> torch.Tensor:
-        return torch.linalg.vector_norm(x, dim=-1)
+        # Spelled out like NumpyOps.norm: both backends give the same bits, so the same
+        # actions end at exactly the same time and ties are decided alike.
+        return (x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2]).sqrt()
 
     @staticmethod
     def sum_keep(x: torch.Tensor, axis: int) -> torch.Tensor:
@@ -97,7 +99,7 @@ class NumpyOps:
 
     @staticmethod
     def norm(x: np.ndarray) -> np.ndarray:
-        return np.sqrt((x * x).sum(-1))
+        return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2])
 
     @staticmethod
     def sum_keep(x: np.ndarray, axis: int) -> np.ndarray:

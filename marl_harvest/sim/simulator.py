@@ -23,8 +23,10 @@ Choices where SPEC is silent, made explicit here:
 * With ``margin > 0`` an instance can deadlock (no arm busy, no arm with a legal
   target while targets remain). The episode then ends with ``truncated`` set and
   an incomplete plan.
-* A zero-duration action (target at the arm's point, ``g = 0``) leaves the arm
-  idle and undecided at the same instant; it decides again.
+* A zero-duration action (target at the arm's point, ``g = 0``) ends at the instant
+  it starts: the arm is idle and undecided again, and the arms that already chose WAIT
+  at this instant wake up (it is "the next moment some arm finishes an action"), so with
+  margin 0 an episode still never deadlocks.
 
 ``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` runs the same
 code on numpy arrays, which is faster for the batch-of-one environments (see
@@ -44,6 +46,9 @@ from marl_harvest.sim.backend import Array, get_ops
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
 
+#: Relative tolerance under which two action ends count as the same instant (far below the
+#: validator's 1e-9, so plans stay valid).
+TIE_RTOL = 1e-12
 #: Target features in observations: x, y, z, free, being picked, picked.
 TARGET_FEATURES = 6
 #: Arm features: x, y, z, zone low, zone high, busy until.
@@ -134,7 +139,9 @@ class HarvestSim:
         self.n_left = ops.full((B,), n, ops.long)
         self.claimed = ops.zeros((B, n), ops.bool)
         # Decision log, one column per step: who decided, what (n = WAIT, -1 = episode over), when.
-        self.max_steps = n + m * (n + 2) + 1
+        # n picks, and at most m waits per instant; instants are time 0, the ends of actions
+        # (<= n) and the re-decisions after zero-duration actions (<= n).
+        self.max_steps = n + m * (2 * n + 1) + 1
         self.log_arm = ops.full((B, self.max_steps), -1, ops.long)
         self.log_action = ops.full((B, self.max_steps), -1, ops.long)
         self.log_time = ops.zeros((B, self.max_steps))
@@ -210,22 +217,21 @@ class HarvestSim:
         from a's height to j's is more than margin from every other arm's zone. Zones are
         disjoint and ordered by arm at all times (SPEC section 4: arms never pass), so only
         the two neighbours can block: j's height must lie more than margin above the zone of
-        arm a-1 and more than margin below the zone of arm a+1. (The threshold is formed as
-        ``hi + margin``, which may differ from the validator's ``z - hi > margin`` in the
-        last bit when margin > 0; with margin 0 the two are identical.)
+        arm a-1 and more than margin below the zone of arm a+1.
         ``wait_ok[b, a]``: arm a may WAIT (SPEC section 4).
         """
         if self._masks is None:
             busy, lo, hi = self.zones()
             cat, pad, w, ops = self.ops.cat, self._inf, self.xp.where, self.ops
             idle = ~busy & ~self.waiting & ~self.done[:, None]
-            # Height window (above, below) open to each arm; shut for arms that cannot act.
-            margin = self.margin[:, None]
-            above = w(idle, cat([-pad, hi[:, :-1]], 1) + margin, pad)[:, :, None]  # (B, m, 1)
-            below = cat([lo[:, 1:], pad], 1)[:, :, None] - margin[:, :, None]
+            # The height window open to each arm (shut for arms that cannot act), compared in
+            # the validator's form (z - hi > margin), so the two agree to the last bit.
+            margin = self.margin[:, None, None]
+            hi_below = w(idle, cat([-pad, hi[:, :-1]], 1), pad)[:, :, None]  # (B, m, 1)
+            lo_above = cat([lo[:, 1:], pad], 1)[:, :, None]
             # Claimed targets' heights become NaN, which compares False: one op less per decision.
             tz = w(self.claimed[:, None, :], self._nan, self._tz)
-            legal = (tz > above) & (tz < below)
+            legal = ((tz - hi_below) > margin) & ((lo_above - tz) > margin)
             ready = legal.any(-1)
             others_busy = ops.sum_keep(busy, 1) - ops.to_long(busy)
             others_ready = ops.sum_keep(ready, 1) - ops.to_long(ready)
@@ -262,7 +268,10 @@ class HarvestSim:
         new = ops.cat([q, xp.minimum(pz, qz), xp.maximum(pz, qz), end[:, None]], 1)
         arms = w(msel[:, :, None], new[:, None, :], self.arms)
         self.current = w(msel, idx[:, None], self.current)
-        waiting = self.waiting | (sel & (active & ~move)[:, None])
+        # An action that ends at once (zero duration) is "the next moment some arm finishes an
+        # action" for the arms already waiting at this instant: they wake and decide again.
+        instant = move & (end <= self.now * (1 + TIE_RTOL) + TIE_RTOL)
+        waiting = (self.waiting & ~instant[:, None]) | (sel & (active & ~move)[:, None])
         j = xp.where(move, action, 0)
         self.claimed[ar, j] = self.claimed[ar, j] | move
         self.log_arm[:, self.t] = w(active, k, -1)
@@ -275,14 +284,18 @@ class HarvestSim:
         self.n_left = self.n_left - ops.to_long(move)
         finished = self.n_left == 0
         # Advance: the instant ends once no idle arm is undecided; arms that waited wake up.
+        # Actions ending within TIE_RTOL of the next instant end *at* it: float rounding
+        # (which differs between backends) must not decide who is idle at the same instant.
         clock = arms[..., 5]
         tmin = xp.amin(w(waiting, self._inf, clock), 1)
         advance = (tmin > self.now) & active & ~finished
         stuck = advance & xp.isinf(tmin)
         go = advance & ~stuck
         self.now = w(go, tmin, self.now)
+        now = self.now[:, None]
         woke = waiting & go[:, None]
-        arms[..., 5] = clock = w(woke, self.now[:, None], clock)
+        arrive = go[:, None] & (woke | (clock <= now + TIE_RTOL * (abs(now) + 1.0)))
+        arms[..., 5] = clock = w(arrive, now, clock)
         self.arms = arms
         self.waiting = waiting & ~woke
         self.actor = xp.argmin(w(self.waiting, self._inf, clock), 1)

@@ -33,6 +33,8 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
     "random": lambda _: RandomSolver(),
     "divide": lambda _: DivideSolver(),
     "nearest_neighbour": lambda _: NearestNeighbourSolver(),
+    "ortools": _lazy("ortools_solver", "OrtoolsSolver", timed=True),
+    "ortools_relaxed": _lazy("ortools_solver", "OrtoolsRelaxedSolver", timed=True),
     "relaxed_bound": _lazy("relaxed_bound", "RelaxedBoundSolver", timed=False),
 }
 
