@@ -35,12 +35,13 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
     "nearest_neighbour": lambda _: NearestNeighbourSolver(),
     "ortools": _lazy("ortools_solver", "OrtoolsSolver", timed=True),
     "ortools_relaxed": _lazy("ortools_solver", "OrtoolsRelaxedSolver", timed=True),
+    "exact": _lazy("exact", "ExactSolver", timed=False),  # always runs to proven optimality
     "relaxed_bound": _lazy("relaxed_bound", "RelaxedBoundSolver", timed=False),
 }
 
 
 def get_solver(name: str, time_limit: float | None = None) -> Solver:
-    """A solver by name; ``time_limit`` (seconds per instance) for ortools, exact and ``+ls``."""
+    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools and ``+ls``."""
     base = name.removesuffix("+ls")
     if base not in SOLVERS:
         known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)]
