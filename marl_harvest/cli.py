@@ -35,8 +35,8 @@ from marl_harvest.problem import (
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import SOLVERS, get_solver
 
-#: The best method available so far; ``run`` uses it.
-BEST_METHOD = "nearest_neighbour"
+#: The best method available so far; ``run`` uses it (nearest neighbour, then local search).
+BEST_METHOD = "nearest_neighbour+ls"
 
 
 def _scenario(path: str | None) -> Scenario:
@@ -67,30 +67,27 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"v={scenario.velocity:g} m/s, g={scenario.grasp_time:g} s; "
         f"{args.count} instances, seed {args.seed}"
     )
-    head = f"{'makespan mean ± std':>22} {'min':>7} {'max':>7} {'valid':>9} {'ms/inst':>8}"
-    print(f"{'method':<20} {head}")
-    results = {}
-    for method in dict.fromkeys([args.method, "random"]):
-        plans = get_solver(method).solve(instances, seed=args.seed)
-        write_plans(out / f"plans_{method}.json", method, plans)
-        s = _summary(instances, plans)
-        results[method] = (plans, s)
-        valid = f"{args.count - s['invalid']}/{args.count}"
-        print(
-            f"{method:<20} {s['mean']:>13.3f} ± {s['std']:<6.3f} {s['min']:>7.3f} "
-            f"{s['max']:>7.3f} {valid:>9} {s['time_ms']:>8.3f}"
-        )
-    plans, s = results[args.method]
-    p0 = plans[0]
+    methods = [args.method, "nearest_neighbour", "random"]
+    if scenario.targets <= 10 and scenario.arms <= 2:
+        methods.append("exact")  # the proven optimum, to say how close the plan is
+    methods = list(dict.fromkeys(methods))
+    rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
+    for name, ps in plans.items():
+        write_plans(out / f"plans_{name.replace('+', '_')}.json", name, ps)
+    print(format_table(rows, ref))
+    p0 = plans[args.method][0]
     print(f"\ninstance 0 with {args.method}: makespan {p0.makespan:.3f} s")
     for k, route in enumerate(p0.routes):
         picks = " ".join(f"{p.target}@{p.start:.2f}" for p in route)
         print(f"  arm_{k}: {picks}")
-    if "random" in results and args.method != "random":
-        gain = 1 - s["mean"] / results["random"][1]["mean"]
-        print(f"{args.method} finishes {100 * gain:.1f}% sooner than random on average")
-    print(f"files in {out}/ ({time.perf_counter() - t0:.2f} s)")
-    return 0 if s["invalid"] == 0 else 1
+    best = rows[0]
+    rnd = next(r for r in rows if r.method == "random")
+    line = f"{args.method} finishes {100 * (1 - best.mean / rnd.mean):.1f}% sooner than random"
+    if ref:
+        line += f", {best.gap_ref_pct:.2f}% above the proven optimum on average"
+    print(line)
+    print(f"all plans valid: {best.valid}; files in {out}/ ({time.perf_counter() - t0:.1f} s)")
+    return 0 if best.valid == "yes" else 1
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -200,9 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="plan the default scenario, validate and report (main job)")
     r.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
-    r.add_argument("--count", type=int, default=100, help="instances (default 100)")
+    r.add_argument("--count", type=int, default=20, help="instances (default 20)")
     r.add_argument("--seed", type=int, default=0, help="seed of instances and methods (default 0)")
     r.add_argument("--method", default=BEST_METHOD, help="a method of 'solve'")
+    r.add_argument("--time-limit", type=float, default=0.2, help="seconds per instance for search")
     r.add_argument("--out-dir", default="logs/run", help="where instances and plans go")
     r.set_defaults(func=cmd_run)
 

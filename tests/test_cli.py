@@ -80,11 +80,13 @@ def test_bad_instance_file_exits_2_naming_instance_and_key(tmp_path, capsys):
 
 
 def test_run_is_the_main_job(tmp_path, capsys):
-    assert main(["run", "--count", "5", "--out-dir", str(tmp_path)]) == 0
+    argv = ["run", "--count", "3", "--time-limit", "0.05", "--out-dir", str(tmp_path)]
+    assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "nearest_neighbour" in out and "5/5" in out and "arm_1:" in out
+    assert "| nearest_neighbour+ls |" in out and "| exact |" in out and "arm_1:" in out
+    assert "above the proven optimum" in out and "all plans valid: yes" in out
     insts = read_instances(tmp_path / "instances.json")
-    _, plans = read_plans(tmp_path / "plans_nearest_neighbour.json")
+    _, plans = read_plans(tmp_path / "plans_nearest_neighbour_ls.json")
     assert all(validate(i, p) == [] for i, p in zip(insts, plans, strict=True))
 
 
