@@ -190,6 +190,23 @@ def plan_makespan(inst: Instance, plan: Plan) -> float:
     return best
 
 
+def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> Plan:
+    """The schedule that ignores the collision rule: each arm's picks back to back from t = 0.
+
+    For the references that cannot express the rule (relaxed bound, OR-Tools' own routes).
+    """
+    out, makespan = [], 0.0
+    for k, route in enumerate(routes):
+        p, t, picks = inst.homes[k], 0.0, []
+        for j in route:
+            picks.append(Pick(target=int(j), start=t))
+            t += inst.duration(p, inst.targets[j])
+            p = inst.targets[j]
+        out.append(picks)
+        makespan = max(makespan, t)
+    return Plan(routes=out, makespan=makespan)
+
+
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
     """Every rule of SPEC section 5 the plan breaks (empty when valid)."""
     out: list[Violation] = []

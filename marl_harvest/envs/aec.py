@@ -131,18 +131,12 @@ class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
             ) from None
         self.num_steps += 1
         self._cumulative_rewards[agent] = 0.0
+        term, trunc, info = ep.outcome(self.num_steps, self.max_cycles)
         for a in self.agents:
             self.rewards[a] = r
-            self.infos[a] = {"makespan": float(ep.sim.makespan[0])}
-        truncate = ep.truncated or (
-            self.max_cycles is not None and self.num_steps >= self.max_cycles and not ep.done
-        )
-        if ep.done or truncate:
-            plan = ep.plan()
-            for a in self.agents:
-                self.terminations[a] = ep.done and not ep.truncated
-                self.truncations[a] = truncate
-                self.infos[a]["plan"] = plan
+            self.infos[a] = dict(info)
+            self.terminations[a] = term
+            self.truncations[a] = trunc
         self.agent_selection = self.possible_agents[ep.actor]
         self._accumulate_rewards()
         if self.render_mode == "ansi":

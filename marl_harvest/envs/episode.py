@@ -82,6 +82,20 @@ class Episode:
         self._refresh()
         return float(r[0])
 
+    def outcome(self, num_steps: int, max_cycles: int | None) -> tuple[bool, bool, dict]:
+        """(terminated, truncated, info) after a decision, the same for every API.
+
+        Terminated: every target started. Truncated: ``max_cycles`` decisions made, or a
+        deadlock (margin > 0 only). ``info`` has the makespan and, at the end, the SPEC plan.
+        """
+        hit_limit = max_cycles is not None and num_steps >= max_cycles and not self.done
+        truncated = self.truncated or hit_limit
+        terminated = self.done and not self.truncated
+        info: dict = {"makespan": float(self.sim.makespan[0])}
+        if terminated or truncated:
+            info["plan"] = self.plan()
+        return terminated, truncated, info
+
     def state(self) -> np.ndarray:
         return self.sim.state()[0].astype(np.float32)
 

@@ -88,13 +88,7 @@ class HarvestParallelEnv(ParallelEnv):
         r = ep.step(int(actions[self.possible_agents[ep.actor]]))
         self.num_steps += 1
         agents = self.agents
-        truncate = ep.truncated or (
-            self.max_cycles is not None and self.num_steps >= self.max_cycles and not ep.done
-        )
-        term = ep.done and not ep.truncated
-        info: dict[str, Any] = {"makespan": float(ep.sim.makespan[0])}
-        if ep.done or truncate:
-            info["plan"] = ep.plan()
+        term, truncate, info = ep.outcome(self.num_steps, self.max_cycles)
         obs = self._observations()
         rewards = dict.fromkeys(agents, r)
         terminations = dict.fromkeys(agents, term)

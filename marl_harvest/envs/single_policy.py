@@ -113,13 +113,7 @@ class HarvestSingleEnv(gym.Env):
             while not ep.done and ep.now == t0:
                 reward += ep.step(self.n)  # the next undecided idle arm waits
         self.num_steps += 1
-        truncated = ep.truncated or (
-            self.max_cycles is not None and self.num_steps >= self.max_cycles and not ep.done
-        )
-        terminated = ep.done and not ep.truncated
-        info: dict[str, Any] = {"makespan": float(ep.sim.makespan[0])}
-        if terminated or truncated:
-            info["plan"] = ep.plan()
+        terminated, truncated, info = ep.outcome(self.num_steps, self.max_cycles)
         if self.render_mode == "ansi":
             print(self.render())
         return self._obs(), reward, terminated, truncated, info

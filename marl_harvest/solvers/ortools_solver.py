@@ -35,7 +35,7 @@ from collections.abc import Sequence
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
-from marl_harvest.problem import Instance, Pick, Plan
+from marl_harvest.problem import Instance, Plan, back_to_back
 from marl_harvest.solvers.base import solve_by_shape
 from marl_harvest.solvers.routes import Routes, execute_routes
 
@@ -134,16 +134,7 @@ def ortools_routes(
 
 def relaxed_plan(inst: Instance, routes: Routes) -> Plan:
     """Each arm's route back to back from time 0, ignoring the collision rule."""
-    out, makespan = [], 0.0
-    for k, route in enumerate(routes):
-        p, t, picks = inst.homes[k], 0.0, []
-        for j in route:
-            picks.append(Pick(target=int(j), start=t))
-            t += inst.duration(p, inst.targets[j])
-            p = inst.targets[j]
-        out.append(picks)
-        makespan = max(makespan, t)
-    return Plan(routes=out, makespan=makespan)
+    return back_to_back(inst, routes)
 
 
 class _OrtoolsBase:

@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from marl_harvest.problem import Instance, Pick, Plan
+from marl_harvest.problem import Instance, Plan, back_to_back
 
 #: Largest n accepted when m <= 2 (Held-Karp: m n 2^n floats; n = 18 takes ~2 s, ~0.3 GB).
 MAX_TARGETS_FEW_ARMS = 18
@@ -169,19 +169,6 @@ def relaxed_bound(inst: Instance) -> tuple[float, list[list[int]]]:
     return value, routes
 
 
-def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> list[list[Pick]]:
-    """Start times with no collision rule: each arm's picks run back to back from t = 0."""
-    out = []
-    for k, route in enumerate(routes):
-        p, t, picks = inst.homes[k], 0.0, []
-        for j in route:
-            picks.append(Pick(target=int(j), start=t))
-            t += inst.duration(p, inst.targets[j])
-            p = inst.targets[j]
-        out.append(picks)
-    return out
-
-
 class RelaxedBoundSolver:
     """Lower-bound "method": its plans ignore the collision rule, so they are not valid plans."""
 
@@ -194,6 +181,7 @@ class RelaxedBoundSolver:
         for inst in instances:
             t0 = time.perf_counter()
             value, routes = relaxed_bound(inst)
-            picks = back_to_back(inst, routes)
-            plans.append(Plan(routes=picks, makespan=value, solve_time_s=time.perf_counter() - t0))
+            plan = back_to_back(inst, routes)
+            plan.makespan, plan.solve_time_s = value, time.perf_counter() - t0
+            plans.append(plan)
         return plans
