@@ -45,7 +45,7 @@ from gymnasium import spaces
 from pettingzoo import AECEnv
 from pettingzoo.utils import wrappers
 
-from marl_harvest.envs.episode import Episode, resolve_scenario
+from marl_harvest.envs.episode import Episode, EpisodeViews, resolve_scenario
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import observation_dim, state_dim
 
@@ -59,7 +59,7 @@ def observation_space_for(n: int, m: int) -> spaces.Dict:
     )
 
 
-class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
+class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming convention)
     metadata = {"name": "harvest_v0", "render_modes": ["ansi"], "is_parallelizable": True}
 
     def __init__(
@@ -112,9 +112,6 @@ class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
             "action_mask": ep.mask(k) if acting else self._zeros.copy(),
         }
 
-    def state(self) -> np.ndarray:
-        return self._episode.state()
-
     def step(self, action: int | None) -> None:
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
@@ -141,26 +138,6 @@ class raw_env(AECEnv):  # noqa: N801 (PettingZoo's naming convention)
         self._accumulate_rewards()
         if self.render_mode == "ansi":
             print(self.render())
-
-    def render(self) -> str | None:
-        if self.render_mode is None:
-            return None
-        return self._episode.status_line()
-
-    def close(self) -> None:
-        pass
-
-    # ------------------------------------------------------------------ extras
-
-    @property
-    def instance(self):
-        """The instance being played."""
-        return self._episode.instance
-
-    @property
-    def simulator(self):
-        """The underlying batch-of-one HarvestSim (read it, do not step it)."""
-        return self._episode.sim
 
 
 def env(**kwargs: Any) -> AECEnv:

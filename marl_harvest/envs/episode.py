@@ -120,3 +120,32 @@ class Episode:
         left = int(sim.n_left[0])
         parts.append(f"claimed {self.n - left}/{self.n} makespan={float(sim.makespan[0]):.3f}")
         return " | ".join(parts)
+
+
+class EpisodeViews:
+    """What the three environment APIs show of their :class:`Episode` the same way."""
+
+    _episode: Episode
+    render_mode: str | None
+
+    def state(self) -> np.ndarray:
+        """The global state (for a centralised critic)."""
+        return self._episode.state()
+
+    def render(self) -> str | None:
+        if self.render_mode is None:
+            return None
+        return self._episode.status_line()
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def instance(self) -> Instance | None:
+        """The instance being played."""
+        return self._episode.instance
+
+    @property
+    def simulator(self) -> HarvestSim | None:
+        """The underlying batch-of-one HarvestSim (read it, do not step it)."""
+        return self._episode.sim

@@ -19,12 +19,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from marl_harvest.envs.aec import observation_space_for
-from marl_harvest.envs.episode import Episode, resolve_scenario
+from marl_harvest.envs.episode import Episode, EpisodeViews, resolve_scenario
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import state_dim
 
 
-class HarvestParallelEnv(ParallelEnv):
+class HarvestParallelEnv(EpisodeViews, ParallelEnv):
     metadata = {"name": "harvest_v0", "render_modes": ["ansi"]}
 
     def __init__(
@@ -99,18 +99,3 @@ class HarvestParallelEnv(ParallelEnv):
         if self.render_mode == "ansi":
             print(self.render())
         return obs, rewards, terminations, truncations, infos
-
-    def state(self) -> np.ndarray:
-        return self._episode.state()
-
-    def render(self) -> str | None:
-        if self.render_mode is None:
-            return None
-        return self._episode.status_line()
-
-    def close(self) -> None:
-        pass
-
-    @property
-    def instance(self):
-        return self._episode.instance

@@ -28,12 +28,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from marl_harvest.envs.episode import Episode, resolve_scenario
+from marl_harvest.envs.episode import Episode, EpisodeViews, resolve_scenario
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import state_dim
 
 
-class HarvestSingleEnv(gym.Env):
+class HarvestSingleEnv(EpisodeViews, gym.Env):
     metadata = {"render_modes": ["ansi"]}
 
     def __init__(
@@ -117,16 +117,3 @@ class HarvestSingleEnv(gym.Env):
         if self.render_mode == "ansi":
             print(self.render())
         return self._obs(), reward, terminated, truncated, info
-
-    def state(self) -> np.ndarray:
-        return self._episode.state()
-
-    @property
-    def simulator(self):
-        """The underlying batch-of-one HarvestSim (read it, do not step it)."""
-        return self._episode.sim
-
-    def render(self) -> str | None:
-        if self.render_mode is None:
-            return None
-        return self._episode.status_line()
