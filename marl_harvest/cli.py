@@ -245,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
     b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
     b.set_defaults(func=cmd_bench)
+    # Commands of other subsystems register here (one import and one call each).
     return p
 
 

@@ -365,6 +365,19 @@ class HarvestSim:
 
     # ------------------------------------------------------------------ views
 
+    def decisions(self, b: int) -> list[tuple[int, int, float]]:
+        """Instance b's decisions so far, in order: (arm, action, time); action n is WAIT.
+
+        For logs and replays: unlike a plan, this keeps the waits.
+        """
+        np_ = self.ops.numpy
+        arm = np_(self.log_arm[b, : self.t])
+        act = np_(self.log_action[b, : self.t])
+        when = np_(self.log_time[b, : self.t])
+        return [
+            (int(k), int(a), float(t)) for k, a, t in zip(arm, act, when, strict=True) if k >= 0
+        ]
+
     def picks_per_arm(self) -> Tensor:
         """(B, m) long: how many targets each arm has started so far."""
         a, act = self.log_arm[:, : self.t], self.log_action[:, : self.t]
