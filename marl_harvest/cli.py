@@ -191,6 +191,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from marl_harvest import train
+
+    summary = train.train(train.config_from_args(args))
+    print(f"{summary['updates']} updates in {summary['wall_s']:.0f} s, best validation makespan "
+          f"{summary['best_val_makespan']:.4f}; files in {args.out}/")  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -245,6 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
     b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
     b.set_defaults(func=cmd_bench)
+    t = sub.add_parser("train", help="train a policy (see marl_harvest/train.py)")
+    from marl_harvest.train import add_arguments
+
+    add_arguments(t)
+    t.set_defaults(func=cmd_train)
     # Commands of other subsystems register here (one import and one call each).
     return p
 

@@ -1,6 +1,20 @@
 """The one implementation of the rules (SPEC sections 3 and 4): a batched torch simulator."""
 
 from marl_harvest.sim.rollout import follow_plans, rollout
-from marl_harvest.sim.simulator import HarvestSim, observation_dim, state_dim
+from marl_harvest.sim.simulator import (
+    HarvestSim,
+    observation_dim,
+    split_observation,
+    split_state,
+    state_dim,
+)
 
-__all__ = ["HarvestSim", "follow_plans", "observation_dim", "rollout", "state_dim"]
+__all__ = [
+    "HarvestSim",
+    "follow_plans",
+    "observation_dim",
+    "rollout",
+    "split_observation",
+    "split_state",
+    "state_dim",
+]

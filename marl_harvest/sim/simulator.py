@@ -245,18 +245,25 @@ class HarvestSim:
         k = self.actor if arm is None else arm
         return self.ops.cat([legal[self._ar, k], wait_ok[self._ar, k, None]], 1)
 
-    def step(self, action: Tensor, arm: Tensor | None = None) -> Tensor:
-        """Apply one decision per instance; return the reward (B,). Done rows are left as they are.
+    def step(self, action: Tensor, arm: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
+        """Apply one decision per instance; return the reward (B,). Done rows are left as they are,
+        and so are rows where the bool mask ``rows`` is False (for decoders whose instances
+        need different numbers of steps, e.g. the single policy's WAIT for every idle arm).
 
         Actions are not checked here (that would need a host sync): call :meth:`check` first
         when they come from outside (the environments do).
         """
-        if self.t >= self.max_steps:
-            raise RuntimeError(f"more than {self.max_steps} decisions: actions were not checked")
+        if self.t >= self.log_arm.shape[1]:  # steps that skip rows use log columns too: grow
+            if self.t >= 64 * self.max_steps:
+                raise RuntimeError(f"{self.t} decisions: the actions were not checked")
+            ops, grow = self.ops, self.log_arm.shape[1]
+            self.log_arm = ops.cat([self.log_arm, ops.full((self.B, grow), -1, ops.long)], 1)
+            self.log_action = ops.cat([self.log_action, ops.full((self.B, grow), -1, ops.long)], 1)
+            self.log_time = ops.cat([self.log_time, ops.zeros((self.B, grow))], 1)
         ar, n, xp, ops = self._ar, self.n, self.xp, self.ops
         w = xp.where
         k = self.actor if arm is None else arm
-        active = ~self.done
+        active = ~self.done if rows is None else ~self.done & rows
         move = active & (action < n)
         idx = w(move, action, n)
         sel = self._arm_ids == k[:, None]  # (B, m) one-hot of the deciding arm
@@ -450,6 +457,35 @@ class HarvestSim:
                 routes[arm[b, i]].append(Pick(int(act[b, i]), float(when[b, i])))
             out.append(Plan(routes=routes, makespan=float(ms[b]), solve_time_s=float(times[b])))
         return out
+
+
+def split_observation(obs: Any, n: int, m: int) -> dict[str, Any]:
+    """The named parts of observations (..., obs_dim): the inverse of :meth:`observations`.
+
+    ``targets`` (..., n, 6), ``arms`` (..., m, 6), ``me`` (..., m) one-hot, ``now`` (..., 1).
+    """
+    lead = obs.shape[:-1]
+    a, b = TARGET_FEATURES * n, TARGET_FEATURES * n + ARM_FEATURES * m
+    return {
+        "targets": obs[..., :a].reshape(*lead, n, TARGET_FEATURES),
+        "arms": obs[..., a:b].reshape(*lead, m, ARM_FEATURES),
+        "me": obs[..., b : b + m],
+        "now": obs[..., b + m :],
+    }
+
+
+def split_state(state: Any, n: int, m: int) -> dict[str, Any]:
+    """The named parts of states (..., state_dim): targets, arms, ``waiting`` (m), ``actor``
+    (m, one-hot), ``now``."""
+    lead = state.shape[:-1]
+    a, b = TARGET_FEATURES * n, TARGET_FEATURES * n + ARM_FEATURES * m
+    return {
+        "targets": state[..., :a].reshape(*lead, n, TARGET_FEATURES),
+        "arms": state[..., a:b].reshape(*lead, m, ARM_FEATURES),
+        "waiting": state[..., b : b + m],
+        "actor": state[..., b + m : b + 2 * m],
+        "now": state[..., b + 2 * m :],
+    }
 
 
 def observation_dim(n: int, m: int) -> int:

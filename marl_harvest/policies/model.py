@@ -1,0 +1,308 @@
+"""Pointer-network policies over the simulator's observations.
+
+The models read only what the environments give an agent: the flat observation of one
+arm (``HarvestSim.observations``, split by :func:`split_observation`) and its
+``action_mask``, or the global state for critics and the single policy. So the same
+weights act in the batched trainer and inside ``harvest_v0.env()`` (decentralised
+execution).
+
+* **Encoder** over the targets' static coordinates, computed once per episode:
+  ``nazari`` (a per-node 1-d convolution, i.e. one shared linear map, as in Nazari et
+  al. 2018 and the thesis) or ``attention`` (multi-head self-attention layers as in
+  Kool et al. 2019).
+* **Actor decoders** (multi-agent): one per arm, or one shared with an arm-id embedding
+  (``share_decoders``). A decoder forms a query from its arm's own state, its two
+  neighbours on the rail (the only arms that can block it) and the mean embedding of
+  the free targets, then points at targets whose keys add dynamic features (free, being
+  picked, legal for me, height and distance from me) to the static embedding; WAIT has
+  a learned key.
+* **Critic**: one network for all arms, reading the global ``state()``: V(s).
+* **Single policy** (the thesis's formulation): one shared decoder queried for every arm;
+  it points at (arm, target) pairs or WAIT, with its own critic.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from marl_harvest.sim import split_observation, split_state
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class PolicyConfig:
+    """Architecture of a policy. Saved with its weights so a file is self-describing."""
+
+    formulation: str = "multi"  # "multi": per-arm actors; "single": one (arm, target) pointer
+    encoder: str = "attention"  # "attention" (Kool et al.) or "nazari" (1-d conv embedding)
+    embed_dim: int = 128
+    hidden_dim: int = 128  # width of the feed-forward parts
+    n_layers: int = 3  # attention encoder layers
+    n_heads: int = 8
+    n_arms: int = 2  # decoders built when not shared
+    share_decoders: bool = False  # one decoder with an arm-id embedding (any number of arms)
+    max_arms: int = 8  # size of the arm-id embedding table
+    tanh_clip: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.formulation not in ("multi", "single"):
+            raise ValueError(f"formulation must be 'multi' or 'single', got {self.formulation!r}")
+        if self.encoder not in ("attention", "nazari"):
+            raise ValueError(f"encoder must be 'attention' or 'nazari', got {self.encoder!r}")
+        if self.embed_dim % self.n_heads:
+            raise ValueError("embed_dim must be a multiple of n_heads")
+
+
+class Encoder(nn.Module):
+    """Static target embeddings (B, n, d) from coordinates (B, n, 3)."""
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        d = cfg.embed_dim
+        self.embed = nn.Linear(3, d)  # == Conv1d(3, d, kernel_size=1)
+        self.layers = nn.ModuleList()
+        if cfg.encoder == "attention":
+            for _ in range(cfg.n_layers):
+                self.layers.append(
+                    nn.TransformerEncoderLayer(
+                        d,
+                        cfg.n_heads,
+                        dim_feedforward=4 * cfg.hidden_dim,
+                        dropout=0.0,
+                        batch_first=True,
+                    )  # fmt: skip
+                )
+
+    def forward(self, xyz: Tensor) -> Tensor:
+        h = self.embed(xyz)
+        for layer in self.layers:
+            h = layer(h)
+        return h
+
+
+ARM_IN = 6 + 2 * 7  # own features, then the neighbour below and above (features + present flag)
+DYN_IN = 7  # free, being picked, picked, legal, dz, horizontal distance, distance
+
+
+def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
+    """(B, ARM_IN): arm k's features and its neighbours', times relative to now."""
+    B, m, _ = arms.shape
+    rel = arms.clone()
+    rel[..., 5] = rel[..., 5] - now[:, None]  # busy until -> remaining busy time
+    ar = torch.arange(B, device=arms.device)
+    own = rel[ar, k]
+    parts = [own]
+    for off in (-1, 1):
+        j = k + off
+        ok = (j >= 0) & (j < m)
+        nb = rel[ar, j.clamp(0, m - 1)] * ok[:, None]
+        parts += [nb, ok[:, None].to(arms.dtype)]
+    return torch.cat(parts, 1)
+
+
+def _dynamic(targets: Tensor, me: Tensor, legal: Tensor) -> Tensor:
+    """(B, n, DYN_IN) per-target features as seen from an arm at ``me`` (B, 3)."""
+    diff = targets[..., :3] - me[:, None, :]
+    return torch.cat(
+        [
+            targets[..., 3:6],
+            legal[..., None].to(targets.dtype),
+            diff[..., 2:3],
+            diff[..., :2].norm(dim=-1, keepdim=True),
+            diff.norm(dim=-1, keepdim=True),
+        ],
+        -1,
+    )
+
+
+class Decoder(nn.Module):
+    """Points from one arm's context at the targets and WAIT: logits (B, n + 1)."""
+
+    def __init__(self, cfg: PolicyConfig, with_arm_id: bool) -> None:
+        super().__init__()
+        d = cfg.embed_dim
+        self.ctx = nn.Sequential(nn.Linear(ARM_IN + d, cfg.hidden_dim), nn.ReLU(),
+                                 nn.Linear(cfg.hidden_dim, d))  # fmt: skip
+        self.arm_id = nn.Embedding(cfg.max_arms, d) if with_arm_id else None
+        self.dyn = nn.Linear(DYN_IN, d)  # dynamic part of the keys
+        self.key = nn.Linear(d, d, bias=False)  # static part, computed once per instance
+        self.wait_key = nn.Parameter(torch.randn(d) / math.sqrt(d))
+        self.clip = cfg.tanh_clip
+        self.scale = 1 / math.sqrt(d)
+
+    def query(self, emb: Tensor, arm_ctx: Tensor, free: Tensor, k: Tensor) -> Tensor:
+        graph = torch.einsum("bn,bnd->bd", free, emb) / free.sum(1, keepdim=True).clamp(min=1.0)
+        q = self.ctx(torch.cat([arm_ctx, graph], 1))
+        if self.arm_id is not None:
+            q = q + self.arm_id(k)
+        return q
+
+    def logits(self, q: Tensor, static_keys: Tensor, dyn: Tensor) -> Tensor:
+        keys = static_keys + self.dyn(dyn)  # (B, n, d)
+        u = torch.einsum("bd,bnd->bn", q, keys) * self.scale
+        uw = (q @ self.wait_key)[:, None] * self.scale
+        return self.clip * torch.tanh(torch.cat([u, uw], 1))
+
+
+class Critic(nn.Module):
+    """V(s) from the global state: pooled target and arm features."""
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        d, h = cfg.embed_dim, cfg.hidden_dim
+        self.target = nn.Sequential(nn.Linear(6, h), nn.ReLU(), nn.Linear(h, d))
+        self.arm = nn.Sequential(nn.Linear(7 + 1, h), nn.ReLU(), nn.Linear(h, d))
+        self.head = nn.Sequential(nn.Linear(3 * d + 1, h), nn.ReLU(), nn.Linear(h, 1))
+
+    def forward(self, state: Tensor, n: int, m: int) -> Tensor:
+        s = split_state(state, n, m)
+        t = self.target(s["targets"])
+        free = s["targets"][..., 3:4]
+        pooled_t = (t * free).sum(1) / free.sum(1).clamp(min=1.0)
+        arms = s["arms"].clone()
+        arms[..., 5] = arms[..., 5] - s["now"]
+        a = self.arm(torch.cat([arms, s["waiting"][..., None], s["actor"][..., None]], -1))
+        x = torch.cat([pooled_t, a.mean(1), a.amax(1), free.sum(1) / n], 1)
+        return self.head(x).squeeze(-1)
+
+
+@dataclass
+class Encoded:
+    """Per-instance encodings: embeddings (B, n, d) and each decoder's static keys."""
+
+    emb: Tensor
+    keys: list[Tensor]
+
+    def rows(self, row: Tensor | None) -> Encoded:
+        """The encodings of the instances ``row`` (one per input row); None: as they are."""
+        if row is None:
+            return self
+        return Encoded(self.emb[row], [k[row] for k in self.keys])
+
+
+class HarvestPolicy(nn.Module):
+    """Actor(s) and critic of either formulation; see the module docstring."""
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        shared = cfg.share_decoders or cfg.formulation == "single"
+        n_dec = 1 if shared else cfg.n_arms
+        self.decoders = nn.ModuleList(Decoder(cfg, with_arm_id=shared) for _ in range(n_dec))
+        self.critic = Critic(cfg)
+        self.wait_head = nn.Linear(cfg.embed_dim, 1) if cfg.formulation == "single" else None
+
+    def encode(self, xyz: Tensor) -> Encoded:
+        """Static target embeddings and keys; compute once per episode (per instance)."""
+        emb = self.encoder(xyz)
+        return Encoded(emb, [dec.key(emb) for dec in self.decoders])
+
+    def actor_logits(
+        self, enc: Encoded, obs: Tensor, mask: Tensor, row: Tensor | None = None
+    ) -> Tensor:
+        """Multi-agent: logits (B, n + 1) of the arm whose observation ``obs`` (B, D) is.
+
+        ``row[i]``: which encoded instance input i belongs to (None: the same index)."""
+        B = obs.shape[0]
+        n = enc.emb.shape[1]
+        m = self._arms_in(obs.shape[-1], n)
+        o = split_observation(obs, n, m)
+        k = o["me"].argmax(-1)
+        if len(self.decoders) > 1 and m != len(self.decoders):
+            raise ValueError(
+                f"this policy has {len(self.decoders)} per-arm decoders; the observation is "
+                f"of {m} arms (train with share_decoders to serve any arm count)"
+            )
+        out = torch.empty(B, n + 1, dtype=enc.emb.dtype, device=enc.emb.device)
+        r = torch.arange(B, device=obs.device) if row is None else row
+        for j, dec in enumerate(self.decoders):  # m is small; each row uses its arm's own
+            sel = (k == j).nonzero().squeeze(1) if len(self.decoders) > 1 else None
+            oj = o if sel is None else {key: v[sel] for key, v in o.items()}
+            kj, rj = (k, r) if sel is None else (k[sel], r[sel])
+            arm_ctx = _arm_context(oj["arms"], kj, oj["now"][:, 0])
+            me = oj["arms"][torch.arange(len(kj)), kj, :3]
+            mj = mask if sel is None else mask[sel]
+            dyn = _dynamic(oj["targets"], me, mj[:, :n])
+            q = dec.query(enc.emb[rj], arm_ctx, oj["targets"][..., 3], kj)
+            lj = dec.logits(q, enc.keys[j][rj], dyn)
+            if sel is None:
+                out = lj
+            else:
+                out[sel] = lj
+        return out.masked_fill(~mask, -math.inf)
+
+    def single_logits(
+        self, enc: Encoded, state: Tensor, mask: Tensor, row: Tensor | None = None
+    ) -> Tensor:
+        """Single policy: logits (B, m * n + 1) over (arm, target) pairs and WAIT."""
+        enc = enc.rows(row)
+        emb, keys = enc.emb, enc.keys[0]
+        B, n, _ = emb.shape
+        m = (mask.shape[-1] - 1) // n
+        s = split_state(state, n, m)
+        dec = self.decoders[0]
+        free = s["targets"][..., 3]
+        pair = mask[:, : m * n].view(B, m, n)
+        out, qs = [], []
+        for k in range(m):
+            kk = torch.full((B,), k, dtype=torch.long, device=emb.device)
+            arm_ctx = _arm_context(s["arms"], kk, s["now"][:, 0])
+            q = dec.query(emb, arm_ctx, free, kk)
+            dyn = _dynamic(s["targets"], s["arms"][:, k, :3], pair[:, k])
+            out.append(dec.logits(q, keys, dyn)[:, :n])
+            qs.append(q)
+        wait = dec.clip * torch.tanh(self.wait_head(torch.stack(qs, 1).mean(1)))
+        return torch.cat(out + [wait], 1).masked_fill(~mask, -math.inf)
+
+    def value(self, state: Tensor, n: int, m: int) -> Tensor:
+        return self.critic(state, n, m)
+
+    @staticmethod
+    def _arms_in(obs_dim: int, n: int) -> int:
+        m = (obs_dim - 6 * n - 1) // 7
+        if 6 * n + 7 * m + 1 != obs_dim:
+            raise ValueError(f"observation of size {obs_dim} does not fit {n} targets")
+        return m
+
+
+def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
+    """Weights and config in one small file, loadable with ``torch.load(weights_only=True)``."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {"config": asdict(policy.cfg), "state_dict": policy.state_dict(), "extra": extra or {}}
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
+    from marl_harvest.problem import HarvestError
+
+    try:
+        blob = torch.load(path, map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise HarvestError(f"{path}: policy file not found") from None
+    except Exception as e:  # noqa: BLE001 (any unpickling failure is a bad file)
+        raise HarvestError(f"{path}: not a policy file ({e})") from None
+    if not isinstance(blob, dict) or "config" not in blob or "state_dict" not in blob:
+        raise HarvestError(f"{path}: not a policy file (needs 'config' and 'state_dict')")
+    policy = HarvestPolicy(PolicyConfig(**blob["config"]))
+    policy.load_state_dict(blob["state_dict"])
+    policy.eval()
+    return policy

@@ -1,0 +1,393 @@
+"""Train a harvesting policy: ``marl-harvest train`` or ``python -m marl_harvest.train``.
+
+Read it top to bottom: a typed, documented config; instances drawn from the scenario by a
+seeded generator; batched rollouts through the simulator (no per-step Python env); one of
+the learning rules below; greedy validation on a fixed held-out set; the best checkpoint
+kept; metrics in a CSV with fixed column names.
+
+Learning rules (``--algo``, ``--baseline``):
+
+* ``reinforce`` + ``shared`` (default): each instance is rolled out ``--pomo`` times
+  (on its symmetric images when ``--augment``); every episode's advantage is its
+  makespan's distance from its group's mean (POMO's shared baseline). One gradient step.
+* ``a2c`` + ``critic``: the thesis's A2C with GAE (gamma, lambda) on the per-step
+  rewards (minus the growth of the makespan) and a centralised critic V(state).
+* ``ppo``: the same advantages, clipped surrogate (clip 0.2), up to ``--ppo-steps``
+  gradient steps on minibatches, stopped early when the approximate KL passes 0.01.
+
+Both formulations train the same way: ``--formulation multi`` (per-arm actors reading
+their own observation, one shared critic) or ``single`` (the thesis's one pointer
+network over (arm, target) pairs).
+
+Checkpoints (``last.pt``, ``best.pt``) hold the model, optimizer and every random
+generator's state, written atomically, so ``--resume DIR`` continues exactly. Data
+parallel: ``torchrun --nproc_per_node=N -m marl_harvest.train ...`` (gloo on CPU, NCCL
+on GPU); every rank draws its own instances, gradients are averaged, rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from marl_harvest.policies.decoding import Trajectory, rollout, transform
+from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, save_policy
+from marl_harvest.problem import HarvestError
+from marl_harvest.scenario import load_scenario
+from marl_harvest.sim import HarvestSim
+
+METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
+           "grad_norm", "kl", "lr"]  # fmt: skip
+
+
+@dataclass
+class TrainConfig:
+    """Every knob of a training run (defaults: the thesis's Table 4 where it has one)."""
+
+    scenario: str = "scenarios/cube10_2arm.toml"
+    formulation: str = "multi"  # multi | single
+    encoder: str = "attention"  # attention | nazari
+    share_decoders: bool = False
+    algo: str = "reinforce"  # reinforce | a2c | ppo
+    baseline: str = "shared"  # shared (POMO group mean) | critic
+    updates: int = 2000
+    time_limit_min: float = 30.0  # stop (and save) after this much wall time
+    sample_size: int = 1024  # episodes per update (thesis: 1024)
+    pomo: int = 8  # rollouts per instance for the shared baseline
+    augment: bool = True  # roll the pomo copies out on the instance's symmetric images
+    batch_size: int = 256  # minibatch (in episodes) for a2c/ppo gradient steps
+    lr: float = 1e-3  # Adam (thesis: 1e-3)
+    embed_dim: int = 128
+    hidden_dim: int = 128
+    n_layers: int = 3
+    gamma: float = 0.99
+    gae_lambda: float = 0.97
+    norm_adv: bool = True
+    clip: float = 0.2
+    target_kl: float = 0.01
+    ppo_steps: int = 80
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 1.0
+    val_size: int = 100
+    val_seed: int = 999_999  # the held-out validation set (the README's test sets use seed 0)
+    val_every: int = 10
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # torch intra-op threads (0: leave torch's default)
+    out: str = "logs/train/run"
+    resume: str = ""  # a run folder to continue from its last.pt
+
+    def __post_init__(self) -> None:
+        allowed = {"formulation": ("multi", "single"), "algo": ("reinforce", "a2c", "ppo"),
+                   "baseline": ("shared", "critic"), "encoder": ("attention", "nazari")}  # fmt: skip
+        for k, ok in allowed.items():
+            if getattr(self, k) not in ok:
+                raise HarvestError(
+                    f"--{k.replace('_', '-')}: must be one of {ok}, got {getattr(self, k)!r}"
+                )
+        if self.algo != "reinforce" and self.baseline == "shared" and self.pomo < 2:
+            raise HarvestError("--baseline shared needs --pomo >= 2")
+        if self.sample_size % self.pomo:
+            raise HarvestError("--sample-size must be a multiple of --pomo")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _atomic_save(obj: object, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, check=True)  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "-uno"], capture_output=True,
+                               text=True, cwd=Path(__file__).parent).stdout.strip()  # fmt: skip
+        return out.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def gae(
+    traj: Trajectory, values: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Advantages and returns (T, B) by generalised advantage estimation; V = 0 after the end."""
+    T = traj.reward.shape[0]
+    v = values * traj.valid
+    adv = torch.zeros_like(v)
+    last = torch.zeros_like(v[0])
+    for t in reversed(range(T)):
+        nxt = v[t + 1] if t + 1 < T else torch.zeros_like(v[0])
+        delta = traj.reward[t] + gamma * nxt - v[t]
+        last = delta + gamma * lam * last * traj.valid[t + 1] if t + 1 < T else delta
+        adv[t] = last * traj.valid[t]
+    return adv, adv + v
+
+
+class PolicyLoss(nn.Module):
+    """Re-evaluates stored transitions; ``forward`` so DistributedDataParallel can wrap it."""
+
+    def __init__(self, policy: HarvestPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, xyz, row, inputs, state, mask, action, n: int, m: int, critic: bool):
+        enc = self.policy.encode(xyz)  # once per instance, gathered per transition
+        if self.policy.cfg.formulation == "single":
+            logits = self.policy.single_logits(enc, inputs, mask, row)
+        else:
+            logits = self.policy.actor_logits(enc, inputs, mask, row)
+        logp_all = logits.log_softmax(1)
+        logp = logp_all.gather(1, action[:, None]).squeeze(1)
+        p = logp_all.exp()
+        entropy = -(p * logp_all.masked_fill(~mask, 0.0)).sum(1)
+        value = self.policy.value(state, n, m) if critic else None
+        return logp, entropy, value
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Run the training; returns a summary (also written to ``summary.json``)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device(cfg.device)
+    scenario = load_scenario(cfg.scenario)
+    n, m = scenario.targets, scenario.arms
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(cfg.seed)
+    pcfg = PolicyConfig(formulation=cfg.formulation, encoder=cfg.encoder, n_arms=m,
+                        share_decoders=cfg.share_decoders, embed_dim=cfg.embed_dim,
+                        hidden_dim=cfg.hidden_dim, n_layers=cfg.n_layers)  # fmt: skip
+    policy = HarvestPolicy(pcfg).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    data_rng = np.random.default_rng([cfg.seed, rank])  # instance draws, per rank
+    sample_gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
+    start_update, best_val, metrics, wall_before = 0, math.inf, [], 0.0
+    if cfg.resume:
+        ck = torch.load(Path(cfg.resume) / "last.pt", map_location=device, weights_only=False)
+        policy.load_state_dict(ck["model"])
+        optimizer.load_state_dict(ck["optimizer"])
+        data_rng.bit_generator.state = ck["data_rng"][rank]
+        sample_gen.set_state(ck["sample_gen"][rank])
+        start_update, best_val, metrics = ck["update"], ck["best_val"], ck["metrics"]
+        wall_before = metrics[-1]["wall_s"] if metrics else 0.0
+    loss_mod = PolicyLoss(policy)
+    model = loss_mod
+    if world > 1:
+        model = nn.parallel.DistributedDataParallel(loss_mod, find_unused_parameters=True)
+    val_set = scenario.generate(cfg.val_size, cfg.val_seed)
+    n_inst = cfg.sample_size // cfg.pomo
+
+    def validate_greedy() -> float:
+        policy.eval()
+        ms = rollout(policy, HarvestSim.from_instances(val_set))
+        policy.train()
+        return float(ms.mean())
+
+    def checkpoint(update: int) -> None:
+        if rank:
+            return
+        state = {"model": policy.state_dict(), "optimizer": optimizer.state_dict(),
+                 "data_rng": _gather(data_rng.bit_generator.state, world),
+                 "sample_gen": _gather(sample_gen.get_state(), world), "update": update,
+                 "best_val": best_val, "metrics": metrics, "config": asdict(cfg)}  # fmt: skip
+        _atomic_save(state, out / "last.pt")
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=METRICS)
+        w.writeheader()
+        w.writerows(metrics)
+        _atomic_text(out / "metrics.csv", buf.getvalue())
+
+    t0 = time.perf_counter() - wall_before
+    bar = tqdm(range(start_update, cfg.updates), initial=start_update, total=cfg.updates,
+               desc="train", file=sys.stderr, disable=rank != 0 or not sys.stderr.isatty())  # fmt: skip
+    update = start_update
+    for update in bar:
+        # 1. Instances: n_inst fresh draws, each rolled out pomo times (on its images).
+        seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
+        base = [scenario.generate(1, int(s))[0] for s in seeds]
+        copies = [
+            transform(inst, v if cfg.augment else 0) for v in range(cfg.pomo) for inst in base
+        ]
+        sim = HarvestSim.from_instances(copies, dtype=torch.float32)
+        traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True)
+        T, B = traj.valid.shape
+
+        # 2. Advantages.
+        with torch.no_grad():
+            if cfg.baseline == "shared":
+                ms = traj.makespan.view(cfg.pomo, n_inst)
+                adv_ep = -(ms - ms.mean(0, keepdim=True)).reshape(-1)  # (B,)
+                adv = adv_ep[None, :].expand(T, B) * traj.valid
+                ret = -(traj.makespan[None, :] - 0 * adv)  # unused without a critic
+            else:
+                flat = traj.state.reshape(T * B, -1)
+                values = policy.value(flat, n, m).view(T, B)
+                adv, ret = gae(traj, values, cfg.gamma, cfg.gae_lambda)
+            if cfg.norm_adv:
+                sel = adv[traj.valid]
+                adv = (adv - sel.mean()) / (sel.std() + 1e-8) * traj.valid
+
+        # 3. Gradient steps on the valid transitions.
+        idx = traj.valid.nonzero()  # (N, 2): t, b
+        tt, bb = idx[:, 0], idx[:, 1]
+        flat = {"row": bb, "inputs": traj.inputs[tt, bb], "state": traj.state[tt, bb],
+                "mask": traj.mask[tt, bb], "action": traj.action[tt, bb],
+                "logp": traj.logp[tt, bb], "adv": adv[tt, bb], "ret": ret[tt, bb]}  # fmt: skip
+        steps = 1 if cfg.algo == "reinforce" else (1 if cfg.algo == "a2c" else cfg.ppo_steps)
+        ep_per_mb = B if cfg.algo == "reinforce" else min(cfg.batch_size, B)
+        loss_v = ent_v = gn_v = kl_v = 0.0
+        for step in range(steps):
+            order = torch.randperm(B, generator=sample_gen)
+            kl_sum = 0.0
+            for lo in range(0, B, ep_per_mb):
+                eps = torch.zeros(B, dtype=torch.bool)
+                eps[order[lo : lo + ep_per_mb]] = True
+                sel = eps[flat["row"]]
+                logp, ent, value = model(traj.xyz, flat["row"][sel], flat["inputs"][sel],
+                                         flat["state"][sel], flat["mask"][sel],
+                                         flat["action"][sel], n, m,
+                                         cfg.baseline == "critic")  # fmt: skip
+                a = flat["adv"][sel]
+                if cfg.algo == "reinforce":
+                    # Sum of log-probs per episode times its advantage, averaged over episodes.
+                    pg = -(a * logp).sum() / max(int(eps.sum()), 1)
+                else:
+                    ratio = (logp - flat["logp"][sel]).exp()
+                    if cfg.algo == "ppo":
+                        pg = -torch.min(
+                            ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a
+                        ).mean()
+                    else:
+                        pg = -(a * logp).mean()
+                    kl_sum += float(((ratio - 1) - (logp - flat["logp"][sel])).mean())
+                loss = pg - cfg.ent_coef * ent.mean()
+                if cfg.baseline == "critic":
+                    loss = loss + cfg.vf_coef * (value - flat["ret"][sel]).pow(2).mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+                optimizer.step()
+                loss_v, ent_v, gn_v = float(loss.detach()), float(ent.detach().mean()), float(gn)
+            kl_v = kl_sum / max(1, math.ceil(B / ep_per_mb))
+            if cfg.algo == "ppo":
+                kl_t = torch.tensor(kl_v)
+                if world > 1:
+                    torch.distributed.all_reduce(kl_t)
+                    kl_t /= world
+                if float(kl_t) > cfg.target_kl:
+                    break
+
+        # 4. Metrics, validation, checkpoints.
+        row = {"update": update + 1, "episodes": (update + 1) * cfg.sample_size * world,
+               "wall_s": round(time.perf_counter() - t0, 3),
+               "train_makespan": round(float(traj.makespan.mean()), 6), "val_makespan": "",
+               "loss": round(loss_v, 6), "entropy": round(ent_v, 6), "grad_norm": round(gn_v, 6),
+               "kl": round(kl_v, 6), "lr": cfg.lr}  # fmt: skip
+        last = update + 1 == cfg.updates or time.perf_counter() - t0 > 60 * cfg.time_limit_min
+        if (update + 1) % cfg.val_every == 0 or last:
+            v = validate_greedy()
+            row["val_makespan"] = round(v, 6)
+            if v < best_val and rank == 0:
+                best_val = v
+                save_policy(out / "best.pt", policy, {"update": update + 1, "val_makespan": v})
+        metrics.append(row)
+        if row["val_makespan"] != "":
+            checkpoint(update + 1)
+            bar.set_postfix(train=f"{row['train_makespan']:.3f}", val=f"{row['val_makespan']:.3f}")
+        if last:
+            break
+    bar.close()
+    checkpoint(update + 1)
+    summary = {"config": asdict(cfg), "updates": update + 1, "wall_s": metrics[-1]["wall_s"],
+               "best_val_makespan": best_val, "git_commit": git_commit(),
+               "episodes": metrics[-1]["episodes"], "world_size": world}  # fmt: skip
+    if rank == 0:
+        _atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def _gather(obj, world: int) -> list:
+    """Every rank's generator state, so a resumed data-parallel run continues exactly."""
+    if world == 1:
+        return [obj]
+    out = [None] * world
+    torch.distributed.all_gather_object(out, obj)
+    return out
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    for f in fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
+            p.add_argument(flag, type=kind, default=f.default)
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="marl_harvest.train", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        summary = train(config_from_args(args))
+    except HarvestError as e:
+        print(f"train: error: {e}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
