@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -163,6 +164,68 @@ def bench_solvers(
     for k in methods:
         cells = [_ms(rows[k][n]) if n in rows[k] else "–" for n in ns]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bench_policy(
+    path: str, ns: tuple[int, ...] = (10, 20, 50, 100), m: int = 2, count: int = 10,
+    ortools_limit: float = 1.0,
+) -> str:  # fmt: skip
+    """Greedy inference time per instance of a policy file against OR-Tools, one thread.
+
+    ``one by one``: each instance decoded alone (latency); ``batched``: all ``count`` at once
+    (time / count). OR-Tools gets ``ortools_limit`` seconds per instance, as in the tables.
+    """
+    from marl_harvest.policies import load_policy
+    from marl_harvest.policies.decoding import solve
+    from marl_harvest.solvers import get_solver
+
+    torch.set_num_threads(1)
+    policy = load_policy(path)
+    lines = ["| n | policy greedy, one by one | policy greedy, batched | policy best of 8 "
+             "symmetries, one by one | ortools |", "|---|---|---|---|---|"]  # fmt: skip
+    for n in ns:
+        insts = Scenario(name="bench", arms=m, targets=n).generate(count, seed=0)
+        with torch.inference_mode():
+            solve(policy, insts[:1])  # warm-up
+            t0 = time.perf_counter()
+            for inst in insts:
+                solve(policy, [inst])
+            single = (time.perf_counter() - t0) / count
+            t0 = time.perf_counter()
+            solve(policy, insts)
+            batched = (time.perf_counter() - t0) / count
+            t0 = time.perf_counter()
+            for inst in insts[: max(1, count // 2)]:
+                solve(policy, [inst], augment=True)
+            aug = (time.perf_counter() - t0) / max(1, count // 2)
+        ort = get_solver("ortools", ortools_limit).solve(insts[:2])
+        ort_t = float(np.mean([p.solve_time_s for p in ort]))
+        lines.append(f"| {n} | {_ms(single)} | {_ms(batched)} | {_ms(aug)} | {_ms(ort_t)} |")
+    return "\n".join(lines)
+
+
+def bench_training(scenarios: tuple[str, ...] = ("scenarios/cube10_2arm.toml",
+                                                  "scenarios/cube20_2arm.toml"),
+                   updates: int = 3, formulation: str = "multi") -> str:  # fmt: skip
+    """Training throughput (episodes and decisions per second) of the default config."""
+    import tempfile
+
+    from marl_harvest.train import TrainConfig, train
+
+    lines = ["| scenario | episodes / s | s / update |", "|---|---|---|"]
+    for sc in scenarios:
+        with tempfile.TemporaryDirectory() as d:
+            cfg = TrainConfig(scenario=sc, formulation=formulation, updates=updates + 1,
+                              val_every=10**9, out=d, threads=1)  # fmt: skip
+            summary = train(cfg)
+            import csv
+
+            rows = list(csv.DictReader(open(Path(d) / "metrics.csv")))
+        dt = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])  # skip the first update
+        eps = cfg.sample_size * updates
+        lines.append(f"| {Path(sc).stem} | {eps / dt:,.0f} | {dt / updates:.2f} |")
+        del summary
     return "\n".join(lines)
 
 

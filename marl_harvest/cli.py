@@ -102,7 +102,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 def cmd_solve(args: argparse.Namespace) -> int:
     method = args.method + ("+ls" if args.improve and not args.method.endswith("+ls") else "")
-    solver = get_solver(method, args.time_limit)  # an unknown method fails before any work
+    solver = get_solver(method, args.time_limit, args.samples, args.augment)  # fails early
     instances = read_instances(args.instances)
     plans = solve_with_progress(solver, instances, seed=args.seed)
     write_plans(args.out, method, plans)
@@ -180,6 +180,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from marl_harvest import benchmark
 
+    if args.policy:
+        print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
+        ns = tuple(int(x) for x in (args.solvers or "10,20,50,100").split(","))
+        print(benchmark.bench_policy(args.policy, ns, m=args.arms, count=args.count))
+        return 0
+    if args.training:
+        print("training throughput, default config, 1 thread")
+        print(benchmark.bench_training(formulation=args.training))
+        return 0
     if args.solvers:
         ns = tuple(int(x) for x in args.solvers.split(","))
         print(f"solve time per instance, m = {args.arms}, {args.count} instances per n, 1 thread")
@@ -226,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
     s.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
     s.add_argument("--improve", action="store_true", help="pass the plans through local search")
+    s.add_argument("--samples", type=int, default=0, help="policy: best of K sampled rollouts")
+    s.add_argument("--augment", action="store_true", help="policy: also decode the 8 symmetries")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="plans JSON to write")
     s.set_defaults(func=cmd_solve)
@@ -253,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
     b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
     b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
+    b.add_argument("--policy", help="instead: greedy inference time of this policy file")
+    b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
     b.set_defaults(func=cmd_bench)
     t = sub.add_parser("train", help="train a policy (see marl_harvest/train.py)")
     from marl_harvest.train import add_arguments
@@ -260,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(t)
     t.set_defaults(func=cmd_train)
     # Commands of other subsystems register here (one import and one call each).
+    from marl_harvest.logging.commands import add_commands as add_logging_commands
+
+    add_logging_commands(sub)
     return p
 
 

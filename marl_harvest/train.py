@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, save_policy
-from marl_harvest.problem import HarvestError
+from marl_harvest.problem import HarvestError, read_instances
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim
 
@@ -60,6 +60,7 @@ class TrainConfig:
     """Every knob of a training run (defaults: the thesis's Table 4 where it has one)."""
 
     scenario: str = "scenarios/cube10_2arm.toml"
+    instances: str = ""  # train on the instances of this file instead of fresh draws
     formulation: str = "multi"  # multi | single
     encoder: str = "attention"  # attention | nazari
     share_decoders: bool = False
@@ -70,6 +71,7 @@ class TrainConfig:
     sample_size: int = 1024  # episodes per update (thesis: 1024)
     pomo: int = 8  # rollouts per instance for the shared baseline
     augment: bool = True  # roll the pomo copies out on the instance's symmetric images
+    pomo_starts: bool = False  # force the pomo copies' first decisions apart (POMO)
     batch_size: int = 256  # minibatch (in episodes) for a2c/ppo gradient steps
     lr: float = 1e-3  # Adam (thesis: 1e-3)
     embed_dim: int = 128
@@ -94,8 +96,12 @@ class TrainConfig:
     resume: str = ""  # a run folder to continue from its last.pt
 
     def __post_init__(self) -> None:
-        allowed = {"formulation": ("multi", "single"), "algo": ("reinforce", "a2c", "ppo"),
-                   "baseline": ("shared", "critic"), "encoder": ("attention", "nazari")}  # fmt: skip
+        allowed = {
+            "formulation": ("multi", "single"),
+            "algo": ("reinforce", "a2c", "ppo"),
+            "baseline": ("shared", "critic"),
+            "encoder": ("attention", "nazari"),
+        }
         for k, ok in allowed.items():
             if getattr(self, k) not in ok:
                 raise HarvestError(
@@ -191,6 +197,9 @@ def train(cfg: TrainConfig) -> dict:
     device = torch.device(cfg.device)
     scenario = load_scenario(cfg.scenario)
     n, m = scenario.targets, scenario.arms
+    pool = read_instances(cfg.instances) if cfg.instances else None
+    if pool is not None:
+        n, m = pool[0].n_targets, pool[0].n_arms
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -215,7 +224,9 @@ def train(cfg: TrainConfig) -> dict:
     model = loss_mod
     if world > 1:
         model = nn.parallel.DistributedDataParallel(loss_mod, find_unused_parameters=True)
-    val_set = scenario.generate(cfg.val_size, cfg.val_seed)
+    val_set = (
+        pool[: cfg.val_size] if pool is not None else scenario.generate(cfg.val_size, cfg.val_seed)
+    )
     n_inst = cfg.sample_size // cfg.pomo
 
     def validate_greedy() -> float:
@@ -239,18 +250,23 @@ def train(cfg: TrainConfig) -> dict:
         _atomic_text(out / "metrics.csv", buf.getvalue())
 
     t0 = time.perf_counter() - wall_before
+    quiet = rank != 0 or not sys.stderr.isatty()
     bar = tqdm(range(start_update, cfg.updates), initial=start_update, total=cfg.updates,
-               desc="train", file=sys.stderr, disable=rank != 0 or not sys.stderr.isatty())  # fmt: skip
+               desc="train", file=sys.stderr, disable=quiet)  # fmt: skip
     update = start_update
     for update in bar:
         # 1. Instances: n_inst fresh draws, each rolled out pomo times (on its images).
-        seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
-        base = [scenario.generate(1, int(s))[0] for s in seeds]
+        if pool is None:
+            seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
+            base = [scenario.generate(1, int(s))[0] for s in seeds]
+        else:
+            base = [pool[int(i)] for i in data_rng.integers(0, len(pool), size=n_inst)]
         copies = [
             transform(inst, v if cfg.augment else 0) for v in range(cfg.pomo) for inst in base
         ]
         sim = HarvestSim.from_instances(copies, dtype=torch.float32)
-        traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True)
+        first = torch.arange(len(copies)) // n_inst if cfg.pomo_starts else None
+        traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True, first=first)
         T, B = traj.valid.shape
 
         # 2. Advantages.
@@ -277,7 +293,7 @@ def train(cfg: TrainConfig) -> dict:
         steps = 1 if cfg.algo == "reinforce" else (1 if cfg.algo == "a2c" else cfg.ppo_steps)
         ep_per_mb = B if cfg.algo == "reinforce" else min(cfg.batch_size, B)
         loss_v = ent_v = gn_v = kl_v = 0.0
-        for step in range(steps):
+        for _ in range(steps):
             order = torch.randperm(B, generator=sample_gen)
             kl_sum = 0.0
             for lo in range(0, B, ep_per_mb):
@@ -342,6 +358,11 @@ def train(cfg: TrainConfig) -> dict:
     summary = {"config": asdict(cfg), "updates": update + 1, "wall_s": metrics[-1]["wall_s"],
                "best_val_makespan": best_val, "git_commit": git_commit(),
                "episodes": metrics[-1]["episodes"], "world_size": world}  # fmt: skip
+    if world > 1:  # the replicas must hold the same parameters after every update
+        flat = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
+        every = [torch.zeros_like(flat) for _ in range(world)]
+        torch.distributed.all_gather(every, flat)
+        summary["replicas_identical"] = all(torch.equal(every[0], x) for x in every[1:])
     if rank == 0:
         _atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     if world > 1:

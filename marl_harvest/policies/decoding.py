@@ -88,11 +88,15 @@ def rollout(
     greedy: bool = True,
     generator: torch.Generator | None = None,
     record: bool = False,
+    first: Tensor | None = None,
 ) -> Trajectory | Tensor:
     """Decode every instance of ``sim`` to the end. Returns the makespans (B,), or the
-    :class:`Trajectory` when ``record``. No gradients are kept (learning re-evaluates)."""
+    :class:`Trajectory` when ``record``. No gradients are kept (learning re-evaluates).
+
+    ``first`` (B,) forces each row's first decision to its ``first[b] % L``-th legal action
+    (L legal actions): POMO's diverse starts, so copies of one instance explore apart."""
     single = policy.cfg.formulation == "single"
-    n, m, B = sim.n, sim.m, sim.B
+    B = sim.B
     dt = next(policy.parameters()).dtype
     xyz = sim.targets.to(dt)
     rec: dict[str, list[Tensor]] = {k: [] for k in ("inputs", "state", "mask", "action",
@@ -121,6 +125,9 @@ def rollout(
                 a = logits.argmax(1)
             else:
                 a = torch.multinomial(logits.softmax(1), 1, generator=generator).squeeze(1)
+            if first is not None and not rec["action"] and _ == 0:
+                want = first % mask.sum(1)
+                a = ((mask.cumsum(1) == (want + 1)[:, None]) & mask).int().argmax(1)
             r = _step_single(sim, a) if single else sim.step(a)
             if record:
                 logp = logits.log_softmax(1).gather(1, a[:, None]).squeeze(1)

@@ -28,7 +28,9 @@ Choices where SPEC is silent, made explicit here:
   at this instant wake up (it is "the next moment some arm finishes an action"), so with
   margin 0 an episode still never deadlocks.
 
-``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` runs the same
+``dtype`` float64 (default) gives SPEC plans that pass the validator; float32 is faster
+and fine for training rollouts, but its start times are too coarse for the validator's
+1e-9 tolerance. ``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` runs the same
 code on numpy arrays, which is faster for the batch-of-one environments (see
 :mod:`marl_harvest.sim.backend`). Parity tests run both.
 """

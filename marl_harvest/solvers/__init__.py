@@ -40,11 +40,21 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
 }
 
 
-def get_solver(name: str, time_limit: float | None = None) -> Solver:
-    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools and ``+ls``."""
+def get_solver(
+    name: str, time_limit: float | None = None, samples: int = 0, augment: bool = False
+) -> Solver:
+    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools and ``+ls``;
+    ``policy:PATH`` loads a trained policy (``samples``, ``augment``: best-of decoding)."""
     base = name.removesuffix("+ls")
+    if base.startswith("policy:"):
+        from marl_harvest.solvers.policy_solver import PolicySolver
+
+        solver = PolicySolver(base.removeprefix("policy:"), samples=samples, augment=augment)
+        if base != name:
+            return ImprovedSolver(solver, time_limit=1.0 if time_limit is None else time_limit)
+        return solver
     if base not in SOLVERS:
-        known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)]
+        known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)] + ["policy:PATH"]
         raise HarvestError(f"unknown method {name!r}; available: {', '.join(known)}")
     solver = SOLVERS[base](time_limit if base != name else None)
     if base != name:

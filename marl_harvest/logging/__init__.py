@@ -1,0 +1,46 @@
+"""Episode logs as MCAP files that replay in Foxglove (issue #6).
+
+Every episode (any method, or the PettingZoo env wrapped in :class:`RecordEpisode`) becomes
+one ``.mcap`` file: /tf (each arm's base, carriage, shoulder, elbow and gripper frames at
+30 Hz of sim time), /scene (rails, tree, apples coloured by state, planned routes),
+/arm_k/status (JSON), /events (foxglove.Log), /episode and /instance (JSON). Log time =
+publish time = ``topics.START_NS`` + sim time. ``marl-harvest replay LOG --check`` reads a
+file back and checks it, rebuilding the plan from /events and validating it.
+
+Library choice, by measurement (``benchmarks/bench_logging.py --compare``: the same synthetic
+stream shaped like a 30-apple, 2-arm, 25 s episode, each library building its own messages,
+zstd chunks, median of 5 on this machine): ``foxglove-sdk`` 0.30.3 wrote it in ~32 ms and
+135 KiB; ``mcap`` 1.6.0 + ``mcap-protobuf-support`` 0.6.0 with the ``foxglove-schemas-protobuf``
+classes in ~51 ms and 130 KiB. Sizes agree within 4%; the SDK is ~1.6x faster, imports in
+21 ms against 51 ms, has a typed channel per Foxglove schema, writes publish time = log time
+by itself, de-duplicates schemas (both status topics share one) and writes the chunk and
+message indexes Foxglove seeks with. So the recorder writes with ``foxglove-sdk`` (one private
+``foxglove.Context`` per file, so concurrent recordings never mix), and the reader uses
+``mcap`` (pure Python, streams a file that has no index) with the protobuf classes of
+``foxglove-schemas-protobuf``.
+"""
+
+from marl_harvest.logging.recorder import (
+    RecordEpisode,
+    Recorder,
+    decisions_from_plan,
+    default_log_path,
+    record_env_episode,
+    record_episode,
+    record_plan,
+)
+from marl_harvest.logging.replay import EpisodeLog, check_log, episode_of, read_log
+
+__all__ = [
+    "EpisodeLog",
+    "RecordEpisode",
+    "Recorder",
+    "check_log",
+    "decisions_from_plan",
+    "default_log_path",
+    "episode_of",
+    "read_log",
+    "record_env_episode",
+    "record_episode",
+    "record_plan",
+]

@@ -1,0 +1,130 @@
+"""``marl-harvest replay`` and ``marl-harvest simulate``: episode logs from the command line.
+
+  marl-harvest simulate --scenario S --method M [--seed N] [--log [PATH]] [--plan-out FILE]
+  marl-harvest replay LOG.mcap [--check] [--png OUT.png [--at T]]
+
+``replay --check`` exits 0 when the log is a complete, valid episode, 1 when a check fails
+(including a run cut short), 2 on bad input (a missing file, not an MCAP file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+from marl_harvest.problem import HarvestError, validate, write_plans
+from marl_harvest.scenario import load_scenario
+from marl_harvest.sim import HarvestSim, follow_plans
+from marl_harvest.solvers import get_solver, is_valid_plan_method
+
+
+def add_commands(subparsers: Any) -> None:
+    """Register ``replay`` and ``simulate`` on the main CLI's subparsers."""
+    r = subparsers.add_parser("replay", help="summarise an episode log (.mcap); --check it")
+    r.add_argument("log", help="an .mcap file written by simulate --log or the recorder")
+    r.add_argument("--check", action="store_true", help="validate it (exit 1 if a check fails)")
+    r.add_argument("--png", help="also draw the logged scene to this PNG (needs matplotlib)")
+    r.add_argument("--at", type=float, help="sim time of the drawing (default: half the run)")
+    r.set_defaults(func=cmd_replay)
+
+    s = subparsers.add_parser("simulate", help="run one episode with a method; --log writes MCAP")
+    s.add_argument("--scenario", required=True, help="scenario TOML file")
+    s.add_argument("--method", required=True, help="a method of 'solve' (e.g. nearest_neighbour)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the instance and the method")
+    s.add_argument("--time-limit", type=float, help="seconds for the methods that search")
+    s.add_argument(
+        "--log",
+        nargs="?",
+        const="",
+        metavar="PATH",
+        help="write the episode as MCAP (no PATH: logs/<scenario>_<method>_s<seed>.mcap)",
+    )
+    s.add_argument("--plan-out", metavar="FILE", help="also write the plan (SPEC plans JSON)")
+    s.set_defaults(func=cmd_simulate)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from marl_harvest.logging.replay import check_log, episode_of, format_summary, read_log
+
+    log = read_log(args.log)
+    ep = episode_of(log)
+    print(format_summary(log, ep))
+    if args.png:
+        from marl_harvest.logging.render import draw_scene
+
+        try:
+            print(f"drew {draw_scene(log, args.png, at=args.at)}")
+        except ValueError as e:
+            raise HarvestError(str(e)) from None
+    if not args.check:
+        return 0
+    problems = check_log(log, ep)
+    for p in problems:
+        print(f"check: {p}")
+    print("check: ok" if not problems else f"check: FAILED ({len(problems)} problems)")
+    return 1 if problems else 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from marl_harvest.logging.recorder import default_log_path, record_episode
+
+    scenario = load_scenario(args.scenario)
+    solver = get_solver(args.method, args.time_limit)
+    if not is_valid_plan_method(solver):
+        raise HarvestError(
+            f"method {args.method!r} ignores the collision rule, so its plan cannot be played; "
+            "choose a method whose plans are valid"
+        )
+    inst = scenario.generate(1, args.seed)[0]
+    t0 = time.perf_counter()
+    plan = solver.solve([inst], seed=args.seed)[0]
+    t1 = time.perf_counter()
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    follow_plans(sim, [plan])
+    decisions = sim.decisions(0)
+    played = sim.plans(plan.solve_time_s)[0]
+    t2 = time.perf_counter()
+    n = inst.n_targets
+    print(
+        f"{scenario.name}, seed {args.seed}: {inst.n_arms} arms, {n} targets; method {args.method}"
+    )
+    for k, route in enumerate(played.routes):
+        waits = sum(1 for arm, a, _ in decisions if arm == k and a == n)
+        p, end = inst.homes[k], 0.0
+        for pick in route:
+            end = pick.start + inst.duration(p, inst.targets[pick.target])
+            p = inst.targets[pick.target]
+        order = " ".join(str(pk.target) for pk in route)
+        print(f"  arm_{k}: {len(route)} picks, {waits} waits, done at {end:.3f} s: {order}")
+    if [[q.target for q in r] for r in played.routes] != [
+        [q.target for q in r] for r in plan.routes
+    ]:
+        print("  note: the simulator did not reproduce the method's routes; showing what it played")
+    violations = validate(inst, played)
+    print(
+        f"makespan {played.makespan:.4f} s, {'valid' if not violations else 'INVALID'}; "
+        f"solve {1e3 * (t1 - t0):.1f} ms, simulate {1e3 * (t2 - t1):.1f} ms"
+    )
+    for v in violations:
+        print(f"  {v}")
+    if args.plan_out:
+        write_plans(args.plan_out, args.method, [played])
+        print(f"wrote {args.plan_out}")
+    if args.log is not None:
+        path = args.log or default_log_path(scenario.name, args.method, args.seed)
+        t3 = time.perf_counter()
+        out = record_episode(
+            path,
+            inst,
+            decisions,
+            method=args.method,
+            seed=args.seed,
+            scenario=scenario.name,
+            plan=played,
+            plan_path=args.plan_out,
+            makespan=played.makespan,
+        )
+        t4 = time.perf_counter()
+        print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * (t4 - t3):.1f} ms)")
+    return 0 if not violations else 1

@@ -1,0 +1,132 @@
+"""The Foxglove layout shipped as ``docs/foxglove_layout.json`` (import it in Foxglove).
+
+Written in Foxglove's layout export format (``configById`` + a split tree): a 3D panel on
+/scene and /tf following the ``world`` frame, a Plot of each arm's finished picks, a State
+Transitions panel of each arm's state, and a Log panel on /events.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from marl_harvest.logging import topics as tp
+from marl_harvest.logging.recorder import arm_colour
+
+
+def _hex(k: int) -> str:
+    r, g, b, _ = arm_colour(k)
+    return "#{:02x}{:02x}{:02x}".format(*(round(255 * c) for c in (r, g, b)))
+
+
+def foxglove_layout(m: int = 2) -> dict[str, Any]:
+    """The layout for an episode of ``m`` arms."""
+    arms = range(m)
+    three_d = {
+        "cameraState": {
+            "perspective": True,
+            "distance": 4.0,
+            "phi": 60.0,
+            "thetaOffset": -35.0,
+            "targetOffset": [0.5, 0.3, 0.9],
+            "target": [0, 0, 0],
+            "targetOrientation": [0, 0, 0, 1],
+            "fovy": 45,
+            "near": 0.01,
+            "far": 500,
+        },
+        "followMode": "follow-pose",
+        "followTf": tp.WORLD,
+        "scene": {"transforms": {"labelSize": 0.05, "axisSize": 0.08}},
+        "transforms": {},
+        "topics": {tp.SCENE: {"visible": True}, tp.TF: {"visible": True}},
+        "layers": {
+            "grid": {
+                "visible": True,
+                "layerId": "foxglove.Grid",
+                "frameId": tp.WORLD,
+                "size": 4,
+                "divisions": 20,
+                "lineWidth": 1,
+                "color": "#248eff40",
+                "position": [0, 0, 0],
+                "rotation": [0, 0, 0],
+            },
+        },
+        "publish": {
+            "type": "point",
+            "poseTopic": "/move_base_simple/goal",
+            "pointTopic": "/clicked_point",
+            "poseEstimateTopic": "/initialpose",
+        },
+    }
+    plot = {
+        "title": "picks per arm",
+        "paths": [
+            {
+                "value": f"{tp.status_topic(k)}.picks",
+                "enabled": True,
+                "timestampMethod": "receiveTime",
+                "label": tp.arm_name(k),
+                "color": _hex(k),
+            }
+            for k in arms
+        ],
+        "showXAxisLabels": True,
+        "showYAxisLabels": True,
+        "showLegend": True,
+        "legendDisplay": "floating",
+        "showPlotValuesInLegend": True,
+        "isSynced": True,
+        "xAxisVal": "timestamp",
+        "sidebarDimension": 240,
+    }
+    states = {
+        "paths": [
+            {
+                "value": f"{tp.status_topic(k)}.state",
+                "timestampMethod": "receiveTime",
+                "label": tp.arm_name(k),
+            }
+            for k in arms
+        ],
+        "isSynced": True,
+    }
+    log = {"searchTerms": [], "minLogLevel": 2, "topicToRender": tp.EVENTS}
+    ids = {
+        "3d": "3D!harvest",
+        "plot": "Plot!picks",
+        "st": "StateTransitions!arms",
+        "log": "RosOut!events",
+    }
+    return {
+        "configById": {ids["3d"]: three_d, ids["plot"]: plot, ids["st"]: states, ids["log"]: log},
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": {
+            "direction": "row",
+            "first": ids["3d"],
+            "second": {
+                "direction": "column",
+                "first": ids["plot"],
+                "second": {
+                    "direction": "column",
+                    "first": ids["st"],
+                    "second": ids["log"],
+                    "splitPercentage": 40,
+                },
+                "splitPercentage": 35,
+            },
+            "splitPercentage": 60,
+        },
+    }
+
+
+def write_layout(path: str | os.PathLike, m: int = 2) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(foxglove_layout(m), indent=2) + "\n", encoding="utf-8")
+    return p

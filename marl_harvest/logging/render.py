@@ -1,0 +1,170 @@
+"""Draw what Foxglove's 3D panel shows, from a log read back (not from the recorder's memory).
+
+Left: the /scene message in force at time ``at`` (rails, tree, apples coloured by state,
+planned routes) with the arms posed by composing that instant's /tf frames. Right: every
+arm's rail carriage height over the episode (from /tf), which shows the collision rule at
+work: the curves never cross. matplotlib is imported here only, on first use.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from marl_harvest.logging import topics as tp
+from marl_harvest.logging.replay import EpisodeLog, decode, episode_of, read_log
+
+
+def _rotate(q: tuple[float, float, float, float], v: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    u = np.array([x, y, z])
+    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+
+
+def _mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def world_positions(tf_msg: object) -> dict[str, np.ndarray]:
+    """Every frame's origin in ``world``, composed from one decoded FrameTransforms message."""
+    edges = {}
+    for t in tf_msg.transforms:  # type: ignore[attr-defined]
+        tr, r = t.translation, t.rotation
+        edges[t.child_frame_id] = (
+            t.parent_frame_id,
+            np.array([tr.x, tr.y, tr.z]),
+            (r.x, r.y, r.z, r.w),
+        )
+    out: dict[str, tuple[np.ndarray, tuple[float, float, float, float]]] = {
+        tp.WORLD: (np.zeros(3), (0.0, 0.0, 0.0, 1.0))
+    }
+
+    def pose(name: str) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+        if name not in out:
+            parent, trans, rot = edges[name]
+            ppos, prot = pose(parent)
+            out[name] = (ppos + _rotate(prot, trans), _mul(prot, rot))
+        return out[name]
+
+    return {name: pose(name)[0] for name in edges}
+
+
+def draw_scene(
+    log: EpisodeLog | str | os.PathLike, out: str | os.PathLike, at: float | None = None
+) -> Path:
+    """Write a PNG of the logged scene at sim time ``at`` (default: half the makespan)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = log if isinstance(log, EpisodeLog) else read_log(log)
+    ep = episode_of(log)
+    tf_msgs = log.on(tp.TF)
+    scenes = log.on(tp.SCENE)
+    if not tf_msgs or not scenes:
+        raise ValueError(f"{log.path}: no /tf or /scene messages to draw")
+    end_ns = tf_msgs[-1].log_time
+    at_ns = end_ns // 2 if at is None else tp.START_NS + round(at * 1e9)
+    before = [s for s in scenes if s.log_time <= at_ns]
+    scene = decode(before[-1] if before else scenes[0])
+    tf_at = min(tf_msgs, key=lambda m: abs(m.log_time - at_ns))
+    frames = world_positions(decode(tf_at))
+
+    fig = plt.figure(figsize=(12, 6.2), dpi=110)
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+
+    def grow(p: np.ndarray) -> None:
+        nonlocal lo, hi
+        lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
+
+    for e in scene.entities:
+        if e.frame_id != tp.WORLD:
+            continue  # arm parts: drawn below from /tf
+        for c in e.cylinders:
+            p, h = c.pose.position, c.size.z
+            ax.plot([p.x, p.x], [p.y, p.y], [p.z - h / 2, p.z + h / 2], color="0.4", lw=3)
+        for ln in e.lines:
+            pts = np.array([[q.x, q.y, q.z] for q in ln.points])
+            col = (ln.color.r, ln.color.g, ln.color.b, ln.color.a)
+            if ln.type == ln.LINE_LIST:
+                for a, b in zip(pts[0::2], pts[1::2], strict=True):
+                    ax.plot(*np.stack([a, b]).T, color=col, lw=2.5)
+            else:
+                ax.plot(*pts.T, color=col, lw=1.0, ls="--")
+            grow(pts)
+        for s in e.spheres:
+            p, c = s.pose.position, s.color
+            ax.scatter(
+                [p.x],
+                [p.y],
+                [p.z],
+                s=60,
+                color=[(c.r, c.g, c.b, max(c.a, 0.25))],
+                edgecolors="k",
+                linewidths=0.3,
+                depthshade=False,
+            )
+            grow(np.array([[p.x, p.y, p.z]]))
+    m = ep.instance.n_arms if ep.instance is not None else 0
+    colours = {}
+    for e in scene.entities:
+        if e.id.endswith("_upper") and e.cubes:
+            c = e.cubes[0].color
+            colours[e.id.removesuffix("_upper")] = (c.r, c.g, c.b)
+    for k in range(m):
+        chain = [frames[tp.frame(k, f)] for f in ("base", "carriage", "elbow", "gripper")]
+        col = colours.get(f"arm_{k}", "C0")
+        ax.plot(*np.stack(chain[1:]).T, color=col, lw=4, solid_capstyle="round")
+        ax.scatter(*chain[1], color=col, s=50, marker="s")
+        ax.scatter(*chain[3], color="k", s=18)
+        grow(np.stack(chain))
+    span = np.maximum(hi - lo, 1e-3)
+    ax.set_box_aspect(tuple(span))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.view_init(elev=18, azim=-60)
+    t_at = (tf_at.log_time - tp.START_NS) / 1e9
+    ax.set_title(
+        f"/scene and /tf at t = {t_at:.2f} s\nred: waiting, arm colour: claimed, "
+        "grey: picked; dashed: planned routes",
+        fontsize=9,
+    )
+
+    ax2 = fig.add_subplot(1, 2, 2)
+    times = np.array([(msg.log_time - tp.START_NS) / 1e9 for msg in tf_msgs])
+    zs = np.zeros((len(tf_msgs), m))
+    for i, msg in enumerate(tf_msgs):
+        for t in decode(msg).transforms:
+            if t.child_frame_id.endswith("/carriage"):
+                k = int(t.child_frame_id.split("/")[0].removeprefix("arm_"))
+                zs[i, k] = t.translation.z
+    for k in range(m):
+        ax2.plot(times, zs[:, k], color=colours.get(f"arm_{k}", f"C{k}"), label=tp.arm_name(k))
+    ax2.axvline(t_at, color="k", lw=0.8, ls=":")
+    ax2.set_xlabel("sim time (s)")
+    ax2.set_ylabel("carriage height z (m)")
+    ax2.legend(loc="best", fontsize=8)
+    meta = ep.meta
+    ax2.set_title(
+        f"rail carriages from /tf (30 Hz); {meta.get('scenario')}, "
+        f"{meta.get('method')}, seed {meta.get('seed')}",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -1,0 +1,162 @@
+"""Policies: legal by construction, overfit a fixed instance, files, resume, DDP, env execution."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from helpers import SCENARIOS_DIR, VECTORS
+
+from marl_harvest import harvest_v0
+from marl_harvest.cli import main
+from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
+from marl_harvest.policies.agent import PolicyAgent
+from marl_harvest.policies.decoding import rollout, solve, transform
+from marl_harvest.problem import read_instances, validate, write_instances
+from marl_harvest.scenario import Scenario
+from marl_harvest.sim import HarvestSim
+from marl_harvest.train import TrainConfig, train
+
+TINY = {"embed_dim": 32, "hidden_dim": 32, "n_layers": 1, "n_heads": 4}
+VARIANTS = [
+    {"formulation": "multi"},
+    {"formulation": "multi", "share_decoders": True},
+    {"formulation": "multi", "encoder": "nazari"},
+    {"formulation": "single"},
+]
+
+
+def tiny_policy(m: int = 2, **kw) -> HarvestPolicy:
+    torch.manual_seed(0)
+    return HarvestPolicy(PolicyConfig(n_arms=m, **TINY, **kw))
+
+
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: "-".join(map(str, v.values())))
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_sampled_actions_are_always_legal_and_plans_valid(variant, m):
+    policy = tiny_policy(m, **variant)
+    insts = Scenario(arms=m, targets=7).generate(16, seed=m)
+    sim = HarvestSim.from_instances(insts)  # float64: float32 times are too coarse for plans
+    traj = rollout(
+        policy, sim, greedy=False, generator=torch.Generator().manual_seed(1), record=True
+    )
+    chosen = traj.mask.gather(2, traj.action[..., None]).squeeze(2)
+    assert bool(chosen[traj.valid].all())  # never an illegal action, in many random states
+    assert torch.allclose(-(traj.reward * traj.valid).sum(0), traj.makespan, atol=1e-4)
+    assert all(validate(i, p) == [] for i, p in zip(insts, sim.plans(), strict=True))
+
+
+def test_best_of_samples_with_augmentation_is_valid_and_no_worse_than_greedy():
+    policy = tiny_policy()
+    insts = Scenario().generate(6, seed=0)
+    greedy = solve(policy, insts)
+    best = solve(policy, insts, samples=8, augment=True)
+    for i, g, b in zip(insts, greedy, best, strict=True):
+        assert validate(i, b) == [] and b.makespan <= g.makespan + 1e-9
+
+
+def test_symmetries_preserve_the_optimum():
+    from marl_harvest.solvers.exact import ExactSolver
+
+    inst = read_instances(VECTORS / "n6_m2_instances.json")[0]
+    opts = [ExactSolver().solve([transform(inst, k)])[0].makespan for k in range(8)]
+    np.testing.assert_allclose(opts, opts[0], rtol=1e-12)
+
+
+def test_save_and_load_round_trip(tmp_path):
+    policy = tiny_policy(formulation="multi", share_decoders=True)
+    save_policy(tmp_path / "p.pt", policy, {"note": "x"})
+    blob = torch.load(tmp_path / "p.pt", weights_only=True)
+    assert blob["config"]["share_decoders"] is True and blob["extra"] == {"note": "x"}
+    back = load_policy(tmp_path / "p.pt")
+    insts = Scenario().generate(4, seed=2)
+    a = rollout(policy.eval(), HarvestSim.from_instances(insts))
+    b = rollout(back, HarvestSim.from_instances(insts))
+    assert torch.equal(a, b)
+
+
+def test_overfits_one_fixed_instance_to_the_exact_optimum(tmp_path):
+    from marl_harvest.solvers.exact import ExactSolver
+
+    inst = read_instances(VECTORS / "n6_m2_instances.json")[3]
+    write_instances(tmp_path / "one.json", [inst])
+    opt = ExactSolver().solve([inst])[0].makespan
+    cfg = TrainConfig(instances=str(tmp_path / "one.json"), updates=60, sample_size=64, pomo=64,
+                      augment=False, val_every=5, out=str(tmp_path / "run"), embed_dim=32,
+                      hidden_dim=32, n_layers=1, lr=3e-3)  # fmt: skip
+    summary = train(cfg)
+    assert summary["best_val_makespan"] == pytest.approx(opt, rel=1e-5)
+
+
+def _small(tmp_path, name, **kw) -> TrainConfig:
+    base = {"updates": 4, "sample_size": 32, "pomo": 4, "val_every": 2, "val_size": 8,
+            "embed_dim": 32, "hidden_dim": 32, "n_layers": 1}  # fmt: skip
+    base["out"] = str(tmp_path / name)
+    return TrainConfig(**(base | kw))
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"algo": "ppo", "baseline": "critic", "ppo_steps": 3, "batch_size": 8},
+     {"algo": "a2c", "baseline": "critic", "formulation": "single"}],
+    ids=["reinforce-shared", "ppo-critic", "a2c-single"],
+)  # fmt: skip
+def test_resume_continues_exactly(tmp_path, kw):
+    straight = train(_small(tmp_path, "a", **kw))
+    half = _small(tmp_path, "b", **kw)
+    half.updates = 2
+    train(half)
+    resumed = train(_small(tmp_path, "b", resume=str(tmp_path / "b"), **kw))
+    assert resumed["updates"] == straight["updates"] == 4
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in a["metrics"]]
+    assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in b["metrics"]]
+    header = (tmp_path / "b" / "metrics.csv").read_text().splitlines()[0]
+    assert header.startswith("update,episodes,wall_s,train_makespan,val_makespan")
+
+
+def test_ddp_two_cpu_processes_keep_replicas_identical(tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
+           "-m", "marl_harvest.train", "--updates", "2", "--sample-size", "16", "--pomo", "4",
+           "--val-every", "2", "--val-size", "4", "--embed-dim", "32", "--hidden-dim", "32",
+           "--n-layers", "1", "--threads", "1", "--out", str(out)]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["replicas_identical"] is True
+
+
+def test_policy_acting_in_the_pettingzoo_env_gives_the_batched_plan():
+    policy = tiny_policy().eval()
+    insts = Scenario().generate(3, seed=4)
+    batched = solve(policy, insts)
+    env = harvest_v0.env(scenario=SCENARIOS_DIR / "cube10_2arm.toml")
+    agents = {a: PolicyAgent(policy, n_targets=10) for a in env.possible_agents}
+    for inst, want in zip(insts, batched, strict=True):
+        env.reset(options={"instance": inst})
+        for agent in env.agent_iter():
+            obs, _, term, trunc, info = env.last()
+            env.step(None if term or trunc else agents[agent].act(obs))
+        assert info["plan"].routes == want.routes
+
+
+def test_solve_with_a_policy_file(tmp_path, capsys):
+    path = tmp_path / "p.pt"
+    save_policy(path, tiny_policy())
+    inst = VECTORS / "n8_m2_instances.json"
+    out = tmp_path / "plans.json"
+    argv = ["solve", "--instances", str(inst), "--method", f"policy:{path}", "--out", str(out)]
+    assert main([*argv, "--samples", "4", "--augment"]) == 0
+    assert "20/20 valid" in capsys.readouterr().out
+    assert main(["solve", "--instances", str(inst), "--method", "policy:nope.pt",
+                 "--out", str(out)]) == 2  # fmt: skip
