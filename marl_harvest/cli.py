@@ -209,6 +209,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot_training(args: argparse.Namespace) -> int:
+    from marl_harvest.plots import plot_training
+
+    refs = {}
+    for item in args.reference or []:
+        name, _, value = item.partition("=")
+        try:
+            refs[name] = float(value)
+        except ValueError:
+            raise HarvestError(f"--reference {item!r}: expected NAME=NUMBER") from None
+    for run in args.runs:
+        if not (Path(run) / "metrics.csv").exists():
+            raise HarvestError(f"{run}: no metrics.csv (not a training run folder)")
+    labels = args.labels.split(",") if args.labels else None
+    print(f"wrote {plot_training(args.runs, args.out, labels, refs)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -272,6 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(t)
     t.set_defaults(func=cmd_train)
+    pt = sub.add_parser("plot-training", help="PNG of training curves from run folders")
+    pt.add_argument("runs", nargs="+", help="training run folders (with metrics.csv)")
+    pt.add_argument("--out", default="docs/training.png")
+    pt.add_argument("--labels", help="comma-separated, one per run")
+    pt.add_argument("--reference", action="append", help="NAME=MAKESPAN line, repeatable")
+    pt.set_defaults(func=cmd_plot_training)
     # Commands of other subsystems register here (one import and one call each).
     from marl_harvest.logging.commands import add_commands as add_logging_commands
 

@@ -48,7 +48,7 @@ from tqdm import tqdm
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, save_policy
 from marl_harvest.problem import HarvestError, read_instances
-from marl_harvest.scenario import load_scenario
+from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
 
 METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
@@ -59,7 +59,7 @@ METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "lo
 class TrainConfig:
     """Every knob of a training run (defaults: the thesis's Table 4 where it has one)."""
 
-    scenario: str = "scenarios/cube10_2arm.toml"
+    scenario: str = ""  # a scenario TOML; "" is SPEC's default (cube, 10 targets, 2 arms)
     instances: str = ""  # train on the instances of this file instead of fresh draws
     formulation: str = "multi"  # multi | single
     encoder: str = "attention"  # attention | nazari
@@ -195,7 +195,7 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = torch.device(cfg.device)
-    scenario = load_scenario(cfg.scenario)
+    scenario = load_scenario(cfg.scenario) if cfg.scenario else Scenario()
     n, m = scenario.targets, scenario.arms
     pool = read_instances(cfg.instances) if cfg.instances else None
     if pool is not None:
@@ -236,11 +236,12 @@ def train(cfg: TrainConfig) -> dict:
         return float(ms.mean())
 
     def checkpoint(update: int) -> None:
+        rngs = _gather(data_rng.bit_generator.state, world)  # every rank takes part
+        gens = _gather(sample_gen.get_state(), world)
         if rank:
             return
         state = {"model": policy.state_dict(), "optimizer": optimizer.state_dict(),
-                 "data_rng": _gather(data_rng.bit_generator.state, world),
-                 "sample_gen": _gather(sample_gen.get_state(), world), "update": update,
+                 "data_rng": rngs, "sample_gen": gens, "update": update,
                  "best_val": best_val, "metrics": metrics, "config": asdict(cfg)}  # fmt: skip
         _atomic_save(state, out / "last.pt")
         buf = io.StringIO()

@@ -15,7 +15,8 @@ import pytest
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from helpers import SCENARIOS_DIR
+from helpers import SCENARIOS_DIR, instances, random_legal
+from hypothesis import HealthCheck, given, settings
 from mcap.reader import make_reader
 
 from marl_harvest import harvest_v0
@@ -62,8 +63,16 @@ def _episode(scenario: Path, method: str = "nearest_neighbour", seed: int = 0):
 def tree_log(tmp_path_factory):
     inst, plan, decisions = _episode(TREE)
     path = tmp_path_factory.mktemp("logs") / "tree.mcap"
-    record_episode(path, inst, decisions, method="nearest_neighbour", seed=0,
-                   scenario="tree_2arm", plan=plan, makespan=plan.makespan)  # fmt: skip
+    record_episode(
+        path,
+        inst,
+        decisions,
+        method="nearest_neighbour",
+        seed=0,
+        scenario="tree_2arm",
+        plan=plan,
+        makespan=plan.makespan,
+    )
     return path, inst, plan, decisions
 
 
@@ -169,6 +178,25 @@ def test_waits_are_logged_and_counted(tmp_path):
     assert sum(ep.summary["waits"]) == n_waits
     assert decisions_from_plan(inst, plan) == decisions
     assert check_log(read_log(path)) == []
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(inst=instances())
+def test_any_random_legal_episode_logs_and_checks(tmp_path, inst):
+    """Ties, zero-length moves (g = 0), margins and deadlocks: the check agrees with the sim."""
+    rng = np.random.default_rng(0)
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    while not bool(sim.done[0]):
+        sim.step(np.array([random_legal(sim.action_mask()[0], rng)]))
+    plan, truncated = sim.plans()[0], bool(sim.truncated[0])
+    path = record_episode(
+        tmp_path / "h.mcap", inst, sim.decisions(0), makespan=plan.makespan, truncated=truncated
+    )
+    problems = check_log(read_log(path))
+    assert (problems != []) == truncated, problems  # a deadlocked episode misses apples
+    assert episode_of(read_log(path)).plan().routes == plan.routes
 
 
 def test_an_episode_that_raises_leaves_a_readable_file_flagged_incomplete(tmp_path, capsys):

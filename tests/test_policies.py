@@ -86,9 +86,12 @@ def test_overfits_one_fixed_instance_to_the_exact_optimum(tmp_path):
     inst = read_instances(VECTORS / "n6_m2_instances.json")[3]
     write_instances(tmp_path / "one.json", [inst])
     opt = ExactSolver().solve([inst])[0].makespan
-    cfg = TrainConfig(instances=str(tmp_path / "one.json"), updates=60, sample_size=64, pomo=64,
-                      augment=False, val_every=5, out=str(tmp_path / "run"), embed_dim=32,
-                      hidden_dim=32, n_layers=1, lr=3e-3)  # fmt: skip
+    # Without diverse starts and a strong entropy bonus, REINFORCE settles in a local optimum
+    # (5.247 here); with them it reaches the proven optimum.
+    cfg = TrainConfig(instances=str(tmp_path / "one.json"), updates=300, sample_size=64,
+                      pomo=64, augment=False, pomo_starts=True, ent_coef=0.5, val_every=5,
+                      out=str(tmp_path / "run"), embed_dim=64, hidden_dim=64, n_layers=2,
+                      lr=1e-3, threads=1)  # fmt: skip
     summary = train(cfg)
     assert summary["best_val_makespan"] == pytest.approx(opt, rel=1e-5)
 

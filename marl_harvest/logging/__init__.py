@@ -7,17 +7,18 @@ one ``.mcap`` file: /tf (each arm's base, carriage, shoulder, elbow and gripper 
 publish time = ``topics.START_NS`` + sim time. ``marl-harvest replay LOG --check`` reads a
 file back and checks it, rebuilding the plan from /events and validating it.
 
-Library choice, by measurement (``benchmarks/bench_logging.py --compare``: the same synthetic
-stream shaped like a 30-apple, 2-arm, 25 s episode, each library building its own messages,
-zstd chunks, median of 5 on this machine): ``foxglove-sdk`` 0.30.3 wrote it in ~32 ms and
-135 KiB; ``mcap`` 1.6.0 + ``mcap-protobuf-support`` 0.6.0 with the ``foxglove-schemas-protobuf``
-classes in ~51 ms and 130 KiB. Sizes agree within 4%; the SDK is ~1.6x faster, imports in
-21 ms against 51 ms, has a typed channel per Foxglove schema, writes publish time = log time
-by itself, de-duplicates schemas (both status topics share one) and writes the chunk and
-message indexes Foxglove seeks with. So the recorder writes with ``foxglove-sdk`` (one private
+Library choice, by measurement (``python benchmarks/bench_logging.py --compare``: one synthetic
+stream shaped like a 30-apple, 2-arm, 25 s episode, each library building its own message
+objects, zstd chunks, medians of 11 on this 2-core machine, two runs): ``foxglove-sdk`` 0.30.3
+wrote it in 33-39 ms and 140 KiB; ``mcap`` 1.6.0 + ``mcap-protobuf-support`` 0.6.0 with the
+``foxglove-schemas-protobuf`` 0.4.0 classes in 55-73 ms and 135 KiB. Sizes agree within 3%;
+the SDK is 1.6-2x faster, imports in 21 ms against 51 ms, has a typed channel per Foxglove
+schema (no hand-built FileDescriptorSets), writes publish time = log time by itself,
+de-duplicates schemas (all status topics share one) and writes the chunk and message indexes
+Foxglove seeks with. So the recorder writes with ``foxglove-sdk`` (one private
 ``foxglove.Context`` per file, so concurrent recordings never mix), and the reader uses
-``mcap`` (pure Python, streams a file that has no index) with the protobuf classes of
-``foxglove-schemas-protobuf``.
+``mcap`` (pure Python; it streams a file that has no index) with the protobuf classes of
+``foxglove-schemas-protobuf``; ``mcap-protobuf-support`` is not needed.
 """
 
 from marl_harvest.logging.recorder import (

@@ -39,9 +39,10 @@ from marl_harvest.logging import topics as tp
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.sim import HarvestSim, follow_plans
 
-#: Target uncompressed chunk size. Small enough that a killed run loses little (a few seconds
-#: of a 2-arm episode), large enough to cost under 2% in file size against 1 MiB chunks.
-CHUNK_SIZE = 64 * 1024
+#: Target uncompressed chunk size. A 2-arm episode logs ~50 KiB per simulated second, so a
+#: killed run loses at most ~5 s of it; the tree episode's file is 116 KiB with 256 KiB chunks,
+#: 151 KiB with 64 KiB and 107 KiB with one 1 MiB chunk (each chunk is compressed alone).
+CHUNK_SIZE = 256 * 1024
 #: Zone, time and makespan checks use the validator's tolerance.
 _TOL = 1e-9
 
@@ -370,18 +371,17 @@ class Recorder:
     def _send_status(self, a: _Arm, t: float) -> None:
         self._write_time(t)
         lo, hi = a.zone()
-        busy = a.state in ("moving", "grasping")
-        d = {
-            "arm": a.name,
-            "clock": t,
-            "state": a.state,
-            "target": a.action.target if busy and a.action is not None else None,
-            "zone_lo": float(lo),
-            "zone_hi": float(hi),
-            "picks": a.picks,
-            "busy_until": a.action.end if a.action is not None else 0.0,
-        }
-        self._status[a.k].log(_dumps(d), log_time=_ns(t))
+        act = a.action
+        target = act.target if act is not None and a.state in ("moving", "grasping") else "null"
+        end = act.end if act is not None else 0.0
+        # Formatted by hand (floats as reprs: exact, valid JSON): 3x faster than json.dumps, and
+        # status messages are most of what a log holds.
+        text = (
+            f'{{"arm":"{a.name}","clock":{float(t)!r},"state":"{a.state}","target":{target},'
+            f'"zone_lo":{float(lo)!r},"zone_hi":{float(hi)!r},"picks":{a.picks},'
+            f'"busy_until":{float(end)!r}}}'
+        )
+        self._status[a.k].log(text.encode(), log_time=_ns(t))
 
     def _send_episode(self, t: float, status: str, **extra: Any) -> None:
         d: dict[str, Any] = {"status": status, **self.meta, "makespan": None}

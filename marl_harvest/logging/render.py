@@ -80,8 +80,9 @@ def draw_scene(
     tf_at = min(tf_msgs, key=lambda m: abs(m.log_time - at_ns))
     frames = world_positions(decode(tf_at))
 
-    fig = plt.figure(figsize=(12, 6.2), dpi=110)
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    fig = plt.figure(figsize=(13, 6.5), dpi=110)
+    grid = fig.add_gridspec(1, 2, width_ratios=[1.3, 1])
+    ax = fig.add_subplot(grid[0], projection="3d")
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
 
     def grow(p: np.ndarray) -> None:
@@ -103,16 +104,18 @@ def draw_scene(
             else:
                 ax.plot(*pts.T, color=col, lw=1.0, ls="--")
             grow(pts)
+        state = {kv.key: kv.value for kv in e.metadata}.get("state", "")
         for s in e.spheres:
             p, c = s.pose.position, s.color
+            big = state.startswith("claimed")
             ax.scatter(
                 [p.x],
                 [p.y],
                 [p.z],
-                s=60,
-                color=[(c.r, c.g, c.b, max(c.a, 0.25))],
+                s=150 if big else 60,
+                color=[(c.r, c.g, c.b, c.a)],
                 edgecolors="k",
-                linewidths=0.3,
+                linewidths=1.2 if big else 0.3,
                 depthshade=False,
             )
             grow(np.array([[p.x, p.y, p.z]]))
@@ -130,7 +133,9 @@ def draw_scene(
         ax.scatter(*chain[3], color="k", s=18)
         grow(np.stack(chain))
     span = np.maximum(hi - lo, 1e-3)
-    ax.set_box_aspect(tuple(span))
+    ax.set_box_aspect(tuple(span), zoom=1.15)
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_locator(plt.MaxNLocator(3))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -142,7 +147,7 @@ def draw_scene(
         fontsize=9,
     )
 
-    ax2 = fig.add_subplot(1, 2, 2)
+    ax2 = fig.add_subplot(grid[1])
     times = np.array([(msg.log_time - tp.START_NS) / 1e9 for msg in tf_msgs])
     zs = np.zeros((len(tf_msgs), m))
     for i, msg in enumerate(tf_msgs):
@@ -165,6 +170,6 @@ def draw_scene(
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
+    fig.savefig(out, bbox_inches="tight")
     plt.close(fig)
     return out

@@ -1,0 +1,314 @@
+"""Cost of an MCAP episode log (issue #6): file size and write time against the episode's compute.
+
+    python benchmarks/bench_logging.py [--repeats 7] [--compare]
+
+Episode: ``scenarios/tree_2arm.toml`` (30 apples, 2 arms), seed 0, ``nearest_neighbour``.
+Compute = solving (the method) + simulating (``follow_plans`` on a numpy HarvestSim, which
+yields the decision log with its waits); write = ``record_episode`` of that log. Medians of
+``--repeats`` warm runs (after one untimed warm-up), single thread.
+
+``--compare`` also writes one synthetic stream shaped like that episode (30 Hz /tf with 10
+frames, 2 JSON status topics, 61 full scene updates, 150 log lines over 25 s) with the two
+candidate libraries, each building its own message objects: ``foxglove-sdk`` and ``mcap`` +
+``mcap-protobuf-support`` + ``foxglove-schemas-protobuf`` (skipped if not installed), and the
+recorder at two chunk sizes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from marl_harvest.logging import record_episode
+from marl_harvest.logging.recorder import Recorder
+from marl_harvest.scenario import load_scenario
+from marl_harvest.sim import HarvestSim, follow_plans
+from marl_harvest.solvers import get_solver
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def bench_episode(repeats: int, folder: Path) -> dict[str, float]:
+    inst = load_scenario(ROOT / "scenarios" / "tree_2arm.toml").generate(1, 0)[0]
+    solver = get_solver("nearest_neighbour")
+    rows = []
+    for i in range(repeats + 1):
+        t0 = time.perf_counter()
+        plan = solver.solve([inst], seed=0)[0]
+        t1 = time.perf_counter()
+        sim = HarvestSim.from_instances([inst], backend="numpy")
+        follow_plans(sim, [plan])
+        decisions = sim.decisions(0)
+        t2 = time.perf_counter()
+        path = folder / "tree_2arm_nearest_neighbour_s0.mcap"
+        record_episode(
+            path,
+            inst,
+            decisions,
+            method="nearest_neighbour",
+            seed=0,
+            scenario="tree_2arm",
+            plan=plan,
+            makespan=plan.makespan,
+        )
+        t3 = time.perf_counter()
+        if i:  # the first run warms caches (torch kernels, imports)
+            rows.append((t1 - t0, t2 - t1, t3 - t2))
+    solve, simulate, write = (statistics.median(c) for c in zip(*rows, strict=True))
+    return {
+        "solve_ms": 1e3 * solve,
+        "simulate_ms": 1e3 * simulate,
+        "write_ms": 1e3 * write,
+        "write_over_compute": write / (solve + simulate),
+        "makespan_s": plan.makespan,
+        "write_over_sim_duration": write / plan.makespan,
+        "size_kib": path.stat().st_size / 1024,
+    }
+
+
+# --------------------------------------------------------------------------- --compare
+
+T, HZ, M, N = 25.0, 30, 2, 30
+FRAMES = ["base", "carriage", "shoulder", "elbow", "gripper"]
+
+
+def _stream() -> list[tuple[float, str, int]]:
+    ev = [(i / HZ, "tick", i) for i in range(int(T * HZ) + 1)]
+    ev += [(k * T / 61, "scene", k) for k in range(61)]
+    ev += [(k * T / 150, "log", k) for k in range(150)]
+    return sorted(ev, key=lambda e: e[0])
+
+
+def write_sdk(path: str, apples: np.ndarray, skel: np.ndarray) -> None:
+    import foxglove
+    import foxglove.channels as fc
+    import foxglove.messages as fm
+    from foxglove.mcap import MCAPWriteOptions
+
+    ctx = foxglove.Context()
+    w = foxglove.open_mcap(
+        path,
+        context=ctx,
+        allow_overwrite=True,
+        writer_options=MCAPWriteOptions(compression_threads=0),
+    )
+    tf = fc.FrameTransformsChannel("/tf", context=ctx)
+    sc = fc.SceneUpdateChannel("/scene", context=ctx)
+    lg = fc.LogChannel("/events", context=ctx)
+    schema = foxglove.Schema(name="S", encoding="jsonschema", data=b'{"type":"object"}')
+    st = [
+        foxglove.Channel(f"/arm_{k}/status", schema=schema, message_encoding="json", context=ctx)
+        for k in range(M)
+    ]
+    V, Q, P, C = fm.Vector3, fm.Quaternion, fm.Pose, fm.Color
+    for t, kind, i in _stream():
+        ns = round(t * 1e9)
+        ts = fm.Timestamp(sec=ns // 10**9, nsec=ns % 10**9)
+        if kind == "tick":
+            trs = [
+                fm.FrameTransform(
+                    timestamp=ts,
+                    parent_frame_id="world",
+                    child_frame_id=f"a{k}/{f}",
+                    translation=V(x=math.sin(t + k), y=0.1, z=math.cos(t + k)),
+                    rotation=Q(z=math.sin(t / 2), w=math.cos(t / 2)),
+                )
+                for k in range(M)
+                for f in FRAMES
+            ]
+            tf.log(fm.FrameTransforms(transforms=trs), log_time=ns)
+            for k in range(M):
+                d = {
+                    "clock": t,
+                    "state": "moving",
+                    "target": 3,
+                    "zone_lo": 0.2,
+                    "zone_hi": 0.4,
+                    "picks": i,
+                }
+                st[k].log(json.dumps(d).encode(), log_time=ns)
+        elif kind == "scene":
+            sph = [
+                fm.SceneEntity(
+                    timestamp=ts,
+                    frame_id="world",
+                    id=f"apple_{j}",
+                    spheres=[
+                        fm.SpherePrimitive(
+                            pose=P(position=V(x=a[0], y=a[1], z=a[2]), orientation=Q(w=1)),
+                            size=V(x=0.07, y=0.07, z=0.07),
+                            color=C(r=1, a=1),
+                        )
+                    ],
+                )
+                for j, a in enumerate(apples)
+            ]
+            tree = fm.SceneEntity(
+                timestamp=ts,
+                frame_id="world",
+                id="tree",
+                lines=[
+                    fm.LinePrimitive(
+                        type=fm.LinePrimitiveLineType.LineList,
+                        thickness=0.02,
+                        color=C(r=0.5, g=0.3, b=0.1, a=1),
+                        points=[fm.Point3(x=p[0], y=p[1], z=p[2]) for s in skel for p in s],
+                    )
+                ],
+            )
+            sc.log(fm.SceneUpdate(entities=[*sph, tree]), log_time=ns)
+        else:
+            lg.log(
+                fm.Log(
+                    timestamp=ts,
+                    level=fm.LogLevel.Info,
+                    name="arm_0",
+                    message=f"pick_start target={i} t={t!r}",
+                ),
+                log_time=ns,
+            )
+    w.close()
+
+
+def write_mcap_python(path: str, apples: np.ndarray, skel: np.ndarray) -> None:
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from mcap_protobuf.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        raw = w._writer  # JSON channels go through the plain mcap writer underneath
+        sid = raw.register_schema("S", "jsonschema", b'{"type":"object"}')
+        cids = [raw.register_channel(f"/arm_{k}/status", "json", sid) for k in range(M)]
+        for t, kind, i in _stream():
+            ns = round(t * 1e9)
+            if kind == "tick":
+                m = FrameTransforms()
+                for k in range(M):
+                    for fr in FRAMES:
+                        x = m.transforms.add(parent_frame_id="world", child_frame_id=f"a{k}/{fr}")
+                        x.timestamp.FromNanoseconds(ns)
+                        x.translation.x, x.translation.y = math.sin(t + k), 0.1
+                        x.translation.z = math.cos(t + k)
+                        x.rotation.z, x.rotation.w = math.sin(t / 2), math.cos(t / 2)
+                w.write_message("/tf", m, log_time=ns, publish_time=ns)
+                for k in range(M):
+                    d = {
+                        "clock": t,
+                        "state": "moving",
+                        "target": 3,
+                        "zone_lo": 0.2,
+                        "zone_hi": 0.4,
+                        "picks": i,
+                    }
+                    raw.add_message(cids[k], ns, json.dumps(d).encode(), ns)
+            elif kind == "scene":
+                u = SceneUpdate()
+                for j, a in enumerate(apples):
+                    e = u.entities.add(frame_id="world", id=f"apple_{j}")
+                    e.timestamp.FromNanoseconds(ns)
+                    s = e.spheres.add()
+                    s.pose.position.x, s.pose.position.y, s.pose.position.z = a
+                    s.pose.orientation.w = 1
+                    s.size.x = s.size.y = s.size.z = 0.07
+                    s.color.r, s.color.a = 1, 1
+                e = u.entities.add(frame_id="world", id="tree")
+                e.timestamp.FromNanoseconds(ns)
+                ln = e.lines.add(type=LinePrimitive.LINE_LIST, thickness=0.02)
+                ln.color.r, ln.color.g, ln.color.b, ln.color.a = 0.5, 0.3, 0.1, 1
+                ln.points.extend([Point3(x=p[0], y=p[1], z=p[2]) for s in skel for p in s])
+                w.write_message("/scene", u, log_time=ns, publish_time=ns)
+            else:
+                lg = Log(level=Log.INFO, message=f"pick_start target={i} t={t!r}", name="arm_0")
+                lg.timestamp.FromNanoseconds(ns)
+                w.write_message("/events", lg, log_time=ns, publish_time=ns)
+        w.finish()
+
+
+def _time(fn: Callable[[], None], repeats: int) -> float:
+    fn()  # warm-up (imports)
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return statistics.median(out)
+
+
+def compare(repeats: int, folder: Path) -> list[tuple[str, float, float]]:
+    rng = np.random.default_rng(0)
+    apples, skel = rng.uniform(0, 1, (N, 3)), rng.uniform(0, 1, (40, 2, 3))
+    writers: list[tuple[str, Callable[[str, np.ndarray, np.ndarray], None]]] = [
+        ("foxglove-sdk", write_sdk)
+    ]
+    try:
+        import mcap_protobuf  # noqa: F401
+
+        writers.append(("mcap + mcap-protobuf-support", write_mcap_python))
+    except ImportError:
+        print("(mcap-protobuf-support not installed: its row is skipped)")
+    rows = []
+    for name, fn in writers:
+        path = str(folder / f"{name.split()[0]}.mcap")
+        dt = _time(lambda fn=fn, path=path: fn(path, apples, skel), repeats)
+        rows.append((name, 1e3 * dt, os.path.getsize(path) / 1024))
+    # The recorder itself at two chunk sizes (the size cost of crash safety).
+    inst = load_scenario(ROOT / "scenarios" / "tree_2arm.toml").generate(1, 0)[0]
+    plan = get_solver("nearest_neighbour").solve([inst], seed=0)[0]
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    follow_plans(sim, [plan])
+    for chunk in (64 * 1024, 1024 * 1024):
+        path = folder / f"chunk{chunk}.mcap"
+
+        def run(path: Path = path, chunk: int = chunk) -> None:
+            with Recorder(path, inst, chunk_size=chunk) as rec:
+                for d in sim.decisions(0):
+                    rec.decide(*d)
+                rec.finish()
+
+        dt = _time(run, repeats)
+        rows.append((f"recorder, {chunk // 1024} KiB chunks", 1e3 * dt, path.stat().st_size / 1024))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--compare", action="store_true", help="also compare the two libraries")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        r = bench_episode(args.repeats, folder)
+        print(f"tree_2arm, seed 0, nearest_neighbour (median of {args.repeats}, 1 thread):")
+        print(
+            f"  solve {r['solve_ms']:.2f} ms + simulate {r['simulate_ms']:.2f} ms = compute "
+            f"{r['solve_ms'] + r['simulate_ms']:.2f} ms"
+        )
+        print(
+            f"  write {r['write_ms']:.2f} ms = {100 * r['write_over_compute']:.0f}% of compute, "
+            f"{100 * r['write_over_sim_duration']:.3f}% of the simulated "
+            f"{r['makespan_s']:.2f} s"
+        )
+        print(f"  file {r['size_kib']:.1f} KiB")
+        if args.compare:
+            print(f"synthetic 25 s, 2-arm stream (median of {args.repeats}):")
+            for name, ms, kib in compare(args.repeats, folder):
+                print(f"  {name:<32} {ms:7.1f} ms {kib:8.1f} KiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""Figures people would rather look at than read: training curves from ``metrics.csv``."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+
+def plot_training(
+    runs: Sequence[str | Path],
+    out: str | Path,
+    labels: Sequence[str] | None = None,
+    references: dict[str, float] | None = None,
+) -> Path:
+    """Validation (and training) makespan against wall time for each run folder, one PNG.
+
+    ``references``: horizontal lines, e.g. ``{"nearest_neighbour": 8.15}`` on the same set.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    lows = list((references or {}).values())
+    for i, run in enumerate(runs):
+        rows = list(csv.DictReader(open(Path(run) / "metrics.csv", encoding="utf-8")))
+        label = labels[i] if labels else Path(run).name
+        t = [float(r["wall_s"]) / 60 for r in rows]
+        ax.plot(t, [float(r["train_makespan"]) for r in rows], alpha=0.25, lw=0.8, color=f"C{i}")
+        v = [(float(r["wall_s"]) / 60, float(r["val_makespan"])) for r in rows if r["val_makespan"]]
+        ax.plot(*zip(*v, strict=True), color=f"C{i}", lw=1.8, label=f"{label} (validation, greedy)")
+        lows += [y for _, y in v]
+    for j, (name, value) in enumerate((references or {}).items()):
+        ax.axhline(value, ls="--", lw=1, color=f"C{len(runs) + j}", label=name)
+    ax.set_xlabel("wall time (min, this machine)")
+    ax.set_ylabel("mean makespan (s)")
+    ax.set_title("training: faint = sampled training episodes, bold = greedy validation")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if lows:
+        ax.set_ylim(min(lows) * 0.97, max((references or {}).values(), default=min(lows)) * 1.3)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(out)
+    return out
