@@ -317,7 +317,7 @@ def train(cfg: TrainConfig) -> dict:
                         ).mean()
                     else:
                         pg = -(a * logp).mean()
-                    kl_sum += float(((ratio - 1) - (logp - flat["logp"][sel])).mean())
+                    kl_sum += float(((ratio - 1) - (logp - flat["logp"][sel])).mean().detach())
                 loss = pg - cfg.ent_coef * ent.mean()
                 if cfg.baseline == "critic":
                     loss = loss + cfg.vf_coef * (value - flat["ret"][sel]).pow(2).mean()

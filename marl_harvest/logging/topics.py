@@ -11,7 +11,10 @@ from typing import Any
 #: Log time = publish time = START_NS + sim time. Zero, so a log's timestamps read directly as
 #: simulated seconds in Foxglove and in ``mcap info``; fixed, so two runs give identical files.
 START_NS = 0
-#: Rate of /tf and of the periodic /arm_k/status messages, in Hz of simulated time.
+#: Rate of /tf and of the periodic /arm_k/status messages, in Hz of simulated time. Status goes
+#: out at this rate *and* at every change: Foxglove's Plot joins samples with straight lines, so
+#: on-change messages alone would draw ramps between picks, and the change messages give State
+#: Transitions the exact switch times.
 RATE_HZ = 30.0
 #: The one root frame.
 WORLD = "world"
