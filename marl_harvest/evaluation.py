@@ -36,6 +36,7 @@ def solve_with_progress(
     """
     chunk = len(instances) if getattr(solver, "batched", False) else max(1, len(instances) // 20)
     plans: list[Plan] = []
+    totals: dict[str, int] = {}
     with tqdm(
         total=len(instances),
         desc=desc or solver.name,
@@ -47,6 +48,10 @@ def solve_with_progress(
         for i in range(0, len(instances), chunk):
             plans += solver.solve(instances[i : i + chunk], seed=seed + i)
             bar.update(min(chunk, len(instances) - i))
+            for k, v in (getattr(solver, "stats", None) or {}).items():
+                totals[k] = totals.get(k, 0) + int(v)
+    if totals:
+        solver.stats_total = totals  # e.g. ortools: how many instances needed a repair
     return plans
 
 
@@ -59,6 +64,7 @@ class MethodResult:
     gap_best_pct: float
     time_s: float
     valid: str  # "yes", "no (k)", or "bound" for references that ignore the collision rule
+    notes: str = ""  # solver statistics, e.g. how many routes needed a repair
 
 
 def evaluate(
@@ -70,10 +76,17 @@ def evaluate(
     """Run every method; return the rows, the plans by method, and the reference's name."""
     plans: dict[str, list[Plan]] = {}
     valid_kind: dict[str, bool] = {}
+    notes: dict[str, str] = {}
     for name in methods:
         solver = get_solver(name, time_limit)
         plans[name] = solve_with_progress(solver, instances, seed, desc=name)
         valid_kind[name] = is_valid_plan_method(solver)
+        st = getattr(solver, "stats_total", None)
+        if st and "repaired" in st:
+            notes[name] = (
+                f"{st['repaired']}/{st.get('instances', len(instances))} instances repaired"
+            )
+            notes[name] += f" ({st.get('repairs', 0)} repairs)"
     ms = {k: np.array([p.makespan for p in v]) for k, v in plans.items()}
     ref = "exact" if "exact" in ms else ("relaxed_bound" if "relaxed_bound" in ms else None)
     valid_methods = [k for k in methods if valid_kind[k]]
@@ -96,6 +109,7 @@ def evaluate(
                 else float(100 * (ms[name] / best - 1).mean()),
                 time_s=float(np.mean([p.solve_time_s for p in plans[name]])),
                 valid=valid,
+                notes=notes.get(name, ""),
             )
         )
     return rows, plans, ref
@@ -114,6 +128,7 @@ def format_table(rows: Sequence[MethodResult], ref: str | None) -> str:
             f"| {r.method} | {r.mean:.3f} ± {r.std:.3f} | {gap} | {r.gap_best_pct:+.2f} % "
             f"| {_fmt_time(r.time_s)} | {r.valid} |"
         )
+    lines += [f"\n{r.method}: {r.notes}" for r in rows if r.notes]
     return "\n".join(lines)
 
 

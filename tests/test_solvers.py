@@ -127,3 +127,8 @@ def test_solve_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "unknown method 'magic'" in err and "instance 3: key 'targets'" in err
     assert not out.exists()
+
+
+def test_time_limit_reaches_the_searching_methods():
+    assert get_solver("ortools", time_limit=0.05).time_limit == 0.05
+    assert get_solver("nearest_neighbour+ls", time_limit=0.3).time_limit == 0.3

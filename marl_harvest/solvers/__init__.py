@@ -56,7 +56,7 @@ def get_solver(
     if base not in SOLVERS:
         known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)] + ["policy:PATH"]
         raise HarvestError(f"unknown method {name!r}; available: {', '.join(known)}")
-    solver = SOLVERS[base](time_limit if base != name else None)
+    solver = SOLVERS[base](None if base != name else time_limit)  # +ls: the limit is its own
     if base != name:
         return ImprovedSolver(solver, time_limit=1.0 if time_limit is None else time_limit)
     return solver
