@@ -359,3 +359,23 @@ def test_actions_ending_within_rounding_end_at_the_same_instant(backend):
     busy, _, _ = sim.zones()
     assert float(sim.now[0]) == pytest.approx(1.15) and not np.asarray(busy).any()
     assert int(sim.actor[0]) == 0 and mask(sim) == [0, 0, 1, 1]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_physics_durations_and_failed_moves(backend):
+    sim = sim_of([0.1, 0.9], backend=backend)
+    a = lambda *x: sim.ops.asarray(list(x), sim.ops.long)  # noqa: E731
+    f = lambda *x: sim.ops.asarray(list(x))  # noqa: E731
+    # Arm 0's move takes 2.5 s in "physics" and fails (a collision): it stays at home.
+    sim.step(a(0), duration=f(2.5), failed=sim.ops.asarray([True], sim.ops.bool))
+    sim.step(a(1), duration=f(1.0))  # arm 1 picks target 1 in 1 s
+    assert float(sim.now[0]) == pytest.approx(1.0)
+    assert not bool(np.asarray(sim.claimed)[0, 0]) and bool(np.asarray(sim.claimed)[0, 1])
+    np.testing.assert_allclose(np.asarray(sim.pos)[0, 0], [0.5, 0.0, 0.25])
+    step(sim, 2)  # arm 1 waits for arm 0's failed attempt to end
+    assert float(sim.now[0]) == pytest.approx(2.5) and mask(sim) == [1, 0, 0]  # must retry
+    step(sim, 0)  # arm 0 retries, analytically now
+    assert bool(sim.done[0]) and float(sim.makespan[0]) == pytest.approx(2.5 + 1.15)
+    plan = sim.plans()[0]
+    assert [[p.target for p in r] for r in plan.routes] == [[0], [1]]
+    assert [a for _, a, _ in sim.decisions(0)][0] == 2 + 1 + 0  # the failed move, logged

@@ -247,10 +247,23 @@ class HarvestSim:
         k = self.actor if arm is None else arm
         return self.ops.cat([legal[self._ar, k], wait_ok[self._ar, k, None]], 1)
 
-    def step(self, action: Tensor, arm: Tensor | None = None, rows: Tensor | None = None) -> Tensor:
+    def step(
+        self,
+        action: Tensor,
+        arm: Tensor | None = None,
+        rows: Tensor | None = None,
+        duration: Tensor | None = None,
+        failed: Tensor | None = None,
+    ) -> Tensor:
         """Apply one decision per instance; return the reward (B,). Done rows are left as they are,
         and so are rows where the bool mask ``rows`` is False (for decoders whose instances
         need different numbers of steps, e.g. the single policy's WAIT for every idle arm).
+
+        A physical backend passes what really happened: ``duration`` (B,) replaces the
+        analytic ``d / v + g`` of each move; ``failed`` (B,) marks moves the physics rejected
+        (a collision): the arm is busy for ``duration`` in the zone it tried, then is back
+        where it was, and the target stays free. Failed moves are logged as action
+        ``n + 1 + target`` and are not part of the plan.
 
         Actions are not checked here (that would need a host sync): call :meth:`check` first
         when they come from outside (the environments do).
@@ -272,25 +285,33 @@ class HarvestSim:
         msel = sel & move[:, None]
         p = self.arms[ar, k, :3]
         q = self._targets_pad[ar, idx]
-        end = self.now + ops.norm(q - p) / self.velocity + self.grasp_time
+        if duration is None:
+            end = self.now + ops.norm(q - p) / self.velocity + self.grasp_time
+        else:
+            end = self.now + duration
         pz, qz = p[:, 2:], q[:, 2:]
-        new = ops.cat([q, xp.minimum(pz, qz), xp.maximum(pz, qz), end[:, None]], 1)
+        to = (
+            q if failed is None else w(failed[:, None], p, q)
+        )  # a rejected move ends where it began
+        new = ops.cat([to, xp.minimum(pz, qz), xp.maximum(pz, qz), end[:, None]], 1)
         arms = w(msel[:, :, None], new[:, None, :], self.arms)
         self.current = w(msel, idx[:, None], self.current)
         # An action that ends at once (zero duration) is "the next moment some arm finishes an
         # action" for the arms already waiting at this instant: they wake and decide again.
         instant = move & (end <= self.now * (1 + TIE_RTOL) + TIE_RTOL)
         waiting = (self.waiting & ~instant[:, None]) | (sel & (active & ~move)[:, None])
-        j = xp.where(move, action, 0)
-        self.claimed[ar, j] = self.claimed[ar, j] | move
+        picked = move if failed is None else move & ~failed
+        j = xp.where(picked, action, 0)
+        self.claimed[ar, j] = self.claimed[ar, j] | picked
         self.log_arm[:, self.t] = w(active, k, -1)
-        self.log_action[:, self.t] = w(active, action, -1)
+        logged = action if failed is None else w(failed & move, action + n + 1, action)
+        self.log_action[:, self.t] = w(active, logged, -1)
         self.log_time[:, self.t] = self.now
         self.t += 1
         new_ms = w(move, xp.maximum(self.makespan, end), self.makespan)
         reward = self.makespan - new_ms
         self.makespan = new_ms
-        self.n_left = self.n_left - ops.to_long(move)
+        self.n_left = self.n_left - ops.to_long(picked)
         finished = self.n_left == 0
         # Advance: the instant ends once no idle arm is undecided; arms that waited wake up.
         # Actions ending within TIE_RTOL of the next instant end *at* it: float rounding
