@@ -163,3 +163,18 @@ def test_solve_with_a_policy_file(tmp_path, capsys):
     assert "20/20 valid" in capsys.readouterr().out
     assert main(["solve", "--instances", str(inst), "--method", "policy:nope.pt",
                  "--out", str(out)]) == 2  # fmt: skip
+
+
+def test_train_command_and_training_plot(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["train", "--updates", "2", "--sample-size", "16", "--pomo", "4", "--val-every", "1",
+            "--val-size", "4", "--embed-dim", "32", "--hidden-dim", "32", "--n-layers", "1",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    assert "best validation makespan" in capsys.readouterr().out
+    assert {"best.pt", "last.pt", "metrics.csv", "summary.json"} <= {p.name for p in out.iterdir()}
+    png = tmp_path / "curve.png"
+    assert main(["plot-training", str(out), "--reference", "nn=8.0", "--out", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert main(["plot-training", str(tmp_path), "--out", str(png)]) == 2  # not a run folder
+    assert main(["train", "--algo", "magic", "--out", str(out)]) == 2
