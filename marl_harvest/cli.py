@@ -227,6 +227,14 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_publish(args: argparse.Namespace) -> int:
+    from marl_harvest.policies.cards import publish
+
+    dest = publish(args.run, args.name, args.out_dir, args.count)
+    print(f"wrote {dest} and its model card {dest.with_suffix('.md')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -296,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--labels", help="comma-separated, one per run")
     pt.add_argument("--reference", action="append", help="NAME=MAKESPAN line, repeatable")
     pt.set_defaults(func=cmd_plot_training)
+    pb = sub.add_parser("publish", help="copy a run's best policy to policies/ with a model card")
+    pb.add_argument("run", help="training run folder")
+    pb.add_argument("--name", required=True, help="file name in policies/ (without .pt)")
+    pb.add_argument("--out-dir", default="policies")
+    pb.add_argument("--count", type=int, default=100, help="test instances (seed 0)")
+    pb.set_defaults(func=cmd_publish)
     # Commands of other subsystems register here (one import and one call each).
     from marl_harvest.logging.commands import add_commands as add_logging_commands
 

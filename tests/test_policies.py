@@ -178,3 +178,16 @@ def test_train_command_and_training_plot(tmp_path, capsys):
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert main(["plot-training", str(tmp_path), "--out", str(png)]) == 2  # not a run folder
     assert main(["train", "--algo", "magic", "--out", str(out)]) == 2
+
+
+def test_publish_writes_policy_and_model_card(tmp_path):
+    run = tmp_path / "run"
+    train(_small(tmp_path, "run"))
+    assert main(["publish", str(run), "--name", "tiny", "--out-dir", str(tmp_path / "pol"),
+                 "--count", "5"]) == 0  # fmt: skip
+    card = json.loads((tmp_path / "pol" / "tiny.json").read_text())
+    assert card["training_command"].startswith("marl-harvest train --updates 4 --sample-size 32")
+    assert card["test_set"]["policy_greedy"]["all_valid"] is True
+    assert "nearest neighbour" in (tmp_path / "pol" / "tiny.md").read_text()
+    torch.load(tmp_path / "pol" / "tiny.pt", weights_only=True)
+    assert main(["publish", str(tmp_path), "--name", "x"]) == 2

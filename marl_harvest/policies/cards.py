@@ -1,0 +1,101 @@
+"""Publish a training run's best policy to ``policies/`` with its model card.
+
+The card says how the file was made and how good it is: the exact training command (from
+the run's saved config), scenario, seed, updates, wall time on the training machine, the
+validation result, the git commit, and a fresh greedy evaluation on the scenario's
+100-instance test set (seed 0) next to nearest neighbour on the same instances.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from marl_harvest.problem import HarvestError, validate
+from marl_harvest.scenario import Scenario, load_scenario
+
+
+def training_command(config: dict) -> str:
+    """The ``marl-harvest train`` command line that reproduces a run's config."""
+    from marl_harvest.train import TrainConfig
+
+    default = TrainConfig()
+    parts = ["marl-harvest train"]
+    for f in fields(TrainConfig):
+        v = config.get(f.name, getattr(default, f.name))
+        if v == getattr(default, f.name) or f.name == "resume":
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(v, bool):
+            parts.append(flag if v else "--no-" + f.name.replace("_", "-"))
+        else:
+            parts.append(f"{flag} {v}")
+    return " ".join(parts)
+
+
+def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count: int = 100) -> Path:
+    """Copy ``run/best.pt`` to ``out_dir/name.pt`` and write ``name.json`` and ``name.md``."""
+    from marl_harvest.solvers import get_solver
+
+    run, out_dir = Path(run), Path(out_dir)
+    for f in ("best.pt", "summary.json"):
+        if not (run / f).exists():
+            raise HarvestError(f"{run}: no {f} (not a finished training run)")
+    summary = json.loads((run / "summary.json").read_text())
+    cfg = summary["config"]
+    scenario = load_scenario(cfg["scenario"]) if cfg.get("scenario") else Scenario()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dest = out_dir / f"{name}.pt"
+    shutil.copyfile(run / "best.pt", dest)
+    test = scenario.generate(count, 0)
+    results = {}
+    for method in (f"policy:{dest}", "nearest_neighbour"):
+        plans = get_solver(method).solve(test)
+        ms = np.array([p.makespan for p in plans])
+        ok = all(validate(i, p) == [] for i, p in zip(test, plans, strict=True))
+        key = "policy_greedy" if method.startswith("policy:") else method
+        t = float(np.mean([p.solve_time_s for p in plans]))
+        results[key] = {"mean": float(ms.mean()), "std": float(ms.std()), "all_valid": ok,
+                        "time_per_instance_s": t}  # fmt: skip
+    card = {
+        "file": dest.name,
+        "formulation": cfg["formulation"],
+        "scenario": cfg.get("scenario") or "built-in default (SPEC cube, 10 targets, 2 arms)",
+        "training_command": training_command(cfg),
+        "seed": cfg["seed"],
+        "updates": summary["updates"],
+        "episodes": summary["episodes"],
+        "wall_time_s": summary["wall_s"],
+        "validation": {
+            "instances": cfg["val_size"],
+            "seed": cfg["val_seed"],
+            "best_greedy_makespan": summary["best_val_makespan"],
+        },  # fmt: skip
+        "test_set": {"instances": count, "seed": 0, **results},
+        "git_commit": summary["git_commit"],
+        "published": time.strftime("%Y-%m-%d"),
+        "machine": "this project's 2-core CPU machine, 1 torch thread",
+    }
+    (out_dir / f"{name}.json").write_text(json.dumps(card, indent=1) + "\n")
+    pol, nn = results["policy_greedy"], results["nearest_neighbour"]
+    md = f"""# {name}
+
+- **Formulation**: {card["formulation"]}; scenario `{card["scenario"]}`
+- **Trained by**: `{card["training_command"]}`
+- **Seed** {card["seed"]}, **updates** {card["updates"]} ({card["episodes"]:,} episodes),
+  **wall time** {card["wall_time_s"] / 60:.1f} min on {card["machine"]}
+- **Validation** ({cfg["val_size"]} instances, seed {cfg["val_seed"]}): best greedy mean
+  makespan {summary["best_val_makespan"]:.4f}
+- **Test set** ({count} instances, seed 0): greedy {pol["mean"]:.4f} ± {pol["std"]:.4f}
+  (all valid: {pol["all_valid"]}); nearest neighbour {nn["mean"]:.4f} ± {nn["std"]:.4f}
+- **Git commit** of the training code: `{card["git_commit"]}`
+- Load with `marl_harvest.policies.load_policy("{dest}")` (plain `torch.load(weights_only=True)`
+  works too); plan with `marl-harvest solve --method policy:{dest}`.
+"""
+    (out_dir / f"{name}.md").write_text(md)
+    return dest
