@@ -20,7 +20,8 @@ their own observation, one shared critic) or ``single`` (the thesis's one pointe
 network over (arm, target) pairs).
 
 Checkpoints (``last.pt``, ``best.pt``) hold the model, optimizer and every random
-generator's state, written atomically, so ``--resume DIR`` continues exactly. Data
+generator's state, written atomically, so ``--resume DIR`` continues exactly (with the same
+``--threads``: torch's multi-threaded CPU kernels are not bit-reproducible). Data
 parallel: ``torchrun --nproc_per_node=N -m marl_harvest.train ...`` (gloo on CPU, NCCL
 on GPU); every rank draws its own instances, gradients are averaged, rank 0 writes.
 """
@@ -170,6 +171,10 @@ class PolicyLoss(nn.Module):
         self.policy = policy
 
     def forward(self, xyz, row, inputs, state, mask, action, n: int, m: int, critic: bool):
+        dev = next(self.policy.parameters()).device  # rollouts live on the CPU
+        xyz, row, inputs, state, mask, action = (
+            x.to(dev) for x in (xyz, row, inputs, state, mask, action)
+        )
         enc = self.policy.encode(xyz)  # once per instance, gathered per transition
         if self.policy.cfg.formulation == "single":
             logits = self.policy.single_logits(enc, inputs, mask, row)
@@ -279,7 +284,7 @@ def train(cfg: TrainConfig) -> dict:
                 ret = -(traj.makespan[None, :] - 0 * adv)  # unused without a critic
             else:
                 flat = traj.state.reshape(T * B, -1)
-                values = policy.value(flat, n, m).view(T, B)
+                values = policy.value(flat.to(device), n, m).view(T, B).cpu()
                 adv, ret = gae(traj, values, cfg.gamma, cfg.gae_lambda)
             if cfg.norm_adv:
                 sel = adv[traj.valid]
@@ -305,22 +310,24 @@ def train(cfg: TrainConfig) -> dict:
                                          flat["state"][sel], flat["mask"][sel],
                                          flat["action"][sel], n, m,
                                          cfg.baseline == "critic")  # fmt: skip
-                a = flat["adv"][sel]
+                a = flat["adv"][sel].to(logp.device)
                 if cfg.algo == "reinforce":
                     # Sum of log-probs per episode times its advantage, averaged over episodes.
                     pg = -(a * logp).sum() / max(int(eps.sum()), 1)
                 else:
-                    ratio = (logp - flat["logp"][sel]).exp()
+                    old = flat["logp"][sel].to(logp.device)
+                    ratio = (logp - old).exp()
                     if cfg.algo == "ppo":
                         pg = -torch.min(
                             ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a
                         ).mean()
                     else:
                         pg = -(a * logp).mean()
-                    kl_sum += float(((ratio - 1) - (logp - flat["logp"][sel])).mean().detach())
+                    kl_sum += float(((ratio - 1) - (logp - old)).mean().detach())
                 loss = pg - cfg.ent_coef * ent.mean()
                 if cfg.baseline == "critic":
-                    loss = loss + cfg.vf_coef * (value - flat["ret"][sel]).pow(2).mean()
+                    ret_t = flat["ret"][sel].to(value.device)
+                    loss = loss + cfg.vf_coef * (value - ret_t).pow(2).mean()
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)

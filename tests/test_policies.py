@@ -98,7 +98,7 @@ def test_overfits_one_fixed_instance_to_the_exact_optimum(tmp_path):
 
 def _small(tmp_path, name, **kw) -> TrainConfig:
     base = {"updates": 4, "sample_size": 32, "pomo": 4, "val_every": 2, "val_size": 8,
-            "embed_dim": 32, "hidden_dim": 32, "n_layers": 1}  # fmt: skip
+            "embed_dim": 32, "hidden_dim": 32, "n_layers": 1, "threads": 1}  # fmt: skip
     base["out"] = str(tmp_path / name)
     return TrainConfig(**(base | kw))
 

@@ -97,8 +97,9 @@ def rollout(
     (L legal actions): POMO's diverse starts, so copies of one instance explore apart."""
     single = policy.cfg.formulation == "single"
     B = sim.B
-    dt = next(policy.parameters()).dtype
-    xyz = sim.targets.to(dt)
+    param = next(policy.parameters())
+    dt, dev = param.dtype, param.device  # the simulator stays on the CPU; the policy may not
+    xyz = sim.targets.to(dev, dt)
     rec: dict[str, list[Tensor]] = {k: [] for k in ("inputs", "state", "mask", "action",
                                                       "logp", "reward", "valid")}  # fmt: skip
     ar = torch.arange(B)
@@ -117,10 +118,10 @@ def rollout(
                 inputs = sim.observations()[ar, sim.actor].to(dt)
             mask = mask | ~live[:, None] & (torch.arange(mask.shape[1]) == mask.shape[1] - 1)
             logits = (
-                policy.single_logits(enc, inputs, mask)
+                policy.single_logits(enc, inputs.to(dev), mask.to(dev))
                 if single
-                else policy.actor_logits(enc, inputs, mask)
-            )
+                else policy.actor_logits(enc, inputs.to(dev), mask.to(dev))
+            ).cpu()
             if greedy:
                 a = logits.argmax(1)
             else:
@@ -136,10 +137,12 @@ def rollout(
                     rec[k].append(v)
         else:
             raise RuntimeError("decoding did not finish")
-    makespan = sim.makespan.to(dt)
+    makespan = sim.makespan.to(dt)  # on the CPU, like the recorded steps
     if not record:
         return makespan
-    return Trajectory(xyz=xyz, makespan=makespan, **{k: torch.stack(v) for k, v in rec.items()})
+    return Trajectory(
+        xyz=xyz.cpu(), makespan=makespan, **{k: torch.stack(v) for k, v in rec.items()}
+    )
 
 
 def solve(
