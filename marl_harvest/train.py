@@ -193,6 +193,7 @@ class PolicyLoss(nn.Module):
 
 def train(cfg: TrainConfig) -> dict:
     """Run the training; returns a summary (also written to ``summary.json``)."""
+    commit = git_commit()  # the code this run trains with, recorded before anything changes
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world > 1:
@@ -364,7 +365,7 @@ def train(cfg: TrainConfig) -> dict:
     bar.close()
     checkpoint(update + 1)
     summary = {"config": asdict(cfg), "updates": update + 1, "wall_s": metrics[-1]["wall_s"],
-               "best_val_makespan": best_val, "git_commit": git_commit(),
+               "best_val_makespan": best_val, "git_commit": commit,
                "episodes": metrics[-1]["episodes"], "world_size": world}  # fmt: skip
     if world > 1:  # the replicas must hold the same parameters after every update
         flat = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
