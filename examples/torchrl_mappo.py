@@ -12,11 +12,9 @@ import argparse
 import warnings
 
 import torch
-from pettingzoo.utils.wrappers import BaseParallelWrapper
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.envs import ExplorationType, PettingZooWrapper, set_exploration_type
 from torchrl.modules import MaskedCategorical, ProbabilisticActor
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
@@ -26,17 +24,8 @@ from marl_harvest import harvest_v0
 G = "arm"  # TorchRL's group of arm_0 .. arm_{m-1}
 
 
-class MakespanInfos(BaseParallelWrapper):
-    """Infos with the makespan only: TorchRL fixes its info spec at reset, and cannot store the
-    Plan object that the last step adds (a no-op once the env keeps its info keys fixed)."""
-
-    def step(self, actions):
-        *out, infos = self.env.step(actions)
-        return *out, {a: {"makespan": i["makespan"]} for a, i in infos.items()}
-
-
 def make_env(scenario=None, seed: int = 0) -> PettingZooWrapper:
-    par = MakespanInfos(harvest_v0.parallel_env(scenario=scenario))
+    par = harvest_v0.parallel_env(scenario=scenario)
     kw = dict(use_mask=True, categorical_actions=True, return_state=True, seed=seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "tested with PettingZoo 1.24.3"
@@ -67,7 +56,9 @@ def build(env: PettingZooWrapper, hidden: int = 64):
         nn.Linear(hidden, n_act),
     )  # fmt: skip
     actor = ProbabilisticActor(
-        TensorDictModule(net, in_keys=[(G, "observation", "observation")], out_keys=[(G, "logits")]),
+        TensorDictModule(
+            net, in_keys=[(G, "observation", "observation")], out_keys=[(G, "logits")]
+        ),
         in_keys={"logits": (G, "logits"), "mask": (G, "action_mask")},
         out_keys=[(G, "action")],
         distribution_class=MaskedCategorical,
@@ -100,23 +91,21 @@ def mean_makespan(actor, scenario=None, episodes: int = 16, seed: int = 123) -> 
     return sum(spans) / len(spans)
 
 
-def ppo_update(loss, optim, data, epochs: int = 4, minibatch: int = 256) -> dict[str, float]:
+def ppo_update(loss, optim, data, epochs: int = 4, minibatches: int = 4) -> dict[str, float]:
     """GAE on the batch, then a few epochs of clipped-PPO minibatch steps."""
     with torch.no_grad():
         loss.value_estimator(data, params=loss.critic_network_params,
                              target_params=loss.target_critic_network_params)  # fmt: skip
-    rb = ReplayBuffer(storage=LazyTensorStorage(data.numel()), batch_size=minibatch,
-                      sampler=SamplerWithoutReplacement())  # fmt: skip
-    rb.extend(data.reshape(-1))
+    data = data.reshape(-1)
     for _ in range(epochs):
-        for _ in range(max(1, data.numel() // minibatch)):
-            out = loss(rb.sample())
+        for idx in torch.randperm(data.numel()).chunk(minibatches):
+            out = loss(data[idx])
             total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
             optim.zero_grad()
             total.backward()
             nn.utils.clip_grad_norm_(loss.parameters(), 1.0)
             optim.step()
-    return {k: float(v) for k, v in out.items() if k.startswith("loss")}
+    return {k: round(v.item(), 4) for k, v in out.items() if k.startswith("loss")}
 
 
 def main(iterations: int = 5, frames_per_batch: int = 1000, scenario=None, seed: int = 0):
@@ -126,7 +115,8 @@ def main(iterations: int = 5, frames_per_batch: int = 1000, scenario=None, seed:
     optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
     before = mean_makespan(actor, scenario)
     collector = Collector(env, actor, frames_per_batch=frames_per_batch,
-                          total_frames=frames_per_batch * iterations)  # fmt: skip
+                          total_frames=frames_per_batch * iterations,
+                          auto_register_policy_transforms=False)  # fmt: skip
     for i, data in enumerate(collector):
         stats = ppo_update(loss, optim, data)
         collector.update_policy_weights_()

@@ -125,7 +125,7 @@ def play_aec(env, rng):
 @given(inst=instances(max_n=7, max_m=3), seed=st.integers(0, 2**32 - 1))
 def test_aec_parallel_gym_and_simulator_agree(inst, seed):
     scenario = Scenario(name="t", arms=inst.n_arms, targets=inst.n_targets)
-    aec = harvest_v0.env(scenario=scenario)
+    aec = harvest_v0.env(scenario=scenario, info_plan=True)
     aec.reset(options={"instance": inst})
     decisions, returns, info = play_aec(aec, np.random.default_rng(seed))
     plan = info["plan"]
@@ -146,7 +146,7 @@ def test_aec_parallel_gym_and_simulator_agree(inst, seed):
             assert p.routes == plan.routes or _close(p, plan)
 
     # The parallel view: the deciding arm sends the action, the others WAIT.
-    par = harvest_v0.parallel_env(scenario=scenario)
+    par = harvest_v0.parallel_env(scenario=scenario, info_plan=True)
     obs, _ = par.reset(options={"instance": inst})
     n = inst.n_targets
     for arm, a, _ in decisions:

@@ -300,7 +300,9 @@ def _play(env, seed: int) -> dict:
 
 
 def test_aec_wrapper_records_each_episode(tmp_path):
-    env = RecordEpisode(harvest_v0.env(scenario=str(CUBE3)), tmp_path / "ep{episode}.mcap")
+    env = RecordEpisode(
+        harvest_v0.env(scenario=str(CUBE3), info_plan=True), tmp_path / "ep{episode}.mcap"
+    )
     infos = [_play(env, seed) for seed in (3, 4)]
     env.close()
     assert [p.name for p in env.paths] == ["ep0.mcap", "ep1.mcap"]

@@ -143,7 +143,7 @@ def test_policy_acting_in_the_pettingzoo_env_gives_the_batched_plan():
     policy = tiny_policy().eval()
     insts = Scenario().generate(3, seed=4)
     batched = solve(policy, insts)
-    env = harvest_v0.env(scenario=SCENARIOS_DIR / "cube10_2arm.toml")
+    env = harvest_v0.env(scenario=SCENARIOS_DIR / "cube10_2arm.toml", info_plan=True)
     agents = {a: PolicyAgent(policy, n_targets=10) for a in env.possible_agents}
     for inst, want in zip(insts, batched, strict=True):
         env.reset(options={"instance": inst})

@@ -24,15 +24,17 @@ one-hot of the agent to act, and the time.
 The episode ends for all arms at once when the last target has been started
 (``terminations``), or with ``truncations`` when ``max_cycles`` decisions have been
 made or (only possible with ``margin > 0``) no arm can move any more. ``infos``
-hold ``makespan`` and, at the end, the SPEC ``plan``.
+hold ``makespan`` only, at every step (TorchRL and Tianshou need fixed info keys);
+``env.unwrapped.plan()`` is the SPEC plan, and ``info_plan=True`` adds it to the last
+step's ``infos``.
 
 An illegal action raises ValueError naming the arm, the action and why, and leaves
 the episode unchanged.
 
 Arguments: ``scenario`` (a Scenario, a TOML path, or None for SPEC's default with
 10 targets and 2 arms), ``render_mode`` (``"ansi"``), ``max_cycles`` (decisions
-before truncation, None = no limit). ``reset(seed, options={"instance": Instance})``
-plays a given instance instead of drawing one.
+before truncation, None = no limit), ``info_plan`` (the plan in the last ``infos``).
+``reset(seed, options={"instance": Instance})`` plays a given instance instead of drawing one.
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming conventi
         scenario: Scenario | str | os.PathLike | None = None,
         render_mode: str | None = None,
         max_cycles: int | None = None,
+        info_plan: bool = False,
     ) -> None:
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -74,6 +77,7 @@ class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming conventi
         self.scenario = resolve_scenario(scenario)
         self.render_mode = render_mode
         self.max_cycles = max_cycles
+        self.info_plan = info_plan
         n, m = self.scenario.targets, self.scenario.arms
         self.possible_agents = [f"arm_{k}" for k in range(m)]
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
@@ -108,7 +112,7 @@ class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming conventi
         k = self._index[agent]
         acting = not ep.done and agent == self.agent_selection and agent in self.agents
         return {
-            "observation": ep.obs[k],
+            "observation": ep.obs[k].copy(),
             "action_mask": ep.mask(k) if acting else self._zeros.copy(),
         }
 
@@ -128,7 +132,7 @@ class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming conventi
             ) from None
         self.num_steps += 1
         self._cumulative_rewards[agent] = 0.0
-        term, trunc, info = ep.outcome(self.num_steps, self.max_cycles)
+        term, trunc, info = ep.outcome(self.num_steps, self.max_cycles, self.info_plan)
         for a in self.agents:
             self.rewards[a] = r
             self.infos[a] = dict(info)

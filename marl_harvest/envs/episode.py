@@ -82,17 +82,20 @@ class Episode:
         self._refresh()
         return float(r[0])
 
-    def outcome(self, num_steps: int, max_cycles: int | None) -> tuple[bool, bool, dict]:
+    def outcome(
+        self, num_steps: int, max_cycles: int | None, with_plan: bool = True
+    ) -> tuple[bool, bool, dict]:
         """(terminated, truncated, info) after a decision, the same for every API.
 
         Terminated: every target started. Truncated: ``max_cycles`` decisions made, or a
-        deadlock (margin > 0 only). ``info`` has the makespan and, at the end, the SPEC plan.
+        deadlock (margin > 0 only). ``info`` has the makespan and, at the end and
+        ``with_plan``, the SPEC plan.
         """
         hit_limit = max_cycles is not None and num_steps >= max_cycles and not self.done
         truncated = self.truncated or hit_limit
         terminated = self.done and not self.truncated
         info: dict = {"makespan": float(self.sim.makespan[0])}
-        if terminated or truncated:
+        if with_plan and (terminated or truncated):
             info["plan"] = self.plan()
         return terminated, truncated, info
 
@@ -131,6 +134,10 @@ class EpisodeViews:
     def state(self) -> np.ndarray:
         """The global state (for a centralised critic)."""
         return self._episode.state()
+
+    def plan(self) -> Plan:
+        """The SPEC plan of the episode so far (complete once it has ended)."""
+        return self._episode.plan()
 
     def render(self) -> str | None:
         if self.render_mode is None:

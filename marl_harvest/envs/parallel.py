@@ -32,12 +32,14 @@ class HarvestParallelEnv(EpisodeViews, ParallelEnv):
         scenario: Scenario | str | os.PathLike | None = None,
         render_mode: str | None = None,
         max_cycles: int | None = None,
+        info_plan: bool = False,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
         self.scenario = resolve_scenario(scenario)
         self.render_mode = render_mode
         self.max_cycles = max_cycles
+        self.info_plan = info_plan
         n, m = self.scenario.targets, self.scenario.arms
         self.possible_agents = [f"arm_{k}" for k in range(m)]
         self.agents: list[str] = []
@@ -59,7 +61,7 @@ class HarvestParallelEnv(EpisodeViews, ParallelEnv):
         ep = self._episode
         return {
             a: {
-                "observation": ep.obs[k],
+                "observation": ep.obs[k].copy(),
                 "action_mask": ep.mask(k) if k == ep.actor else self._wait_only.copy(),
             }
             for k, a in enumerate(self.possible_agents)
@@ -88,7 +90,7 @@ class HarvestParallelEnv(EpisodeViews, ParallelEnv):
         r = ep.step(int(actions[self.possible_agents[ep.actor]]))
         self.num_steps += 1
         agents = self.agents
-        term, truncate, info = ep.outcome(self.num_steps, self.max_cycles)
+        term, truncate, info = ep.outcome(self.num_steps, self.max_cycles, self.info_plan)
         obs = self._observations()
         rewards = dict.fromkeys(agents, r)
         terminations = dict.fromkeys(agents, term)

@@ -46,10 +46,18 @@ def get_solver(
     """A solver by name; ``time_limit`` (seconds per instance) applies to ortools and ``+ls``;
     ``policy:PATH`` loads a trained policy (``samples``, ``augment``: best-of decoding)."""
     base = name.removesuffix("+ls")
-    if base.startswith("policy:"):
+    if base.startswith("policy:"):  # policy:PATH[+sK][+aug][+ls]
         from marl_harvest.solvers.policy_solver import PolicySolver
 
-        solver = PolicySolver(base.removeprefix("policy:"), samples=samples, augment=augment)
+        path, *opts = base.removeprefix("policy:").split("+")
+        for o in opts:
+            if o == "aug":
+                augment = True
+            elif o[:1] == "s" and o[1:].isdigit():
+                samples = int(o[1:])
+            else:
+                raise HarvestError(f"method {name!r}: unknown option +{o} (use +sK, +aug, +ls)")
+        solver = PolicySolver(path, samples=samples, augment=augment)
         if base != name:
             return ImprovedSolver(solver, time_limit=1.0 if time_limit is None else time_limit)
         return solver

@@ -28,7 +28,7 @@ class PolicySolver:
         self.samples = samples
         self.augment = augment
         extra = ("" if not samples else f"+s{samples}") + ("+aug" if augment else "")
-        self.name = f"policy:{path}{extra}"
+        self.name = f"policy:{path}{extra}"  # the same string get_solver parses
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
         def batch(group: Sequence[Instance]) -> list[Plan]:
