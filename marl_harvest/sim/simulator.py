@@ -84,6 +84,10 @@ class HarvestSim:
         self.velocity = ops.asarray(velocity)
         self.grasp_time = ops.asarray(grasp_time)
         self.margin = ops.asarray(margin)
+        # Static: with every margin 0, "z - hi > 0" is exactly "z > hi" in IEEE arithmetic
+        # (a difference of finite floats is 0 only when they are equal), so the masks can
+        # skip two subtractions per decision. Decided once here, never inside step().
+        self._zero_margin = not bool((np.asarray(margin) != 0).any())
         self._tz = ops.copy(self.targets[:, None, :, 2])  # (B, 1, n), contiguous for the masks
         self._ar = ops.arange(self.B)
         self._target_ids = ops.arange(self.n)[None, None, :]
@@ -233,7 +237,10 @@ class HarvestSim:
             lo_above = cat([lo[:, 1:], pad], 1)[:, :, None]
             # Claimed targets' heights become NaN, which compares False: one op less per decision.
             tz = w(self.claimed[:, None, :], self._nan, self._tz)
-            legal = ((tz - hi_below) > margin) & ((lo_above - tz) > margin)
+            if self._zero_margin:
+                legal = (tz > hi_below) & (lo_above > tz)
+            else:
+                legal = ((tz - hi_below) > margin) & ((lo_above - tz) > margin)
             ready = legal.any(-1)
             others_busy = ops.sum_keep(busy, 1) - ops.to_long(busy)
             others_ready = ops.sum_keep(ready, 1) - ops.to_long(ready)
