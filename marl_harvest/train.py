@@ -256,6 +256,14 @@ def train(cfg: TrainConfig) -> dict:
         w.writerows(metrics)
         _atomic_text(out / "metrics.csv", buf.getvalue())
 
+    tb = None
+    if rank == 0:
+        try:  # TensorBoard when it is installed; the CSV always
+            from torch.utils.tensorboard import SummaryWriter
+
+            tb = SummaryWriter(str(out / "tensorboard"))
+        except ImportError:
+            tb = None
     t0 = time.perf_counter() - wall_before
     quiet = rank != 0 or not sys.stderr.isatty()
     bar = tqdm(range(start_update, cfg.updates), initial=start_update, total=cfg.updates,
@@ -357,12 +365,18 @@ def train(cfg: TrainConfig) -> dict:
                 best_val = v
                 save_policy(out / "best.pt", policy, {"update": update + 1, "val_makespan": v})
         metrics.append(row)
+        if tb is not None:
+            for k, v in row.items():
+                if k not in ("update", "episodes") and v != "":
+                    tb.add_scalar(k, v, row["episodes"])
         if row["val_makespan"] != "":
             checkpoint(update + 1)
             bar.set_postfix(train=f"{row['train_makespan']:.3f}", val=f"{row['val_makespan']:.3f}")
         if last:
             break
     bar.close()
+    if tb is not None:
+        tb.close()
     checkpoint(update + 1)
     summary = {"config": asdict(cfg), "updates": update + 1, "wall_s": metrics[-1]["wall_s"],
                "best_val_makespan": best_val, "git_commit": commit,

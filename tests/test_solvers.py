@@ -132,3 +132,23 @@ def test_solve_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
 def test_time_limit_reaches_the_searching_methods():
     assert get_solver("ortools", time_limit=0.05).time_limit == 0.05
     assert get_solver("nearest_neighbour+ls", time_limit=0.3).time_limit == 0.3
+
+
+@pytest.mark.parametrize(
+    "doc,message",
+    [
+        ({"format": "marl-harvest/plans@1", "instances": []}, "key 'format'"),
+        ({"format": "marl-harvest/instances@1", "instances": [
+            {"homes": [[0.5, 0, 0.5]], "targets": [], "velocity": 1, "grasp_time": 1}]},
+         "instance 0: key 'targets'"),
+    ],
+    ids=["wrong format tag", "no targets"],
+)  # fmt: skip
+def test_solve_and_evaluate_reject_bad_files_with_exit_2(tmp_path, capsys, doc, message):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    out = tmp_path / "p.json"
+    assert main(["solve", "--instances", str(bad), "--method", "exact", "--out", str(out)]) == 2
+    assert main(["evaluate", "--instances", str(bad), "--out-dir", str(tmp_path / "ev")]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "ev").exists()
