@@ -11,9 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -22,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from marl_harvest.atomic import atomic_text
 from marl_harvest.problem import Instance, Plan, validate, write_instances, write_plans
 from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
 
@@ -136,18 +135,6 @@ def _fmt_time(t: float) -> str:
     return f"{t * 1e3:.2f} ms" if t < 1 else f"{t:.2f} s"
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_results(
     out: Path,
     instances: Sequence[Instance],
@@ -165,15 +152,15 @@ def write_results(
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "rows": [asdict(r) for r in rows],
     }
-    _atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(asdict(rows[0])))
     w.writeheader()
     w.writerows(asdict(r) for r in rows)
-    _atomic_text(out / "summary.csv", buf.getvalue())
+    atomic_text(out / "summary.csv", buf.getvalue())
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["instance", *plans])
     for i in range(len(instances)):
         w.writerow([i, *(f"{plans[k][i].makespan:.9g}" for k in plans)])
-    _atomic_text(out / "makespans.csv", buf.getvalue())
+    atomic_text(out / "makespans.csv", buf.getvalue())

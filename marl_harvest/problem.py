@@ -10,13 +10,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from marl_harvest.atomic import atomic_write
 
 INSTANCES_FORMAT = "marl-harvest/instances@1"
 PLANS_FORMAT = "marl-harvest/plans@1"
@@ -291,19 +291,8 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
 
 
 def _atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Write JSON to a temp file in the same folder, then rename: never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """JSON to a temp file, then rename: never half-written."""
+    atomic_write(path, lambda f: (json.dump(obj, f), f.write("\n")))
 
 
 def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:

@@ -36,7 +36,6 @@ import math
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -46,6 +45,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from marl_harvest.atomic import atomic_text, atomic_torch_save
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, save_policy
 from marl_harvest.problem import HarvestError, read_instances
@@ -115,25 +115,6 @@ class TrainConfig:
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _atomic_save(obj: object, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def git_commit() -> str:
@@ -249,12 +230,12 @@ def train(cfg: TrainConfig) -> dict:
         state = {"model": policy.state_dict(), "optimizer": optimizer.state_dict(),
                  "data_rng": rngs, "sample_gen": gens, "update": update,
                  "best_val": best_val, "metrics": metrics, "config": asdict(cfg)}  # fmt: skip
-        _atomic_save(state, out / "last.pt")
+        atomic_torch_save(out / "last.pt", state)
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=METRICS)
         w.writeheader()
         w.writerows(metrics)
-        _atomic_text(out / "metrics.csv", buf.getvalue())
+        atomic_text(out / "metrics.csv", buf.getvalue())
 
     tb = None
     if rank == 0:
@@ -387,7 +368,7 @@ def train(cfg: TrainConfig) -> dict:
         torch.distributed.all_gather(every, flat)
         summary["replicas_identical"] = all(torch.equal(every[0], x) for x in every[1:])
     if rank == 0:
-        _atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+        atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     if world > 1:
         torch.distributed.destroy_process_group()
     return summary

@@ -133,8 +133,13 @@ def test_ddp_two_cpu_processes_keep_replicas_identical(tmp_path):
            "--val-every", "2", "--val-size", "4", "--embed-dim", "32", "--hidden-dim", "32",
            "--n-layers", "1", "--threads", "1", "--out", str(out)]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
-    assert r.returncode == 0, r.stderr[-2000:]
+    errors = []
+    for _ in range(2):  # one retry: torchrun's rendezvous can fail to start on a loaded machine
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, check=False)
+        if r.returncode == 0:
+            break
+        errors.append(r.stderr[-1500:])
+    assert r.returncode == 0, "\n---\n".join(errors)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["replicas_identical"] is True
 

@@ -273,22 +273,10 @@ class HarvestPolicy(nn.Module):
 
 def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
     """Weights and config in one small file, loadable with ``torch.load(weights_only=True)``."""
-    import os
-    import tempfile
-    from pathlib import Path
+    from marl_harvest.atomic import atomic_torch_save
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     blob = {"config": asdict(policy.cfg), "state_dict": policy.state_dict(), "extra": extra or {}}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(blob, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_torch_save(path, blob)
 
 
 def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
