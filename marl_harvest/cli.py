@@ -56,6 +56,17 @@ def _summary(instances: Sequence[Instance], plans: Sequence[Plan]) -> dict[str, 
     }
 
 
+def _trained_policy(scenario_name: str) -> str | None:
+    """The repo's trained multi-agent policy for this scenario, if it ships one."""
+    path = Path(__file__).resolve().parents[1] / "policies" / f"{scenario_name}_multi.pt"
+    if not path.exists():
+        return None
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     scenario = _scenario(args.scenario)
     t0 = time.perf_counter()
@@ -67,7 +78,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"v={scenario.velocity:g} m/s, g={scenario.grasp_time:g} s; "
         f"{args.count} instances, seed {args.seed}"
     )
-    methods = [args.method, "nearest_neighbour", "random"]
+    methods = [args.method]
+    trained = _trained_policy(scenario.name)
+    if trained is not None:
+        methods.append(f"policy:{trained}+aug")  # the learned multi-arm coordination
+    methods += ["nearest_neighbour", "random"]
     if scenario.targets <= 10 and scenario.arms <= 2:
         methods.append("exact")  # the proven optimum, to say how close the plan is
     methods = list(dict.fromkeys(methods))
