@@ -33,7 +33,8 @@ def solve_with_progress(
     Batched methods (``solver.batched``) get all instances in one call, so their per-instance
     time is what a batch costs, as the user would run them.
     """
-    chunk = len(instances) if getattr(solver, "batched", False) else max(1, len(instances) // 20)
+    whole = getattr(solver, "batched", False)
+    chunk = max(1, len(instances) if whole else len(instances) // 20)
     plans: list[Plan] = []
     totals: dict[str, int] = {}
     with tqdm(
@@ -88,15 +89,18 @@ def evaluate(
             notes[name] += f" ({st.get('repairs', 0)} repairs)"
     ms = {k: np.array([p.makespan for p in v]) for k, v in plans.items()}
     ref = "exact" if "exact" in ms else ("relaxed_bound" if "relaxed_bound" in ms else None)
-    valid_methods = [k for k in methods if valid_kind[k]]
-    best = np.min([ms[k] for k in valid_methods], axis=0) if valid_methods else None
-    rows = []
+    verdict: dict[str, str] = {}
     for name in methods:
         if valid_kind[name]:
             bad = sum(1 for i, p in zip(instances, plans[name], strict=True) if validate(i, p))
-            valid = "yes" if bad == 0 else f"no ({bad})"
+            verdict[name] = "yes" if bad == 0 else f"no ({bad})"
         else:
-            valid = "bound"
+            verdict[name] = "bound"
+    fully_valid = [k for k in methods if verdict[k] == "yes"]  # "best" is a valid plan
+    best = np.min([ms[k] for k in fully_valid], axis=0) if fully_valid else None
+    rows = []
+    for name in methods:
+        valid = verdict[name]
         rows.append(
             MethodResult(
                 method=name,

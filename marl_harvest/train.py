@@ -108,8 +108,8 @@ class TrainConfig:
                 raise HarvestError(
                     f"--{k.replace('_', '-')}: must be one of {ok}, got {getattr(self, k)!r}"
                 )
-        if self.algo != "reinforce" and self.baseline == "shared" and self.pomo < 2:
-            raise HarvestError("--baseline shared needs --pomo >= 2")
+        if self.baseline == "shared" and self.pomo < 2:
+            raise HarvestError("--baseline shared needs --pomo >= 2 (a group mean of one is 0)")
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
 
@@ -177,11 +177,14 @@ def train(cfg: TrainConfig) -> dict:
     commit = git_commit()  # the code this run trains with, recorded before anything changes
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
+    device = torch.device(cfg.device)
     if world > 1:
-        torch.distributed.init_process_group("nccl" if cfg.device.startswith("cuda") else "gloo")
+        if device.type == "cuda":  # one GPU per rank
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(device)
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    device = torch.device(cfg.device)
     scenario = load_scenario(cfg.scenario) if cfg.scenario else Scenario()
     n, m = scenario.targets, scenario.arms
     pool = read_instances(cfg.instances) if cfg.instances else None
@@ -264,6 +267,10 @@ def train(cfg: TrainConfig) -> dict:
         first = torch.arange(len(copies)) // n_inst if cfg.pomo_starts else None
         traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True, first=first)
         T, B = traj.valid.shape
+        # Forced first actions (pomo_starts) stay in the loss although they were not sampled:
+        # the shared baseline then ranks the starts, which teaches the greedy first decision
+        # (POMO instead tries every start at inference). Left out, the overfit test stalls.
+        learn = traj.valid
 
         # 2. Advantages.
         with torch.no_grad():
@@ -281,7 +288,7 @@ def train(cfg: TrainConfig) -> dict:
                 adv = (adv - sel.mean()) / (sel.std() + 1e-8) * traj.valid
 
         # 3. Gradient steps on the valid transitions.
-        idx = traj.valid.nonzero()  # (N, 2): t, b
+        idx = learn.nonzero()  # (N, 2): t, b
         tt, bb = idx[:, 0], idx[:, 1]
         flat = {"row": bb, "inputs": traj.inputs[tt, bb], "state": traj.state[tt, bb],
                 "mask": traj.mask[tt, bb], "action": traj.action[tt, bb],
@@ -325,7 +332,7 @@ def train(cfg: TrainConfig) -> dict:
                 loss_v, ent_v, gn_v = float(loss.detach()), float(ent.detach().mean()), float(gn)
             kl_v = kl_sum / max(1, math.ceil(B / ep_per_mb))
             if cfg.algo == "ppo":
-                kl_t = torch.tensor(kl_v)
+                kl_t = torch.tensor(kl_v, device=device)
                 if world > 1:
                     torch.distributed.all_reduce(kl_t)
                     kl_t /= world
@@ -339,6 +346,10 @@ def train(cfg: TrainConfig) -> dict:
                "loss": round(loss_v, 6), "entropy": round(ent_v, 6), "grad_norm": round(gn_v, 6),
                "kl": round(kl_v, 6), "lr": cfg.lr}  # fmt: skip
         last = update + 1 == cfg.updates or time.perf_counter() - t0 > 60 * cfg.time_limit_min
+        if world > 1:  # every rank stops at the same update (clocks differ)
+            flag = torch.tensor(float(last), device=device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            last = bool(flag)
         if (update + 1) % cfg.val_every == 0 or last:
             v = validate_greedy()
             row["val_makespan"] = round(v, 6)

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from marl_harvest.cli import main
 from marl_harvest.problem import HarvestError, Instance, default_homes, read_instances, validate
 from marl_harvest.scenario import Scenario
+from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers import get_solver
 from marl_harvest.solvers.divide import divide_routes
 from marl_harvest.solvers.local_search import improve, neighbours, plan_routes
@@ -60,7 +61,8 @@ def test_methods_land_near_the_thesis_table():
 def test_blocked_routes_are_repaired_into_valid_plans():
     # Arm 0 (z = 0.25) is given the apple at 0.9, beyond arm 1 resting at 0.75 or above.
     inst = Instance(default_homes(2), np.array([[0.5, 0, 0.9], [0.5, 0, 0.8], [0.5, 0, 0.1]]))
-    plans, repairs = execute_routes([inst], [[[0, 2], [1]]])
+    plans, repairs, complete = execute_routes([inst], [[[0, 2], [1]]])
+    assert complete[0]
     assert repairs[0] >= 1 and validate(inst, plans[0]) == []
     assert 0 in [p.target for p in plans[0].routes[1]]  # the blocked apple went to arm 1
 
@@ -68,7 +70,7 @@ def test_blocked_routes_are_repaired_into_valid_plans():
 def test_unblocked_routes_are_kept_in_order():
     inst = read_instances(VECTORS / "n6_m2_instances.json")[0]
     routes = divide_routes(inst)
-    plans, repairs = execute_routes([inst], [routes])
+    plans, repairs, _ = execute_routes([inst], [routes])
     assert repairs[0] == 0 and plan_routes(plans[0]) == routes
 
 
@@ -152,3 +154,25 @@ def test_solve_and_evaluate_reject_bad_files_with_exit_2(tmp_path, capsys, doc, 
     assert main(["evaluate", "--instances", str(bad), "--out-dir", str(tmp_path / "ev")]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists() and not (tmp_path / "ev").exists()
+
+
+def test_local_search_keeps_a_valid_plan_that_waits_on_purpose():
+    # Arm 0 waits twice for arm 1 before taking the far apple (6.38); executing the same
+    # routes as soon as possible takes 9.18.
+    inst = Instance(default_homes(2), np.array([[3.5, 0, 0.7], [0.5, 0, 0.65], [0.5, 0, 0.9]]))
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    for a in (3, 1, 3, 2, 0):  # WAIT, arm 1 -> 1, WAIT, arm 1 -> 2, arm 0 -> 0
+        sim.check(np.array([a]))
+        sim.step(np.array([a]))
+    plan = sim.plans()[0]
+    assert execute_routes([inst], [plan_routes(plan)])[0][0].makespan > plan.makespan + 1
+    kept = improve(inst, plan, time_limit=0.0)
+    assert validate(inst, kept) == [] and kept.makespan == plan.makespan
+
+
+def test_local_search_never_takes_a_deadlocked_neighbour():
+    homes = np.array([[0.5, 0, 0.2], [0.5, 0, 0.8]])
+    inst = Instance(homes, np.random.default_rng(1).random((6, 3)), margin=0.15)
+    nn = get_solver("nearest_neighbour").solve([inst])[0]
+    better = improve(inst, nn, time_limit=0.3)
+    assert validate(inst, better) == [] and better.makespan <= nn.makespan

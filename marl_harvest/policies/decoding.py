@@ -137,11 +137,11 @@ def rollout(
                     rec[k].append(v)
         else:
             raise RuntimeError("decoding did not finish")
-    makespan = sim.makespan.to(dt)  # on the CPU, like the recorded steps
+    makespan = sim.makespan.clone()  # the simulator's precision, on the CPU
     if not record:
         return makespan
     return Trajectory(
-        xyz=xyz.cpu(), makespan=makespan, **{k: torch.stack(v) for k, v in rec.items()}
+        xyz=xyz.cpu(), makespan=makespan.to(dt), **{k: torch.stack(v) for k, v in rec.items()}
     )
 
 

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from marl_harvest.problem import Instance, Plan
+from marl_harvest.problem import Instance, Plan, validate
 from marl_harvest.solvers.base import Solver
 from marl_harvest.solvers.routes import Routes, execute_routes
 
@@ -69,8 +69,13 @@ def _descend(inst: Instance, plan: Plan, deadline: float, max_neighbours: int, r
             break
         if len(cands) > max_neighbours:
             cands = [cands[i] for i in rng.choice(len(cands), max_neighbours, replace=False)]
-        plans, _ = execute_routes([inst] * len(cands), cands)
-        i = int(np.argmin([p.makespan for p in plans]))
+        plans, _, complete = execute_routes([inst] * len(cands), cands)
+        # An incomplete plan (a deadlock, margin > 0 only) is no candidate, however short.
+        i = int(
+            np.argmin([p.makespan if ok else np.inf for p, ok in zip(plans, complete, strict=True)])
+        )
+        if not complete[i]:
+            break
         if plans[i].makespan >= best.makespan - 1e-12:
             break
         best = plans[i]
@@ -87,22 +92,28 @@ def improve(
 ) -> Plan:
     """Iterated local search from ``plan``: descend, then kick the best plan with ``kicks``
     random neighbour moves and descend again, while time remains. Never worse than ``plan``
-    (an invalid input plan, e.g. one that ignores collisions, is first executed properly)."""
+    (an invalid input plan, e.g. one that ignores collisions, is first executed properly).
+    A valid input plan that beats everything found (e.g. one that waits on purpose, which
+    executing its routes as soon as possible would not) is returned as it is."""
     rng = rng or np.random.default_rng(0)
     t0 = time.perf_counter()
     deadline = t0 + time_limit
-    start = execute_routes([inst], [plan_routes(plan)])[0][0]
-    best = _descend(inst, start, deadline, max_neighbours, rng)
+    plans, _, complete = execute_routes([inst], [plan_routes(plan)])
+    start = plans[0]
+    best = _descend(inst, start, deadline, max_neighbours, rng) if complete[0] else start
     while time.perf_counter() < deadline:
         routes = plan_routes(best)
         for _ in range(kicks):
             cands = neighbours(routes)
             routes = cands[int(rng.integers(len(cands)))] if cands else routes
-        local = _descend(
-            inst, execute_routes([inst], [routes])[0][0], deadline, max_neighbours, rng
-        )
-        if local.makespan < best.makespan - 1e-12:
-            best = local
+        kicked, _, ok = execute_routes([inst], [routes])
+        if not ok[0]:
+            continue
+        local = _descend(inst, kicked[0], deadline, max_neighbours, rng)
+        if local.makespan < best.makespan - 1e-12 or not complete[0]:
+            best, complete[0] = local, True
+    if validate(inst, plan) == [] and (plan.makespan <= best.makespan or not complete[0]):
+        best = Plan(routes=plan.routes, makespan=plan.makespan)
     best.solve_time_s = plan.solve_time_s + (time.perf_counter() - t0)
     return best
 

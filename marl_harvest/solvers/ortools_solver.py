@@ -182,7 +182,7 @@ class OrtoolsSolver(_OrtoolsBase):
 
         def batch(group: Sequence[Instance]) -> list[Plan]:
             found = self._routes(group, seed)
-            plans, repairs = execute_routes(group, [r for r, _ in found])
+            plans, repairs, _ = execute_routes(group, [r for r, _ in found])
             stats["repaired"] += int(np.count_nonzero(repairs))
             stats["repairs"] += int(repairs.sum())
             for plan, (_, dt) in zip(plans, found, strict=True):

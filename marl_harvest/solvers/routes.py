@@ -6,7 +6,8 @@ that is legal and WAITs while it is not. Fixed routes can get stuck: an arm must
 other arm is busy or able to) but its next target lies beyond another arm on the rail. Then
 the route is *repaired*: of the targets the arm can reach now, it takes the one that is
 cheapest to insert before its next target (usually another arm's blocked apple), which is
-removed from its old route. Every returned plan is therefore complete and valid.
+removed from its old route. Every returned plan is therefore valid, and complete unless
+the instance deadlocks (only possible with margin > 0): ``complete`` says which are.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ Routes = list[list[int]]  # per arm, target indices in visiting order
 
 def execute_routes(
     instances: Sequence[Instance], routes: Sequence[Routes]
-) -> tuple[list[Plan], np.ndarray]:
-    """Plans (with start times) for the given routes, and the number of repairs per instance.
+) -> tuple[list[Plan], np.ndarray, np.ndarray]:
+    """Plans (with start times) for the given routes, the number of repairs per instance, and
+    whether each plan is complete (False: the instance deadlocked, margin > 0).
 
     All instances must have the same shape; they run as one batch. ``solve_time_s`` of the
     plans is the batch's execution time divided by its size.
@@ -59,7 +61,7 @@ def execute_routes(
 
     rollout(sim, decide)
     dt = (time.perf_counter() - t0) / B
-    return sim.plans(dt), repairs
+    return sim.plans(dt), repairs, ~np.asarray(sim.truncated)
 
 
 def _repair(sim: HarvestSim, table: np.ndarray, ptr: np.ndarray, b: int, k: int) -> int:
@@ -73,9 +75,11 @@ def _repair(sim: HarvestSim, table: np.ndarray, ptr: np.ndarray, b: int, k: int)
     if head < n:
         cost += np.linalg.norm(tg[legal] - tg[head], axis=1) - np.linalg.norm(tg[head] - p)
     j = int(legal[np.argmin(cost)])
-    c, i = np.argwhere(table[b] == j)[0]  # its current owner and position
-    row = table[b, c]
-    table[b, c] = np.concatenate([row[:i], row[i + 1 :], [n]])
+    owner = np.argwhere(table[b] == j)  # its current owner and position, if it has one
+    if len(owner):
+        c, i = owner[0]
+        row = table[b, c]
+        table[b, c] = np.concatenate([row[:i], row[i + 1 :], [n]])
     row = table[b, k]
     at = ptr[b, k]
     table[b, k] = np.concatenate([row[:at], [j], row[at:-1]])
