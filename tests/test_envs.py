@@ -149,12 +149,17 @@ def test_aec_parallel_gym_and_simulator_agree(inst, seed):
     par = harvest_v0.parallel_env(scenario=scenario, info_plan=True)
     obs, _ = par.reset(options={"instance": inst})
     n = inst.n_targets
+    par_return = dict.fromkeys(par.possible_agents, 0.0)
     for arm, a, _ in decisions:
         assert [k for k, o in enumerate(obs.values()) if o["action_mask"][:n].any()] in ([arm], [])
         obs, rewards, term, trunc, infos = par.step(
             {ag: (a if k == arm else n) for k, ag in enumerate(par.agents)}
         )
+        for ag, r in rewards.items():
+            par_return[ag] += r
     assert par.agents == [] and _close(next(iter(infos.values()))["plan"], plan)
+    if not truncated:
+        assert all(r == pytest.approx(-plan.makespan, abs=1e-9) for r in par_return.values())
 
     # The single policy: the moves of one instant as (arm, target) pairs, then one WAIT for the
     # arms still undecided if the instant has not ended by itself.
