@@ -61,7 +61,36 @@ def observation_space_for(n: int, m: int) -> spaces.Dict:
     )
 
 
-class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming convention)
+def setup_agents(env, scenario, render_mode, max_cycles, info_plan) -> int:
+    """What the AEC and parallel envs set up alike; returns the number of targets."""
+    if render_mode is not None and render_mode not in env.metadata["render_modes"]:
+        raise ValueError(f"render_mode {render_mode!r} not in {env.metadata['render_modes']}")
+    env.scenario = resolve_scenario(scenario)
+    env.render_mode, env.max_cycles, env.info_plan = render_mode, max_cycles, info_plan
+    n, m = env.scenario.targets, env.scenario.arms
+    env.possible_agents = [f"arm_{k}" for k in range(m)]
+    env.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
+    # One space object per agent, so each can be seeded on its own.
+    env.observation_spaces = {a: observation_space_for(n, m) for a in env.possible_agents}
+    env.action_spaces = {a: spaces.Discrete(n + 1) for a in env.possible_agents}
+    env._episode = Episode(env.scenario)
+    return n
+
+
+class AgentSpaces:
+    """PettingZoo's space accessors, from the per-agent dicts."""
+
+    observation_spaces: dict
+    action_spaces: dict
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self.action_spaces[agent]
+
+
+class raw_env(AgentSpaces, EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming convention)
     metadata = {"name": "harvest_v0", "render_modes": ["ansi"], "is_parallelizable": True}
 
     def __init__(
@@ -72,27 +101,9 @@ class raw_env(EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming conventi
         info_plan: bool = False,
     ) -> None:
         super().__init__()
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.scenario = resolve_scenario(scenario)
-        self.render_mode = render_mode
-        self.max_cycles = max_cycles
-        self.info_plan = info_plan
-        n, m = self.scenario.targets, self.scenario.arms
-        self.possible_agents = [f"arm_{k}" for k in range(m)]
+        n = setup_agents(self, scenario, render_mode, max_cycles, info_plan)
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
-        self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
-        # One space object per agent, so each can be seeded on its own.
-        self.observation_spaces = {a: observation_space_for(n, m) for a in self.possible_agents}
-        self.action_spaces = {a: spaces.Discrete(n + 1) for a in self.possible_agents}
-        self._episode = Episode(self.scenario)
         self._zeros = np.zeros(n + 1, dtype=np.int8)
-
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str) -> spaces.Space:
-        return self.action_spaces[agent]
 
     # ------------------------------------------------------------------ API
 

@@ -15,16 +15,14 @@ import os
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from marl_harvest.envs.aec import observation_space_for
-from marl_harvest.envs.episode import Episode, EpisodeViews, resolve_scenario
+from marl_harvest.envs.aec import AgentSpaces, setup_agents
+from marl_harvest.envs.episode import EpisodeViews
 from marl_harvest.scenario import Scenario
-from marl_harvest.sim import state_dim
 
 
-class HarvestParallelEnv(EpisodeViews, ParallelEnv):
+class HarvestParallelEnv(AgentSpaces, EpisodeViews, ParallelEnv):
     metadata = {"name": "harvest_v0", "render_modes": ["ansi"]}
 
     def __init__(
@@ -34,28 +32,10 @@ class HarvestParallelEnv(EpisodeViews, ParallelEnv):
         max_cycles: int | None = None,
         info_plan: bool = False,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.scenario = resolve_scenario(scenario)
-        self.render_mode = render_mode
-        self.max_cycles = max_cycles
-        self.info_plan = info_plan
-        n, m = self.scenario.targets, self.scenario.arms
-        self.possible_agents = [f"arm_{k}" for k in range(m)]
+        n = setup_agents(self, scenario, render_mode, max_cycles, info_plan)
         self.agents: list[str] = []
-        self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
-        # One space object per agent, so each can be seeded on its own.
-        self.observation_spaces = {a: observation_space_for(n, m) for a in self.possible_agents}
-        self.action_spaces = {a: spaces.Discrete(n + 1) for a in self.possible_agents}
-        self._episode = Episode(self.scenario)
         self._wait_only = np.zeros(n + 1, dtype=np.int8)
         self._wait_only[n] = 1
-
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str) -> spaces.Space:
-        return self.action_spaces[agent]
 
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:
         ep = self._episode
