@@ -176,3 +176,13 @@ def test_local_search_never_takes_a_deadlocked_neighbour():
     nn = get_solver("nearest_neighbour").solve([inst])[0]
     better = improve(inst, nn, time_limit=0.3)
     assert validate(inst, better) == [] and better.makespan <= nn.makespan
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4])
+def test_exact_and_local_search_give_valid_plans_for_any_arm_count(m):
+    insts = Scenario(arms=m, targets=5).generate(3, seed=10 + m)
+    exact = get_solver("exact").solve(insts)
+    ls = get_solver("nearest_neighbour+ls", time_limit=0.05).solve(insts)
+    for inst, e, q in zip(insts, exact, ls, strict=True):
+        assert validate(inst, e) == [] and validate(inst, q) == []
+        assert e.makespan <= q.makespan + 1e-9  # nothing beats the optimum
