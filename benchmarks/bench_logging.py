@@ -38,6 +38,12 @@ from marl_harvest.solvers import get_solver
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _status(t: float, i: int) -> bytes:
+    """The synthetic /arm_k/status payload both writers log."""
+    d = {"clock": t, "state": "moving", "target": 3, "zone_lo": 0.2, "zone_hi": 0.4, "picks": i}
+    return json.dumps(d).encode()
+
+
 def bench_episode(repeats: int, folder: Path) -> dict[str, float]:
     inst = load_scenario(ROOT / "scenarios" / "tree_2arm.toml").generate(1, 0)[0]
     solver = get_solver("nearest_neighbour")
@@ -128,15 +134,7 @@ def write_sdk(path: str, apples: np.ndarray, skel: np.ndarray) -> None:
             ]
             tf.log(fm.FrameTransforms(transforms=trs), log_time=ns)
             for k in range(M):
-                d = {
-                    "clock": t,
-                    "state": "moving",
-                    "target": 3,
-                    "zone_lo": 0.2,
-                    "zone_hi": 0.4,
-                    "picks": i,
-                }
-                st[k].log(json.dumps(d).encode(), log_time=ns)
+                st[k].log(_status(t, i), log_time=ns)
         elif kind == "scene":
             sph = [
                 fm.SceneEntity(
@@ -206,15 +204,7 @@ def write_mcap_python(path: str, apples: np.ndarray, skel: np.ndarray) -> None:
                         x.rotation.z, x.rotation.w = math.sin(t / 2), math.cos(t / 2)
                 w.write_message("/tf", m, log_time=ns, publish_time=ns)
                 for k in range(M):
-                    d = {
-                        "clock": t,
-                        "state": "moving",
-                        "target": 3,
-                        "zone_lo": 0.2,
-                        "zone_hi": 0.4,
-                        "picks": i,
-                    }
-                    raw.add_message(cids[k], ns, json.dumps(d).encode(), ns)
+                    raw.add_message(cids[k], ns, _status(t, i), ns)
             elif kind == "scene":
                 u = SceneUpdate()
                 for j, a in enumerate(apples):

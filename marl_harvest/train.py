@@ -278,7 +278,7 @@ def train(cfg: TrainConfig) -> dict:
                 ms = traj.makespan.view(cfg.pomo, n_inst)
                 adv_ep = -(ms - ms.mean(0, keepdim=True)).reshape(-1)  # (B,)
                 adv = adv_ep[None, :].expand(T, B) * traj.valid
-                ret = -(traj.makespan[None, :] - 0 * adv)  # unused without a critic
+                ret = torch.zeros_like(adv)  # no critic to fit
             else:
                 flat = traj.state.reshape(T * B, -1)
                 values = policy.value(flat.to(device), n, m).view(T, B).cpu()

@@ -379,3 +379,15 @@ def test_physics_durations_and_failed_moves(backend):
     plan = sim.plans()[0]
     assert [[p.target for p in r] for r in plan.routes] == [[0], [1]]
     assert [a for _, a, _ in sim.decisions(0)][0] == 2 + 1 + 0  # the failed move, logged
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_single_policy_pairs_and_wait_for_all(backend):
+    sim = sim_of([0.1, 0.9], backend=backend)  # arm 0 can take 0.1, arm 1 can take 0.9
+    assert np.asarray(sim.pair_mask())[0].tolist() == [1, 0, 0, 1, 0]  # nobody busy: no WAIT
+    sim.step_pair(sim.ops.asarray([3], sim.ops.long))  # arm 1 first (a pair k*n + j = 1*2 + 1)
+    assert np.asarray(sim.pair_mask())[0].tolist() == [1, 0, 0, 0, 1]  # arm 1 busy: WAIT legal
+    sim.step_pair(sim.ops.asarray([4], sim.ops.long))  # WAIT: arm 0 waits until 1.15
+    assert float(sim.now[0]) == pytest.approx(1.15) and not bool(sim.done[0])
+    sim.step_pair(sim.ops.asarray([0], sim.ops.long))
+    assert bool(sim.done[0]) and not np.asarray(sim.pair_mask())[0].any()

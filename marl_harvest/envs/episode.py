@@ -82,6 +82,12 @@ class Episode:
         self._refresh()
         return float(r[0])
 
+    def step_pair(self, action: int) -> float:
+        """A single-policy action (already checked against ``sim.pair_mask()``)."""
+        r = self.sim.step_pair(np.array([int(action)]))
+        self._refresh()
+        return float(r[0])
+
     def outcome(
         self, num_steps: int, max_cycles: int | None, with_plan: bool = True
     ) -> tuple[bool, bool, dict]:

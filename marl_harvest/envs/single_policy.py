@@ -66,14 +66,7 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
 
     def action_masks(self) -> np.ndarray:
         """(m * n + 1,) bool: legal pairs, then WAIT."""
-        ep = self._episode
-        out = np.zeros(self.n * self.m + 1, dtype=bool)
-        if ep.done:
-            return out
-        out[: self.wait_action] = ep.legal.reshape(-1)
-        busy = ep.sim.zones()[0][0]
-        out[self.wait_action] = bool(busy.any()) or not out[: self.wait_action].any()
-        return out
+        return self._episode.sim.pair_mask()[0]
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
@@ -106,12 +99,7 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
             self.num_steps += 1
             truncated = self.max_cycles is not None and self.num_steps >= self.max_cycles
             return self._obs(), 0.0, False, truncated, {"illegal_action": msg}
-        if a < self.wait_action:
-            reward = ep.step(a % self.n, arm=a // self.n)
-        else:
-            reward, t0 = 0.0, ep.now
-            while not ep.done and ep.now == t0:
-                reward += ep.step(self.n)  # the next undecided idle arm waits
+        reward = ep.step_pair(a)
         self.num_steps += 1
         terminated, truncated, info = ep.outcome(self.num_steps, self.max_cycles)
         if self.render_mode == "ansi":

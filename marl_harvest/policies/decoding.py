@@ -59,29 +59,6 @@ class Trajectory:
     makespan: Tensor  # (B,)
 
 
-def single_mask(sim: HarvestSim) -> Tensor:
-    """(B, m * n + 1) legal (arm, target) pairs of idle undecided arms, then WAIT for all."""
-    legal, _ = sim.masks()
-    busy = sim.zones()[0].any(1)
-    pairs = legal.reshape(sim.B, -1)
-    return torch.cat([pairs, (busy | ~pairs.any(1))[:, None]], 1)
-
-
-def _step_single(sim: HarvestSim, a: Tensor) -> Tensor:
-    """Apply single-policy actions: a pair (k, j), or WAIT for every undecided idle arm."""
-    n, m = sim.n, sim.m
-    wait = a == m * n
-    arm = torch.where(wait, sim.actor, a // n)
-    target = torch.where(wait, n, a % n)
-    t0 = sim.now.clone()
-    reward = sim.step(target, arm)
-    rows = wait & ~sim.done & (sim.now == t0)
-    while bool(rows.any()):  # the rest of the undecided arms wait too (at most m - 1 more)
-        reward = reward + sim.step(torch.full_like(a, n), rows=rows)
-        rows = rows & ~sim.done & (sim.now == t0)
-    return reward
-
-
 def rollout(
     policy: HarvestPolicy,
     sim: HarvestSim,
@@ -105,13 +82,13 @@ def rollout(
     ar = torch.arange(B)
     with torch.no_grad():
         enc = policy.encode(xyz)
-        for _ in range(64 * sim.max_steps):
+        for step in range(64 * sim.max_steps):
             live = ~sim.done
             if not bool(live.any()):
                 break
             state = sim.state().to(dt)
             if single:
-                mask = single_mask(sim)
+                mask = sim.pair_mask()
                 inputs = state
             else:
                 mask = sim.action_mask()
@@ -126,10 +103,10 @@ def rollout(
                 a = logits.argmax(1)
             else:
                 a = torch.multinomial(logits.softmax(1), 1, generator=generator).squeeze(1)
-            if first is not None and not rec["action"] and _ == 0:
+            if first is not None and step == 0:
                 want = first % mask.sum(1)
                 a = ((mask.cumsum(1) == (want + 1)[:, None]) & mask).int().argmax(1)
-            r = _step_single(sim, a) if single else sim.step(a)
+            r = sim.step_pair(a) if single else sim.step(a)
             if record:
                 logp = logits.log_softmax(1).gather(1, a[:, None]).squeeze(1)
                 for k, v in (("inputs", inputs), ("state", state), ("mask", mask), ("action", a),

@@ -341,6 +341,34 @@ class HarvestSim:
         self._masks = None
         return reward
 
+    # ------------------------------------------------------------------ the single policy
+
+    def pair_mask(self) -> Tensor:
+        """(B, m * n + 1) for the thesis's single policy: action ``k * n + j`` starts idle,
+        undecided arm k on target j; the last, WAIT, makes every undecided arm wait, which is
+        legal when some arm is busy (or when no pair is legal: a deadlock, margin > 0 only).
+        Done rows have no legal action."""
+        legal, _ = self.masks()
+        busy = self.zones()[0].any(1)
+        pairs = legal.reshape(self.B, -1)
+        wait = (busy | ~pairs.any(1)) & ~self.done
+        return self.ops.cat([pairs, wait[:, None]], 1)
+
+    def step_pair(self, action: Tensor) -> Tensor:
+        """Apply single-policy actions (see :meth:`pair_mask`); return the reward (B,).
+
+        WAIT is one step per undecided arm (at most m), each skipping the rows that are done
+        with their instant; a pair is one step with ``arm=k``."""
+        n, w = self.n, self.xp.where
+        wait = action == self.m * n
+        t0 = self.ops.copy(self.now)
+        reward = self.step(w(wait, n, action % n), w(wait, self.actor, action // n))
+        rows = wait & ~self.done & (self.now == t0)
+        while bool(rows.any()):
+            reward = reward + self.step(self.ops.full((self.B,), n, self.ops.long), rows=rows)
+            rows = rows & ~self.done & (self.now == t0)
+        return reward
+
     # ------------------------------------------------------------------ checks (host side)
 
     def check(self, action: Tensor, arm: Tensor | None = None) -> None:
