@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Train and publish the shipped policies that issue 8 asks for, two runs at a time (one torch
+# thread each) on this 2-core machine. Each run is capped by wall time; a run that is cut off
+# can be continued with `marl-harvest train --resume logs/train/NAME/last.pt`.
+# Usage: benchmarks/train_policies.sh [A|B]   (one queue; run both in parallel)
+set -euo pipefail
+train() {  # NAME SCENARIO MINUTES [extra train flags...]
+  local name=$1 scen=$2 minutes=$3; shift 3
+  mkdir -p logs/train
+  marl-harvest train --scenario "scenarios/$scen.toml" --updates 100000 \
+    --time-limit-min "$minutes" --threads 1 --out "logs/train/$name" "$@" \
+    > "logs/train/$name.log" 2>&1
+  marl-harvest publish "logs/train/$name" --name "$name" >> "logs/train/$name.log" 2>&1
+}
+case "${1:-A}" in
+  A)
+    train tree_2arm_multi tree_2arm 35
+    train cube20_2arm_single cube20_2arm 30 --formulation single
+    train cube20_1arm_multi cube20_1arm 20
+    train cube10_3arm_multi cube10_3arm 15 --share-decoders
+    ;;
+  B)
+    train tree_2arm_single tree_2arm 35 --formulation single
+    train cube20_1arm_single cube20_1arm 15 --formulation single
+    train cube10_1arm_single cube10_1arm 10 --formulation single
+    train cube20_4arm_multi cube20_4arm 25 --share-decoders
+    ;;
+esac
