@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import VECTOR_SETS, VECTORS, instances, random_legal
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from marl_harvest.problem import Instance, Pick, Plan, default_homes, read_instances, read_plans
@@ -391,3 +391,75 @@ def test_single_policy_pairs_and_wait_for_all(backend):
     assert float(sim.now[0]) == pytest.approx(1.15) and not bool(sim.done[0])
     sim.step_pair(sim.ops.asarray([0], sim.ops.long))
     assert bool(sim.done[0]) and not np.asarray(sim.pair_mask())[0].any()
+
+
+def drive_open_ended(sim: HarvestSim, rng: np.random.Generator, fail_every: int = 0) -> np.ndarray:
+    """Random legal play where every move is pending until finished at its analytic end (the
+    earliest pending ends first), as a physics backend would report it; returns the return.
+    ``fail_every`` > 0 rejects every k-th finished move."""
+    total, finished = np.zeros(sim.B), 0
+    while not bool(sim.done.all()):
+        idle = np.asarray(sim.idle_undecided())
+        if idle.any():
+            m = np.asarray(sim.action_mask())
+            a = np.array(
+                [random_legal(r, rng) if i else sim.n for r, i in zip(m, idle, strict=True)]
+            )
+            rows = sim.ops.asarray(idle, sim.ops.bool)
+            total += np.asarray(sim.step(sim.ops.asarray(a, sim.ops.long), rows=rows))
+            continue
+        clock, pending = np.asarray(sim.clock), np.asarray(sim.pending)
+        tmin = np.where(pending, clock, np.inf).min(1, keepdims=True)
+        first = pending & (clock <= tmin * (1 + 1e-12) + 1e-12)
+        ends = np.where(first & ~idle[:, None], np.broadcast_to(tmin, clock.shape), np.inf)
+        failed = np.zeros_like(first)
+        if fail_every:
+            for b, k in zip(*np.nonzero(first), strict=True):
+                finished += 1
+                failed[b, k] = finished % fail_every == 0
+        f = sim.ops.asarray
+        total += np.asarray(sim.finish(f(ends), f(failed, sim.ops.bool)))
+    return total
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@settings(max_examples=40, deadline=None)
+@given(inst=instances(max_n=6), seed=st.integers(0, 2**32 - 1))
+def test_open_ended_moves_finished_at_their_analytic_end_give_the_analytic_plan(
+    backend, inst, seed
+):
+    """The physics seam: pending moves + finish() reproduce the analytic timeline exactly.
+
+    Only for positive durations: an analytic zero-duration move lets its arm decide again before
+    the others, a pending one cannot (physical moves always take time)."""
+    assume(inst.grasp_time > 0)
+    sim = HarvestSim.from_instances([inst], backend=backend, open_ended=True)
+    ret = drive_open_ended(sim, np.random.default_rng(seed))
+    plan = sim.plans()[0]
+    if bool(sim.truncated[0]):
+        assert inst.margin > 0
+        return
+    assert validate_plan(inst, plan) == []
+    assert plan.makespan == pytest.approx(-ret[0], abs=1e-12)
+    # The same decisions in the analytic simulator give the same plan.
+    analytic = HarvestSim.from_instances([inst], backend=backend)
+    for k, a, _ in sim.decisions(0):
+        step(analytic, a, k)
+    assert_same_plan(analytic.plans()[0], plan)
+
+
+def test_open_ended_failed_moves_free_their_target_and_batches_match_rows_alone():
+    rng = np.random.default_rng(3)
+    batch = [Instance(default_homes(2), rng.uniform(0, 1, (6, 3)), margin=0.0) for _ in range(5)]
+    sim = HarvestSim.from_instances(batch, backend="torch", open_ended=True)
+    drive_open_ended(sim, np.random.default_rng(0), fail_every=3)
+    for b, inst in enumerate(batch):
+        decs = sim.decisions(b)
+        fails = [a - inst.n_targets - 1 for _, a, _ in decs if a > inst.n_targets]
+        assert fails, "every third finished move failed"
+        plan = sim.plans()[b]
+        # Failed targets were picked again later, each target exactly once in the plan.
+        assert sorted(p.target for r in plan.routes for p in r) == list(range(inst.n_targets))
+        assert set(fails) <= {p.target for r in plan.routes for p in r}
+        assert not bool(sim.pending[b].any()) and bool(sim.done[b])
+        assert float(sim.makespan[b]) >= max(p.start for r in plan.routes for p in r)

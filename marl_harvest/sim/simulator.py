@@ -70,8 +70,10 @@ class HarvestSim:
         backend: str = "torch",
         dtype: Any = None,
         device: str | torch.device = "cpu",
+        open_ended: bool = False,
     ) -> None:
         self.ops = ops = get_ops(backend, dtype, device)
+        self.open_ended = open_ended
         self.backend = backend
         self.xp = torch if backend == "torch" else np  # where/minimum/maximum/amin/argmin/isinf
         self.dtype = ops.float
@@ -106,6 +108,7 @@ class HarvestSim:
         backend: str = "torch",
         dtype: Any = None,
         device: str | torch.device = "cpu",
+        open_ended: bool = False,
     ) -> HarvestSim:
         if not instances:
             raise HarvestError("HarvestSim needs at least one instance")
@@ -126,6 +129,7 @@ class HarvestSim:
             backend=backend,
             dtype=dtype,
             device=device,
+            open_ended=open_ended,
         )
 
     def reset(self) -> None:
@@ -144,6 +148,10 @@ class HarvestSim:
         self.truncated = ops.zeros((B,), ops.bool)
         self.n_left = ops.full((B,), n, ops.long)
         self.claimed = ops.zeros((B, n), ops.bool)
+        # Open-ended moves (physics backends, see finish()): busy until finish() says otherwise.
+        self.pending = ops.zeros((B, m), ops.bool)
+        self.origin = ops.copy(self.homes)  # where each pending move began
+        self.pending_col = ops.zeros((B, m), ops.long)  # its column in the decision log
         # Decision log, one column per step: who decided, what (n = WAIT, -1 = episode over), when.
         # n picks, and at most m waits per instant; instants are time 0, the ends of actions
         # (<= n) and the re-decisions after zero-duration actions (<= n).
@@ -157,7 +165,7 @@ class HarvestSim:
     #: The attributes that change as the episode goes on (``snapshot`` and ``take`` copy them).
     _DYNAMIC = (
         "arms", "waiting", "current", "now", "makespan", "actor", "done", "truncated", "n_left",
-        "claimed", "log_arm", "log_action", "log_time",
+        "claimed", "log_arm", "log_action", "log_time", "pending", "origin", "pending_col",
     )  # fmt: skip
     _STATIC = ("targets", "_targets_pad", "_tz", "homes", "velocity", "grasp_time", "margin")
 
@@ -213,6 +221,8 @@ class HarvestSim:
         """(busy, lo, hi), each (B, m): busy arms occupy their action's interval, others a point."""
         z = self.pos[..., 2]
         busy = self.clock > self.now[:, None]
+        if self.open_ended:
+            busy = busy | self.pending
         w = self.xp.where
         return busy, w(busy, self.zone_lo, z), w(busy, self.zone_hi, z)
 
@@ -303,43 +313,108 @@ class HarvestSim:
         new = ops.cat([to, xp.minimum(pz, qz), xp.maximum(pz, qz), end[:, None]], 1)
         arms = w(msel[:, :, None], new[:, None, :], self.arms)
         self.current = w(msel, idx[:, None], self.current)
-        # An action that ends at once (zero duration) is "the next moment some arm finishes an
-        # action" for the arms already waiting at this instant: they wake and decide again.
-        instant = move & (end <= self.now * (1 + TIE_RTOL) + TIE_RTOL)
+        if self.open_ended:
+            # The move's outcome is the physics' to tell (finish()); ``end`` is only the
+            # analytic estimate that observations show as "busy until".
+            self.pending = self.pending | msel
+            self.origin = w(msel[:, :, None], p[:, None, :], self.origin)
+            self.pending_col = w(msel, self.t, self.pending_col)
+            instant = move & False
+            claim, picked = move, move & False
+        else:
+            # An action that ends at once (zero duration) is "the next moment some arm finishes
+            # an action" for the arms already waiting at this instant: they wake, decide again.
+            instant = move & (end <= self.now * (1 + TIE_RTOL) + TIE_RTOL)
+            picked = move if failed is None else move & ~failed
+            claim = picked
         waiting = (self.waiting & ~instant[:, None]) | (sel & (active & ~move)[:, None])
-        picked = move if failed is None else move & ~failed
-        j = xp.where(picked, action, 0)
-        self.claimed[ar, j] = self.claimed[ar, j] | picked
+        j = xp.where(claim, action, 0)
+        self.claimed[ar, j] = self.claimed[ar, j] | claim
         self.log_arm[:, self.t] = w(active, k, -1)
         logged = action if failed is None else w(failed & move, action + n + 1, action)
         self.log_action[:, self.t] = w(active, logged, -1)
         self.log_time[:, self.t] = self.now
         self.t += 1
-        new_ms = w(move, xp.maximum(self.makespan, end), self.makespan)
+        if self.open_ended:
+            new_ms = self.makespan
+        else:
+            new_ms = w(move, xp.maximum(self.makespan, end), self.makespan)
         reward = self.makespan - new_ms
         self.makespan = new_ms
         self.n_left = self.n_left - ops.to_long(picked)
-        finished = self.n_left == 0
-        # Advance: the instant ends once no idle arm is undecided; arms that waited wake up.
-        # Actions ending within TIE_RTOL of the next instant end *at* it: float rounding
-        # (which differs between backends) must not decide who is idle at the same instant.
+        self._advance(arms, waiting, active, self.n_left == 0)
+        return reward
+
+    def finish(self, end: Tensor, failed: Tensor) -> Tensor:
+        """End open-ended moves (``open_ended=True``); return the reward (B,).
+
+        A physics backend cannot know a move's duration when the arm decides, so with
+        ``open_ended`` every move stays *pending* (busy, in the zone it occupies) until the
+        backend reports it here: ``end`` (B, m) is the time each arm's pending move ended
+        (``inf``: still going), ``failed`` (B, m) marks the moves the physics rejected (the
+        arm is back where the move began, the target is free again, and the log keeps the move
+        as action ``n + 1 + target``). Time then advances to the earliest reported end, as
+        :meth:`step` does for analytic ends, and the arms that waited wake up.
+        """
+        ops, xp, n = self.ops, self.xp, self.n
+        w = xp.where
+        fin = self.pending & xp.isfinite(end)
+        bad = fin & failed
+        arms = ops.copy(self.arms)
+        arms[..., 5] = w(fin, end, arms[..., 5])
+        arms[..., :3] = w(bad[..., None], self.origin, arms[..., :3])
+        hit = (self.current[:, :, None] == self._target_ids) & bad[:, :, None]
+        self.claimed = self.claimed & ~hit.any(1)
+        cols = ops.arange(self.log_action.shape[1])[None, None, :]
+        relabel = ((self.pending_col[:, :, None] == cols) & bad[:, :, None]).any(1)
+        self.log_action = w(relabel, self.log_action + n + 1, self.log_action)
+        self.pending = self.pending & ~fin
+        self.n_left = self.n_left - ops.to_long(fin & ~failed).sum(1)
+        new_ms = xp.maximum(self.makespan, xp.amax(w(fin, end, -self._inf), 1))
+        reward = self.makespan - new_ms
+        self.makespan = new_ms
+        # A move that ended at this very instant is still "the next moment some arm finishes an
+        # action" for the arms that already waited (as for zero-duration moves in step()).
+        instant = fin & (end <= self.now[:, None] * (1 + TIE_RTOL) + TIE_RTOL)
+        waiting = self.waiting & ~instant.any(1)[:, None]
+        self._advance(arms, waiting, ~self.done, self.n_left == 0)
+        return reward
+
+    def idle_undecided(self) -> Tensor:
+        """(B,) bool: some arm can decide now. False with moves pending: the physics must run."""
+        busy = self.zones()[0]
+        return (~busy & ~self.waiting).any(1) & ~self.done
+
+    def _advance(self, arms: Tensor, waiting: Tensor, active: Tensor, finished: Tensor) -> None:
+        """End the instant once no idle arm is undecided; the arms that waited wake up.
+
+        Actions ending within TIE_RTOL of the next instant end *at* it: float rounding (which
+        differs between backends) must not decide who is idle at the same instant. Pending
+        moves (open-ended) end only through :meth:`finish`, so they hold time still.
+        """
+        xp = self.xp
+        w = xp.where
         clock = arms[..., 5]
-        tmin = xp.amin(w(waiting, self._inf, clock), 1)
+        asleep = waiting | self.pending if self.open_ended else waiting
+        tmin = xp.amin(w(asleep, self._inf, clock), 1)
         advance = (tmin > self.now) & active & ~finished
         stuck = advance & xp.isinf(tmin)
-        go = advance & ~stuck
+        if self.open_ended:
+            stuck = stuck & ~self.pending.any(1)
+        go = advance & ~stuck & ~xp.isinf(tmin)
         self.now = w(go, tmin, self.now)
         now = self.now[:, None]
         woke = waiting & go[:, None]
         arrive = go[:, None] & (woke | (clock <= now + TIE_RTOL * (abs(now) + 1.0)))
+        if self.open_ended:
+            arrive = arrive & ~self.pending
         arms[..., 5] = clock = w(arrive, now, clock)
         self.arms = arms
         self.waiting = waiting & ~woke
-        self.actor = xp.argmin(w(self.waiting, self._inf, clock), 1)
+        self.actor = xp.argmin(w(asleep & ~woke, self._inf, clock), 1)
         self.truncated = self.truncated | stuck
         self.done = self.done | finished | stuck
         self._masks = None
-        return reward
 
     # ------------------------------------------------------------------ the single policy
 
@@ -456,7 +531,7 @@ class HarvestSim:
     def target_status(self) -> tuple[Tensor, Tensor, Tensor]:
         """(free, being_picked, picked) bool (B, n)."""
         claimed = self.claimed
-        busy = self.clock > self.now[:, None]
+        busy = self.zones()[0]
         on = self.xp.where(busy, self.current, self.n)  # (B, m): target of each busy arm
         picking = (on[:, :, None] == self._target_ids).any(1)
         return ~claimed, picking, claimed & ~picking
