@@ -32,8 +32,12 @@ An illegal action raises ValueError naming the arm, the action and why, and leav
 the episode unchanged.
 
 Arguments: ``scenario`` (a Scenario, a TOML path, or None for SPEC's default with
-10 targets and 2 arms), ``render_mode`` (``"ansi"``), ``max_cycles`` (decisions
-before truncation, None = no limit), ``info_plan`` (the plan in the last ``infos``).
+10 targets and 2 arms), ``render_mode`` (``"ansi"``: a status line; ``"rgb_array"``: an
+image), ``max_cycles`` (decisions before truncation, None = no limit), ``info_plan`` (the
+plan in the last ``infos``), ``backend`` (``"analytic"``: SPEC's ``d / v + g``;
+``"pybullet"``: SCARA arms in PyBullet keep the time, see
+:mod:`marl_harvest.envs.physical`), ``physics`` (a ``marl_harvest.physics.PhysicsConfig``)
+and ``safety_mask`` (pybullet only: keep the analytic rule's mask on).
 ``reset(seed, options={"instance": Instance})`` plays a given instance instead of drawing one.
 """
 
@@ -47,7 +51,7 @@ from gymnasium import spaces
 from pettingzoo import AECEnv
 from pettingzoo.utils import wrappers
 
-from marl_harvest.envs.episode import Episode, EpisodeViews, resolve_scenario
+from marl_harvest.envs.episode import EpisodeViews, make_episode, resolve_scenario
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import observation_dim, state_dim
 
@@ -61,7 +65,16 @@ def observation_space_for(n: int, m: int) -> spaces.Dict:
     )
 
 
-def setup_agents(env, scenario, render_mode, max_cycles, info_plan) -> int:
+def setup_agents(
+    env,
+    scenario,
+    render_mode,
+    max_cycles,
+    info_plan,
+    backend="analytic",
+    physics=None,
+    safety_mask=True,
+) -> int:
     """What the AEC and parallel envs set up alike; returns the number of targets."""
     if render_mode is not None and render_mode not in env.metadata["render_modes"]:
         raise ValueError(f"render_mode {render_mode!r} not in {env.metadata['render_modes']}")
@@ -73,7 +86,8 @@ def setup_agents(env, scenario, render_mode, max_cycles, info_plan) -> int:
     # One space object per agent, so each can be seeded on its own.
     env.observation_spaces = {a: observation_space_for(n, m) for a in env.possible_agents}
     env.action_spaces = {a: spaces.Discrete(n + 1) for a in env.possible_agents}
-    env._episode = Episode(env.scenario)
+    env.backend = backend
+    env._episode = make_episode(env.scenario, backend, physics, safety_mask)
     return n
 
 
@@ -91,7 +105,11 @@ class AgentSpaces:
 
 
 class raw_env(AgentSpaces, EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming convention)
-    metadata = {"name": "harvest_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    metadata = {
+        "name": "harvest_v0",
+        "render_modes": ["ansi", "rgb_array"],
+        "is_parallelizable": True,
+    }
 
     def __init__(
         self,
@@ -99,9 +117,14 @@ class raw_env(AgentSpaces, EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's na
         render_mode: str | None = None,
         max_cycles: int | None = None,
         info_plan: bool = False,
+        backend: str = "analytic",
+        physics: Any = None,
+        safety_mask: bool = True,
     ) -> None:
         super().__init__()
-        n = setup_agents(self, scenario, render_mode, max_cycles, info_plan)
+        n = setup_agents(
+            self, scenario, render_mode, max_cycles, info_plan, backend, physics, safety_mask
+        )
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
         self._zeros = np.zeros(n + 1, dtype=np.int8)
 

@@ -23,6 +23,27 @@ def resolve_scenario(scenario: Scenario | str | os.PathLike | None) -> Scenario:
     return load_scenario(scenario)
 
 
+BACKENDS = ("analytic", "pybullet")
+
+
+def make_episode(
+    scenario: Scenario,
+    backend: str = "analytic",
+    physics: object | None = None,
+    safety_mask: bool = True,
+) -> Episode:
+    """The episode of the chosen backend: analytic (SPEC's ``d / v + g``) or PyBullet."""
+    if backend == "analytic":
+        if physics is not None or not safety_mask:
+            raise ValueError("physics= and safety_mask= only apply to backend='pybullet'")
+        return Episode(scenario)
+    if backend == "pybullet":
+        from marl_harvest.envs.physical import PhysicsEpisode
+
+        return PhysicsEpisode(scenario, physics, safety_mask)
+    raise ValueError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
+
+
 class Episode:
     """Holds the simulator of the current instance and its per-decision numpy arrays."""
 
@@ -44,8 +65,11 @@ class Episode:
                 f"targets; this environment was built for {self.m} arms and {self.n} targets"
             )
         self.instance = instance
-        self.sim = HarvestSim.from_instances([instance], backend="numpy")
+        self.sim = self._make_sim(instance)
         self._refresh()
+
+    def _make_sim(self, instance: Instance) -> HarvestSim:
+        return HarvestSim.from_instances([instance], backend="numpy")
 
     def _refresh(self) -> None:
         sim = self.sim
@@ -111,6 +135,14 @@ class Episode:
     def plan(self) -> Plan:
         return self.sim.plans()[0]
 
+    def rgb(self) -> np.ndarray:
+        from marl_harvest.envs.drawing import draw_state
+
+        return draw_state(self.sim, self.instance)
+
+    def close(self) -> None:
+        pass
+
     def status_line(self) -> str:
         sim = self.sim
         parts = [f"t={self.now:.3f}"]
@@ -145,13 +177,16 @@ class EpisodeViews:
         """The SPEC plan of the episode so far (complete once it has ended)."""
         return self._episode.plan()
 
-    def render(self) -> str | None:
+    def render(self) -> str | np.ndarray | None:
+        """``ansi``: a status line; ``rgb_array``: an image (PyBullet's camera, or a drawing)."""
         if self.render_mode is None:
             return None
+        if self.render_mode == "rgb_array":
+            return self._episode.rgb()
         return self._episode.status_line()
 
     def close(self) -> None:
-        pass
+        self._episode.close()
 
     @property
     def instance(self) -> Instance | None:

@@ -23,7 +23,7 @@ from marl_harvest.scenario import Scenario
 
 
 class HarvestParallelEnv(AgentSpaces, EpisodeViews, ParallelEnv):
-    metadata = {"name": "harvest_v0", "render_modes": ["ansi"]}
+    metadata = {"name": "harvest_v0", "render_modes": ["ansi", "rgb_array"]}
 
     def __init__(
         self,
@@ -31,8 +31,13 @@ class HarvestParallelEnv(AgentSpaces, EpisodeViews, ParallelEnv):
         render_mode: str | None = None,
         max_cycles: int | None = None,
         info_plan: bool = False,
+        backend: str = "analytic",
+        physics: Any = None,
+        safety_mask: bool = True,
     ) -> None:
-        n = setup_agents(self, scenario, render_mode, max_cycles, info_plan)
+        n = setup_agents(
+            self, scenario, render_mode, max_cycles, info_plan, backend, physics, safety_mask
+        )
         self.agents: list[str] = []
         self._wait_only = np.zeros(n + 1, dtype=np.int8)
         self._wait_only[n] = 1

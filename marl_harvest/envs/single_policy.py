@@ -28,13 +28,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from marl_harvest.envs.episode import Episode, EpisodeViews, resolve_scenario
+from marl_harvest.envs.episode import EpisodeViews, make_episode, resolve_scenario
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import state_dim
 
 
 class HarvestSingleEnv(EpisodeViews, gym.Env):
-    metadata = {"render_modes": ["ansi"]}
+    metadata = {"render_modes": ["ansi", "rgb_array"]}
 
     def __init__(
         self,
@@ -42,6 +42,8 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
         render_mode: str | None = None,
         max_cycles: int | None = None,
         illegal_action: str = "raise",
+        backend: str = "analytic",
+        physics: Any = None,
     ) -> None:
         if illegal_action not in ("raise", "noop"):
             raise ValueError(f"illegal_action must be 'raise' or 'noop', got {illegal_action!r}")
@@ -62,7 +64,7 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
                 "action_mask": spaces.Box(0, 1, (self.n * self.m + 1,), np.int8),
             }
         )
-        self._episode = Episode(self.scenario)
+        self._episode = make_episode(self.scenario, backend, physics)
 
     def action_masks(self) -> np.ndarray:
         """(m * n + 1,) bool: legal pairs, then WAIT."""
@@ -105,3 +107,6 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
         if self.render_mode == "ansi":
             print(self.render())
         return self._obs(), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        self._episode.close()

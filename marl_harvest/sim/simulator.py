@@ -380,6 +380,12 @@ class HarvestSim:
         self._advance(arms, waiting, ~self.done, self.n_left == 0)
         return reward
 
+    def truncate(self, rows: Tensor) -> None:
+        """End the rows ``rows`` (B,) bool as truncated: a backend gave up on them."""
+        self.truncated = self.truncated | (rows & ~self.done)
+        self.done = self.done | rows
+        self._masks = None
+
     def idle_undecided(self) -> Tensor:
         """(B,) bool: some arm can decide now. False with moves pending: the physics must run."""
         busy = self.zones()[0]
@@ -438,10 +444,11 @@ class HarvestSim:
         wait = action == self.m * n
         t0 = self.ops.copy(self.now)
         reward = self.step(w(wait, n, action % n), w(wait, self.actor, action // n))
-        rows = wait & ~self.done & (self.now == t0)
+        more = self.idle_undecided if self.open_ended else lambda: ~self.done  # pending: hold
+        rows = wait & more() & (self.now == t0)
         while bool(rows.any()):
             reward = reward + self.step(self.ops.full((self.B,), n, self.ops.long), rows=rows)
-            rows = rows & ~self.done & (self.now == t0)
+            rows = rows & more() & (self.now == t0)
         return reward
 
     # ------------------------------------------------------------------ checks (host side)

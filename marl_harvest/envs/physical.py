@@ -1,0 +1,137 @@
+"""The same episode with time kept by PyBullet instead of ``d / v + g``.
+
+:class:`PhysicsEpisode` is an :class:`~marl_harvest.envs.episode.Episode` whose simulator runs
+with ``open_ended=True``: a decision starts a move in the physics world and leaves it *pending*;
+once no arm can decide, the physics is stepped until the next move ends, and the simulator is
+told what happened (``HarvestSim.finish``: the measured end, or a rejection after a collision
+or a timeout). So the rules (who may act, masks, waits, zones) stay those of the simulator, and
+the observations, masks, agents and ``state()`` are exactly those of the analytic backend.
+
+Choices where the issue is silent:
+
+* ``safety_mask=True`` (default): arms may only choose what the analytic rule allows, so every
+  collision the physics detects is a disagreement between the rule and the physical arms
+  (their links have thickness; the rule's zones do not). ``safety_mask=False`` lets an arm take
+  any free target; only the physics then keeps arms apart.
+* A target whose move has failed ``max_failures`` times (default 3) ends the episode as
+  truncated (otherwise an arm could retry an unpickable apple for ever).
+* Rewards arrive when moves *end* (the physics is the only one who knows when): the step that
+  lets the physics run gets minus the makespan's growth; returns still sum to ``-makespan``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from marl_harvest.envs.episode import Episode
+from marl_harvest.problem import Instance
+from marl_harvest.scenario import Scenario
+from marl_harvest.sim import HarvestSim
+
+
+@dataclass
+class PhysicsRecord:
+    """What the physics reported during one episode, for tables and logs."""
+
+    moves: list = field(default_factory=list)  # every MoveResult, in order
+    collisions: int = 0  # moves rejected because the physics saw a contact
+    failed: int = 0  # every rejected move (collisions, timeouts)
+    physics_steps: int = 0
+
+    def reasons(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for mv in self.moves:
+            if mv.failed:
+                key = mv.reason.split(" with ")[0]
+                out[key] = out.get(key, 0) + 1
+        return out
+
+
+class PhysicsEpisode(Episode):
+    """An Episode advanced by a :class:`marl_harvest.physics.PhysicsWorld`."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        physics: object | None = None,
+        safety_mask: bool = True,
+        max_failures: int = 3,
+    ) -> None:
+        super().__init__(scenario)
+        from marl_harvest.physics import PhysicsConfig
+
+        self.config = physics if physics is not None else PhysicsConfig()
+        self.safety_mask = safety_mask
+        self.max_failures = max_failures
+        self.world = None
+        self.record = PhysicsRecord()
+
+    def _make_sim(self, instance: Instance) -> HarvestSim:
+        from marl_harvest.physics import PhysicsWorld
+
+        if self.world is not None:
+            self.world.close()
+        self.world = PhysicsWorld(instance, self.config, skeleton=instance.skeleton)
+        self.record = PhysicsRecord()
+        self._fails = np.zeros(instance.n_targets, dtype=np.int64)
+        return HarvestSim.from_instances([instance], backend="numpy", open_ended=True)
+
+    def _refresh(self) -> None:
+        super()._refresh()
+        if not self.safety_mask and not self.done:
+            sim = self.sim
+            busy = sim.zones()[0][0]
+            idle = ~busy & ~sim.waiting[0]
+            free = ~sim.claimed[0]
+            self.legal = idle[:, None] & free[None, :]
+            others = busy.any() | (idle.sum() > 1)
+            self.wait_ok = idle & (others | ~free.any())
+
+    def step(self, action: int, arm: int | None = None) -> float:
+        k = self.actor if arm is None else arm
+        r = super().step(action, arm)
+        if int(action) < self.n:
+            self.world.begin(k, int(action))
+        return r + self._run_physics()
+
+    def step_pair(self, action: int) -> float:
+        n = self.n
+        if int(action) < self.m * n:
+            k, j = divmod(int(action), n)
+            r = super().step_pair(action)
+            self.world.begin(k, j)
+        else:
+            r = super().step_pair(action)
+        return r + self._run_physics()
+
+    def _run_physics(self) -> float:
+        """Step the physics until some arm can decide (or the episode is over)."""
+        sim, total = self.sim, 0.0
+        while not bool(sim.done[0]) and not bool(sim.idle_undecided()[0]):
+            results = self.world.advance()
+            ends = np.full((1, self.m), np.inf)
+            failed = np.zeros((1, self.m), dtype=bool)
+            for mv in results:
+                ends[0, mv.arm] = mv.end
+                failed[0, mv.arm] = mv.failed
+                self.record.moves.append(mv)
+                if mv.failed:
+                    self.record.failed += 1
+                    self.record.collisions += mv.other_arm is not None
+                    self._fails[mv.target] += 1
+            total += float(sim.finish(ends, failed)[0])
+            if (self._fails >= self.max_failures).any():
+                sim.truncate(np.array([True]))
+        self.record.physics_steps = int(self.world.stats.get("physics_steps", 0))
+        self._refresh()
+        return total
+
+    def rgb(self) -> np.ndarray:
+        return self.world.render()
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
