@@ -74,8 +74,9 @@ class Episode:
     def _refresh(self) -> None:
         sim = self.sim
         legal, wait_ok = sim.masks()
-        self.legal = legal[0]  # (m, n) bool
-        self.wait_ok = wait_ok[0]  # (m,)
+        np_ = sim.ops.numpy  # the physics episode's simulator holds torch tensors
+        self.legal = np_(legal[0])  # (m, n) bool
+        self.wait_ok = np_(wait_ok[0])  # (m,)
         self._obs: np.ndarray | None = None
         self.actor = int(sim.actor[0])
         self.done = bool(sim.done[0])
@@ -86,7 +87,7 @@ class Episode:
     def obs(self) -> np.ndarray:
         """(m, obs_dim) float32, computed on first use after each decision."""
         if self._obs is None:
-            self._obs = self.sim.observations()[0].astype(np.float32)
+            self._obs = self.sim.ops.numpy(self.sim.observations()[0]).astype(np.float32)
         return self._obs
 
     def mask(self, arm: int) -> np.ndarray:
@@ -102,13 +103,16 @@ class Episode:
         a = int(action)
         if not (0 <= a <= self.n and (self.legal[k, a] if a < self.n else self.wait_ok[k])):
             raise ValueError(self.sim.explain(0, k, a).removeprefix("instance 0: "))
-        r = self.sim.step(np.array([a]), None if arm is None else np.array([k]))
+        f = self.sim.ops.asarray
+        r = self.sim.step(
+            f([a], self.sim.ops.long), None if arm is None else f([k], self.sim.ops.long)
+        )
         self._refresh()
         return float(r[0])
 
     def step_pair(self, action: int) -> float:
         """A single-policy action (already checked against ``sim.pair_mask()``)."""
-        r = self.sim.step_pair(np.array([int(action)]))
+        r = self.sim.step_pair(self.sim.ops.asarray([int(action)], self.sim.ops.long))
         self._refresh()
         return float(r[0])
 
@@ -130,7 +134,7 @@ class Episode:
         return terminated, truncated, info
 
     def state(self) -> np.ndarray:
-        return self.sim.state()[0].astype(np.float32)
+        return self.sim.ops.numpy(self.sim.state()[0]).astype(np.float32)
 
     def plan(self) -> Plan:
         return self.sim.plans()[0]

@@ -76,15 +76,16 @@ class PhysicsEpisode(Episode):
         self.world = PhysicsWorld(instance, self.config, skeleton=instance.skeleton)
         self.record = PhysicsRecord()
         self._fails = np.zeros(instance.n_targets, dtype=np.int64)
-        return HarvestSim.from_instances([instance], backend="numpy", open_ended=True)
+        # torch, so the batched decision rules (nearest neighbour, ...) can act on it directly.
+        return HarvestSim.from_instances([instance], backend="torch", open_ended=True)
 
     def _refresh(self) -> None:
         super()._refresh()
         if not self.safety_mask and not self.done:
-            sim = self.sim
-            busy = sim.zones()[0][0]
-            idle = ~busy & ~sim.waiting[0]
-            free = ~sim.claimed[0]
+            sim, np_ = self.sim, self.sim.ops.numpy
+            busy = np_(sim.zones()[0][0])
+            idle = ~busy & ~np_(sim.waiting[0])
+            free = ~np_(sim.claimed[0])
             self.legal = idle[:, None] & free[None, :]
             others = busy.any() | (idle.sum() > 1)
             self.wait_ok = idle & (others | ~free.any())
@@ -121,9 +122,10 @@ class PhysicsEpisode(Episode):
                     self.record.failed += 1
                     self.record.collisions += mv.other_arm is not None
                     self._fails[mv.target] += 1
-            total += float(sim.finish(ends, failed)[0])
+            f = sim.ops.asarray
+            total += float(sim.finish(f(ends), f(failed, sim.ops.bool))[0])
             if (self._fails >= self.max_failures).any():
-                sim.truncate(np.array([True]))
+                sim.truncate(f([True], sim.ops.bool))
         self.record.physics_steps = int(self.world.stats.get("physics_steps", 0))
         self._refresh()
         return total

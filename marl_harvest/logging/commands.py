@@ -1,6 +1,7 @@
 """``marl-harvest replay`` and ``marl-harvest simulate``: episode logs from the command line.
 
   marl-harvest simulate --scenario S --method M [--seed N] [--log [PATH]] [--plan-out FILE]
+                        [--backend pybullet [--gif OUT.gif] [--no-safety-mask]]
   marl-harvest replay LOG.mcap [--check] [--png OUT.png [--at T]]
 
 ``replay --check`` exits 0 when the log is a complete, valid episode, 1 when a check fails
@@ -41,6 +42,18 @@ def add_commands(subparsers: Any) -> None:
         help="write the episode as MCAP (no PATH: logs/<scenario>_<method>_s<seed>.mcap)",
     )
     s.add_argument("--plan-out", metavar="FILE", help="also write the plan (SPEC plans JSON)")
+    s.add_argument(
+        "--backend",
+        choices=["analytic", "pybullet"],
+        default="analytic",
+        help="pybullet: also play the episode with SCARA arms in PyBullet (closed loop)",
+    )
+    s.add_argument("--gif", metavar="OUT.gif", help="pybullet: an animation, a frame per decision")
+    s.add_argument(
+        "--no-safety-mask",
+        action="store_true",
+        help="pybullet: let arms take any free target; only the physics keeps them apart",
+    )
     s.set_defaults(func=cmd_simulate)
 
 
@@ -111,6 +124,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.plan_out:
         write_plans(args.plan_out, args.method, [played])
         print(f"wrote {args.plan_out}")
+    if args.backend == "pybullet":
+        _simulate_physics(args, scenario, inst, plan)
+    elif args.gif or args.no_safety_mask:
+        raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
     if args.log is not None:
         path = args.log or default_log_path(scenario.name, args.method, args.seed)
         t3 = time.perf_counter()
@@ -128,3 +145,57 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         t4 = time.perf_counter()
         print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * (t4 - t3):.1f} ms)")
     return 0 if not violations else 1
+
+
+def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: Any) -> None:
+    """Play the instance in PyBullet with the method's controller; print what happened."""
+    from marl_harvest.controllers import is_online
+    from marl_harvest.sim_to_physics import play_in_physics
+
+    frames: list | None = [] if args.gif else None
+    t0 = time.perf_counter()
+    ep = play_in_physics(
+        scenario,
+        inst,
+        args.method,
+        args.seed,
+        args.time_limit,
+        safety_mask=not args.no_safety_mask,
+        plan=plan,
+        frames=frames,
+    )
+    wall = time.perf_counter() - t0
+    n, decisions = inst.n_targets, ep.sim.decisions(0)
+    control = "closed loop" if is_online(args.method) else "following its plan's routes"
+    print(f"PyBullet ({control}, safety mask {'off' if args.no_safety_mask else 'on'}):")
+    ends = {mv.arm: mv.end for mv in ep.record.moves}
+    for k, route in enumerate(ep.plan().routes):
+        waits = sum(1 for arm, a, _ in decisions if arm == k and a == n)
+        fails = [mv for mv in ep.record.moves if mv.arm == k and mv.failed]
+        print(
+            f"  arm_{k}: {len(route)} picks, {waits} waits, {len(fails)} failed moves, "
+            f"done at {ends.get(k, 0.0):.3f} s"
+        )
+    physics_ms = float(ep.sim.makespan[0])
+    rec = ep.record
+    print(
+        f"makespan {physics_ms:.4f} s in PyBullet vs {plan.makespan:.4f} s analytic "
+        f"(ratio {physics_ms / plan.makespan:.3f}); {rec.collisions} collisions, {rec.failed} "
+        f"failed moves {rec.reasons() or ''}; {'TRUNCATED; ' if ep.truncated else ''}"
+        f"{wall:.1f} s wall ({physics_ms / wall:.0f}x real time)"
+    )
+    if frames is not None:
+        from PIL import Image
+
+        from marl_harvest.atomic import atomic_write
+
+        images = [Image.fromarray(f) for f in frames]
+        atomic_write(
+            args.gif,
+            lambda fh: images[0].save(
+                fh, format="GIF", save_all=True, append_images=images[1:], duration=200
+            ),
+            binary=True,
+        )
+        print(f"wrote {args.gif} ({len(images)} frames)")
+    ep.close()

@@ -1,0 +1,129 @@
+"""Closed-loop controllers: a method acting online, one decision at a time, in any episode.
+
+In the analytic simulation a method's plan *is* what happens. In physics, moves take their own
+time and can fail, so a method has to act on what it sees when an arm becomes idle:
+
+* a batched decision rule (``nearest_neighbour``, ``random``) is asked again at every decision,
+  on the episode's own simulator (the rule is written once, in ``marl_harvest.solvers``);
+* a multi-agent policy (``policy:PATH``, greedy) acts per arm from its observation and mask,
+  exactly as inside ``harvest_v0.env()``;
+* every other method (``ortools``, ``exact``, ``+ls``, sampled or single-policy decoding) plans
+  analytically first, and the :class:`RouteFollower` keeps each arm to its planned route.
+
+``controller_for(method, ...)`` picks the right one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from marl_harvest.envs.episode import Episode
+from marl_harvest.problem import Instance, Plan
+from marl_harvest.solvers import get_solver
+from marl_harvest.solvers.base import BatchedRuleSolver
+
+
+class RuleController:
+    """Asks a batched decision rule for the actor's action at every decision."""
+
+    def __init__(self, solver: BatchedRuleSolver, seed: int = 0) -> None:
+        self.solver = solver
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def act(self, ep: Episode) -> int:
+        if ep.sim.backend != "torch":
+            raise TypeError("decision rules act on a torch simulator")
+        return int(self.solver.decide(ep.sim, self.gen)[0])
+
+
+class PolicyController:
+    """A multi-agent policy deciding for the arm whose turn it is (greedy)."""
+
+    def __init__(self, path: str, n_targets: int) -> None:
+        from marl_harvest.policies import load_policy
+        from marl_harvest.policies.agent import PolicyAgent
+
+        self.agent = PolicyAgent(load_policy(path), n_targets)
+
+    def act(self, ep: Episode) -> int:
+        k = ep.actor
+        return self.agent.act({"observation": ep.obs[k], "action_mask": ep.mask(k)})
+
+
+class RouteFollower:
+    """Keeps each arm to its planned route, whatever the durations turn out to be.
+
+    The idle arm takes the first target of its route that is still free (a target whose move
+    failed is free again, so it is retried in its planned place) when that is legal; else it
+    WAITs; where WAIT is illegal too it takes the first legal target of its route, else its
+    nearest legal target.
+    """
+
+    def __init__(self, plan: Plan) -> None:
+        self.routes = [[p.target for p in r] for r in plan.routes]
+
+    def act(self, ep: Episode) -> int:
+        k, n = ep.actor, ep.n
+        mask = ep.mask(k)
+        free = ~ep.sim.ops.numpy(ep.sim.claimed[0])
+        todo = [j for j in self.routes[k] if free[j]]
+        if todo and mask[todo[0]]:
+            return todo[0]
+        if mask[n]:
+            return n
+        for j in todo:
+            if mask[j]:
+                return j
+        legal = np.flatnonzero(mask[:n])
+        pos = ep.sim.ops.numpy(ep.sim.pos[0, k])
+        return int(legal[np.argmin(np.linalg.norm(ep.instance.targets[legal] - pos, axis=1))])
+
+
+def is_online(method: str) -> bool:
+    """Whether ``method`` acts closed-loop (else it plans first and its routes are followed)."""
+    if method.startswith("policy:"):
+        return "+" not in method.removeprefix("policy:") and _formulation(method) == "multi"
+    return isinstance(get_solver(method), BatchedRuleSolver)
+
+
+def _formulation(method: str) -> str:
+    from marl_harvest.policies import load_policy
+
+    return load_policy(method.removeprefix("policy:")).cfg.formulation
+
+
+def controller_for(
+    method: str,
+    instance: Instance,
+    seed: int = 0,
+    time_limit: float | None = None,
+    plan: Plan | None = None,
+) -> RuleController | PolicyController | RouteFollower:
+    """The closed-loop controller of ``method`` for ``instance`` (see the module docstring).
+
+    ``plan``: the method's analytic plan, if already computed (route-following methods).
+    """
+    if is_online(method):
+        if method.startswith("policy:"):
+            return PolicyController(method.removeprefix("policy:"), instance.n_targets)
+        return RuleController(get_solver(method), seed)
+    if plan is None:
+        plan = get_solver(method, time_limit).solve([instance], seed=seed)[0]
+    return RouteFollower(plan)
+
+
+def run_episode(
+    ep: Episode, controller: RuleController | PolicyController | RouteFollower
+) -> Sequence[tuple[int, int, float]]:
+    """Play the episode to its end with ``controller``; return its decisions."""
+    limit = 64 * ep.sim.max_steps
+    for _ in range(limit):
+        if ep.done:
+            break
+        ep.step(controller.act(ep))
+    else:
+        raise RuntimeError(f"the episode did not end within {limit} decisions")
+    return ep.sim.decisions(0)

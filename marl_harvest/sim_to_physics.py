@@ -1,0 +1,250 @@
+"""The thesis's sim-to-physics experiment (its section 7.4.3), and the duration-model calibration.
+
+  marl-harvest physics-compare --scenario S [--count 20] [--seed 0] [--methods a,b,c]
+  marl-harvest calibrate --scenario S [--moves 200] [--seed 0] [--out FILE.toml]
+
+``physics-compare``: for each method, every instance is solved in the analytic model (its plan's
+makespan) and played in PyBullet by the method's closed-loop controller
+(:mod:`marl_harvest.controllers`): makespans in both, their ratio, the collisions the physics
+detected and the moves it rejected, as a Markdown table (and JSON beside it with ``--out``).
+
+``calibrate``: fit ``d / v + g`` to single-arm moves in PyBullet and write the calibrated
+scenario (the same scenario with the fitted velocity and grasp time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_harvest.atomic import atomic_write_text
+from marl_harvest.controllers import controller_for, is_online, run_episode
+from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.scenario import Scenario, load_scenario
+from marl_harvest.solvers import get_solver, is_valid_plan_method
+
+
+@dataclasses.dataclass
+class EpisodeOutcome:
+    """One instance played by one method, analytically and in physics."""
+
+    method: str
+    instance: int
+    analytic: float
+    physics: float
+    collisions: int
+    failed: int
+    picks: list[int]
+    waits: list[int]
+    truncated: bool
+    wall_s: float
+
+    @property
+    def ratio(self) -> float:
+        return self.physics / self.analytic
+
+
+def play_in_physics(
+    scenario: Scenario,
+    inst: Instance,
+    method: str,
+    seed: int = 0,
+    time_limit: float | None = None,
+    physics: Any = None,
+    safety_mask: bool = True,
+    plan=None,
+    frames: list | None = None,
+):
+    """Play ``inst`` with ``method``'s controller in PyBullet; return the finished episode.
+
+    ``frames``: if a list, one ``rgb_array`` image per decision is appended (for GIFs).
+    """
+    from marl_harvest.envs.physical import PhysicsEpisode
+
+    ep = PhysicsEpisode(scenario, physics, safety_mask)
+    ep.reset(instance=inst)
+    controller = controller_for(method, inst, seed, time_limit, plan)
+    if frames is None:
+        run_episode(ep, controller)
+    else:
+        frames.append(ep.rgb())
+        while not ep.done:
+            ep.step(controller.act(ep))
+            frames.append(ep.rgb())
+    return ep
+
+
+def compare(
+    scenario: Scenario,
+    methods: Sequence[str],
+    count: int = 20,
+    seed: int = 0,
+    time_limit: float | None = None,
+    physics: Any = None,
+    progress: bool = True,
+) -> list[EpisodeOutcome]:
+    """Every method on ``count`` instances (seed ``seed``), analytic and physical."""
+    from tqdm import tqdm
+
+    instances = scenario.generate(count, seed)
+    out = []
+    for method in methods:
+        solver = get_solver(method, time_limit)
+        if not is_valid_plan_method(solver):
+            raise HarvestError(f"method {method!r} ignores the collision rule: it cannot be played")
+        plans = solver.solve(instances, seed=seed)
+        for i, (inst, plan) in enumerate(
+            tqdm(list(zip(instances, plans, strict=True)), desc=method, disable=not progress)
+        ):
+            t0 = time.perf_counter()
+            ep = play_in_physics(scenario, inst, method, seed, time_limit, physics, plan=plan)
+            decs = ep.sim.decisions(0)
+            n = inst.n_targets
+            out.append(
+                EpisodeOutcome(
+                    method=method,
+                    instance=i,
+                    analytic=plan.makespan,
+                    physics=float(ep.sim.makespan[0]),
+                    collisions=ep.record.collisions,
+                    failed=ep.record.failed,
+                    picks=[len(r) for r in ep.plan().routes],
+                    waits=[
+                        sum(1 for k, a, _ in decs if k == arm and a == n) for arm in range(ep.m)
+                    ],
+                    truncated=ep.truncated,
+                    wall_s=time.perf_counter() - t0,
+                )
+            )
+            ep.close()
+    return out
+
+
+def format_compare(rows: Sequence[EpisodeOutcome]) -> str:
+    lines = [
+        "| method | control | analytic makespan | PyBullet makespan | ratio | collisions "
+        "| failed picks | truncated | wall / episode |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for method in dict.fromkeys(r.method for r in rows):
+        rs = [r for r in rows if r.method == method]
+        a, p = np.array([r.analytic for r in rs]), np.array([r.physics for r in rs])
+        ratio = np.array([r.ratio for r in rs])
+        control = "closed loop" if is_online(method) else "follows its plan"
+        lines.append(
+            f"| {method} | {control} | {a.mean():.3f} ± {a.std():.3f} | {p.mean():.3f} ± "
+            f"{p.std():.3f} | {ratio.mean():.3f} | {sum(r.collisions for r in rs)} | "
+            f"{sum(r.failed for r in rs)} | {sum(r.truncated for r in rs)} | "
+            f"{np.mean([r.wall_s for r in rs]):.2f} s |"
+        )
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- command line
+
+
+def add_commands(subparsers: Any) -> None:
+    c = subparsers.add_parser(
+        "physics-compare", help="makespans of methods analytically and in PyBullet (thesis 7.4.3)"
+    )
+    c.add_argument("--scenario", default="scenarios/tree_2arm.toml")
+    c.add_argument("--count", type=int, default=20, help="instances (default 20)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument(
+        "--methods",
+        default="nearest_neighbour,ortools,policy:policies/tree_2arm_multi.pt",
+        help="comma-separated methods; policy files that do not exist are skipped with a note",
+    )
+    c.add_argument("--time-limit", type=float, help="seconds per instance for ortools and +ls")
+    c.add_argument("--out", help="also write the rows as JSON here")
+    c.set_defaults(func=cmd_physics_compare)
+
+    k = subparsers.add_parser(
+        "calibrate", help="fit d / v + g to PyBullet moves; write the calibrated scenario"
+    )
+    k.add_argument("--scenario", default="scenarios/tree_2arm.toml")
+    k.add_argument("--moves", type=int, default=200, help="single-arm moves to time")
+    k.add_argument("--seed", type=int, default=0)
+    k.add_argument("--out", help="calibrated scenario TOML (default: print only)")
+    k.set_defaults(func=cmd_calibrate)
+
+
+def _methods(spec: str) -> list[str]:
+    out = []
+    for m in (s.strip() for s in spec.split(",") if s.strip()):
+        path = m.removeprefix("policy:").split("+")[0]
+        if m.startswith("policy:") and not Path(path).exists():
+            print(f"note: {path} does not exist; skipping {m}")
+            continue
+        out.append(m)
+    return out
+
+
+def cmd_physics_compare(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    methods = _methods(args.methods)
+    t0 = time.perf_counter()
+    rows = compare(scenario, methods, args.count, args.seed, args.time_limit)
+    print(
+        f"{scenario.name}: {args.count} instances (seed {args.seed}), PyBullet with the analytic "
+        f"rule as safety mask; {time.perf_counter() - t0:.0f} s"
+    )
+    print(format_compare(rows))
+    if args.out:
+        atomic_write_text(
+            args.out, json.dumps([dataclasses.asdict(r) for r in rows], indent=1) + "\n"
+        )
+        print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from marl_harvest.physics import PhysicsConfig, PhysicsWorld
+    from marl_harvest.physics.calibrate import calibrate
+
+    scenario = load_scenario(args.scenario)
+    inst = scenario.generate(1, args.seed)[0]
+    t0 = time.perf_counter()
+    cal = calibrate(
+        lambda: PhysicsWorld(inst, PhysicsConfig(), skeleton=inst.skeleton), args.moves, args.seed
+    )
+    print(
+        f"{scenario.name}: {args.moves} single-arm moves in PyBullet "
+        f"({time.perf_counter() - t0:.0f} s): duration = d / {cal.v:.4f} + {cal.g:.4f}  "
+        f"(R^2 {cal.r2:.4f}, mean abs error "
+        f"{cal.mae:.4f} s, mean rel error {100 * cal.mre:.2f} %); scenario has v = "
+        f"{scenario.velocity:g}, g = {scenario.grasp_time:g}"
+    )
+    if args.out:
+        write_calibrated_scenario(args.scenario, args.out, cal)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
+    """Copy the scenario TOML with velocity and grasp_time replaced by the fit."""
+    text = Path(src).read_text()
+    lines, done = [], set()
+    for line in text.splitlines():
+        key = line.split("=")[0].strip()
+        if key == "name":
+            line = f'name = "{Path(out).stem}"'
+        elif key in ("velocity", "grasp_time"):
+            line = f"{key} = {cal.v if key == 'velocity' else cal.g:.6g}"
+            done.add(key)
+        lines.append(line)
+    if done != {"velocity", "grasp_time"}:
+        raise HarvestError(f"{src}: needs explicit velocity and grasp_time lines to calibrate")
+    head = (
+        f"# Calibrated against PyBullet by `marl-harvest calibrate --scenario {src} --out {out}`:"
+        f"\n# d / v + g fit to timed single-arm moves, R^2 {cal.r2:.4f}, mean abs error "
+        f"{cal.mae:.4f} s.\n"
+    )
+    atomic_write_text(out, head + "\n".join(lines) + "\n")
