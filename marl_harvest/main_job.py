@@ -1,0 +1,145 @@
+"""``marl-harvest run``: the main job, start to end, on one seeded apple tree.
+
+1. generate an apple tree (``scenarios/tree_2arm.toml``, seed 0 by default);
+2. plan it with the shipped 2-arm multi-agent policy (best of sampled rollouts with the eight
+   symmetries), and with ``nearest_neighbour`` and ``ortools`` for comparison; every plan is
+   checked by the independent validator;
+3. say what the second arm buys: the same apples with one arm (``ortools``, which is a plain
+   open TSP there, so OR-Tools is at its best);
+4. play the chosen plan in PyBullet (the policy acting closed loop when it is the greedy one,
+   else its routes followed) and report the physical makespan and collisions;
+5. write the episode as an MCAP log under ``logs/`` for Foxglove, and print the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
+from marl_harvest.scenario import load_scenario
+from marl_harvest.solvers import get_solver
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SCENARIO = ROOT / "scenarios" / "tree_2arm.toml"
+DEFAULT_POLICY = ROOT / "policies" / "tree_2arm_multi.pt"
+
+
+def _rel(p: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(Path.cwd()))
+    except ValueError:
+        return str(p)
+
+
+def add_command(subparsers: Any) -> None:
+    r = subparsers.add_parser(
+        "run", help="the main job: plan a seeded apple tree, compare, simulate, log, report"
+    )
+    r.add_argument("--scenario", default=_rel(DEFAULT_SCENARIO), help="scenario TOML")
+    r.add_argument("--seed", type=int, default=0, help="seed of the tree and the methods")
+    r.add_argument(
+        "--policy",
+        default=_rel(DEFAULT_POLICY),
+        help="trained multi-agent policy (.pt) for the scenario's arm count",
+    )
+    r.add_argument("--samples", type=int, default=32, help="policy rollouts per symmetry")
+    r.add_argument("--time-limit", type=float, default=1.0, help="seconds for ortools")
+    r.add_argument(
+        "--backend",
+        choices=["pybullet", "analytic"],
+        default="pybullet",
+        help="where to play the chosen plan (default pybullet)",
+    )
+    r.add_argument("--log", default=None, help="MCAP path (default logs/run_<scenario>_s<seed>)")
+    r.add_argument("--out-dir", default="logs/run", help="where the plans go")
+    r.set_defaults(func=cmd_run)
+
+
+def _one_arm(inst: Instance) -> Instance:
+    """The same apples for a single arm, its home at the middle of the arms' homes."""
+    home = inst.homes.mean(0, keepdims=True)
+    return dataclasses.replace(inst, homes=home)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    t_start = time.perf_counter()
+    scenario = load_scenario(args.scenario)
+    inst = scenario.generate(1, args.seed)[0]
+    print(
+        f"{scenario.name}, seed {args.seed}: {inst.n_targets} apples, {inst.n_arms} arms, "
+        f"v = {inst.velocity:g} m/s, g = {inst.grasp_time:g} s"
+    )
+    methods = []
+    if Path(args.policy).exists():
+        methods.append(f"policy:{args.policy}+s{args.samples}+aug")
+    else:
+        print(f"note: {args.policy} does not exist; planning with nearest_neighbour+ls instead")
+        methods.append("nearest_neighbour+ls")
+    methods += ["nearest_neighbour", "ortools"]
+    plans: dict[str, Plan] = {}
+    print("\n| method | makespan | valid | solve time |\n|---|---|---|---|")
+    for m in methods:
+        plan = get_solver(m, args.time_limit).solve([inst], seed=args.seed)[0]
+        bad = validate(inst, plan)
+        plans[m] = plan
+        print(
+            f"| {m} | {plan.makespan:.3f} s | {'yes' if not bad else f'NO ({len(bad)})'} | "
+            f"{1e3 * plan.solve_time_s:.0f} ms |"
+        )
+        if bad:
+            raise HarvestError(f"method {m} made an invalid plan: {bad[0]}")
+    chosen = methods[0]
+    plan = plans[chosen]
+    out = Path(args.out_dir)
+    write_plans(out / "plan.json", chosen, [plan])
+    others = {m: p.makespan for m, p in plans.items() if m != chosen}
+    best_other = min(others, key=others.get)
+    gain = 100 * (1 - plan.makespan / others[best_other])
+    print(f"\nchosen: {chosen}, {gain:+.1f} % against the better baseline ({best_other})")
+    for k, route in enumerate(plan.routes):
+        print(f"  arm_{k}: {len(route)} picks: {' '.join(str(p.target) for p in route)}")
+
+    single = get_solver("ortools", args.time_limit).solve([_one_arm(inst)], seed=args.seed)[0]
+    improvement = 100 * (single.makespan / plan.makespan - 1)
+    print(
+        f"one arm alone (ortools): {single.makespan:.3f} s, so {inst.n_arms} arms are "
+        f"{improvement:.1f} % faster (ideal {100 * (inst.n_arms - 1)} %)"
+    )
+
+    if args.backend == "pybullet":
+        from marl_harvest.sim_to_physics import play_in_physics
+
+        t0 = time.perf_counter()
+        ep = play_in_physics(scenario, inst, chosen, args.seed, args.time_limit, plan=plan)
+        phys = float(ep.sim.makespan[0])
+        print(
+            f"PyBullet: makespan {phys:.3f} s ({phys / plan.makespan:.3f} x analytic), "
+            f"{ep.record.collisions} collisions, {ep.record.failed} failed moves, picks per arm "
+            f"{[len(r) for r in ep.plan().routes]}, {time.perf_counter() - t0:.1f} s wall"
+        )
+        ep.close()
+
+    from marl_harvest.logging.recorder import decisions_from_plan, record_episode
+
+    log = Path(args.log) if args.log else Path("logs") / f"run_{scenario.name}_s{args.seed}.mcap"
+    record_episode(
+        log,
+        inst,
+        decisions_from_plan(inst, plan),
+        method=chosen,
+        seed=args.seed,
+        scenario=scenario.name,
+        plan=plan,
+        plan_path=out / "plan.json",
+        makespan=plan.makespan,
+    )
+    print(
+        f"log: {log} ({log.stat().st_size / 1024:.0f} KiB; open it in Foxglove with "
+        f"docs/foxglove_layout.json); plan: {out / 'plan.json'}"
+    )
+    print(f"done in {time.perf_counter() - t_start:.1f} s")
+    return 0
