@@ -9,10 +9,13 @@ the observations, masks, agents and ``state()`` are exactly those of the analyti
 
 Choices where the issue is silent:
 
-* ``safety_mask=True`` (default): arms may only choose what the analytic rule allows, so every
-  collision the physics detects is a disagreement between the rule and the physical arms
-  (their links have thickness; the rule's zones do not). ``safety_mask=False`` lets an arm take
-  any free target; only the physics then keeps arms apart.
+* ``safety_mask=True`` (default): arms may only choose what the analytic rule allows, with the
+  margin raised to ``PhysicsConfig.rule_margin`` (0.06 m): SPEC's zones are heights without
+  thickness, the links are 0.04 m thick, and with margin 0 the rule lets arms pass within a
+  few centimetres of each other. Every collision the physics still detects is a disagreement
+  between the rule and the physical arms; ``PhysicsConfig(rule_margin=0)`` shows how often
+  that happens with SPEC's own margin. ``safety_mask=False`` lets an arm take any free
+  target; only the physics then keeps arms apart.
 * A target whose move has failed ``max_failures`` times (default 3) ends the episode as
   truncated (otherwise an arm could retry an unpickable apple for ever).
 * Rewards arrive when moves *end* (the physics is the only one who knows when): the step that
@@ -21,6 +24,7 @@ Choices where the issue is silent:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,7 +64,7 @@ class PhysicsEpisode(Episode):
         max_failures: int = 3,
     ) -> None:
         super().__init__(scenario)
-        from marl_harvest.physics import PhysicsConfig
+        from marl_harvest.physics.world import PhysicsConfig
 
         self.config = physics if physics is not None else PhysicsConfig()
         self.safety_mask = safety_mask
@@ -69,15 +73,17 @@ class PhysicsEpisode(Episode):
         self.record = PhysicsRecord()
 
     def _make_sim(self, instance: Instance) -> HarvestSim:
-        from marl_harvest.physics import PhysicsWorld
+        from marl_harvest.physics.world import PhysicsWorld
 
         if self.world is not None:
             self.world.close()
         self.world = PhysicsWorld(instance, self.config, skeleton=instance.skeleton)
         self.record = PhysicsRecord()
         self._fails = np.zeros(instance.n_targets, dtype=np.int64)
+        margin = self.config.rule_margin if self.safety_mask else 0.0
+        rules = dataclasses.replace(instance, margin=max(instance.margin, margin))
         # torch, so the batched decision rules (nearest neighbour, ...) can act on it directly.
-        return HarvestSim.from_instances([instance], backend="torch", open_ended=True)
+        return HarvestSim.from_instances([rules], backend="torch", open_ended=True)
 
     def _refresh(self) -> None:
         super()._refresh()

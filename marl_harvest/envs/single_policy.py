@@ -68,7 +68,8 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
 
     def action_masks(self) -> np.ndarray:
         """(m * n + 1,) bool: legal pairs, then WAIT."""
-        return self._episode.sim.pair_mask()[0]
+        sim = self._episode.sim
+        return sim.ops.numpy(sim.pair_mask()[0])
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
