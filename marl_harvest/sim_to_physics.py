@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_harvest.atomic import atomic_write_text
+from marl_harvest.atomic import atomic_text
 from marl_harvest.controllers import controller_for, is_online, run_episode
 from marl_harvest.problem import HarvestError, Instance
 from marl_harvest.scenario import Scenario, load_scenario
@@ -163,6 +163,12 @@ def add_commands(subparsers: Any) -> None:
         help="comma-separated methods; policy files that do not exist are skipped with a note",
     )
     c.add_argument("--time-limit", type=float, help="seconds per instance for ortools and +ls")
+    c.add_argument(
+        "--rule-margin",
+        type=float,
+        help="margin of the safety mask in physics (default PhysicsConfig.rule_margin, 0.06 m; "
+        "0 keeps SPEC's zones, and the collisions count where the rule and the arms disagree)",
+    )
     c.add_argument("--out", help="also write the rows as JSON here")
     c.set_defaults(func=cmd_physics_compare)
 
@@ -191,14 +197,19 @@ def cmd_physics_compare(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     methods = _methods(args.methods)
     t0 = time.perf_counter()
-    rows = compare(scenario, methods, args.count, args.seed, args.time_limit)
+    from marl_harvest.physics.world import PhysicsConfig
+
+    config = PhysicsConfig()
+    if args.rule_margin is not None:
+        config = dataclasses.replace(config, rule_margin=args.rule_margin)
+    rows = compare(scenario, methods, args.count, args.seed, args.time_limit, config)
     print(
         f"{scenario.name}: {args.count} instances (seed {args.seed}), PyBullet with the analytic "
-        f"rule as safety mask; {time.perf_counter() - t0:.0f} s"
+        f"rule as safety mask (margin {config.rule_margin:g} m); {time.perf_counter() - t0:.0f} s"
     )
     print(format_compare(rows))
     if args.out:
-        atomic_write_text(
+        atomic_text(
             args.out, json.dumps([dataclasses.asdict(r) for r in rows], indent=1) + "\n"
         )
         print(f"wrote {args.out}")
@@ -206,8 +217,8 @@ def cmd_physics_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from marl_harvest.physics import PhysicsConfig, PhysicsWorld
     from marl_harvest.physics.calibrate import calibrate
+    from marl_harvest.physics.world import PhysicsConfig, PhysicsWorld
 
     scenario = load_scenario(args.scenario)
     inst = scenario.generate(1, args.seed)[0]
@@ -217,7 +228,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     )
     print(
         f"{scenario.name}: {args.moves} single-arm moves in PyBullet "
-        f"({time.perf_counter() - t0:.0f} s): duration = d / {cal.v:.4f} + {cal.g:.4f}  "
+        f"({time.perf_counter() - t0:.0f} s): duration = d / {cal.velocity:.4f} + "
+        f"{cal.grasp_time:.4f}  "
         f"(R^2 {cal.r2:.4f}, mean abs error "
         f"{cal.mae:.4f} s, mean rel error {100 * cal.mre:.2f} %); scenario has v = "
         f"{scenario.velocity:g}, g = {scenario.grasp_time:g}"
@@ -229,7 +241,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
-    """Copy the scenario TOML with velocity and grasp_time replaced by the fit."""
+    """Copy the scenario TOML with velocity and grasp_time replaced by the fit, and the margin
+    raised to the physics' ``rule_margin`` (so plans made on it keep the links apart)."""
+    from marl_harvest.physics.world import PhysicsConfig
+
+    rule_margin = PhysicsConfig().rule_margin
     text = Path(src).read_text()
     lines, done = [], set()
     for line in text.splitlines():
@@ -237,14 +253,17 @@ def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
         if key == "name":
             line = f'name = "{Path(out).stem}"'
         elif key in ("velocity", "grasp_time"):
-            line = f"{key} = {cal.v if key == 'velocity' else cal.g:.6g}"
+            line = f"{key} = {cal.velocity if key == 'velocity' else cal.grasp_time:.6g}"
+            done.add(key)
+        elif key == "margin":
+            line = f"margin = {max(float(line.split('=')[1]), rule_margin):g}"
             done.add(key)
         lines.append(line)
-    if done != {"velocity", "grasp_time"}:
-        raise HarvestError(f"{src}: needs explicit velocity and grasp_time lines to calibrate")
+    if done != {"velocity", "grasp_time", "margin"}:
+        raise HarvestError(f"{src}: needs velocity, grasp_time and margin lines to calibrate")
     head = (
         f"# Calibrated against PyBullet by `marl-harvest calibrate --scenario {src} --out {out}`:"
         f"\n# d / v + g fit to timed single-arm moves, R^2 {cal.r2:.4f}, mean abs error "
-        f"{cal.mae:.4f} s.\n"
+        f"{cal.mae:.4f} s; margin raised to the physics' rule_margin ({rule_margin:g} m).\n"
     )
-    atomic_write_text(out, head + "\n".join(lines) + "\n")
+    atomic_text(out, head + "\n".join(lines) + "\n")

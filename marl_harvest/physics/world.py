@@ -289,13 +289,12 @@ class PhysicsWorld:
                     angularDamping=0.0,
                     physicsClientId=c,
                 )
-        for a in range(m):  # contacts are the world's to judge, not the solver's
-            for b in range(a + 1, m):
-                for la in range(-1, len(names)):
-                    for lb in range(-1, len(names)):
-                        pb.setCollisionFilterPair(
-                            self.bodies[a], self.bodies[b], la, lb, 0, physicsClientId=c
-                        )
+        # Contacts are the world's to judge, not the solver's: no link takes part in the
+        # dynamics' collision detection at all (group and mask 0), which also spares the
+        # broadphase every step; getClosestPoints still measures the shapes.
+        for b in self.bodies:
+            for link in range(-1, len(names)):
+                pb.setCollisionFilterGroupMask(b, link, 0, 0, physicsClientId=c)
         # Vertical half-thickness of an arm's collision shapes, for the pair pre-filter.
         half = max(robot.carriage_size / 2.0, robot.link_radius)
         self._z_skip = 2.0 * half + self.margin + Z_SLACK
