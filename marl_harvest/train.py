@@ -47,7 +47,7 @@ from tqdm import tqdm
 
 from marl_harvest.atomic import atomic_text, atomic_torch_save
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
-from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, save_policy
+from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.problem import HarvestError, read_instances
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
@@ -95,6 +95,7 @@ class TrainConfig:
     threads: int = 0  # torch intra-op threads (0: leave torch's default)
     out: str = "logs/train/run"
     resume: str = ""  # a run folder to continue from its last.pt
+    init: str = ""  # start from this policy file's weights (fine-tuning; same architecture)
 
     def __post_init__(self) -> None:
         allowed = {
@@ -202,6 +203,14 @@ def train(cfg: TrainConfig) -> dict:
     data_rng = np.random.default_rng([cfg.seed, rank])  # instance draws, per rank
     sample_gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
     start_update, best_val, metrics, wall_before = 0, math.inf, [], 0.0
+    if cfg.init and not cfg.resume:
+        src = load_policy(cfg.init)
+        if asdict(src.cfg) != asdict(pcfg):
+            diff = {
+                k: (v, asdict(pcfg)[k]) for k, v in asdict(src.cfg).items() if v != asdict(pcfg)[k]
+            }
+            raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
+        policy.load_state_dict(src.state_dict())
     if cfg.resume:
         ck = torch.load(Path(cfg.resume) / "last.pt", map_location=device, weights_only=False)
         policy.load_state_dict(ck["model"])

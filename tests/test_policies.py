@@ -17,7 +17,7 @@ from marl_harvest.cli import main
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.agent import PolicyAgent
 from marl_harvest.policies.decoding import rollout, solve, transform
-from marl_harvest.problem import read_instances, validate, write_instances
+from marl_harvest.problem import HarvestError, read_instances, validate, write_instances
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.train import TrainConfig, train
@@ -196,3 +196,19 @@ def test_publish_writes_policy_and_model_card(tmp_path):
     assert "nearest neighbour" in (tmp_path / "pol" / "tiny.md").read_text()
     torch.load(tmp_path / "pol" / "tiny.pt", weights_only=True)
     assert main(["publish", str(tmp_path), "--name", "x"]) == 2
+
+
+def test_init_fine_tunes_from_a_policy_file_and_refuses_another_architecture(tmp_path):
+    first = _small(tmp_path, "a", updates=2)
+    train(first)
+    src = tmp_path / "a" / "policy.pt"
+    save_policy(src, load_policy(tmp_path / "a" / "best.pt"))
+    tuned = _small(tmp_path, "b", updates=1, lr=0.0, init=str(src))
+    train(tuned)
+    a = load_policy(src)
+    b = load_policy(src)
+    b.load_state_dict(torch.load(tmp_path / "b" / "last.pt", weights_only=False)["model"])
+    for k, v in a.state_dict().items():
+        assert torch.equal(v, b.state_dict()[k]), k  # lr 0: still the weights it started from
+    with pytest.raises(HarvestError, match="architecture differs"):
+        train(_small(tmp_path, "c", updates=1, init=str(src), embed_dim=16))
