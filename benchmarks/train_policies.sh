@@ -2,7 +2,8 @@
 # Train and publish the shipped policies that issue 8 asks for, two runs at a time (one torch
 # thread each) on this 2-core machine. Each run is capped by wall time; a run that is cut off
 # can be continued with `marl-harvest train --resume logs/train/NAME/last.pt`.
-# Usage: benchmarks/train_policies.sh [A|B]   (one queue; run both in parallel)
+# Usage: benchmarks/train_policies.sh [A|B|C]   (A and B in parallel; C, the tree fine-tunes, once
+# the cube20_2arm policies exist). C overwrites the from-scratch tree policies of A and B when run.
 set -euo pipefail
 train() {  # NAME SCENARIO MINUTES [extra train flags...]
   local name=$1 scen=$2 minutes=$3; shift 3
@@ -24,5 +25,17 @@ case "${1:-A}" in
     train cube20_1arm_single cube20_1arm 15 --formulation single
     train cube10_1arm_single cube10_1arm 10 --formulation single
     train cube20_4arm_multi cube20_4arm 25 --share-decoders
+    ;;
+  C)  # the tree, starting from the cube20 policies (the cube-trained ones already beat the
+      # from-scratch tree runs on trees: 35 minutes is only ~150 updates at 30 apples)
+    for f in multi single; do  # keep the from-scratch runs as tree_2arm_${f}_scratch
+      if [ -d "logs/train/tree_2arm_$f" ] && [ ! -d "logs/train/tree_2arm_${f}_scratch" ]; then
+        mv "logs/train/tree_2arm_$f" "logs/train/tree_2arm_${f}_scratch"
+        marl-harvest publish "logs/train/tree_2arm_${f}_scratch" --name "tree_2arm_${f}_scratch"
+      fi
+    done
+    train tree_2arm_multi tree_2arm 20 --init policies/cube20_2arm_multi.pt &
+    train tree_2arm_single tree_2arm 20 --formulation single --init policies/cube20_2arm_single.pt &
+    wait
     ;;
 esac
