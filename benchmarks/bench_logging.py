@@ -2,10 +2,18 @@
 
     python benchmarks/bench_logging.py [--repeats 7] [--compare]
 
-Episode: ``scenarios/tree_2arm.toml`` (30 apples, 2 arms), seed 0, ``nearest_neighbour``.
-Compute = solving (the method) + simulating (``follow_plans`` on a numpy HarvestSim, which
-yields the decision log with its waits); write = ``record_episode`` of that log. Medians of
-``--repeats`` warm runs (after one untimed warm-up), single thread.
+Three episodes of ``scenarios/tree_2arm.toml`` (30 apples, 2 arms), seed 0:
+
+* ``nearest_neighbour``, analytic: compute = solving + simulating (``follow_plans`` on a numpy
+  HarvestSim, which yields the decision log with its waits); write = ``record_episode``;
+* the policy ``policies/cube20_2arm_multi.pt+s32+aug``, analytic: compute = its planning (32
+  samples x 8 augmentations) + simulating; write = ``record_episode``;
+* ``nearest_neighbour`` in PyBullet (closed loop, ``play_in_physics``): compute = planning +
+  physics; write = ``record_physics_episode`` of the finished episode.
+
+Medians of ``--repeats`` warm runs (after one untimed warm-up), single thread, both as wall
+time and as CPU time of this process (``time.process_time``: on a machine shared with other
+work, the wall time of a few milliseconds mostly measures the others).
 
 ``--compare`` also writes one synthetic stream shaped like that episode (30 Hz /tf with 10
 frames, 2 JSON status topics, 61 full scene updates, 150 log lines over 25 s) with the two
@@ -24,18 +32,21 @@ import statistics
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from marl_harvest.logging import record_episode
+from marl_harvest.logging import record_episode, record_physics_episode
 from marl_harvest.logging.recorder import Recorder
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver
 
 ROOT = Path(__file__).resolve().parents[1]
+TREE = ROOT / "scenarios" / "tree_2arm.toml"
+POLICY = "policy:policies/cube20_2arm_multi.pt+s32+aug"
 
 
 def _status(t: float, i: int) -> bytes:
@@ -44,42 +55,91 @@ def _status(t: float, i: int) -> bytes:
     return json.dumps(d).encode()
 
 
-def bench_episode(repeats: int, folder: Path) -> dict[str, float]:
-    inst = load_scenario(ROOT / "scenarios" / "tree_2arm.toml").generate(1, 0)[0]
-    solver = get_solver("nearest_neighbour")
-    rows = []
+@dataclass
+class Row:
+    """One episode's medians: compute and write, wall and CPU (s), and the file."""
+
+    name: str
+    compute_wall: float
+    compute_cpu: float
+    write_wall: float
+    write_cpu: float
+    makespan: float
+    size_kib: float
+
+
+class _Clock:
+    """Wall and process CPU time since the last ``lap``."""
+
+    def __init__(self) -> None:
+        self.w, self.c = time.perf_counter(), time.process_time()
+
+    def lap(self) -> tuple[float, float]:
+        w, c = time.perf_counter(), time.process_time()
+        out = (w - self.w, c - self.c)
+        self.w, self.c = w, c
+        return out
+
+
+def _median_row(
+    name: str, runs: list[tuple[float, float, float, float]], ms: float, path: Path
+) -> Row:
+    cw, cc, ww, wc = (statistics.median(c) for c in zip(*runs, strict=True))
+    return Row(name, cw, cc, ww, wc, ms, path.stat().st_size / 1024)
+
+
+def bench_analytic(method: str, repeats: int, folder: Path) -> Row:
+    inst = load_scenario(TREE).generate(1, 0)[0]
+    solver = get_solver(method)
+    runs = []
+    path = folder / "analytic.mcap"
     for i in range(repeats + 1):
-        t0 = time.perf_counter()
+        clock = _Clock()
         plan = solver.solve([inst], seed=0)[0]
-        t1 = time.perf_counter()
         sim = HarvestSim.from_instances([inst], backend="numpy")
         follow_plans(sim, [plan])
         decisions = sim.decisions(0)
-        t2 = time.perf_counter()
-        path = folder / "tree_2arm_nearest_neighbour_s0.mcap"
+        compute = clock.lap()
         record_episode(
             path,
             inst,
             decisions,
-            method="nearest_neighbour",
+            method=method,
             seed=0,
             scenario="tree_2arm",
             plan=plan,
             makespan=plan.makespan,
         )
-        t3 = time.perf_counter()
+        write = clock.lap()
         if i:  # the first run warms caches (torch kernels, imports)
-            rows.append((t1 - t0, t2 - t1, t3 - t2))
-    solve, simulate, write = (statistics.median(c) for c in zip(*rows, strict=True))
-    return {
-        "solve_ms": 1e3 * solve,
-        "simulate_ms": 1e3 * simulate,
-        "write_ms": 1e3 * write,
-        "write_over_compute": write / (solve + simulate),
-        "makespan_s": plan.makespan,
-        "write_over_sim_duration": write / plan.makespan,
-        "size_kib": path.stat().st_size / 1024,
-    }
+            runs.append((*compute, *write))
+    return _median_row(
+        f"{method.removeprefix('policy:policies/')}, analytic", runs, plan.makespan, path
+    )
+
+
+def bench_physics(repeats: int, folder: Path) -> Row:
+    from marl_harvest.sim_to_physics import play_in_physics
+
+    scenario = load_scenario(TREE)
+    inst = scenario.generate(1, 0)[0]
+    solver = get_solver("nearest_neighbour")
+    runs = []
+    path = folder / "pybullet.mcap"
+    for i in range(repeats + 1):
+        clock = _Clock()
+        plan = solver.solve([inst], seed=0)[0]
+        ep = play_in_physics(scenario, inst, "nearest_neighbour", 0, plan=plan)
+        compute = clock.lap()
+        try:
+            record_physics_episode(path, ep, method="nearest_neighbour", seed=0)
+            write = clock.lap()
+            makespan = float(ep.sim.makespan[0])
+        finally:
+            ep.close()
+        if i:
+            runs.append((*compute, *write))
+    return _median_row("nearest_neighbour, PyBullet", runs, makespan, path)
 
 
 # --------------------------------------------------------------------------- --compare
@@ -282,18 +342,24 @@ def main() -> None:
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        r = bench_episode(args.repeats, folder)
-        print(f"tree_2arm, seed 0, nearest_neighbour (median of {args.repeats}, 1 thread):")
+        rows = [
+            bench_analytic("nearest_neighbour", args.repeats, folder),
+            bench_analytic(POLICY, args.repeats, folder),
+            bench_physics(args.repeats, folder),
+        ]
+        print(f"tree_2arm, seed 0 (medians of {args.repeats}, 1 thread); wall / CPU ms:")
         print(
-            f"  solve {r['solve_ms']:.2f} ms + simulate {r['simulate_ms']:.2f} ms = compute "
-            f"{r['solve_ms'] + r['simulate_ms']:.2f} ms"
+            f"  {'episode':<40} {'compute':>15} {'write':>13} {'write/compute':>15} "
+            f"{'file':>9} {'makespan':>9}"
         )
-        print(
-            f"  write {r['write_ms']:.2f} ms = {100 * r['write_over_compute']:.0f}% of compute, "
-            f"{100 * r['write_over_sim_duration']:.3f}% of the simulated "
-            f"{r['makespan_s']:.2f} s"
-        )
-        print(f"  file {r['size_kib']:.1f} KiB")
+        for r in rows:
+            print(
+                f"  {r.name:<40} {1e3 * r.compute_wall:7.1f} /{1e3 * r.compute_cpu:6.1f} "
+                f"{1e3 * r.write_wall:5.1f} /{1e3 * r.write_cpu:5.1f} "
+                f"{100 * r.write_wall / r.compute_wall:6.1f}% /"
+                f"{100 * r.write_cpu / r.compute_cpu:5.1f}% "
+                f"{r.size_kib:5.1f} KiB {r.makespan:7.2f} s"
+            )
         if args.compare:
             print(f"synthetic 25 s, 2-arm stream (median of {args.repeats}):")
             for name, ms, kib in compare(args.repeats, folder):

@@ -1,7 +1,9 @@
-"""MCAP episode logs (issue #6): round trip, crash safety, replay --check, simulate, env wrapper."""
+"""MCAP episode logs (issue #6): round trip, crash safety, replay --check, simulate, env wrapper,
+and PyBullet episodes (measured times, failed moves, the physics geometry)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -12,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove import messages as fm
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -22,22 +25,28 @@ from mcap.reader import make_reader
 from marl_harvest import harvest_v0
 from marl_harvest.cli import main
 from marl_harvest.logging import (
+    MeasuredMove,
     RecordEpisode,
     Recorder,
     check_log,
     decisions_from_plan,
     episode_of,
+    physics_decisions,
     read_log,
     record_env_episode,
     record_episode,
+    record_physics_episode,
     record_plan,
+    replay,
+    wire,
 )
 from marl_harvest.logging import kinematics as kin
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.layout import foxglove_layout
-from marl_harvest.logging.render import world_positions
-from marl_harvest.problem import Instance, Pick, Plan, validate
-from marl_harvest.scenario import load_scenario
+from marl_harvest.logging.render import transforms_at, world_positions
+from marl_harvest.physics.world import PhysicsConfig
+from marl_harvest.problem import HarvestError, Instance, Pick, Plan, validate
+from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver
 
@@ -91,19 +100,38 @@ def _read_all(path: Path) -> list[tuple[str, str, int, int, object]]:
     return out
 
 
+def _expected_gripper(inst: Instance, plan: Plan, k: int, t: float) -> np.ndarray:
+    """Where arm k's gripper is drawn at ``t``: a straight line at speed v, then still."""
+    p = inst.homes[k]
+    for pick in plan.routes[k]:
+        q = inst.targets[pick.target]
+        arrive = pick.start + np.linalg.norm(q - p) / inst.velocity
+        if t <= pick.start:
+            return p
+        if t < arrive:
+            return p + (q - p) * (t - pick.start) / (arrive - pick.start)
+        p = q
+    return p
+
+
 def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     path, inst, plan, decisions = tree_log
     msgs = _read_all(path)
     counts = Counter(m[0] for m in msgs)
     ms = plan.makespan
     ticks = math.floor(ms * tp.RATE_HZ + 1e-9) + 1
-    assert counts[tp.TF] == ticks + int((ticks - 1) / tp.RATE_HZ < ms)  # + a tick at the end
+    # /tf: far fewer messages than 30 Hz ticks (a still arm sends nothing), but a keyframe of
+    # every frame each second and at the end.
+    full = [m[2] for m in msgs if m[0] == tp.TF and len(m[4].transforms) == 5 * inst.n_arms]
+    seconds = [tp.START_NS + round(s * 1e9) for s in range(math.floor(ms) + 1)]
+    assert set(seconds) <= set(full) and full[-1] == tp.START_NS + round(ms * 1e9)
+    assert len(seconds) + 1 < counts[tp.TF] < ticks / 2
     assert counts[tp.INSTANCE] == 1 and counts[tp.EPISODE] == 2
     waits = sum(1 for _, a, _ in decisions if a == inst.n_targets)
     # episode start/done, one decide per decision, wait per WAIT, start/grasp/done per apple
     assert counts[tp.EVENTS] == 2 + len(decisions) + waits + 3 * inst.n_targets
-    for k in range(inst.n_arms):
-        assert counts[tp.status_topic(k)] > counts[tp.TF]
+    for k in range(inst.n_arms):  # at every event of the arm and every keyframe, not per tick
+        assert len(seconds) + 3 * len(plan.routes[k]) <= counts[tp.status_topic(k)] < ticks / 2
     assert 2 <= counts[tp.SCENE] <= 2 * inst.n_targets + 1
     assert Path(path).stat().st_size < 5 * 2**20
 
@@ -122,26 +150,39 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
                 )
     final = [m[4] for m in msgs if m[0] == tp.EPISODE][-1]
     assert final["status"] == "complete" and final["makespan"] == ms
+    assert final["backend"] == "analytic"
     rebuilt = Plan(routes=routes, makespan=final["makespan"])
     assert rebuilt.routes == plan.routes
     assert validate(inst, rebuilt) == []
     assert episode_of(read_log(path)).plan().routes == plan.routes
 
-    # /tf: every gripper is at its carriage's height and within reach; at the end each stands at
-    # its last target. The scene starts all waiting and ends all picked.
+    # /tf: composing the latest transform of each frame at every /tf message puts each
+    # gripper where the timeline says, at its carriage's height and within reach, for every
+    # arm in the message and every arm that has not moved since it was last in one (a frame
+    # left out had not changed); the base frames stand at the homes (the analytic rails).
     l1, l2 = kin.link_lengths(inst)
-    tfs = [m for m in msgs if m[0] == tp.TF]
-    for _, _, t_ns, _, obj in tfs[:: max(1, len(tfs) // 50)] + tfs[-1:]:
-        pos = world_positions(obj)
+    latest: dict = {}
+    sent_at = [0.0] * inst.n_arms
+    for _, _, t_ns, _, obj in (m for m in msgs if m[0] == tp.TF):
         assert all(tr.timestamp.ToNanoseconds() == t_ns for tr in obj.transforms)
+        latest.update({tr.child_frame_id: tr for tr in obj.transforms})
+        pos = world_positions(latest.values())
+        t = (t_ns - tp.START_NS) / 1e9
+        here = {int(tr.child_frame_id.split("/")[0].removeprefix("arm_")) for tr in obj.transforms}
         for k in range(inst.n_arms):
+            want = _expected_gripper(inst, plan, k, t)
+            if k in here:
+                sent_at[k] = t
+            elif not np.allclose(want, _expected_gripper(inst, plan, k, sent_at[k]), atol=1e-12):
+                continue  # moving, and not in this message (another arm's start or stop)
             g, c = pos[tp.frame(k, "gripper")], pos[tp.frame(k, "carriage")]
             assert g[2] == pytest.approx(c[2], abs=1e-12)
             assert np.hypot(*(g[:2] - inst.homes[k, :2])) <= l1 + l2 + 1e-9
-    end = world_positions(tfs[-1][4])
+            assert np.allclose(g, want, atol=1e-9), (k, t)
+            assert np.allclose(pos[tp.frame(k, "base")], [*inst.homes[k, :2], 0.0])
     for k, route in enumerate(plan.routes):
         want = inst.targets[route[-1].target] if route else inst.homes[k]
-        assert np.allclose(end[tp.frame(k, "gripper")], want, atol=1e-9)
+        assert np.allclose(pos[tp.frame(k, "gripper")], want, atol=1e-9)
     scenes = [m[4] for m in msgs if m[0] == tp.SCENE]
 
     def states(s):
@@ -152,6 +193,67 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     tree = [e for e in scenes[0].entities if e.id == "tree"]
     assert len(tree[0].lines[0].points) == 2 * len(inst.skeleton)
     assert check_log(read_log(path)) == []
+
+
+def test_wire_encoding_is_the_sdks(tree_log):
+    """The hand-encoded /tf, /scene and /events messages are byte for byte the SDK's."""
+    rng = np.random.default_rng(1)
+    for ns in (0, 7, 10**9, 123_456_789_012):
+        ts = wire.timestamp_field(ns)
+        stamp = fm.Timestamp(sec=ns // 10**9, nsec=ns % 10**9)
+        values = [tuple(rng.choice([0.0, -0.0, 1.5, rng.normal()], 4)) for _ in range(3)]
+        bodies = [
+            wire.frame_transform(ts, wire.frame_prefix("world", f"f{i}"), v[:3], v)
+            for i, v in enumerate(values)
+        ]
+        sdk = fm.FrameTransforms(
+            transforms=[
+                fm.FrameTransform(
+                    timestamp=stamp,
+                    parent_frame_id="world",
+                    child_frame_id=f"f{i}",
+                    translation=fm.Vector3(x=v[0], y=v[1], z=v[2]),
+                    rotation=fm.Quaternion(x=v[0], y=v[1], z=v[2], w=v[3]),
+                )
+                for i, v in enumerate(values)
+            ]
+        )
+        assert wire.frame_transforms(bodies) == sdk.encode()
+        for level in (fm.LogLevel.Debug, fm.LogLevel.Warning):
+            want = fm.Log(timestamp=stamp, level=level, message="pick_start t=1.5", name="arm_0")
+            assert wire.log(ts, int(level), "pick_start t=1.5", "arm_0") == want.encode()
+        sphere = fm.SpherePrimitive(size=fm.Vector3(x=0.1, y=0.1, z=0.1))
+        entity = {"frame_id": "world", "id": "apple_3", "frame_locked": True, "spheres": [sphere]}
+        body = fm.SceneEntity(**entity).encode()
+        want = fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, **entity)] * 2).encode()
+        assert wire.scene_update(ts, [body, body]) == want
+    assert [wire.varint(v) for v in (0, 127, 128, 300, 2**35)] == [
+        b"\x00",
+        b"\x7f",
+        b"\x80\x01",
+        b"\xac\x02",
+        b"\x80\x80\x80\x80\x80\x01",
+    ]
+    # Every /tf message of a real log decodes to what the recorder meant (checked above) and
+    # re-encodes, with the Foxglove classes, to the same bytes.
+    with open(tree_log[0], "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages():
+            if channel.topic in (tp.TF, tp.SCENE, tp.EVENTS):
+                decoded = PROTOBUF[schema.name].FromString(msg.data)
+                assert decoded.SerializeToString(deterministic=True) == msg.data
+
+
+def test_status_draws_steps_in_plot(tree_log):
+    """A number in /arm_k/status changes only between two messages at one instant."""
+    path, inst, plan, _ = tree_log
+    for k in range(inst.n_arms):
+        st = [m[4] for m in _read_all(path) if m[0] == tp.status_topic(k)]
+        keys = ("zone_lo", "zone_hi", "picks", "busy_until", "failed")
+        for a, b in zip(st, st[1:], strict=False):
+            if any(a[key] != b[key] for key in keys):
+                assert a["clock"] == b["clock"], (a, b)
+        clocks = {s["clock"] for s in st}
+        assert {float(s) for s in range(math.floor(plan.makespan) + 1)} <= clocks
 
 
 def test_status_states_follow_the_timeline(tree_log):
@@ -364,4 +466,234 @@ def test_render_draws_from_the_log(tree_log, tmp_path):
     from marl_harvest.logging.render import draw_scene
 
     out = draw_scene(tree_log[0], tmp_path / "scene.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --------------------------------------------------------------------------- PyBullet episodes
+
+CUBE6 = Scenario(name="cube6_2arm", arms=2, targets=6)
+
+
+def _physics_facts(ep) -> dict:
+    """What a test needs from a finished PhysicsEpisode once it is closed."""
+    world = ep.world
+    return {
+        "plan": ep.plan(),
+        "makespan": float(ep.sim.makespan[0]),
+        "rails": world.rail_axes.copy(),
+        "links": (world.l1, world.l2),
+        "grippers": [world.gripper_position(k) for k in range(world.n_arms)],
+        "moves": list(ep.record.moves),
+        "collisions": ep.record.collisions,
+        "failed": ep.record.failed,
+        "dwell": world.dwell,
+        "decisions": physics_decisions(ep),
+    }
+
+
+@pytest.fixture(scope="module")
+def cube_physics_log(tmp_path_factory):
+    from marl_harvest.sim_to_physics import play_in_physics
+
+    inst = CUBE6.generate(1, 0)[0]
+    ep = play_in_physics(CUBE6, inst, "nearest_neighbour", 0)
+    path = tmp_path_factory.mktemp("physics") / "cube6.mcap"
+    try:
+        record_physics_episode(path, ep, method="nearest_neighbour", seed=0)
+        facts = _physics_facts(ep)
+    finally:
+        ep.close()
+    return path, inst, facts
+
+
+@pytest.fixture(scope="module")
+def collision_log(tmp_path_factory):
+    """A tree episode where nearest neighbour collides in PyBullet (the analytic rule with SPEC's
+    margin 0 lets the 4 cm links touch) but that still finishes: seed 8 did when written."""
+    from marl_harvest.physics.world import PhysicsConfig
+    from marl_harvest.sim_to_physics import play_in_physics
+
+    scenario = load_scenario(TREE)
+    for seed in (8, 24, *range(40)):
+        inst = scenario.generate(1, seed)[0]
+        ep = play_in_physics(
+            scenario, inst, "nearest_neighbour", seed, physics=PhysicsConfig(rule_margin=0.0)
+        )
+        try:
+            if ep.record.collisions and not ep.truncated:
+                path = tmp_path_factory.mktemp("physics") / f"tree_collision_s{seed}.mcap"
+                record_physics_episode(path, ep, method="nearest_neighbour", seed=seed)
+                return path, inst, _physics_facts(ep)
+        finally:
+            ep.close()
+    pytest.fail("no tree seed in 0..39 collides in PyBullet without being truncated")
+
+
+def test_physics_episode_round_trips(cube_physics_log):
+    path, inst, facts = cube_physics_log
+    msgs = _read_all(path)  # every message decodes with the Foxglove classes / JSON schemas
+    times = [m[2] for m in msgs]
+    assert times == sorted(times) and all(m[2] == m[3] for m in msgs)
+    assert times[-1] == tp.START_NS + round(facts["makespan"] * 1e9)
+    final = [m[4] for m in msgs if m[0] == tp.EPISODE][-1]
+    assert final["status"] == "complete" and final["backend"] == "pybullet"
+    assert final["makespan"] == facts["makespan"]
+    assert (final["collisions"], final["failed"]) == (0, 0)
+    assert final["rule_margin"] == PhysicsConfig().rule_margin and final["safety_mask"] is True
+    # The arms stand where PyBullet's do: the world's rails and link lengths.
+    (instance,) = [m[4] for m in msgs if m[0] == tp.INSTANCE]
+    assert instance["links"] == list(facts["links"])
+    assert np.allclose(instance["rail_axes"], facts["rails"])
+    assert not np.allclose(facts["rails"], inst.homes[:, :2])  # so this tests something
+
+    log = read_log(path)
+    ep = episode_of(log)
+    assert ep.backend == "pybullet" and np.allclose(ep.rails, facts["rails"])
+    assert ep.plan().routes == facts["plan"].routes
+    # Measured times: each pick ends when its PyBullet move did, arriving dwell before.
+    ends = {mv.target: mv.end for mv in facts["moves"] if not mv.failed}
+    for e in ep.picks():
+        j = int(e.fields["target"])
+        assert float(e.fields["end"]) == ends[j]
+        assert float(e.fields["arrive"]) == pytest.approx(ends[j] - facts["dwell"])
+    pos = world_positions(transforms_at(log.on(tp.TF), times[-1]).values())
+    for k in range(inst.n_arms):
+        assert np.allclose(pos[tp.frame(k, "base")], [*facts["rails"][k], 0.0])
+        # The last pose agrees with the physics' own (the tip ends within reach_tolerance).
+        assert np.linalg.norm(pos[tp.frame(k, "gripper")] - facts["grippers"][k]) < 0.01
+    assert check_log(log) == []
+
+
+def test_physics_collisions_are_logged_and_check(collision_log):
+    path, inst, facts = collision_log
+    log = read_log(path)
+    ep = episode_of(log)
+    assert check_log(log, ep) == []
+    assert ep.plan().routes == facts["plan"].routes  # the successful picks only
+    kinds = Counter(e.kind for e in ep.events)
+    assert kinds["collision"] == facts["collisions"] > 0
+    assert kinds["attempt_start"] == kinds["pick_failed"] == facts["failed"]
+    assert (ep.summary["collisions"], ep.summary["failed"]) == (
+        facts["collisions"],
+        facts["failed"],
+    )
+    failed = [mv for mv in facts["moves"] if mv.failed]
+    hits = [e for e in ep.events if e.kind == "collision"]
+    assert {(e.arm(), int(e.fields["target"]), e.fields["other"]) for e in hits} == {
+        (mv.arm, mv.target, f"arm_{mv.other_arm}") for mv in failed
+    }
+    assert all(e.fields["reason"] == "collision" for e in ep.events if e.kind == "pick_failed")
+    # At its failure the arm is put back where the move began, and holds until its end.
+    tf = log.on(tp.TF)
+    checked = 0
+    for k, _, t, mv in facts["decisions"]:
+        if mv is None or not mv.failed:
+            continue
+        checked += 1
+        before = world_positions(transforms_at(tf, tp.START_NS + round(t * 1e9)).values())
+        back = world_positions(transforms_at(tf, tp.START_NS + round(mv.failed_at * 1e9)).values())
+        held = world_positions(
+            transforms_at(tf, tp.START_NS + round((mv.failed_at + mv.end) / 2 * 1e9)).values()
+        )
+        g = tp.frame(k, "gripper")
+        assert np.allclose(back[g], before[g]) and np.allclose(held[g], before[g])
+    assert checked == facts["failed"]
+    holds = [(mv.failed_at, mv.end) for _, _, _, mv in facts["decisions"] if mv and mv.failed]
+    holding = [m[4] for m in _read_all(path) if m[0].endswith("/status")]
+    holding = [s for s in holding if s["state"] == "holding"]
+    assert holding and all(any(a <= s["clock"] <= b for a, b in holds) for s in holding)
+
+    # Read as an analytic log, the same events break its rules: measured times are not
+    # |p - q| / v + g, and an analytic log has no failed moves.
+    as_analytic = dataclasses.replace(
+        ep,
+        header={**ep.header, "backend": "analytic"},
+        summary={**ep.summary, "backend": "analytic"},
+    )
+    problems = check_log(log, as_analytic)
+    assert any("in an analytic log" in p for p in problems)
+    assert any("is not start + |p-q|/v + g" in p for p in problems)
+
+
+def test_physics_checks_catch_a_broken_log(tmp_path):
+    """check_log's physics rules, on hand-made PyBullet recordings of a 2-apple instance."""
+    inst = Instance(
+        homes=[[0.5, 0, 0.25], [0.5, 0, 0.75]], targets=[[0.5, 0.3, 0.3], [0.5, 0.3, 0.7]]
+    )
+
+    def write(name: str, other: int) -> Path:
+        path = tmp_path / name
+        with Recorder(path, inst, backend="pybullet") as rec:
+            rec.decide(0, 0, 0.0, MeasuredMove(2.0, failed_at=1.0, reason="x", other_arm=other))
+            rec.decide(1, 1, 0.0, MeasuredMove(1.5, arrive=0.5))
+            rec.decide(1, 2, 1.5)  # WAIT
+            rec.decide(0, 0, 2.0, MeasuredMove(3.5, arrive=2.5))
+            rec.finish()
+        return path
+
+    log = read_log(write("ok.mcap", other=1))
+    assert check_log(log) == []
+    ep = episode_of(log)
+    assert [e.kind for e in ep.events if e.arm() == 0 and e.kind != "decide"] == [
+        "attempt_start", "collision", "pick_failed", "pick_start", "grasp_start", "pick_done"
+    ]  # fmt: skip
+    problems = check_log(read_log(write("self.mcap", other=0)))
+    assert any("not another arm" in p for p in problems), problems
+
+    def broken(events) -> list[str]:
+        return check_log(log, dataclasses.replace(ep, events=events))
+
+    no_end = [e for e in ep.events if e.kind != "pick_failed"]
+    assert any("need as many of each" in p for p in broken(no_end))
+    early = replay.Event(0, "arm_1", "attempt_start", {"target": "0", "t": "0.5"})
+    early.fields.update(failed_at="0.6", end="0.7")
+    problems = broken([*ep.events, early])
+    assert any("arm_1 starts on it at t=0.5 before it was free again" in p for p in problems)
+    assert any("move to 0 at t=0.5 starts before the move to 1 ends" in p for p in problems)
+    with Recorder(tmp_path / "x.mcap", inst, backend="pybullet") as rec:
+        with pytest.raises(HarvestError, match="measured outcome"):
+            rec.decide(0, 0, 0.0)
+        with pytest.raises(HarvestError, match="not between start and end"):
+            rec.decide(0, 0, 0.0, MeasuredMove(1.0, arrive=2.0))
+    with Recorder(tmp_path / "y.mcap", inst) as rec, pytest.raises(HarvestError):
+        rec.decide(0, 0, 0.0, MeasuredMove(1.0, arrive=0.5))  # analytic: no measured moves
+
+
+def test_simulate_pybullet_writes_the_physics_log(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["simulate", "--scenario", str(TREE), "--method", "nearest_neighbour"]
+    assert main([*args, "--backend", "pybullet", "--log"]) == 0
+    out = capsys.readouterr().out
+    path = tmp_path / "logs" / "tree_2arm_nearest_neighbour_pybullet_s0.mcap"
+    assert f"wrote {path.relative_to(tmp_path)} (" in out and " KiB in " in out
+    assert main(["replay", str(path), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "backend pybullet" in out and "check: ok" in out
+    ms = [line for line in out.splitlines() if "makespan" in line][0]
+    assert episode_of(read_log(path)).meta["makespan"] == pytest.approx(
+        float(ms.split("makespan ")[1].split(" s")[0]), rel=1e-5
+    )
+
+
+def test_aec_wrapper_records_a_pybullet_episode_when_it_ends(tmp_path):
+    env = RecordEpisode(
+        harvest_v0.env(scenario=CUBE6, backend="pybullet", info_plan=True), tmp_path / "p.mcap"
+    )
+    info = _play(env, seed=1)
+    log = read_log(env.paths[0])
+    assert check_log(log) == []
+    ep = episode_of(log)
+    assert ep.backend == "pybullet" and ep.plan().routes == info["plan"].routes
+    again = record_env_episode(env, tmp_path / "after.mcap", seed=1)  # the same, after the fact
+    assert episode_of(read_log(again)).plan().routes == info["plan"].routes
+    env.close()
+
+
+def test_render_draws_a_physics_log(collision_log, tmp_path):
+    pytest.importorskip("matplotlib")
+    from marl_harvest.logging.render import draw_scene
+
+    path, _, facts = collision_log
+    at = next(mv.failed_at for _, _, _, mv in facts["decisions"] if mv and mv.failed)
+    out = draw_scene(path, tmp_path / "collision.png", at=at)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,11 +1,15 @@
 """Episode logs as MCAP files that replay in Foxglove (issue #6).
 
 Every episode (any method, or the PettingZoo env wrapped in :class:`RecordEpisode`) becomes
-one ``.mcap`` file: /tf (each arm's base, carriage, shoulder, elbow and gripper frames at
-30 Hz of sim time), /scene (rails, tree, apples coloured by state, planned routes),
-/arm_k/status (JSON), /events (foxglove.Log), /episode and /instance (JSON). Log time =
-publish time = ``topics.START_NS`` + sim time. ``marl-harvest replay LOG --check`` reads a
-file back and checks it, rebuilding the plan from /events and validating it.
+one ``.mcap`` file: /tf (each arm's base, carriage, shoulder, elbow and gripper frames: at
+30 Hz of sim time the frames that moved, at the instants a motion starts or stops, and all of
+them every second), /scene (rails, tree, apples coloured by state, planned routes),
+/arm_k/status (JSON, at every event and every second), /events (foxglove.Log), /episode and
+/instance (JSON). Log time = publish time = ``topics.START_NS`` + sim time. A PyBullet episode
+(:func:`record_physics_episode`) is logged with the times the physics measured, on the physics
+world's rails and links, failed moves included. ``marl-harvest replay LOG --check`` reads a
+file back and checks it, rebuilding the plan from /events and validating it (a physics log
+against the physics' own rules instead).
 
 Library choice, by measurement (``python benchmarks/bench_logging.py --compare``: one synthetic
 stream shaped like a 30-apple, 2-arm, 25 s episode, each library building its own message
@@ -18,30 +22,39 @@ de-duplicates schemas (all status topics share one) and writes the chunk and mes
 Foxglove seeks with. So the recorder writes with ``foxglove-sdk`` (one private
 ``foxglove.Context`` per file, so concurrent recordings never mix), and the reader uses
 ``mcap`` (pure Python; it streams a file that has no index) with the protobuf classes of
-``foxglove-schemas-protobuf``; ``mcap-protobuf-support`` is not needed.
+``foxglove-schemas-protobuf``; ``mcap-protobuf-support`` is not needed. Building the SDK's
+message objects then still cost most of the write time, so the recorder encodes its hot
+messages itself (:mod:`marl_harvest.logging.wire`, byte for byte the SDK's encoding) and
+logs the bytes on channels with the SDK's schemas.
 """
 
 from marl_harvest.logging.recorder import (
+    MeasuredMove,
     RecordEpisode,
     Recorder,
     decisions_from_plan,
     default_log_path,
+    physics_decisions,
     record_env_episode,
     record_episode,
+    record_physics_episode,
     record_plan,
 )
 from marl_harvest.logging.replay import EpisodeLog, check_log, episode_of, read_log
 
 __all__ = [
     "EpisodeLog",
+    "MeasuredMove",
     "RecordEpisode",
     "Recorder",
     "check_log",
     "decisions_from_plan",
     "default_log_path",
     "episode_of",
+    "physics_decisions",
     "read_log",
     "record_env_episode",
     "record_episode",
+    "record_physics_episode",
     "record_plan",
 ]

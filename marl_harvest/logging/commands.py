@@ -39,7 +39,8 @@ def add_commands(subparsers: Any) -> None:
         nargs="?",
         const="",
         metavar="PATH",
-        help="write the episode as MCAP (no PATH: logs/<scenario>_<method>_s<seed>.mcap)",
+        help="write the episode as MCAP (no PATH: logs/<scenario>_<method>_s<seed>.mcap); with "
+        "--backend pybullet the PyBullet episode (logs/<scenario>_<method>_pybullet_s<seed>.mcap)",
     )
     s.add_argument("--plan-out", metavar="FILE", help="also write the plan (SPEC plans JSON)")
     s.add_argument(
@@ -80,7 +81,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from marl_harvest.logging.recorder import default_log_path, record_episode
+    from marl_harvest.logging.recorder import (
+        default_log_path,
+        record_episode,
+        record_physics_episode,
+    )
 
     scenario = load_scenario(args.scenario)
     solver = get_solver(args.method, args.time_limit)
@@ -125,8 +130,29 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         write_plans(args.plan_out, args.method, [played])
         print(f"wrote {args.plan_out}")
     if args.backend == "pybullet":
-        _simulate_physics(args, scenario, inst, plan)
-    elif args.gif or args.no_safety_mask:
+        ep = _simulate_physics(args, scenario, inst, plan)
+        try:
+            if args.log is not None:  # the physics episode, with the times PyBullet measured
+                path = args.log or default_log_path(
+                    scenario.name, args.method, args.seed, backend="pybullet"
+                )
+                t3 = time.perf_counter()
+                out = record_physics_episode(
+                    path,
+                    ep,
+                    method=args.method,
+                    seed=args.seed,
+                    scenario=scenario.name,
+                    plan_path=args.plan_out,
+                )
+                t4 = time.perf_counter()
+                print(
+                    f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * (t4 - t3):.1f} ms)"
+                )
+        finally:
+            ep.close()
+        return 0 if not violations else 1
+    if args.gif or args.no_safety_mask:
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
     if args.log is not None:
         path = args.log or default_log_path(scenario.name, args.method, args.seed)
@@ -147,9 +173,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0 if not violations else 1
 
 
-def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: Any) -> None:
-    """Play the instance in PyBullet with the method's controller; print what happened."""
-    from marl_harvest.controllers import is_online
+def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: Any) -> Any:
+    """Play the instance in PyBullet with the method's controller; print what happened.
+
+    Returns the finished PhysicsEpisode, still open (its world holds the geometry the log
+    needs): the caller closes it."""
     from marl_harvest.sim_to_physics import play_in_physics
 
     frames: list | None = [] if args.gif else None
@@ -165,6 +193,19 @@ def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: 
         frames=frames,
     )
     wall = time.perf_counter() - t0
+    try:
+        _report_physics(args, ep, inst, plan, wall, frames)
+    except BaseException:
+        ep.close()
+        raise
+    return ep
+
+
+def _report_physics(
+    args: argparse.Namespace, ep: Any, inst: Any, plan: Any, wall: float, frames: list | None
+) -> None:
+    from marl_harvest.controllers import is_online
+
     n, decisions = inst.n_targets, ep.sim.decisions(0)
     control = "closed loop" if is_online(args.method) else "following its plan's routes"
     print(f"PyBullet ({control}, safety mask {'off' if args.no_safety_mask else 'on'}):")
@@ -198,4 +239,3 @@ def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: 
             binary=True,
         )
         print(f"wrote {args.gif} ({len(images)} frames)")
-    ep.close()

@@ -3,16 +3,33 @@
 :class:`Recorder` streams: an episode driver calls ``decide(arm, action, time)`` for every
 decision (action ``n`` = WAIT) in time order, then ``finish()``. Everything before the
 latest decision's instant is final by then (SPEC section 4: decisions come in time order and
-an action is fixed when it starts), so the recorder writes it at once: the 30 Hz /tf and
-status ticks, the grasp and pick events, and a /scene update whenever an apple changes state.
+an action is fixed when it starts), so the recorder writes it at once: /tf, the status
+messages, the grasp and pick events, and a /scene update whenever an apple changes state.
 The file is written in place, chunk by chunk (a killed run keeps every finished chunk), and
 closed in ``finally``/``__exit__``/at interpreter exit: an episode that raises still leaves a
 readable file, whose /episode topic then ends with status ``aborted`` instead of ``complete``.
 
+Two backends. Analytic (default): an action's arrival and end follow from SPEC's
+``|p - q| / v + g``. PyBullet (``backend="pybullet"``): the driver passes each move's measured
+outcome (:class:`MeasuredMove`) with its decision, and the arms are drawn on the physics
+world's rails with its link lengths. A move the physics rejected heads for its target (at the
+instance's velocity) until it fails, snaps back to where it began, holds until its end, and
+its apple waits again; its events (``attempt_start``, ``collision``/``rejected``,
+``pick_failed``) are not ``pick_start`` lines, so the plan rebuilt from the log holds the
+successful picks only.
+
+What goes out when (issue #6: writing must stay cheap next to the episode's compute): /tf at
+``topics.RATE_HZ`` holds only the frames that changed since the arm's previous transform, plus
+each arm's frames at the instants its motion starts, stops or snaps back (Foxglove interpolates
+between transforms), and every frame of every arm each ``topics.KEYFRAME_S`` and at the end.
+/arm_k/status goes out at every event and with the keyframes. The hot protobuf messages are
+encoded by :mod:`marl_harvest.logging.wire` (what never changes is encoded once).
+
 Drivers: :func:`record_episode` (a decision log, e.g. ``HarvestSim.decisions(b)``),
 :func:`record_plan` (a SPEC plan: re-simulated to recover its waits), :func:`record_env_episode`
-(a finished PettingZoo episode) and :class:`RecordEpisode` (a PettingZoo AEC wrapper that
-records every step and finishes the file when the episode ends).
+(a finished PettingZoo episode), :func:`record_physics_episode` (a finished
+:class:`~marl_harvest.envs.physical.PhysicsEpisode`) and :class:`RecordEpisode` (a PettingZoo
+AEC wrapper that records every step and finishes the file when the episode ends).
 """
 
 from __future__ import annotations
@@ -21,6 +38,7 @@ import heapq
 import json
 import math
 import os
+import struct
 import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -29,19 +47,20 @@ from typing import Any
 
 import foxglove
 import numpy as np
-from foxglove import channels as fch
 from foxglove import messages as fm
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from pettingzoo.utils.wrappers import BaseWrapper
 
 from marl_harvest.logging import kinematics as kin
 from marl_harvest.logging import topics as tp
+from marl_harvest.logging import wire
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.sim import HarvestSim, follow_plans
 
-#: Target uncompressed chunk size. A 2-arm episode logs ~50 KiB per simulated second, so a
-#: killed run loses at most ~5 s of it; the tree episode's file is 116 KiB with 256 KiB chunks,
-#: 151 KiB with 64 KiB and 107 KiB with one 1 MiB chunk (each chunk is compressed alone).
+#: Target uncompressed chunk size. A 2-arm tree episode logs ~25 KiB per simulated second (most
+#: of it /scene), so a killed run loses at most ~10 s of it; each chunk is compressed alone, so
+#: smaller chunks make a bigger file (the tree episode's: 65 KiB with 256 KiB chunks, 81 KiB
+#: with 64 KiB, 62 KiB with 1 MiB; ``benchmarks/bench_logging.py --compare``).
 CHUNK_SIZE = 256 * 1024
 #: Zone, time and makespan checks use the validator's tolerance.
 _TOL = 1e-9
@@ -55,6 +74,11 @@ PICKED_COLOUR = (0.55, 0.55, 0.55, 0.35)
 APPLE_SIZE = 0.07  # m, sphere diameter
 RAIL_DIAMETER = 0.03  # m
 
+_DEBUG, _INFO, _WARNING, _ERROR = (
+    int(fm.LogLevel.Debug), int(fm.LogLevel.Info), int(fm.LogLevel.Warning), int(fm.LogLevel.Error)
+)  # fmt: skip
+_PICKED, _WAITING = -2, -1  # apple states besides "claimed by arm k"
+
 
 def arm_colour(arm: int, alpha: float = 1.0) -> tuple[float, float, float, float]:
     return (*ARM_COLOURS[arm % len(ARM_COLOURS)], alpha)
@@ -62,10 +86,6 @@ def arm_colour(arm: int, alpha: float = 1.0) -> tuple[float, float, float, float
 
 def _ns(t: float) -> int:
     return tp.START_NS + round(t * 1e9)
-
-
-def _stamp(ns: int) -> fm.Timestamp:
-    return fm.Timestamp(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
 def _colour(c: Sequence[float]) -> fm.Color:
@@ -80,61 +100,161 @@ def _point(p: Sequence[float]) -> fm.Point3:
     return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
+_SCHEMA_BYTES: dict[str, bytes] = {}  # title -> the JSON schema, serialised once per process
+
+
 def _json_channel(topic: str, schema: dict[str, Any], ctx: foxglove.Context) -> foxglove.Channel:
-    s = foxglove.Schema(name=schema["title"], encoding="jsonschema", data=tp.schema_bytes(schema))
+    data = _SCHEMA_BYTES.get(schema["title"])
+    if data is None:
+        data = _SCHEMA_BYTES[schema["title"]] = tp.schema_bytes(schema)
+    s = foxglove.Schema(name=schema["title"], encoding="jsonschema", data=data)
     return foxglove.Channel(topic, schema=s, message_encoding="json", context=ctx)
+
+
+def _protobuf_channel(topic: str, message: Any, ctx: foxglove.Context) -> foxglove.Channel:
+    """A channel with the SDK's own schema of ``message`` (a foxglove.messages class) that takes
+    the bytes :mod:`~marl_harvest.logging.wire` encodes."""
+    return foxglove.Channel(
+        topic, schema=message.get_schema(), message_encoding="protobuf", context=ctx
+    )
 
 
 def _dumps(d: dict[str, Any]) -> bytes:
     return json.dumps(d, separators=(",", ":")).encode()
 
 
+def _word(text: str) -> str:
+    """A reason as one /events token (the grammar splits fields at spaces)."""
+    return "_".join(text.split()) or "-"
+
+
+@dataclass(frozen=True)
+class MeasuredMove:
+    """How a move ended when a backend measured it (PyBullet) instead of ``d / v + g``.
+
+    A successful move reaches its target at ``arrive`` (the grasp begins) and ends at ``end``.
+    A failed one (``failed_at`` set: the contact or the timeout) stands back where it began
+    from ``failed_at`` on, its target free again, and ends at ``end`` (the penalty's end);
+    ``reason`` is "collision" (``other_arm`` the arm it touched), "timeout", "truncated", ...
+    """
+
+    end: float
+    arrive: float | None = None
+    failed_at: float | None = None
+    reason: str = "picked"
+    other_arm: int | None = None
+
+    @property
+    def failed(self) -> bool:
+        return self.failed_at is not None
+
+
+_Point = tuple[float, float, float]
+
+
 @dataclass
 class _Action:
     target: int
     start: float
-    arrive: float  # the gripper reaches the target; the grasp begins
+    reach: float  # when the gripper would be at the target (arrival, or at the velocity)
+    stop: float  # the motion towards the target ends: arrival, or the failure
     end: float
-    p: np.ndarray
-    q: np.ndarray
+    p: _Point
+    q: _Point
+    failed: bool = False
+    reason: str = "picked"
+    other: int | None = None
 
     @property
     def zone(self) -> tuple[float, float]:
         return min(self.p[2], self.q[2]), max(self.p[2], self.q[2])
 
+    def heading(self, t: float) -> _Point:
+        """The gripper on its way to the target at ``t`` (straight line, constant speed)."""
+        if t >= self.reach:
+            return self.q
+        f = (t - self.start) / (self.reach - self.start)
+        p, q = self.p, self.q
+        return (p[0] + (q[0] - p[0]) * f, p[1] + (q[1] - p[1]) * f, p[2] + (q[2] - p[2]) * f)
+
 
 class _Arm:
     """What the recorder tracks of one arm: its last action and its state as emitted so far."""
 
-    def __init__(self, k: int, home: np.ndarray) -> None:
+    def __init__(
+        self, k: int, home: _Point, rail: tuple[float, float], links: tuple[float, float]
+    ) -> None:
         self.k = k
         self.name = tp.arm_name(k)
         self.home = home
         self.rest = home  # where the arm stands when not moving
+        self.rail = rail
         self.action: _Action | None = None
         self.state = "idle"
         self.picks = 0
         self.waits = 0
+        self.failed = 0
+        self.collisions = 0
         self.route: list[int] = []  # targets started, in order
-        self.frames = [tp.frame(k, f) for f in tp.FRAMES]
+        self.moving = (0.0, 0.0)  # (start, stop) of the current motion: ticks inside it only
+        self.sent: tuple[float, float, float] | None = None  # (z, shoulder, elbow) last sent
+        self.status: tuple[Any, ...] | None = None  # the fields of the last status sent
+        self.status_t = -math.inf
+        names = [tp.frame(k, f) for f in tp.FRAMES]
+        parents = [tp.WORLD, *names[:-1]]
+        self.prefix = [wire.frame_prefix(a, b) for a, b in zip(parents, names, strict=True)]
+        l1, l2 = links
+        self.base_tail = self.prefix[0] + _translation((rail[0], rail[1], 0.0)) + _IDENTITY
+        self.elbow_translation = _translation((l1, 0.0, 0.0))
+        self.gripper_translation = _translation((l2, 0.0, 0.0))
 
-    def gripper(self, t: float) -> np.ndarray:
+    def gripper(self, t: float) -> _Point:
         a = self.action
-        if a is None or t < a.start:
+        if a is None or t <= a.start:
             return self.rest
-        if t < a.arrive:
-            return a.p + (a.q - a.p) * ((t - a.start) / (a.arrive - a.start))
-        return a.q
+        if t < a.stop:
+            return a.heading(t)
+        return self.rest if a.failed else a.q
 
     def zone(self) -> tuple[float, float]:
-        if self.state in ("moving", "grasping") and self.action is not None:
+        if self.state in ("moving", "grasping", "holding") and self.action is not None:
             return self.action.zone
         z = float(self.rest[2])
         return z, z
 
 
+_pack = struct.Struct("<d").pack
+_IDENTITY = wire.length_delimited(5, wire.doubles((0.0, 0.0, 0.0, 1.0)))
+_NO_TRANSLATION = wire.length_delimited(4, b"")
+
+
+def _translation(v: tuple[float, float, float]) -> bytes:
+    return wire.length_delimited(4, wire.doubles(v))
+
+
+def _carriage_translation(z: float) -> bytes:
+    return b"\x22\x09\x19" + _pack(z) if z != 0.0 else _NO_TRANSLATION
+
+
+_YAW = struct.Struct("<BBBdBd").pack  # rotation field: quaternion (0, 0, sin, cos) of a yaw
+
+
+def _yaw(angle: float) -> bytes:
+    """The rotation field of a turn by ``angle`` about z: quaternion (0, 0, sin, cos)."""
+    s, c = math.sin(angle / 2.0), math.cos(angle / 2.0)
+    if s != 0.0 and c != 0.0:
+        return _YAW(0x2A, 18, 0x19, s, 0x21, c)
+    return wire.length_delimited(5, wire.doubles((0.0, 0.0, s, c)))  # zeros left out
+
+
 class Recorder:
-    """One episode streamed to ``path`` (see the module docstring). Use as a context manager."""
+    """One episode streamed to ``path`` (see the module docstring). Use as a context manager.
+
+    ``backend="pybullet"`` needs every target decision's :class:`MeasuredMove`, and takes the
+    physics' geometry: ``rails`` ((m, 2) rail axes, the base frames; default the homes' x, y)
+    and ``links`` ((l1, l2); default :func:`~marl_harvest.logging.kinematics.link_lengths`).
+    ``extra`` goes into every /episode message (e.g. the physics settings).
+    """
 
     def __init__(
         self,
@@ -148,67 +268,104 @@ class Recorder:
         plan_path: str | os.PathLike | None = None,
         rate_hz: float = tp.RATE_HZ,
         chunk_size: int = CHUNK_SIZE,
+        backend: str = "analytic",
+        rails: np.ndarray | None = None,
+        links: tuple[float, float] | None = None,
+        extra: dict[str, Any] | None = None,
     ) -> None:
+        if backend not in tp.BACKENDS:
+            raise HarvestError(f"backend {backend!r} is not one of {', '.join(tp.BACKENDS)}")
+        m = instance.n_arms
+        rails = instance.homes[:, :2] if rails is None else np.asarray(rails, dtype=np.float64)
+        if rails.shape != (m, 2):
+            raise HarvestError(f"rails: expected shape ({m}, 2), got {rails.shape}")
         self.path = Path(path)
         self.instance = instance
-        self.meta = {
+        self.backend = backend
+        self.meta: dict[str, Any] = {
             "scenario": scenario,
             "method": method,
             "seed": None if seed is None else int(seed),
             "n": instance.n_targets,
-            "m": instance.n_arms,
+            "m": m,
             "plan_path": None if plan_path is None else str(plan_path),
+            "backend": backend,
+            **(extra or {}),
         }
         self.rate_hz = float(rate_hz)
-        self.links = kin.link_lengths(instance)
+        self.links = kin.link_lengths(instance) if links is None else tuple(map(float, links))
+        self.rails = rails
         self.closed = False
         self.finished = False
         self.makespan: float | None = None
         self._n = instance.n_targets
-        self._arms = [_Arm(k, instance.homes[k]) for k in range(instance.n_arms)]
+        self._targets = [tuple(map(float, q)) for q in instance.targets]
+        homes = [tuple(map(float, h)) for h in instance.homes]
+        self._arms = [
+            _Arm(k, homes[k], (float(rails[k, 0]), float(rails[k, 1])), self.links)
+            for k in range(m)
+        ]
         self._planned = None if plan is None else [[p.target for p in r] for r in plan.routes]
-        self._apple_arm = [-1] * self._n  # -1 waiting, k claimed by arm k
-        self._picked = [False] * self._n
+        self._apple = [_WAITING] * self._n  # _WAITING, _PICKED, or k: claimed by arm k
         self._heap: list[tuple[float, int, str, int]] = []  # (time, seq, kind, arm)
         self._seq = 0
         self._tick = 0  # index of the next /tf tick
-        self._last_tick_t = -math.inf
+        self._key_every = max(1, round(tp.KEYFRAME_S * self.rate_hz))
         self._now = 0.0  # time of the latest decision
         self._written_t = 0.0  # time of the latest message written
         self._scene_dirty_t: float | None = None
+        self._ts_ns, self._ts = -1, b""
+        self._apple_bodies: dict[tuple[int, int], bytes] = {}
+        self._route_bodies: dict[tuple[int, int], bytes] = {}
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         ctx = self._ctx = foxglove.Context()
         options = MCAPWriteOptions(
             compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0
         )
+        # Our own file object: the SDK closes a writer it opened from a path on helper threads,
+        # which costs ~3 ms a file. An old file is unlinked rather than truncated: truncating
+        # costs milliseconds on a file system mounted with ``discard`` (ours), unlinking does not.
         try:
-            self._writer = foxglove.open_mcap(
-                self.path, allow_overwrite=True, context=ctx, writer_options=options
-            )
-        except Exception as e:  # the SDK's errors are plain exceptions
+            if self.path.is_file():
+                self.path.unlink()
+            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as e:
             raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
         try:
-            self._tf = fch.FrameTransformsChannel(tp.TF, context=ctx)
-            self._scene = fch.SceneUpdateChannel(tp.SCENE, context=ctx)
-            self._events = fch.LogChannel(tp.EVENTS, context=ctx)
-            self._episode = _json_channel(tp.EPISODE, tp.EPISODE_SCHEMA, ctx)
-            self._instance = _json_channel(tp.INSTANCE, tp.INSTANCE_SCHEMA, ctx)
-            self._status = [
-                _json_channel(tp.status_topic(k), tp.ARM_STATUS_SCHEMA, ctx)
-                for k in range(instance.n_arms)
-            ]
-            self._static = self._static_entities()
+            self._writer = foxglove.open_mcap(self._file, context=ctx, writer_options=options)
+        except Exception as e:  # the SDK's errors are plain exceptions
+            self._file.close()
+            raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
+        try:
+            self._channels = [
+                _protobuf_channel(tp.TF, fm.FrameTransforms, ctx),
+                _protobuf_channel(tp.SCENE, fm.SceneUpdate, ctx),
+                _protobuf_channel(tp.EVENTS, fm.Log, ctx),
+                _json_channel(tp.EPISODE, tp.EPISODE_SCHEMA, ctx),
+                _json_channel(tp.INSTANCE, tp.INSTANCE_SCHEMA, ctx),
+            ] + [_json_channel(tp.status_topic(k), tp.ARM_STATUS_SCHEMA, ctx) for k in range(m)]
+            # ``base.log(bytes, log_time)``: Channel.log's checks cost more than the write.
+            logs = [c.base.log for c in self._channels]
+            self._tf, self._scene, self._events, self._episode, self._instance = logs[:5]
+            self._status = logs[5:]
+            self._static = self._static_bodies()
+            self._apple_now = [self._apple_body(j, _WAITING) for j in range(self._n)]
             self._begin()
         except BaseException:
-            self._writer.close()
-            self.closed = True
+            self._close_file()
             raise
 
     # ------------------------------------------------------------------ public API
 
-    def decide(self, arm: int, action: int, time: float) -> None:
-        """Record one decision: ``arm`` starts towards target ``action`` at ``time``, or WAITs."""
+    def decide(
+        self, arm: int, action: int, time: float, measured: MeasuredMove | None = None
+    ) -> None:
+        """Record one decision: ``arm`` starts towards target ``action`` at ``time``, or WAITs.
+
+        ``measured``: the move's outcome, required by (and only allowed with) a non-analytic
+        backend, for every target decision.
+        """
         if self.closed or self.finished:
             raise HarvestError(f"{self.path}: the recording is already closed")
         t = float(time)
@@ -229,24 +386,36 @@ class Recorder:
             raise HarvestError(
                 f"decision at t={t:.9g}: arm {arm} is busy until t={a.action.end:.9g}"
             )
-        if action < n and (self._apple_arm[action] >= 0 or self._picked[action]):
+        measured_ok = self.backend == "analytic" or action == n
+        if (measured is None) != measured_ok:
+            raise HarvestError(
+                f"decision at t={t:.9g}: arm {arm}: action {action}: "
+                + (
+                    f"the {self.backend} backend needs the move's measured outcome"
+                    if measured is None
+                    else "a measured outcome only goes with a target decision of a physics log"
+                )
+            )
+        if measured is not None:
+            self._check_measured(arm, t, measured)
+        self._advance(t)  # a failed move frees its target before t
+        if action < n and self._apple[action] != _WAITING:
             raise HarvestError(f"decision at t={t:.9g}: arm {arm}: target {action} was taken")
-        self._advance(t, ticks_at_t=False)
         self._now = max(self._now, t)
         self._log(
             t,
             a.name,
             tp.format_event("decide", target=action if action < n else "WAIT", t=t),
-            fm.LogLevel.Debug,
+            _DEBUG,
         )
         if action == n:
             a.state = "waiting"
             a.waits += 1
             self._log(t, a.name, tp.format_event("wait", t=t))
         else:
-            self._start_action(a, action, t)
+            self._start_action(a, action, t, measured)
         self._send_status(a, t)
-        self._advance(t, ticks_at_t=False)  # a zero-duration action ends at once
+        self._advance(t)  # a zero-duration action ends at once
 
     def finish(self, makespan: float | None = None, truncated: bool = False) -> Path:
         """Write the rest of the episode (until the last action ends), the summary, and close."""
@@ -262,12 +431,9 @@ class Recorder:
             if a.state == "waiting":
                 a.state = "idle"
                 self._send_status(a, self._now)
-        self._advance(end, ticks_at_t=True)
-        if self._last_tick_t < end:
-            self._emit_tick(end)
+        self._advance(end)
+        self._emit_tick(end, keyframe=True)  # every frame and status at the end
         self._flush_scene(math.inf)
-        for a in self._arms:
-            self._send_status(a, end)
         self._log(end, "episode", tp.format_event("episode_done", makespan=end))
         self.makespan = end
         self._send_episode(end, "complete", makespan=end, truncated=bool(truncated))
@@ -279,21 +445,15 @@ class Recorder:
         """Close the file; an unfinished episode is marked ``aborted`` (with ``error``)."""
         if self.closed:
             return
-        self.closed = True
         try:
             if not self.finished:
                 t = self._written_t
                 self._flush_scene(math.inf)
                 text = "closed before the episode finished" if error is None else repr(error)
-                self._log(
-                    t,
-                    "episode",
-                    tp.format_event("episode_aborted", t=t, error=text),
-                    fm.LogLevel.Error,
-                )
+                self._log(t, "episode", tp.format_event("episode_aborted", t=t, error=text), _ERROR)
                 self._send_episode(t, "aborted", error=text)
         finally:
-            self._writer.close()
+            self._close_file()
 
     def __enter__(self) -> Recorder:
         return self
@@ -301,28 +461,60 @@ class Recorder:
     def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> None:
         self.close(exc)
 
+    def _close_file(self) -> None:
+        self.closed = True
+        try:
+            self._writer.close()
+        finally:
+            self._file.close()
+
     # ------------------------------------------------------------------ timeline
 
-    def _start_action(self, a: _Arm, j: int, t: float) -> None:
+    def _check_measured(self, arm: int, t: float, mv: MeasuredMove) -> None:
+        tol = _TOL * max(1.0, abs(mv.end))
+        inner = mv.failed_at if mv.failed else mv.arrive
+        where = f"decision at t={t:.9g}: arm {arm}"
+        if not (math.isfinite(mv.end) and mv.end >= t - tol):
+            raise HarvestError(f"{where}: the move ends at {mv.end!r}, before it starts")
+        if inner is None or not (t - tol <= inner <= mv.end + tol):
+            what = "failed_at" if mv.failed else "arrive"
+            raise HarvestError(f"{where}: {what}={inner!r} is not between start and end")
+        if mv.other_arm is not None and not (0 <= mv.other_arm < len(self._arms)):
+            raise HarvestError(f"{where}: other_arm {mv.other_arm} is not an arm")
+
+    def _start_action(self, a: _Arm, j: int, t: float, mv: MeasuredMove | None) -> None:
         inst = self.instance
-        p, q = a.rest, inst.targets[j]
-        move = float(np.linalg.norm(q - p)) / inst.velocity
-        act = _Action(j, t, t + move, t + move + inst.grasp_time, p, q)
+        p, q = a.rest, self._targets[j]
+        travel = math.dist(p, q) / inst.velocity
+        if mv is None:
+            arrive = t + travel
+            act = _Action(j, t, arrive, arrive, arrive + inst.grasp_time, p, q)
+        elif not mv.failed:
+            arrive = min(max(float(mv.arrive), t), mv.end)  # type: ignore[arg-type]
+            act = _Action(j, t, arrive, arrive, float(mv.end), p, q)
+        else:
+            stop = min(max(float(mv.failed_at), t), mv.end)  # type: ignore[arg-type]
+            reason = "collision" if mv.other_arm is not None else _word(mv.reason)
+            act = _Action(j, t, t + travel, stop, float(mv.end), p, q, True, reason, mv.other_arm)
         a.action, a.state = act, "moving"
         a.route.append(j)
-        self._push(act.arrive, "arrive", a.k)
+        a.moving = (act.start, act.stop)
+        self._push(act.stop, "fail" if act.failed else "arrive", a.k)
         self._push(act.end, "done", a.k)
+        if act.failed:
+            text = tp.format_event("attempt_start", target=j, t=t, failed_at=act.stop, end=act.end)
+        else:
+            text = tp.format_event("pick_start", target=j, t=t, arrive=act.stop, end=act.end)
+        self._log(t, a.name, text)
         self._set_apple(j, a.k, t)
-        self._log(
-            t, a.name, tp.format_event("pick_start", target=j, t=t, arrive=act.arrive, end=act.end)
-        )
+        self._arm_tf(t, a, p)  # the motion starts here (Foxglove interpolates transforms)
 
     def _push(self, t: float, kind: str, arm: int) -> None:
         heapq.heappush(self._heap, (t, self._seq, kind, arm))
         self._seq += 1
 
-    def _advance(self, t: float, ticks_at_t: bool) -> None:
-        """Emit every event at or before ``t`` and every tick before ``t`` (or at it).
+    def _advance(self, t: float) -> None:
+        """Emit every event at or before ``t`` and every tick before ``t``.
 
         Events within the validator's tolerance after ``t`` count as at ``t``: the simulator
         lets an arm decide at an instant its action ends up to rounding (``TIE_RTOL``).
@@ -332,12 +524,21 @@ class Recorder:
         while True:
             te = heap[0][0] if heap else math.inf
             tt = self._tick / self.rate_hz
-            tick_due = tt < t or (ticks_at_t and tt <= t)
+            tick_due = tt < t
             if te <= until and (te <= tt or not tick_due):
                 _, _, kind, k = heapq.heappop(heap)
                 self._apply(kind, self._arms[k], te)
             elif tick_due:
-                self._emit_tick(tt)
+                i, key = self._tick, self._key_every
+                if i % key:
+                    if not any(a.moving[0] < tt < a.moving[1] for a in self._arms):
+                        # Nothing moves until the next decision (only decisions start motion):
+                        # skip to the next keyframe, or towards the first tick not before t.
+                        self._tick = min(
+                            (i // key + 1) * key, max(i + 1, math.floor(t * self.rate_hz))
+                        )
+                        continue
+                self._emit_tick(tt, keyframe=i % key == 0)
                 self._tick += 1
             else:
                 return
@@ -345,43 +546,80 @@ class Recorder:
     def _apply(self, kind: str, a: _Arm, t: float) -> None:
         act = a.action
         assert act is not None
+        j = act.target
         if kind == "arrive":
             a.state = "grasping"
-            self._log(t, a.name, tp.format_event("grasp_start", target=act.target, t=t))
+            self._log(t, a.name, tp.format_event("grasp_start", target=j, t=t))
+            self._arm_tf(t, a, act.q)  # the motion stops here
+        elif kind == "fail":
+            self._arm_tf(t, a, act.heading(t))  # where it was when it failed ...
+            a.state = "holding"
+            self._set_apple(j, _WAITING, t)
+            if act.other is not None:
+                a.collisions += 1
+                text = tp.format_event("collision", target=j, t=t, other=tp.arm_name(act.other))
+            else:
+                text = tp.format_event("rejected", target=j, t=t, reason=act.reason)
+            self._log(t, a.name, text, _WARNING)
+            self._arm_tf(t, a, a.rest)  # ... and where it is put back at once
+        elif act.failed:
+            a.state = "idle"
+            a.failed += 1
+            self._log(t, a.name, tp.format_event("pick_failed", target=j, t=t, reason=act.reason))
         else:
             a.state, a.rest = "idle", act.q
             a.picks += 1
-            self._set_apple(act.target, -1, t, picked=True)
-            self._log(t, a.name, tp.format_event("pick_done", target=act.target, t=t))
+            self._set_apple(j, _PICKED, t)
+            self._log(t, a.name, tp.format_event("pick_done", target=j, t=t))
         self._send_status(a, t)
 
     # ------------------------------------------------------------------ messages
 
-    def _write_time(self, t: float) -> None:
-        self._flush_scene(t)
-        self._written_t = max(self._written_t, t)
+    def _stamp(self, ns: int) -> bytes:
+        if ns != self._ts_ns:
+            self._ts_ns, self._ts = ns, wire.timestamp_field(ns)
+        return self._ts
 
-    def _log(self, t: float, name: str, text: str, level: Any = fm.LogLevel.Info) -> None:
+    def _write_time(self, t: float) -> None:
+        if self._scene_dirty_t is not None:
+            self._flush_scene(t)
+        if t > self._written_t:
+            self._written_t = t
+
+    def _log(self, t: float, name: str, text: str, level: int = _INFO) -> None:
         self._write_time(t)
         ns = _ns(t)
-        self._events.log(
-            fm.Log(timestamp=_stamp(ns), level=level, message=text, name=name), log_time=ns
-        )
+        self._events(wire.log(self._stamp(ns), level, text, name), ns)
 
     def _send_status(self, a: _Arm, t: float) -> None:
-        self._write_time(t)
+        """A's status at ``t``; when a number in it changes, first the previous status again."""
         lo, hi = a.zone()
         act = a.action
-        target = act.target if act is not None and a.state in ("moving", "grasping") else "null"
-        end = act.end if act is not None else 0.0
-        # Formatted by hand (floats as reprs: exact, valid JSON): 3x faster than json.dumps, and
-        # status messages are most of what a log holds.
-        text = (
-            f'{{"arm":"{a.name}","clock":{float(t)!r},"state":"{a.state}","target":{target},'
-            f'"zone_lo":{float(lo)!r},"zone_hi":{float(hi)!r},"picks":{a.picks},'
-            f'"busy_until":{float(end)!r}}}'
+        busy = a.state in ("moving", "grasping", "holding")
+        fields = (
+            a.state,
+            act.target if act is not None and busy else "null",
+            float(lo),
+            float(hi),
+            a.picks,
+            float(act.end) if act is not None else 0.0,
+            a.failed,
         )
-        self._status[a.k].log(text.encode(), log_time=_ns(t))
+        prev = a.status
+        if prev is not None and fields[2:] != prev[2:] and a.status_t < t:
+            self._write_status(a, t, prev)  # a number changes: Plot draws a step, not a ramp
+        self._write_status(a, t, fields)
+
+    def _write_status(self, a: _Arm, t: float, f: tuple[Any, ...]) -> None:
+        self._write_time(t)
+        a.status, a.status_t = f, t
+        # Formatted by hand (floats as reprs: exact, valid JSON): 3x faster than json.dumps.
+        text = (
+            f'{{"arm":"{a.name}","clock":{float(t)!r},"state":"{f[0]}","target":{f[1]},'
+            f'"zone_lo":{f[2]!r},"zone_hi":{f[3]!r},"picks":{f[4]},'
+            f'"busy_until":{f[5]!r},"failed":{f[6]}}}'
+        )
+        self._status[a.k](text.encode(), _ns(t))
 
     def _send_episode(self, t: float, status: str, **extra: Any) -> None:
         d: dict[str, Any] = {"status": status, **self.meta, "makespan": None}
@@ -389,15 +627,18 @@ class Recorder:
         d["waits"] = [a.waits for a in self._arms]
         d["truncated"] = False
         d["error"] = None
+        if self.backend != "analytic":
+            d["collisions"] = sum(a.collisions for a in self._arms)
+            d["failed"] = sum(a.failed for a in self._arms)
         d.update(extra)
         self._write_time(t)
-        self._episode.log(_dumps(d), log_time=_ns(t))
+        self._episode(_dumps(d), _ns(t))
 
     def _begin(self) -> None:
-        inst = self.instance
-        d = inst.to_json()
+        d = self.instance.to_json()
         d["links"] = list(self.links)
-        self._instance.log(_dumps(d), log_time=_ns(0.0))
+        d["rail_axes"] = self.rails.tolist()
+        self._instance(_dumps(d), _ns(0.0))
         self._send_episode(0.0, "running")
         meta = self.meta
         self._log(
@@ -413,47 +654,66 @@ class Recorder:
             ),
         )
         self._publish_scene(0.0)
-        for a in self._arms:
-            self._send_status(a, 0.0)
+        self._emit_tick(0.0, keyframe=True)
+        self._tick = 1
 
-    def _emit_tick(self, t: float) -> None:
-        """/tf (5 frames per arm) and every arm's status at time ``t``."""
+    def _frames(self, ts: bytes, a: _Arm, g: _Point, full: bool) -> list[bytes]:
+        """The encoded transforms of arm ``a`` with its gripper at ``g``: all five (``full``) or
+        those that changed since the arm's previous transforms."""
+        l1, l2 = self.links
+        sh, el = kin.scara_ik(g[0] - a.rail[0], g[1] - a.rail[1], l1, l2)
+        z = g[2]
+        prev = a.sent
+        pre = a.prefix
+        out = []
+        if full:
+            out.append(ts + a.base_tail)
+        if full or prev is None or z != prev[0]:
+            out.append(ts + pre[1] + _carriage_translation(z) + _IDENTITY)
+        if full or prev is None or sh != prev[1]:
+            out.append(ts + pre[2] + _NO_TRANSLATION + _yaw(sh))
+        if full or prev is None or el != prev[2]:
+            out.append(ts + pre[3] + a.elbow_translation + _yaw(el))
+        if full or prev is None or sh != prev[1] or el != prev[2]:
+            out.append(ts + pre[4] + a.gripper_translation + _yaw(-(sh + el)))
+        a.sent = (z, sh, el)
+        return out
+
+    def _arm_tf(self, t: float, a: _Arm, g: _Point) -> None:
+        """Arm ``a``'s changed frames at the instant ``t`` its motion starts, stops or snaps."""
         self._write_time(t)
         ns = _ns(t)
-        ts = _stamp(ns)
-        l1, l2 = self.links
-        tr = []
-        V, Q, FT = fm.Vector3, fm.Quaternion, fm.FrameTransform
-        ident = Q(w=1.0)
+        ts = self._stamp(ns)
+        parts = self._frames(ts, a, g, full=False)
+        if not parts:  # unchanged (a start from rest): resend its moving frames as the anchor
+            a.sent = None
+            parts = self._frames(ts, a, g, full=False)
+        self._tf(wire.frame_transforms(parts), ns)
+
+    def _emit_tick(self, t: float, keyframe: bool) -> None:
+        """/tf at ``t``: the frames of the arms in motion, or everything (and status) in a
+        keyframe."""
+        ns = _ns(t)
+        parts: list[bytes] = []
+        ts = b""
         for a in self._arms:
-            hx, hy = float(a.home[0]), float(a.home[1])
-            g = a.gripper(t)
-            sh, el = kin.scara_ik(float(g[0]) - hx, float(g[1]) - hy, l1, l2)
-            names = a.frames
-            tr += [
-                FT(timestamp=ts, parent_frame_id=tp.WORLD, child_frame_id=names[0],
-                   translation=V(x=hx, y=hy, z=0.0), rotation=ident),
-                FT(timestamp=ts, parent_frame_id=names[0], child_frame_id=names[1],
-                   translation=V(z=float(g[2])), rotation=ident),
-                FT(timestamp=ts, parent_frame_id=names[1], child_frame_id=names[2],
-                   translation=V(), rotation=Q(z=math.sin(sh / 2), w=math.cos(sh / 2))),
-                FT(timestamp=ts, parent_frame_id=names[2], child_frame_id=names[3],
-                   translation=V(x=l1), rotation=Q(z=math.sin(el / 2), w=math.cos(el / 2))),
-                FT(timestamp=ts, parent_frame_id=names[3], child_frame_id=names[4],
-                   translation=V(x=l2),
-                   rotation=Q(z=-math.sin((sh + el) / 2), w=math.cos((sh + el) / 2))),
-            ]  # fmt: skip
-        self._tf.log(fm.FrameTransforms(transforms=tr), log_time=ns)
-        self._last_tick_t = t
-        for a in self._arms:
-            self._send_status(a, t)
+            if keyframe or a.moving[0] < t < a.moving[1]:
+                if not ts:
+                    self._write_time(t)
+                    ts = self._stamp(ns)
+                parts += self._frames(ts, a, a.gripper(t), keyframe)
+        if parts:
+            self._tf(wire.frame_transforms(parts), ns)
+        if keyframe:
+            for a in self._arms:
+                self._send_status(a, t)
 
     # ------------------------------------------------------------------ scene
 
-    def _set_apple(self, j: int, arm: int, t: float, picked: bool = False) -> None:
+    def _set_apple(self, j: int, state: int, t: float) -> None:
         self._flush_scene(t)  # changes at an earlier instant go out first
-        self._apple_arm[j] = arm
-        self._picked[j] = picked
+        self._apple[j] = state
+        self._apple_now[j] = self._apple_body(j, state)
         self._scene_dirty_t = t
 
     def _flush_scene(self, before: float) -> None:
@@ -463,23 +723,28 @@ class Recorder:
             self._scene_dirty_t = None
             self._publish_scene(t)
 
-    def _static_entities(self) -> list[tuple[str, str, dict[str, Any]]]:
-        """(id, frame, primitives) of what never changes: rails, tree, arm links, gripper."""
+    @staticmethod
+    def _body(frame: str, eid: str, **fields: Any) -> bytes:
+        """A SceneEntity without its timestamp, encoded by the SDK (see ``wire.scene_update``)."""
+        return fm.SceneEntity(frame_id=frame, id=eid, **fields).encode()
+
+    def _static_bodies(self) -> list[bytes]:
+        """What never changes: rails, tree, arm links, gripper."""
         inst = self.instance
-        out: list[tuple[str, str, dict[str, Any]]] = []
+        out: list[bytes] = []
         top = float(max(inst.targets[:, 2].max(), inst.homes[:, 2].max())) + 0.2
         l1, l2 = self.links
         grey = _colour((0.4, 0.4, 0.45, 1.0))
-        for k, home in enumerate(inst.homes):
+        for k, (rx, ry) in enumerate(self.rails):
             c = _colour(arm_colour(k))
             rail = fm.CylinderPrimitive(
-                pose=_pose(float(home[0]), float(home[1]), top / 2),
+                pose=_pose(float(rx), float(ry), top / 2),
                 size=fm.Vector3(x=RAIL_DIAMETER, y=RAIL_DIAMETER, z=top),
                 bottom_scale=1.0,
                 top_scale=1.0,
                 color=grey,
             )
-            out.append((f"rail_{k}", tp.WORLD, {"cylinders": [rail]}))
+            out.append(self._body(tp.WORLD, f"rail_{k}", cylinders=[rail]))
             for part, frame, x, size in (
                 ("carriage", "carriage", 0.0, (0.08, 0.08, 0.04)),
                 ("upper", "shoulder", l1 / 2, (l1, 0.035, 0.025)),
@@ -488,13 +753,21 @@ class Recorder:
                 cube = fm.CubePrimitive(
                     pose=_pose(x), size=fm.Vector3(x=size[0], y=size[1], z=size[2]), color=c
                 )
-                out.append((f"arm_{k}_{part}", tp.frame(k, frame), {"cubes": [cube]}))
+                out.append(
+                    self._body(
+                        tp.frame(k, frame), f"arm_{k}_{part}", frame_locked=True, cubes=[cube]
+                    )
+                )
             grip = fm.SpherePrimitive(
                 pose=_pose(),
                 size=fm.Vector3(x=0.04, y=0.04, z=0.04),
                 color=_colour((0.1, 0.1, 0.1, 1.0)),
             )
-            out.append((f"arm_{k}_gripper", tp.frame(k, "gripper"), {"spheres": [grip]}))
+            out.append(
+                self._body(
+                    tp.frame(k, "gripper"), f"arm_{k}_gripper", frame_locked=True, spheres=[grip]
+                )
+            )
         if inst.skeleton is not None and len(inst.skeleton):
             pts = [_point(p) for seg in np.asarray(inst.skeleton) for p in seg]
             tree = fm.LinePrimitive(
@@ -504,62 +777,51 @@ class Recorder:
                 points=pts,
                 color=_colour((0.45, 0.30, 0.15, 1.0)),
             )
-            out.append(("tree", tp.WORLD, {"lines": [tree]}))
+            out.append(self._body(tp.WORLD, "tree", lines=[tree]))
         return out
+
+    def _apple_body(self, j: int, state: int) -> bytes:
+        key = (j, state)
+        body = self._apple_bodies.get(key)
+        if body is None:
+            if state == _PICKED:
+                name, colour = "picked", PICKED_COLOUR
+            elif state == _WAITING:
+                name, colour = "waiting", WAITING_COLOUR
+            else:
+                name, colour = f"claimed by arm_{state}", arm_colour(state)
+            x, y, z = self._targets[j]
+            size = fm.Vector3(x=APPLE_SIZE, y=APPLE_SIZE, z=APPLE_SIZE)
+            body = self._apple_bodies[key] = self._body(
+                tp.WORLD,
+                f"apple_{j}",
+                metadata=[fm.KeyValuePair(key="state", value=name)],
+                spheres=[fm.SpherePrimitive(pose=_pose(x, y, z), size=size, color=_colour(colour))],
+            )
+        return body
+
+    def _route_body(self, a: _Arm) -> bytes:
+        route = self._planned[a.k] if self._planned is not None else a.route
+        key = (a.k, len(route))  # a route only grows
+        body = self._route_bodies.get(key)
+        if body is None:
+            pts = [a.home] + [self._targets[j] for j in route]
+            line = fm.LinePrimitive(
+                type=fm.LinePrimitiveLineType.LineStrip,
+                pose=_pose(),
+                thickness=0.008,
+                points=[_point(p) for p in pts],
+                color=_colour(arm_colour(a.k, 0.8)),
+            )
+            body = self._route_bodies[key] = self._body(tp.WORLD, f"route_{a.k}", lines=[line])
+        return body
 
     def _publish_scene(self, t: float) -> None:
         """The whole scene (so any single message shows it all, e.g. after a seek)."""
         self._written_t = max(self._written_t, t)
         ns = _ns(t)
-        ts = _stamp(ns)
-        inst = self.instance
-        ents = [
-            fm.SceneEntity(
-                timestamp=ts, frame_id=frame, id=eid, frame_locked=frame != tp.WORLD, **prims
-            )
-            for eid, frame, prims in self._static
-        ]
-        size = fm.Vector3(x=APPLE_SIZE, y=APPLE_SIZE, z=APPLE_SIZE)
-        for j in range(self._n):
-            k = self._apple_arm[j]
-            if self._picked[j]:
-                state, colour = "picked", PICKED_COLOUR
-            elif k >= 0:
-                state, colour = f"claimed by arm_{k}", arm_colour(k)
-            else:
-                state, colour = "waiting", WAITING_COLOUR
-            x, y, z = (float(v) for v in inst.targets[j])
-            ents.append(
-                fm.SceneEntity(
-                    timestamp=ts,
-                    frame_id=tp.WORLD,
-                    id=f"apple_{j}",
-                    metadata=[fm.KeyValuePair(key="state", value=state)],
-                    spheres=[
-                        fm.SpherePrimitive(pose=_pose(x, y, z), size=size, color=_colour(colour))
-                    ],
-                )
-            )
-        for a in self._arms:
-            route = self._planned[a.k] if self._planned is not None else a.route
-            pts = [a.home] + [inst.targets[j] for j in route]
-            ents.append(
-                fm.SceneEntity(
-                    timestamp=ts,
-                    frame_id=tp.WORLD,
-                    id=f"route_{a.k}",
-                    lines=[
-                        fm.LinePrimitive(
-                            type=fm.LinePrimitiveLineType.LineStrip,
-                            pose=_pose(),
-                            thickness=0.008,
-                            points=[_point(p) for p in pts],
-                            color=_colour(arm_colour(a.k, 0.8)),
-                        )
-                    ],
-                )
-            )
-        self._scene.log(fm.SceneUpdate(entities=ents), log_time=ns)
+        bodies = self._static + self._apple_now + [self._route_body(a) for a in self._arms]
+        self._scene(wire.scene_update(self._stamp(ns), bodies), ns)
 
 
 # --------------------------------------------------------------------------- drivers
@@ -617,13 +879,18 @@ def record_plan(path: str | os.PathLike, instance: Instance, plan: Plan, **kwarg
 def record_env_episode(
     env: Any, path: str | os.PathLike, *, method: str = "policy", seed: int | None = None
 ) -> Path:
-    """Write the episode a PettingZoo env has played so far, from ``env.unwrapped.simulator``."""
+    """Write the episode a PettingZoo env has played so far, from ``env.unwrapped.simulator``
+    (a PyBullet env's finished episode through :func:`record_physics_episode`)."""
     raw = env.unwrapped
     sim = raw.simulator
     if sim is None or raw.instance is None:
         raise HarvestError("the environment has no episode yet: call reset() first")
     truncated = bool(any(getattr(raw, "truncations", {}).values())) or bool(sim.truncated[0])
     scenario = getattr(getattr(raw, "scenario", None), "name", "")
+    if getattr(raw, "backend", "analytic") == "pybullet":
+        return record_physics_episode(
+            path, raw._episode, method=method, seed=seed, scenario=scenario
+        )
     with Recorder(path, raw.instance, method=method, seed=seed, scenario=scenario) as rec:
         for arm, action, t in sim.decisions(0):
             rec.decide(arm, action, t)
@@ -632,16 +899,128 @@ def record_env_episode(
     return Path(path)  # unfinished: closed as aborted
 
 
-def default_log_path(scenario: str, method: str, seed: int | None, folder: str = "logs") -> Path:
+def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove | None]]:
+    """(arm, target or WAIT, time, measured outcome) of a PhysicsEpisode, in decision order.
+
+    ``episode.sim.decisions(0)`` logs a move the physics rejected as action ``n + 1 + j``, and
+    ``episode.record.moves`` holds the MoveResults in the order they ended; an arm has one move
+    at a time, so its moves pair with its target decisions in order. A successful move arrives
+    ``dwell`` before its end; a collision happened ``collision_penalty`` before its end (on the
+    physics step grid), a timeout at its end. A move still going when the episode was truncated
+    ends, as failed (reason "truncated"), at the makespan.
+    """
+    world = episode.world
+    if world is None:
+        raise HarvestError("the physics episode is closed: record it before episode.close()")
+    cfg = episode.config
+    n, dt, penalty = episode.instance.n_targets, float(cfg.time_step), cfg.collision_penalty
+    moves: dict[int, list[Any]] = {}
+    for mv in reversed(episode.record.moves):
+        moves.setdefault(mv.arm, []).append(mv)  # reversed: pop() gives the earliest
+    makespan = float(episode.sim.makespan[0])
+    out: list[tuple[int, int, float, MeasuredMove | None]] = []
+    for arm, action, t in episode.sim.decisions(0):
+        if action == n:
+            out.append((arm, n, t, None))
+            continue
+        j = action if action < n else action - n - 1
+        queue = moves.get(arm, [])
+        if not queue:
+            if not episode.truncated:
+                raise HarvestError(f"arm {arm}: the move to target {j} at t={t!r} never ended")
+            end = max(makespan, t)
+            out.append((arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated")))
+            continue
+        mv = queue.pop()
+        if mv.target != j or mv.failed != (action > n) or abs(mv.start - t) > 1e-6 * max(1, t):
+            raise HarvestError(
+                f"arm {arm}: the decision for target {j} at t={t!r} does not match the physics "
+                f"move {mv}"
+            )
+        end = float(mv.end)
+        if not mv.failed:
+            out.append((arm, j, t, MeasuredMove(end, arrive=min(end, max(t, end - world.dwell)))))
+            continue
+        if mv.other_arm is not None:
+            contact = dt * math.floor((end - penalty) / dt + 1e-6)
+            reason = "collision"
+        else:
+            contact, reason = end, _word(mv.reason)  # put back at once
+        contact = min(end, max(t, contact))
+        out.append((arm, j, t, MeasuredMove(end, None, contact, reason, mv.other_arm)))
+    left = [mv for q in moves.values() for mv in q]
+    if left:
+        raise HarvestError(f"physics moves without a decision: {left[:3]}")
+    return out
+
+
+def record_physics_episode(
+    path: str | os.PathLike,
+    episode: Any,
+    *,
+    method: str = "",
+    seed: int | None = None,
+    scenario: str | None = None,
+    plan_path: str | os.PathLike | None = None,
+    chunk_size: int = CHUNK_SIZE,
+) -> Path:
+    """Write a finished :class:`~marl_harvest.envs.physical.PhysicsEpisode` (before its
+    ``close()``: the geometry comes from its world) with the times PyBullet measured.
+
+    The arms stand on the world's rails with its link lengths; /episode says ``backend:
+    "pybullet"`` with the physics settings, and its summary the collisions and failed moves.
+    """
+    world = episode.world
+    decisions = physics_decisions(episode)
+    cfg = episode.config
+    extra = {
+        "rule_margin": float(cfg.rule_margin),
+        "safety_mask": bool(episode.safety_mask),
+        "dwell": float(world.dwell),
+        "collision_penalty": float(cfg.collision_penalty),
+        "time_step": float(cfg.time_step),
+    }
+    name = episode.scenario.name if scenario is None else scenario
+    with Recorder(
+        path,
+        episode.instance,
+        method=method,
+        seed=seed,
+        scenario=name,
+        plan=episode.plan(),
+        plan_path=plan_path,
+        chunk_size=chunk_size,
+        backend="pybullet",
+        rails=world.rail_axes,
+        links=(world.l1, world.l2),
+        extra=extra,
+    ) as rec:
+        for arm, action, t, measured in decisions:
+            rec.decide(arm, action, t, measured)
+        return rec.finish(float(episode.sim.makespan[0]), truncated=bool(episode.truncated))
+
+
+def default_log_path(
+    scenario: str,
+    method: str,
+    seed: int | None,
+    folder: str = "logs",
+    backend: str = "analytic",
+) -> Path:
+    """``logs/<scenario>_<method>[_<backend>]_s<seed>.mcap`` (the backend when not analytic)."""
     safe = f"{scenario or 'episode'}_{method or 'method'}".replace("+", "_").replace("/", "_")
+    if backend != "analytic":
+        safe += f"_{backend}"
     return Path(folder) / f"{safe}_s{seed if seed is not None else 'x'}.mcap"
 
 
 class RecordEpisode(BaseWrapper):
     """PettingZoo AEC wrapper: every episode is streamed to an MCAP file as it is played.
 
-    ``path`` may hold ``{episode}`` (0, 1, ...) and ``{seed}``; without them episodes after the
-    first get ``-1``, ``-2``, ... before the suffix. A file is finished when the episode
+    A PyBullet env (``backend="pybullet"``) knows a move's outcome only when it ends, so its
+    episode is written when it ends (:func:`record_physics_episode`); an unfinished one leaves
+    no file. ``path`` may hold ``{episode}`` (0, 1, ...) and ``{seed}``; without them episodes
+    after the first get ``-1``, ``-2``, ... before the suffix. A file is finished when the episode
     terminates or truncates; one left unfinished (a later ``reset``, ``close``, or the
     interpreter exiting after an exception) is closed and marked aborted.
     """
@@ -654,6 +1033,7 @@ class RecordEpisode(BaseWrapper):
         self.paths: list[Path] = []
         self._seen = 0
         self._finalizer: weakref.finalize | None = None
+        self._physics: tuple[Path, int | None, str] | None = None  # a PyBullet episode to write
 
     def _path_for(self, index: int, seed: int | None) -> Path:
         if "{" in self.path_template:
@@ -666,6 +1046,7 @@ class RecordEpisode(BaseWrapper):
             self._finalizer()  # closes the recorder once (a no-op when finished)
             self._finalizer = None
         self.recorder = None
+        self._physics = None
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
         self._stop()
@@ -673,10 +1054,14 @@ class RecordEpisode(BaseWrapper):
         raw = self.env.unwrapped
         path = self._path_for(len(self.paths), seed)
         scenario = getattr(getattr(raw, "scenario", None), "name", "")
+        if getattr(raw, "backend", "analytic") == "pybullet":
+            self._physics = (path, seed, scenario)
+            self._pull()
+            return
+        self.paths.append(path)
         rec = Recorder(path, raw.instance, method=self.method, seed=seed, scenario=scenario)
         self.recorder = rec
         self._finalizer = weakref.finalize(self, rec.close)
-        self.paths.append(path)
         self._seen = 0
         self._pull()
 
@@ -690,10 +1075,19 @@ class RecordEpisode(BaseWrapper):
 
     def _pull(self) -> None:
         """Pass the simulator's new decisions to the recorder; finish at the episode's end."""
+        raw = self.env.unwrapped
+        if self._physics is not None:
+            if any(raw.truncations.values()) or all(raw.terminations.values()):
+                path, seed, scenario = self._physics
+                self._physics = None
+                record_physics_episode(
+                    path, raw._episode, method=self.method, seed=seed, scenario=scenario
+                )
+                self.paths.append(path)
+            return
         rec = self.recorder
         if rec is None or rec.closed:
             return
-        raw = self.env.unwrapped
         sim = raw.simulator
         for i in range(self._seen, sim.t):
             k = int(sim.log_arm[0, i])

@@ -1,15 +1,18 @@
 """Draw what Foxglove's 3D panel shows, from a log read back (not from the recorder's memory).
 
 Left: the /scene message in force at time ``at`` (rails, tree, apples coloured by state,
-planned routes) with the arms posed by composing that instant's /tf frames. Right: every
-arm's rail carriage height over the episode (from /tf), which shows the collision rule at
-work: the curves never cross. matplotlib is imported here only, on first use.
+planned routes) with the arms posed by composing the latest transform of each frame at or
+before that instant (/tf holds only the frames that changed, plus a keyframe every second).
+Right: every arm's rail carriage height over the episode (from /tf), which shows the
+collision rule at work: the curves never cross. matplotlib is imported here only, on first use.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,10 +37,12 @@ def _mul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, floa
     )
 
 
-def world_positions(tf_msg: object) -> dict[str, np.ndarray]:
-    """Every frame's origin in ``world``, composed from one decoded FrameTransforms message."""
+def world_positions(transforms: Any) -> dict[str, np.ndarray]:
+    """Every frame's origin in ``world``, composed from FrameTransform objects (or a decoded
+    FrameTransforms message holding a transform of every frame)."""
+    items = getattr(transforms, "transforms", transforms)
     edges = {}
-    for t in tf_msg.transforms:  # type: ignore[attr-defined]
+    for t in items:
         tr, r = t.translation, t.rotation
         edges[t.child_frame_id] = (
             t.parent_frame_id,
@@ -56,6 +61,30 @@ def world_positions(tf_msg: object) -> dict[str, np.ndarray]:
         return out[name]
 
     return {name: pose(name)[0] for name in edges}
+
+
+def transforms_at(tf_msgs: Iterable[Any], at_ns: int) -> dict[str, Any]:
+    """child frame -> its latest FrameTransform at or before ``at_ns``, from /tf LogMessages
+    in log-time order (what Foxglove shows without interpolation)."""
+    latest: dict[str, Any] = {}
+    for msg in tf_msgs:
+        if msg.log_time > at_ns:
+            break
+        for t in decode(msg).transforms:
+            latest[t.child_frame_id] = t
+    return latest
+
+
+def frame_tracks(tf_msgs: Iterable[Any]) -> dict[str, tuple[np.ndarray, list[Any]]]:
+    """child frame -> (log times in s, its FrameTransforms), from /tf LogMessages."""
+    times: dict[str, list[float]] = {}
+    values: dict[str, list[Any]] = {}
+    for msg in tf_msgs:
+        s = (msg.log_time - tp.START_NS) / 1e9
+        for t in decode(msg).transforms:
+            times.setdefault(t.child_frame_id, []).append(s)
+            values.setdefault(t.child_frame_id, []).append(t)
+    return {k: (np.array(times[k]), values[k]) for k in times}
 
 
 def draw_scene(
@@ -77,8 +106,7 @@ def draw_scene(
     at_ns = end_ns // 2 if at is None else tp.START_NS + round(at * 1e9)
     before = [s for s in scenes if s.log_time <= at_ns]
     scene = decode(before[-1] if before else scenes[0])
-    tf_at = min(tf_msgs, key=lambda m: abs(m.log_time - at_ns))
-    frames = world_positions(decode(tf_at))
+    frames = world_positions(transforms_at(tf_msgs, at_ns).values())
 
     fig = plt.figure(figsize=(13, 6.5), dpi=110)
     grid = fig.add_gridspec(1, 2, width_ratios=[1.3, 1])
@@ -140,7 +168,7 @@ def draw_scene(
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.view_init(elev=18, azim=-60)
-    t_at = (tf_at.log_time - tp.START_NS) / 1e9
+    t_at = (at_ns - tp.START_NS) / 1e9
     ax.set_title(
         f"/scene and /tf at t = {t_at:.2f} s\nred: waiting, arm colour: claimed, "
         "grey: picked; dashed: planned routes",
@@ -148,23 +176,19 @@ def draw_scene(
     )
 
     ax2 = fig.add_subplot(grid[1])
-    times = np.array([(msg.log_time - tp.START_NS) / 1e9 for msg in tf_msgs])
-    zs = np.zeros((len(tf_msgs), m))
-    for i, msg in enumerate(tf_msgs):
-        for t in decode(msg).transforms:
-            if t.child_frame_id.endswith("/carriage"):
-                k = int(t.child_frame_id.split("/")[0].removeprefix("arm_"))
-                zs[i, k] = t.translation.z
+    tracks = frame_tracks(tf_msgs)
     for k in range(m):
-        ax2.plot(times, zs[:, k], color=colours.get(f"arm_{k}", f"C{k}"), label=tp.arm_name(k))
+        times, trs = tracks.get(tp.frame(k, "carriage"), (np.zeros(0), []))
+        zs = [t.translation.z for t in trs]
+        ax2.plot(times, zs, color=colours.get(f"arm_{k}", f"C{k}"), label=tp.arm_name(k))
     ax2.axvline(t_at, color="k", lw=0.8, ls=":")
     ax2.set_xlabel("sim time (s)")
     ax2.set_ylabel("carriage height z (m)")
     ax2.legend(loc="best", fontsize=8)
     meta = ep.meta
     ax2.set_title(
-        f"rail carriages from /tf (30 Hz); {meta.get('scenario')}, "
-        f"{meta.get('method')}, seed {meta.get('seed')}",
+        f"rail carriages from /tf; {meta.get('scenario')}, {meta.get('method')}, "
+        f"seed {meta.get('seed')}, {ep.backend}",
         fontsize=9,
     )
     fig.tight_layout()

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.Log_pb2 import Log as LogMsg
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -182,6 +183,13 @@ class Episode:
     summary: dict[str, Any] | None  # the last /episode message, unless it says "running"
     events: list[Event]
     problems: list[str]  # what could not be read
+    #: (m, 2) rail axes the arms' base frames stand on (the homes' x, y in analytic logs).
+    rails: np.ndarray | None = None
+
+    @property
+    def backend(self) -> str:
+        """``analytic`` (SPEC's d / v + g) or ``pybullet`` (times measured in physics)."""
+        return str(self.meta.get("backend") or "analytic")
 
     @property
     def complete(self) -> bool:
@@ -203,7 +211,8 @@ class Episode:
         return [e for e in self.events if e.kind == "pick_start"]
 
     def plan(self) -> Plan:
-        """The plan the /events pick_start lines make (exact start times)."""
+        """The plan the /events pick_start lines make (exact start times): in a physics log the
+        successful picks (a failed move starts with ``attempt_start``)."""
         m = (
             self.instance.n_arms
             if self.instance is not None
@@ -222,7 +231,7 @@ class Episode:
 
 def episode_of(log: EpisodeLog) -> Episode:
     problems: list[str] = []
-    inst, links, header, summary = None, None, None, None
+    inst, links, header, summary, rails = None, None, None, None, None
     inst_msgs = log.on(tp.INSTANCE)
     if len(inst_msgs) != 1:
         problems.append(f"{tp.INSTANCE}: expected 1 message, found {len(inst_msgs)}")
@@ -231,6 +240,10 @@ def episode_of(log: EpisodeLog) -> Episode:
             d = decode(inst_msgs[0])
             inst = instance_from_json(d, f"{log.path}: {tp.INSTANCE}")
             links = (float(d["links"][0]), float(d["links"][1]))
+            axes = d.get("rail_axes")
+            rails = inst.homes[:, :2].copy() if axes is None else np.asarray(axes, dtype=float)
+            if rails.shape != (inst.n_arms, 2):
+                raise ValueError(f"rail_axes: expected ({inst.n_arms}, 2), got {rails.shape}")
         except (ValueError, HarvestError, KeyError, IndexError, TypeError) as e:
             problems.append(f"{tp.INSTANCE}: {e}")
     eps = []
@@ -252,7 +265,7 @@ def episode_of(log: EpisodeLog) -> Episode:
             continue
         kind, fields = tp.parse_event(lm.message)
         events.append(Event(msg.log_time, lm.name, kind, fields))
-    return Episode(inst, links, header, summary, events, problems)
+    return Episode(inst, links, header, summary, events, problems, rails)
 
 
 # --------------------------------------------------------------------------- check
@@ -263,7 +276,13 @@ def _close(a: float, b: float, rtol: float = 1e-9) -> bool:
 
 
 def check_log(log: EpisodeLog, ep: Episode | None = None) -> list[str]:
-    """Every way the log breaks its contract (empty when it is a complete, valid episode)."""
+    """Every way the log breaks its contract (empty when it is a complete, valid episode).
+
+    An analytic log's plan must follow SPEC (ends at ``start + |p - q| / v + g``, ``validate``
+    clean). A physics log (``/episode`` backend ``pybullet``) has measured times and its safety
+    mask's own margin, so instead: every apple picked once, each arm's moves in sequence,
+    every failed move failing and ending as announced with its apple free again, a collision
+    naming another arm, and the summary's collision and failure counts."""
     ep = episode_of(log) if ep is None else ep
     out: list[str] = []
     if log.read_error:
@@ -323,7 +342,7 @@ def check_log(log: EpisodeLog, ep: Episode | None = None) -> list[str]:
     why = ep.cut_short()
     if why is not None:
         out.append(f"episode cut short: {why}")
-    out += _check_events(inst, ep)
+    out += _check_events(inst, ep, log)
     if ep.complete:
         out += _check_final(log, inst, ep)
     return out
@@ -342,14 +361,17 @@ def _stamps(topic: str, obj: Any) -> list[int]:
     return []
 
 
-def _check_events(inst: Instance, ep: Episode) -> list[str]:
+def _check_events(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
     out: list[str] = []
     n = inst.n_targets
+    physics = ep.backend == "pybullet"
     starts: dict[int, list[Event]] = defaultdict(list)
     dones: dict[int, list[Event]] = defaultdict(list)
     for e in ep.events:
         if e.kind not in tp.EVENT_KINDS:
             out.append(f"/events: unknown event kind {e.kind!r}")
+        elif e.kind in tp.PHYSICS_EVENT_KINDS and not physics:
+            out.append(f"/events: {e.kind} (a failed physics move) in an {ep.backend} log")
         if e.kind in ("pick_start", "pick_done"):
             try:
                 j = int(e.fields["target"])
@@ -372,6 +394,10 @@ def _check_events(inst: Instance, ep: Episode) -> list[str]:
     extra = sorted(set(starts) - set(range(n)))
     if extra:
         out.append(f"/events: picks of targets not in the instance: {extra}")
+    if physics:
+        # Measured times: no d / v + g to check, and the analytic rule was only the safety
+        # mask (with its own margin); check the physics' own promises instead.
+        return out + _check_physics(inst, ep, log)
     # Ends follow from the instance (SPEC section 3), and the plan obeys every rule.
     plan = ep.plan()
     for k, route in enumerate(plan.routes):
@@ -389,16 +415,170 @@ def _check_events(inst: Instance, ep: Episode) -> list[str]:
     return out
 
 
+@dataclass
+class _Move:
+    """One move of a physics log, rebuilt from its /events lines."""
+
+    arm: int
+    target: int
+    start: float
+    end: float
+    failed_at: float | None  # None: a successful pick
+    stop: float  # arrival (pick) or failure (attempt)
+
+    @property
+    def free_at(self) -> float:
+        """When its apple is free for another move (never again after a pick)."""
+        return math.inf if self.failed_at is None else self.failed_at
+
+
+def _floats(e: Event, *keys: str) -> list[float]:
+    return [float(e.fields[k]) for k in keys]
+
+
+def _check_physics(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
+    """A physics log: each arm's moves never overlap; every failed move is followed by its
+    failure (at ``failed_at``) and its end (``pick_failed`` at ``end``), and its apple is free
+    again from the failure on (in /events and in /scene); a collision names another arm."""
+    out: list[str] = []
+    n, m = inst.n_targets, inst.n_arms
+    moves: list[_Move] = []
+    fails: dict[tuple[int, int], list[Event]] = defaultdict(list)
+    ended: dict[tuple[int, int], list[Event]] = defaultdict(list)
+    grasps: dict[tuple[int, int], list[float]] = defaultdict(list)
+    for e in ep.events:
+        try:
+            if e.kind == "pick_start":
+                t, arrive, end = _floats(e, "t", "arrive", "end")
+                moves.append(_Move(e.arm(), int(e.fields["target"]), t, end, None, arrive))
+                if not t - 1e-9 <= arrive <= end + 1e-9:
+                    out.append(f"{e.name}: pick of {e.fields['target']} arrives outside [t, end]")
+            elif e.kind == "attempt_start":
+                t, at, end = _floats(e, "t", "failed_at", "end")
+                moves.append(_Move(e.arm(), int(e.fields["target"]), t, end, at, at))
+                if not t - 1e-9 <= at <= end + 1e-9:
+                    out.append(f"{e.name}: attempt at {e.fields['target']} fails outside [t, end]")
+            elif e.kind in ("collision", "rejected"):
+                float(e.fields["t"])
+                fails[e.arm(), int(e.fields["target"])].append(e)
+            elif e.kind == "pick_failed":
+                float(e.fields["t"])
+                ended[e.arm(), int(e.fields["target"])].append(e)
+            elif e.kind == "grasp_start":
+                grasps[e.arm(), int(e.fields["target"])].append(float(e.fields["t"]))
+        except (KeyError, ValueError):
+            out.append(f"/events: malformed {e.kind} line {e.fields}")
+    bad = sorted(
+        {(mv.arm, mv.target) for mv in moves if not (0 <= mv.arm < m and 0 <= mv.target < n)}
+    )
+    if bad:
+        return out + [f"/events: moves of arms or targets not in the instance: {bad[:5]}"]
+
+    by_arm: dict[int, list[_Move]] = defaultdict(list)
+    by_apple: dict[int, list[_Move]] = defaultdict(list)
+    attempts: dict[tuple[int, int], list[_Move]] = defaultdict(list)
+    for mv in moves:
+        by_arm[mv.arm].append(mv)
+        by_apple[mv.target].append(mv)
+        if mv.failed_at is not None:
+            attempts[mv.arm, mv.target].append(mv)
+        elif grasps.get((mv.arm, mv.target)) != [mv.stop]:
+            out.append(f"apple {mv.target}: no grasp_start of {tp.arm_name(mv.arm)} at its arrival")
+    for k, ms in sorted(by_arm.items()):
+        ms.sort(key=lambda mv: mv.start)
+        for a, b in zip(ms, ms[1:], strict=False):
+            if b.start < a.end and not _close(b.start, a.end):
+                out.append(
+                    f"{tp.arm_name(k)}: the move to {b.target} at t={b.start!r} starts before the "
+                    f"move to {a.target} ends (t={a.end!r})"
+                )
+    for key in sorted(set(attempts) | set(fails) | set(ended)):
+        att, fl, en = attempts.get(key, []), fails.get(key, []), ended.get(key, [])
+        who = f"{tp.arm_name(key[0])}, apple {key[1]}"
+        if not len(att) == len(fl) == len(en):
+            out.append(
+                f"{who}: {len(att)} attempt_start, {len(fl)} collision/rejected and {len(en)} "
+                "pick_failed events, need as many of each"
+            )
+            continue
+        for mv, f, d in zip(att, fl, en, strict=True):
+            if not _close(float(f.fields["t"]), mv.stop):
+                out.append(f"{who}: {f.kind} at {f.fields['t']}, attempt_start said {mv.stop!r}")
+            if not _close(float(d.fields["t"]), mv.end):
+                out.append(f"{who}: pick_failed at {d.fields['t']}, attempt_start said {mv.end!r}")
+            if f.kind == "collision":  # (the other arm may stand still: idle arms collide too)
+                other = f.fields.get("other", "")
+                j = int(other.removeprefix("arm_")) if other.removeprefix("arm_").isdigit() else -1
+                if not (0 <= j < m and j != key[0]):
+                    out.append(f"{who}: collision with {other!r}, not another arm")
+    # One move at a time per apple: the next starts once the previous failed; none after the
+    # pick. And /scene shows the apple waiting again when its move failed.
+    scenes = _scene_states(log)
+    for j, ms in sorted(by_apple.items()):
+        ms.sort(key=lambda mv: mv.start)
+        for a, b in zip(ms, ms[1:], strict=False):
+            if b.start < a.free_at and not _close(b.start, a.free_at):
+                what = "was picked" if a.failed_at is None else f"was free again (t={a.free_at!r})"
+                out.append(
+                    f"apple {j}: {tp.arm_name(b.arm)} starts on it at t={b.start!r} before it "
+                    f"{what} by {tp.arm_name(a.arm)}'s move"
+                )
+        for i, mv in enumerate(ms):
+            if mv.failed_at is None or (i + 1 < len(ms) and _close(ms[i + 1].start, mv.stop)):
+                continue  # retaken at that very instant: the scene shows it claimed again
+            state = _state_at(scenes, j, tp.START_NS + round(mv.stop * 1e9))
+            if state != "waiting":
+                out.append(
+                    f"apple {j}: /scene shows it {state!r} after its move failed at {mv.stop!r}"
+                )
+    return out
+
+
+def _scene_states(log: EpisodeLog) -> list[tuple[int, dict[str, str]]]:
+    """(log time, apple id -> state) of every /scene message."""
+    out = []
+    for msg in log.on(tp.SCENE):
+        try:
+            s = decode(msg)
+        except Exception:  # counted by check_log already
+            continue
+        out.append(
+            (
+                msg.log_time,
+                {
+                    e.id: {kv.key: kv.value for kv in e.metadata}.get("state", "")
+                    for e in s.entities
+                    if e.id.startswith("apple_")
+                },
+            )
+        )
+    return out
+
+
+def _state_at(scenes: list[tuple[int, dict[str, str]]], j: int, ns: int) -> str | None:
+    """Apple j's state in the /scene message in force at ``ns`` (the last at or before it)."""
+    state = None
+    for t, states in scenes:
+        if t > ns:
+            break
+        state = states.get(f"apple_{j}")
+    return state
+
+
 def _check_final(log: EpisodeLog, inst: Instance, ep: Episode) -> list[str]:
-    """The final state agrees with the summary's makespan and pick counts."""
+    """The final state agrees with the summary's makespan, pick (and physics failure) counts."""
     out: list[str] = []
     summary = ep.summary or {}
     ms = summary.get("makespan")
     if not isinstance(ms, int | float) or not math.isfinite(ms):
         return [f"/episode: makespan {ms!r} is not a number"]
-    done_t = [float(e.fields["t"]) for e in ep.events if e.kind == "pick_done"]
+    physics = ep.backend == "pybullet"
+    ending = ("pick_done", "pick_failed") if physics else ("pick_done",)
+    done_t = [float(e.fields["t"]) for e in ep.events if e.kind in ending]
     if done_t and abs(max(done_t) - ms) > MAKESPAN_RTOL * max(ms, 1e-12):
-        out.append(f"/episode makespan {ms!r}, but the last pick_done is at {max(done_t)!r}")
+        out.append(
+            f"/episode makespan {ms!r}, but the last {'/'.join(ending)} is at {max(done_t)!r}"
+        )
     end_ns = tp.START_NS + round(ms * 1e9)
     tf = log.on(tp.TF)
     if not tf or tf[-1].log_time != end_ns:
@@ -408,6 +588,14 @@ def _check_final(log: EpisodeLog, inst: Instance, ep: Episode) -> list[str]:
         out.append(f"messages after the makespan ({end_ns} ns)")
     per_arm = Counter(e.name for e in ep.events if e.kind == "pick_done")
     waits = Counter(e.name for e in ep.events if e.kind == "wait")
+    if physics:
+        kinds = Counter(e.kind for e in ep.events)
+        for key, kind in (("collisions", "collision"), ("failed", "pick_failed")):
+            if summary.get(key) != kinds.get(kind, 0):
+                out.append(
+                    f"/episode {key} {summary.get(key)!r} disagree with /events "
+                    f"({kinds.get(kind, 0)} {kind})"
+                )
     for k in range(inst.n_arms):
         name = tp.arm_name(k)
         if list(summary.get("picks", []))[k : k + 1] != [per_arm.get(name, 0)]:
@@ -460,13 +648,25 @@ def format_summary(log: EpisodeLog, ep: Episode | None = None) -> str:
             f"episode: scenario {meta.get('scenario') or '-'}, method {meta.get('method') or '-'}, "
             f"seed {meta.get('seed')}, n {meta.get('n')}, m {meta.get('m')}, makespan "
             + (f"{ms:.6g} s" if isinstance(ms, int | float) else "unknown")
+            + f", backend {ep.backend}"
         )
+        if ep.backend == "pybullet":
+            lines.append(
+                f"  physics: {meta.get('collisions', '?')} collisions, {meta.get('failed', '?')} "
+                f"failed moves; safety mask {'on' if meta.get('safety_mask') else 'off'} "
+                f"(rule margin {meta.get('rule_margin')} m), dwell {meta.get('dwell')} s, "
+                f"collision penalty {meta.get('collision_penalty')} s"
+            )
     per_arm = Counter(e.name for e in ep.events if e.kind == "pick_done")
     waits = Counter(e.name for e in ep.events if e.kind == "wait")
+    failed = Counter(e.name for e in ep.events if e.kind == "pick_failed")
     m = ep.instance.n_arms if ep.instance is not None else 0
     for k in range(m):
         name = tp.arm_name(k)
-        lines.append(f"  {name}: {per_arm.get(name, 0)} picks, {waits.get(name, 0)} waits")
+        line = f"  {name}: {per_arm.get(name, 0)} picks, {waits.get(name, 0)} waits"
+        if ep.backend == "pybullet":
+            line += f", {failed.get(name, 0)} failed moves"
+        lines.append(line)
     if meta.get("plan_path"):
         lines.append(f"  plan file: {meta['plan_path']}")
     why = ep.cut_short()

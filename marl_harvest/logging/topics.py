@@ -11,11 +11,18 @@ from typing import Any
 #: Log time = publish time = START_NS + sim time. Zero, so a log's timestamps read directly as
 #: simulated seconds in Foxglove and in ``mcap info``; fixed, so two runs give identical files.
 START_NS = 0
-#: Rate of /tf and of the periodic /arm_k/status messages, in Hz of simulated time. Status goes
-#: out at this rate *and* at every change: Foxglove's Plot joins samples with straight lines, so
-#: on-change messages alone would draw ramps between picks, and the change messages give State
-#: Transitions the exact switch times.
+#: Rate of /tf, in Hz of simulated time: at each tick the frames of the arms that moved since the
+#: previous tick. Foxglove interpolates a frame between its two nearest transforms, so the
+#: recorder also sends an arm's frames at the exact instants its motion starts, stops or snaps
+#: back (a failed physics move), and a still arm needs no ticks at all.
 RATE_HZ = 30.0
+#: Every KEYFRAME_S of simulated time (and at the end) /tf holds every frame of every arm, and
+#: every /arm_k/status goes out: after a seek Foxglove shows the latest message of each topic,
+#: so a missing frame is back within a second. Status also goes out at every event (State
+#: Transitions gets exact switch times); when one of its numbers changes, the previous status
+#: goes out again at that instant first, so Foxglove's Plot (which joins samples with straight
+#: lines) draws a step, not a ramp from the previous message.
+KEYFRAME_S = 1.0
 #: The one root frame.
 WORLD = "world"
 
@@ -42,7 +49,12 @@ def frame(arm: int, part: str) -> str:
     return f"arm_{arm}/{part}"
 
 
-ARM_STATES = ("idle", "moving", "grasping", "waiting")
+#: ``holding``: a physics move failed; the arm is back where the move began and waits out the
+#: collision penalty (``PhysicsConfig.collision_penalty``) until the move's end.
+ARM_STATES = ("idle", "moving", "grasping", "waiting", "holding")
+#: ``analytic``: SPEC's ``d / v + g``; ``pybullet``: times measured in PyBullet
+#: (:mod:`marl_harvest.envs.physical`).
+BACKENDS = ("analytic", "pybullet")
 
 ARM_STATUS_SCHEMA: dict[str, Any] = {
     "title": "marl_harvest.ArmStatus",
@@ -57,6 +69,7 @@ ARM_STATUS_SCHEMA: dict[str, Any] = {
         "zone_hi": {"type": "number", "description": "SPEC section 4 zone, high end (m)"},
         "picks": {"type": "integer", "description": "picks finished so far"},
         "busy_until": {"type": "number", "description": "end of the current action (s)"},
+        "failed": {"type": "integer", "description": "moves the physics rejected so far"},
     },
     "required": ["arm", "clock", "state", "target", "zone_lo", "zone_hi", "picks", "busy_until"],
 }
@@ -78,13 +91,21 @@ EPISODE_SCHEMA: dict[str, Any] = {
         "truncated": {"type": "boolean"},
         "plan_path": {"type": ["string", "null"]},
         "error": {"type": ["string", "null"]},
+        "backend": {"type": "string", "enum": list(BACKENDS)},
+        "rule_margin": {"type": "number", "description": "pybullet: the safety mask's margin"},
+        "safety_mask": {"type": "boolean", "description": "pybullet: the analytic rule masked"},
+        "dwell": {"type": "number", "description": "pybullet: grasp hold (s)"},
+        "collision_penalty": {"type": "number", "description": "pybullet: hold after a contact"},
+        "time_step": {"type": "number", "description": "pybullet: physics step (s)"},
+        "collisions": {"type": "integer", "description": "pybullet: moves failed by a contact"},
+        "failed": {"type": "integer", "description": "pybullet: moves failed, all reasons"},
     },
     "required": ["status", "scenario", "method", "seed", "n", "m", "makespan", "picks", "waits"],
 }
 
 INSTANCE_SCHEMA: dict[str, Any] = {
     "title": "marl_harvest.Instance",
-    "description": "The SPEC section 5 instance played, plus the SCARA link lengths drawn",
+    "description": "The SPEC section 5 instance played, plus the SCARA geometry drawn",
     "type": "object",
     "properties": {
         "homes": {"type": "array"},
@@ -94,6 +115,10 @@ INSTANCE_SCHEMA: dict[str, Any] = {
         "margin": {"type": "number"},
         "skeleton": {"type": "array"},
         "links": {"type": "array", "items": {"type": "number"}},
+        "rail_axes": {
+            "type": "array",
+            "description": "(x, y) of each arm's rail axis, its base frame (default: the homes)",
+        },
     },
     "required": ["homes", "targets", "velocity", "grasp_time", "margin", "links"],
 }
@@ -118,16 +143,30 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
 #
 #   decide target=J t=T | decide target=WAIT t=T   every decision (level DEBUG)
 #   wait t=T                                  the arm sleeps until some action ends
-#   pick_start target=J t=T arrive=A end=E    the action towards target J begins
+#   pick_start target=J t=T arrive=A end=E    the action towards target J begins (and succeeds)
 #   grasp_start target=J t=A                  the gripper is at J; the grasp (g s) begins
 #   pick_done target=J t=E                    J is picked
 #   episode_start scenario=S method=M seed=K n=N m=M
 #   episode_done makespan=X                   | episode_aborted t=T error=...
+#
+# Physics logs (/episode backend=pybullet) add the moves PyBullet rejected. Their starts are
+# not pick_start lines, so the plan rebuilt from pick_start lines holds the successful picks:
+#
+#   attempt_start target=J t=T failed_at=C end=E   a move towards J begins that will fail at C
+#   collision target=J t=C other=arm_K        it touched arm K: the arm is put back where it
+#                                             began and holds (state "holding") until E
+#   rejected target=J t=C reason=R            it failed otherwise (R = timeout, or truncated:
+#                                             the episode ended while it was still going)
+#   pick_failed target=J t=E reason=R         the failed move ends (R = collision or as above);
+#                                             J has been waiting again since C
 
 EVENT_KINDS = (
     "decide", "wait", "pick_start", "grasp_start", "pick_done",
+    "attempt_start", "collision", "rejected", "pick_failed",
     "episode_start", "episode_done", "episode_aborted",
 )  # fmt: skip
+#: The kinds only a physics log may hold.
+PHYSICS_EVENT_KINDS = ("attempt_start", "collision", "rejected", "pick_failed")
 
 
 def format_event(kind: str, **fields: Any) -> str:
