@@ -1,6 +1,7 @@
 """``marl-harvest``: the command line.
 
-  marl-harvest run                      the main job: plan the default scenario, validate, report
+  marl-harvest run                      the main job: plan a seeded apple tree with the shipped
+                                        policy, compare, play it in PyBullet, log MCAP, report
   marl-harvest generate --scenario S --count N --seed K --out FILE
   marl-harvest solve --instances F --method M [--time-limit S] [--improve] [--seed K] --out FILE
   marl-harvest evaluate --scenario S [--count 100] [--seed K] [--methods a,b,c]
@@ -22,6 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
+from marl_harvest.experiments import add_experiment_command
+from marl_harvest.main_job import add_command as add_main_job
 from marl_harvest.problem import (
     HarvestError,
     Instance,
@@ -34,9 +37,6 @@ from marl_harvest.problem import (
 )
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import SOLVERS, get_solver
-
-#: The best method available so far; ``run`` uses it (nearest neighbour, then local search).
-BEST_METHOD = "nearest_neighbour+ls"
 
 
 def _scenario(path: str | None) -> Scenario:
@@ -54,55 +54,6 @@ def _summary(instances: Sequence[Instance], plans: Sequence[Plan]) -> dict[str, 
         "invalid": bad,
         "time_ms": 1e3 * float(np.mean([p.solve_time_s for p in plans])),
     }
-
-
-def _trained_policy(scenario_name: str) -> str | None:
-    """The repo's trained multi-agent policy for this scenario, if it ships one."""
-    path = Path(__file__).resolve().parents[1] / "policies" / f"{scenario_name}_multi.pt"
-    if not path.exists():
-        return None
-    try:
-        return str(path.relative_to(Path.cwd()))
-    except ValueError:
-        return str(path)
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    scenario = _scenario(args.scenario)
-    t0 = time.perf_counter()
-    instances = scenario.generate(args.count, args.seed)
-    out = Path(args.out_dir)
-    write_instances(out / "instances.json", instances)
-    print(
-        f"scenario {scenario.name}: {scenario.arms} arms, {scenario.targets} targets, "
-        f"v={scenario.velocity:g} m/s, g={scenario.grasp_time:g} s; "
-        f"{args.count} instances, seed {args.seed}"
-    )
-    methods = [args.method]
-    trained = _trained_policy(scenario.name)
-    if trained is not None:
-        methods.append(f"policy:{trained}+aug")  # the learned multi-arm coordination
-    methods += ["nearest_neighbour", "random"]
-    if scenario.targets <= 10 and scenario.arms <= 2:
-        methods.append("exact")  # the proven optimum, to say how close the plan is
-    methods = list(dict.fromkeys(methods))
-    rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
-    for name, ps in plans.items():
-        write_plans(out / f"plans_{name.replace('+', '_')}.json", name, ps)
-    print(format_table(rows, ref))
-    p0 = plans[args.method][0]
-    print(f"\ninstance 0 with {args.method}: makespan {p0.makespan:.3f} s")
-    for k, route in enumerate(p0.routes):
-        picks = " ".join(f"{p.target}@{p.start:.2f}" for p in route)
-        print(f"  arm_{k}: {picks}")
-    best = rows[0]
-    rnd = next(r for r in rows if r.method == "random")
-    line = f"{args.method} finishes {100 * (1 - best.mean / rnd.mean):.1f}% sooner than random"
-    if ref:
-        line += f", {best.gap_ref_pct:.2f}% above the proven optimum on average"
-    print(line)
-    print(f"all plans valid: {best.valid}; files in {out}/ ({time.perf_counter() - t0:.1f} s)")
-    return 0 if best.valid == "yes" else 1
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -254,14 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
 
-    r = sub.add_parser("run", help="plan the default scenario, validate and report (main job)")
-    r.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
-    r.add_argument("--count", type=int, default=20, help="instances (default 20)")
-    r.add_argument("--seed", type=int, default=0, help="seed of instances and methods (default 0)")
-    r.add_argument("--method", default=BEST_METHOD, help="a method of 'solve'")
-    r.add_argument("--time-limit", type=float, default=0.2, help="seconds per instance for search")
-    r.add_argument("--out-dir", default="logs/run", help="where instances and plans go")
-    r.set_defaults(func=cmd_run)
+    add_main_job(sub)
 
     g = sub.add_parser("generate", help="write a SPEC instances file from a scenario")
     g.add_argument("--scenario", required=True, help="scenario TOML file")
@@ -327,8 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     pb.set_defaults(func=cmd_publish)
     # Commands of other subsystems register here (one import and one call each).
     from marl_harvest.logging.commands import add_commands as add_logging_commands
+    from marl_harvest.sim_to_physics import add_commands as add_physics_commands
 
     add_logging_commands(sub)
+    add_physics_commands(sub)
+    add_experiment_command(sub)
     return p
 
 

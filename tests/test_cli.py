@@ -80,14 +80,18 @@ def test_bad_instance_file_exits_2_naming_instance_and_key(tmp_path, capsys):
 
 
 def test_run_is_the_main_job(tmp_path, capsys):
-    argv = ["run", "--count", "3", "--time-limit", "0.05", "--out-dir", str(tmp_path)]
-    assert main(argv) == 0
+    log = tmp_path / "run.mcap"
+    argv = ["run", "--samples", "2", "--time-limit", "0.2", "--out-dir", str(tmp_path)]
+    assert main([*argv, "--log", str(log)]) == 0
     out = capsys.readouterr().out
-    assert "| nearest_neighbour+ls |" in out and "| exact |" in out and "arm_1:" in out
-    assert "above the proven optimum" in out and "all plans valid: yes" in out
-    insts = read_instances(tmp_path / "instances.json")
-    _, plans = read_plans(tmp_path / "plans_nearest_neighbour_ls.json")
-    assert all(validate(i, p) == [] for i, p in zip(insts, plans, strict=True))
+    assert "tree_2arm, seed 0: 30 apples, 2 arms" in out
+    assert "| nearest_neighbour |" in out and "| ortools |" in out and "arm_1:" in out
+    assert "arms are" in out and "PyBullet: makespan" in out and str(log) in out
+    _, plans = read_plans(tmp_path / "plan.json")
+    from marl_harvest.logging.replay import check_log, read_log
+
+    assert check_log(read_log(log)) == []
+    assert len(plans) == 1 and sum(len(r) for r in plans[0].routes) == 30
 
 
 def test_bench_prints_figures(capsys):

@@ -1,0 +1,141 @@
+"""``marl-harvest experiment NAME``: each experiment end to end, tiny, with the real solvers."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from marl_harvest.cli import main
+from marl_harvest.experiments import EXPERIMENTS, ScaledPolicySolver
+from marl_harvest.problem import validate
+from marl_harvest.scenario import load_scenario
+from marl_harvest.solvers import get_solver
+
+REPO = Path(__file__).resolve().parents[1]
+POLICIES = REPO / "policies"
+
+
+def _run(name: str, out: Path, *extra: str) -> dict:
+    assert main(["experiment", name, "--quick", "--out-dir", str(out), *extra]) == 0
+    for png in [out / f"{name}.png"]:
+        assert png.exists() and png.stat().st_size > 1000
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / f"{name}.md").read_text()
+    assert md.startswith("`marl-harvest experiment") and "seed 0" in md
+    data = json.loads((out / f"{name}.json").read_text())
+    for key in ("experiment", "command", "seeds", "notes", "skipped", "figures", "wall_s"):
+        assert key in data, key
+    assert data["experiment"] == name and data["seeds"]["instances"] == 0
+    return data
+
+
+def _finite_positive(x) -> bool:
+    return x is not None and math.isfinite(x) and x > 0
+
+
+def test_arm_improvement(tmp_path, capsys):
+    data = _run("arm_improvement", tmp_path, "--count", "3")
+    assert (tmp_path / "arm_improvement_makespan.png").stat().st_size > 1000
+    assert "v = 1 m/s, g = 1 s" in capsys.readouterr().out
+    nn = np.array(data["results"]["nearest_neighbour"]["improvement"], dtype=float)
+    assert nn.shape == (len(data["velocities"]), len(data["grasp_times"]))
+    assert np.all(nn > 0) and np.all(nn < 1.5)  # a second arm helps, and at most ~2x
+    assert data["invalid_plans"]["nearest_neighbour"] == 0
+    assert "mean(T_1arm) / mean(T_2arm) - 1" in data["definition"]
+    if (POLICIES / "cube10_1arm_multi.pt").exists() and (
+        POLICIES / "cube10_2arm_multi.pt"
+    ).exists():
+        pol = np.array(data["results"]["policy"]["improvement"], dtype=float)
+        assert np.all(np.isfinite(pol)) and np.all(pol > 0)
+        p = data["point_v1_g1"]["policy"]
+        assert 5 < p["makespan_2arm"] < p["makespan_1arm"] < 20
+        # The 1-arm policy sees no v or g: its makespan scales exactly as travel / v + n g.
+        ms1 = np.array(data["results"]["policy"]["ms1"], dtype=float)
+        v, g = np.array(data["velocities"]), np.array(data["grasp_times"])
+        travel = (ms1 - 10 * g[None, :]) * v[:, None]
+        assert np.allclose(travel, travel[0, 0], rtol=1e-9)
+
+
+def test_generalisation(tmp_path):
+    data = _run("generalisation", tmp_path, "--count", "2")
+    rows = data["results"]
+    assert data["ns"] == [5, 10]
+    for k in ("nearest_neighbour", "ortools", "ortools_relaxed"):
+        assert set(rows[k]) == {"5", "10"}
+    for per in rows.values():
+        for r in per.values():
+            assert _finite_positive(r["vs_nearest_neighbour"]) and _finite_positive(r["vs_ortools"])
+            assert r["invalid"] == 0
+    assert rows["nearest_neighbour"]["10"]["vs_nearest_neighbour"] == 1.0
+    if (POLICIES / "cube10_2arm_multi.pt").exists():
+        assert rows["cube10_2arm_multi"]["10"]["vs_nearest_neighbour"] < 1.3
+
+
+def test_inference_time(tmp_path):
+    data = _run("inference_time", tmp_path)
+    assert data["torch_threads"] == 1
+    assert any(k.startswith("ortools") for k in data["results"])
+    for per in data["results"].values():
+        assert set(per) == {"5", "20"}
+        assert all(_finite_positive(r["mean_s"]) for r in per.values())
+    if (POLICIES / "cube20_2arm_multi.pt").exists():
+        greedy = data["results"]["policy greedy, one at a time"]
+        assert greedy["5"]["mean_s"] < 5
+
+
+def test_tree(tmp_path):
+    data = _run("tree", tmp_path, "--count", "2")
+    rows = data["results"]
+    assert {"nearest_neighbour", "nearest_neighbour+ls", "ortools", "ortools_relaxed"} <= set(rows)
+    assert data["test_set"]["targets"] == 30
+    for k, r in rows.items():
+        assert _finite_positive(r["mean"]) and _finite_positive(r["vs_ortools"]), k
+        assert r["valid"] == ("bound" if k == "ortools_relaxed" else "yes"), k
+    assert rows["nearest_neighbour+ls"]["mean"] <= rows["nearest_neighbour"]["mean"] + 1e-9
+    if (POLICIES / "cube10_2arm_multi.pt").exists():
+        assert "cube10_2arm_multi (scaled)" in rows
+
+
+def test_arms(tmp_path):
+    data = _run("arms", tmp_path, "--count", "2")
+    nn = data["results"]["nearest_neighbour"]["by_arms"]
+    assert nn["1"]["improvement_vs_own_1arm"] == 0.0
+    assert 0 < nn["2"]["improvement_vs_own_1arm"] < 1.2
+    assert data["invalid_plans"] == 0
+    if (POLICIES / "cube20_2arm_multi.pt").exists():
+        assert "1" not in data["results"]["cube20_2arm_multi"]["by_arms"]  # per-arm decoders
+        assert _finite_positive(data["results"]["cube20_2arm_multi"]["by_arms"]["2"]["mean"])
+
+
+def test_default_policies_that_are_missing_are_skipped_with_a_note(tmp_path):
+    data = _run("generalisation", tmp_path, "--count", "1", "--policies-dir", str(tmp_path))
+    assert set(data["results"]) == {"nearest_neighbour", "ortools", "ortools_relaxed"}
+    assert any("cube10_2arm_multi.pt: not present" in s for s in data["skipped"])
+    assert "Skipped:" in (tmp_path / "generalisation.md").read_text()
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_a_missing_named_policy_is_an_error_naming_it(tmp_path, capsys, name):
+    missing = tmp_path / "no_such_policy.pt"
+    args = ["experiment", name, "--quick", "--out-dir", str(tmp_path), "--policy", str(missing)]
+    assert main(args) == 2
+    assert str(missing) in capsys.readouterr().err
+    assert not (tmp_path / f"{name}.json").exists()
+
+
+@pytest.mark.skipif(not (POLICIES / "cube10_2arm_multi.pt").exists(), reason="no policy")
+def test_scaling_changes_the_length_unit_only():
+    """The scaled instance has the same durations, so its plan is valid on the original."""
+    insts = load_scenario(REPO / "scenarios" / "tree_2arm.toml").generate(2, seed=0)
+    inner = get_solver(f"policy:{POLICIES / 'cube10_2arm_multi.pt'}")
+    scaled = ScaledPolicySolver(inner, np.array([0.5, 0.5, 1.0]), 1.45)
+    for inst, plan in zip(insts, scaled.solve(insts), strict=True):
+        assert validate(inst, plan) == []
+        s = scaled.scaled(inst)
+        assert s.duration(s.homes[0], s.targets[3]) == pytest.approx(
+            inst.duration(inst.homes[0], inst.targets[3]), rel=1e-12
+        )
