@@ -209,9 +209,7 @@ def cmd_physics_compare(args: argparse.Namespace) -> int:
     )
     print(format_compare(rows))
     if args.out:
-        atomic_text(
-            args.out, json.dumps([dataclasses.asdict(r) for r in rows], indent=1) + "\n"
-        )
+        atomic_text(args.out, json.dumps([dataclasses.asdict(r) for r in rows], indent=1) + "\n")
         print(f"wrote {args.out}")
     return 0
 
