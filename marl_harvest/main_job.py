@@ -8,7 +8,8 @@
    open TSP there, so OR-Tools is at its best);
 4. play the chosen plan in PyBullet (the policy acting closed loop when it is the greedy one,
    else its routes followed) and report the physical makespan and collisions;
-5. write the episode as an MCAP log under ``logs/`` for Foxglove, and print the report.
+5. write the episode (the PyBullet one, or the analytic plan with ``--backend analytic``) as an
+   MCAP log under ``logs/`` for Foxglove, and print the report.
 """
 
 from __future__ import annotations
@@ -110,7 +111,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{improvement:.1f} % faster (ideal {100 * (inst.n_arms - 1)} %)"
     )
 
-    if args.backend == "pybullet":
+    from marl_harvest.logging.recorder import (
+        decisions_from_plan,
+        record_episode,
+        record_physics_episode,
+    )
+
+    backend = args.backend
+    default = f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
+    log = Path(args.log) if args.log else Path("logs") / f"{default}.mcap"
+    if backend == "pybullet":
         from marl_harvest.sim_to_physics import play_in_physics
 
         t0 = time.perf_counter()
@@ -121,24 +131,27 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"{ep.record.collisions} collisions, {ep.record.failed} failed moves, picks per arm "
             f"{[len(r) for r in ep.plan().routes]}, {time.perf_counter() - t0:.1f} s wall"
         )
-        ep.close()
-
-    from marl_harvest.logging.recorder import decisions_from_plan, record_episode
-
-    log = Path(args.log) if args.log else Path("logs") / f"run_{scenario.name}_s{args.seed}.mcap"
-    record_episode(
-        log,
-        inst,
-        decisions_from_plan(inst, plan),
-        method=chosen,
-        seed=args.seed,
-        scenario=scenario.name,
-        plan=plan,
-        plan_path=out / "plan.json",
-        makespan=plan.makespan,
-    )
+        try:
+            record_physics_episode(
+                log, ep, method=chosen, seed=args.seed, scenario=scenario.name,
+                plan_path=out / "plan.json",
+            )  # fmt: skip
+        finally:
+            ep.close()
+    else:
+        record_episode(
+            log,
+            inst,
+            decisions_from_plan(inst, plan),
+            method=chosen,
+            seed=args.seed,
+            scenario=scenario.name,
+            plan=plan,
+            plan_path=out / "plan.json",
+            makespan=plan.makespan,
+        )
     print(
-        f"log: {log} ({log.stat().st_size / 1024:.0f} KiB; open it in Foxglove with "
+        f"log ({backend}): {log} ({log.stat().st_size / 1024:.0f} KiB; open it in Foxglove with "
         f"docs/foxglove_layout.json); plan: {out / 'plan.json'}"
     )
     print(f"done in {time.perf_counter() - t_start:.1f} s")
