@@ -45,6 +45,7 @@ class EpisodeOutcome:
     waits: list[int]
     truncated: bool
     wall_s: float
+    relaxed: int = 0  # decisions where the safety margin was relaxed to avoid a deadlock
 
     @property
     def ratio(self) -> float:
@@ -121,6 +122,7 @@ def compare(
                     ],
                     truncated=ep.truncated,
                     wall_s=time.perf_counter() - t0,
+                    relaxed=ep.record.relaxed,
                 )
             )
             ep.close()
@@ -130,8 +132,8 @@ def compare(
 def format_compare(rows: Sequence[EpisodeOutcome]) -> str:
     lines = [
         "| method | control | analytic makespan | PyBullet makespan | ratio | collisions "
-        "| failed picks | truncated | wall / episode |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| failed picks | relaxed | truncated | wall / episode |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in dict.fromkeys(r.method for r in rows):
         rs = [r for r in rows if r.method == method]
@@ -141,7 +143,8 @@ def format_compare(rows: Sequence[EpisodeOutcome]) -> str:
         lines.append(
             f"| {method} | {control} | {a.mean():.3f} ± {a.std():.3f} | {p.mean():.3f} ± "
             f"{p.std():.3f} | {ratio.mean():.3f} | {sum(r.collisions for r in rs)} | "
-            f"{sum(r.failed for r in rs)} | {sum(r.truncated for r in rs)} | "
+            f"{sum(r.failed for r in rs)} | {sum(r.relaxed for r in rs)} | "
+            f"{sum(r.truncated for r in rs)} | "
             f"{np.mean([r.wall_s for r in rs]):.2f} s |"
         )
     return "\n".join(lines)

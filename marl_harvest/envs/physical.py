@@ -14,10 +14,16 @@ Choices where the issue is silent:
   thickness, the links are 0.04 m thick, and with margin 0 the rule lets arms pass within a
   few centimetres of each other. Every collision the physics still detects is a disagreement
   between the rule and the physical arms; ``PhysicsConfig(rule_margin=0)`` shows how often
-  that happens with SPEC's own margin. ``safety_mask=False`` lets an arm take any free
-  target; only the physics then keeps arms apart.
-* A target whose move has failed ``max_failures`` times (default 3) ends the episode as
-  truncated (otherwise an arm could retry an unpickable apple for ever).
+  that happens with SPEC's own margin. A margin above SPEC's can deadlock (two arms a little
+  more than the margin apart, the last apples between them): at such a decision, and only
+  then, the instance's own margin applies (``record.relaxed`` counts them; with margin 0 SPEC
+  guarantees progress). ``safety_mask=False`` lets an arm take any free target; only the
+  physics then keeps arms apart.
+* After the physics rejects arm k's move to target j, the simulator blocks j for k until some
+  move succeeds (the same move in the same world would fail the same way); k may WAIT while
+  another arm can act, and where nothing else can move the block is lifted. A target whose
+  move has failed ``max_failures`` times (default 3) ends the episode as truncated
+  (otherwise an arm could retry an unpickable apple for ever).
 * Rewards arrive when moves *end* (the physics is the only one who knows when): the step that
   lets the physics run gets minus the makespan's growth; returns still sum to ``-makespan``.
 """
@@ -42,6 +48,7 @@ class PhysicsRecord:
     moves: list = field(default_factory=list)  # every MoveResult, in order
     collisions: int = 0  # moves rejected because the physics saw a contact
     failed: int = 0  # every rejected move (collisions, timeouts)
+    relaxed: int = 0  # decisions where the safety margin would deadlock and SPEC's was used
     physics_steps: int = 0
 
     def reasons(self) -> dict[str, int]:
@@ -81,20 +88,38 @@ class PhysicsEpisode(Episode):
         self.record = PhysicsRecord()
         self._fails = np.zeros(instance.n_targets, dtype=np.int64)
         margin = self.config.rule_margin if self.safety_mask else 0.0
-        rules = dataclasses.replace(instance, margin=max(instance.margin, margin))
+        self._margins = (max(instance.margin, margin), instance.margin)  # safe, relaxed
+        rules = dataclasses.replace(instance, margin=self._margins[0])
         # torch, so the batched decision rules (nearest neighbour, ...) can act on it directly.
         return HarvestSim.from_instances([rules], backend="torch", open_ended=True)
 
     def _refresh(self) -> None:
+        sim = self.sim
+        safe, relaxed = self._margins
+        live = not bool(sim.done[0])
+        if safe != relaxed:
+            sim.set_margin(sim.ops.asarray([safe]))
+        if live and not self._can_progress():
+            # The safety margin can deadlock (SPEC's margin 0 cannot): no arm busy, none with a
+            # legal target. Only then, for that decision, fall back to the instance's margin.
+            if safe != relaxed:
+                sim.set_margin(sim.ops.asarray([relaxed]))
+                self.record.relaxed += 1
         super()._refresh()
-        if not self.safety_mask and not self.done:
-            sim, np_ = self.sim, self.sim.ops.numpy
+        if not self.safety_mask and live:
+            np_ = sim.ops.numpy
             busy = np_(sim.zones()[0][0])
             idle = ~busy & ~np_(sim.waiting[0])
             free = ~np_(sim.claimed[0])
-            self.legal = idle[:, None] & free[None, :]
+            self.legal = idle[:, None] & free[None, :] & ~np_(sim.blocked[0])
             others = busy.any() | (idle.sum() > 1)
             self.wait_ok = idle & (others | ~free.any())
+
+    def _can_progress(self) -> bool:
+        """Some arm is busy, or some idle arm has a legal target it was not just refused (the
+        simulator offers refused ones again only when nothing else could move)."""
+        legal, _ = self.sim.masks()
+        return bool(self.sim.zones()[0].any()) or bool((legal & ~self.sim.blocked).any())
 
     def step(self, action: int, arm: int | None = None) -> float:
         k = self.actor if arm is None else arm

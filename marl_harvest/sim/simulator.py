@@ -152,6 +152,8 @@ class HarvestSim:
         self.pending = ops.zeros((B, m), ops.bool)
         self.origin = ops.copy(self.homes)  # where each pending move began
         self.pending_col = ops.zeros((B, m), ops.long)  # its column in the decision log
+        # (B, m, n): targets the backend just refused to an arm (see finish()).
+        self.blocked = ops.zeros((B, m, n), ops.bool)
         # Decision log, one column per step: who decided, what (n = WAIT, -1 = episode over), when.
         # n picks, and at most m waits per instant; instants are time 0, the ends of actions
         # (<= n) and the re-decisions after zero-duration actions (<= n).
@@ -166,6 +168,7 @@ class HarvestSim:
     _DYNAMIC = (
         "arms", "waiting", "current", "now", "makespan", "actor", "done", "truncated", "n_left",
         "claimed", "log_arm", "log_action", "log_time", "pending", "origin", "pending_col",
+        "blocked",
     )  # fmt: skip
     _STATIC = ("targets", "_targets_pad", "_tz", "homes", "velocity", "grasp_time", "margin")
 
@@ -251,6 +254,12 @@ class HarvestSim:
                 legal = (tz > hi_below) & (lo_above > tz)
             else:
                 legal = ((tz - hi_below) > margin) & ((lo_above - tz) > margin)
+            if self.open_ended:
+                # Refused targets stay shut unless nothing else could move (no arm busy, no
+                # other legal target): then retries are all that is left.
+                open_ = legal & ~self.blocked
+                none = ~open_.any(2).any(1) & ~busy.any(1)
+                legal = w(none[:, None, None], legal, open_)
             ready = legal.any(-1)
             others_busy = ops.sum_keep(busy, 1) - ops.to_long(busy)
             others_ready = ops.sum_keep(ready, 1) - ops.to_long(ready)
@@ -365,6 +374,10 @@ class HarvestSim:
         arms[..., :3] = w(bad[..., None], self.origin, arms[..., :3])
         hit = (self.current[:, :, None] == self._target_ids) & bad[:, :, None]
         self.claimed = self.claimed & ~hit.any(1)
+        # The same move in the same world fails the same way: the target is not offered to
+        # that arm again until some move of the instance succeeds (the world has changed).
+        success = (fin & ~failed).any(1)
+        self.blocked = (self.blocked & ~success[:, None, None]) | hit
         cols = ops.arange(self.log_action.shape[1])[None, None, :]
         relabel = ((self.pending_col[:, :, None] == cols) & bad[:, :, None]).any(1)
         self.log_action = w(relabel, self.log_action + n + 1, self.log_action)
@@ -379,6 +392,13 @@ class HarvestSim:
         waiting = self.waiting & ~instant.any(1)[:, None]
         self._advance(arms, waiting, ~self.done, self.n_left == 0)
         return reward
+
+    def set_margin(self, margin: Tensor) -> None:
+        """Change the instances' margins (B,) between decisions, e.g. a physics backend that keeps
+        a larger clearance than SPEC's and relaxes it where that would deadlock."""
+        self.margin = self.ops.asarray(margin)
+        self._zero_margin = not bool((self.ops.numpy(self.margin) != 0).any())
+        self._masks = None
 
     def truncate(self, rows: Tensor) -> None:
         """End the rows ``rows`` (B,) bool as truncated: a backend gave up on them."""
