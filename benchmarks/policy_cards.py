@@ -1,0 +1,39 @@
+"""The README's table of shipped policies, from their model cards (policies/*.json).
+
+python benchmarks/policy_cards.py
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def main() -> None:
+    print(
+        "| policy | formulation | trained on | updates | wall time | validation greedy "
+        "(seed 999999) | test greedy (seed 0) | nearest neighbour (test) |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for path in sorted((ROOT / "policies").glob("*.json")):
+        c = json.loads(path.read_text())
+        t = c["test_set"]
+        init = (
+            c["training_command"].split("--init ")[1].split()[0]
+            if "--init" in c["training_command"]
+            else ""
+        )
+        shared = " (shared decoders)" if "--share-decoders" in c["training_command"] else ""
+        print(
+            f"| [`{c['file']}`](policies/{Path(c['file']).stem}.md) | {c['formulation']}{shared} "
+            f"| `{Path(c['scenario']).stem}`{f', from `{Path(init).stem}`' if init else ''} "
+            f"| {c['updates']} | {c['wall_time_s'] / 60:.0f} min "
+            f"| {c['validation']['best_greedy_makespan']:.3f} | {t['policy_greedy']['mean']:.3f} "
+            f"| {t['nearest_neighbour']['mean']:.3f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
