@@ -334,7 +334,9 @@ def load_scara(
     The URDF goes through a temporary file (pybullet reads URDFs only from disk), removed again
     whatever happens.
     """
-    import pybullet as pb
+    from marl_harvest.physics.quiet import import_pybullet
+
+    pb = import_pybullet()
 
     fd, path = tempfile.mkstemp(suffix=".urdf", prefix=f"{name}_")
     try:

@@ -82,11 +82,13 @@ from dataclasses import dataclass, field, replace
 from types import TracebackType
 
 import numpy as np
-import pybullet as pb
 
 from marl_harvest.logging.kinematics import link_lengths, scara_ik
+from marl_harvest.physics.quiet import import_pybullet
 from marl_harvest.physics.robot import JOINTS, ScaraParams, load_scara
 from marl_harvest.problem import HarvestError, Instance
+
+pb = import_pybullet()
 
 TWO_PI = 2.0 * math.pi
 #: Slack (m) added to the vertical no-contact bound before skipping a pair's distance query.
