@@ -4,6 +4,7 @@ tells the truth about it (formulation, scenario, the training command that made 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -41,7 +42,9 @@ def test_shipped_policy_loads_plans_validly_and_matches_its_card(path):
     assert ("--share-decoders" in cmd) == cfg.share_decoders
     if not cfg.share_decoders and cfg.formulation == "multi":
         assert cfg.n_arms == scenario.arms
-    assert card["updates"] > 0 and card["wall_time_s"] > 0 and len(card["git_commit"]) == 40
+    assert card["updates"] > 0 and card["wall_time_s"] > 0
+    # The commit the run started from; "+dirty": the working tree had uncommitted changes then.
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", card["git_commit"])
     assert card["wall_time_s"] <= 46 * 60  # the budget: about 45 minutes per run
     # Plans on a few fresh instances of its own scenario are valid.
     instances = scenario.generate(4, 123)
