@@ -93,6 +93,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         if bad:
             raise HarvestError(f"method {m} made an invalid plan: {bad[0]}")
+    print(
+        "(ortools: OR-Tools' min-max routes executed under the collision rule, where the arms "
+        "wait for each other; see the README)"
+    )
     chosen = methods[0]
     plan = plans[chosen]
     out = Path(args.out_dir)
