@@ -64,10 +64,10 @@ class TrainConfig:
     instances: str = ""  # train on the instances of this file instead of fresh draws
     formulation: str = "multi"  # multi | single
     encoder: str = "attention"  # attention | nazari
-    share_decoders: bool = False
+    share_decoders: bool = False  # one decoder with an arm-id embedding, for every arm
     algo: str = "reinforce"  # reinforce | a2c | ppo
     baseline: str = "shared"  # shared (POMO group mean) | critic
-    updates: int = 2000
+    updates: int = 2000  # policy updates (the time limit may stop the run first)
     time_limit_min: float = 30.0  # stop (and save) after this much wall time
     sample_size: int = 1024  # episodes per update (thesis: 1024)
     pomo: int = 8  # rollouts per instance for the shared baseline
@@ -75,9 +75,9 @@ class TrainConfig:
     pomo_starts: bool = False  # force the pomo copies' first decisions apart (POMO)
     batch_size: int = 256  # minibatch (in episodes) for a2c/ppo gradient steps
     lr: float = 1e-3  # Adam (thesis: 1e-3)
-    embed_dim: int = 128
-    hidden_dim: int = 128
-    n_layers: int = 3
+    embed_dim: int = 128  # width of the target and arm embeddings
+    hidden_dim: int = 128  # width of the feed-forward layers
+    n_layers: int = 3  # attention layers of the encoder
     gamma: float = 0.99
     gae_lambda: float = 0.97
     norm_adv: bool = True
@@ -406,14 +406,31 @@ def _gather(obj, world: int) -> list:
 # ----------------------------------------------------------------------------- CLI
 
 
+def _field_docs() -> dict[str, str]:
+    """The comment after each TrainConfig field: the config documents itself, once."""
+    import inspect
+    import re
+
+    docs = {}
+    for line in inspect.getsource(TrainConfig).splitlines():
+        m = re.match(r"\s+(\w+): [^=]+=[^#]+#\s*(.+)$", line)
+        if m:
+            docs[m.group(1)] = m.group(2).strip()
+    return docs
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    docs = _field_docs()
     for f in fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
+        text = f"{docs.get(f.name, '')} (default: {f.default!r})".strip()
         if f.type in (bool, "bool"):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+            p.add_argument(
+                flag, action=argparse.BooleanOptionalAction, default=f.default, help=text
+            )
         else:
             kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
-            p.add_argument(flag, type=kind, default=f.default)
+            p.add_argument(flag, type=kind, default=f.default, help=text)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
