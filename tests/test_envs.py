@@ -256,3 +256,13 @@ def test_gym_noop_mode_leaves_the_state_unchanged():
     assert r == 0.0 and not term and not trunc and "illegal_action" in info
     np.testing.assert_array_equal(obs2["observation"], obs["observation"])
     assert env.step(illegal)[3]  # the second step reaches max_cycles
+
+
+def test_rgb_array_render_of_the_analytic_backend():
+    env = harvest_v0.env(scenario=SCENARIOS_DIR / "tree_2arm.toml", render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    env.step(int(np.flatnonzero(env.observe("arm_0")["action_mask"])[0]))
+    second = env.render()
+    assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
+    assert first.shape == second.shape and not np.array_equal(first, second)  # a claimed apple
