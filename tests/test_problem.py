@@ -243,3 +243,14 @@ def test_non_finite_makespan_is_rejected():
     assert [v.rule for v in validate(inst, p)] == ["makespan"]
     with pytest.raises(FormatError, match="key 'makespan': expected a finite number"):
         plan_from_json({"routes": [[]], "makespan": float("nan")})
+
+
+def test_atomic_writes_get_the_usual_file_mode(tmp_path):
+    import os
+
+    from marl_harvest.atomic import atomic_text
+
+    atomic_text(tmp_path / "a.txt", "x")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask
