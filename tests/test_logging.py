@@ -40,7 +40,7 @@ from marl_harvest.logging import (
     replay,
     wire,
 )
-from marl_harvest.logging import kinematics as kin
+from marl_harvest import kinematics as kin
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.layout import foxglove_layout
 from marl_harvest.logging.render import transforms_at, world_positions

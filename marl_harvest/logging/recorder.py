@@ -51,7 +51,7 @@ from foxglove import messages as fm
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from pettingzoo.utils.wrappers import BaseWrapper
 
-from marl_harvest.logging import kinematics as kin
+from marl_harvest import kinematics as kin
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging import wire
 from marl_harvest.problem import HarvestError, Instance, Plan
@@ -252,7 +252,7 @@ class Recorder:
 
     ``backend="pybullet"`` needs every target decision's :class:`MeasuredMove`, and takes the
     physics' geometry: ``rails`` ((m, 2) rail axes, the base frames; default the homes' x, y)
-    and ``links`` ((l1, l2); default :func:`~marl_harvest.logging.kinematics.link_lengths`).
+    and ``links`` ((l1, l2); default :func:`~marl_harvest.kinematics.link_lengths`).
     ``extra`` goes into every /episode message (e.g. the physics settings).
     """
 

@@ -8,6 +8,10 @@ from __future__ import annotations
 import json
 from typing import Any
 
+# The backends a log can come from, as the environments define them (``analytic``: SPEC's
+# ``d / v + g``; ``pybullet``: times measured in PyBullet).
+from marl_harvest.envs.episode import BACKENDS
+
 #: Log time = publish time = START_NS + sim time. Zero, so a log's timestamps read directly as
 #: simulated seconds in Foxglove and in ``mcap info``; fixed, so two runs give identical files.
 START_NS = 0
@@ -52,9 +56,6 @@ def frame(arm: int, part: str) -> str:
 #: ``holding``: a physics move failed; the arm is back where the move began and waits out the
 #: collision penalty (``PhysicsConfig.collision_penalty``) until the move's end.
 ARM_STATES = ("idle", "moving", "grasping", "waiting", "holding")
-#: ``analytic``: SPEC's ``d / v + g``; ``pybullet``: times measured in PyBullet
-#: (:mod:`marl_harvest.envs.physical`).
-BACKENDS = ("analytic", "pybullet")
 
 ARM_STATUS_SCHEMA: dict[str, Any] = {
     "title": "marl_harvest.ArmStatus",

@@ -1,6 +1,6 @@
 """One SCARA arm on a vertical rail, as a URDF generated from a few parameters.
 
-The arm is the one the analytic model and the logs assume (:mod:`marl_harvest.logging.kinematics`):
+The arm is the one the analytic model and the logs assume (:mod:`marl_harvest.kinematics`):
 a carriage on a vertical prismatic ``rail``, a horizontal two-link arm (``shoulder`` and
 ``elbow`` turn about the vertical axis), a ``wrist`` that turns the gripper about the vertical
 axis, and a two-finger gripper whose ``gripper`` tip link is the grasp point. All links lie in
@@ -42,7 +42,7 @@ class ScaraParams:
     """The physical arm: geometry, joint ranges, speed and force limits.
 
     ``l1``/``l2`` of None take the instance's equal links (the world computes them with
-    :func:`marl_harvest.logging.kinematics.link_lengths`, from the rail axes). Velocities are
+    :func:`marl_harvest.kinematics.link_lengths`, from the rail axes). Velocities are
     the motors' ``maxVelocity`` in position control (m/s for the rail and fingers, rad/s for
     the revolute joints); forces are their ``force`` limits (N, N m).
     """

@@ -10,13 +10,13 @@ The physical model
   whose tip link is the grasp point, all in the carriage's horizontal plane. The rails stand
   side by side along x: rail ``k`` at ``x = home_x + (k - (m - 1) / 2) * rail_spacing``,
   ``y = home_y``. The link lengths default to
-  :func:`~marl_harvest.logging.kinematics.link_lengths` of the instance *with its homes moved
+  :func:`~marl_harvest.kinematics.link_lengths` of the instance *with its homes moved
   onto the rail axes*, so every target is reachable from every rail even though the rails no
   longer stand at the homes. Each arm starts with its gripper at its home (closed-form IK,
   elbow bent the positive way, folded when the home is near the axis).
 * **Motion.** Joint position control (``setJointMotorControl2`` with ``maxVelocity`` and
   ``force`` per joint, from :class:`~marl_harvest.physics.robot.ScaraParams`), targets from
-  the closed-form IK of :mod:`marl_harvest.logging.kinematics`. A move has three phases:
+  the closed-form IK of :mod:`marl_harvest.kinematics`. A move has three phases:
 
   1. *approach*: rail to the apple's height and shoulder/elbow/wrist to the pre-grasp pose,
      ``pregrasp_offset`` short of the apple along the approach direction (radially outwards
@@ -83,7 +83,7 @@ from types import TracebackType
 
 import numpy as np
 
-from marl_harvest.logging.kinematics import link_lengths, scara_ik
+from marl_harvest.kinematics import link_lengths, scara_ik
 from marl_harvest.physics.quiet import import_pybullet
 from marl_harvest.physics.robot import JOINTS, ScaraParams, load_scara
 from marl_harvest.problem import HarvestError, Instance

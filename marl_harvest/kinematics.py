@@ -1,4 +1,6 @@
-"""The arm motion the logs draw: linear moves, a still grasp, and a 2-link planar SCARA IK.
+"""SCARA geometry shared by the logs and the PyBullet world: link lengths and a 2-link planar IK.
+
+The logs also draw the analytic motion from it: linear moves and a still grasp.
 
 The analytic backend only knows that an action from ``p`` to ``q`` takes ``|p - q| / v + g``
 seconds. To draw it, the gripper (and with it the rail carriage's height) moves in a straight
