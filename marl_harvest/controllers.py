@@ -15,9 +15,9 @@ time and can fail, so a method has to act on what it sees when an arm becomes id
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
-import numpy as np
 import torch
 
 from marl_harvest.envs.episode import Episode
@@ -43,10 +43,9 @@ class PolicyController:
     """A multi-agent policy deciding for the arm whose turn it is (greedy)."""
 
     def __init__(self, path: str, n_targets: int) -> None:
-        from marl_harvest.policies import load_policy
         from marl_harvest.policies.agent import PolicyAgent
 
-        self.agent = PolicyAgent(load_policy(path), n_targets)
+        self.agent = PolicyAgent(_policy(path), n_targets)
 
     def act(self, ep: Episode) -> int:
         k = ep.actor
@@ -58,12 +57,13 @@ class RouteFollower:
 
     The idle arm takes the first target of its route that is still free (a target whose move
     failed is free again, so it is retried in its planned place) when that is legal; else it
-    WAITs; where WAIT is illegal too it takes the first legal target of its route, else its
-    nearest legal target.
+    WAITs; where WAIT is illegal too it takes the first legal target of its route, else what
+    nearest neighbour would take.
     """
 
     def __init__(self, plan: Plan) -> None:
         self.routes = [[p.target for p in r] for r in plan.routes]
+        self.fallback = RuleController(get_solver("nearest_neighbour"))
 
     def act(self, ep: Episode) -> int:
         k, n = ep.actor, ep.n
@@ -77,9 +77,7 @@ class RouteFollower:
         for j in todo:
             if mask[j]:
                 return j
-        legal = np.flatnonzero(mask[:n])
-        pos = ep.sim.ops.numpy(ep.sim.pos[0, k])
-        return int(legal[np.argmin(np.linalg.norm(ep.instance.targets[legal] - pos, axis=1))])
+        return self.fallback.act(ep)
 
 
 def is_online(method: str) -> bool:
@@ -89,10 +87,16 @@ def is_online(method: str) -> bool:
     return isinstance(get_solver(method), BatchedRuleSolver)
 
 
-def _formulation(method: str) -> str:
+@functools.lru_cache(maxsize=8)
+def _policy(path: str):
+    """A policy file loaded once per process (the controllers of many episodes share it)."""
     from marl_harvest.policies import load_policy
 
-    return load_policy(method.removeprefix("policy:")).cfg.formulation
+    return load_policy(path)
+
+
+def _formulation(method: str) -> str:
+    return _policy(method.removeprefix("policy:")).cfg.formulation
 
 
 def controller_for(
@@ -116,14 +120,21 @@ def controller_for(
 
 
 def run_episode(
-    ep: Episode, controller: RuleController | PolicyController | RouteFollower
+    ep: Episode,
+    controller: RuleController | PolicyController | RouteFollower,
+    after_step: Callable[[Episode], None] | None = None,
 ) -> Sequence[tuple[int, int, float]]:
-    """Play the episode to its end with ``controller``; return its decisions."""
+    """Play the episode to its end with ``controller``; return its decisions.
+
+    ``after_step(ep)`` is called after every decision (e.g. to grab a frame).
+    """
     limit = 64 * ep.sim.max_steps
     for _ in range(limit):
         if ep.done:
             break
         ep.step(controller.act(ep))
+        if after_step is not None:
+            after_step(ep)
     else:
         raise RuntimeError(f"the episode did not end within {limit} decisions")
     return ep.sim.decisions(0)

@@ -72,13 +72,9 @@ def play_in_physics(
     ep = PhysicsEpisode(scenario, physics, safety_mask)
     ep.reset(instance=inst)
     controller = controller_for(method, inst, seed, time_limit, plan)
-    if frames is None:
-        run_episode(ep, controller)
-    else:
+    if frames is not None:
         frames.append(ep.rgb())
-        while not ep.done:
-            ep.step(controller.act(ep))
-            frames.append(ep.rgb())
+    run_episode(ep, controller, None if frames is None else lambda e: frames.append(e.rgb()))
     return ep
 
 

@@ -99,6 +99,18 @@ class Episode:
 
     def step(self, action: int, arm: int | None = None) -> float:
         """Check, then apply one decision; return its reward. Raises ValueError if illegal."""
+        r = self._apply(action, arm)
+        self._refresh()
+        return r
+
+    def step_pair(self, action: int) -> float:
+        """A single-policy action (already checked against ``sim.pair_mask()``)."""
+        r = self._apply_pair(action)
+        self._refresh()
+        return r
+
+    def _apply(self, action: int, arm: int | None) -> float:
+        """Check and apply one decision to the simulator (the views are refreshed by callers)."""
         k = self.actor if arm is None else arm
         a = int(action)
         if not (0 <= a <= self.n and (self.legal[k, a] if a < self.n else self.wait_ok[k])):
@@ -107,14 +119,10 @@ class Episode:
         r = self.sim.step(
             f([a], self.sim.ops.long), None if arm is None else f([k], self.sim.ops.long)
         )
-        self._refresh()
         return float(r[0])
 
-    def step_pair(self, action: int) -> float:
-        """A single-policy action (already checked against ``sim.pair_mask()``)."""
-        r = self.sim.step_pair(self.sim.ops.asarray([int(action)], self.sim.ops.long))
-        self._refresh()
-        return float(r[0])
+    def _apply_pair(self, action: int) -> float:
+        return float(self.sim.step_pair(self.sim.ops.asarray([int(action)], self.sim.ops.long))[0])
 
     def outcome(
         self, num_steps: int, max_cycles: int | None, with_plan: bool = True

@@ -45,11 +45,18 @@ from marl_harvest.sim import HarvestSim
 class PhysicsRecord:
     """What the physics reported during one episode, for tables and logs."""
 
-    moves: list = field(default_factory=list)  # every MoveResult, in order
-    collisions: int = 0  # moves rejected because the physics saw a contact
-    failed: int = 0  # every rejected move (collisions, timeouts)
+    moves: list = field(default_factory=list)  # every MoveResult, in the order they ended
     relaxed: int = 0  # decisions where the safety margin would deadlock and SPEC's was used
-    physics_steps: int = 0
+
+    @property
+    def failed(self) -> int:
+        """Every rejected move (collisions, timeouts)."""
+        return sum(mv.failed for mv in self.moves)
+
+    @property
+    def collisions(self) -> int:
+        """Moves rejected because the physics saw a contact."""
+        return sum(mv.failed and mv.other_arm is not None for mv in self.moves)
 
     def reasons(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -87,6 +94,7 @@ class PhysicsEpisode(Episode):
         self.world = PhysicsWorld(instance, self.config, skeleton=instance.skeleton)
         self.record = PhysicsRecord()
         self._fails = np.zeros(instance.n_targets, dtype=np.int64)
+        self._relaxed = False
         margin = self.config.rule_margin if self.safety_mask else 0.0
         self._margins = (max(instance.margin, margin), instance.margin)  # safe, relaxed
         rules = dataclasses.replace(instance, margin=self._margins[0])
@@ -97,14 +105,15 @@ class PhysicsEpisode(Episode):
         sim = self.sim
         safe, relaxed = self._margins
         live = not bool(sim.done[0])
-        if safe != relaxed:
+        if self._relaxed:  # the last decision ran on SPEC's margin: back to the safe one
             sim.set_margin(sim.ops.asarray([safe]))
-        if live and not self._can_progress():
+            self._relaxed = False
+        if live and safe != relaxed and not self._can_progress():
             # The safety margin can deadlock (SPEC's margin 0 cannot): no arm busy, none with a
             # legal target. Only then, for that decision, fall back to the instance's margin.
-            if safe != relaxed:
-                sim.set_margin(sim.ops.asarray([relaxed]))
-                self.record.relaxed += 1
+            sim.set_margin(sim.ops.asarray([relaxed]))
+            self._relaxed = True
+            self.record.relaxed += 1
         super()._refresh()
         if not self.safety_mask and live:
             np_ = sim.ops.numpy
@@ -123,23 +132,19 @@ class PhysicsEpisode(Episode):
 
     def step(self, action: int, arm: int | None = None) -> float:
         k = self.actor if arm is None else arm
-        r = super().step(action, arm)
+        r = self._apply(action, arm)
         if int(action) < self.n:
             self.world.begin(k, int(action))
         return r + self._run_physics()
 
     def step_pair(self, action: int) -> float:
-        n = self.n
-        if int(action) < self.m * n:
-            k, j = divmod(int(action), n)
-            r = super().step_pair(action)
-            self.world.begin(k, j)
-        else:
-            r = super().step_pair(action)
+        r = self._apply_pair(action)
+        if int(action) < self.m * self.n:
+            self.world.begin(*divmod(int(action), self.n))
         return r + self._run_physics()
 
     def _run_physics(self) -> float:
-        """Step the physics until some arm can decide (or the episode is over)."""
+        """Step the physics until some arm can decide (or the episode is over); refresh."""
         sim, total = self.sim, 0.0
         while not bool(sim.done[0]) and not bool(sim.idle_undecided()[0]):
             results = self.world.advance()
@@ -148,16 +153,12 @@ class PhysicsEpisode(Episode):
             for mv in results:
                 ends[0, mv.arm] = mv.end
                 failed[0, mv.arm] = mv.failed
-                self.record.moves.append(mv)
-                if mv.failed:
-                    self.record.failed += 1
-                    self.record.collisions += mv.other_arm is not None
-                    self._fails[mv.target] += 1
+                self._fails[mv.target] += mv.failed
+            self.record.moves += results
             f = sim.ops.asarray
             total += float(sim.finish(f(ends), f(failed, sim.ops.bool))[0])
             if (self._fails >= self.max_failures).any():
                 sim.truncate(f([True], sim.ops.bool))
-        self.record.physics_steps = int(self.world.stats.get("physics_steps", 0))
         self._refresh()
         return total
 
