@@ -23,6 +23,7 @@ from hypothesis import HealthCheck, given, settings
 from mcap.reader import make_reader
 
 from marl_harvest import harvest_v0
+from marl_harvest import kinematics as kin
 from marl_harvest.cli import main
 from marl_harvest.logging import (
     MeasuredMove,
@@ -40,7 +41,6 @@ from marl_harvest.logging import (
     replay,
     wire,
 )
-from marl_harvest import kinematics as kin
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.layout import foxglove_layout
 from marl_harvest.logging.render import transforms_at, world_positions

@@ -72,7 +72,7 @@ def test_nearest_neighbour_picks_every_apple_of_a_tree_in_physics():
     assert float(ep.sim.makespan[0]) == pytest.approx(max(mv.end for mv in ep.record.moves))
     # Physical moves are not the analytic d / v + g, but of the same order.
     analytic = get_solver("nearest_neighbour").solve([inst])[0].makespan
-    assert 0.3 < float(ep.sim.makespan[0]) / analytic < 3.0
+    assert 0.9 < float(ep.sim.makespan[0]) / analytic < 1.3
 
 
 def test_seeded_physics_episodes_repeat_exactly():
@@ -116,3 +116,17 @@ def test_single_policy_env_runs_on_pybullet():
         done, steps = term or trunc, steps + 1
     assert term and steps >= SMALL.targets
     env.close()
+
+
+def test_a_safety_margin_that_would_deadlock_is_relaxed_for_that_decision():
+    # The only apple lies 5 cm from both arms' heights: under the 6 cm safety margin nobody
+    # could ever take it; SPEC's margin 0 lets arm 0 take it.
+    from marl_harvest.problem import Instance
+
+    homes = np.array([[0.5, 0.0, 0.5], [0.5, 0.0, 0.6]])
+    inst = Instance(homes, np.array([[0.7, 0.3, 0.55]]))
+    ep = PhysicsEpisode(Scenario(name="tight", arms=2, targets=1, homes=homes))
+    ep.reset(instance=inst)
+    assert ep.record.relaxed == 1 and ep.actor == 0 and ep.mask(0)[0] == 1
+    run_episode(ep, RuleController(get_solver("nearest_neighbour")))
+    assert ep.done and float(ep.sim.margin[0]) == 0.06  # back to the safe margin afterwards

@@ -463,3 +463,28 @@ def test_open_ended_failed_moves_free_their_target_and_batches_match_rows_alone(
         assert set(fails) <= {p.target for r in plan.routes for p in r}
         assert not bool(sim.pending[b].any()) and bool(sim.done[b])
         assert float(sim.makespan[b]) >= max(p.start for r in plan.routes for p in r)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_refused_target_is_blocked_for_its_arm_until_a_move_succeeds(backend):
+    # Arm 0 (home z 0.25) and arm 1 (0.75); targets at z 0.1, 0.2 (arm 0's side) and 0.9.
+    inst = Instance(default_homes(2), np.array([[0.5, 0, 0.1], [0.5, 0, 0.2], [0.5, 0, 0.9]]))
+    sim = HarvestSim.from_instances([inst], backend=backend, open_ended=True)
+    f, inf = sim.ops.asarray, float("inf")
+    step(sim, 0)  # arm 0 -> target 0 (pending)
+    step(sim, 2)  # arm 1 -> target 2 (pending)
+    # The physics rejects arm 0's move at t = 0.5: target 0 is free again but not for arm 0.
+    sim.finish(f([[0.5, inf]]), f([[True, False]], sim.ops.bool))
+    assert int(sim.actor[0]) == 0 and mask(sim) == [0, 1, 0, 1]
+    step(sim, 1)  # arm 0 takes target 1 instead; it succeeds at t = 1.0, which lifts the block
+    sim.finish(f([[1.0, inf]]), f([[False, False]], sim.ops.bool))
+    assert int(sim.actor[0]) == 0 and mask(sim) == [1, 0, 0, 1]
+    step(sim, 0)  # arm 0 tries target 0 again; arm 1 finishes target 2 at t = 1.2 and waits
+    sim.finish(f([[inf, 1.2]]), f([[False, False]], sim.ops.bool))
+    assert int(sim.actor[0]) == 1 and mask(sim) == [0, 0, 0, 1]
+    step(sim, 3)
+    # Refused again at t = 1.5, with nobody busy and arm 1 unable to reach it: the block would
+    # deadlock, so the target is offered again.
+    sim.finish(f([[1.5, inf]]), f([[True, False]], sim.ops.bool))
+    assert float(sim.now[0]) == 1.5 and int(sim.actor[0]) == 0 and mask(sim) == [1, 0, 0, 0]
+    assert bool(sim.blocked[0, 0, 0]) and not bool(sim.done[0])
