@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from marl_harvest.atomic import check_output, exit_on_sigterm, safe_file_name
 from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
 from marl_harvest.experiments import add_experiment_command
 from marl_harvest.main_job import add_command as add_main_job
@@ -57,6 +58,7 @@ def _summary(instances: Sequence[Instance], plans: Sequence[Plan]) -> dict[str, 
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
+    check_output(args.out, [args.scenario])
     scenario = load_scenario(args.scenario)
     if args.count < 1:
         raise HarvestError(f"--count must be >= 1, got {args.count}")
@@ -68,6 +70,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 def cmd_solve(args: argparse.Namespace) -> int:
     method = args.method + ("+ls" if args.improve and not args.method.endswith("+ls") else "")
+    check_output(args.out, [args.instances])
     solver = get_solver(method, args.time_limit, args.samples, args.augment)  # fails early
     instances = read_instances(args.instances)
     plans = solve_with_progress(solver, instances, seed=args.seed)
@@ -97,11 +100,11 @@ def default_methods(n: int, m: int) -> list[str]:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.instances:
         instances = read_instances(args.instances)
-        name = Path(args.instances).stem
+        name = safe_file_name(Path(args.instances).stem)
     else:
         scenario = _scenario(args.scenario)
         instances = scenario.generate(args.count, args.seed)
-        name = f"{scenario.name}_n{args.count}_s{args.seed}"
+        name = safe_file_name(f"{scenario.name}_n{args.count}_s{args.seed}")
     n, m = instances[0].n_targets, instances[0].n_arms
     methods = args.methods.split(",") if args.methods else default_methods(n, m)
     for k in methods:
@@ -281,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    exit_on_sigterm()
     try:
         return args.func(args)
     except (HarvestError, OSError) as e:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from marl_harvest.atomic import atomic_text
+from marl_harvest.atomic import atomic_text, safe_file_name
 from marl_harvest.problem import Instance, Plan, validate, write_instances, write_plans
 from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
 
@@ -150,7 +150,7 @@ def write_results(
     out.mkdir(parents=True, exist_ok=True)
     write_instances(out / "instances.json", instances)
     for name, ps in plans.items():
-        write_plans(out / f"plans_{name}.json", name, ps)
+        write_plans(out / f"plans_{safe_file_name(name)}.json", name, ps)
     summary = {
         **meta,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),

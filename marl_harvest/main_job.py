@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from marl_harvest.atomic import safe_file_name
 from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver
@@ -122,7 +123,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
 
     backend = args.backend
-    default = f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
+    default = safe_file_name(
+        f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
+    )
     log = Path(args.log) if args.log else Path("logs") / f"{default}.mcap"
     if backend == "pybullet":
         from marl_harvest.sim_to_physics import play_in_physics

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from marl_harvest.atomic import atomic_write
+from marl_harvest.errors import HarvestError
 
 INSTANCES_FORMAT = "marl-harvest/instances@1"
 PLANS_FORMAT = "marl-harvest/plans@1"
@@ -25,10 +26,6 @@ PLANS_FORMAT = "marl-harvest/plans@1"
 TIME_TOL = 1e-9
 #: Relative tolerance of the makespan check (SPEC section 5).
 MAKESPAN_RTOL = 1e-6
-
-
-class HarvestError(ValueError):
-    """Bad input: a file, key, instance, arm or action that breaks the contract."""
 
 
 class FormatError(HarvestError):

@@ -212,13 +212,35 @@ def train(cfg: TrainConfig) -> dict:
             raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
         policy.load_state_dict(src.state_dict())
     if cfg.resume:
-        ck = torch.load(Path(cfg.resume) / "last.pt", map_location=device, weights_only=False)
-        policy.load_state_dict(ck["model"])
-        optimizer.load_state_dict(ck["optimizer"])
-        data_rng.bit_generator.state = ck["data_rng"][rank]
-        sample_gen.set_state(ck["sample_gen"][rank])
+        ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, world)
+        where = f"--resume {cfg.resume}"
+        try:
+            policy.load_state_dict(ck["model"])
+            optimizer.load_state_dict(ck["optimizer"])
+            data_rng.bit_generator.state = ck["data_rng"][rank]
+            sample_gen.set_state(ck["sample_gen"][rank])
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            raise HarvestError(
+                f"{where}: last.pt does not fit this run ({_first_line(e)})"
+            ) from None
         start_update, best_val, metrics = ck["update"], ck["best_val"], ck["metrics"]
         wall_before = metrics[-1]["wall_s"] if metrics else 0.0
+        if start_update >= cfg.updates:
+            print(
+                f"train: nothing left to do: {where} is at update {start_update} of "
+                f"--updates {cfg.updates} (raise --updates to continue)",
+                file=sys.stderr,
+            )
+            return {
+                "config": asdict(cfg),
+                "updates": start_update,
+                "wall_s": wall_before,
+                "best_val_makespan": best_val,
+                "git_commit": commit,
+                "episodes": metrics[-1]["episodes"] if metrics else 0,
+                "world_size": world,
+                "nothing_left": True,
+            }
     loss_mod = PolicyLoss(policy)
     model = loss_mod
     if world > 1:
@@ -392,6 +414,52 @@ def train(cfg: TrainConfig) -> dict:
     if world > 1:
         torch.distributed.destroy_process_group()
     return summary
+
+
+#: Config fields that fix the network's shape: a resumed run must keep them.
+ARCHITECTURE = ("formulation", "encoder", "share_decoders", "embed_dim", "hidden_dim", "n_layers")
+CHECKPOINT_KEYS = {
+    "model": dict,
+    "optimizer": dict,
+    "data_rng": list,
+    "sample_gen": list,
+    "update": int,
+    "best_val": float,
+    "metrics": list,
+    "config": dict,
+}
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0]
+
+
+def load_checkpoint(path: Path, cfg: TrainConfig, world: int) -> dict:
+    """A run's ``last.pt``, loaded with ``weights_only=True`` (no code runs from the file) and
+    checked against the run: every key with its type, the architecture, the world size."""
+    if not path.is_file():
+        raise HarvestError(f"--resume: {path} not found (a run folder holds last.pt)")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 (any unpickling failure is a bad file)
+        raise HarvestError(
+            f"--resume: {path} is not a training checkpoint ({_first_line(e)})"
+        ) from None
+    if not isinstance(ck, dict):
+        raise HarvestError(f"--resume: {path} is not a training checkpoint (not a dict)")
+    for key, kind in CHECKPOINT_KEYS.items():
+        ok = isinstance(ck.get(key), kind) or (kind is float and isinstance(ck.get(key), int))
+        if not ok or isinstance(ck.get(key), bool):
+            raise HarvestError(f"--resume: {path}: key {key!r} missing or not a {kind.__name__}")
+    if len(ck["data_rng"]) != world or len(ck["sample_gen"]) != world:
+        raise HarvestError(
+            f"--resume: {path} was written by {len(ck['data_rng'])} rank(s), this run has {world}"
+        )
+    theirs, ours = ck["config"], asdict(cfg)
+    diff = {k: (theirs.get(k), ours[k]) for k in ARCHITECTURE if theirs.get(k) != ours[k]}
+    if diff:
+        raise HarvestError(f"--resume: {path}: its architecture differs (file, run): {diff}")
+    return ck
 
 
 def _gather(obj, world: int) -> list:

@@ -116,8 +116,8 @@ def test_resume_continues_exactly(tmp_path, kw):
     train(half)
     resumed = train(_small(tmp_path, "b", resume=str(tmp_path / "b"), **kw))
     assert resumed["updates"] == straight["updates"] == 4
-    a = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
-    b = torch.load(tmp_path / "b" / "last.pt", weights_only=False)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
     strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in a["metrics"]]

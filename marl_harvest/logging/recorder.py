@@ -39,6 +39,7 @@ import json
 import math
 import os
 import struct
+import tempfile
 import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from pettingzoo.utils.wrappers import BaseWrapper
 
 from marl_harvest import kinematics as kin
+from marl_harvest.atomic import check_output, give_plain_mode, safe_file_name
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging import wire
 from marl_harvest.problem import HarvestError, Instance, Plan
@@ -318,24 +320,30 @@ class Recorder:
         self._apple_bodies: dict[tuple[int, int], bytes] = {}
         self._route_bodies: dict[tuple[int, int], bytes] = {}
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        check_output(self.path)
         ctx = self._ctx = foxglove.Context()
         options = MCAPWriteOptions(
             compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0
         )
-        # Our own file object: the SDK closes a writer it opened from a path on helper threads,
-        # which costs ~3 ms a file. An old file is unlinked rather than truncated: truncating
-        # costs milliseconds on a file system mounted with ``discard`` (ours), unlinking does not.
+        # Our own file object (the SDK closes a writer it opened from a path on helper threads,
+        # which costs ~3 ms a file), under a temporary name beside the target: the target is
+        # replaced only when the file is closed (see ``_close_file``), so an old log survives a
+        # failed rewrite, and a killed process leaves the readable temporary file.
         try:
-            if self.path.is_file():
-                self.path.unlink()
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(
+                prefix=f".{self.path.stem}.", suffix=f".partial{self.path.suffix}",
+                dir=self.path.parent,
+            )  # fmt: skip
+            self.partial_path = Path(tmp)
+            self._file = os.fdopen(fd, "wb")
         except OSError as e:
             raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
         try:
             self._writer = foxglove.open_mcap(self._file, context=ctx, writer_options=options)
         except Exception as e:  # the SDK's errors are plain exceptions
             self._file.close()
+            self.partial_path.unlink(missing_ok=True)
             raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
         try:
             self._channels = [
@@ -453,7 +461,7 @@ class Recorder:
                 self._log(t, "episode", tp.format_event("episode_aborted", t=t, error=text), _ERROR)
                 self._send_episode(t, "aborted", error=text)
         finally:
-            self._close_file()
+            self._close_file(error)
 
     def __enter__(self) -> Recorder:
         return self
@@ -461,12 +469,29 @@ class Recorder:
     def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> None:
         self.close(exc)
 
-    def _close_file(self) -> None:
+    def _close_file(self, error: BaseException | str | None = None) -> None:
+        """Close, then put the file in its place: a finished episode replaces the target; an
+        interrupted one (Ctrl-C, SIGTERM) is deleted, leaving any old log as it was; one that
+        aborted for another reason is kept as evidence, at the target when nothing is there,
+        else beside it as ``<name>.aborted.mcap`` (``self.path`` then says where)."""
         self.closed = True
         try:
             self._writer.close()
         finally:
             self._file.close()
+            tmp = self.partial_path
+            if not self.finished and isinstance(error, KeyboardInterrupt | SystemExit):
+                tmp.unlink(missing_ok=True)
+            else:
+                if not self.finished and self.path.exists():
+                    self.path = self.path.with_name(f"{self.path.stem}.aborted{self.path.suffix}")
+                try:
+                    give_plain_mode(tmp)
+                    check_output(self.path)
+                    os.replace(tmp, self.path)
+                except BaseException:
+                    tmp.unlink(missing_ok=True)
+                    raise
 
     # ------------------------------------------------------------------ timeline
 
@@ -1008,7 +1033,7 @@ def default_log_path(
     backend: str = "analytic",
 ) -> Path:
     """``logs/<scenario>_<method>[_<backend>]_s<seed>.mcap`` (the backend when not analytic)."""
-    safe = f"{scenario or 'episode'}_{method or 'method'}".replace("+", "_").replace("/", "_")
+    safe = safe_file_name(f"{scenario or 'episode'}_{method or 'method'}".replace("+", "_"))
     if backend != "analytic":
         safe += f"_{backend}"
     return Path(folder) / f"{safe}_s{seed if seed is not None else 'x'}.mcap"
