@@ -119,7 +119,7 @@ def bench_analytic(method: str, repeats: int, folder: Path) -> Row:
 
 
 def bench_physics(repeats: int, folder: Path) -> Row:
-    from marl_harvest.sim_to_physics import play_in_physics
+    from marl_harvest.backends.control import play_in_physics
 
     scenario = load_scenario(TREE)
     inst = scenario.generate(1, 0)[0]

@@ -3,7 +3,7 @@
     python benchmarks/bench_physics.py [--seeds 0 1 2] [--time-step 0.004166] [--threads 1]
 
 Each seed is one whole episode of ``harvest_v0``'s pybullet backend (a
-:class:`~marl_harvest.envs.physical.PhysicsEpisode`) played closed loop by nearest neighbour:
+:class:`~marl_harvest.backends.pybullet.PhysicsEpisode`) played closed loop by nearest neighbour:
 the simulator's rules, the decisions, and the physics. Prints sim time (the physical makespan),
 wall time, the real-time factor (sim seconds per wall second), the share of the wall time spent
 stepping PyBullet (``PhysicsWorld.advance``), collisions and failed moves. The goal is 50x.
@@ -17,8 +17,8 @@ from pathlib import Path
 
 import torch
 
-from marl_harvest.controllers import RuleController, run_episode
-from marl_harvest.envs.physical import PhysicsEpisode
+from marl_harvest.backends.control import RuleController, run_episode
+from marl_harvest.backends.pybullet import PhysicsEpisode
 from marl_harvest.physics.world import PhysicsConfig
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver

@@ -194,3 +194,12 @@ def load_scenario(path: str | os.PathLike) -> Scenario:
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{p}: not valid TOML ({e})") from None
     return scenario_from_dict(d, p)
+
+
+def resolve_scenario(scenario: Scenario | str | os.PathLike | None) -> Scenario:
+    """A scenario given as an object, a TOML path, or ``None`` (the default cube)."""
+    if scenario is None:
+        return Scenario()
+    if isinstance(scenario, Scenario):
+        return scenario
+    return load_scenario(scenario)

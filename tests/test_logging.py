@@ -493,7 +493,7 @@ def _physics_facts(ep) -> dict:
 
 @pytest.fixture(scope="module")
 def cube_physics_log(tmp_path_factory):
-    from marl_harvest.sim_to_physics import play_in_physics
+    from marl_harvest.backends.control import play_in_physics
 
     inst = CUBE6.generate(1, 0)[0]
     ep = play_in_physics(CUBE6, inst, "nearest_neighbour", 0)
@@ -510,8 +510,8 @@ def cube_physics_log(tmp_path_factory):
 def collision_log(tmp_path_factory):
     """A tree episode where nearest neighbour collides in PyBullet (the analytic rule with SPEC's
     margin 0 lets the 4 cm links touch) but that still finishes: seed 8 did when written."""
+    from marl_harvest.backends.control import play_in_physics
     from marl_harvest.physics.world import PhysicsConfig
-    from marl_harvest.sim_to_physics import play_in_physics
 
     scenario = load_scenario(TREE)
     for seed in (8, 24, *range(40)):

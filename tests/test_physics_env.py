@@ -10,8 +10,8 @@ from helpers import SCENARIOS_DIR
 from pettingzoo.test import api_test
 
 from marl_harvest import harvest_v0
-from marl_harvest.controllers import RouteFollower, RuleController, run_episode
-from marl_harvest.envs.physical import PhysicsEpisode
+from marl_harvest.backends.control import RouteFollower, RuleController, run_episode
+from marl_harvest.backends.pybullet import PhysicsEpisode
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import get_solver
 

@@ -36,7 +36,7 @@ Arguments: ``scenario`` (a Scenario, a TOML path, or None for SPEC's default wit
 image), ``max_cycles`` (decisions before truncation, None = no limit), ``info_plan`` (the
 plan in the last ``infos``), ``backend`` (``"analytic"``: SPEC's ``d / v + g``;
 ``"pybullet"``: SCARA arms in PyBullet keep the time, see
-:mod:`marl_harvest.envs.physical`), ``physics`` (a ``marl_harvest.physics.PhysicsConfig``)
+:mod:`marl_harvest.backends.pybullet`), ``physics`` (a ``marl_harvest.physics.PhysicsConfig``)
 and ``safety_mask`` (pybullet only: keep the analytic rule's mask on).
 ``reset(seed, options={"instance": Instance})`` plays a given instance instead of drawing one.
 """
@@ -51,8 +51,9 @@ from gymnasium import spaces
 from pettingzoo import AECEnv
 from pettingzoo.utils import wrappers
 
-from marl_harvest.envs.episode import EpisodeViews, make_episode, resolve_scenario
-from marl_harvest.scenario import Scenario
+from marl_harvest.backends import make_episode
+from marl_harvest.envs.views import EpisodeViews
+from marl_harvest.scenario import Scenario, resolve_scenario
 from marl_harvest.sim import observation_dim, state_dim
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from marl_harvest.envs.aec import AgentSpaces, setup_agents
-from marl_harvest.envs.episode import EpisodeViews
+from marl_harvest.envs.views import EpisodeViews
 from marl_harvest.scenario import Scenario
 
 

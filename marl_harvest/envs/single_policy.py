@@ -28,8 +28,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from marl_harvest.envs.episode import EpisodeViews, make_episode, resolve_scenario
-from marl_harvest.scenario import Scenario
+from marl_harvest.backends import make_episode
+from marl_harvest.envs.views import EpisodeViews
+from marl_harvest.scenario import Scenario, resolve_scenario
 from marl_harvest.sim import state_dim
 
 

@@ -28,7 +28,7 @@ encoded by :mod:`marl_harvest.logging.wire` (what never changes is encoded once)
 Drivers: :func:`record_episode` (a decision log, e.g. ``HarvestSim.decisions(b)``),
 :func:`record_plan` (a SPEC plan: re-simulated to recover its waits), :func:`record_env_episode`
 (a finished PettingZoo episode), :func:`record_physics_episode` (a finished
-:class:`~marl_harvest.envs.physical.PhysicsEpisode`) and :class:`RecordEpisode` (a PettingZoo
+:class:`~marl_harvest.backends.pybullet.PhysicsEpisode`) and :class:`RecordEpisode` (a PettingZoo
 AEC wrapper that records every step and finishes the file when the episode ends).
 """
 
@@ -989,7 +989,7 @@ def record_physics_episode(
     plan_path: str | os.PathLike | None = None,
     chunk_size: int = CHUNK_SIZE,
 ) -> Path:
-    """Write a finished :class:`~marl_harvest.envs.physical.PhysicsEpisode` (before its
+    """Write a finished :class:`~marl_harvest.backends.pybullet.PhysicsEpisode` (before its
     ``close()``: the geometry comes from its world) with the times PyBullet measured.
 
     The arms stand on the world's rails with its link lengths; /episode says ``backend:

@@ -10,7 +10,7 @@ from typing import Any
 
 # The backends a log can come from, as the environments define them (``analytic``: SPEC's
 # ``d / v + g``; ``pybullet``: times measured in PyBullet).
-from marl_harvest.envs.episode import BACKENDS
+from marl_harvest.backends import BACKENDS
 
 #: Log time = publish time = START_NS + sim time. Zero, so a log's timestamps read directly as
 #: simulated seconds in Foxglove and in ``mcap info``; fixed, so two runs give identical files.

@@ -134,7 +134,7 @@ class PhysicsConfig:
     branch_radius: float = 0.015
     robot: ScaraParams = field(default_factory=ScaraParams)
     #: The margin (m) the analytic rule's safety mask keeps between arms in this world (used by
-    #: :class:`marl_harvest.envs.physical.PhysicsEpisode`; the instance's margin if larger).
+    #: :class:`marl_harvest.backends.pybullet.PhysicsEpisode`; the instance's margin if larger).
     #: SPEC's zones are heights without thickness, the links are not: measured with
     #: nearest_neighbour on 10 tree episodes (seed 0), margin 0 gave 24 collisions, 0.045
     #: gave 6 and 0.06 none (the links are 0.04 m thick, the fingers add a little).

@@ -1,6 +1,6 @@
 """The same episode with time kept by PyBullet instead of ``d / v + g``.
 
-:class:`PhysicsEpisode` is an :class:`~marl_harvest.envs.episode.Episode` whose simulator runs
+:class:`PhysicsEpisode` is an :class:`~marl_harvest.backends.analytic.Episode` whose simulator runs
 with ``open_ended=True``: a decision starts a move in the physics world and leaves it *pending*;
 once no arm can decide, the physics is stepped until the next move ends, and the simulator is
 told what happened (``HarvestSim.finish``: the measured end, or a rejection after a collision
@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from marl_harvest.envs.episode import Episode
+from marl_harvest.backends.analytic import Episode
 from marl_harvest.problem import Instance
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim

@@ -5,7 +5,7 @@
 
 ``physics-compare``: for each method, every instance is solved in the analytic model (its plan's
 makespan) and played in PyBullet by the method's closed-loop controller
-(:mod:`marl_harvest.controllers`): makespans in both, their ratio, the collisions the physics
+(:mod:`marl_harvest.backends.control`): makespans in both, their ratio, the collisions the physics
 detected and the moves it rejected, as a Markdown table (and JSON beside it with ``--out``).
 
 ``calibrate``: fit ``d / v + g`` to single-arm moves in PyBullet and write the calibrated
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from marl_harvest.atomic import atomic_text
-from marl_harvest.controllers import controller_for, is_online, run_episode
-from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.backends.control import is_online, play_in_physics
+from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import get_solver, is_valid_plan_method
 
@@ -50,32 +50,6 @@ class EpisodeOutcome:
     @property
     def ratio(self) -> float:
         return self.physics / self.analytic
-
-
-def play_in_physics(
-    scenario: Scenario,
-    inst: Instance,
-    method: str,
-    seed: int = 0,
-    time_limit: float | None = None,
-    physics: Any = None,
-    safety_mask: bool = True,
-    plan=None,
-    frames: list | None = None,
-):
-    """Play ``inst`` with ``method``'s controller in PyBullet; return the finished episode.
-
-    ``frames``: if a list, one ``rgb_array`` image per decision is appended (for GIFs).
-    """
-    from marl_harvest.envs.physical import PhysicsEpisode
-
-    ep = PhysicsEpisode(scenario, physics, safety_mask)
-    ep.reset(instance=inst)
-    controller = controller_for(method, inst, seed, time_limit, plan)
-    if frames is not None:
-        frames.append(ep.rgb())
-    run_episode(ep, controller, None if frames is None else lambda e: frames.append(e.rgb()))
-    return ep
 
 
 def compare(

@@ -8,9 +8,11 @@ legal-action mask computed for the next decision.
 
 from __future__ import annotations
 
+import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -238,3 +240,36 @@ def _print(r: BenchResult) -> None:
         f"{r.name:<38} {r.rate:>12,.0f} steps/s  ({r.steps:,} steps in {r.seconds:.3f} s)",
         flush=True,
     )
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.policy:
+        print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
+        ns = tuple(int(x) for x in (args.solvers or "10,20,50,100").split(","))
+        print(bench_policy(args.policy, ns, m=args.arms, count=args.count))
+        return 0
+    if args.training:
+        print("training throughput, default config, 1 thread")
+        print(bench_training(formulation=args.training))
+        return 0
+    if args.solvers:
+        ns = tuple(int(x) for x in args.solvers.split(","))
+        print(f"solve time per instance, m = {args.arms}, {args.count} instances per n, 1 thread")
+        print(bench_solvers(ns, m=args.arms, count=args.count, time_limit=args.time_limit))
+        return 0
+    main(batch=args.batch, n=args.targets, m=args.arms, episodes=args.episodes)
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    b = sub.add_parser("bench", help="print simulator and AEC environment throughput")
+    b.add_argument("--batch", type=int, default=1024)
+    b.add_argument("--targets", type=int, default=20)
+    b.add_argument("--arms", type=int, default=2)
+    b.add_argument("--episodes", type=int, default=30, help="AEC episodes per repeat")
+    b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
+    b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
+    b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
+    b.add_argument("--policy", help="instead: greedy inference time of this policy file")
+    b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
+    b.set_defaults(func=cmd_bench)

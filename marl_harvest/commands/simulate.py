@@ -1,11 +1,7 @@
-"""``marl-harvest replay`` and ``marl-harvest simulate``: episode logs from the command line.
+"""``marl-harvest simulate``: one episode with a method, analytic or in PyBullet, logged.
 
-  marl-harvest simulate --scenario S --method M [--seed N] [--log [PATH]] [--plan-out FILE]
-                        [--backend pybullet [--gif OUT.gif] [--no-safety-mask]]
-  marl-harvest replay LOG.mcap [--check] [--png OUT.png [--at T]]
-
-``replay --check`` exits 0 when the log is a complete, valid episode, 1 when a check fails
-(including a run cut short), 2 on bad input (a missing file, not an MCAP file).
+marl-harvest simulate --scenario S --method M [--seed N] [--log [PATH]] [--plan-out FILE]
+                      [--backend pybullet [--gif OUT.gif] [--no-safety-mask]]
 """
 
 from __future__ import annotations
@@ -14,6 +10,7 @@ import argparse
 import time
 from typing import Any
 
+from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
@@ -21,14 +18,6 @@ from marl_harvest.solvers import get_solver, is_valid_plan_method
 
 
 def add_commands(subparsers: Any) -> None:
-    """Register ``replay`` and ``simulate`` on the main CLI's subparsers."""
-    r = subparsers.add_parser("replay", help="summarise an episode log (.mcap); --check it")
-    r.add_argument("log", help="an .mcap file written by simulate --log or the recorder")
-    r.add_argument("--check", action="store_true", help="validate it (exit 1 if a check fails)")
-    r.add_argument("--png", help="also draw the logged scene to this PNG (needs matplotlib)")
-    r.add_argument("--at", type=float, help="sim time of the drawing (default: half the run)")
-    r.set_defaults(func=cmd_replay)
-
     s = subparsers.add_parser("simulate", help="run one episode with a method; --log writes MCAP")
     s.add_argument("--scenario", required=True, help="scenario TOML file")
     s.add_argument("--method", required=True, help="a method of 'solve' (e.g. nearest_neighbour)")
@@ -45,7 +34,7 @@ def add_commands(subparsers: Any) -> None:
     s.add_argument("--plan-out", metavar="FILE", help="also write the plan (SPEC plans JSON)")
     s.add_argument(
         "--backend",
-        choices=["analytic", "pybullet"],
+        choices=BACKENDS,
         default="analytic",
         help="pybullet: also play the episode with SCARA arms in PyBullet (closed loop)",
     )
@@ -56,28 +45,6 @@ def add_commands(subparsers: Any) -> None:
         help="pybullet: let arms take any free target; only the physics keeps them apart",
     )
     s.set_defaults(func=cmd_simulate)
-
-
-def cmd_replay(args: argparse.Namespace) -> int:
-    from marl_harvest.logging.replay import check_log, episode_of, format_summary, read_log
-
-    log = read_log(args.log)
-    ep = episode_of(log)
-    print(format_summary(log, ep))
-    if args.png:
-        from marl_harvest.logging.render import draw_scene
-
-        try:
-            print(f"drew {draw_scene(log, args.png, at=args.at)}")
-        except ValueError as e:
-            raise HarvestError(str(e)) from None
-    if not args.check:
-        return 0
-    problems = check_log(log, ep)
-    for p in problems:
-        print(f"check: {p}")
-    print("check: ok" if not problems else f"check: FAILED ({len(problems)} problems)")
-    return 1 if problems else 0
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -178,7 +145,7 @@ def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: 
 
     Returns the finished PhysicsEpisode, still open (its world holds the geometry the log
     needs): the caller closes it."""
-    from marl_harvest.sim_to_physics import play_in_physics
+    from marl_harvest.backends.control import play_in_physics
 
     frames: list | None = [] if args.gif else None
     t0 = time.perf_counter()
@@ -204,7 +171,7 @@ def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: 
 def _report_physics(
     args: argparse.Namespace, ep: Any, inst: Any, plan: Any, wall: float, frames: list | None
 ) -> None:
-    from marl_harvest.controllers import is_online
+    from marl_harvest.backends.control import is_online
 
     n, decisions = inst.n_targets, ep.sim.decisions(0)
     control = "closed loop" if is_online(args.method) else "following its plan's routes"

@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 
-from marl_harvest.envs.episode import Episode
+from marl_harvest.backends.analytic import Episode
 from marl_harvest.problem import Instance, Plan
+from marl_harvest.scenario import Scenario
 from marl_harvest.solvers import get_solver
 from marl_harvest.solvers.base import BatchedRuleSolver
 
@@ -138,3 +140,29 @@ def run_episode(
     else:
         raise RuntimeError(f"the episode did not end within {limit} decisions")
     return ep.sim.decisions(0)
+
+
+def play_in_physics(
+    scenario: Scenario,
+    inst: Instance,
+    method: str,
+    seed: int = 0,
+    time_limit: float | None = None,
+    physics: Any = None,
+    safety_mask: bool = True,
+    plan=None,
+    frames: list | None = None,
+):
+    """Play ``inst`` with ``method``'s controller in PyBullet; return the finished episode.
+
+    ``frames``: if a list, one ``rgb_array`` image per decision is appended (for GIFs).
+    """
+    from marl_harvest.backends.pybullet import PhysicsEpisode
+
+    ep = PhysicsEpisode(scenario, physics, safety_mask)
+    ep.reset(instance=inst)
+    controller = controller_for(method, inst, seed, time_limit, plan)
+    if frames is not None:
+        frames.append(ep.rgb())
+    run_episode(ep, controller, None if frames is None else lambda e: frames.append(e.rgb()))
+    return ep

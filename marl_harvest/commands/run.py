@@ -21,11 +21,12 @@ from pathlib import Path
 from typing import Any
 
 from marl_harvest.atomic import safe_file_name
+from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENARIO = ROOT / "scenarios" / "tree_2arm.toml"
 DEFAULT_POLICY = ROOT / "policies" / "tree_2arm_multi.pt"
 
@@ -37,7 +38,7 @@ def _rel(p: Path) -> str:
         return str(p)
 
 
-def add_command(subparsers: Any) -> None:
+def add_commands(subparsers: Any) -> None:
     r = subparsers.add_parser(
         "run", help="the main job: plan a seeded apple tree, compare, simulate, log, report"
     )
@@ -52,7 +53,7 @@ def add_command(subparsers: Any) -> None:
     r.add_argument("--time-limit", type=float, default=1.0, help="seconds for ortools")
     r.add_argument(
         "--backend",
-        choices=["pybullet", "analytic"],
+        choices=BACKENDS,
         default="pybullet",
         help="where to play the chosen plan (default pybullet)",
     )
@@ -128,7 +129,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     log = Path(args.log) if args.log else Path("logs") / f"{default}.mcap"
     if backend == "pybullet":
-        from marl_harvest.sim_to_physics import play_in_physics
+        from marl_harvest.backends.control import play_in_physics
 
         t0 = time.perf_counter()
         ep = play_in_physics(scenario, inst, chosen, args.seed, args.time_limit, plan=plan)

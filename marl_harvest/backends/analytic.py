@@ -1,47 +1,17 @@
-"""One episode on a batch-of-one HarvestSim, with numpy views cached per decision.
+"""The analytic backend: one episode on a batch-of-one HarvestSim, time kept by the duration
+model (``docs/rules.md`` section 3), with numpy views cached per decision.
 
-The AEC, parallel and Gymnasium environments are thin API layers over this class;
-the rules themselves stay in :class:`marl_harvest.sim.HarvestSim`.
+The AEC, parallel and Gymnasium environments are thin API layers over this class; the rules
+themselves stay in :class:`marl_harvest.sim.HarvestSim`.
 """
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 from marl_harvest.problem import HarvestError, Instance, Plan
-from marl_harvest.scenario import Scenario, load_scenario
+from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
-
-
-def resolve_scenario(scenario: Scenario | str | os.PathLike | None) -> Scenario:
-    if scenario is None:
-        return Scenario()
-    if isinstance(scenario, Scenario):
-        return scenario
-    return load_scenario(scenario)
-
-
-BACKENDS = ("analytic", "pybullet")
-
-
-def make_episode(
-    scenario: Scenario,
-    backend: str = "analytic",
-    physics: object | None = None,
-    safety_mask: bool = True,
-) -> Episode:
-    """The episode of the chosen backend: analytic (SPEC's ``d / v + g``) or PyBullet."""
-    if backend == "analytic":
-        if physics is not None or not safety_mask:
-            raise ValueError("physics= and safety_mask= only apply to backend='pybullet'")
-        return Episode(scenario)
-    if backend == "pybullet":
-        from marl_harvest.envs.physical import PhysicsEpisode
-
-        return PhysicsEpisode(scenario, physics, safety_mask)
-    raise ValueError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
 
 
 class Episode:
@@ -148,7 +118,7 @@ class Episode:
         return self.sim.plans()[0]
 
     def rgb(self) -> np.ndarray:
-        from marl_harvest.envs.drawing import draw_state
+        from marl_harvest.backends.drawing import draw_state
 
         return draw_state(self.sim, self.instance)
 
@@ -173,39 +143,3 @@ class Episode:
         left = int(sim.n_left[0])
         parts.append(f"claimed {self.n - left}/{self.n} makespan={float(sim.makespan[0]):.3f}")
         return " | ".join(parts)
-
-
-class EpisodeViews:
-    """What the three environment APIs show of their :class:`Episode` the same way."""
-
-    _episode: Episode
-    render_mode: str | None
-
-    def state(self) -> np.ndarray:
-        """The global state (for a centralised critic)."""
-        return self._episode.state()
-
-    def plan(self) -> Plan:
-        """The SPEC plan of the episode so far (complete once it has ended)."""
-        return self._episode.plan()
-
-    def render(self) -> str | np.ndarray | None:
-        """``ansi``: a status line; ``rgb_array``: an image (PyBullet's camera, or a drawing)."""
-        if self.render_mode is None:
-            return None
-        if self.render_mode == "rgb_array":
-            return self._episode.rgb()
-        return self._episode.status_line()
-
-    def close(self) -> None:
-        self._episode.close()
-
-    @property
-    def instance(self) -> Instance | None:
-        """The instance being played."""
-        return self._episode.instance
-
-    @property
-    def simulator(self) -> HarvestSim | None:
-        """The underlying batch-of-one HarvestSim (read it, do not step it)."""
-        return self._episode.sim

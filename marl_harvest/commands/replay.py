@@ -1,0 +1,45 @@
+"""``marl-harvest replay``: read an episode log back, summarise it, check it, draw it.
+
+  marl-harvest replay LOG.mcap [--check] [--png OUT.png [--at T]]
+
+``replay --check`` exits 0 when the log is a complete, valid episode, 1 when a check fails
+(including a run cut short), 2 on bad input (a missing file, not an MCAP file).
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from marl_harvest.problem import HarvestError
+
+
+def add_commands(subparsers: Any) -> None:
+    r = subparsers.add_parser("replay", help="summarise an episode log (.mcap); --check it")
+    r.add_argument("log", help="an .mcap file written by simulate --log or the recorder")
+    r.add_argument("--check", action="store_true", help="validate it (exit 1 if a check fails)")
+    r.add_argument("--png", help="also draw the logged scene to this PNG (needs matplotlib)")
+    r.add_argument("--at", type=float, help="sim time of the drawing (default: half the run)")
+    r.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from marl_harvest.logging.replay import check_log, episode_of, format_summary, read_log
+
+    log = read_log(args.log)
+    ep = episode_of(log)
+    print(format_summary(log, ep))
+    if args.png:
+        from marl_harvest.logging.render import draw_scene
+
+        try:
+            print(f"drew {draw_scene(log, args.png, at=args.at)}")
+        except ValueError as e:
+            raise HarvestError(str(e)) from None
+    if not args.check:
+        return 0
+    problems = check_log(log, ep)
+    for p in problems:
+        print(f"check: {p}")
+    print("check: ok" if not problems else f"check: FAILED ({len(problems)} problems)")
+    return 1 if problems else 0

@@ -1,0 +1,175 @@
+"""``generate``, ``solve``, ``evaluate``, ``validate``: instance and plan files in, files out.
+
+marl-harvest generate --scenario S --count N --seed K --out FILE
+marl-harvest solve --instances F --method M [--time-limit S] [--improve] [--seed K] --out FILE
+marl-harvest evaluate --scenario S [--count 100] [--seed K] [--methods a,b,c]
+marl-harvest validate --instances F --plans P
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_harvest.atomic import check_output, safe_file_name
+from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
+from marl_harvest.problem import (
+    HarvestError,
+    Instance,
+    Plan,
+    read_instances,
+    read_plans,
+    validate,
+    write_instances,
+    write_plans,
+)
+from marl_harvest.scenario import Scenario, load_scenario
+from marl_harvest.solvers import SOLVERS, get_solver
+
+
+def _scenario(path: str | None) -> Scenario:
+    return Scenario() if path is None else load_scenario(path)
+
+
+def _summary(instances: Sequence[Instance], plans: Sequence[Plan]) -> dict[str, float]:
+    ms = np.array([p.makespan for p in plans])
+    bad = sum(1 for i, p in zip(instances, plans, strict=True) if validate(i, p))
+    return {
+        "mean": float(ms.mean()),
+        "std": float(ms.std()),
+        "min": float(ms.min()),
+        "max": float(ms.max()),
+        "invalid": bad,
+        "time_ms": 1e3 * float(np.mean([p.solve_time_s for p in plans])),
+    }
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    check_output(args.out, [args.scenario])
+    scenario = load_scenario(args.scenario)
+    if args.count < 1:
+        raise HarvestError(f"--count must be >= 1, got {args.count}")
+    instances = scenario.generate(args.count, args.seed)
+    write_instances(args.out, instances)
+    print(f"wrote {len(instances)} instances of {scenario.name} (seed {args.seed}) to {args.out}")
+    return 0
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    method = args.method + ("+ls" if args.improve and not args.method.endswith("+ls") else "")
+    check_output(args.out, [args.instances])
+    solver = get_solver(method, args.time_limit, args.samples, args.augment)  # fails early
+    instances = read_instances(args.instances)
+    plans = solve_with_progress(solver, instances, seed=args.seed)
+    write_plans(args.out, method, plans)
+    s = _summary(instances, plans)
+    print(
+        f"{method}: {len(plans)} plans, makespan {s['mean']:.4f} ± {s['std']:.4f}, "
+        f"{len(plans) - s['invalid']}/{len(plans)} valid, {s['time_ms']:.2f} ms/instance, "
+        f"wrote {args.out}"
+    )
+    return 0 if s["invalid"] == 0 or not getattr(solver, "valid_plans", True) else 1
+
+
+#: Methods of ``evaluate`` by default; the exact ones only where they are fast enough.
+DEFAULT_METHODS = ["random", "divide", "nearest_neighbour", "ortools", "ortools_relaxed"]
+
+
+def default_methods(n: int, m: int) -> list[str]:
+    out = [k for k in DEFAULT_METHODS if k in SOLVERS]
+    if "exact" in SOLVERS and n <= 10 and m <= 2:
+        out.append("exact")
+    if "relaxed_bound" in SOLVERS and n <= 16 and m <= 2:
+        out.append("relaxed_bound")
+    return out
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.instances:
+        instances = read_instances(args.instances)
+        name = safe_file_name(Path(args.instances).stem)
+    else:
+        scenario = _scenario(args.scenario)
+        instances = scenario.generate(args.count, args.seed)
+        name = safe_file_name(f"{scenario.name}_n{args.count}_s{args.seed}")
+    n, m = instances[0].n_targets, instances[0].n_arms
+    methods = args.methods.split(",") if args.methods else default_methods(n, m)
+    for k in methods:
+        get_solver(k)  # fail early on an unknown name
+    t0 = time.perf_counter()
+    rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
+    out = Path(args.out_dir) / name
+    meta = {"test_set": name, "instances": len(instances), "arms": m, "targets": n,
+            "seed": args.seed, "methods": methods, "time_limit": args.time_limit,
+            "reference": ref, "command": " ".join(["marl-harvest", *sys.argv[1:]])}  # fmt: skip
+    write_results(out, instances, rows, plans, meta)
+    print(f"{name}: {len(instances)} instances, {m} arms, {n} targets, seed {args.seed}")
+    print(format_table(rows, ref))
+    print(
+        f"wrote {out}/summary.json, summary.csv, makespans.csv ({time.perf_counter() - t0:.1f} s)"
+    )
+    return 0 if all(r.valid in ("yes", "bound") for r in rows) else 1
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    instances = read_instances(args.instances)
+    method, plans = read_plans(args.plans)
+    if len(plans) != len(instances):
+        raise HarvestError(
+            f"{args.plans}: has {len(plans)} plans, {args.instances} has {len(instances)} instances"
+        )
+    bad = 0
+    for i, (inst, plan) in enumerate(zip(instances, plans, strict=True)):
+        violations = validate(inst, plan)
+        if violations:
+            bad += 1
+            for v in violations:
+                print(f"plan {i}: {v}")
+    ms = np.mean([p.makespan for p in plans])
+    print(
+        f"{args.plans} ({method or 'unnamed method'}): {len(plans) - bad}/{len(plans)} valid, "
+        f"mean makespan {ms:.4f}"
+    )
+    return 0 if bad == 0 else 1
+
+
+def add_commands(sub: Any) -> None:
+    g = sub.add_parser("generate", help="write a SPEC instances file from a scenario")
+    g.add_argument("--scenario", required=True, help="scenario TOML file")
+    g.add_argument("--count", type=int, required=True)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True, help="instances JSON to write")
+    g.set_defaults(func=cmd_generate)
+
+    methods = ", ".join(sorted(SOLVERS))
+    s = sub.add_parser("solve", help="plan every instance of a file with one method")
+    s.add_argument("--instances", required=True)
+    s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
+    s.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    s.add_argument("--improve", action="store_true", help="pass the plans through local search")
+    s.add_argument("--samples", type=int, default=0, help="policy: best of K sampled rollouts")
+    s.add_argument("--augment", action="store_true", help="policy: also decode the 8 symmetries")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="plans JSON to write")
+    s.set_defaults(func=cmd_solve)
+
+    e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
+    e.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
+    e.add_argument("--instances", help="read the test set from a file instead of generating it")
+    e.add_argument("--count", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--methods", help="comma-separated (default: all that are fast enough)")
+    e.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    e.add_argument("--out-dir", default="logs/evaluate")
+    e.set_defaults(func=cmd_evaluate)
+
+    v = sub.add_parser("validate", help="check plans against their instances (exit 1 if invalid)")
+    v.add_argument("--instances", required=True)
+    v.add_argument("--plans", required=True)
+    v.set_defaults(func=cmd_validate)

@@ -1,0 +1,64 @@
+"""``train``, ``plot-training``, ``publish``: a training run, its curves, its policy file."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from marl_harvest.problem import HarvestError
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from marl_harvest import train
+
+    summary = train.train(train.config_from_args(args))
+    print(f"{summary['updates']} updates in {summary['wall_s']:.0f} s, best validation makespan "
+          f"{summary['best_val_makespan']:.4f}; files in {args.out}/")  # fmt: skip
+    return 0
+
+
+def cmd_plot_training(args: argparse.Namespace) -> int:
+    from marl_harvest.plots import plot_training
+
+    refs = {}
+    for item in args.reference or []:
+        name, _, value = item.partition("=")
+        try:
+            refs[name] = float(value)
+        except ValueError:
+            raise HarvestError(f"--reference {item!r}: expected NAME=NUMBER") from None
+    for run in args.runs:
+        if not (Path(run) / "metrics.csv").exists():
+            raise HarvestError(f"{run}: no metrics.csv (not a training run folder)")
+    labels = args.labels.split(",") if args.labels else None
+    print(f"wrote {plot_training(args.runs, args.out, labels, refs)}")
+    return 0
+
+
+def cmd_publish(args: argparse.Namespace) -> int:
+    from marl_harvest.commands.publish import publish
+
+    dest = publish(args.run, args.name, args.out_dir, args.count)
+    print(f"wrote {dest} and its model card {dest.with_suffix('.md')}")
+    return 0
+
+
+def add_commands(sub: Any) -> None:
+    t = sub.add_parser("train", help="train a policy (see marl_harvest/train.py)")
+    from marl_harvest.train import add_arguments
+
+    add_arguments(t)
+    t.set_defaults(func=cmd_train)
+    pt = sub.add_parser("plot-training", help="PNG of training curves from run folders")
+    pt.add_argument("runs", nargs="+", help="training run folders (with metrics.csv)")
+    pt.add_argument("--out", default="docs/training.png")
+    pt.add_argument("--labels", help="comma-separated, one per run")
+    pt.add_argument("--reference", action="append", help="NAME=MAKESPAN line, repeatable")
+    pt.set_defaults(func=cmd_plot_training)
+    pb = sub.add_parser("publish", help="copy a run's best policy to policies/ with a model card")
+    pb.add_argument("run", help="training run folder")
+    pb.add_argument("--name", required=True, help="file name in policies/ (without .pt)")
+    pb.add_argument("--out-dir", default="policies")
+    pb.add_argument("--count", type=int, default=100, help="test instances (seed 0)")
+    pb.set_defaults(func=cmd_publish)
