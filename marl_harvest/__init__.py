@@ -1,6 +1,6 @@
 """marl-harvest: learned coordination of multi-arm fruit-harvesting robots.
 
-The rules of SPEC.md live once, in :mod:`marl_harvest.sim`; the PettingZoo
+The rules of docs/rules.md live once, in :mod:`marl_harvest.sim`; the PettingZoo
 environment is :mod:`marl_harvest.harvest_v0`, the Gymnasium single-policy
 environment is registered as ``marl_harvest/Harvest-v0``.
 """

@@ -1,4 +1,4 @@
-"""The problem model of SPEC sections 2 and 5: instances, plans, their files, and the validator.
+"""The problem model of docs/rules.md §2 and §6: instances, plans, their files, and the validator.
 
 The validator here is deliberately independent of the batched simulator
 (``marl_harvest.sim``): it re-derives every rule from the timeline of a plan with
@@ -24,12 +24,26 @@ PLANS_FORMAT = "marl-harvest/plans@1"
 
 #: Time tolerance (seconds, relative to max(1, |t|)) when comparing start and end times.
 TIME_TOL = 1e-9
-#: Relative tolerance of the makespan check (SPEC section 5).
+#: Relative tolerance of the makespan check (docs/rules.md §6).
 MAKESPAN_RTOL = 1e-6
 
 
 class FormatError(HarvestError):
     """A malformed instances or plans file (names the file, instance index and key)."""
+
+
+def travel_time(distance: Any, velocity: Any) -> Any:
+    """The travel part of the duration model (``docs/rules.md`` §3): straight, at ``velocity``.
+
+    Written once for numpy arrays, torch tensors and floats alike; everything that times a
+    move (the simulator, the solvers, the recorder) calls this or :func:`action_time`.
+    """
+    return distance / velocity
+
+
+def action_time(distance: Any, velocity: Any, grasp_time: Any) -> Any:
+    """The duration of an action: travel, then the grasp (``docs/rules.md`` §3)."""
+    return travel_time(distance, velocity) + grasp_time
 
 
 @dataclass(frozen=True)
@@ -60,10 +74,19 @@ class Instance:
         return int(self.targets.shape[0])
 
     def duration(self, p: np.ndarray, q: np.ndarray) -> float:
-        """SPEC section 3: the time of an action from point ``p`` to target ``q``."""
-        return float(
-            np.linalg.norm(np.asarray(q) - np.asarray(p)) / self.velocity + self.grasp_time
-        )
+        """The time of an action from point ``p`` to target ``q`` (``docs/rules.md`` §3)."""
+        dist = np.linalg.norm(np.asarray(q) - np.asarray(p))
+        return float(action_time(dist, self.velocity, self.grasp_time))
+
+    def points(self) -> np.ndarray:
+        """(m + n, 3): the homes, then the targets: every point an action can start from."""
+        return np.concatenate([self.homes, self.targets])
+
+    def travel_times(self) -> np.ndarray:
+        """(m + n, n): the time of an action from each point of :meth:`points` to each target,
+        the duration model as a matrix (every solver reads it from here)."""
+        dist = np.linalg.norm(self.points()[:, None, :] - self.targets[None, :, :], axis=-1)
+        return action_time(dist, self.velocity, self.grasp_time)
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {
@@ -79,7 +102,7 @@ class Instance:
 
 
 def check_instance(inst: Instance, where: str = "instance") -> None:
-    """Raise HarvestError naming the key when an instance breaks SPEC section 2."""
+    """Raise HarvestError naming the key when an instance breaks docs/rules.md §2."""
     if inst.homes.shape[0] < 1:
         raise HarvestError(f"{where}: key 'homes': at least one arm is required")
     if inst.targets.shape[0] < 1:
@@ -107,7 +130,7 @@ def check_instance(inst: Instance, where: str = "instance") -> None:
 
 
 def default_homes(m: int) -> np.ndarray:
-    """SPEC default homes: x = 0.5, y = 0, z = (k + 0.5) / m."""
+    """The default homes (docs/rules.md §2): x = 0.5, y = 0, z = (k + 0.5) / m."""
     return np.array([[0.5, 0.0, (k + 0.5) / m] for k in range(m)], dtype=np.float64)
 
 
@@ -119,7 +142,7 @@ class Pick:
 
 @dataclass
 class Plan:
-    """SPEC plan: ``routes[k]`` is arm k's picks in order, each with its start time."""
+    """A plan (docs/rules.md §6): ``routes[k]``, arm k's picks in order with their start times."""
 
     routes: list[list[Pick]]
     makespan: float
@@ -205,7 +228,7 @@ def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> Plan:
 
 
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
-    """Every rule of SPEC section 5 the plan breaks (empty when valid)."""
+    """Every rule of docs/rules.md §6 the plan breaks (empty when valid)."""
     out: list[Violation] = []
     m, n = inst.n_arms, inst.n_targets
     if len(plan.routes) != m:

@@ -8,7 +8,7 @@ Example (``scenarios/cube10_2arm.toml``)::
     velocity = 1.0
     grasp_time = 1.0
     margin = 0.0
-    # homes = [[0.5, 0.0, 0.25], [0.5, 0.0, 0.75]]   # default: SPEC, z = (k + 0.5) / arms
+    # homes = [[0.5, 0.0, 0.25], [0.5, 0.0, 0.75]]   # default: z = (k + 0.5) / arms
 
     [distribution]
     kind = "uniform"          # or "apple_tree"
@@ -47,7 +47,7 @@ _DIST_KEYS = {
 
 @dataclass(frozen=True)
 class Scenario:
-    """How to draw instances. The defaults are SPEC's default scenario with 10 targets, 2 arms."""
+    """How to draw instances; the defaults: the default scenario (rules §2), 10 targets, 2 arms."""
 
     name: str = "cube10_2arm"
     arms: int = 2

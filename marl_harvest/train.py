@@ -60,7 +60,7 @@ METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "lo
 class TrainConfig:
     """Every knob of a training run (defaults: the thesis's Table 4 where it has one)."""
 
-    scenario: str = ""  # a scenario TOML; "" is SPEC's default (cube, 10 targets, 2 arms)
+    scenario: str = ""  # a scenario TOML; "" is the default scenario (cube, 10 targets, 2 arms)
     instances: str = ""  # train on the instances of this file instead of fresh draws
     formulation: str = "multi"  # multi | single
     encoder: str = "attention"  # attention | nazari

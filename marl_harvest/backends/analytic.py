@@ -101,7 +101,7 @@ class Episode:
 
         Terminated: every target started. Truncated: ``max_cycles`` decisions made, or a
         deadlock (margin > 0 only). ``info`` has the makespan and, at the end and
-        ``with_plan``, the SPEC plan.
+        ``with_plan``, the plan.
         """
         hit_limit = max_cycles is not None and num_steps >= max_cycles and not self.done
         truncated = self.truncated or hit_limit

@@ -10,13 +10,13 @@ the observations, masks, agents and ``state()`` are exactly those of the analyti
 Choices where the issue is silent:
 
 * ``safety_mask=True`` (default): arms may only choose what the analytic rule allows, with the
-  margin raised to ``PhysicsConfig.rule_margin`` (0.06 m): SPEC's zones are heights without
+  margin raised to ``PhysicsConfig.rule_margin`` (0.06 m): the rule's zones are heights without
   thickness, the links are 0.04 m thick, and with margin 0 the rule lets arms pass within a
   few centimetres of each other. Every collision the physics still detects is a disagreement
   between the rule and the physical arms; ``PhysicsConfig(rule_margin=0)`` shows how often
-  that happens with SPEC's own margin. A margin above SPEC's can deadlock (two arms a little
+  that happens with the instance's own margin. A larger margin can deadlock (two arms a little
   more than the margin apart, the last apples between them): at such a decision, and only
-  then, the instance's own margin applies (``record.relaxed`` counts them; with margin 0 SPEC
+  then, the instance's own margin applies (``record.relaxed`` counts them; with margin 0 the rules
   guarantees progress). ``safety_mask=False`` lets an arm take any free target; only the
   physics then keeps arms apart.
 * After the physics rejects arm k's move to target j, the simulator blocks j for k until some
@@ -46,7 +46,7 @@ class PhysicsRecord:
     """What the physics reported during one episode, for tables and logs."""
 
     moves: list = field(default_factory=list)  # every MoveResult, in the order they ended
-    relaxed: int = 0  # decisions where the safety margin would deadlock and SPEC's was used
+    relaxed: int = 0  # decisions where the safety margin would deadlock and the instance's was used
 
     @property
     def failed(self) -> int:
@@ -105,11 +105,11 @@ class PhysicsEpisode(Episode):
         sim = self.sim
         safe, relaxed = self._margins
         live = not bool(sim.done[0])
-        if self._relaxed:  # the last decision ran on SPEC's margin: back to the safe one
+        if self._relaxed:  # the last decision ran on the instance's margin: back to the safe one
             sim.set_margin(sim.ops.asarray([safe]))
             self._relaxed = False
         if live and safe != relaxed and not self._can_progress():
-            # The safety margin can deadlock (SPEC's margin 0 cannot): no arm busy, none with a
+            # The safety margin can deadlock (margin 0 cannot): no arm busy, none with a
             # legal target. Only then, for that decision, fall back to the instance's margin.
             sim.set_margin(sim.ops.asarray([relaxed]))
             self._relaxed = True

@@ -140,7 +140,7 @@ def add_commands(subparsers: Any) -> None:
         "--rule-margin",
         type=float,
         help="margin of the safety mask in physics (default PhysicsConfig.rule_margin, 0.06 m; "
-        "0 keeps SPEC's zones, and the collisions count where the rule and the arms disagree)",
+        "0 keeps the instance's zones; collisions count where the rule and the arms disagree)",
     )
     c.add_argument("--out", help="also write the rows as JSON here")
     c.set_defaults(func=cmd_physics_compare)

@@ -31,7 +31,7 @@ def add_commands(subparsers: Any) -> None:
         help="write the episode as MCAP (no PATH: logs/<scenario>_<method>_s<seed>.mcap); with "
         "--backend pybullet the PyBullet episode (logs/<scenario>_<method>_pybullet_s<seed>.mcap)",
     )
-    s.add_argument("--plan-out", metavar="FILE", help="also write the plan (SPEC plans JSON)")
+    s.add_argument("--plan-out", metavar="FILE", help="also write the plan (plans JSON)")
     s.add_argument(
         "--backend",
         choices=BACKENDS,

@@ -140,7 +140,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: Any) -> None:
-    g = sub.add_parser("generate", help="write a SPEC instances file from a scenario")
+    g = sub.add_parser("generate", help="write an instances file from a scenario")
     g.add_argument("--scenario", required=True, help="scenario TOML file")
     g.add_argument("--count", type=int, required=True)
     g.add_argument("--seed", type=int, default=0)
@@ -160,7 +160,9 @@ def add_commands(sub: Any) -> None:
     s.set_defaults(func=cmd_solve)
 
     e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
-    e.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
+    e.add_argument(
+        "--scenario", help="scenario TOML (default: the unit cube, 10 targets, 2 arms)"
+    )
     e.add_argument("--instances", help="read the test set from a file instead of generating it")
     e.add_argument("--count", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)

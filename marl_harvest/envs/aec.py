@@ -3,7 +3,7 @@
 Each arm of the platform is an agent (``arm_0`` is the lowest). The agent to act is
 the idle arm whose clock is earliest (ties by arm index): an arm picks its next apple
 when it becomes idle, or WAITs until the next moment some arm finishes an action.
-The rules (SPEC.md sections 3 and 4) come from :class:`marl_harvest.sim.HarvestSim`.
+The rules (docs/rules.md §3–5) come from :class:`marl_harvest.sim.HarvestSim`.
 
 =================  ==========================================================
 Import             ``from marl_harvest import harvest_v0``
@@ -25,16 +25,16 @@ The episode ends for all arms at once when the last target has been started
 (``terminations``), or with ``truncations`` when ``max_cycles`` decisions have been
 made or (only possible with ``margin > 0``) no arm can move any more. ``infos``
 hold ``makespan`` only, at every step (TorchRL and Tianshou need fixed info keys);
-``env.unwrapped.plan()`` is the SPEC plan, and ``info_plan=True`` adds it to the last
+``env.unwrapped.plan()`` is the plan (docs/rules.md §6), and ``info_plan=True`` adds it to the last
 step's ``infos``.
 
 An illegal action raises ValueError naming the arm, the action and why, and leaves
 the episode unchanged.
 
-Arguments: ``scenario`` (a Scenario, a TOML path, or None for SPEC's default with
+Arguments: ``scenario`` (a Scenario, a TOML path, or None for the default scenario with
 10 targets and 2 arms), ``render_mode`` (``"ansi"``: a status line; ``"rgb_array"``: an
 image), ``max_cycles`` (decisions before truncation, None = no limit), ``info_plan`` (the
-plan in the last ``infos``), ``backend`` (``"analytic"``: SPEC's ``d / v + g``;
+plan in the last ``infos``), ``backend`` (``"analytic"``: the duration model ``d / v + g``;
 ``"pybullet"``: SCARA arms in PyBullet keep the time, see
 :mod:`marl_harvest.backends.pybullet`), ``physics`` (a ``marl_harvest.physics.PhysicsConfig``)
 and ``safety_mask`` (pybullet only: keep the analytic rule's mask on).

@@ -4,7 +4,7 @@ Every live arm sends an action each step, but one step is one decision of the AE
 environment: the arm whose turn it is (the idle arm with the earliest clock, ties
 by index) sends a target or WAIT; every other arm must send WAIT, and its
 ``action_mask`` says so (only WAIT is 1). Because arms that become idle at the same
-instant decide one after another (SPEC section 4), the lower-index arm's choice is
+instant decide one after another (docs/rules.md §5), the lower-index arm's choice is
 already in the masks of the next step. Observations, state, rewards and endings are
 those of :mod:`marl_harvest.envs.aec`.
 """

@@ -5,13 +5,13 @@ One central policy sees the global state and, at each decision, chooses an
 or WAIT. Action ``k * n + j`` starts arm k on target j; action ``m * n`` is WAIT:
 every idle arm that has not decided waits until the next moment an action ends
 (legal when some arm is busy, or when no pair is legal). Letting the policy pick
-the arm reaches the same plans as SPEC's arm-index order (see
+the arm reaches the same plans as the arm-index order (see
 :mod:`marl_harvest.sim.simulator`).
 
 Observation: dict with ``observation`` = the state vector of
 :meth:`HarvestSim.state` and ``action_mask`` (m * n + 1,) int8, 1 = legal; also
 ``action_masks()`` for libraries that ask for it. Reward: minus the growth of the
-makespan, so the return is ``-makespan``; ``info["plan"]`` holds the SPEC plan at
+makespan, so the return is ``-makespan``; ``info["plan"]`` holds the plan at
 the end. Arguments as for harvest_v0 (``scenario``, ``render_mode="ansi"``,
 ``max_cycles``), plus ``illegal_action``: ``"raise"`` (default) raises ValueError
 saying why; ``"noop"`` leaves the state as it is instead (reward 0, the step counts

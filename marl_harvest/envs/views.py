@@ -20,7 +20,7 @@ class EpisodeViews:
         return self._episode.state()
 
     def plan(self) -> Plan:
-        """The SPEC plan of the episode so far (complete once it has ended)."""
+        """The plan of the episode so far (complete once it has ended)."""
         return self._episode.plan()
 
     def render(self) -> str | np.ndarray | None:

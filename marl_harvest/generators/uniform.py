@@ -1,4 +1,4 @@
-"""Targets uniform in an axis-aligned box (the SPEC default: the unit cube)."""
+"""Targets uniform in an axis-aligned box (the default scenario's: the unit cube)."""
 
 from __future__ import annotations
 

@@ -2,14 +2,14 @@
 
 :class:`Recorder` streams: an episode driver calls ``decide(arm, action, time)`` for every
 decision (action ``n`` = WAIT) in time order, then ``finish()``. Everything before the
-latest decision's instant is final by then (SPEC section 4: decisions come in time order and
+latest decision's instant is final by then (docs/rules.md §5: decisions come in time order and
 an action is fixed when it starts), so the recorder writes it at once: /tf, the status
 messages, the grasp and pick events, and a /scene update whenever an apple changes state.
 The file is written in place, chunk by chunk (a killed run keeps every finished chunk), and
 closed in ``finally``/``__exit__``/at interpreter exit: an episode that raises still leaves a
 readable file, whose /episode topic then ends with status ``aborted`` instead of ``complete``.
 
-Two backends. Analytic (default): an action's arrival and end follow from SPEC's
+Two backends. Analytic (default): an action's arrival and end follow from the duration model
 ``|p - q| / v + g``. PyBullet (``backend="pybullet"``): the driver passes each move's measured
 outcome (:class:`MeasuredMove`) with its decision, and the arms are drawn on the physics
 world's rails with its link lengths. A move the physics rejected heads for its target (at the
@@ -26,7 +26,7 @@ between transforms), and every frame of every arm each ``topics.KEYFRAME_S`` and
 encoded by :mod:`marl_harvest.logging.wire` (what never changes is encoded once).
 
 Drivers: :func:`record_episode` (a decision log, e.g. ``HarvestSim.decisions(b)``),
-:func:`record_plan` (a SPEC plan: re-simulated to recover its waits), :func:`record_env_episode`
+:func:`record_plan` (a plan: re-simulated to recover its waits), :func:`record_env_episode`
 (a finished PettingZoo episode), :func:`record_physics_episode` (a finished
 :class:`~marl_harvest.backends.pybullet.PhysicsEpisode`) and :class:`RecordEpisode` (a PettingZoo
 AEC wrapper that records every step and finishes the file when the episode ends).
@@ -56,7 +56,7 @@ from marl_harvest import kinematics as kin
 from marl_harvest.atomic import check_output, give_plain_mode, safe_file_name
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging import wire
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.problem import HarvestError, Instance, Plan, travel_time
 from marl_harvest.sim import HarvestSim, follow_plans
 
 #: Target uncompressed chunk size. A 2-arm tree episode logs ~25 KiB per simulated second (most
@@ -510,7 +510,7 @@ class Recorder:
     def _start_action(self, a: _Arm, j: int, t: float, mv: MeasuredMove | None) -> None:
         inst = self.instance
         p, q = a.rest, self._targets[j]
-        travel = math.dist(p, q) / inst.velocity
+        travel = travel_time(math.dist(p, q), inst.velocity)
         if mv is None:
             arrive = t + travel
             act = _Action(j, t, arrive, arrive, arrive + inst.grasp_time, p, q)
@@ -877,7 +877,7 @@ def record_episode(
 def decisions_from_plan(instance: Instance, plan: Plan) -> list[tuple[int, int, float]]:
     """The decision log of a plan: re-simulated (so its waits appear) when that reproduces it.
 
-    A plan whose starts are not decision instants of SPEC's process (hand-made, say) gives its
+    A plan whose starts are not decision instants of the decision process (hand-made, say) gives its
     picks alone, in start order.
     """
     sim = HarvestSim.from_instances([instance], backend="numpy")
@@ -896,7 +896,7 @@ def decisions_from_plan(instance: Instance, plan: Plan) -> list[tuple[int, int, 
 
 
 def record_plan(path: str | os.PathLike, instance: Instance, plan: Plan, **kwargs: Any) -> Path:
-    """Write the episode of a SPEC plan (keyword arguments as :func:`record_episode`)."""
+    """Write the episode of a plan (keyword arguments as :func:`record_episode`)."""
     kwargs.setdefault("makespan", plan.makespan)
     return record_episode(path, instance, decisions_from_plan(instance, plan), plan=plan, **kwargs)
 

@@ -188,7 +188,7 @@ class Episode:
 
     @property
     def backend(self) -> str:
-        """``analytic`` (SPEC's d / v + g) or ``pybullet`` (times measured in physics)."""
+        """``analytic`` (the duration model) or ``pybullet`` (times measured in physics)."""
         return str(self.meta.get("backend") or "analytic")
 
     @property
@@ -278,7 +278,7 @@ def _close(a: float, b: float, rtol: float = 1e-9) -> bool:
 def check_log(log: EpisodeLog, ep: Episode | None = None) -> list[str]:
     """Every way the log breaks its contract (empty when it is a complete, valid episode).
 
-    An analytic log's plan must follow SPEC (ends at ``start + |p - q| / v + g``, ``validate``
+    An analytic log's plan must follow the rules (ends at ``start + |p - q| / v + g``, ``validate``
     clean). A physics log (``/episode`` backend ``pybullet``) has measured times and its safety
     mask's own margin, so instead: every apple picked once, each arm's moves in sequence,
     every failed move failing and ending as announced with its apple free again, a collision
@@ -398,7 +398,7 @@ def _check_events(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
         # Measured times: no d / v + g to check, and the analytic rule was only the safety
         # mask (with its own margin); check the physics' own promises instead.
         return out + _check_physics(inst, ep, log)
-    # Ends follow from the instance (SPEC section 3), and the plan obeys every rule.
+    # Ends follow from the instance (docs/rules.md §3), and the plan obeys every rule.
     plan = ep.plan()
     for k, route in enumerate(plan.routes):
         p = inst.homes[k]

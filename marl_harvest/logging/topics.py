@@ -8,8 +8,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-# The backends a log can come from, as the environments define them (``analytic``: SPEC's
-# ``d / v + g``; ``pybullet``: times measured in PyBullet).
+# The backends a log can come from: marl_harvest.backends.BACKENDS.
 from marl_harvest.backends import BACKENDS
 
 #: Log time = publish time = START_NS + sim time. Zero, so a log's timestamps read directly as
@@ -66,8 +65,8 @@ ARM_STATUS_SCHEMA: dict[str, Any] = {
         "clock": {"type": "number", "description": "simulated time (s)"},
         "state": {"type": "string", "enum": list(ARM_STATES)},
         "target": {"type": ["integer", "null"], "description": "target of the current action"},
-        "zone_lo": {"type": "number", "description": "SPEC section 4 zone, low end (m)"},
-        "zone_hi": {"type": "number", "description": "SPEC section 4 zone, high end (m)"},
+        "zone_lo": {"type": "number", "description": "docs/rules.md §4 zone, low end (m)"},
+        "zone_hi": {"type": "number", "description": "docs/rules.md §4 zone, high end (m)"},
         "picks": {"type": "integer", "description": "picks finished so far"},
         "busy_until": {"type": "number", "description": "end of the current action (s)"},
         "failed": {"type": "integer", "description": "moves the physics rejected so far"},
@@ -106,7 +105,7 @@ EPISODE_SCHEMA: dict[str, Any] = {
 
 INSTANCE_SCHEMA: dict[str, Any] = {
     "title": "marl_harvest.Instance",
-    "description": "The SPEC section 5 instance played, plus the SCARA geometry drawn",
+    "description": "The instance played (docs/rules.md §6), plus the SCARA geometry drawn",
     "type": "object",
     "properties": {
         "homes": {"type": "array"},

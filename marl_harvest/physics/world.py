@@ -42,10 +42,10 @@ The physical model
   ``contact time + collision_penalty``, when its failed move ends. An arm that is idle or
   already holding after a failure does not fail again. ``stats["collisions"]`` counts contact
   onsets (a pair that was not in contact at the previous step).
-  *Simplification vs SPEC:* the arms have thickness, so two arms whose reaches overlap
+  *Simplification vs the rules:* the arms have thickness, so two arms whose reaches overlap
   horizontally touch when their heights differ by less than about a link's thickness (0.04 m
   links, 0.06 m link against carriage with the defaults), not only at exactly the same
-  height; a SPEC-legal plan with ``margin = 0`` can therefore fail here. Use a margin of
+  height; a legal plan with ``margin = 0`` can therefore fail here. Use a margin of
   that size in the instance (or the :class:`PhysicsConfig`) to keep them apart.
 * **Nothing else collides.** Apples and the tree skeleton are visual only (no collision shape),
   the rail columns are visual only, self-collision is off and there is no ground: an arm can be
@@ -135,7 +135,7 @@ class PhysicsConfig:
     robot: ScaraParams = field(default_factory=ScaraParams)
     #: The margin (m) the analytic rule's safety mask keeps between arms in this world (used by
     #: :class:`marl_harvest.backends.pybullet.PhysicsEpisode`; the instance's margin if larger).
-    #: SPEC's zones are heights without thickness, the links are not: measured with
+    #: the rule's zones are heights without thickness, the links are not: measured with
     #: nearest_neighbour on 10 tree episodes (seed 0), margin 0 gave 24 collisions, 0.045
     #: gave 6 and 0.06 none (the links are 0.04 m thick, the fingers add a little).
     rule_margin: float = 0.06

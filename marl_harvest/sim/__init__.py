@@ -1,4 +1,4 @@
-"""The one implementation of the rules (SPEC sections 3 and 4): a batched torch simulator."""
+"""The one implementation of the rules (docs/rules.md §3–5): a batched torch simulator."""
 
 from marl_harvest.sim.rollout import follow_plans, rollout
 from marl_harvest.sim.simulator import (

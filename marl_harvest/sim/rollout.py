@@ -31,8 +31,8 @@ def rollout(sim: HarvestSim, policy: Policy, max_steps: int | None = None) -> Ar
 def follow_plans(sim: HarvestSim, plans: Sequence[Plan]) -> Array:
     """Replay plans' picks in order: an arm takes its next pick once its start time has come.
 
-    Returns the total reward. For a plan made by the SPEC decision process (any valid plan
-    whose starts fall on decision instants) this reproduces its start times exactly.
+    Returns the total reward. For a plan made by the decision process of docs/rules.md §5
+    (any valid plan whose starts fall on decision instants) this reproduces its start times exactly.
     """
     B, m, n, ops = sim.B, sim.m, sim.n, sim.ops
     route_np = np.full((B, m, n + 1), n, dtype=np.int64)

@@ -1,4 +1,4 @@
-"""The rules of SPEC sections 3 and 4, once, as a batched torch state machine.
+"""The rules of docs/rules.md §3–5, once, as a batched torch state machine.
 
 Every environment, baseline, policy and backend drives this class; none keeps a
 copy of the rules. One ``HarvestSim`` holds ``B`` instances with the same number
@@ -7,19 +7,19 @@ per instance) and advances all of them with the same tensor operations: no
 Python loop over the batch, no ``.item()`` and no Python ``if`` on a tensor in
 ``step``.
 
-Decision process (SPEC section 4). At each decision one idle arm that has not yet
+Decision process (docs/rules.md §5). At each decision one idle arm that has not yet
 decided at the current instant (by default the lowest index, which is also the arm
 whose clock is earliest) chooses a target or WAIT (action index ``n``). When every
 idle arm has decided, time jumps to the next moment an action ends and the arms
 that waited wake up. The per-step reward is minus the growth of the makespan so
 far, so an episode's return is exactly ``-makespan``.
 
-Choices where SPEC is silent, made explicit here:
+Choices where the rules are silent (docs/rules.md §7):
 
 * ``step(action, arm=...)`` may name any idle, undecided arm instead of the
   lowest-index one (the thesis's single policy chooses the arm). Zones at one
   instant are disjoint pairwise whichever order the arms decide in, so this
-  reaches exactly the plans of SPEC's arm-index order.
+  reaches exactly the plans of the arm-index order.
 * With ``margin > 0`` an instance can deadlock (no arm busy, no arm with a legal
   target while targets remain). The episode then ends with ``truncated`` set and
   an incomplete plan.
@@ -28,7 +28,7 @@ Choices where SPEC is silent, made explicit here:
   at this instant wake up (it is "the next moment some arm finishes an action"), so with
   margin 0 an episode still never deadlocks.
 
-``dtype`` float64 (default) gives SPEC plans that pass the validator; float32 is faster
+``dtype`` float64 (default) gives plans that pass the validator; float32 is faster
 and fine for training rollouts, but its start times are too coarse for the validator's
 1e-9 tolerance. ``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` runs the same
 code on numpy arrays, which is faster for the batch-of-one environments (see
@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_harvest.problem import HarvestError, Instance, Pick, Plan
+from marl_harvest.problem import HarvestError, Instance, Pick, Plan, action_time
 from marl_harvest.sim.backend import Array, get_ops
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
@@ -234,10 +234,10 @@ class HarvestSim:
 
         ``legal[b, a, j]``: arm a is idle and undecided, target j is unclaimed, and the zone
         from a's height to j's is more than margin from every other arm's zone. Zones are
-        disjoint and ordered by arm at all times (SPEC section 4: arms never pass), so only
+        disjoint and ordered by arm at all times (docs/rules.md §4: arms never pass), so only
         the two neighbours can block: j's height must lie more than margin above the zone of
         arm a-1 and more than margin below the zone of arm a+1.
-        ``wait_ok[b, a]``: arm a may WAIT (SPEC section 4).
+        ``wait_ok[b, a]``: arm a may WAIT (docs/rules.md §5).
         """
         if self._masks is None:
             busy, lo, hi = self.zones()
@@ -312,7 +312,7 @@ class HarvestSim:
         p = self.arms[ar, k, :3]
         q = self._targets_pad[ar, idx]
         if duration is None:
-            end = self.now + ops.norm(q - p) / self.velocity + self.grasp_time
+            end = self.now + action_time(ops.norm(q - p), self.velocity, self.grasp_time)
         else:
             end = self.now + duration
         pz, qz = p[:, 2:], q[:, 2:]
@@ -395,7 +395,7 @@ class HarvestSim:
 
     def set_margin(self, margin: Tensor) -> None:
         """Change the instances' margins (B,) between decisions, e.g. a physics backend that keeps
-        a larger clearance than SPEC's and relaxes it where that would deadlock."""
+        a larger clearance than the instance's and relaxes it where that would deadlock."""
         self.margin = self.ops.asarray(margin)
         self._zero_margin = not bool((self.ops.numpy(self.margin) != 0).any())
         self._masks = None
@@ -603,7 +603,7 @@ class HarvestSim:
         return self.ops.cat([tf, af, f(self.waiting), self._eye[self.actor], self.now[:, None]], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
-        """The SPEC plan of each instance so far (routes in pick order, with start times)."""
+        """The plan of each instance so far (routes in pick order, with start times)."""
         np_ = self.ops.numpy
         arm = np_(self.log_arm[:, : self.t])
         act = np_(self.log_action[:, : self.t])

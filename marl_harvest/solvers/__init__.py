@@ -1,6 +1,6 @@
 """Planning methods behind one interface: ``get_solver(name).solve(instances, seed)``.
 
-Every method returns SPEC plans made through the one simulator, except the two whose
+Every method returns plans made through the one simulator, except the two whose
 ``valid_plans`` is False: ``ortools_relaxed`` and ``relaxed_bound`` ignore the collision
 rule and serve as references. ``<method>+ls`` passes a method's plans through the local
 search (:mod:`marl_harvest.solvers.local_search`).

@@ -1,4 +1,4 @@
-"""The common interface of every method: instances in, SPEC plans out, through the simulator."""
+"""The common interface of every method: instances in, plans out, through the simulator."""
 
 from __future__ import annotations
 

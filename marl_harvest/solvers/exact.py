@@ -1,6 +1,6 @@
 """``exact``: the optimum under the collision rule, by depth-first branch and bound.
 
-The search runs over the SPEC section 4 decision process itself, through
+The search runs over the decision process (docs/rules.md §5) itself, through
 :class:`~marl_harvest.sim.HarvestSim` (numpy backend): at each decision the arm to act
 starts one of its legal targets, or WAITs where WAIT is legal. No rule is re-implemented
 here; the simulator's ``action_mask`` and ``step`` define the tree, so the optimum found is

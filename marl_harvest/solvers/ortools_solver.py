@@ -57,11 +57,9 @@ def clear_route_cache() -> None:
 def _transit_matrix(inst: Instance) -> list[list[int]]:
     """Node-indexed ticks: nodes 0..m-1 homes, m..m+n-1 targets, m+n the dummy end."""
     m, n = inst.n_arms, inst.n_targets
-    pts = np.concatenate([inst.homes, inst.targets])
-    dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
-    ticks = np.rint(SCALE * (dist / inst.velocity + inst.grasp_time)).astype(np.int64)
+    ticks = np.rint(SCALE * inst.travel_times()).astype(np.int64)
     mat = np.zeros((m + n + 1, m + n + 1), dtype=np.int64)
-    mat[: m + n, m : m + n] = ticks[:, m:]  # into a target: travel + grasp; to the end: 0
+    mat[: m + n, m : m + n] = ticks  # into a target: travel + grasp; to the end: 0
     np.fill_diagonal(mat, 0)
     return mat.tolist()
 

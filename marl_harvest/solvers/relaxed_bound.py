@@ -1,6 +1,6 @@
 """``relaxed_bound``: the exact optimum with the collision rule ignored, a lower bound.
 
-Dropping the collision rule (SPEC section 4) leaves a min-max open multiple TSP: arm ``k``
+Dropping the collision rule (docs/rules.md §4) leaves a min-max open multiple TSP: arm ``k``
 starts at ``homes[k]`` and its time is the sum of ``d / v + g`` over its route. Every plan that
 obeys the rule is also a plan of this relaxation, so its optimum never exceeds the true one;
 that makes it a cheap yardstick for heuristics on sizes the exact solver cannot reach.
