@@ -46,6 +46,12 @@ def action_time(distance: Any, velocity: Any, grasp_time: Any) -> Any:
     return travel_time(distance, velocity) + grasp_time
 
 
+def action_end(start: Any, distance: Any, velocity: Any, grasp_time: Any) -> Any:
+    """When an action that starts at ``start`` ends: ``start + travel + grasp``, added in that
+    order (the simulator's times, bit for bit)."""
+    return start + travel_time(distance, velocity) + grasp_time
+
+
 @dataclass(frozen=True)
 class Instance:
     """One harvesting problem: ``m`` arm homes (strictly increasing z) and ``n`` targets."""

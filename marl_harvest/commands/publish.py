@@ -65,8 +65,7 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
     card = {
         "file": dest.name,
         "formulation": cfg["formulation"],
-        "scenario": cfg.get("scenario")
-        or "the default cube, 10 targets, 2 arms",
+        "scenario": cfg.get("scenario") or "the default cube, 10 targets, 2 arms",
         "training_command": training_command(cfg),
         "seed": cfg["seed"],
         "updates": summary["updates"],

@@ -160,9 +160,7 @@ def add_commands(sub: Any) -> None:
     s.set_defaults(func=cmd_solve)
 
     e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
-    e.add_argument(
-        "--scenario", help="scenario TOML (default: the unit cube, 10 targets, 2 arms)"
-    )
+    e.add_argument("--scenario", help="scenario TOML (default: the unit cube, 10 targets, 2 arms)")
     e.add_argument("--instances", help="read the test set from a file instead of generating it")
     e.add_argument("--count", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_harvest.problem import HarvestError, Instance, Pick, Plan, action_time
+from marl_harvest.problem import HarvestError, Instance, Pick, Plan, action_end
 from marl_harvest.sim.backend import Array, get_ops
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
@@ -312,7 +312,7 @@ class HarvestSim:
         p = self.arms[ar, k, :3]
         q = self._targets_pad[ar, idx]
         if duration is None:
-            end = self.now + action_time(ops.norm(q - p), self.velocity, self.grasp_time)
+            end = action_end(self.now, ops.norm(q - p), self.velocity, self.grasp_time)
         else:
             end = self.now + duration
         pz, qz = p[:, 2:], q[:, 2:]
