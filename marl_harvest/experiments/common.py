@@ -43,7 +43,7 @@ from marl_harvest.problem import HarvestError, Instance, Plan, validate
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DEFAULT_OUT_DIR = "docs/experiments"
 
 #: Thesis Table 5 (10 targets, v = 1 m/s, g = 1 s): mean makespans, 1 arm and 2 arms.
