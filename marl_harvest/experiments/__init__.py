@@ -1,21 +1,168 @@
-"""``marl-harvest experiment NAME``: the thesis's section-7 experiments (see ``common``)."""
+"""The thesis's section-7 experiments (and one beyond it), one command each.
 
+``marl-harvest experiment NAME [--count N] [--seed K] [--quick] [--out-dir D] [--policy P]``
+
+* ``arm_improvement`` (thesis Fig 14-16): improvement of two arms over one on a velocity x
+  grasp-time grid, for the multi-agent policy and nearest neighbour.
+* ``generalisation`` (Fig 18-19): 2-arm policies trained on 10 or 20 targets, evaluated on
+  n = 5..30, relative to nearest neighbour and OR-Tools.
+* ``inference_time`` (Fig 20): seconds per instance against n, one CPU thread.
+* ``tree`` (7.4.2): the apple-tree distribution, baselines against cube- and tree-trained
+  policies (the cube ones as they are and with the exact change of length unit).
+* ``arms`` (beyond the thesis): 1-4 arms on 20 targets.
+
+Each writes ``NAME.png`` (and sometimes a second figure), ``NAME.json`` and ``NAME.md`` into
+``--out-dir`` (default ``docs/experiments``), atomically, and prints the Markdown. Instances
+and solvers are seeded (``--seed``, default 0, the thesis's test-set seed); the seeds, the
+definitions and the skipped policies are recorded in the JSON. Policies the experiment uses by
+default that are not (yet) in ``policies/`` are skipped with a note, so the command works as
+policies land; a policy named with ``--policy`` that is missing is an error (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from marl_harvest.atomic import atomic_text
+from marl_harvest.experiments import arm_improvement, arms, generalisation, inference_time, tree
 from marl_harvest.experiments.common import (
-    EXPERIMENTS,
+    DEFAULT_OUT_DIR,
+    REPO,
     Options,
     Output,
+    PolicyRef,
+    Run,
+    Runner,
     ScaledPolicySolver,
-    add_experiment_command,
-    cmd_experiment,
-    run_experiment,
+    _clean,
+    _command,
+    _load,
+    _machine,
+    resolve_policies,
 )
+from marl_harvest.problem import HarvestError
 
 __all__ = [
     "EXPERIMENTS",
     "Options",
     "Output",
+    "PolicyRef",
+    "Run",
+    "Runner",
     "ScaledPolicySolver",
     "add_experiment_command",
     "cmd_experiment",
+    "resolve_policies",
     "run_experiment",
 ]
+
+#: Each module has ``compute(opts) -> data``, ``report(data, opts) -> (markdown, json)`` and
+#: ``figures(data, path_prefix) -> [png paths]``; ``data.ok`` is False if a method that
+#: claims valid plans made an invalid one.
+EXPERIMENTS: dict[str, ModuleType] = {
+    "arm_improvement": arm_improvement,
+    "generalisation": generalisation,
+    "inference_time": inference_time,
+    "tree": tree,
+    "arms": arms,
+}
+
+
+def run_experiment(opts: Options) -> Output:
+    """Run one experiment and write NAME.json, NAME.md and its PNG(s) into ``opts.out_dir``."""
+    if opts.name not in EXPERIMENTS:
+        raise HarvestError(f"unknown experiment {opts.name!r}; available: {', '.join(EXPERIMENTS)}")
+    experiment = EXPERIMENTS[opts.name]
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a shared machine; and inference times are per thread
+    try:
+        t0 = time.perf_counter()
+        machine = _machine()
+        data = experiment.compute(opts)
+        body, obj = experiment.report(data, opts)
+        wall = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads)
+    out_dir = Path(opts.out_dir)
+    figures = experiment.figures(data, out_dir / opts.name)
+    pngs = [p.name for p in figures]
+    obj = {
+        "experiment": opts.name,
+        "command": _command(opts),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "seeds": {
+            "instances": opts.seed,
+            "solvers": opts.seed,
+            "note": "instance i of a test set is drawn from SeedSequence(seed).spawn()[i]; "
+            "every solver gets the same seed (sampling, local search, OR-Tools ReSeed)",
+        },
+        "quick": opts.quick,
+        "wall_s": wall,
+        "machine": machine,
+        "figures": pngs,
+        **obj,
+    }
+    header = (
+        f"`{_command(opts)}` (seed {opts.seed} for instances and solvers; {wall:.0f} s on "
+        f"{machine['cpu_count']} shared CPUs, load {_load(machine)})\n\n"
+    )
+    markdown = header + body + "\n\n" + "".join(f"![{p}]({p})\n" for p in pngs)
+    atomic_text(out_dir / f"{opts.name}.json", json.dumps(_clean(obj), indent=1) + "\n")
+    atomic_text(out_dir / f"{opts.name}.md", markdown)
+    return Output(obj, markdown, figures, ok=bool(data.ok))
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    opts = Options(
+        name=args.name,
+        count=args.count,
+        seed=args.seed,
+        quick=args.quick,
+        out_dir=Path(args.out_dir),
+        time_limit=args.time_limit,
+        policies=args.policy,
+        policies_dir=Path(args.policies_dir) if args.policies_dir else REPO / "policies",
+    )
+    out = run_experiment(opts)
+    print(out.markdown)
+    files = [f"{opts.name}.json", f"{opts.name}.md", *out.data["figures"]]
+    print(f"wrote {', '.join(str(Path(opts.out_dir) / f) for f in files)}")
+    return 0 if out.ok else 1
+
+
+def add_experiment_command(subparsers: Any) -> None:
+    """Register ``marl-harvest experiment NAME`` (thesis section 7's figures)."""
+    x = subparsers.add_parser(
+        "experiment", help="reproduce a thesis experiment: figure, JSON, Markdown"
+    )
+    x.add_argument("name", choices=list(EXPERIMENTS), help="which experiment")
+    x.add_argument(
+        "--count", type=int, help="instances per point (default: 100; inference_time 20)"
+    )
+    x.add_argument("--seed", type=int, default=0, help="seed of instances and solvers (0)")
+    x.add_argument("--quick", action="store_true", help="a tiny grid and count (for tests)")
+    x.add_argument("--out-dir", default=DEFAULT_OUT_DIR, help=f"default {DEFAULT_OUT_DIR}")
+    x.add_argument(
+        "--time-limit",
+        type=float,
+        help="seconds per instance for ortools and +ls (default 1; 0.05 with --quick)",
+    )
+    x.add_argument(
+        "--policy",
+        action="append",
+        help="policy file to use instead of the "
+        "defaults (repeatable; arm_improvement: the 1-arm then the 2-arm one); "
+        "a missing file is an error",
+    )
+    x.add_argument(
+        "--policies-dir",
+        help="where the default policies are looked up (default: the repository's policies/)",
+    )
+    x.set_defaults(func=cmd_experiment)

@@ -1,0 +1,186 @@
+"""Beyond the thesis: 1 to 4 arms on 20 targets; what each extra arm buys.
+
+The thesis compares one arm with two; this extends the comparison to m arms on the same
+targets (homes recomputed for each m), for the baselines and the policies that can act with
+that arm count, relative to one arm (the ideal improvement is m - 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from marl_harvest.experiments.common import (
+    Options,
+    PolicyRef,
+    Run,
+    Runner,
+    _bar,
+    _bullets,
+    _notes_section,
+    _pct,
+    _policy_method,
+    _repaired,
+    _trained_tag,
+    resolve_policies,
+)
+from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.scenario import Scenario
+
+ARM_COUNTS = [1, 2, 3, 4]
+ARM_POLICIES = [
+    "cube20_1arm_multi",
+    "cube20_2arm_multi",
+    "cube10_3arm_multi",
+    "cube20_4arm_multi",
+]
+BASELINES = ["nearest_neighbour", "nearest_neighbour+ls", "ortools", "ortools_relaxed"]
+
+
+@dataclass
+class Arms:
+    """Per method and arm count: makespan statistics and the improvement over one arm."""
+
+    count: int
+    arm_counts: list[int]
+    policies: list[PolicyRef]
+    methods: list[str]  # the baselines, then the policies' labels
+    rows: dict[str, dict[str, Any]]  # method -> one_arm_reference, by_arms, trained
+    best_one: float  # the best valid 1-arm mean
+    invalid: int
+    skipped: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return self.invalid == 0
+
+
+def compute(opts: Options) -> Arms:
+    """Solve a 20-target cube test set for each arm count with every method that serves it."""
+    count = opts.n(100, 2)
+    ms = [1, 2] if opts.quick else ARM_COUNTS
+    skipped: list[str] = []
+    refs = resolve_policies(opts, ARM_POLICIES, skipped)
+    runner = Runner(opts.limit(), opts.seed)
+    methods = BASELINES + [r.label for r in refs]
+    res: dict[str, dict[int, Run]] = {k: {} for k in methods}
+    tasks = len(ms) * len(BASELINES) + sum(r.serves(m) for r in refs for m in ms)
+    with _bar(tasks, "arms") as bar:
+        for m in ms:
+            insts = Scenario(name=f"cube20_{m}arm", arms=m, targets=20).generate(count, opts.seed)
+            for k in BASELINES:
+                res[k][m] = runner.run(k, insts)
+                bar.update()
+            for r in refs:
+                if r.serves(m):
+                    res[r.label][m] = runner.run(_policy_method(r), insts)
+                    bar.update()
+    dedicated = next((r.label for r in refs if r.n_arms == 1 and 1 in res[r.label]), None)
+    valid_one = [res[k][1].mean for k in methods if k != "ortools_relaxed" and 1 in res[k]]
+    best_one = min(valid_one) if valid_one else float("nan")
+    rows: dict[str, dict[str, Any]] = {}
+    for k in methods:
+        own = k if 1 in res[k] else (dedicated if k not in BASELINES else None)
+        per = {}
+        for m, run in res[k].items():
+            t1 = res[own][1].mean if own else float("nan")
+            per[m] = {
+                "mean": run.mean,
+                "std": run.std,
+                "time_s": run.time_s,
+                "invalid": run.invalid,
+                "improvement_vs_own_1arm": t1 / run.mean - 1,
+                "improvement_vs_best_1arm": best_one / run.mean - 1,
+                **_repaired(run),
+            }
+        ref = next((r for r in refs if r.label == k), None)
+        rows[k] = {
+            "one_arm_reference": own,
+            "by_arms": per,
+            "trained": None
+            if ref is None
+            else {
+                "arms": ref.n_arms,
+                "targets": ref.trained_targets,
+                "shared_decoders": ref.shared,
+            },
+        }
+    invalid = sum(run.invalid for k in methods for run in res[k].values() if k != "ortools_relaxed")
+    return Arms(count, ms, refs, methods, rows, best_one, invalid, skipped)
+
+
+def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
+    """Three tables over m (mean, improvement vs own and vs best 1-arm), then the notes."""
+    notes = _bullets(f"""
+        - Improvement over one arm = mean(T, 1 arm) / mean(T, m arms) - 1 on the same targets
+          (the thesis's definition, generalised to m arms; the ideal is m - 1). 'vs own': the
+          same method's 1-arm result (for a policy that cannot act with 1 arm, the dedicated
+          1-arm policy, as the thesis compares its 1-arm and 2-arm models); 'vs best': the best
+          valid 1-arm mean of the table.
+        - Homes are SPEC's defaults recomputed for each m: (0.5, 0, (k + 0.5) / m).
+        - Policies with per-arm decoders act only with the arm count they were trained for.
+          Shared-decoder policies (share_decoders) act with any count, but an arm index at or
+          beyond the trained count uses an arm-id embedding that training never updated, and
+          the trained n may differ from 20: both are generalisation.
+        - nearest_neighbour+ls and ortools: {opts.limit():g} s per instance; ortools_relaxed
+          ignores the collision rule (a reference, not a valid plan). Both searches stop at a
+          wall-clock limit, so on a loaded machine their results vary slightly run to run.
+          Policies decode greedily.
+    """)
+    ms, rows = data.arm_counts, data.rows
+    obj = {
+        "arm_counts": ms,
+        "test_sets": {"scenario": "cube, 20 targets", "instances": data.count, "seed": opts.seed},
+        "time_limit": opts.limit(),
+        "policies": [r.info() for r in data.policies],
+        "results": rows,
+        "best_1arm_mean": data.best_one,
+        "invalid_plans": data.invalid,
+        "notes": notes,
+        "skipped": data.skipped,
+    }
+    head = "| method | " + " | ".join(f"m = {m}" for m in ms) + " |"
+    md = [
+        f"## arms (beyond the thesis): {data.count} cube instances, n = 20, seed {opts.seed}",
+        "",
+    ]
+    tables = (
+        ("mean", "mean makespan (s)", lambda x: f"{x:.3f}"),
+        ("improvement_vs_own_1arm", "improvement over one arm (own)", _pct),
+        ("improvement_vs_best_1arm", "improvement over the best 1-arm plan", _pct),
+    )
+    for key, title, f in tables:
+        md += [f"### {title}", "", head, "|---|" + "---|" * len(ms)]
+        for k in data.methods:
+            by = rows[k]["by_arms"]
+            cells = [f(by[m][key]) if m in by else "–" for m in ms]
+            md.append(f"| {k}{_trained_tag(data.policies, k)} | " + " | ".join(cells) + " |")
+        md.append("")
+    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+
+
+def figures(data: Arms, path_prefix: Path) -> list[Path]:
+    """Mean makespan and improvement over one arm against m, with the ideal m - 1."""
+    plt = _plt()
+    ms, rows = data.arm_counts, data.rows
+    f, axes = plt.subplots(1, 2, figsize=(12, 4.3), dpi=120)
+    for i, k in enumerate(data.methods):
+        by = rows[k]["by_arms"]
+        xs = [m for m in ms if m in by]
+        style = dict(marker="o", color=f"C{i}", ls="--" if k in BASELINES else "-")
+        axes[0].plot(xs, [by[m]["mean"] for m in xs], label=k, **style)
+        axes[1].plot(xs, [100 * by[m]["improvement_vs_own_1arm"] for m in xs], label=k, **style)
+    axes[1].plot(ms, [100 * (m - 1) for m in ms], color="k", lw=0.8, ls=":", label="ideal")
+    axes[0].set_ylabel("mean makespan (s)")
+    axes[1].set_ylabel("improvement over one arm (%)")
+    for ax in axes:
+        ax.set_xlabel("arms m")
+        ax.set_xticks(ms)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    f.suptitle(f"cube, 20 targets, {data.count} instances: more arms", fontsize=11)
+    f.tight_layout()
+    path = _png(path_prefix)
+    _save_figure(f, path)
+    return [path]

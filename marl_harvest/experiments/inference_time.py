@@ -1,0 +1,185 @@
+"""Thesis Fig 20: seconds per instance against n, on one CPU thread.
+
+Planning has to keep up with a harvesting robot, so this times the policy (greedy one at a
+time, greedy batched, sampled) against OR-Tools (guided local search at the tables' limit, and
+its first solution, which shows how the routing itself scales) on the same 2-arm instances.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marl_harvest.experiments.common import (
+    Options,
+    PolicyRef,
+    _bar,
+    _bullets,
+    _ms,
+    _notes_section,
+    _policy_method,
+    resolve_policies,
+)
+from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.scenario import Scenario
+from marl_harvest.solvers import Solver, get_solver
+
+TIME_NS = [5, 10, 20, 30, 50, 100]
+
+
+@dataclass
+class InferenceTime:
+    """Per method label and n: mean, min and max seconds per instance."""
+
+    ns: list[int]
+    policy: PolicyRef | None
+    samples: str  # the sampled decoding's method suffix, e.g. "+s64+aug"
+    time_limit: float
+    labels: dict[str, int]  # method label -> instances timed per n
+    rows: dict[str, dict[int, dict[str, float]]]
+    skipped: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return True  # timing only: no plan is judged here
+
+
+def compute(opts: Options) -> InferenceTime:
+    """Time every method on the first instances of a 2-arm cube test set for every n."""
+    import torch
+
+    from marl_harvest.solvers.ortools_solver import OrtoolsSolver, clear_route_cache
+
+    count = opts.n(20, 2)
+    few = min(count, 5)
+    batch = 5 * count
+    ns = [5, 20] if opts.quick else TIME_NS
+    skipped: list[str] = []
+    refs = resolve_policies(opts, ["cube20_2arm_multi"], skipped)
+    ref = refs[0] if refs else None
+    if ref is not None and not ref.serves(2):
+        raise HarvestError(f"{ref.path}: cannot act with 2 arms (trained for {ref.n_arms})")
+    samples = "+s64+aug" if not opts.quick else "+s4+aug"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    limit = opts.limit()
+    rows: dict[str, dict[int, dict[str, float]]] = {}
+    labels = {
+        "policy greedy, one at a time": count,
+        f"policy greedy, batched ({batch} at once)": batch,
+        f"policy {samples.lstrip('+')}, one at a time": few,
+        f"ortools ({limit:g} s guided local search)": few,
+        "ortools first solution": few,
+    }
+    if ref is None:
+        labels = {k: v for k, v in labels.items() if not k.startswith("policy")}
+    try:
+        greedy = get_solver(_policy_method(ref)) if ref else None
+        sampled = get_solver(_policy_method(ref, samples)) if ref else None
+        gls = OrtoolsSolver(time_limit=limit)
+        first = OrtoolsSolver(time_limit=None, solution_limit=1)
+        with _bar(len(ns) * len(labels), "inference_time") as bar:
+            for n in ns:
+                insts = Scenario(name=f"cube{n}_2arm", arms=2, targets=n).generate(
+                    max(batch, count), opts.seed
+                )
+                clear_route_cache()
+                solvers: dict[str, tuple[Solver, Sequence[Instance], bool]] = {}
+                keys = list(labels)
+                if ref is not None:
+                    solvers[keys[0]] = (greedy, insts[:count], False)
+                    solvers[keys[1]] = (greedy, insts[:batch], True)
+                    solvers[keys[2]] = (sampled, insts[:few], False)
+                solvers[keys[-2]] = (gls, insts[:few], False)
+                solvers[keys[-1]] = (first, insts[:few], False)
+                for k, (solver, group, batched) in solvers.items():
+                    solver.solve(insts[:1], seed=opts.seed)  # warm-up (imports, caches)
+                    clear_route_cache()
+                    if batched:
+                        times = [p.solve_time_s for p in solver.solve(group, seed=opts.seed)]
+                    else:  # latency: each instance alone
+                        times = [solver.solve([i], seed=opts.seed)[0].solve_time_s for i in group]
+                    t = np.array(times)
+                    rows.setdefault(k, {})[n] = {
+                        "mean_s": float(t.mean()),
+                        "min_s": float(t.min()),
+                        "max_s": float(t.max()),
+                        "instances": len(t),
+                    }
+                    bar.update()
+    finally:
+        torch.set_num_threads(threads)
+        clear_route_cache()
+    return InferenceTime(ns, ref, samples, limit, labels, rows, skipped)
+
+
+def report(data: InferenceTime, opts: Options) -> tuple[str, dict[str, Any]]:
+    """One row of mean seconds per instance per method, then the notes."""
+    limit, ns = data.time_limit, data.ns
+    counts = ", ".join(f"{k}: {v}" for k, v in data.labels.items())
+    notes = _bullets(f"""
+        - Seconds per instance on one CPU thread (torch.set_num_threads(1); OR-Tools is
+          single-threaded). One at a time = latency of planning one instance; batched = the
+          batch's wall time / its size. Each method is warmed up on one instance first.
+        - Timed on this project's shared 2-core machine while other jobs (training) ran:
+          absolute figures are noisy and pessimistic; the ratios between methods are the point.
+        - OR-Tools' guided local search never stops by itself, so with a {limit:g} s limit it
+          always takes about the limit (the configuration of the result tables); 'first
+          solution' stops at its first routing (PATH_CHEAPEST_ARC; solution_limit = 1), which
+          shows how the routing itself scales with n. The thesis's OR-Tools time grew from a
+          few ms to 989 ms at n = 50 (its search settings differ); its policy took 149 ms at
+          n = 50 on a 2014 MacBook Pro CPU.
+        - Instance counts per n: {counts}.
+    """)
+    obj = {
+        "ns": ns,
+        "policy": data.policy.info() if data.policy else None,
+        "sampled_decoding": data.samples.lstrip("+"),
+        "instances": {"scenario": "cube, 2 arms", "seed": opts.seed, "per_method": data.labels},
+        "time_limit": limit,
+        "results": data.rows,
+        "torch_threads": 1,
+        "notes": notes,
+        "skipped": data.skipped,
+    }
+    md = [
+        f"## inference_time (thesis Fig 20): seconds per instance, 2 arms, one thread, seed "
+        f"{opts.seed}",
+        "",
+        "| method | " + " | ".join(f"n = {n}" for n in ns) + " |",
+        "|---|" + "---|" * len(ns),
+    ]
+    for k, per in data.rows.items():
+        md.append(f"| {k} | " + " | ".join(_ms(per[n]["mean_s"]) for n in ns) + " |")
+    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+
+
+def figures(data: InferenceTime, path_prefix: Path) -> list[Path]:
+    """Seconds per instance against n, log scale; OR-Tools dashed."""
+    plt = _plt()
+    ns = data.ns
+    f, ax = plt.subplots(figsize=(7, 4.3), dpi=120)
+    for i, (k, per) in enumerate(data.rows.items()):
+        ax.plot(
+            ns,
+            [per[n]["mean_s"] for n in ns],
+            marker="o",
+            color=f"C{i}",
+            label=k,
+            ls="--" if k.startswith("ortools") else "-",
+        )
+    ax.set_yscale("log")
+    ax.set_xlabel("targets n")
+    ax.set_ylabel("seconds per instance (log)")
+    ax.set_title("inference time, 2 arms, one CPU thread (busy shared machine)", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    f.tight_layout()
+    path = _png(path_prefix)
+    _save_figure(f, path)
+    return [path]
