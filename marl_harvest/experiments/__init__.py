@@ -17,6 +17,11 @@ and solvers are seeded (``--seed``, default 0, the thesis's test-set seed); the 
 definitions and the skipped policies are recorded in the JSON. Policies the experiment uses by
 default that are not (yet) in ``policies/`` are skipped with a note, so the command works as
 policies land; a policy named with ``--policy`` that is missing is an error (exit 2).
+
+One module per experiment, each in three steps so that the numbers, their presentation and
+the plotting can be read (and changed) apart: ``compute`` runs the solvers, ``report`` turns
+its data into Markdown and JSON, ``figures`` draws the PNGs. ``common`` and ``plotting`` hold
+what they share; this module only registers them and writes the files.
 """
 
 from __future__ import annotations
