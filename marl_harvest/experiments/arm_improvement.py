@@ -168,7 +168,7 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
         "velocities": vs,
         "grasp_times": gs,
         "test_set": {
-            "scenario": "cube, 10 targets, SPEC homes z = (k + 0.5) / m",
+            "scenario": "cube, 10 targets, default homes z = (k + 0.5) / m",
             "instances": data.count,
             "seed": opts.seed,
         },

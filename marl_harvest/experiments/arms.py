@@ -118,7 +118,7 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
           same method's 1-arm result (for a policy that cannot act with 1 arm, the dedicated
           1-arm policy, as the thesis compares its 1-arm and 2-arm models); 'vs best': the best
           valid 1-arm mean of the table.
-        - Homes are SPEC's defaults recomputed for each m: (0.5, 0, (k + 0.5) / m).
+        - Homes are the default homes recomputed for each m: (0.5, 0, (k + 0.5) / m).
         - Policies with per-arm decoders act only with the arm count they were trained for.
           Shared-decoder policies (share_decoders) act with any count, but an arm index at or
           beyond the trained count uses an arm-id embedding that training never updated, and

@@ -118,7 +118,7 @@ def report(data: Generalisation, opts: Options) -> tuple[str, dict[str, Any]]:
     obj = {
         "ns": ns,
         "test_sets": {
-            "scenario": "cube, 2 arms, SPEC homes",
+            "scenario": "cube, 2 arms, default homes",
             "instances": data.count,
             "seed": opts.seed,
         },
