@@ -46,8 +46,15 @@ from torch import nn
 from tqdm import tqdm
 
 from marl_harvest.atomic import atomic_text, atomic_torch_save
+from marl_harvest.fields import add_dataclass_arguments, from_args, knob
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
-from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, load_policy, save_policy
+from marl_harvest.policies.model import (
+    Architecture,
+    HarvestPolicy,
+    PolicyConfig,
+    load_policy,
+    save_policy,
+)
 from marl_harvest.problem import HarvestError, read_instances
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
@@ -57,45 +64,40 @@ METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "lo
 
 
 @dataclass
-class TrainConfig:
-    """Every knob of a training run (defaults: the thesis's Table 4 where it has one)."""
+class TrainConfig(Architecture):
+    """Every knob of a training run (defaults: the thesis's Table 4 where it has one); the
+    architecture's fields come from :class:`~marl_harvest.policies.model.Architecture`."""
 
-    scenario: str = ""  # a scenario TOML; "" is the default scenario (cube, 10 targets, 2 arms)
-    instances: str = ""  # train on the instances of this file instead of fresh draws
-    formulation: str = "multi"  # multi | single
-    encoder: str = "attention"  # attention | nazari
-    share_decoders: bool = False  # one decoder with an arm-id embedding, for every arm
-    algo: str = "reinforce"  # reinforce | a2c | ppo
-    baseline: str = "shared"  # shared (POMO group mean) | critic
-    updates: int = 2000  # policy updates (the time limit may stop the run first)
-    time_limit_min: float = 30.0  # stop (and save) after this much wall time
-    sample_size: int = 1024  # episodes per update (thesis: 1024)
-    pomo: int = 8  # rollouts per instance for the shared baseline
-    augment: bool = True  # roll the pomo copies out on the instance's symmetric images
-    pomo_starts: bool = False  # force the pomo copies' first decisions apart (POMO)
-    batch_size: int = 256  # minibatch (in episodes) for a2c/ppo gradient steps
-    lr: float = 1e-3  # Adam (thesis: 1e-3)
-    embed_dim: int = 128  # width of the target and arm embeddings
-    hidden_dim: int = 128  # width of the feed-forward layers
-    n_layers: int = 3  # attention layers of the encoder
-    gamma: float = 0.99
-    gae_lambda: float = 0.97
-    norm_adv: bool = True
-    clip: float = 0.2
-    target_kl: float = 0.01
-    ppo_steps: int = 80
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 1.0
-    val_size: int = 100
-    val_seed: int = 999_999  # the held-out validation set (the README's test sets use seed 0)
-    val_every: int = 10
-    seed: int = 0
-    device: str = "cpu"
-    threads: int = 0  # torch intra-op threads (0: leave torch's default)
-    out: str = "logs/train/run"
-    resume: str = ""  # a run folder to continue from its last.pt
-    init: str = ""  # start from this policy file's weights (fine-tuning; same architecture)
+    scenario: str = knob("", "a scenario TOML; '' is the default (cube, 10 targets, 2 arms)")
+    instances: str = knob("", "train on the instances of this file instead of fresh draws")
+    algo: str = knob("reinforce", "reinforce | a2c | ppo")
+    baseline: str = knob("shared", "shared (POMO group mean) | critic")
+    updates: int = knob(2000, "policy updates (the time limit may stop the run first)")
+    time_limit_min: float = knob(30.0, "stop (and save) after this much wall time")
+    sample_size: int = knob(1024, "episodes per update (thesis: 1024)")
+    pomo: int = knob(8, "rollouts per instance for the shared baseline")
+    augment: bool = knob(True, "roll the pomo copies out on the instance's symmetric images")
+    pomo_starts: bool = knob(False, "force the pomo copies' first decisions apart (POMO)")
+    batch_size: int = knob(256, "minibatch (in episodes) for a2c/ppo gradient steps")
+    lr: float = knob(1e-3, "Adam's learning rate (thesis: 1e-3)")
+    gamma: float = knob(0.99, "discount of the per-step rewards (a2c, ppo)")
+    gae_lambda: float = knob(0.97, "GAE's lambda (a2c, ppo)")
+    norm_adv: bool = knob(True, "normalise the advantages of each update")
+    clip: float = knob(0.2, "PPO's ratio clip")
+    target_kl: float = knob(0.01, "PPO stops an update's epochs past this approximate KL")
+    ppo_steps: int = knob(80, "PPO's gradient epochs per update (at most)")
+    ent_coef: float = knob(0.0, "entropy bonus")
+    vf_coef: float = knob(0.5, "weight of the critic's loss")
+    max_grad_norm: float = knob(1.0, "gradient norm clip")
+    val_size: int = knob(100, "instances in the held-out validation set")
+    val_seed: int = knob(999_999, "seed of the validation set (the README's test sets use 0)")
+    val_every: int = knob(10, "validate (and checkpoint) every this many updates")
+    seed: int = knob(0, "seed of the instance draws, the sampling and the initial weights")
+    device: str = knob("cpu", "torch device (cpu, cuda, cuda:1, ...)")
+    threads: int = knob(0, "torch intra-op threads (0: leave torch's default)")
+    out: str = knob("logs/train/run", "the run folder (last.pt, best.pt, metrics.csv, ...)")
+    resume: str = knob("", "a run folder to continue from its last.pt")
+    init: str = knob("", "start from this policy file's weights (fine-tuning; same architecture)")
 
     def __post_init__(self) -> None:
         allowed = {
@@ -113,6 +115,10 @@ class TrainConfig:
             raise HarvestError("--baseline shared needs --pomo >= 2 (a group mean of one is 0)")
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
+
+
+#: Config fields that fix the network's shape: a resumed run must keep them.
+ARCHITECTURE = tuple(f.name for f in fields(Architecture))
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -195,9 +201,7 @@ def train(cfg: TrainConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(cfg.seed)
-    pcfg = PolicyConfig(formulation=cfg.formulation, encoder=cfg.encoder, n_arms=m,
-                        share_decoders=cfg.share_decoders, embed_dim=cfg.embed_dim,
-                        hidden_dim=cfg.hidden_dim, n_layers=cfg.n_layers)  # fmt: skip
+    pcfg = PolicyConfig(n_arms=m, **{k: getattr(cfg, k) for k in ARCHITECTURE})
     policy = HarvestPolicy(pcfg).to(device)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     data_rng = np.random.default_rng([cfg.seed, rank])  # instance draws, per rank
@@ -416,8 +420,6 @@ def train(cfg: TrainConfig) -> dict:
     return summary
 
 
-#: Config fields that fix the network's shape: a resumed run must keep them.
-ARCHITECTURE = ("formulation", "encoder", "share_decoders", "embed_dim", "hidden_dim", "n_layers")
 CHECKPOINT_KEYS = {
     "model": dict,
     "optimizer": dict,
@@ -474,35 +476,12 @@ def _gather(obj, world: int) -> list:
 # ----------------------------------------------------------------------------- CLI
 
 
-def _field_docs() -> dict[str, str]:
-    """The comment after each TrainConfig field: the config documents itself, once."""
-    import inspect
-    import re
-
-    docs = {}
-    for line in inspect.getsource(TrainConfig).splitlines():
-        m = re.match(r"\s+(\w+): [^=]+=[^#]+#\s*(.+)$", line)
-        if m:
-            docs[m.group(1)] = m.group(2).strip()
-    return docs
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    docs = _field_docs()
-    for f in fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        text = f"{docs.get(f.name, '')} (default: {f.default!r})".strip()
-        if f.type in (bool, "bool"):
-            p.add_argument(
-                flag, action=argparse.BooleanOptionalAction, default=f.default, help=text
-            )
-        else:
-            kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
-            p.add_argument(flag, type=kind, default=f.default, help=text)
+    add_dataclass_arguments(p, TrainConfig)
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(**{f.name: getattr(args, f.name) for f in fields(TrainConfig)})
+    return from_args(TrainConfig, args)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,7 +13,7 @@ import stat
 import subprocess
 import sys
 import textwrap
-import time
+import threading
 
 import pytest
 import torch
@@ -181,15 +181,18 @@ def test_sigterm_during_solve_keeps_the_previous_plans_file(tmp_path):
     inst, out = tmp_path / "i.json", tmp_path / "p.json"
     main(["generate", "--scenario", CUBE, "--count", "40", "--out", str(inst)])
     out.write_text("previous plans")
-    cmd = [sys.executable, "-m", "marl_harvest.cli", "solve", "--instances", str(inst),
-           "--method", "ortools", "--time-limit", "0.5", "--out", str(out)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(6)  # imports, then well inside the 20 s of solving
-    assert proc.poll() is None, proc.communicate()
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err
-    assert "Traceback" not in err
+    args = ["solve", "--instances", str(inst), "--method", "ortools", "--time-limit", "0.5"]
+    # In-process, so the signal cannot arrive while the interpreter is still importing.
+    timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGTERM))
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        timer.start()
+        with pytest.raises(SystemExit) as stop:
+            main([*args, "--out", str(out)])
+    finally:
+        timer.cancel()
+        signal.signal(signal.SIGTERM, previous)
+    assert stop.value.code == 143
     assert out.read_text() == "previous plans" and _no_temp_files(tmp_path)
 
 

@@ -22,11 +22,13 @@ from marl_harvest.scenario import Scenario, load_scenario
 
 def training_command(config: dict) -> str:
     """The ``marl-harvest train`` command line that reproduces a run's config."""
+    from marl_harvest.policies.model import Architecture
     from marl_harvest.train import TrainConfig
 
     default = TrainConfig()
     parts = ["marl-harvest train"]
-    for f in fields(TrainConfig):
+    arch = {f.name for f in fields(Architecture)}  # the run's flags first, then the network's
+    for f in sorted(fields(TrainConfig), key=lambda f: f.name in arch):
         v = config.get(f.name, getattr(default, f.name))
         if v == getattr(default, f.name) or f.name == "resume":
             continue

@@ -29,23 +29,35 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from marl_harvest.fields import knob
 from marl_harvest.sim import split_observation, split_state
 
 Tensor = torch.Tensor
 
 
 @dataclass
-class PolicyConfig:
+class Architecture:
+    """The network's shape, defined once: :class:`PolicyConfig` (saved in every policy file)
+    and the training config both inherit these fields."""
+
+    formulation: str = knob(
+        "multi",
+        "multi: per-arm actors on their own observation | single: the thesis's one "
+        "pointer network over (arm, target) pairs",
+    )
+    encoder: str = knob("attention", "attention (Kool et al.) | nazari (1-d conv embedding)")
+    share_decoders: bool = knob(False, "one decoder with an arm-id embedding, for every arm")
+    embed_dim: int = knob(128, "width of the target and arm embeddings")
+    hidden_dim: int = knob(128, "width of the feed-forward layers")
+    n_layers: int = knob(3, "attention layers of the encoder")
+
+
+@dataclass
+class PolicyConfig(Architecture):
     """Architecture of a policy. Saved with its weights so a file is self-describing."""
 
-    formulation: str = "multi"  # "multi": per-arm actors; "single": one (arm, target) pointer
-    encoder: str = "attention"  # "attention" (Kool et al.) or "nazari" (1-d conv embedding)
-    embed_dim: int = 128
-    hidden_dim: int = 128  # width of the feed-forward parts
-    n_layers: int = 3  # attention encoder layers
     n_heads: int = 8
     n_arms: int = 2  # decoders built when not shared
-    share_decoders: bool = False  # one decoder with an arm-id embedding (any number of arms)
     max_arms: int = 8  # size of the arm-id embedding table
     tanh_clip: float = 10.0
 
