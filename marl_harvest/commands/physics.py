@@ -24,7 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from marl_harvest.atomic import atomic_text
+from marl_harvest import data
+from marl_harvest.atomic import atomic_text, check_output
 from marl_harvest.backends.control import is_online, play_in_physics
 from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario, load_scenario
@@ -127,13 +128,13 @@ def add_commands(subparsers: Any) -> None:
     c = subparsers.add_parser(
         "physics-compare", help="makespans of methods analytically and in PyBullet (thesis 7.4.3)"
     )
-    c.add_argument("--scenario", default="scenarios/tree_2arm.toml")
+    c.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
     c.add_argument("--count", type=int, default=20, help="instances (default 20)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument(
         "--methods",
-        default="nearest_neighbour,ortools,policy:policies/tree_2arm_multi.pt",
-        help="comma-separated methods; policy files that do not exist are skipped with a note",
+        help="comma-separated methods; policy files that do not exist are skipped with a note "
+        "(default: nearest_neighbour, ortools and the shipped tree_2arm_multi.pt)",
     )
     c.add_argument("--time-limit", type=float, help="seconds per instance for ortools and +ls")
     c.add_argument(
@@ -148,7 +149,7 @@ def add_commands(subparsers: Any) -> None:
     k = subparsers.add_parser(
         "calibrate", help="fit d / v + g to PyBullet moves; write the calibrated scenario"
     )
-    k.add_argument("--scenario", default="scenarios/tree_2arm.toml")
+    k.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
     k.add_argument("--moves", type=int, default=200, help="single-arm moves to time")
     k.add_argument("--seed", type=int, default=0)
     k.add_argument("--out", help="calibrated scenario TOML (default: print only)")
@@ -167,8 +168,10 @@ def _methods(spec: str) -> list[str]:
 
 
 def cmd_physics_compare(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)
-    methods = _methods(args.methods)
+    scenario = load_scenario(args.scenario or data.scenario_path("tree_2arm"))
+    shipped = data.policy_path("tree_2arm_multi")
+    default = "nearest_neighbour,ortools" + (f",policy:{shipped}" if shipped else "")
+    methods = _methods(args.methods or default)
     t0 = time.perf_counter()
     from marl_harvest.physics.world import PhysicsConfig
 
@@ -191,7 +194,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from marl_harvest.physics.calibrate import calibrate
     from marl_harvest.physics.world import PhysicsConfig, PhysicsWorld
 
-    scenario = load_scenario(args.scenario)
+    source = args.scenario or str(data.scenario_path("tree_2arm"))
+    if args.out:
+        check_output(args.out, [source])
+    scenario = load_scenario(source)
     inst = scenario.generate(1, args.seed)[0]
     t0 = time.perf_counter()
     cal = calibrate(
@@ -206,7 +212,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{scenario.velocity:g}, g = {scenario.grasp_time:g}"
     )
     if args.out:
-        write_calibrated_scenario(args.scenario, args.out, cal)
+        write_calibrated_scenario(source, args.out, cal)
         print(f"wrote {args.out}")
     return 0
 

@@ -20,15 +20,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from marl_harvest.atomic import safe_file_name
+from marl_harvest import data
+from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_SCENARIO = ROOT / "scenarios" / "tree_2arm.toml"
-DEFAULT_POLICY = ROOT / "policies" / "tree_2arm_multi.pt"
+DEFAULT_SCENARIO = "tree_2arm"  # shipped with the package (marl_harvest.data)
 
 
 def _rel(p: Path) -> str:
@@ -42,12 +41,14 @@ def add_commands(subparsers: Any) -> None:
     r = subparsers.add_parser(
         "run", help="the main job: plan a seeded apple tree, compare, simulate, log, report"
     )
-    r.add_argument("--scenario", default=_rel(DEFAULT_SCENARIO), help="scenario TOML")
+    r.add_argument(
+        "--scenario", help=f"scenario TOML (default: the shipped {DEFAULT_SCENARIO}.toml)"
+    )
     r.add_argument("--seed", type=int, default=0, help="seed of the tree and the methods")
     r.add_argument(
         "--policy",
-        default=_rel(DEFAULT_POLICY),
-        help="trained multi-agent policy (.pt) for the scenario's arm count",
+        help="trained multi-agent policy (.pt) for the scenario's arm count (default: the "
+        "shipped <scenario name>_multi.pt, or nearest_neighbour+ls where none is shipped)",
     )
     r.add_argument("--samples", type=int, default=32, help="policy rollouts per symmetry")
     r.add_argument("--time-limit", type=float, default=1.0, help="seconds for ortools")
@@ -70,17 +71,27 @@ def _one_arm(inst: Instance) -> Instance:
 
 def cmd_run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario or data.scenario_path(DEFAULT_SCENARIO))
+    backend = args.backend
+    default = safe_file_name(
+        f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
+    )
+    log = check_output(Path(args.log) if args.log else Path("logs") / f"{default}.mcap")
+    out = Path(args.out_dir)
+    check_output(out / "plan.json")
+    policy = args.policy or data.policy_path(f"{scenario.name}_multi")
+    if policy is not None and not Path(policy).is_file():
+        raise HarvestError(f"--policy {policy}: no such policy file")
     inst = scenario.generate(1, args.seed)[0]
     print(
         f"{scenario.name}, seed {args.seed}: {inst.n_targets} apples, {inst.n_arms} arms, "
         f"v = {inst.velocity:g} m/s, g = {inst.grasp_time:g} s"
     )
     methods = []
-    if Path(args.policy).exists():
-        methods.append(f"policy:{args.policy}+s{args.samples}+aug")
+    if policy is not None:
+        methods.append(f"policy:{_rel(Path(policy))}+s{args.samples}+aug")
     else:
-        print(f"note: {args.policy} does not exist; planning with nearest_neighbour+ls instead")
+        print(f"note: no policy is shipped for {scenario.name}; planning with nearest_neighbour+ls")
         methods.append("nearest_neighbour+ls")
     methods += ["nearest_neighbour", "ortools"]
     plans: dict[str, Plan] = {}
@@ -101,7 +112,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     chosen = methods[0]
     plan = plans[chosen]
-    out = Path(args.out_dir)
     write_plans(out / "plan.json", chosen, [plan])
     others = {m: p.makespan for m, p in plans.items() if m != chosen}
     best_other = min(others, key=others.get)
@@ -117,50 +127,23 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{improvement:.1f} % faster (ideal {100 * (inst.n_arms - 1)} %)"
     )
 
-    from marl_harvest.logging.recorder import (
-        decisions_from_plan,
-        record_episode,
-        record_physics_episode,
-    )
+    from marl_harvest.logging.play import play_and_record
 
-    backend = args.backend
-    default = safe_file_name(
-        f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
-    )
-    log = Path(args.log) if args.log else Path("logs") / f"{default}.mcap"
-    if backend == "pybullet":
-        from marl_harvest.backends.control import play_in_physics
-
-        t0 = time.perf_counter()
-        ep = play_in_physics(scenario, inst, chosen, args.seed, args.time_limit, plan=plan)
+    def report(ep: Any, wall: float) -> None:
         phys = float(ep.sim.makespan[0])
         print(
             f"PyBullet: makespan {phys:.3f} s ({phys / plan.makespan:.3f} x analytic), "
             f"{ep.record.collisions} collisions, {ep.record.failed} failed moves, picks per arm "
-            f"{[len(r) for r in ep.plan().routes]}, {time.perf_counter() - t0:.1f} s wall"
+            f"{[len(r) for r in ep.plan().routes]}, {wall:.1f} s wall"
         )
-        try:
-            record_physics_episode(
-                log, ep, method=chosen, seed=args.seed, scenario=scenario.name,
-                plan_path=out / "plan.json",
-            )  # fmt: skip
-        finally:
-            ep.close()
-    else:
-        record_episode(
-            log,
-            inst,
-            decisions_from_plan(inst, plan),
-            method=chosen,
-            seed=args.seed,
-            scenario=scenario.name,
-            plan=plan,
-            plan_path=out / "plan.json",
-            makespan=plan.makespan,
-        )
+
+    play_and_record(
+        log, scenario, inst, chosen, plan, backend=backend, seed=args.seed,
+        time_limit=args.time_limit, plan_path=out / "plan.json", report=report,
+    )  # fmt: skip
     print(
         f"log ({backend}): {log} ({log.stat().st_size / 1024:.0f} KiB; open it in Foxglove with "
-        f"docs/foxglove_layout.json); plan: {out / 'plan.json'}"
+        f"{_rel(data.layout_path())}); plan: {out / 'plan.json'}"
     )
     print(f"done in {time.perf_counter() - t_start:.1f} s")
     return 0

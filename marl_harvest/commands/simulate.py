@@ -10,6 +10,7 @@ import argparse
 import time
 from typing import Any
 
+from marl_harvest.atomic import check_output
 from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, validate, write_plans
 from marl_harvest.scenario import load_scenario
@@ -48,13 +49,19 @@ def add_commands(subparsers: Any) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from marl_harvest.logging.recorder import (
-        default_log_path,
-        record_episode,
-        record_physics_episode,
-    )
+    from marl_harvest.logging.play import play_and_record
+    from marl_harvest.logging.recorder import default_log_path
 
+    if args.backend != "pybullet" and (args.gif or args.no_safety_mask):
+        raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
     scenario = load_scenario(args.scenario)
+    path = None  # every output is checked before the work starts
+    if args.log is not None:
+        backend = args.backend
+        path = args.log or default_log_path(scenario.name, args.method, args.seed, backend=backend)
+    for out in (path, args.plan_out, args.gif):
+        if out is not None:
+            check_output(out, [args.scenario])
     solver = get_solver(args.method, args.time_limit)
     if not is_valid_plan_method(solver):
         raise HarvestError(
@@ -96,76 +103,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.plan_out:
         write_plans(args.plan_out, args.method, [played])
         print(f"wrote {args.plan_out}")
-    if args.backend == "pybullet":
-        ep = _simulate_physics(args, scenario, inst, plan)
-        try:
-            if args.log is not None:  # the physics episode, with the times PyBullet measured
-                path = args.log or default_log_path(
-                    scenario.name, args.method, args.seed, backend="pybullet"
-                )
-                t3 = time.perf_counter()
-                out = record_physics_episode(
-                    path,
-                    ep,
-                    method=args.method,
-                    seed=args.seed,
-                    scenario=scenario.name,
-                    plan_path=args.plan_out,
-                )
-                t4 = time.perf_counter()
-                print(
-                    f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * (t4 - t3):.1f} ms)"
-                )
-        finally:
-            ep.close()
-        return 0 if not violations else 1
-    if args.gif or args.no_safety_mask:
-        raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
-    if args.log is not None:
-        path = args.log or default_log_path(scenario.name, args.method, args.seed)
-        t3 = time.perf_counter()
-        out = record_episode(
-            path,
-            inst,
-            decisions,
-            method=args.method,
-            seed=args.seed,
-            scenario=scenario.name,
-            plan=played,
-            plan_path=args.plan_out,
-            makespan=played.makespan,
-        )
-        t4 = time.perf_counter()
-        print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * (t4 - t3):.1f} ms)")
-    return 0 if not violations else 1
-
-
-def _simulate_physics(args: argparse.Namespace, scenario: Any, inst: Any, plan: Any) -> Any:
-    """Play the instance in PyBullet with the method's controller; print what happened.
-
-    Returns the finished PhysicsEpisode, still open (its world holds the geometry the log
-    needs): the caller closes it."""
-    from marl_harvest.backends.control import play_in_physics
-
     frames: list | None = [] if args.gif else None
-    t0 = time.perf_counter()
-    ep = play_in_physics(
-        scenario,
-        inst,
-        args.method,
-        args.seed,
-        args.time_limit,
-        safety_mask=not args.no_safety_mask,
-        plan=plan,
-        frames=frames,
-    )
-    wall = time.perf_counter() - t0
-    try:
-        _report_physics(args, ep, inst, plan, wall, frames)
-    except BaseException:
-        ep.close()
-        raise
-    return ep
+    out, write_s = play_and_record(
+        path, scenario, inst, args.method, played if args.backend == "analytic" else plan,
+        backend=args.backend, seed=args.seed, time_limit=args.time_limit,
+        safety_mask=not args.no_safety_mask, frames=frames, plan_path=args.plan_out,
+        report=lambda ep, wall: _report_physics(args, ep, inst, plan, wall, frames),
+    )  # fmt: skip
+    if out is not None:
+        print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * write_s:.1f} ms)")
+    return 0 if not violations else 1
 
 
 def _report_physics(

@@ -1,78 +1,39 @@
-"""A pybullet world that executes harvesting moves physically and reports what happened.
+"""A PyBullet world that executes harvesting moves physically and reports what happened.
 
 It holds no harvesting rules (who acts, masks, waiting: :mod:`marl_harvest.sim.simulator`);
-it only runs the moves it is given and says when each ended, and whether it failed.
+it runs the moves it is given and says when each ended, and whether it failed.
 
-The physical model
-------------------
-* **Arms.** One SCARA arm per instance arm (:mod:`marl_harvest.physics.robot`): a vertical
-  prismatic rail, shoulder and elbow about the vertical axis, a wrist, a two-finger gripper
-  whose tip link is the grasp point, all in the carriage's horizontal plane. The rails stand
-  side by side along x: rail ``k`` at ``x = home_x + (k - (m - 1) / 2) * rail_spacing``,
-  ``y = home_y``. The link lengths default to
-  :func:`~marl_harvest.kinematics.link_lengths` of the instance *with its homes moved
-  onto the rail axes*, so every target is reachable from every rail even though the rails no
-  longer stand at the homes. Each arm starts with its gripper at its home (closed-form IK,
-  elbow bent the positive way, folded when the home is near the axis).
-* **Motion.** Joint position control (``setJointMotorControl2`` with ``maxVelocity`` and
-  ``force`` per joint, from :class:`~marl_harvest.physics.robot.ScaraParams`), targets from
-  the closed-form IK of :mod:`marl_harvest.kinematics`. A move has three phases:
-
-  1. *approach*: rail to the apple's height and shoulder/elbow/wrist to the pre-grasp pose,
-     ``pregrasp_offset`` short of the apple along the approach direction (radially outwards
-     from the rail axis through the apple, the way a SCARA reaches), fingers open, all joints
-     at once; it ends when the tip is within ``pregrasp_tolerance`` of the pre-grasp point;
-  2. *grasp*: to the grasp pose; it ends when the tip is within ``reach_tolerance`` of the
-     apple;
-  3. *dwell*: the fingers close and the arm holds for ``dwell`` seconds; then the move has
-     succeeded and the apple's body is removed.
-
-  The shoulder and wrist targets are the 2-pi equivalents nearest the current angle within
-  the joint range, so an arm never turns the long way round when it need not.
-* **Collisions.** Only link against link between two different arms counts (carriage, links,
-  hand, fingers: the moving links). Every physics step, for every pair of arms at least one of
-  which is in an active move, ``getClosestPoints(arm_a, arm_b, distance=margin)`` with the
-  safety margin (None: the instance's margin); any point is a contact. A pair whose rail
-  heights differ by more than the two arms' half-thicknesses plus the margin (plus 5 mm slack)
-  cannot touch and is skipped without the call. Contacts never *act*: collisions between arm
-  bodies are filtered out of the dynamics, so arms pass through each other and the world
-  decides what a contact means. On a contact each arm involved that is in an active move
-  fails (reason ``"collision with arm_j"``): it is put back (``resetJointState``, zero
-  velocity, motor targets re-issued) to the pose where its move began and holds there until
-  ``contact time + collision_penalty``, when its failed move ends. An arm that is idle or
-  already holding after a failure does not fail again. ``stats["collisions"]`` counts contact
-  onsets (a pair that was not in contact at the previous step).
-  *Simplification vs the rules:* the arms have thickness, so two arms whose reaches overlap
-  horizontally touch when their heights differ by less than about a link's thickness (0.04 m
-  links, 0.06 m link against carriage with the defaults), not only at exactly the same
-  height; a legal plan with ``margin = 0`` can therefore fail here. Use a margin of
-  that size in the instance (or the :class:`PhysicsConfig`) to keep them apart.
-* **Nothing else collides.** Apples and the tree skeleton are visual only (no collision shape),
-  the rail columns are visual only, self-collision is off and there is no ground: an arm can be
-  blocked by nothing, and its links pass through apples, branches and other arms' columns.
-  Gravity acts (on the rail, the only joint it loads). The apple and tree bodies are only
-  created at the first :meth:`PhysicsWorld.render` (or at once with ``eager_visuals``): they
-  play no part in the physics, yet passive bodies still cost pybullet time every step.
-* **Reach.** Arm ``k`` reaches a point when its horizontal distance from rail ``k`` is within
-  ``|l1 - l2| .. l1 + l2``, its height within ``rail_range`` and the IK angles within the joint
-  ranges (``reachable``, (m, n)). Construction raises :class:`HarvestError` naming the apples
-  (and arms) out of reach: any such pair by default, only apples no arm reaches with
-  ``require_all_reachable=False``. It also raises when an arm's home is out of reach or two
-  arms touch at their homes.
-* **Time.** Fixed time step (1/240 s by default, pybullet's own: a 30-apple 2-arm tree
-  episode runs at about 90x real time on a loaded 2-core CPU, see
-  ``benchmarks/bench_physics.py``; 1/120 runs about 160x but settles joints more slowly, so
-  moves take some 10 % longer), ``time = steps * time_step`` (no accumulated rounding). A move
-  ends at a step, and every :class:`MoveResult` that :meth:`PhysicsWorld.advance` returns has
-  ``end`` equal to the world time of that step (a failed move: the first step at or after
-  ``contact time + collision_penalty``). A move still active ``move_timeout`` seconds after it
-  began fails with reason ``"timeout"`` and is put back to its start pose at once.
+* **Arms.** One SCARA arm per instance arm (:mod:`marl_harvest.physics.robot`): a prismatic
+  rail, shoulder, elbow and wrist about the vertical axis, a two-finger gripper whose tip link
+  is the grasp point. Rail ``k`` stands at ``x = home_x + (k - (m - 1) / 2) * rail_spacing``;
+  the link lengths default to :func:`~marl_harvest.kinematics.link_lengths` of the instance
+  with its homes moved onto the rails, so every target is reachable from every rail.
+* **Motion.** Joint position control with velocity and force limits, targets from the
+  closed-form IK of :mod:`marl_harvest.kinematics`, in three phases: *approach* (to a
+  pre-grasp point short of the apple, radially outwards as a SCARA reaches), *grasp* (to the
+  apple), *dwell* (fingers close, hold ``dwell`` seconds; then the apple is removed). Angle
+  targets are the 2-pi equivalents nearest the current angle, so no arm turns the long way.
+* **Collisions.** Only link against link of two different arms counts, checked every step
+  with ``getClosestPoints`` at the safety margin (pairs whose rail heights are too far apart
+  to touch are skipped). Contacts never act on the dynamics: the world decides what they
+  mean. An arm in an active move that touches another fails (``"collision with arm_j"``), is
+  put back to the pose where its move began, and its failed move ends at
+  ``contact time + collision_penalty``. The arms have thickness, so two arms whose reaches
+  overlap horizontally touch when their heights differ by less than about a link's thickness:
+  a legal plan with ``margin = 0`` can fail here (hence ``PhysicsConfig.rule_margin``).
+* **Nothing else collides.** Apples, the tree and the rail columns are visual only, created at
+  the first :meth:`PhysicsWorld.render` (passive bodies still cost PyBullet time every step).
+* **Reach.** ``reachable`` (m, n) says which arm reaches which apple (horizontal distance,
+  rail range, joint ranges). Construction raises :class:`HarvestError` naming the apples out
+  of reach, an arm whose home is out of reach, or two arms touching at their homes.
+* **Time.** A fixed step (1/240 s by default), ``time = steps * time_step``. Every
+  :class:`MoveResult` of :meth:`PhysicsWorld.advance` ends at a step. A move still active
+  ``move_timeout`` seconds after it began fails with ``"timeout"``. The real-time factor is
+  measured by ``benchmarks/bench_physics.py`` (README, "Physics").
 * **Determinism.** Own ``DIRECT`` client, fixed step, ``deterministicOverlappingPairs=1``,
-  sleeping disabled on every body, and no randomness: two worlds built and driven with the same
-  calls give bit-identical results.
+  sleeping off, no randomness: two worlds driven with the same calls give bit-identical results.
 
-A failed move ends where it began (the arm is back at its start pose), as
-:meth:`marl_harvest.sim.simulator.HarvestSim.step` expects of a failed physical move.
+A failed move ends where it began, as :meth:`marl_harvest.sim.HarvestSim.finish` expects.
 """
 
 from __future__ import annotations
