@@ -21,7 +21,7 @@ from helpers import SCENARIOS_DIR
 
 from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.cli import main
-from marl_harvest.logging.recorder import Recorder, decisions_from_plan
+from marl_harvest.logging import Recorder, decisions_from_plan
 from marl_harvest.policies import load_policy
 from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import load_scenario
@@ -236,7 +236,7 @@ def test_sigterm_during_a_recording_keeps_the_old_log(tmp_path):
     script = textwrap.dedent(f"""
         import sys, time
         from marl_harvest.atomic import exit_on_sigterm
-        from marl_harvest.logging.recorder import Recorder, decisions_from_plan
+        from marl_harvest.logging import Recorder, decisions_from_plan
         from marl_harvest.scenario import load_scenario
         from marl_harvest.solvers import get_solver
         exit_on_sigterm()

@@ -127,7 +127,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{improvement:.1f} % faster (ideal {100 * (inst.n_arms - 1)} %)"
     )
 
-    from marl_harvest.logging.play import play_and_record
+    from marl_harvest.logging.episodes import play_and_record
 
     def report(ep: Any, wall: float) -> None:
         phys = float(ep.sim.makespan[0])

@@ -49,8 +49,7 @@ def add_commands(subparsers: Any) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from marl_harvest.logging.play import play_and_record
-    from marl_harvest.logging.recorder import default_log_path
+    from marl_harvest.logging.episodes import default_log_path, play_and_record
 
     if args.backend != "pybullet" and (args.gif or args.no_safety_mask):
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")

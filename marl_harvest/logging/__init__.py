@@ -16,18 +16,19 @@ the writer. ``benchmarks/bench_logging.py --compare`` measures the SDK against `
 ``mcap-protobuf-support``; its figures are in the README.
 """
 
-from marl_harvest.logging.recorder import (
-    MeasuredMove,
+from marl_harvest.logging.episodes import (
     RecordEpisode,
-    Recorder,
     decisions_from_plan,
     default_log_path,
     physics_decisions,
+    play_and_record,
     record_env_episode,
     record_episode,
     record_physics_episode,
     record_plan,
 )
+from marl_harvest.logging.motion import MeasuredMove
+from marl_harvest.logging.recorder import Recorder
 from marl_harvest.logging.replay import EpisodeLog, check_log, episode_of, read_log
 
 __all__ = [
@@ -40,6 +41,7 @@ __all__ = [
     "default_log_path",
     "episode_of",
     "physics_decisions",
+    "play_and_record",
     "read_log",
     "record_env_episode",
     "record_episode",

@@ -25,11 +25,8 @@ between transforms), and every frame of every arm each ``topics.KEYFRAME_S`` and
 /arm_k/status goes out at every event and with the keyframes. The hot protobuf messages are
 encoded by :mod:`marl_harvest.logging.wire` (what never changes is encoded once).
 
-Drivers: :func:`record_episode` (a decision log, e.g. ``HarvestSim.decisions(b)``),
-:func:`record_plan` (a plan: re-simulated to recover its waits), :func:`record_env_episode`
-(a finished PettingZoo episode), :func:`record_physics_episode` (a finished
-:class:`~marl_harvest.backends.pybullet.PhysicsEpisode`) and :class:`RecordEpisode` (a PettingZoo
-AEC wrapper that records every step and finishes the file when the episode ends).
+The episode drivers that feed it are in :mod:`marl_harvest.logging.episodes`; the per-arm
+motion model (where each frame is at any time) in :mod:`marl_harvest.logging.motion`.
 """
 
 from __future__ import annotations
@@ -38,11 +35,8 @@ import heapq
 import json
 import math
 import os
-import struct
 import tempfile
-import weakref
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,14 +44,22 @@ import foxglove
 import numpy as np
 from foxglove import messages as fm
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-from pettingzoo.utils.wrappers import BaseWrapper
 
 from marl_harvest import kinematics as kin
-from marl_harvest.atomic import check_output, give_plain_mode, safe_file_name
+from marl_harvest.atomic import check_output, give_plain_mode
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging import wire
+from marl_harvest.logging.motion import (
+    IDENTITY,
+    NO_TRANSLATION,
+    Action,
+    ArmMotion,
+    MeasuredMove,
+    Point,
+    carriage_translation,
+    yaw_rotation,
+)
 from marl_harvest.problem import HarvestError, Instance, Plan, travel_time
-from marl_harvest.sim import HarvestSim, follow_plans
 
 #: Target uncompressed chunk size. A 2-arm tree episode logs ~25 KiB per simulated second (most
 #: of it /scene), so a killed run loses at most ~10 s of it; each chunk is compressed alone, so
@@ -125,128 +127,9 @@ def _dumps(d: dict[str, Any]) -> bytes:
     return json.dumps(d, separators=(",", ":")).encode()
 
 
-def _word(text: str) -> str:
+def event_token(text: str) -> str:
     """A reason as one /events token (the grammar splits fields at spaces)."""
     return "_".join(text.split()) or "-"
-
-
-@dataclass(frozen=True)
-class MeasuredMove:
-    """How a move ended when a backend measured it (PyBullet) instead of ``d / v + g``.
-
-    A successful move reaches its target at ``arrive`` (the grasp begins) and ends at ``end``.
-    A failed one (``failed_at`` set: the contact or the timeout) stands back where it began
-    from ``failed_at`` on, its target free again, and ends at ``end`` (the penalty's end);
-    ``reason`` is "collision" (``other_arm`` the arm it touched), "timeout", "truncated", ...
-    """
-
-    end: float
-    arrive: float | None = None
-    failed_at: float | None = None
-    reason: str = "picked"
-    other_arm: int | None = None
-
-    @property
-    def failed(self) -> bool:
-        return self.failed_at is not None
-
-
-_Point = tuple[float, float, float]
-
-
-@dataclass
-class _Action:
-    target: int
-    start: float
-    reach: float  # when the gripper would be at the target (arrival, or at the velocity)
-    stop: float  # the motion towards the target ends: arrival, or the failure
-    end: float
-    p: _Point
-    q: _Point
-    failed: bool = False
-    reason: str = "picked"
-    other: int | None = None
-
-    @property
-    def zone(self) -> tuple[float, float]:
-        return min(self.p[2], self.q[2]), max(self.p[2], self.q[2])
-
-    def heading(self, t: float) -> _Point:
-        """The gripper on its way to the target at ``t`` (straight line, constant speed)."""
-        if t >= self.reach:
-            return self.q
-        f = (t - self.start) / (self.reach - self.start)
-        p, q = self.p, self.q
-        return (p[0] + (q[0] - p[0]) * f, p[1] + (q[1] - p[1]) * f, p[2] + (q[2] - p[2]) * f)
-
-
-class _Arm:
-    """What the recorder tracks of one arm: its last action and its state as emitted so far."""
-
-    def __init__(
-        self, k: int, home: _Point, rail: tuple[float, float], links: tuple[float, float]
-    ) -> None:
-        self.k = k
-        self.name = tp.arm_name(k)
-        self.home = home
-        self.rest = home  # where the arm stands when not moving
-        self.rail = rail
-        self.action: _Action | None = None
-        self.state = "idle"
-        self.picks = 0
-        self.waits = 0
-        self.failed = 0
-        self.collisions = 0
-        self.route: list[int] = []  # targets started, in order
-        self.moving = (0.0, 0.0)  # (start, stop) of the current motion: ticks inside it only
-        self.sent: tuple[float, float, float] | None = None  # (z, shoulder, elbow) last sent
-        self.status: tuple[Any, ...] | None = None  # the fields of the last status sent
-        self.status_t = -math.inf
-        names = [tp.frame(k, f) for f in tp.FRAMES]
-        parents = [tp.WORLD, *names[:-1]]
-        self.prefix = [wire.frame_prefix(a, b) for a, b in zip(parents, names, strict=True)]
-        l1, l2 = links
-        self.base_tail = self.prefix[0] + _translation((rail[0], rail[1], 0.0)) + _IDENTITY
-        self.elbow_translation = _translation((l1, 0.0, 0.0))
-        self.gripper_translation = _translation((l2, 0.0, 0.0))
-
-    def gripper(self, t: float) -> _Point:
-        a = self.action
-        if a is None or t <= a.start:
-            return self.rest
-        if t < a.stop:
-            return a.heading(t)
-        return self.rest if a.failed else a.q
-
-    def zone(self) -> tuple[float, float]:
-        if self.state in ("moving", "grasping", "holding") and self.action is not None:
-            return self.action.zone
-        z = float(self.rest[2])
-        return z, z
-
-
-_pack = struct.Struct("<d").pack
-_IDENTITY = wire.length_delimited(5, wire.doubles((0.0, 0.0, 0.0, 1.0)))
-_NO_TRANSLATION = wire.length_delimited(4, b"")
-
-
-def _translation(v: tuple[float, float, float]) -> bytes:
-    return wire.length_delimited(4, wire.doubles(v))
-
-
-def _carriage_translation(z: float) -> bytes:
-    return b"\x22\x09\x19" + _pack(z) if z != 0.0 else _NO_TRANSLATION
-
-
-_YAW = struct.Struct("<BBBdBd").pack  # rotation field: quaternion (0, 0, sin, cos) of a yaw
-
-
-def _yaw(angle: float) -> bytes:
-    """The rotation field of a turn by ``angle`` about z: quaternion (0, 0, sin, cos)."""
-    s, c = math.sin(angle / 2.0), math.cos(angle / 2.0)
-    if s != 0.0 and c != 0.0:
-        return _YAW(0x2A, 18, 0x19, s, 0x21, c)
-    return wire.length_delimited(5, wire.doubles((0.0, 0.0, s, c)))  # zeros left out
 
 
 class Recorder:
@@ -304,7 +187,7 @@ class Recorder:
         self._targets = [tuple(map(float, q)) for q in instance.targets]
         homes = [tuple(map(float, h)) for h in instance.homes]
         self._arms = [
-            _Arm(k, homes[k], (float(rails[k, 0]), float(rails[k, 1])), self.links)
+            ArmMotion(k, homes[k], (float(rails[k, 0]), float(rails[k, 1])), self.links)
             for k in range(m)
         ]
         self._planned = None if plan is None else [[p.target for p in r] for r in plan.routes]
@@ -507,20 +390,20 @@ class Recorder:
         if mv.other_arm is not None and not (0 <= mv.other_arm < len(self._arms)):
             raise HarvestError(f"{where}: other_arm {mv.other_arm} is not an arm")
 
-    def _start_action(self, a: _Arm, j: int, t: float, mv: MeasuredMove | None) -> None:
+    def _start_action(self, a: ArmMotion, j: int, t: float, mv: MeasuredMove | None) -> None:
         inst = self.instance
         p, q = a.rest, self._targets[j]
         travel = travel_time(math.dist(p, q), inst.velocity)
         if mv is None:
             arrive = t + travel
-            act = _Action(j, t, arrive, arrive, arrive + inst.grasp_time, p, q)
+            act = Action(j, t, arrive, arrive, arrive + inst.grasp_time, p, q)
         elif not mv.failed:
             arrive = min(max(float(mv.arrive), t), mv.end)  # type: ignore[arg-type]
-            act = _Action(j, t, arrive, arrive, float(mv.end), p, q)
+            act = Action(j, t, arrive, arrive, float(mv.end), p, q)
         else:
             stop = min(max(float(mv.failed_at), t), mv.end)  # type: ignore[arg-type]
-            reason = "collision" if mv.other_arm is not None else _word(mv.reason)
-            act = _Action(j, t, t + travel, stop, float(mv.end), p, q, True, reason, mv.other_arm)
+            reason = "collision" if mv.other_arm is not None else event_token(mv.reason)
+            act = Action(j, t, t + travel, stop, float(mv.end), p, q, True, reason, mv.other_arm)
         a.action, a.state = act, "moving"
         a.route.append(j)
         a.moving = (act.start, act.stop)
@@ -568,7 +451,7 @@ class Recorder:
             else:
                 return
 
-    def _apply(self, kind: str, a: _Arm, t: float) -> None:
+    def _apply(self, kind: str, a: ArmMotion, t: float) -> None:
         act = a.action
         assert act is not None
         j = act.target
@@ -616,7 +499,7 @@ class Recorder:
         ns = _ns(t)
         self._events(wire.log(self._stamp(ns), level, text, name), ns)
 
-    def _send_status(self, a: _Arm, t: float) -> None:
+    def _send_status(self, a: ArmMotion, t: float) -> None:
         """A's status at ``t``; when a number in it changes, first the previous status again."""
         lo, hi = a.zone()
         act = a.action
@@ -635,7 +518,7 @@ class Recorder:
             self._write_status(a, t, prev)  # a number changes: Plot draws a step, not a ramp
         self._write_status(a, t, fields)
 
-    def _write_status(self, a: _Arm, t: float, f: tuple[Any, ...]) -> None:
+    def _write_status(self, a: ArmMotion, t: float, f: tuple[Any, ...]) -> None:
         self._write_time(t)
         a.status, a.status_t = f, t
         # Formatted by hand (floats as reprs: exact, valid JSON): 3x faster than json.dumps.
@@ -682,7 +565,7 @@ class Recorder:
         self._emit_tick(0.0, keyframe=True)
         self._tick = 1
 
-    def _frames(self, ts: bytes, a: _Arm, g: _Point, full: bool) -> list[bytes]:
+    def _frames(self, ts: bytes, a: ArmMotion, g: Point, full: bool) -> list[bytes]:
         """The encoded transforms of arm ``a`` with its gripper at ``g``: all five (``full``) or
         those that changed since the arm's previous transforms."""
         l1, l2 = self.links
@@ -694,17 +577,17 @@ class Recorder:
         if full:
             out.append(ts + a.base_tail)
         if full or prev is None or z != prev[0]:
-            out.append(ts + pre[1] + _carriage_translation(z) + _IDENTITY)
+            out.append(ts + pre[1] + carriage_translation(z) + IDENTITY)
         if full or prev is None or sh != prev[1]:
-            out.append(ts + pre[2] + _NO_TRANSLATION + _yaw(sh))
+            out.append(ts + pre[2] + NO_TRANSLATION + yaw_rotation(sh))
         if full or prev is None or el != prev[2]:
-            out.append(ts + pre[3] + a.elbow_translation + _yaw(el))
+            out.append(ts + pre[3] + a.elbow_translation + yaw_rotation(el))
         if full or prev is None or sh != prev[1] or el != prev[2]:
-            out.append(ts + pre[4] + a.gripper_translation + _yaw(-(sh + el)))
+            out.append(ts + pre[4] + a.gripper_translation + yaw_rotation(-(sh + el)))
         a.sent = (z, sh, el)
         return out
 
-    def _arm_tf(self, t: float, a: _Arm, g: _Point) -> None:
+    def _arm_tf(self, t: float, a: ArmMotion, g: Point) -> None:
         """Arm ``a``'s changed frames at the instant ``t`` its motion starts, stops or snaps."""
         self._write_time(t)
         ns = _ns(t)
@@ -825,7 +708,7 @@ class Recorder:
             )
         return body
 
-    def _route_body(self, a: _Arm) -> bytes:
+    def _route_body(self, a: ArmMotion) -> bytes:
         route = self._planned[a.k] if self._planned is not None else a.route
         key = (a.k, len(route))  # a route only grows
         body = self._route_bodies.get(key)
@@ -850,275 +733,3 @@ class Recorder:
 
 
 # --------------------------------------------------------------------------- drivers
-
-
-def record_episode(
-    path: str | os.PathLike,
-    instance: Instance,
-    decisions: Iterable[tuple[int, int, float]],
-    *,
-    method: str = "",
-    seed: int | None = None,
-    scenario: str = "",
-    plan: Plan | None = None,
-    plan_path: str | os.PathLike | None = None,
-    makespan: float | None = None,
-    truncated: bool = False,
-) -> Path:
-    """Write a finished episode from its decision log ((arm, action, time), action n = WAIT)."""
-    with Recorder(
-        path, instance, method=method, seed=seed, scenario=scenario, plan=plan, plan_path=plan_path
-    ) as rec:
-        for arm, action, t in decisions:
-            rec.decide(arm, action, t)
-        return rec.finish(makespan, truncated=truncated)
-
-
-def decisions_from_plan(instance: Instance, plan: Plan) -> list[tuple[int, int, float]]:
-    """The decision log of a plan: re-simulated (so its waits appear) when that reproduces it.
-
-    A plan whose starts are not decision instants of the decision process (hand-made, say) gives its
-    picks alone, in start order.
-    """
-    sim = HarvestSim.from_instances([instance], backend="numpy")
-    try:
-        follow_plans(sim, [plan])
-        again = sim.plans()[0]
-        same = [[(p.target, p.start) for p in r] for r in again.routes] == [
-            [(p.target, p.start) for p in r] for r in plan.routes
-        ]
-    except RuntimeError:
-        same = False
-    if same:
-        return sim.decisions(0)
-    picks = [(p.start, k, p.target) for k, r in enumerate(plan.routes) for p in r]
-    return [(k, j, s) for s, k, j in sorted(picks)]
-
-
-def record_plan(path: str | os.PathLike, instance: Instance, plan: Plan, **kwargs: Any) -> Path:
-    """Write the episode of a plan (keyword arguments as :func:`record_episode`)."""
-    kwargs.setdefault("makespan", plan.makespan)
-    return record_episode(path, instance, decisions_from_plan(instance, plan), plan=plan, **kwargs)
-
-
-def record_env_episode(
-    env: Any, path: str | os.PathLike, *, method: str = "policy", seed: int | None = None
-) -> Path:
-    """Write the episode a PettingZoo env has played so far, from ``env.unwrapped.simulator``
-    (a PyBullet env's finished episode through :func:`record_physics_episode`)."""
-    raw = env.unwrapped
-    sim = raw.simulator
-    if sim is None or raw.instance is None:
-        raise HarvestError("the environment has no episode yet: call reset() first")
-    truncated = bool(any(getattr(raw, "truncations", {}).values())) or bool(sim.truncated[0])
-    scenario = getattr(getattr(raw, "scenario", None), "name", "")
-    if getattr(raw, "backend", "analytic") == "pybullet":
-        return record_physics_episode(
-            path, raw._episode, method=method, seed=seed, scenario=scenario
-        )
-    with Recorder(path, raw.instance, method=method, seed=seed, scenario=scenario) as rec:
-        for arm, action, t in sim.decisions(0):
-            rec.decide(arm, action, t)
-        if bool(sim.done[0]) or truncated:
-            return rec.finish(float(sim.makespan[0]), truncated=truncated)
-    return Path(path)  # unfinished: closed as aborted
-
-
-def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove | None]]:
-    """(arm, target or WAIT, time, measured outcome) of a PhysicsEpisode, in decision order.
-
-    ``episode.sim.decisions(0)`` logs a move the physics rejected as action ``n + 1 + j``, and
-    ``episode.record.moves`` holds the MoveResults in the order they ended; an arm has one move
-    at a time, so its moves pair with its target decisions in order. A successful move arrives
-    ``dwell`` before its end; a collision happened ``collision_penalty`` before its end (on the
-    physics step grid), a timeout at its end. A move still going when the episode was truncated
-    ends, as failed (reason "truncated"), at the makespan.
-    """
-    world = episode.world
-    if world is None:
-        raise HarvestError("the physics episode is closed: record it before episode.close()")
-    cfg = episode.config
-    n, dt, penalty = episode.instance.n_targets, float(cfg.time_step), cfg.collision_penalty
-    moves: dict[int, list[Any]] = {}
-    for mv in reversed(episode.record.moves):
-        moves.setdefault(mv.arm, []).append(mv)  # reversed: pop() gives the earliest
-    makespan = float(episode.sim.makespan[0])
-    out: list[tuple[int, int, float, MeasuredMove | None]] = []
-    for arm, action, t in episode.sim.decisions(0):
-        if action == n:
-            out.append((arm, n, t, None))
-            continue
-        j = action if action < n else action - n - 1
-        queue = moves.get(arm, [])
-        if not queue:
-            if not episode.truncated:
-                raise HarvestError(f"arm {arm}: the move to target {j} at t={t!r} never ended")
-            end = max(makespan, t)
-            out.append((arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated")))
-            continue
-        mv = queue.pop()
-        if mv.target != j or mv.failed != (action > n) or abs(mv.start - t) > 1e-6 * max(1, t):
-            raise HarvestError(
-                f"arm {arm}: the decision for target {j} at t={t!r} does not match the physics "
-                f"move {mv}"
-            )
-        end = float(mv.end)
-        if not mv.failed:
-            out.append((arm, j, t, MeasuredMove(end, arrive=min(end, max(t, end - world.dwell)))))
-            continue
-        if mv.other_arm is not None:
-            contact = dt * math.floor((end - penalty) / dt + 1e-6)
-            reason = "collision"
-        else:
-            contact, reason = end, _word(mv.reason)  # put back at once
-        contact = min(end, max(t, contact))
-        out.append((arm, j, t, MeasuredMove(end, None, contact, reason, mv.other_arm)))
-    left = [mv for q in moves.values() for mv in q]
-    if left:
-        raise HarvestError(f"physics moves without a decision: {left[:3]}")
-    return out
-
-
-def record_physics_episode(
-    path: str | os.PathLike,
-    episode: Any,
-    *,
-    method: str = "",
-    seed: int | None = None,
-    scenario: str | None = None,
-    plan_path: str | os.PathLike | None = None,
-    chunk_size: int = CHUNK_SIZE,
-) -> Path:
-    """Write a finished :class:`~marl_harvest.backends.pybullet.PhysicsEpisode` (before its
-    ``close()``: the geometry comes from its world) with the times PyBullet measured.
-
-    The arms stand on the world's rails with its link lengths; /episode says ``backend:
-    "pybullet"`` with the physics settings, and its summary the collisions and failed moves.
-    """
-    world = episode.world
-    decisions = physics_decisions(episode)
-    cfg = episode.config
-    extra = {
-        "rule_margin": float(cfg.rule_margin),
-        "safety_mask": bool(episode.safety_mask),
-        "dwell": float(world.dwell),
-        "collision_penalty": float(cfg.collision_penalty),
-        "time_step": float(cfg.time_step),
-    }
-    name = episode.scenario.name if scenario is None else scenario
-    with Recorder(
-        path,
-        episode.instance,
-        method=method,
-        seed=seed,
-        scenario=name,
-        plan=episode.plan(),
-        plan_path=plan_path,
-        chunk_size=chunk_size,
-        backend="pybullet",
-        rails=world.rail_axes,
-        links=(world.l1, world.l2),
-        extra=extra,
-    ) as rec:
-        for arm, action, t, measured in decisions:
-            rec.decide(arm, action, t, measured)
-        return rec.finish(float(episode.sim.makespan[0]), truncated=bool(episode.truncated))
-
-
-def default_log_path(
-    scenario: str,
-    method: str,
-    seed: int | None,
-    folder: str = "logs",
-    backend: str = "analytic",
-) -> Path:
-    """``logs/<scenario>_<method>[_<backend>]_s<seed>.mcap`` (the backend when not analytic)."""
-    safe = safe_file_name(f"{scenario or 'episode'}_{method or 'method'}".replace("+", "_"))
-    if backend != "analytic":
-        safe += f"_{backend}"
-    return Path(folder) / f"{safe}_s{seed if seed is not None else 'x'}.mcap"
-
-
-class RecordEpisode(BaseWrapper):
-    """PettingZoo AEC wrapper: every episode is streamed to an MCAP file as it is played.
-
-    A PyBullet env (``backend="pybullet"``) knows a move's outcome only when it ends, so its
-    episode is written when it ends (:func:`record_physics_episode`); an unfinished one leaves
-    no file. ``path`` may hold ``{episode}`` (0, 1, ...) and ``{seed}``; without them episodes
-    after the first get ``-1``, ``-2``, ... before the suffix. A file is finished when the episode
-    terminates or truncates; one left unfinished (a later ``reset``, ``close``, or the
-    interpreter exiting after an exception) is closed and marked aborted.
-    """
-
-    def __init__(self, env: Any, path: str | os.PathLike, *, method: str = "policy") -> None:
-        super().__init__(env)
-        self.path_template = str(path)
-        self.method = method
-        self.recorder: Recorder | None = None
-        self.paths: list[Path] = []
-        self._seen = 0
-        self._finalizer: weakref.finalize | None = None
-        self._physics: tuple[Path, int | None, str] | None = None  # a PyBullet episode to write
-
-    def _path_for(self, index: int, seed: int | None) -> Path:
-        if "{" in self.path_template:
-            return Path(self.path_template.format(episode=index, seed=seed))
-        p = Path(self.path_template)
-        return p if index == 0 else p.with_name(f"{p.stem}-{index}{p.suffix}")
-
-    def _stop(self) -> None:
-        if self._finalizer is not None:
-            self._finalizer()  # closes the recorder once (a no-op when finished)
-            self._finalizer = None
-        self.recorder = None
-        self._physics = None
-
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
-        self._stop()
-        self.env.reset(seed=seed, options=options)
-        raw = self.env.unwrapped
-        path = self._path_for(len(self.paths), seed)
-        scenario = getattr(getattr(raw, "scenario", None), "name", "")
-        if getattr(raw, "backend", "analytic") == "pybullet":
-            self._physics = (path, seed, scenario)
-            self._pull()
-            return
-        self.paths.append(path)
-        rec = Recorder(path, raw.instance, method=self.method, seed=seed, scenario=scenario)
-        self.recorder = rec
-        self._finalizer = weakref.finalize(self, rec.close)
-        self._seen = 0
-        self._pull()
-
-    def step(self, action: Any) -> None:
-        self.env.step(action)
-        self._pull()
-
-    def close(self) -> None:
-        self._stop()
-        self.env.close()
-
-    def _pull(self) -> None:
-        """Pass the simulator's new decisions to the recorder; finish at the episode's end."""
-        raw = self.env.unwrapped
-        if self._physics is not None:
-            if any(raw.truncations.values()) or all(raw.terminations.values()):
-                path, seed, scenario = self._physics
-                self._physics = None
-                record_physics_episode(
-                    path, raw._episode, method=self.method, seed=seed, scenario=scenario
-                )
-                self.paths.append(path)
-            return
-        rec = self.recorder
-        if rec is None or rec.closed:
-            return
-        sim = raw.simulator
-        for i in range(self._seen, sim.t):
-            k = int(sim.log_arm[0, i])
-            if k >= 0:
-                rec.decide(k, int(sim.log_action[0, i]), float(sim.log_time[0, i]))
-        self._seen = sim.t
-        truncated = any(raw.truncations.values())
-        if truncated or all(raw.terminations.values()):
-            rec.finish(float(sim.makespan[0]), truncated=truncated)
