@@ -697,3 +697,18 @@ def test_render_draws_a_physics_log(collision_log, tmp_path):
     at = next(mv.failed_at for _, _, _, mv in facts["decisions"] if mv and mv.failed)
     out = draw_scene(path, tmp_path / "collision.png", at=at)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_layout_command_and_the_layout_beside_a_log(tmp_path, capsys):
+    cli = main
+    out = tmp_path / "four.json"
+    assert cli(["layout", "--arms", "4", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert all(f"/arm_{k}/status" in text for k in range(4)) and "/arm_4/" not in text
+    assert cli(["layout", "--arms", "0", "--out", str(tmp_path / "none.json")]) == 2
+    assert not (tmp_path / "none.json").exists()
+    log = tmp_path / "ep.mcap"
+    args = ["simulate", "--scenario", str(SCENARIOS_DIR / "cube10_3arm.toml")]
+    assert cli([*args, "--method", "nearest_neighbour", "--log", str(log)]) == 0
+    beside = json.loads((tmp_path / "ep.layout.json").read_text())
+    assert beside == json.loads(json.dumps(foxglove_layout(3)))

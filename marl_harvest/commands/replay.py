@@ -1,6 +1,8 @@
-"""``marl-harvest replay``: read an episode log back, summarise it, check it, draw it.
+"""``marl-harvest replay``: read an episode log back, summarise it, check it, draw it;
+``marl-harvest layout``: the Foxglove layout for any number of arms.
 
   marl-harvest replay LOG.mcap [--check] [--png OUT.png [--at T]]
+  marl-harvest layout --arms M --out FILE.json
 
 ``replay --check`` exits 0 when the log is a complete, valid episode, 1 when a check fails
 (including a run cut short), 2 on bad input (a missing file, not an MCAP file).
@@ -21,6 +23,11 @@ def add_commands(subparsers: Any) -> None:
     r.add_argument("--png", help="also draw the logged scene to this PNG (needs matplotlib)")
     r.add_argument("--at", type=float, help="sim time of the drawing (default: half the run)")
     r.set_defaults(func=cmd_replay)
+
+    lay = subparsers.add_parser("layout", help="write the Foxglove layout for M arms")
+    lay.add_argument("--arms", type=int, required=True, help="number of arms (1 to 64)")
+    lay.add_argument("--out", required=True, help="layout JSON to write")
+    lay.set_defaults(func=cmd_layout)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -43,3 +50,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"check: {p}")
     print("check: ok" if not problems else f"check: FAILED ({len(problems)} problems)")
     return 1 if problems else 0
+
+
+def cmd_layout(args: argparse.Namespace) -> int:
+    from marl_harvest.logging.layout import write_layout
+
+    print(f"wrote {write_layout(args.out, args.arms)} ({args.arms} arms)")
+    return 0

@@ -128,6 +128,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
 
     from marl_harvest.logging.episodes import play_and_record
+    from marl_harvest.logging.layout import layout_beside
 
     def report(ep: Any, wall: float) -> None:
         phys = float(ep.sim.makespan[0])
@@ -143,7 +144,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(
         f"log ({backend}): {log} ({log.stat().st_size / 1024:.0f} KiB; open it in Foxglove with "
-        f"{_rel(data.layout_path())}); plan: {out / 'plan.json'}"
+        f"{layout_beside(log)}); plan: {out / 'plan.json'}"
     )
     print(f"done in {time.perf_counter() - t_start:.1f} s")
     return 0

@@ -50,6 +50,7 @@ def add_commands(subparsers: Any) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from marl_harvest.logging.episodes import default_log_path, play_and_record
+    from marl_harvest.logging.layout import layout_beside
 
     if args.backend != "pybullet" and (args.gif or args.no_safety_mask):
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
@@ -111,6 +112,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if out is not None:
         print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * write_s:.1f} ms)")
+        print(f"wrote {layout_beside(out)} (its Foxglove layout)")
     return 0 if not violations else 1
 
 

@@ -23,8 +23,9 @@ from typing import Any
 
 from pettingzoo.utils.wrappers import BaseWrapper
 
-from marl_harvest.atomic import safe_file_name
+from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.backends import check_backend
+from marl_harvest.logging.layout import layout_beside, write_layout
 from marl_harvest.logging.motion import MeasuredMove
 from marl_harvest.logging.recorder import CHUNK_SIZE, Recorder, event_token
 from marl_harvest.problem import HarvestError, Instance, Plan
@@ -323,9 +324,13 @@ def play_and_record(
 
     Analytic: the plan *is* the episode. PyBullet: the method's controller plays the instance
     (:func:`~marl_harvest.backends.control.play_in_physics`); ``report(episode, wall_s)`` sees
-    the finished episode before its world closes. Returns the log's path (None without a
-    log) and the seconds spent writing it.
+    the finished episode before its world closes. The Foxglove layout for the instance's arm
+    count goes beside the log (:func:`~marl_harvest.logging.layout.layout_beside`). Returns
+    the log's path (None without a log) and the seconds spent writing it.
     """
+    if log is not None:  # both outputs checked before the work
+        check_output(log)
+        check_output(layout_beside(log))
     check_backend(backend)
     meta = {"method": method, "seed": seed, "scenario": scenario.name, "plan_path": plan_path}
     if backend == "analytic":
@@ -334,6 +339,7 @@ def play_and_record(
         t0 = time.perf_counter()
         decisions = decisions_from_plan(inst, plan)
         out = record_episode(log, inst, decisions, plan=plan, makespan=plan.makespan, **meta)
+        write_layout(layout_beside(out), inst.n_arms)
         return out, time.perf_counter() - t0
     from marl_harvest.backends.control import play_in_physics
 
@@ -349,6 +355,7 @@ def play_and_record(
             return None, 0.0
         t1 = time.perf_counter()
         out = record_physics_episode(log, ep, **meta)
+        write_layout(layout_beside(out), inst.n_arms)
         return out, time.perf_counter() - t1
     finally:
         ep.close()

@@ -12,6 +12,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from marl_harvest.atomic import atomic_text
+from marl_harvest.errors import HarvestError
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.recorder import arm_colour
 
@@ -126,7 +128,14 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
 
 
 def write_layout(path: str | os.PathLike, m: int = 2) -> Path:
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(foxglove_layout(m), indent=2) + "\n", encoding="utf-8")
-    return p
+    """Write the layout for ``m`` arms (atomically, never over a non-regular file)."""
+    if not (isinstance(m, int) and 1 <= m <= 64):
+        raise HarvestError(f"layout: arms must be an integer from 1 to 64, got {m!r}")
+    atomic_text(path, json.dumps(foxglove_layout(m), indent=2) + "\n")
+    return Path(path)
+
+
+def layout_beside(log: str | os.PathLike) -> Path:
+    """Where ``run`` and ``simulate`` put a log's layout: ``<log stem>.layout.json``."""
+    log = Path(log)
+    return log.with_name(f"{log.stem}.layout.json")
