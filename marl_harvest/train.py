@@ -34,7 +34,6 @@ import io
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
@@ -58,6 +57,7 @@ from marl_harvest.policies.model import (
 from marl_harvest.problem import HarvestError, read_instances
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
+from marl_harvest.version import git_commit
 
 METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
            "grad_norm", "kl", "lr"]  # fmt: skip
@@ -122,17 +122,6 @@ ARCHITECTURE = tuple(f.name for f in fields(Architecture))
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, check=True)  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "-uno"], capture_output=True,
-                               text=True, cwd=Path(__file__).parent).stdout.strip()  # fmt: skip
-        return out.stdout.strip() + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def gae(

@@ -43,6 +43,7 @@ from marl_harvest.logging import (
 )
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.layout import foxglove_layout
+from marl_harvest.logging.recorder import FLUSH_EVERY_S, SNAP_BACK_S
 from marl_harvest.logging.render import transforms_at, world_positions
 from marl_harvest.physics.world import PhysicsConfig
 from marl_harvest.problem import HarvestError, Instance, Pick, Plan, validate
@@ -583,21 +584,27 @@ def test_physics_collisions_are_logged_and_check(collision_log):
         (mv.arm, mv.target, f"arm_{mv.other_arm}") for mv in failed
     }
     assert all(e.fields["reason"] == "collision" for e in ep.events if e.kind == "pick_failed")
-    # At its failure the arm is put back where the move began, and holds until its end.
+    # At its failure the arm shows where it touched; SNAP_BACK_S later (a distinct instant, so
+    # Foxglove shows both) it is back where the move began, and holds there until its end.
     tf = log.on(tp.TF)
-    checked = 0
+    checked, moved = 0, 0
     for k, _, t, mv in facts["decisions"]:
         if mv is None or not mv.failed:
             continue
         checked += 1
         before = world_positions(transforms_at(tf, tp.START_NS + round(t * 1e9)).values())
-        back = world_positions(transforms_at(tf, tp.START_NS + round(mv.failed_at * 1e9)).values())
+        contact = world_positions(
+            transforms_at(tf, tp.START_NS + round(mv.failed_at * 1e9)).values()
+        )
+        snap = mv.failed_at + SNAP_BACK_S
+        back = world_positions(transforms_at(tf, tp.START_NS + round(snap * 1e9)).values())
         held = world_positions(
             transforms_at(tf, tp.START_NS + round((mv.failed_at + mv.end) / 2 * 1e9)).values()
         )
         g = tp.frame(k, "gripper")
         assert np.allclose(back[g], before[g]) and np.allclose(held[g], before[g])
-    assert checked == facts["failed"]
+        moved += not np.allclose(contact[g], before[g])
+    assert checked == facts["failed"] and moved > 0
     holds = [(mv.failed_at, mv.end) for _, _, _, mv in facts["decisions"] if mv and mv.failed]
     holding = [m[4] for m in _read_all(path) if m[0].endswith("/status")]
     holding = [s for s in holding if s["state"] == "holding"]
@@ -712,3 +719,69 @@ def test_layout_command_and_the_layout_beside_a_log(tmp_path, capsys):
     assert cli([*args, "--method", "nearest_neighbour", "--log", str(log)]) == 0
     beside = json.loads((tmp_path / "ep.layout.json").read_text())
     assert beside == json.loads(json.dumps(foxglove_layout(3)))
+
+
+def _partial_log_times(path) -> list[float]:
+    """Sim times of every message in a file that was never closed (no footer, maybe a cut
+    record at the end), read with the official reader's stream mode."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    times = []
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                if isinstance(record, Message):
+                    times.append((record.log_time - tp.START_NS) / 1e9)
+        except Exception:  # noqa: BLE001 (the cut end of a killed file)
+            pass
+    return times
+
+
+def test_a_killed_recording_keeps_all_but_the_last_simulated_second(tmp_path):
+    path = tmp_path / "killed.mcap"
+    script = textwrap.dedent(f"""
+        import time
+        from marl_harvest.logging import Recorder, decisions_from_plan
+        from marl_harvest.scenario import load_scenario
+        from marl_harvest.solvers import get_solver
+        inst = load_scenario({str(TREE)!r}).generate(1, 0)[0]
+        plan = get_solver("nearest_neighbour").solve([inst], 0)[0]
+        rec = Recorder({str(path)!r}, inst, method="nn", seed=0, plan=plan)
+        for k, a, t in decisions_from_plan(inst, plan):
+            rec.decide(k, a, t)
+            print(t, flush=True)
+            time.sleep(0.02)
+        time.sleep(60)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    last = 0.0
+    while last < 6.0:
+        line = proc.stdout.readline()
+        assert line, "the recording ended before 6 s of simulated time"
+        last = float(line)
+    proc.kill()
+    proc.wait(timeout=60)
+    assert not path.exists()  # the target only appears when the file is closed
+    (partial,) = tmp_path.glob(".killed.*.partial.mcap")
+    times = _partial_log_times(partial)
+    assert times and max(times) >= last - FLUSH_EVERY_S, (max(times, default=None), last)
+
+
+def test_a_log_carries_its_provenance_and_its_plan(tmp_path):
+    inst = load_scenario(TREE).generate(1, 0)[0]
+    plan = get_solver("nearest_neighbour").solve([inst], 0)[0]
+    path = record_plan(tmp_path / "p.mcap", inst, plan, method="nearest_neighbour", seed=0)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {a.name: a for a in reader.iter_attachments()}
+    info = meta["marl-harvest"]
+    assert {"version", "commit", "command", "backend", "motion"} <= set(info)
+    assert info["backend"] == "analytic" and info["motion"].startswith("modelled")
+    assert json.loads(info["method"]) == "nearest_neighbour"
+    doc = json.loads(attachments["plan.json"].data)
+    assert doc["format"] == "marl-harvest/plans@1"
+    assert [[p["target"] for p in r] for r in doc["plans"][0]["routes"]] == [
+        [p.target for p in r] for r in plan.routes
+    ]

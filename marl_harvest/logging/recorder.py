@@ -35,6 +35,8 @@ import heapq
 import json
 import math
 import os
+import shlex
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -59,13 +61,18 @@ from marl_harvest.logging.motion import (
     carriage_translation,
     yaw_rotation,
 )
-from marl_harvest.problem import HarvestError, Instance, Plan, travel_time
+from marl_harvest.problem import PLANS_FORMAT, HarvestError, Instance, Plan, travel_time
+from marl_harvest.version import git_commit, package_version
 
 #: Target uncompressed chunk size. A 2-arm tree episode logs ~25 KiB per simulated second (most
 #: of it /scene), so a killed run loses at most ~10 s of it; each chunk is compressed alone, so
 #: smaller chunks make a bigger file (the tree episode's: 65 KiB with 256 KiB chunks, 81 KiB
 #: with 64 KiB, 62 KiB with 1 MiB; ``benchmarks/bench_logging.py --compare``).
 CHUNK_SIZE = 256 * 1024
+#: How long after a failed move's contact its arm is drawn back at its start pose.
+SNAP_BACK_S = 1e-3
+#: Sim seconds between flushes: a killed recording loses at most this much of the episode.
+FLUSH_EVERY_S = 1.0
 #: Zone, time and makespan checks use the validator's tolerance.
 _TOL = 1e-9
 
@@ -173,7 +180,8 @@ class Recorder:
             "seed": None if seed is None else int(seed),
             "n": instance.n_targets,
             "m": m,
-            "plan_path": None if plan_path is None else str(plan_path),
+            # Absolute: the log must not depend on the folder it was written from.
+            "plan_path": None if plan_path is None else str(Path(plan_path).resolve()),
             "backend": backend,
             **(extra or {}),
         }
@@ -190,7 +198,9 @@ class Recorder:
             ArmMotion(k, homes[k], (float(rails[k, 0]), float(rails[k, 1])), self.links)
             for k in range(m)
         ]
+        self._plan = plan
         self._planned = None if plan is None else [[p.target for p in r] for r in plan.routes]
+        self._flushed_t = 0.0  # sim time of the last flush (a killed run keeps everything before)
         self._apple = [_WAITING] * self._n  # _WAITING, _PICKED, or k: claimed by arm k
         self._heap: list[tuple[float, int, str, int]] = []  # (time, seq, kind, arm)
         self._seq = 0
@@ -242,6 +252,7 @@ class Recorder:
             self._status = logs[5:]
             self._static = self._static_bodies()
             self._apple_now = [self._apple_body(j, _WAITING) for j in range(self._n)]
+            self._writer.write_metadata("marl-harvest", self._provenance())
             self._begin()
         except BaseException:
             self._close_file()
@@ -328,6 +339,16 @@ class Recorder:
         self._log(end, "episode", tp.format_event("episode_done", makespan=end))
         self.makespan = end
         self._send_episode(end, "complete", makespan=end, truncated=bool(truncated))
+        if self._plan is not None:
+            doc = {
+                "format": PLANS_FORMAT,
+                "method": self.meta["method"],
+                "plans": [self._plan.to_json()],
+            }
+            self._writer.attach(
+                log_time=_ns(end), create_time=_ns(end), name="plan.json",
+                media_type="application/json", data=json.dumps(doc).encode(),
+            )  # fmt: skip
         self.finished = True
         self.close()
         return self.path
@@ -455,6 +476,9 @@ class Recorder:
         act = a.action
         assert act is not None
         j = act.target
+        if kind == "snap":
+            self._arm_tf(t, a, a.rest)
+            return
         if kind == "arrive":
             a.state = "grasping"
             self._log(t, a.name, tp.format_event("grasp_start", target=j, t=t))
@@ -469,7 +493,9 @@ class Recorder:
             else:
                 text = tp.format_event("rejected", target=j, t=t, reason=act.reason)
             self._log(t, a.name, text, _WARNING)
-            self._arm_tf(t, a, a.rest)  # ... and where it is put back at once
+            # ... and where it is put back, SNAP_BACK_S later: Foxglove keeps only the last of
+            # two transforms with one timestamp, so the contact pose would never show.
+            self._push(t + SNAP_BACK_S, "snap", a.k)
         elif act.failed:
             a.state = "idle"
             a.failed += 1
@@ -493,6 +519,9 @@ class Recorder:
             self._flush_scene(t)
         if t > self._written_t:
             self._written_t = t
+            if t >= self._flushed_t + FLUSH_EVERY_S:  # out to the file: a SIGKILL keeps it
+                self._flushed_t = t
+                self._writer.flush()
 
     def _log(self, t: float, name: str, text: str, level: int = _INFO) -> None:
         self._write_time(t)
@@ -528,6 +557,24 @@ class Recorder:
             f'"busy_until":{f[5]!r},"failed":{f[6]}}}'
         )
         self._status[a.k](text.encode(), _ns(t))
+
+    def _provenance(self) -> dict[str, str]:
+        """The ``marl-harvest`` metadata record: which code wrote the file, from which command,
+        and how its motion was obtained (every value a string, as MCAP metadata must be)."""
+        motion = (
+            "modelled: straight lines at the instance's velocity (the duration model)"
+            if self.backend == "analytic"
+            else "measured: move ends and failures as the physics reported them"
+        )
+        out = {
+            "version": package_version(),
+            "commit": git_commit(),
+            "command": shlex.join(sys.argv),
+            "backend": self.backend,
+            "motion": motion,
+        }
+        out.update({k: json.dumps(v) for k, v in self.meta.items() if k not in out})
+        return out
 
     def _send_episode(self, t: float, status: str, **extra: Any) -> None:
         d: dict[str, Any] = {"status": status, **self.meta, "makespan": None}
