@@ -28,8 +28,12 @@ hold ``makespan`` only, at every step (TorchRL and Tianshou need fixed info keys
 ``env.unwrapped.plan()`` is the SPEC plan, and ``info_plan=True`` adds it to the last
 step's ``infos``.
 
-An illegal action raises ValueError naming the arm, the action and why, and leaves
-the episode unchanged.
+An illegal action raises :class:`marl_harvest.problem.HarvestError` (a ValueError) naming
+the arm, the action and why, and leaves the episode unchanged. Actions are Python or numpy
+integers; anything else (``1.7``, ``"2"``, ``True``, NaN) is refused the same way, as are a
+``max_cycles`` below 1 and a seed that is not a non-negative integer. ``env()`` enforces
+PettingZoo's call order itself (``reset`` first, ``step`` between ``agent_iter``
+iterations), so it needs no wrapper around it.
 
 Arguments: ``scenario`` (a Scenario, a TOML path, or None for SPEC's default with
 10 targets and 2 arms), ``render_mode`` (``"ansi"``: a status line; ``"rgb_array"``: an
@@ -47,64 +51,21 @@ import os
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from pettingzoo import AECEnv
-from pettingzoo.utils import wrappers
+from pettingzoo.utils.env import AECIterable, AECIterator
+from pettingzoo.utils.env_logger import EnvLogger
 
-from marl_harvest.envs.episode import EpisodeViews, make_episode, resolve_scenario
+from marl_harvest.envs.base import HarvestEnvBase
+from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario
-from marl_harvest.sim import observation_dim, state_dim
+
+#: What PettingZoo's OrderEnforcingWrapper refuses to show before the first reset().
+_AFTER_RESET = frozenset(
+    {"rewards", "terminations", "truncations", "infos", "agent_selection", "num_agents", "agents"}
+)
 
 
-def observation_space_for(n: int, m: int) -> spaces.Dict:
-    return spaces.Dict(
-        {
-            "observation": spaces.Box(-np.inf, np.inf, (observation_dim(n, m),), np.float32),
-            "action_mask": spaces.Box(0, 1, (n + 1,), np.int8),
-        }
-    )
-
-
-def setup_agents(
-    env,
-    scenario,
-    render_mode,
-    max_cycles,
-    info_plan,
-    backend="analytic",
-    physics=None,
-    safety_mask=True,
-) -> int:
-    """What the AEC and parallel envs set up alike; returns the number of targets."""
-    if render_mode is not None and render_mode not in env.metadata["render_modes"]:
-        raise ValueError(f"render_mode {render_mode!r} not in {env.metadata['render_modes']}")
-    env.scenario = resolve_scenario(scenario)
-    env.render_mode, env.max_cycles, env.info_plan = render_mode, max_cycles, info_plan
-    n, m = env.scenario.targets, env.scenario.arms
-    env.possible_agents = [f"arm_{k}" for k in range(m)]
-    env.state_space = spaces.Box(-np.inf, np.inf, (state_dim(n, m),), np.float32)
-    # One space object per agent, so each can be seeded on its own.
-    env.observation_spaces = {a: observation_space_for(n, m) for a in env.possible_agents}
-    env.action_spaces = {a: spaces.Discrete(n + 1) for a in env.possible_agents}
-    env.backend = backend
-    env._episode = make_episode(env.scenario, backend, physics, safety_mask)
-    return n
-
-
-class AgentSpaces:
-    """PettingZoo's space accessors, from the per-agent dicts."""
-
-    observation_spaces: dict
-    action_spaces: dict
-
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self.observation_spaces[agent]
-
-    def action_space(self, agent: str) -> spaces.Space:
-        return self.action_spaces[agent]
-
-
-class raw_env(AgentSpaces, EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's naming convention)
+class raw_env(HarvestEnvBase, AECEnv):  # noqa: N801 (PettingZoo's naming convention)
     metadata = {
         "name": "harvest_v0",
         "render_modes": ["ansi", "rgb_array"],
@@ -122,16 +83,19 @@ class raw_env(AgentSpaces, EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's na
         safety_mask: bool = True,
     ) -> None:
         super().__init__()
-        n = setup_agents(
-            self, scenario, render_mode, max_cycles, info_plan, backend, physics, safety_mask
-        )
-        self._index = {a: k for k, a in enumerate(self.possible_agents)}
-        self._zeros = np.zeros(n + 1, dtype=np.int8)
+        self._setup(scenario, render_mode, max_cycles, info_plan, backend, physics, safety_mask)
+        self._has_updated = False
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached when normal lookup fails, so the hot path does not pay for it.
+        if name in _AFTER_RESET:
+            raise AttributeError(f"{name} cannot be accessed before reset")
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # ------------------------------------------------------------------ API
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
-        self._episode.reset(seed, (options or {}).get("instance"))
+        self._reset_episode(seed, options)
         self.agents = self.possible_agents[:]
         self.rewards = dict.fromkeys(self.agents, 0.0)
         self._cumulative_rewards = dict.fromkeys(self.agents, 0.0)
@@ -140,44 +104,71 @@ class raw_env(AgentSpaces, EpisodeViews, AECEnv):  # noqa: N801 (PettingZoo's na
         self.infos = {a: {"makespan": 0.0} for a in self.agents}
         self.num_steps = 0
         self.agent_selection = self.possible_agents[self._episode.actor]
+        self._has_updated = True
 
     def observe(self, agent: str) -> dict[str, np.ndarray]:
+        if not self._has_reset:
+            self._need_reset("observe()")
         ep = self._episode
         k = self._index[agent]
-        acting = not ep.done and agent == self.agent_selection and agent in self.agents
+        acting = agent == self.agent_selection and not ep.done and agent in self.agents
         return {
             "observation": ep.obs[k].copy(),
-            "action_mask": ep.mask(k) if acting else self._zeros.copy(),
+            "action_mask": self._mask(k) if acting else self._zeros.copy(),
         }
 
     def step(self, action: int | None) -> None:
+        if not self._has_reset:
+            self._need_reset("step()")
+        self._has_updated = True
+        agents = self.agents
+        if not agents:
+            EnvLogger.warn_step_after_terminated_truncated()
+            return
         agent = self.agent_selection
         if self.terminations[agent] or self.truncations[agent]:
             self._was_dead_step(action)
             return
-        if action is None:
-            raise ValueError(f"arm {self._index[agent]} ({agent}): action None for a live agent")
+        k = self._index[agent]
+        r = self._apply(k, self._action(k, action))
         ep = self._episode
-        try:
-            r = ep.step(int(action))
-        except (TypeError, OverflowError):
-            raise ValueError(
-                f"arm {self._index[agent]}: action {action!r} is not an integer"
-            ) from None
         self.num_steps += 1
-        self._cumulative_rewards[agent] = 0.0
         term, trunc, info = ep.outcome(self.num_steps, self.max_cycles, self.info_plan)
-        for a in self.agents:
-            self.rewards[a] = r
-            self.infos[a] = dict(info)
-            self.terminations[a] = term
-            self.truncations[a] = trunc
+        self.rewards = dict.fromkeys(agents, r)
+        self.infos = {a: dict(info) for a in agents}
+        if term or trunc:
+            self.terminations = dict.fromkeys(agents, term)
+            self.truncations = dict.fromkeys(agents, trunc)
+        cumulative = self._cumulative_rewards
+        cumulative[agent] = 0.0
+        for a in agents:
+            cumulative[a] += r
         self.agent_selection = self.possible_agents[ep.actor]
-        self._accumulate_rewards()
         if self.render_mode == "ansi":
             print(self.render())
 
+    def agent_iter(self, max_iter: int = 2**63) -> AECIterable:
+        """The agent to act, while any is left; ``step`` must come between two iterations."""
+        self._need_reset("agent_iter()")
+        return _OrderedIterable(self, max_iter)
+
+
+class _OrderedIterable(AECIterable):
+    def __iter__(self) -> AECIterator:
+        return _OrderedIterator(self.env, self.max_iter)
+
+
+class _OrderedIterator(AECIterator):
+    """PettingZoo's AECOrderEnforcingIterator, for an env that enforces the order itself."""
+
+    def __next__(self) -> str:
+        agent = super().__next__()
+        if not self.env._has_updated:
+            raise HarvestError("step() or reset() must be called in a loop over agent_iter()")
+        self.env._has_updated = False
+        return agent
+
 
 def env(**kwargs: Any) -> AECEnv:
-    """The AEC environment with PettingZoo's order-enforcing wrapper."""
-    return wrappers.OrderEnforcingWrapper(raw_env(**kwargs))
+    """The AEC environment; it checks PettingZoo's call order itself (no wrapper needed)."""
+    return raw_env(**kwargs)

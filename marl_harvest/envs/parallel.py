@@ -5,8 +5,9 @@ environment: the arm whose turn it is (the idle arm with the earliest clock, tie
 by index) sends a target or WAIT; every other arm must send WAIT, and its
 ``action_mask`` says so (only WAIT is 1). Because arms that become idle at the same
 instant decide one after another (SPEC section 4), the lower-index arm's choice is
-already in the masks of the next step. Observations, state, rewards and endings are
-those of :mod:`marl_harvest.envs.aec`.
+already in the masks of the next step. Observations, state, rewards, endings and the
+checks of actions and seeds are those of :mod:`marl_harvest.envs.aec`; an action for an
+agent that is not live is refused too.
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ from typing import Any
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from marl_harvest.envs.aec import AgentSpaces, setup_agents
-from marl_harvest.envs.episode import EpisodeViews
+from marl_harvest.envs.base import HarvestEnvBase
+from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario
 
 
-class HarvestParallelEnv(AgentSpaces, EpisodeViews, ParallelEnv):
+class HarvestParallelEnv(HarvestEnvBase, ParallelEnv):
     metadata = {"name": "harvest_v0", "render_modes": ["ansi", "rgb_array"]}
 
     def __init__(
@@ -35,19 +36,16 @@ class HarvestParallelEnv(AgentSpaces, EpisodeViews, ParallelEnv):
         physics: Any = None,
         safety_mask: bool = True,
     ) -> None:
-        n = setup_agents(
-            self, scenario, render_mode, max_cycles, info_plan, backend, physics, safety_mask
-        )
+        self._setup(scenario, render_mode, max_cycles, info_plan, backend, physics, safety_mask)
         self.agents: list[str] = []
-        self._wait_only = np.zeros(n + 1, dtype=np.int8)
-        self._wait_only[n] = 1
 
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:
         ep = self._episode
+        obs, actor, wait_only = ep.obs, ep.actor, self._wait_only
         return {
             a: {
-                "observation": ep.obs[k].copy(),
-                "action_mask": ep.mask(k) if k == ep.actor else self._wait_only.copy(),
+                "observation": obs[k].copy(),
+                "action_mask": self._mask(k) if k == actor else wait_only.copy(),
             }
             for k, a in enumerate(self.possible_agents)
             if a in self.agents
@@ -56,25 +54,34 @@ class HarvestParallelEnv(AgentSpaces, EpisodeViews, ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict, dict]:
-        self._episode.reset(seed, (options or {}).get("instance"))
+        self._reset_episode(seed, options)
         self.agents = self.possible_agents[:]
         self.num_steps = 0
         return self._observations(), {a: {"makespan": 0.0} for a in self.agents}
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        agents = self.agents
+        if not agents:
+            self._need_reset("step()")
+            raise HarvestError("the episode is over: call reset() before step()")
         ep = self._episode
-        n = ep.n
-        for k, a in enumerate(self.agents):
+        actor, n = ep.actor, self._n
+        for k, a in enumerate(agents):  # every arm is live until the episode ends
             if a not in actions:
-                raise ValueError(f"arm {k} ({a}): no action given; every live arm must act")
-            if k != ep.actor and int(actions[a]) != n:
-                raise ValueError(
-                    f"arm {k} ({a}): action {actions[a]} is illegal: it is arm {ep.actor}'s turn, "
+                raise HarvestError(f"arm {k} ({a}): no action given; every live arm must act")
+            act = self._action(k, actions[a])
+            if k != actor and act != n:
+                raise HarvestError(
+                    f"arm {k} ({a}): action {act} is illegal: it is arm {actor}'s turn, "
                     f"every other arm must send WAIT ({n})"
                 )
-        r = ep.step(int(actions[self.possible_agents[ep.actor]]))
+            if k == actor:
+                chosen = act
+        if len(actions) != len(agents):
+            extra = sorted(str(a) for a in actions if a not in self._index)
+            raise HarvestError(f"actions for agents that are not live: {', '.join(extra)}")
+        r = self._apply(actor, chosen)
         self.num_steps += 1
-        agents = self.agents
         term, truncate, info = ep.outcome(self.num_steps, self.max_cycles, self.info_plan)
         obs = self._observations()
         rewards = dict.fromkeys(agents, r)

@@ -48,6 +48,10 @@ class TorchOps:
     def sum_keep(x: torch.Tensor, axis: int) -> torch.Tensor:
         return x.sum(axis, keepdim=True)
 
+    @staticmethod
+    def amin(x: torch.Tensor, axis: int) -> torch.Tensor:
+        return x.amin(axis)
+
     def to_long(self, x: torch.Tensor) -> torch.Tensor:
         return x.long()
 
@@ -104,6 +108,10 @@ class NumpyOps:
     @staticmethod
     def sum_keep(x: np.ndarray, axis: int) -> np.ndarray:
         return x.sum(axis, keepdims=True)
+
+    @staticmethod
+    def amin(x: np.ndarray, axis: int) -> np.ndarray:
+        return x.min(axis)  # the method skips np.amin's Python-level dispatch
 
     def to_long(self, x: np.ndarray) -> np.ndarray:
         return x.astype(self.long)

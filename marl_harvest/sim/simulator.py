@@ -163,6 +163,9 @@ class HarvestSim:
         self.log_time = ops.zeros((B, self.max_steps))
         self.t = 0  # decisions so far (the same for every row; done rows log -1)
         self._masks: tuple[Tensor, Tensor] | None = None
+        self._zones: tuple[Tensor, Tensor, Tensor] | None = None
+        self._obs_buf: Tensor | None = None  # see _features()
+        self._obs_for: tuple | None = None
 
     #: The attributes that change as the episode goes on (``snapshot`` and ``take`` copy them).
     _DYNAMIC = (
@@ -182,7 +185,7 @@ class HarvestSim:
         for k in self._DYNAMIC:
             setattr(self, k, self.ops.copy(snap[k]))
         self.t = snap["t"]
-        self._masks = None
+        self._masks = self._zones = None
 
     def take(self, rows: Tensor) -> HarvestSim:
         """A new simulator holding copies of the given rows (repeats allowed), state included.
@@ -197,7 +200,7 @@ class HarvestSim:
         new.B = int(len(rows))
         new._ar = self.ops.arange(new.B)
         new._inf = self.ops.full((new.B, 1), float("inf"), self.ops.float)
-        new._masks = None
+        new._masks = new._zones = new._obs_buf = None
         return new
 
     # ------------------------------------------------------------------ rules
@@ -222,12 +225,14 @@ class HarvestSim:
 
     def zones(self) -> tuple[Tensor, Tensor, Tensor]:
         """(busy, lo, hi), each (B, m): busy arms occupy their action's interval, others a point."""
-        z = self.pos[..., 2]
-        busy = self.clock > self.now[:, None]
-        if self.open_ended:
-            busy = busy | self.pending
-        w = self.xp.where
-        return busy, w(busy, self.zone_lo, z), w(busy, self.zone_hi, z)
+        if self._zones is None:  # once per decision: masks, observations and views share it
+            z = self.pos[..., 2]
+            busy = self.clock > self.now[:, None]
+            if self.open_ended:
+                busy = busy | self.pending
+            w = self.xp.where
+            self._zones = busy, w(busy, self.zone_lo, z), w(busy, self.zone_hi, z)
+        return self._zones
 
     def masks(self) -> tuple[Tensor, Tensor]:
         """(legal (B, m, n), wait_ok (B, m)) for every arm at the current decision.
@@ -242,10 +247,9 @@ class HarvestSim:
         if self._masks is None:
             busy, lo, hi = self.zones()
             cat, pad, w, ops = self.ops.cat, self._inf, self.xp.where, self.ops
-            idle = ~busy & ~self.waiting & ~self.done[:, None]
+            idle = ~(busy | self.waiting | self.done[:, None])
             # The height window open to each arm (shut for arms that cannot act), compared in
             # the validator's form (z - hi > margin), so the two agree to the last bit.
-            margin = self.margin[:, None, None]
             hi_below = w(idle, cat([-pad, hi[:, :-1]], 1), pad)[:, :, None]  # (B, m, 1)
             lo_above = cat([lo[:, 1:], pad], 1)[:, :, None]
             # Claimed targets' heights become NaN, which compares False: one op less per decision.
@@ -253,6 +257,7 @@ class HarvestSim:
             if self._zero_margin:
                 legal = (tz > hi_below) & (lo_above > tz)
             else:
+                margin = self.margin[:, None, None]
                 legal = ((tz - hi_below) > margin) & ((lo_above - tz) > margin)
             if self.open_ended:
                 # Refused targets stay shut unless nothing else could move (no arm busy, no
@@ -261,9 +266,10 @@ class HarvestSim:
                 none = ~open_.any(2).any(1) & ~busy.any(1)
                 legal = w(none[:, None, None], legal, open_)
             ready = legal.any(-1)
-            others_busy = ops.sum_keep(busy, 1) - ops.to_long(busy)
-            others_ready = ops.sum_keep(ready, 1) - ops.to_long(ready)
-            wait_ok = idle & (~ready | (others_busy > 0) | (others_ready > 0))
+            # Some other arm is busy or has a legal target (busy or ready, counted once).
+            moving = ops.to_long(busy | ready)
+            others = (ops.sum_keep(moving, 1) - moving) > 0
+            wait_ok = idle & (~ready | others)
             self._masks = (legal, wait_ok)
         return self._masks
 
@@ -398,13 +404,13 @@ class HarvestSim:
         a larger clearance than SPEC's and relaxes it where that would deadlock."""
         self.margin = self.ops.asarray(margin)
         self._zero_margin = not bool((self.ops.numpy(self.margin) != 0).any())
-        self._masks = None
+        self._masks = self._zones = None
 
     def truncate(self, rows: Tensor) -> None:
         """End the rows ``rows`` (B,) bool as truncated: a backend gave up on them."""
         self.truncated = self.truncated | (rows & ~self.done)
         self.done = self.done | rows
-        self._masks = None
+        self._masks = self._zones = None
 
     def idle_undecided(self) -> Tensor:
         """(B,) bool: some arm can decide now. False with moves pending: the physics must run."""
@@ -422,12 +428,13 @@ class HarvestSim:
         w = xp.where
         clock = arms[..., 5]
         asleep = waiting | self.pending if self.open_ended else waiting
-        tmin = xp.amin(w(asleep, self._inf, clock), 1)
+        tmin = self.ops.amin(w(asleep, self._inf, clock), 1)
         advance = (tmin > self.now) & active & ~finished
-        stuck = advance & xp.isinf(tmin)
+        never = xp.isinf(tmin)
+        stuck = advance & never
         if self.open_ended:
             stuck = stuck & ~self.pending.any(1)
-        go = advance & ~stuck & ~xp.isinf(tmin)
+        go = advance & ~never
         self.now = w(go, tmin, self.now)
         now = self.now[:, None]
         woke = waiting & go[:, None]
@@ -437,10 +444,10 @@ class HarvestSim:
         arms[..., 5] = clock = w(arrive, now, clock)
         self.arms = arms
         self.waiting = waiting & ~woke
-        self.actor = xp.argmin(w(asleep & ~woke, self._inf, clock), 1)
+        self.actor = w(asleep & ~woke, self._inf, clock).argmin(1)
         self.truncated = self.truncated | stuck
         self.done = self.done | finished | stuck
-        self._masks = None
+        self._masks = self._zones = None
 
     # ------------------------------------------------------------------ the single policy
 
@@ -563,17 +570,37 @@ class HarvestSim:
         picking = (on[:, :, None] == self._target_ids).any(1)
         return ~claimed, picking, claimed & ~picking
 
-    def _shared_features(self) -> tuple[Tensor, Tensor]:
-        free, picking, picked = self.target_status()
-        f = self.ops.to_float
-        cat = self.ops.cat
-        tf = cat(
-            [self.targets, f(free[..., None]), f(picking[..., None]), f(picked[..., None])], -1
-        )
-        _, lo, hi = self.zones()
-        busy_until = self.xp.maximum(self.clock, self.now[:, None])
-        af = cat([self.pos, lo[..., None], hi[..., None], busy_until[..., None]], -1)
-        return tf.reshape(self.B, -1), af.reshape(self.B, -1)
+    def _features(self) -> Tensor:
+        """The (B, m, obs_dim) buffer of :meth:`observations`, filled in for this decision.
+
+        The static columns (coordinates, who observes) are written once; each decision writes
+        only the target flags, the arm features and the time, the same values into every arm's
+        row (strided columns: target j's feature f is column 6j + f). Callers copy it.
+        """
+        B, m, n, ops = self.B, self.m, self.n, self.ops
+        nt, na = TARGET_FEATURES * n, TARGET_FEATURES * n + ARM_FEATURES * m
+        buf = self._obs_buf
+        if buf is None:
+            buf = ops.zeros((B, m, observation_dim(n, m)))
+            for f in range(3):
+                buf[:, :, f:nt:TARGET_FEATURES] = self.targets[:, None, :, f]
+            buf[:, :, na : na + m] = self._eye[None]
+            self._obs_buf, self._obs_for = buf, None
+        zones = self.zones()
+        if self._obs_for is not zones:  # the zones are recomputed once per decision
+            free, picking, picked = self.target_status()
+            buf[:, :, 3:nt:TARGET_FEATURES] = free[:, None, :]
+            buf[:, :, 4:nt:TARGET_FEATURES] = picking[:, None, :]
+            buf[:, :, 5:nt:TARGET_FEATURES] = picked[:, None, :]
+            _, lo, hi = zones
+            buf[:, :, nt:na] = self.arms.reshape(B, 1, ARM_FEATURES * m)  # x, y, z, then fixed:
+            buf[:, :, nt + 3 : na : ARM_FEATURES] = lo[:, None, :]
+            buf[:, :, nt + 4 : na : ARM_FEATURES] = hi[:, None, :]
+            busy_until = self.xp.maximum(self.clock, self.now[:, None])
+            buf[:, :, nt + 5 : na : ARM_FEATURES] = busy_until[:, None, :]
+            buf[:, :, -1] = self.now[:, None]
+            self._obs_for = zones
+        return buf
 
     def observations(self) -> Tensor:
         """(B, m, obs_dim) float: what each arm sees (the same layout for every arm).
@@ -581,26 +608,16 @@ class HarvestSim:
         Targets (x, y, z, free, being picked, picked), then every arm in index order
         (x, y, z, zone lo, zone hi, busy until), then a one-hot of the observing arm, then now.
         """
-        tf, af = self._shared_features()
-        B, m, ops = self.B, self.m, self.ops
-        shared = ops.cat([tf, af], 1)
-        return ops.cat(
-            [
-                ops.broadcast(shared[:, None, :], (B, m, shared.shape[1])),
-                ops.broadcast(self._eye[None], (B, m, m)),
-                ops.broadcast(self.now[:, None, None], (B, m, 1)),
-            ],
-            2,
-        )
+        return self.ops.copy(self._features())
 
     def state(self) -> Tensor:
         """(B, state_dim) float: the global state for a centralised critic.
 
         Targets (6 features), arms (6 features), arms waiting (m), one-hot of the actor (m), now.
         """
-        tf, af = self._shared_features()
+        shared = self._features()[:, 0, : TARGET_FEATURES * self.n + ARM_FEATURES * self.m]
         f = self.ops.to_float
-        return self.ops.cat([tf, af, f(self.waiting), self._eye[self.actor], self.now[:, None]], 1)
+        return self.ops.cat([shared, f(self.waiting), self._eye[self.actor], self.now[:, None]], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
         """The SPEC plan of each instance so far (routes in pick order, with start times)."""
