@@ -4,6 +4,11 @@ Decoding is separate from the model (which only maps observations to logits) and
 the learning algorithm (which only consumes :class:`Trajectory`). It talks to the
 simulator through its public API: observations, state, masks, step.
 
+Planning one instance greedily (the common case for a solver call or an agent inside
+``harvest_v0``) does not need the batch machinery: :class:`GreedyOne` decides on numpy
+arrays of one instance, with its encoding cached, through the same network operations on
+tensors of the same shapes as :func:`rollout` with a batch of one, so the plans are the same.
+
 Symmetry augmentation: the eight reflections/rotations of the horizontal plane about
 (0.5, 0.5) (x -> 1 - x, y -> 1 - y, x <-> y and their products) preserve every distance
 and every height, so an instance and its images have the same plans and optimum.
@@ -16,10 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
-from marl_harvest.policies.model import HarvestPolicy
+from marl_harvest.policies.model import Encoded, HarvestPolicy
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
+from marl_harvest.sim.simulator import ARM_FEATURES, TARGET_FEATURES
 
 Tensor = torch.Tensor
 
@@ -129,9 +136,155 @@ def solve(
     augment: bool = False,
     seed: int = 0,
 ) -> list[Plan]:
-    """Plans for ``instances``: greedy, or the best of greedy and ``samples`` sampled rollouts,
-    over the eight symmetric images when ``augment``. The chosen decisions are replayed on
-    the original instance, so every plan is the simulator's own (valid by construction)."""
+    """Plans for ``instances`` (see :func:`solve_batched`). One instance planned greedily takes
+    the batch-of-one fast path (:func:`plan_greedy`), which gives the same plan."""
+    if len(instances) == 1 and samples == 0 and not augment:
+        return [plan_greedy(policy, instances[0])]
+    return solve_batched(policy, instances, samples, augment, seed)
+
+
+class GreedyOne:
+    """Greedy decisions of a policy for one instance at a time, from numpy observations.
+
+    The target encoding is computed once per instance (keyed by the coordinates) with its
+    static keys; each decision then runs only the decoder, on tensors of the shapes that
+    :func:`rollout` uses for a batch of one (so the logits are the same to the bit), with
+    no gradient bookkeeping (``torch.inference_mode``). The simulator side stays in numpy.
+    """
+
+    def __init__(self, policy: HarvestPolicy) -> None:
+        self.policy = policy.eval()
+        self.single = policy.cfg.formulation == "single"
+        self._key: bytes | None = None
+        self._enc: Encoded | None = None
+        self._ids = [torch.tensor([k]) for k in range(max(policy.cfg.max_arms, policy.cfg.n_arms))]
+        # Each decoder's weights, looked up once (nn.Module attribute access is slow); detached
+        # views of the parameters, so they follow any later update of the weights.
+        self._weights = []
+        for dec in policy.decoders:
+            lin1, _, lin2 = dec.ctx
+            ws = (lin1.weight, lin1.bias, lin2.weight, lin2.bias, dec.dyn.weight, dec.dyn.bias)
+            # (detached: no autograd work per decision, and no grad mode to enter)
+            arm_id = None if dec.arm_id is None else dec.arm_id.weight.detach()
+            wait = dec.wait_key.detach()[:, None]
+            self._weights.append((*(w.detach() for w in ws), wait, arm_id, dec.scale, dec.clip))
+
+    def encode(self, xyz: np.ndarray) -> Encoded:
+        """The encoding of targets ``xyz`` (n, 3) float32, cached for the last instance."""
+        key = xyz.tobytes()
+        if key != self._key:
+            with torch.inference_mode():
+                self._enc = self.policy.encode(torch.from_numpy(np.array(xyz))[None])
+            self._key = key
+        return self._enc
+
+    def act(self, obs: np.ndarray, mask: np.ndarray) -> int:
+        """Multi-agent: the greedy action of the arm whose observation (obs_dim,) float32 this
+        is, among ``mask`` (n + 1,) bool."""
+        return int(np.where(mask, self.logits(obs, mask), -np.inf).argmax())
+
+    def logits(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """The logits (n + 1,) that ``HarvestPolicy.actor_logits`` gives this observation
+        (before masking), bit for bit.
+
+        The network's matrix products, reductions and transcendental functions run in torch on
+        the shapes a batch of one has there; what numpy does instead (slicing, concatenating,
+        and float32 additions, multiplications and divisions) is exact in both libraries.
+        """
+        n = len(mask) - 1
+        nt = TARGET_FEATURES * n
+        m = (len(obs) - nt - 1) // (ARM_FEATURES + 1)
+        na = nt + ARM_FEATURES * m
+        k = int(obs[na : na + m].argmax())
+        enc = self.encode(obs[:nt].reshape(n, TARGET_FEATURES)[:, :3])
+        decoders = self.policy.decoders
+        if len(decoders) > 1 and m != len(decoders):
+            raise ValueError(
+                f"this policy has {len(decoders)} per-arm decoders; the observation is "
+                f"of {m} arms (train with share_decoders to serve any arm count)"
+            )
+        j = k if len(decoders) > 1 else 0
+        w1, b1, w2, b2, wd, bd, wait, arm_id, scale, clip = self._weights[j]
+        targets = obs[:nt].reshape(1, n, TARGET_FEATURES)
+        # The arm context (model._arm_context): own features and both neighbours', with
+        # "busy until" made relative to now.
+        rel = obs[nt:na].reshape(m, ARM_FEATURES).copy()
+        rel[:, 5] = rel[:, 5] - obs[-1:]
+        parts = [rel[k]]
+        for nb in (k - 1, k + 1):
+            ok = np.float32(0 <= nb < m)
+            parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]
+        # The dynamic target features (model._dynamic); the norms are torch's reductions.
+        diff = targets[..., :3] - rel[k, :3][None, None, :]
+        legal = mask[None, :n, None].astype(np.float32)
+        # No grad mode needed: the weights are detached and the encodings inference tensors.
+        norm = torch.linalg.vector_norm  # what Tensor.norm(dim=-1) calls
+        d = torch.from_numpy(diff)
+        h_dist = norm(d[..., :2], 2, -1, True).numpy()
+        dist = norm(d, 2, -1, True).numpy()
+        dyn = np.concatenate([targets[..., 3:6], legal, diff[..., 2:3], h_dist, dist], -1)
+        # Decoder.query; its einsums are these batched products (the same kernels)
+        free = torch.from_numpy(obs[:nt]).view(1, n, TARGET_FEATURES)[..., 3]
+        graph = torch.bmm(free[:, None, :], enc.emb).numpy()[0]
+        graph = graph / max(np.float32(targets[0, :, 3].sum()), np.float32(1.0))
+        x = torch.from_numpy(np.concatenate(parts + [graph[0]])[None])
+        q = F.linear(torch.relu(F.linear(x, w1, b1)), w2, b2)
+        if arm_id is not None:
+            q = q + arm_id[k]
+        # Decoder.logits
+        keys = enc.keys[j] + F.linear(torch.from_numpy(dyn), wd, bd)
+        u = torch.bmm(keys, q[:, :, None]).numpy()[0, :, 0] * scale
+        uw = (q @ wait[:, 0]).numpy() * scale
+        t = torch.tanh(torch.from_numpy(np.concatenate([u, uw]))).numpy()
+        return clip * t
+
+    def act_single(self, state: np.ndarray, mask: np.ndarray, xyz: np.ndarray) -> int:
+        """Single policy: the greedy (arm, target) pair or WAIT for ``state`` (state_dim,)
+        float32 among ``mask`` (m * n + 1,) bool; ``xyz`` (n, 3) float32 are the targets."""
+        enc = self.encode(xyz)
+        with torch.inference_mode():
+            st = torch.from_numpy(state)[None]
+            mk = torch.from_numpy(mask)[None]
+            logits = self.policy.single_logits(enc, st, mk).numpy()[0]
+        return int(logits.argmax())  # illegal actions are -inf already
+
+
+def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
+    """The greedy plan of one instance: :func:`rollout`'s decisions, decoded on a batch-of-one
+    numpy simulator with :class:`GreedyOne` (for repeated calls, pass one ``GreedyOne``)."""
+    actor = policy if isinstance(policy, GreedyOne) else GreedyOne(policy)
+    sim = HarvestSim.from_instances([instance], backend="numpy")
+    xyz = instance.targets.astype(np.float32)
+    one = np.zeros(1, dtype=np.int64)
+    for _ in range(64 * sim.max_steps):
+        if sim.done[0]:
+            break
+        if actor.single:
+            mask = sim.pair_mask()[0]
+            state = sim.state()[0].astype(np.float32)
+            one[0] = actor.act_single(state, mask, xyz)
+            sim.step_pair(one)
+        else:
+            k = int(sim.actor[0])
+            obs = sim.observations()[0, k].astype(np.float32)
+            one[0] = actor.act(obs, sim.action_mask()[0])
+            sim.step(one)
+    else:
+        raise RuntimeError("decoding did not finish")
+    return sim.plans()[0]
+
+
+def solve_batched(
+    policy: HarvestPolicy,
+    instances: Sequence[Instance],
+    samples: int = 0,
+    augment: bool = False,
+    seed: int = 0,
+) -> list[Plan]:
+    """Plans for ``instances`` through the batched :func:`rollout`: greedy, or the best of
+    greedy and ``samples`` sampled rollouts, over the eight symmetric images when ``augment``.
+    The chosen decisions are replayed on the original instance, so every plan is the
+    simulator's own (valid by construction)."""
     views = 8 if augment else 1
     copies = [transform(inst, v) for inst in instances for v in range(views)]
     gen = torch.Generator().manual_seed(seed)

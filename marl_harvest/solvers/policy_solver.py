@@ -1,8 +1,10 @@
 """``policy:PATH``: a trained policy file as a planning method (greedy, or best of samples).
 
 All instances of one shape decode as one batch; ``solve_time_s`` is the batch's time over
-its size. ``samples=K`` adds K sampled rollouts per instance and ``augment`` decodes the
-eight symmetric images too, keeping the best plan (replayed on the original instance).
+its size. A lone instance planned greedily takes the batch-of-one fast path instead
+(:func:`marl_harvest.policies.decoding.plan_greedy`, the same plan). ``samples=K`` adds K
+sampled rollouts per instance and ``augment`` decodes the eight symmetric images too,
+keeping the best plan (replayed on the original instance).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from collections.abc import Sequence
 import torch
 
 from marl_harvest.policies import load_policy
-from marl_harvest.policies.decoding import solve as decode
+from marl_harvest.policies.decoding import GreedyOne, plan_greedy, solve_batched
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.solvers.base import solve_by_shape
 
@@ -29,12 +31,16 @@ class PolicySolver:
         self.augment = augment
         extra = ("" if not samples else f"+s{samples}") + ("+aug" if augment else "")
         self.name = f"policy:{path}{extra}"  # the same string get_solver parses
+        self._greedy = GreedyOne(self.policy)  # keeps the last instance's encoding
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
         def batch(group: Sequence[Instance]) -> list[Plan]:
             t0 = time.perf_counter()
-            with torch.inference_mode():
-                plans = decode(self.policy, group, self.samples, self.augment, seed)
+            if len(group) == 1 and not self.samples and not self.augment:
+                plans = [plan_greedy(self._greedy, group[0])]
+            else:
+                with torch.inference_mode():
+                    plans = solve_batched(self.policy, group, self.samples, self.augment, seed)
             dt = (time.perf_counter() - t0) / len(group)
             for p in plans:
                 p.solve_time_s = dt
