@@ -16,7 +16,7 @@ from pettingzoo.test import api_test, parallel_api_test, seed_test
 import marl_harvest  # noqa: F401  (registers marl_harvest/Harvest-v0)
 from marl_harvest import harvest_v0
 from marl_harvest.envs.single_policy import HarvestSingleEnv
-from marl_harvest.problem import validate
+from marl_harvest.problem import HarvestError, validate
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
 
@@ -266,3 +266,118 @@ def test_rgb_array_render_of_the_analytic_backend():
     second = env.render()
     assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
     assert first.shape == second.shape and not np.array_equal(first, second)  # a claimed apple
+
+
+# ---------------------------------------------------------------- bad input (HarvestError)
+
+BAD_ACTIONS = [
+    (1.7, "1.7"),
+    ("2", "'2'"),
+    (True, "True"),
+    (np.bool_(False), r"np.False_"),
+    (float("nan"), "NaN"),
+    (np.float64(2.0), r"np.float64\(2.0\)"),
+    (2.0, "2.0"),
+    ([2], r"\[2\]"),
+    (np.array([2]), r"array\(\[2\]\)"),
+]
+
+
+@pytest.mark.parametrize("action,shown", BAD_ACTIONS, ids=[repr(a) for a, _ in BAD_ACTIONS])
+def test_aec_refuses_non_integer_actions_naming_the_arm(action, shown):
+    env = harvest_v0.env()
+    env.reset(seed=0)
+    agent, state = env.agent_selection, env.state()
+    with pytest.raises(
+        HarvestError, match=rf"^arm 0 \(arm_0\): action {shown}.* is not an integer"
+    ):
+        env.step(action)
+    assert env.agent_selection == agent and env.num_steps == 0
+    np.testing.assert_array_equal(env.state(), state)
+
+
+@pytest.mark.parametrize("action,shown", BAD_ACTIONS, ids=[repr(a) for a, _ in BAD_ACTIONS])
+def test_parallel_refuses_non_integer_actions_naming_the_arm(action, shown):
+    par = harvest_v0.parallel_env()
+    obs, _ = par.reset(seed=0)
+    legal0 = int(np.flatnonzero(obs["arm_0"]["action_mask"])[0])
+    with pytest.raises(HarvestError, match=rf"^arm 1 \(arm_1\): action {shown}"):
+        par.step({"arm_0": legal0, "arm_1": action})
+    with pytest.raises(HarvestError, match=rf"^arm 0 \(arm_0\): action {shown}"):
+        par.step({"arm_0": action, "arm_1": 10})
+    assert par.num_steps == 0
+
+
+def test_aec_names_the_arm_for_none_and_illegal_actions_too():
+    env = harvest_v0.env()
+    env.reset(seed=0)
+    with pytest.raises(HarvestError, match=r"^arm 0 \(arm_0\): action None is not an integer"):
+        env.step(None)
+    with pytest.raises(HarvestError, match=r"arm 0: action -1 is out of range"):
+        env.step(-1)
+    with pytest.raises(HarvestError, match=r"arm 0: action 11 is out of range"):
+        env.step(np.int64(11))
+
+
+@pytest.mark.parametrize("kind", [int, np.int64, np.int32, np.uint8, np.asarray])
+def test_python_and_numpy_integers_are_accepted_alike(kind):
+    runs = []
+    for convert in (int, kind):
+        env = harvest_v0.env(info_plan=True)
+        env.reset(seed=4)
+        for _agent in env.agent_iter():
+            obs, _, term, trunc, info = env.last()
+            env.step(
+                None if term or trunc else convert(int(np.flatnonzero(obs["action_mask"])[-1]))
+            )
+        runs.append(info["plan"].routes)
+    assert runs[0] == runs[1]
+
+
+@pytest.mark.parametrize("max_cycles", [0, -3, 2.5, True, "4"])
+@pytest.mark.parametrize("make", [harvest_v0.env, harvest_v0.parallel_env])
+def test_max_cycles_must_be_a_positive_integer(make, max_cycles):
+    with pytest.raises(HarvestError, match=r"^max_cycles must be a positive integer or None, got"):
+        make(max_cycles=max_cycles)
+    assert make(max_cycles=np.int64(3)).max_cycles == 3
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "3", True, np.float64(2.0), [1]])
+@pytest.mark.parametrize("make", [harvest_v0.env, harvest_v0.parallel_env])
+def test_seed_must_be_a_non_negative_integer(make, seed):
+    env = make()
+    with pytest.raises(HarvestError, match=r"^seed must be a non-negative integer or None, got"):
+        env.reset(seed=seed)
+    env.reset(seed=np.uint32(7))
+    a = env.unwrapped.instance.targets.copy()
+    env.reset(seed=7)
+    assert np.array_equal(env.unwrapped.instance.targets, a)
+
+
+def test_call_order_is_enforced_without_a_wrapper():
+    env = harvest_v0.env()
+    assert env.unwrapped is env  # no PettingZoo wrapper layer around raw_env
+    for call in (lambda: env.step(0), lambda: env.observe("arm_0"), env.state, env.agent_iter):
+        with pytest.raises(HarvestError, match=r"^reset\(\) must be called before"):
+            call()
+    with pytest.raises(AttributeError, match="agents cannot be accessed before reset"):
+        _ = env.agents
+    with pytest.raises(AttributeError, match="cannot be accessed before reset"):
+        _ = env.num_agents
+    env.reset(seed=0)
+    it = iter(env.agent_iter())
+    next(it)
+    with pytest.raises(HarvestError, match="step.* must be called in a loop over agent_iter"):
+        next(it)  # no step() between two iterations
+    par = harvest_v0.parallel_env()
+    with pytest.raises(HarvestError, match=r"^reset\(\) must be called before step\(\)"):
+        par.step({})
+
+
+def test_parallel_refuses_actions_for_agents_that_are_not_live():
+    par = harvest_v0.parallel_env()
+    obs, _ = par.reset(seed=0)
+    legal0 = int(np.flatnonzero(obs["arm_0"]["action_mask"])[0])
+    with pytest.raises(HarvestError, match="not live: arm_7"):
+        par.step({"arm_0": legal0, "arm_1": 10, "arm_7": 10})
+    assert par.num_steps == 0

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,10 +17,11 @@ from marl_harvest import harvest_v0
 from marl_harvest.cli import main
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.agent import PolicyAgent
-from marl_harvest.policies.decoding import rollout, solve, transform
+from marl_harvest.policies.decoding import GreedyOne, rollout, solve, solve_batched, transform
 from marl_harvest.problem import HarvestError, read_instances, validate, write_instances
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
+from marl_harvest.solvers import get_solver
 from marl_harvest.train import TrainConfig, train
 
 TINY = {"embed_dim": 32, "hidden_dim": 32, "n_layers": 1, "n_heads": 4}
@@ -212,3 +214,52 @@ def test_init_fine_tunes_from_a_policy_file_and_refuses_another_architecture(tmp
         assert torch.equal(v, b.state_dict()[k]), k  # lr 0: still the weights it started from
     with pytest.raises(HarvestError, match="architecture differs"):
         train(_small(tmp_path, "c", updates=1, init=str(src), embed_dim=16))
+
+
+# ---------------------------------------------------------------- the batch-of-one fast path
+
+POLICIES = Path(__file__).resolve().parents[1] / "policies"
+
+
+@pytest.mark.parametrize("variant", VARIANTS[:3], ids=lambda v: "-".join(map(str, v.values())))
+def test_fast_path_logits_are_the_batched_logits_to_the_bit(variant):
+    policy = tiny_policy(3, **variant).eval()
+    fast = GreedyOne(policy)
+    inst = Scenario(arms=3, targets=9).generate(1, seed=3)[0]
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    with torch.inference_mode():
+        enc = policy.encode(torch.as_tensor(inst.targets, dtype=torch.float32)[None])
+    rng = np.random.default_rng(0)
+    while not sim.done[0]:  # random legal play visits many arms, waits and claimed targets
+        obs = sim.observations()[0, int(sim.actor[0])].astype(np.float32)
+        mask = sim.action_mask()[0]
+        with torch.inference_mode():
+            want = policy.actor_logits(
+                enc, torch.from_numpy(obs)[None], torch.from_numpy(mask)[None]
+            )
+        got = np.where(mask, fast.logits(obs, mask), -np.inf)
+        np.testing.assert_array_equal(got, want[0].numpy())
+        sim.step(np.array([rng.choice(np.flatnonzero(mask))]))
+
+
+@pytest.mark.parametrize("name", ["cube20_2arm_multi", "cube10_3arm_multi", "cube10_2arm_single"])
+def test_one_instance_planning_gives_the_batched_plans(name):
+    # Per-arm decoders, a shared decoder, the single formulation. The fast path decodes on the
+    # numpy simulator, the batched one on torch's, whose sqrt can differ in the last bit: the
+    # routes are the same, the start times equal to 1e-12.
+    path = POLICIES / f"{name}.pt"
+    policy = load_policy(path)
+    insts = Scenario(arms=policy.cfg.n_arms, targets=12).generate(4, seed=11)
+    with torch.inference_mode():
+        batched = solve_batched(policy, insts)
+    solver = get_solver(f"policy:{path}")
+    for inst, want in zip(insts, batched, strict=True):
+        got = solver.solve([inst])[0]
+        assert [[p.target for p in r] for r in got.routes] == [
+            [p.target for p in r] for r in want.routes
+        ]
+        starts = [p.start for r in got.routes for p in r], [p.start for r in want.routes for p in r]
+        np.testing.assert_allclose(*starts, rtol=1e-12, atol=1e-12)
+        assert got.makespan == pytest.approx(want.makespan, rel=1e-12)
+        assert validate(inst, got) == [] and got.solve_time_s > 0
+    assert [p.routes for p in solve(policy, insts[:1])] == [batched[0].routes]

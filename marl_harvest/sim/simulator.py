@@ -96,6 +96,7 @@ class HarvestSim:
         self._arm_ids = ops.arange(self.m)[None, :]
         self._eye = ops.asarray(np.eye(self.m))
         self._inf = ops.full((self.B, 1), float("inf"), ops.float)
+        self._ninf = -self._inf
         self._nan = ops.full((1, 1, 1), float("nan"), ops.float)
         self.reset()
 
@@ -200,6 +201,7 @@ class HarvestSim:
         new.B = int(len(rows))
         new._ar = self.ops.arange(new.B)
         new._inf = self.ops.full((new.B, 1), float("inf"), self.ops.float)
+        new._ninf = -new._inf
         new._masks = new._zones = new._obs_buf = None
         return new
 
@@ -250,7 +252,7 @@ class HarvestSim:
             idle = ~(busy | self.waiting | self.done[:, None])
             # The height window open to each arm (shut for arms that cannot act), compared in
             # the validator's form (z - hi > margin), so the two agree to the last bit.
-            hi_below = w(idle, cat([-pad, hi[:, :-1]], 1), pad)[:, :, None]  # (B, m, 1)
+            hi_below = w(idle, cat([self._ninf, hi[:, :-1]], 1), pad)[:, :, None]  # (B, m, 1)
             lo_above = cat([lo[:, 1:], pad], 1)[:, :, None]
             # Claimed targets' heights become NaN, which compares False: one op less per decision.
             tz = w(self.claimed[:, None, :], self._nan, self._tz)
@@ -343,8 +345,7 @@ class HarvestSim:
             picked = move if failed is None else move & ~failed
             claim = picked
         waiting = (self.waiting & ~instant[:, None]) | (sel & (active & ~move)[:, None])
-        j = xp.where(claim, action, 0)
-        self.claimed[ar, j] = self.claimed[ar, j] | claim
+        self.claimed = self.claimed | ((self._target_ids[0] == action[:, None]) & claim[:, None])
         self.log_arm[:, self.t] = w(active, k, -1)
         logged = action if failed is None else w(failed & move, action + n + 1, action)
         self.log_action[:, self.t] = w(active, logged, -1)
