@@ -121,15 +121,15 @@ def plan_table(repeats: int = 10) -> str:
     for n in (20, 50):
         insts = Scenario(name=f"bench{n}", arms=2, targets=n).generate(repeats + 1, 0)
 
-        def old(i, insts=insts):
+        def batched(i, insts=insts):
             with torch.inference_mode():
                 return solve_batched(policy, [insts[i]])[0]
 
-        def new(i, insts=insts):
+        def fast(i, insts=insts):
             return solver.solve([insts[i]], 0)[0]
 
         times = {}
-        for name, f in (("old", old), ("new", new)):
+        for name, f in (("old", batched), ("new", fast)):
             f(repeats)  # warm-up on an instance outside the timed ones
             ts = []
             for i in range(repeats):
@@ -137,8 +137,8 @@ def plan_table(repeats: int = 10) -> str:
                 f(i)
                 ts.append(time.perf_counter() - t0)
             times[name] = statistics.median(ts) * 1e3
-        old, new = times["old"], times["new"]
-        lines.append(f"| {n} | {old:.1f} | {new:.1f} | {old / new:.1f}x |")
+        t_old, t_new = times["old"], times["new"]
+        lines.append(f"| {n} | {t_old:.1f} | {t_new:.1f} | {t_old / t_new:.1f}x |")
     return "\n".join(lines)
 
 

@@ -197,13 +197,13 @@ class GreedyOne:
         na = nt + ARM_FEATURES * m
         k = int(obs[na : na + m].argmax())
         enc = self.encode(obs[:nt].reshape(n, TARGET_FEATURES)[:, :3])
-        decoders = self.policy.decoders
-        if len(decoders) > 1 and m != len(decoders):
+        per_arm = len(self._weights)
+        if per_arm > 1 and m != per_arm:
             raise ValueError(
-                f"this policy has {len(decoders)} per-arm decoders; the observation is "
+                f"this policy has {per_arm} per-arm decoders; the observation is "
                 f"of {m} arms (train with share_decoders to serve any arm count)"
             )
-        j = k if len(decoders) > 1 else 0
+        j = k if per_arm > 1 else 0
         w1, b1, w2, b2, wd, bd, wait, arm_id, scale, clip = self._weights[j]
         targets = obs[:nt].reshape(1, n, TARGET_FEATURES)
         # The arm context (model._arm_context): own features and both neighbours', with
