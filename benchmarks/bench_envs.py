@@ -12,7 +12,7 @@ act chooses, the others send WAIT). The envs run in turns, ``--rounds`` times
 
 Table 2: planning one instance greedily with ``policy:policies/cube20_2arm_multi.pt``
 through the public solver API (new: the batch-of-one fast path) and through the batched
-``rollout`` (old), median of 10 instances after a warm-up, one thread.
+``rollout`` (old), median of 10 instances after a warm-up, one thread, the two in turns.
 """
 
 from __future__ import annotations
@@ -128,16 +128,15 @@ def plan_table(repeats: int = 10) -> str:
         def fast(i, insts=insts):
             return solver.solve([insts[i]], 0)[0]
 
-        times = {}
-        for name, f in (("old", batched), ("new", fast)):
-            f(repeats)  # warm-up on an instance outside the timed ones
-            ts = []
-            for i in range(repeats):
+        times: dict[str, list[float]] = {"old": [], "new": []}
+        batched(repeats)  # warm-up on an instance outside the timed ones
+        fast(repeats)
+        for i in range(repeats):  # in turns, so a load change hits both alike
+            for name, f in (("old", batched), ("new", fast)):
                 t0 = time.perf_counter()
                 f(i)
-                ts.append(time.perf_counter() - t0)
-            times[name] = statistics.median(ts) * 1e3
-        t_old, t_new = times["old"], times["new"]
+                times[name].append(time.perf_counter() - t0)
+        t_old, t_new = (statistics.median(times[k]) * 1e3 for k in ("old", "new"))
         lines.append(f"| {n} | {t_old:.1f} | {t_new:.1f} | {t_old / t_new:.1f}x |")
     return "\n".join(lines)
 
