@@ -82,7 +82,7 @@ def main(policy_file: str | None = None, scenario: str | None = None, episodes: 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--policy", default=None, help="a policy file (default: policies/*.pt)")
-    p.add_argument("--scenario", default=None, help="a scenario TOML (default: SPEC's)")
+    p.add_argument("--scenario", default=None, help="a scenario TOML (default: the unit cube)")
     p.add_argument("--episodes", type=int, default=5)
     a = p.parse_args()
     main(a.policy, a.scenario, a.episodes)

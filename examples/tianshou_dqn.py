@@ -96,7 +96,7 @@ def main(
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--epoch-steps", type=int, default=2000)
-    p.add_argument("--scenario", default=None, help="a scenario TOML (default: SPEC's)")
+    p.add_argument("--scenario", default=None, help="a scenario TOML (default: the unit cube)")
     a = p.parse_args()
     torch.set_num_threads(1)
     main(a.epoch_steps, scenario=a.scenario)

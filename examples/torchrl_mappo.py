@@ -133,7 +133,7 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--frames-per-batch", type=int, default=1000)
-    p.add_argument("--scenario", default=None, help="a scenario TOML (default: SPEC's)")
+    p.add_argument("--scenario", default=None, help="a scenario TOML (default: the unit cube)")
     a = p.parse_args()
     torch.set_num_threads(1)
     main(a.iterations, a.frames_per_batch, a.scenario)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from marl_harvest.problem import Instance, default_homes
 
-#: Copied from ../shared/vectors (SPEC section 6) so a clean clone can run the tests.
+#: Reference instances with their proven optima (a clean clone runs the tests with them).
 VECTORS = Path(__file__).resolve().parent / "vectors"
 SCENARIOS_DIR = Path(__file__).resolve().parents[1] / "scenarios"
 VECTOR_SETS = ["n6_m2", "n8_m2", "n6_m3", "n7_m1"]

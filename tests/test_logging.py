@@ -509,7 +509,7 @@ def cube_physics_log(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def collision_log(tmp_path_factory):
-    """A tree episode where nearest neighbour collides in PyBullet (the analytic rule with SPEC's
+    """A tree episode where nearest neighbour collides in PyBullet (the analytic rule with a
     margin 0 lets the 4 cm links touch) but that still finishes: seed 8 did when written."""
     from marl_harvest.backends.control import play_in_physics
     from marl_harvest.physics.world import PhysicsConfig

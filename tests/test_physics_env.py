@@ -120,7 +120,7 @@ def test_single_policy_env_runs_on_pybullet():
 
 def test_a_safety_margin_that_would_deadlock_is_relaxed_for_that_decision():
     # The only apple lies 5 cm from both arms' heights: under the 6 cm safety margin nobody
-    # could ever take it; SPEC's margin 0 lets arm 0 take it.
+    # could ever take it; the instance's margin 0 lets arm 0 take it.
     from marl_harvest.problem import Instance
 
     homes = np.array([[0.5, 0.0, 0.5], [0.5, 0.0, 0.6]])

@@ -1,4 +1,4 @@
-"""The problem model: files, errors, and the independent validator (SPEC section 5)."""
+"""The problem model: files, errors, and the independent validator (docs/rules.md §6)."""
 
 from __future__ import annotations
 

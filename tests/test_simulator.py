@@ -209,7 +209,7 @@ def test_random_legal_play_gives_valid_plans_on_both_backends_and_alone(batch, s
     actions, ret = drive(sim, np.random.default_rng(seed))
     plans = sim.plans()
     for b, (inst, plan) in enumerate(zip(batch, plans, strict=True)):
-        assert not (bool(sim.truncated[b]) and inst.margin == 0)  # SPEC: margin 0 never deadlocks
+        assert not (bool(sim.truncated[b]) and inst.margin == 0)  # margin 0 never deadlocks
         if bool(sim.truncated[b]):  # margin > 0 deadlock: incomplete, but never a collision
             assert all(v.rule == "missing" for v in validate_plan(inst, plan))
             continue
