@@ -785,3 +785,22 @@ def test_a_log_carries_its_provenance_and_its_plan(tmp_path):
     assert [[p["target"] for p in r] for r in doc["plans"][0]["routes"]] == [
         [p.target for p in r] for r in plan.routes
     ]
+
+
+def test_a_pybullet_log_carries_the_robot_it_ran(collision_log):
+    import xml.etree.ElementTree as ET
+
+    from marl_harvest.physics.robot import JOINTS
+
+    path, _, _ = collision_log
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        attachments = {a.name: a for a in reader.iter_attachments()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    robot = ET.fromstring(attachments["robot.urdf"].data)
+    assert robot.tag == "robot" and attachments["robot.urdf"].media_type == "application/xml"
+    joints = {j.get("name") for j in robot.iter("joint")}
+    assert set(JOINTS) <= joints, (JOINTS, joints)
+    assert meta["marl-harvest"]["backend"] == "pybullet"
+    assert meta["marl-harvest"]["motion"].startswith("measured")
+    assert json.loads(meta["marl-harvest"]["time_step"]) > 0

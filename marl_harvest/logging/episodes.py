@@ -28,6 +28,7 @@ from marl_harvest.backends import check_backend
 from marl_harvest.logging.layout import layout_beside, write_layout
 from marl_harvest.logging.motion import MeasuredMove
 from marl_harvest.logging.recorder import CHUNK_SIZE, Recorder, event_token
+from marl_harvest.physics.robot import scara_urdf
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim, follow_plans
@@ -201,6 +202,8 @@ def record_physics_episode(
         links=(world.l1, world.l2),
         extra=extra,
     ) as rec:
+        urdf = scara_urdf(world.robot.with_links(world.l1, world.l2))
+        rec.attach("robot.urdf", "application/xml", urdf.encode())  # the arm PyBullet ran
         for arm, action, t, measured in decisions:
             rec.decide(arm, action, t, measured)
         return rec.finish(float(episode.sim.makespan[0]), truncated=bool(episode.truncated))

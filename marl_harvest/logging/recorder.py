@@ -319,6 +319,15 @@ class Recorder:
         self._send_status(a, t)
         self._advance(t)  # a zero-duration action ends at once
 
+    def attach(self, name: str, media_type: str, data: bytes, time: float = 0.0) -> None:
+        """Store a file in the log (an MCAP attachment), e.g. the URDF the physics ran."""
+        if self.closed:
+            raise HarvestError(f"{self.path}: the recording is already closed")
+        ns = _ns(time)
+        self._writer.attach(
+            log_time=ns, create_time=ns, name=name, media_type=media_type, data=data
+        )
+
     def finish(self, makespan: float | None = None, truncated: bool = False) -> Path:
         """Write the rest of the episode (until the last action ends), the summary, and close."""
         if self.closed or self.finished:
@@ -340,15 +349,9 @@ class Recorder:
         self.makespan = end
         self._send_episode(end, "complete", makespan=end, truncated=bool(truncated))
         if self._plan is not None:
-            doc = {
-                "format": PLANS_FORMAT,
-                "method": self.meta["method"],
-                "plans": [self._plan.to_json()],
-            }
-            self._writer.attach(
-                log_time=_ns(end), create_time=_ns(end), name="plan.json",
-                media_type="application/json", data=json.dumps(doc).encode(),
-            )  # fmt: skip
+            doc = {"format": PLANS_FORMAT, "method": self.meta["method"]}
+            doc["plans"] = [self._plan.to_json()]
+            self.attach("plan.json", "application/json", json.dumps(doc).encode(), end)
         self.finished = True
         self.close()
         return self.path
