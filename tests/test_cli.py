@@ -94,6 +94,21 @@ def test_run_is_the_main_job(tmp_path, capsys):
     assert len(plans) == 1 and sum(len(r) for r in plans[0].routes) == 30
 
 
+def test_run_picks_the_shipped_policy_of_its_scenario(tmp_path, capsys):
+    argv = ["run", "--samples", "1", "--time-limit", "0.1", "--out-dir", str(tmp_path)]
+    argv += ["--backend", "analytic", "--log", str(tmp_path / "r.mcap")]
+    assert main([*argv, "--scenario", str(SCENARIOS_DIR / "cube10_3arm.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "cube10_3arm_multi.pt" in out and "3 arms" in out
+    assert (tmp_path / "r.layout.json").is_file()
+    one = tmp_path / "one.toml"  # a scenario no policy is shipped for
+    text = (SCENARIOS_DIR / "cube10_3arm.toml").read_text()
+    one.write_text(text.replace('name = "cube10_3arm"', 'name = "mine"'))
+    assert main([*argv, "--scenario", str(one)]) == 0
+    out = capsys.readouterr().out
+    assert "no policy is shipped for mine" in out and "nearest_neighbour+ls" in out
+
+
 def test_bench_prints_figures(capsys):
     assert main(["bench", "--batch", "16", "--targets", "5", "--episodes", "2"]) == 0
     out = capsys.readouterr().out
