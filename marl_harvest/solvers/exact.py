@@ -5,66 +5,94 @@ The search runs over the SPEC section 4 decision process itself, through
 starts one of its legal targets, or WAITs where WAIT is legal. No rule is re-implemented
 here; the simulator's ``action_mask`` and ``step`` define the tree, so the optimum found is
 the optimum over every plan the decision process can produce (what the reference vectors
-call ``optimum``).
+call ``optimum``). Expansion is batched: a node's children are one ``take`` of its row, one
+``step`` and one ``action_mask``, and are bounded all at once.
 
-Expansion is batched: a node is one row of a batch; expanding it copies that row once per
-legal action with one ``take``, advances all children with one ``step`` and one
-``action_mask``, and bounds them all at once. On the 2-core development machine this was
-about twice as fast per node as ``restore`` + ``step`` per child on a batch of one (m = 2).
+Incumbent: the best of the nearest-neighbour plan, its local-search improvement (a short,
+size-dependent budget; the local search runs its routes through the simulator too) and an
+optional plan passed in (e.g. a learned planner's), so that the first dive already prunes.
+Children are searched in order of their bound, then their makespan so far. A node is pruned
+when its bound is not below the incumbent (less ``PRUNE_RTOL``).
 
-Lower bound (:class:`StateBound`): the larger of the makespan so far and the optimum of the
-*relaxed* remaining problem, in which the collision rule is dropped: arm k's next action
-starts at ``avail_k = max(clock_k, now)`` from ``pos_k`` (its point once its current action
-ends) and the unclaimed targets F are split among the arms, each arm visiting its share in
-the best order, ``relaxed = min over partitions (S_k) of F of max_k (avail_k + C[pos_k, S_k])``
-with ``C[p, S]`` the least time to pick all of S starting at p (Held-Karp over open paths,
-precomputed once per instance for every start point, i.e. every target and every home).
-Admissible: any completion of the state under the collision rule is a completion of the
-relaxation (its arms start no earlier than ``avail_k``, from the same points, with the same
-action times; waiting only adds time), so its makespan is at least the relaxed optimum, and
-actions already started are never undone and the makespan is a max. An arm given nothing
-contributes ``avail_k``, which is not above the makespan so far (``now`` is always the end of
-some action, or 0; a busy arm's clock is its current action's end). At the root it equals
-the vectors' ``relaxed_bound``. Cost per bound: O(2^n) per row for m <= 2, O(3^n) for
-m >= 3, so beyond ``max_dp_n`` targets (or 3^n pairs) a cheaper bound is used: the max of,
-for each unclaimed target j, ``min_k(avail_k + d(pos_k, j) / v) + g`` (triangle inequality)
-and the total remaining work ``W = sum_j (g + cheapest edge into j / v)`` spread over the
-arms by water filling (``sum_k max(0, M - avail_k) >= W``, least M is
-``min_s (sum of the s smallest avail + W) / s``). Both are bounds of the relaxation too.
+Lower bound (:class:`StateBound`): the larger of the makespan so far and the optimum of a
+relaxed remaining problem. Arm k's next action starts at ``avail_k = max(clock_k, now)`` from
+``pos_k`` (its point once its current action ends); the unclaimed targets F are split into
+shares ``S_k``, each arm visiting its share in the best order, and the relaxed value is
+``min over admissible partitions of max_k (avail_k + C[pos_k, S_k])``, with ``C[p, S]`` the
+least time to pick all of S starting at p (open-path Held-Karp, one table per instance for
+every start point, built by a compiled kernel in increasing mask order).
 
-Children are searched in order of their bound (then their makespan so far), so the first
-dive is a good greedy plan; the nearest-neighbour plan is the initial incumbent. A node is
-pruned when its bound is not below the incumbent (less ``PRUNE_RTOL``).
+Which partitions are admissible comes from the rail: zones are disjoint and ordered by arm at
+every moment (SPEC section 4), so while arm k picks target j, arm k+1's zone lies more than
+``margin`` above ``z_j`` and arm k-1's more than ``margin`` below. That zone contains one of
+the arm's route points from now on (``pos`` or a target of its share: every zone is a point
+or an action between two of them, and a current action's start lies below/above its end or
+the end counts). So a partition is kept only if, for every pair of neighbours k, k+1,
+``max(z(pos_{k+1}), max z(S_{k+1})) - max z(S_k) > margin`` and
+``min z(S_{k+1}) - min(z(pos_k), min z(S_k)) > margin`` (an empty share drops its own
+condition), e.g. the highest free target goes to the top arm unless that arm stands above it.
+Admissible: every completion of the state under the collision rule assigns each free target
+to the arm that picks it; that partition passes these tests (the comparisons are the
+simulator's own ``z - hi > margin`` form, monotone under rounding), its arms start no earlier
+than ``avail_k``, from the same points, with the same action times, so each arm's last end is
+at least ``avail_k + C[pos_k, S_k]``; waiting only adds time, actions already started are
+never undone, and the makespan is a max. An arm given nothing contributes ``avail_k``, which
+is not above the makespan so far. With the geometric test off it is the collision-free
+relaxation of :mod:`~marl_harvest.solvers.relaxed_bound`. The kernel enumerates partitions arm
+by arm (m^|F| at most) and cuts a branch once its partial max reaches the best value so far
+or the makespan so far. Beyond ``bound_max_n`` targets (the table is ``(n + m) 2^n`` floats) a
+cheaper bound is used: the max of, for each unclaimed target j,
+``min_k(avail_k + d(pos_k, j) / v) + g`` (triangle inequality) and the total remaining work
+``W = sum_j (g + cheapest edge into j / v)`` spread over the arms by water filling
+(``sum_k max(0, M - avail_k) >= W``, least M is ``min_s (sum of the s smallest avail + W) / s``).
+Both bound the relaxation too.
 
 Duplicate states: two nodes whose simulator states are identical (claimed set, arm points,
 zones and clocks, waiting flags, time, actor, makespan so far) have identical subtrees,
-because the rules' future depends on nothing else (the decision log only records the past),
-so a state already expanded is skipped: everything below it was searched against an
-incumbent at least as large as the current one. No dominance between *different* states is
-used: an arm being earlier is not provably better, since WAIT only sleeps until the next
-action end and cannot reproduce an arbitrary later start. (It saves 5-15 % of the nodes.)
+because the rules' future depends on nothing else, so a state already expanded is skipped.
+No dominance between *different* states is used: an arm being earlier is not provably
+better, since WAIT only sleeps until the next action end and cannot reproduce an arbitrary
+later start.
 
-Measured on the 2-core development machine, mean (max) seconds per instance: n = 6, 8, 10,
-12 with m = 2: 0.015 (0.04), 0.03 (0.12), 0.12 (0.7), 0.55 (1.6); n = 7, m = 1: 0.004;
-n = 6, m = 3: 0.08 (0.21); n = 8, m = 3: 0.3 (0.8).
+Limits: ``time_limit`` (seconds per instance, counting incumbent, tables and search) and
+``node_limit`` stop the search; the best plan found is returned and marked not proven
+(:attr:`ExactResult.optimal`, ``ExactSolver.last_proven`` and ``proven_optimal`` in the plan
+file). The kernels use numba when it is installed (compiled once, cached on disk) and run as
+plain Python otherwise, which gives the same results far more slowly.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.problem import HarvestError, Instance, Plan, validate
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver
+
+try:  # the kernels below are plain Python too; numba only makes them fast
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        return (lambda f: f) if not args or not callable(args[0]) else args[0]
+
 
 #: Nodes whose bound is within this (relative) of the incumbent are pruned: improvements
 #: smaller than this are not searched for (the vectors ask for 1e-9).
 PRUNE_RTOL = 1e-11
+#: Masks per call of the table kernel, so that a time limit is checked while it builds.
+TABLE_CHUNK = 1 << 16
+#: First threshold of the iterative deepening, relative to the root bound (doubles each pass).
+THRESHOLD_STEP = 1e-3
+#: Bounds remembered per instance (by state); the memo is emptied when it grows past this.
+CACHE_SIZE = 1 << 20
+DEBUG = False
 
 
 def _cut(best: float) -> float:
@@ -81,20 +109,213 @@ class SearchLimitExceeded(HarvestError):
 
 
 @dataclass
+class ExactPlan(Plan):
+    """A plan of the exact search; its file entry says whether it is proven optimal (SPEC
+    section 5: readers ignore unknown keys)."""
+
+    proven_optimal: bool = True
+
+    def to_json(self) -> dict:
+        return {**super().to_json(), "proven_optimal": self.proven_optimal}
+
+
+@dataclass
 class ExactResult:
     """One instance's search outcome: the plan and whether it is proven optimal."""
 
-    plan: Plan | None  # None only when no complete plan exists (margin > 0 deadlocks)
+    plan: ExactPlan | None  # None only when no complete plan exists (margin > 0 deadlocks)
     makespan: float  # inf when plan is None
     optimal: bool  # False when a limit stopped the search
     nodes: int  # nodes expanded
     time_s: float
     root_bound: float
     limit_hit: str | None = None  # "node_limit" or "time_limit"
+    incumbent: float = math.inf  # the makespan the search started from
+
+    @property
+    def proven(self) -> bool:
+        return self.optimal
 
 
 class _Limit(Exception):
     pass
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+@njit(cache=True)
+def _table_chunk(tau_t: np.ndarray, cost: np.ndarray, lo: int, hi: int) -> None:  # pragma: no cover
+    """Fill ``cost[S, p]`` for masks lo <= S < hi (all smaller masks done): the least time to
+    pick all of S from point p, ``min over i in S of tau[p, i] + cost[S - i, i]``.
+
+    ``tau_t[i, p]`` is the action time from point p (targets first, then homes) to target i.
+    Entries with p a target in S are never read (they are not minimal paths).
+    """
+    n, n_points = tau_t.shape
+    row = np.empty(n_points)
+    for s in range(lo, hi):
+        for p in range(n_points):
+            row[p] = np.inf if s else 0.0
+        for i in range(n):
+            if (s >> i) & 1:
+                rest = cost[s ^ (1 << i), i]
+                for p in range(n_points):
+                    v = tau_t[i, p] + rest
+                    if v < row[p]:
+                        row[p] = v
+        for p in range(n_points):
+            cost[s, p] = row[p]
+
+
+@njit(cache=True)
+def _height_range(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+    """(lowest, highest) target height of every mask; (inf, -inf) for the empty one."""
+    n = z.shape[0]
+    size = 1 << n
+    lo = np.empty(size)
+    hi = np.empty(size)
+    lo[0], hi[0] = np.inf, -np.inf
+    for s in range(1, size):
+        b = 0
+        while not (s >> b) & 1:
+            b += 1
+        r = s ^ (1 << b)
+        lo[s] = min(lo[r], z[b])
+        hi[s] = max(hi[r], z[b])
+    return lo, hi
+
+
+@njit(cache=True)
+def _neighbours_ok(
+    lower: int,
+    upper: int,
+    z_lower: float,
+    z_upper: float,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    margin: float,
+) -> bool:  # pragma: no cover
+    """Shares ``lower`` (arm k, standing at z_lower) and ``upper`` (arm k+1, at z_upper) leave
+    each target a route point of the other arm on its proper side (module doc)."""
+    if upper != 0 and not lo[upper] - min(z_lower, lo[lower]) > margin:
+        return False
+    if lower != 0 and not max(z_upper, hi[upper]) - hi[lower] > margin:
+        return False
+    return True
+
+
+@njit(cache=True)
+def _partition_bounds(
+    cost: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    z: np.ndarray,
+    order: np.ndarray,
+    free: np.ndarray,
+    point: np.ndarray,
+    avail: np.ndarray,
+    zp: np.ndarray,
+    margin: np.ndarray,
+    floor: np.ndarray,
+    ceiling: np.ndarray,
+    geometric: bool,
+) -> np.ndarray:  # pragma: no cover
+    """(B,) ``min(ceiling, min over admissible partitions of free of max_k avail + cost)``.
+
+    Depth first over the free targets from the highest down (``order``), each given to one
+    arm in turn. ``cost`` grows with the share (an open path through more targets is no
+    shorter: triangle inequality, g >= 0), so a branch stops once its partial max reaches the
+    best value so far, which starts at ``ceiling`` (a value that is not needed below it). The
+    rail's test is decided at each leaf; one half of it already when an arm gets its first
+    (highest) target: the arm above must then stand, or have gone, more than margin higher,
+    and targets given to it later are lower. A row stops once its value is at most
+    ``floor`` (the makespan so far). The result is never above the true minimum, so it is an
+    admissible bound even where it is the ceiling.
+    """
+    n_rows, m = point.shape
+    n = order.shape[0]
+    out = np.empty(n_rows)
+    elems = np.empty(n, np.int64)
+    share = np.empty(m, np.int64)
+    top = np.empty(m)
+    choice = np.empty(n + 1, np.int64)
+    old_top = np.empty(n + 1)
+    part = np.empty(n + 1)
+    for b in range(n_rows):
+        r = 0
+        for i in range(n):
+            if (free[b] >> order[i]) & 1:
+                elems[r] = order[i]
+                r += 1
+        best = ceiling[b]
+        part[0] = -np.inf
+        for k in range(m):
+            share[k] = 0
+            top[k] = -np.inf
+            part[0] = max(part[0], avail[b, k])
+        t = 0
+        choice[0] = -1
+        while t >= 0:
+            if t == r:  # every target placed: a partition
+                if part[r] < best:
+                    ok = True
+                    if geometric:
+                        for k in range(m - 1):
+                            if not _neighbours_ok(
+                                share[k], share[k + 1], zp[b, k], zp[b, k + 1], lo, hi, margin[b]
+                            ):
+                                ok = False
+                                break
+                    if ok:
+                        best = part[r]
+                        if best <= floor[b]:
+                            break
+                t -= 1
+                continue
+            e = elems[t]
+            k = choice[t]
+            if k >= 0:  # undo the previous placement of e
+                share[k] ^= 1 << e
+                top[k] = old_top[t]
+            k += 1
+            v = np.inf
+            while k < m:
+                v = max(part[t], avail[b, k] + cost[share[k] | (1 << e), point[b, k]])
+                if v < best:
+                    if not geometric or share[k] != 0 or k == m - 1:
+                        break
+                    if max(zp[b, k + 1], top[k + 1]) - z[e] > margin[b]:
+                        break
+                k += 1
+            if k == m:
+                choice[t] = -1
+                t -= 1
+                continue
+            choice[t] = k
+            old_top[t] = top[k]
+            if share[k] == 0:
+                top[k] = z[e]
+            share[k] |= 1 << e
+            part[t + 1] = v
+            t += 1
+            choice[t] = -1
+        out[b] = best
+    return out
+
+
+def _build_table(inst: Instance, deadline: float) -> np.ndarray:
+    """``C[S, p]`` for every mask S and point p (targets, then homes), by the kernel above."""
+    n = inst.n_targets
+    points = np.concatenate([inst.targets, inst.homes])
+    tau_t = np.linalg.norm(inst.targets[:, None] - points[None], axis=-1) / inst.velocity
+    tau_t = tau_t + inst.grasp_time
+    cost = np.empty((1 << n, len(points)))
+    for lo in range(0, 1 << n, TABLE_CHUNK):
+        if time.perf_counter() > deadline:
+            raise _Limit("time_limit")
+        _table_chunk(tau_t, cost, lo, min(lo + TABLE_CHUNK, 1 << n))
+    return cost
 
 
 def _cheap_bound(sim: HarvestSim, inst: Instance, dtt: np.ndarray) -> np.ndarray:
@@ -115,94 +336,72 @@ def _cheap_bound(sim: HarvestSim, inst: Instance, dtt: np.ndarray) -> np.ndarray
     return np.maximum(lb_target, lb_work)
 
 
-def _held_karp_from_points(inst: Instance) -> np.ndarray:
-    """``C[p, S]``: least time for an arm at point p (targets, then homes) to pick all of S."""
-    n, v, g = inst.n_targets, inst.velocity, inst.grasp_time
-    tg = inst.targets
-    dtt = np.linalg.norm(tg[:, None] - tg[None], axis=-1) / v
-    size = 1 << n
-    # path[S, j]: shortest path through S that ends (by symmetry: starts) at j; inf if j not in S.
-    path = np.full((size, n), np.inf)
-    idx = np.arange(n)
-    path[1 << idx, idx] = 0.0
-    masks = np.arange(size)
-    pop = np.zeros(size, dtype=np.int64)
-    for b in range(n):
-        pop += (masks >> b) & 1
-    for c in range(2, n + 1):
-        layer = masks[pop == c]
-        for j in range(n):
-            sel = layer[(layer >> j) & 1 == 1]
-            path[sel, j] = (path[sel ^ (1 << j)] + dtt[:, j]).min(1)
-    points = np.concatenate([tg, inst.homes])
-    dpt = np.linalg.norm(points[:, None] - tg[None], axis=-1) / v  # (P, n)
-    cost = np.empty((len(points), size))
-    for p in range(len(points)):
-        cost[p] = (path + dpt[p]).min(1)
-    cost[:, 0] = 0.0
-    return cost + pop[None] * g
-
-
-def _submask_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """All 3^n pairs (S, T), T a submask of S, grouped by S: (T, group starts)."""
-    s = np.zeros(1, dtype=np.int64)
-    t = np.zeros(1, dtype=np.int64)
-    for b in range(n):
-        bit = 1 << b
-        s = np.concatenate([s, s | bit, s | bit])
-        t = np.concatenate([t, t, t | bit])
-    order = np.argsort(s, kind="stable")
-    s, t = s[order], t[order]
-    return s, t, np.searchsorted(s, np.arange(1 << n))
-
-
 class StateBound:
     """Admissible lower bound on the final makespan of every row of a simulator (module doc).
 
-    Built once per instance; calling it on a numpy-backend ``HarvestSim`` holding copies of that
-    instance gives a (B,) array.
+    Built once per instance (``deadline``: a ``perf_counter`` time after which building stops
+    with ``_Limit``); calling it on a numpy-backend ``HarvestSim`` holding copies of that
+    instance gives a (B,) array. ``geometric=False`` drops the rail's partition test (then the
+    root value is the collision-free relaxation).
     """
 
-    def __init__(self, inst: Instance, max_dp_n: int = 16, max_pairs: int = 200_000) -> None:
+    def __init__(
+        self,
+        inst: Instance,
+        max_dp_n: int = 20,
+        geometric: bool = True,
+        deadline: float = math.inf,
+    ) -> None:
         self.inst = inst
-        n, m = inst.n_targets, inst.n_arms
+        self.geometric = geometric
+        n = inst.n_targets
         tg = inst.targets
         dtt = np.linalg.norm(tg[:, None] - tg[None], axis=-1) / inst.velocity
         np.fill_diagonal(dtt, np.inf)
         self._dtt = dtt
-        self.exact_relaxation = n <= max_dp_n and (m <= 2 or 3**n <= max_pairs)
+        self.exact_relaxation = n <= max_dp_n
         if self.exact_relaxation:
-            self._cost = _held_karp_from_points(inst)
-            self._masks = np.arange(1 << n)
-            self._bits = 1 << np.arange(n)
-            if m >= 3:
-                self._pairs = _submask_pairs(n)
+            self._cost = _build_table(inst, deadline)
+            self._z = np.ascontiguousarray(tg[:, 2], dtype=np.float64)
+            self._lo, self._hi = _height_range(self._z)
+            self._order = np.argsort(-self._z, kind="stable").astype(np.int64)
+            self._bits = 1 << np.arange(n, dtype=np.int64)
 
-    def __call__(self, sim: HarvestSim) -> np.ndarray:
+    def __call__(
+        self,
+        sim: HarvestSim,
+        ceiling: np.ndarray | float = math.inf,
+        rows: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Bounds of the given ``rows`` (default all); where a bound is at least ``ceiling`` the
+        result may be ``ceiling`` instead (still a lower bound, and all a search needs)."""
+        rows = np.arange(sim.B) if rows is None else np.asarray(rows)
+        makespan = sim.makespan[rows]
         if not self.exact_relaxation:
-            lb = np.maximum(sim.makespan, _cheap_bound(sim, self.inst, self._dtt))
-            return np.where(sim.claimed.all(1), sim.makespan, lb)
+            part = sim.take(rows)
+            lb = np.maximum(makespan, _cheap_bound(part, self.inst, self._dtt))
+            return np.where(part.claimed.all(1), makespan, lb)
         n, m = sim.n, sim.m
-        avail = np.maximum(sim.clock, sim.now[:, None])  # (B, m)
-        point = np.where(sim.current < n, sim.current, n + np.arange(m))  # (B, m)
-        free = (~sim.claimed) @ self._bits  # (B,) bitmask of the unclaimed targets
-        cost = self._cost
-        last = avail[:, -1:] + cost[point[:, -1]]  # (B, 2^n): arm m-1 alone picks S
-        if m == 1:
-            relaxed = last[np.arange(sim.B), free]
-        else:
-            for k in range(m - 2, 0, -1):  # arms k..m-1 share S, for every S
-                s, t, starts = self._pairs
-                mine = avail[:, k : k + 1] + cost[point[:, k]][:, t]
-                vals = np.maximum(mine, last[:, s ^ t])
-                last = np.minimum.reduceat(vals, starts, axis=1)
-            sub = self._masks[None]  # arm 0 takes sub, the others the rest of free
-            f = free[:, None]
-            ok = (sub & ~f) == 0
-            rest = np.take_along_axis(last, np.where(ok, f ^ sub, 0), 1)
-            vals = np.maximum(avail[:, :1] + cost[point[:, 0]], rest)
-            relaxed = np.where(ok, vals, np.inf).min(1)
-        return np.maximum(sim.makespan, relaxed)
+        avail = np.maximum(sim.clock[rows], sim.now[rows, None])  # (B, m)
+        current = sim.current[rows]
+        point = np.where(current < n, current, n + np.arange(m))  # (B, m)
+        free = (~sim.claimed[rows]).astype(np.int64) @ self._bits  # (B,) the unclaimed
+        relaxed = _partition_bounds(
+            self._cost,
+            self._lo,
+            self._hi,
+            self._z,
+            self._order,
+            free,
+            np.ascontiguousarray(point, dtype=np.int64),
+            np.ascontiguousarray(avail),
+            np.ascontiguousarray(sim.pos[rows, :, 2]),
+            np.ascontiguousarray(sim.margin[rows], dtype=np.float64),
+            np.ascontiguousarray(makespan),
+            np.ascontiguousarray(np.broadcast_to(ceiling, (len(rows),)), dtype=np.float64),
+            self.geometric,
+        )
+        return np.maximum(makespan, relaxed)
 
 
 def _state_keys(sim: HarvestSim) -> list[bytes]:
@@ -220,43 +419,88 @@ def _state_keys(sim: HarvestSim) -> list[bytes]:
     return [row.tobytes() for row in flat]
 
 
-class ExactSolver:
-    """Proven-optimal plans (under the collision rule) for small instances.
+_WARM = False
 
-    ``node_limit`` / ``time_limit`` (per instance) stop the search; then ``on_limit="raise"``
-    (default) raises :class:`SearchLimitExceeded` (carrying the best plan so far), while
-    ``on_limit="return"`` returns the best plan found and marks it ``optimal=False`` in
-    ``self.results``. ``self.results`` holds one :class:`ExactResult` per solved instance.
-    ``dedup`` skips repeated states; ``bound_max_n`` is the largest n for the Held-Karp bound
-    (beyond it, the cheaper bound of the module doc). Both only change the speed.
+
+def _warm_up() -> None:
+    """Compile (or load from numba's cache) every kernel once, on a tiny instance, so that
+    no instance's time limit pays for it."""
+    global _WARM
+    if not _WARM:
+        from marl_harvest.problem import default_homes
+
+        inst = Instance(default_homes(2), np.array([[0.2, 0.3, 0.1], [0.4, 0.1, 0.9]]))
+        StateBound(inst)(HarvestSim.from_instances([inst], backend="numpy"))
+        _WARM = True
+
+
+def _complete(inst: Instance, plan: Plan) -> bool:
+    return len(plan.routes) == inst.n_arms and sum(len(r) for r in plan.routes) == inst.n_targets
+
+
+class ExactSolver:
+    """Proven-optimal plans (under the collision rule), for instances up to about 20 targets.
+
+    ``time_limit`` (seconds per instance, everything included) and ``node_limit`` stop the
+    search; then ``on_limit="return"`` (default) returns the best plan found, marked not
+    proven, while ``on_limit="raise"`` raises :class:`SearchLimitExceeded` (carrying it).
+    ``self.results`` holds one :class:`ExactResult` per solved instance and ``last_proven``
+    their flags. ``ls_time`` caps the local search that improves the first incumbent (None:
+    by size, at most a tenth of the time limit). ``dedup`` skips repeated states;
+    ``bound_max_n`` is the largest n for the Held-Karp bound (beyond it, the cheaper bound of
+    the module doc); ``geometric`` enables the rail's partition test. These only change the
+    speed. ``progress`` (None: when stderr is a terminal, or once an instance runs a minute)
+    prints a line with nodes, bound and incumbent to stderr every few seconds.
     """
 
     name = "exact"
 
     def __init__(
         self,
-        node_limit: int | None = None,
         time_limit: float | None = None,
-        on_limit: str = "raise",
+        node_limit: int | None = None,
+        on_limit: str = "return",
+        ls_time: float | None = None,
         dedup: bool = True,
-        bound_max_n: int = 16,
+        bound_max_n: int = 20,
+        geometric: bool = True,
+        progress: bool | None = None,
     ) -> None:
         if on_limit not in ("raise", "return"):
             raise ValueError(f"on_limit must be 'raise' or 'return', got {on_limit!r}")
+        if time_limit is not None and not time_limit >= 0:
+            raise HarvestError(f"exact: time limit must be >= 0 seconds, got {time_limit}")
         self.node_limit = node_limit
         self.time_limit = time_limit
         self.on_limit = on_limit
+        self.ls_time = ls_time
         self.dedup = dedup
         self.bound_max_n = bound_max_n
+        self.geometric = geometric
+        self.progress = progress
         self.results: list[ExactResult] = []
+        self.last_proven: list[bool] = []
 
-    def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
-        """One optimal plan per instance (``seed`` is unused: the search is deterministic)."""
-        self.results = []
+    def solve(
+        self,
+        instances: Sequence[Instance],
+        seed: int = 0,
+        initial_plans: Sequence[Plan | None] | None = None,
+    ) -> list[Plan]:
+        """One plan per instance, optimal unless a limit stopped its search (``seed`` is
+        unused: the search is deterministic). ``initial_plans`` (valid plans, or None) are
+        extra incumbents, e.g. a learned planner's."""
+        if initial_plans is not None and len(initial_plans) != len(instances):
+            raise HarvestError(
+                f"exact: {len(initial_plans)} initial plans for {len(instances)} instances"
+            )
+        self.results, self.last_proven = [], []
         plans = []
         for i, inst in enumerate(instances):
-            res = self.solve_one(inst, where=f"instance {i}")
+            start = None if initial_plans is None else initial_plans[i]
+            res = self.solve_one(inst, where=f"instance {i}", incumbent=start)
             self.results.append(res)
+            self.last_proven.append(res.optimal)
             if res.plan is None:
                 why = (
                     f"stopped at its {res.limit_hit}" if res.limit_hit else "every branch deadlocks"
@@ -265,29 +509,134 @@ class ExactSolver:
             plans.append(res.plan)
         return plans
 
-    def solve_one(self, inst: Instance, where: str = "instance") -> ExactResult:
+    def _ls_budget(self, n: int, left: float) -> float:
+        """Seconds of local search for the first incumbent: none where the search is quick."""
+        cap = self.ls_time if self.ls_time is not None else (0.0 if n < 14 else 0.02 * n)
+        return max(0.0, min(cap, 0.1 * left))
+
+    def solve_one(
+        self, inst: Instance, where: str = "instance", incumbent: Plan | None = None
+    ) -> ExactResult:
         """Search one instance; raise :class:`SearchLimitExceeded` per ``on_limit``."""
+        _warm_up()
         t0 = time.perf_counter()
-        bound = StateBound(inst, max_dp_n=self.bound_max_n)
+        deadline = math.inf if self.time_limit is None else t0 + self.time_limit
         n = inst.n_targets
-        best_ms = math.inf
-        best_plan: Plan | None = None
-        nn = NearestNeighbourSolver().solve([inst])[0]
-        if len(nn.routes) == inst.n_arms and sum(len(r) for r in nn.routes) == n:
-            best_ms, best_plan = nn.makespan, nn
+        best_ms, best_plan = math.inf, None
+        starts = [NearestNeighbourSolver().solve([inst])[0]]
+        if incumbent is not None:
+            bad = validate(inst, incumbent)
+            if bad:
+                raise HarvestError(f"{where}: the initial plan is invalid: {bad[0]}")
+            starts.append(incumbent)
+        starts = [p for p in starts if _complete(inst, p)]
+        budget = self._ls_budget(n, deadline - time.perf_counter())
+        if starts and budget > 0:
+            from marl_harvest.solvers.local_search import improve
+
+            first = min(starts, key=lambda p: p.makespan)
+            starts.append(improve(inst, first, budget, rng=np.random.default_rng(0)))
+        for p in starts:
+            if _complete(inst, p) and p.makespan < best_ms:
+                best_ms, best_plan = p.makespan, p
+        start_ms = best_ms
         root = HarvestSim.from_instances([inst], backend="numpy")
-        root_bound = float(bound(root)[0])
-        seen: set[bytes] = set()
         nodes = 0
-        deadline = None if self.time_limit is None else t0 + self.time_limit
+        limit_hit = None
+        root_bound = -math.inf
+        try:
+            bound = StateBound(
+                inst, max_dp_n=self.bound_max_n, geometric=self.geometric, deadline=deadline
+            )
+            root_bound = float(bound(root)[0])
+            if root_bound < _cut(best_ms):
+                found, nodes = self._search(root, bound, best_ms, deadline, t0)
+                if found is not None:
+                    best_ms, best_plan = found.makespan, found
+        except _Limit as e:
+            limit_hit = e.args[0]
+            found, nodes = e.args[1:3] if len(e.args) == 3 else (None, 0)
+            if found is not None and found.makespan < best_ms:
+                best_ms, best_plan = found.makespan, found
+        if root_bound == -math.inf:  # stopped while building the tables
+            dtt = np.where(np.eye(n, dtype=bool), np.inf, _dist(inst))
+            root_bound = float(np.maximum(0.0, _cheap_bound(root, inst, dtt))[0]) if n else 0.0
+        dt = time.perf_counter() - t0
+        plan = None
+        if best_plan is not None:
+            plan = ExactPlan(
+                routes=best_plan.routes,
+                makespan=best_plan.makespan,
+                solve_time_s=dt,
+                proven_optimal=limit_hit is None,
+            )
+        res = ExactResult(
+            plan=plan,
+            makespan=best_ms,
+            optimal=limit_hit is None,
+            nodes=nodes,
+            time_s=dt,
+            root_bound=root_bound,
+            limit_hit=limit_hit,
+            incumbent=start_ms,
+        )
+        if limit_hit is not None and self.on_limit == "raise":
+            lim = self.node_limit if limit_hit == "node_limit" else self.time_limit
+            raise SearchLimitExceeded(
+                f"{where}: exact search stopped at its {limit_hit} ({lim}) after {nodes} nodes "
+                f"and {dt:.3g} s without proving optimality; best makespan so far {best_ms:.9g}, "
+                f"root lower bound {root_bound:.9g}. Raise the limit, or pass "
+                f"on_limit='return' to get the best plan found.",
+                res,
+            )
+        return res
+
+    def _search(
+        self,
+        root: HarvestSim,
+        bound: StateBound,
+        best_ms: float,
+        deadline: float,
+        t0: float,
+    ) -> tuple[Plan | None, int]:
+        """Branch and bound below ``root``: (a plan better than ``best_ms`` or None, nodes
+        expanded). A limit raises ``_Limit(reason, plan, nodes)``.
+
+        Depth-first passes under a rising threshold (iterative deepening on the bound): a pass
+        prunes every node whose bound reaches ``min(threshold, incumbent)``. A pass that ends
+        with the incumbent at or below its threshold has searched every node whose bound is
+        below the incumbent: optimality is proven. Otherwise no plan is below the threshold,
+        which becomes a proven lower bound, and the next pass doubles the distance above it.
+        The first passes stay close to the root bound, where the optimum usually is, instead
+        of searching the subtrees of a poor incumbent depth first.
+        """
+        best_plan: Plan | None = None
+        nodes = 0
+        show = self.progress if self.progress is not None else sys.stderr.isatty()
+        every = 5.0 if show else 60.0
+        report_at = t0 + every
+        lower = float(bound(root)[0])
+        cache: dict[bytes, tuple[float, float]] = {}
+        seen: set[bytes] = set()
+        limit = math.inf
+        pruned = math.inf  # least bound cut by the threshold in this pass
 
         def expand(batch: HarvestSim, row: int, mask: np.ndarray) -> None:
-            nonlocal best_ms, best_plan, nodes
+            nonlocal best_ms, best_plan, nodes, report_at, pruned
             nodes += 1
             if self.node_limit is not None and nodes > self.node_limit:
-                raise _Limit("node_limit")
-            if deadline is not None and time.perf_counter() > deadline:
-                raise _Limit("time_limit")
+                raise _Limit("node_limit", best_plan, nodes - 1)
+            now = time.perf_counter()
+            if now > deadline:
+                raise _Limit("time_limit", best_plan, nodes - 1)
+            if now > report_at:
+                report_at = now + every
+                print(
+                    f"exact: {now - t0:.0f} s, {nodes} nodes, proven bound {lower:.6f}, "
+                    f"threshold {limit:.6f}, incumbent {best_ms:.6f}",
+                    file=sys.stderr,
+                    flush=True,
+                )
             acts = np.flatnonzero(mask)
             kids = batch.take(np.full(len(acts), row))
             kids.step(acts)
@@ -302,12 +651,33 @@ class ExactSolver:
             open_ = np.flatnonzero(~done)
             if open_.size == 0:
                 return
-            lb = bound(kids)
+            ceil = min(_cut(best_ms), limit)
+            lb = np.full(len(acts), np.inf)
+            if self.dedup:
+                keys = _state_keys(kids)
+                need = []
+                for i in open_:
+                    hit = cache.get(keys[i])
+                    # (value, ceiling it was computed under): exact below that ceiling.
+                    if hit is not None and (hit[0] < hit[1] or hit[1] >= ceil):
+                        lb[i] = hit[0]
+                    else:
+                        need.append(i)
+                if need:
+                    lb[need] = bound(kids, ceil, need)
+                    if len(cache) > CACHE_SIZE:
+                        cache.clear()
+                    cache.update((keys[i], (float(lb[i]), ceil)) for i in need)
+            else:
+                keys = None
+                lb[open_] = bound(kids, ceil, open_)
             masks = kids.action_mask()
-            keys = _state_keys(kids) if self.dedup else None
             order = open_[np.lexsort((kids.makespan[open_], lb[open_]))]
             for c in order:
-                if lb[c] >= _cut(best_ms):
+                cut = _cut(best_ms)
+                if lb[c] >= min(cut, limit):
+                    if lb[c] < cut:
+                        pruned = min(pruned, float(lb[c]))
                     break  # sorted by bound: every later child is pruned too
                 if keys is not None:
                     if keys[c] in seen:
@@ -315,34 +685,28 @@ class ExactSolver:
                     seen.add(keys[c])
                 expand(kids, int(c), masks[c])
 
-        limit_hit = None
-        try:
-            if root_bound < _cut(best_ms):
-                expand(root, 0, root.action_mask()[0])
-        except _Limit as e:
-            limit_hit = str(e)
-        dt = time.perf_counter() - t0
-        if best_plan is not None:
-            best_plan.solve_time_s = dt
-        res = ExactResult(
-            plan=best_plan,
-            makespan=best_ms,
-            optimal=limit_hit is None,
-            nodes=nodes,
-            time_s=dt,
-            root_bound=root_bound,
-            limit_hit=limit_hit,
-        )
-        if limit_hit is not None and self.on_limit == "raise":
-            lim = self.node_limit if limit_hit == "node_limit" else self.time_limit
-            raise SearchLimitExceeded(
-                f"{where}: exact search stopped at its {limit_hit} ({lim}) after {nodes} nodes "
-                f"and {dt:.3g} s without proving optimality; best makespan so far {best_ms:.9g}, "
-                f"root lower bound {root_bound:.9g}. Raise the limit, or pass "
-                f"on_limit='return' to get the best plan found.",
-                res,
-            )
-        return res
+        step = THRESHOLD_STEP * max(1.0, abs(lower))
+        while lower < _cut(best_ms):
+            limit = lower + step
+            if limit >= _cut(best_ms):
+                limit = math.inf
+            seen.clear()
+            pruned = math.inf
+            expand(root, 0, root.action_mask()[0])
+            if DEBUG:
+                print(
+                    "pass", limit, nodes, best_ms, pruned, time.perf_counter() - t0, file=sys.stderr
+                )
+            if best_ms <= limit:
+                break  # every node below the incumbent was searched
+            lower = max(limit, pruned if math.isfinite(pruned) else limit)
+            step *= 2.0
+        return best_plan, nodes
+
+
+def _dist(inst: Instance) -> np.ndarray:
+    tg = inst.targets
+    return np.linalg.norm(tg[:, None] - tg[None], axis=-1) / inst.velocity
 
 
 def brute_force(
