@@ -4,15 +4,29 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
-from helpers import VECTOR_SETS, VECTORS, instances, random_legal
+from helpers import SCENARIOS_DIR, VECTOR_SETS, VECTORS, instances, random_legal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_harvest.problem import HarvestError, Instance, default_homes, read_instances, validate
+from marl_harvest.cli import main
+from marl_harvest.problem import (
+    HarvestError,
+    Instance,
+    Plan,
+    default_homes,
+    read_instances,
+    read_plans,
+    validate,
+    write_instances,
+    write_plans,
+)
+from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim
+from marl_harvest.solvers import get_solver
 from marl_harvest.solvers.divide import DivideSolver
 from marl_harvest.solvers.exact import (
     ExactSolver,
@@ -56,12 +70,24 @@ def test_reproduces_every_vector_optimum(solved, name):
 
 
 @pytest.mark.parametrize("name", VECTOR_SETS)
-def test_relaxed_bound_never_above_exact(solved, name):
+def test_root_bound_between_relaxation_and_optimum(solved, name):
     insts, ref, solver, plans = solved[name]
-    for i, (plan, rb) in enumerate(zip(plans, ref["relaxed_bound"], strict=True)):
+    for i, (inst, plan, rb) in enumerate(zip(insts, plans, ref["relaxed_bound"], strict=True)):
         assert rb <= plan.makespan + TOL, f"instance {i}"
-        # The search's root bound is the same relaxation.
-        assert abs(solver.results[i].root_bound - rb) <= TOL, f"instance {i}"
+        # The rail's partition test only raises the collision-free relaxation, never past
+        # the optimum; without it the root bound is that relaxation.
+        root = solver.results[i].root_bound
+        assert rb - TOL <= root <= plan.makespan + TOL, f"instance {i}"
+        sim = HarvestSim.from_instances([inst], backend="numpy")
+        plain = float(StateBound(inst, geometric=False)(sim)[0])
+        assert abs(plain - rb) <= TOL, f"instance {i}"
+
+
+def test_rail_test_raises_the_bound_somewhere(solved):
+    """The partition test is not idle: it lifts the root bound of some n8_m2 instances."""
+    insts, ref, solver, _ = solved["n8_m2"]
+    lifted = [r.root_bound - rb for r, rb in zip(solver.results, ref["relaxed_bound"], strict=True)]
+    assert max(lifted) > 1e-3
 
 
 @pytest.mark.parametrize("name", ["n6_m2", "n6_m3"])
@@ -124,25 +150,36 @@ def test_exact_equals_brute_force_n6_m3():
     check_against_brute_force(tied_instance(np.random.default_rng(3), 6, 3))
 
 
-@settings(max_examples=60, deadline=None)
-@given(instances(max_n=5, max_m=3), st.integers(0, 2**32 - 1), st.booleans())
-def test_bound_is_admissible_midway(inst, seed, cheap):
-    """At a state reached by random legal decisions, the bound <= the best completion."""
+@settings(max_examples=100, deadline=None)
+@given(
+    instances(max_n=6, max_m=3),
+    st.integers(0, 2**32 - 1),
+    st.sampled_from(["rail", "plain", "cheap"]),
+)
+def test_bound_is_admissible_midway(inst, seed, kind):
+    """At a state reached by random legal decisions, the bound <= the best completion (and a
+    ceiling only ever lowers it)."""
     rng = np.random.default_rng(seed)
     sim = HarvestSim.from_instances([inst], backend="numpy")
     for _ in range(int(rng.integers(0, 2 * inst.n_targets + 1))):
         if sim.done[0]:
             break
         sim.step(np.array([random_legal(sim.action_mask()[0], rng)]))
+    if inst.n_targets == 6 and inst.n_arms == 3 and sim.n_left[0] == 6:
+        return  # brute force from the start of n6_m3 takes too long for a property test
     best, _ = brute_force(inst, start=sim)
-    bound = StateBound(inst, max_dp_n=-1 if cheap else 16)
-    assert bound.exact_relaxation is not cheap
-    assert float(bound(sim)[0]) <= best + TOL * max(1.0, best)
+    bound = StateBound(inst, max_dp_n=-1 if kind == "cheap" else 20, geometric=kind == "rail")
+    assert bound.exact_relaxation is (kind != "cheap")
+    value = float(bound(sim)[0])
+    assert value <= best + TOL * max(1.0, best)
+    if kind != "cheap":
+        capped = float(bound(sim, ceiling=value - 0.5)[0])
+        assert max(float(sim.makespan[0]), value - 0.5) - TOL <= capped <= value + TOL
 
 
-def test_cheap_bound_and_no_dedup_give_the_same_optimum():
+def test_cheap_bound_no_dedup_no_rail_test_give_the_same_optimum():
     insts, ref = load("n6_m2")
-    for options in ({"bound_max_n": -1}, {"dedup": False}):
+    for options in ({"bound_max_n": -1}, {"dedup": False}, {"geometric": False}):
         plans = ExactSolver(**options).solve(insts[:5])
         for p, opt in zip(plans, ref["optimum"][:5], strict=False):
             assert abs(p.makespan - opt) <= TOL
@@ -154,17 +191,73 @@ def test_limits_raise_or_flag(solved):
     assert solver.results[hard].nodes > 1
     inst = insts[hard]
     with pytest.raises(SearchLimitExceeded, match="node_limit") as err:
-        ExactSolver(node_limit=1).solve([inst])
+        ExactSolver(node_limit=1, on_limit="raise").solve([inst])
     assert err.value.result.optimal is False
     with pytest.raises(SearchLimitExceeded, match="time_limit"):
-        ExactSolver(time_limit=0.0).solve([inst])
-    solver = ExactSolver(node_limit=1, on_limit="return")
+        ExactSolver(time_limit=0.0, on_limit="raise").solve([inst])
+    solver = ExactSolver(node_limit=1)  # default: return the best plan found, flagged
     plan = solver.solve([inst])[0]
     res = solver.results[0]
-    assert not res.optimal and res.limit_hit == "node_limit"
+    assert not res.optimal and not res.proven and res.limit_hit == "node_limit"
+    assert solver.last_proven == [False] and plan.to_json()["proven_optimal"] is False
     assert validate(inst, plan) == []  # the incumbent is still a valid plan
     with pytest.raises(ValueError, match="on_limit"):
         ExactSolver(on_limit="ignore")
+    with pytest.raises(HarvestError, match="time limit"):
+        ExactSolver(time_limit=-1.0)
+
+
+def hard_n20() -> Instance:
+    """The second cube20_2arm instance of seed 0: seconds of search (thousands of nodes)."""
+    return load_scenario(SCENARIOS_DIR / "cube20_2arm.toml").generate(2, seed=0)[1]
+
+
+def test_time_limit_on_n20_returns_a_valid_unproven_plan_in_time(tmp_path):
+    inst = hard_n20()
+    limit = 1.0
+    solver = get_solver("exact", time_limit=limit)
+    assert solver.time_limit == limit
+    t0 = time.perf_counter()
+    plan = solver.solve([inst])[0]
+    wall = time.perf_counter() - t0
+    assert wall <= 1.1 * limit + 0.05, wall
+    res = solver.results[0]
+    assert validate(inst, plan) == [] and plan.makespan == res.makespan
+    assert res.limit_hit == "time_limit" and solver.last_proven == [False]
+    assert res.root_bound <= plan.makespan <= res.incumbent
+    # The flag reaches the plans file, whose readers ignore the extra key.
+    write_plans(tmp_path / "p.json", "exact", [plan])
+    with open(tmp_path / "p.json", encoding="utf-8") as f:
+        assert json.load(f)["plans"][0]["proven_optimal"] is False
+    assert read_plans(tmp_path / "p.json")[1][0].makespan == plan.makespan
+
+
+def test_cli_time_limit_flows_to_exact(tmp_path):
+    inst = hard_n20()
+    write_instances(tmp_path / "i.json", [inst])
+    out = tmp_path / "p.json"
+    args = ["solve", "--instances", str(tmp_path / "i.json"), "--method", "exact"]
+    assert main([*args, "--time-limit", "0.5", "--out", str(out)]) == 0
+    with open(out, encoding="utf-8") as f:
+        entry = json.load(f)["plans"][0]
+    assert entry["proven_optimal"] is False and entry["solve_time_s"] <= 0.55 + 0.05
+
+
+def test_initial_plan_is_an_incumbent():
+    insts, ref = load("n8_m2")
+    _, opt_plans = read_plans(VECTORS / "n8_m2_optimal_plans.json")
+    plain, seeded = ExactSolver(), ExactSolver()
+    a = plain.solve(insts[:6])
+    b = seeded.solve(insts[:6], initial_plans=opt_plans[:6])
+    for i in range(6):
+        assert abs(a[i].makespan - b[i].makespan) <= TOL
+        assert seeded.results[i].incumbent <= ref["optimum"][i] + TOL
+        assert seeded.results[i].nodes <= plain.results[i].nodes
+    bad = Plan(routes=opt_plans[0].routes, makespan=opt_plans[0].makespan / 2)
+    with pytest.raises(HarvestError, match="initial plan is invalid"):
+        ExactSolver().solve(insts[:1], initial_plans=[bad])
+    with pytest.raises(HarvestError, match="initial plans"):
+        ExactSolver().solve(insts[:2], initial_plans=[None])
 
 
 def test_interface():

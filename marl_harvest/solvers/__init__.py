@@ -35,7 +35,7 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
     "nearest_neighbour": lambda _: NearestNeighbourSolver(),
     "ortools": _lazy("ortools_solver", "OrtoolsSolver", timed=True),
     "ortools_relaxed": _lazy("ortools_solver", "OrtoolsRelaxedSolver", timed=True),
-    "exact": _lazy("exact", "ExactSolver", timed=False),  # always runs to proven optimality
+    "exact": _lazy("exact", "ExactSolver", timed=True),  # out of time: best plan, not proven
     "relaxed_bound": _lazy("relaxed_bound", "RelaxedBoundSolver", timed=False),
 }
 
@@ -43,7 +43,7 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
 def get_solver(
     name: str, time_limit: float | None = None, samples: int = 0, augment: bool = False
 ) -> Solver:
-    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools and ``+ls``;
+    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools, exact, ``+ls``;
     ``policy:PATH`` loads a trained policy (``samples``, ``augment``: best-of decoding)."""
     base = name.removesuffix("+ls")
     if base.startswith("policy:"):  # policy:PATH[+sK][+aug][+ls]

@@ -90,6 +90,8 @@ PRUNE_RTOL = 1e-11
 TABLE_CHUNK = 1 << 16
 #: First threshold of the iterative deepening, relative to the root bound (doubles each pass).
 THRESHOLD_STEP = 1e-3
+#: Factor by which the distance of the threshold above the proven bound grows each pass.
+THRESHOLD_GROWTH = 1.3
 #: Bounds remembered per instance (by state); the memo is emptied when it grows past this.
 CACHE_SIZE = 1 << 20
 DEBUG = False
@@ -168,21 +170,14 @@ def _table_chunk(tau_t: np.ndarray, cost: np.ndarray, lo: int, hi: int) -> None:
             cost[s, p] = row[p]
 
 
-@njit(cache=True)
-def _height_range(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+def _height_range(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(lowest, highest) target height of every mask; (inf, -inf) for the empty one."""
-    n = z.shape[0]
-    size = 1 << n
-    lo = np.empty(size)
-    hi = np.empty(size)
+    lo = np.empty(1 << len(z))
+    hi = np.empty(1 << len(z))
     lo[0], hi[0] = np.inf, -np.inf
-    for s in range(1, size):
-        b = 0
-        while not (s >> b) & 1:
-            b += 1
-        r = s ^ (1 << b)
-        lo[s] = min(lo[r], z[b])
-        hi[s] = max(hi[r], z[b])
+    for b, zb in enumerate(z):  # masks 2^b + r, r < 2^b: target b joins mask r
+        lo[1 << b : 2 << b] = np.minimum(lo[: 1 << b], zb)
+        hi[1 << b : 2 << b] = np.maximum(hi[: 1 << b], zb)
     return lo, hi
 
 
@@ -304,13 +299,15 @@ def _partition_bounds(
     return out
 
 
-def _build_table(inst: Instance, deadline: float) -> np.ndarray:
-    """``C[S, p]`` for every mask S and point p (targets, then homes), by the kernel above."""
+def _build_table(inst: Instance, deadline: float, buffer: np.ndarray | None) -> np.ndarray:
+    """``C[S, p]`` for every mask S and point p (targets, then homes), by the kernel above,
+    into ``buffer`` where it has the right shape (a new table costs page faults)."""
     n = inst.n_targets
     points = np.concatenate([inst.targets, inst.homes])
     tau_t = np.linalg.norm(inst.targets[:, None] - points[None], axis=-1) / inst.velocity
     tau_t = tau_t + inst.grasp_time
-    cost = np.empty((1 << n, len(points)))
+    shape = (1 << n, len(points))
+    cost = buffer if buffer is not None and buffer.shape == shape else np.empty(shape)
     for lo in range(0, 1 << n, TABLE_CHUNK):
         if time.perf_counter() > deadline:
             raise _Limit("time_limit")
@@ -340,9 +337,10 @@ class StateBound:
     """Admissible lower bound on the final makespan of every row of a simulator (module doc).
 
     Built once per instance (``deadline``: a ``perf_counter`` time after which building stops
-    with ``_Limit``); calling it on a numpy-backend ``HarvestSim`` holding copies of that
-    instance gives a (B,) array. ``geometric=False`` drops the rail's partition test (then the
-    root value is the collision-free relaxation).
+    with ``_Limit``; ``buffer``: a previous table's array to reuse); calling it on a
+    numpy-backend ``HarvestSim`` holding copies of that instance gives a (B,) array.
+    ``geometric=False`` drops the rail's partition test (then the root value is the
+    collision-free relaxation).
     """
 
     def __init__(
@@ -351,6 +349,7 @@ class StateBound:
         max_dp_n: int = 20,
         geometric: bool = True,
         deadline: float = math.inf,
+        buffer: np.ndarray | None = None,
     ) -> None:
         self.inst = inst
         self.geometric = geometric
@@ -361,7 +360,7 @@ class StateBound:
         self._dtt = dtt
         self.exact_relaxation = n <= max_dp_n
         if self.exact_relaxation:
-            self._cost = _build_table(inst, deadline)
+            self._cost = _build_table(inst, deadline, buffer)
             self._z = np.ascontiguousarray(tg[:, 2], dtype=np.float64)
             self._lo, self._hi = _height_range(self._z)
             self._order = np.argsort(-self._z, kind="stable").astype(np.int64)
@@ -480,6 +479,8 @@ class ExactSolver:
         self.progress = progress
         self.results: list[ExactResult] = []
         self.last_proven: list[bool] = []
+        self._buffer: np.ndarray | None = None
+        _warm_up()
 
     def solve(
         self,
@@ -546,11 +547,16 @@ class ExactSolver:
         root_bound = -math.inf
         try:
             bound = StateBound(
-                inst, max_dp_n=self.bound_max_n, geometric=self.geometric, deadline=deadline
+                inst,
+                max_dp_n=self.bound_max_n,
+                geometric=self.geometric,
+                deadline=deadline,
+                buffer=self._buffer,
             )
+            self._buffer = getattr(bound, "_cost", self._buffer)
             root_bound = float(bound(root)[0])
             if root_bound < _cut(best_ms):
-                found, nodes = self._search(root, bound, best_ms, deadline, t0)
+                found, nodes = self._search(root, bound, root_bound, best_ms, deadline, t0)
                 if found is not None:
                     best_ms, best_plan = found.makespan, found
         except _Limit as e:
@@ -595,6 +601,7 @@ class ExactSolver:
         self,
         root: HarvestSim,
         bound: StateBound,
+        lower: float,
         best_ms: float,
         deadline: float,
         t0: float,
@@ -615,7 +622,6 @@ class ExactSolver:
         show = self.progress if self.progress is not None else sys.stderr.isatty()
         every = 5.0 if show else 60.0
         report_at = t0 + every
-        lower = float(bound(root)[0])
         cache: dict[bytes, tuple[float, float]] = {}
         seen: set[bytes] = set()
         limit = math.inf
@@ -700,7 +706,7 @@ class ExactSolver:
             if best_ms <= limit:
                 break  # every node below the incumbent was searched
             lower = max(limit, pruned if math.isfinite(pruned) else limit)
-            step *= 2.0
+            step *= THRESHOLD_GROWTH
         return best_plan, nodes
 
 
