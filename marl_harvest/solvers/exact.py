@@ -692,12 +692,14 @@ class ExactSolver:
                 expand(kids, int(c), masks[c])
 
         step = THRESHOLD_STEP * max(1.0, abs(lower))
+        size = 0  # nodes of the last pass
         while lower < _cut(best_ms):
             limit = lower + step
             if limit >= _cut(best_ms):
                 limit = math.inf
             seen.clear()
             pruned = math.inf
+            before = nodes
             expand(root, 0, root.action_mask()[0])
             if DEBUG:
                 print(
@@ -706,7 +708,10 @@ class ExactSolver:
             if best_ms <= limit:
                 break  # every node below the incumbent was searched
             lower = max(limit, pruned if math.isfinite(pruned) else limit)
-            step *= THRESHOLD_GROWTH
+            # Passes that barely grow would repeat the earlier ones' work: take bigger steps.
+            grew = nodes - before >= 2 * size
+            size = nodes - before
+            step *= THRESHOLD_GROWTH if grew else THRESHOLD_GROWTH**4
         return best_plan, nodes
 
 
