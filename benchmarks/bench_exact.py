@@ -3,7 +3,8 @@
 Instances come from ``scenarios/cube20_2arm.toml`` (targets uniform in the unit cube, SPEC
 timing) with its arm and target counts replaced by each size, so n = 20, m = 2 is that
 scenario itself. Each row: mean and max seconds per instance (everything included: incumbent,
-tables, search), mean nodes expanded, and how many instances were proven optimal within the
+tables, search), the mean CPU seconds of this process (the wall time of a loaded machine
+overstates it), mean nodes expanded, and how many instances were proven optimal within the
 time limit.
 
     PYTHONPATH=. python benchmarks/bench_exact.py --count 10 --sizes 20x2
@@ -39,18 +40,21 @@ def main(argv: list[str] | None = None) -> None:
     ExactSolver()  # compile (or load) the kernels outside the timings
     print(f"exact solver, {args.count} instances per size, seed {args.seed}, 1 thread")
     print(f"time limit: {args.time_limit or 'none'} s per instance\n")
-    print("| n | m | instances | mean s | max s | mean nodes | proven | mean makespan |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| n | m | instances | mean s | max s | mean CPU s | mean nodes | proven | mean makespan |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes.split(","):
         n, m = (int(x) for x in size.lower().split("x"))
         sc = dataclasses.replace(base, arms=m, targets=n, homes=None)
         insts = sc.generate(args.count, seed=args.seed)
         solver = ExactSolver(time_limit=args.time_limit)
-        times, nodes, proven, ms = [], [], 0, []
+        times, cpu, nodes, proven, ms = [], [], [], 0, []
         for inst in insts:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             plan = solver.solve([inst])[0]
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
             res = solver.results[0]
             assert validate(inst, plan) == [], "exact returned an invalid plan"
             nodes.append(res.nodes)
@@ -58,7 +62,8 @@ def main(argv: list[str] | None = None) -> None:
             ms.append(plan.makespan)
         print(
             f"| {n} | {m} | {len(insts)} | {np.mean(times):.2f} | {np.max(times):.2f} | "
-            f"{np.mean(nodes):.0f} | {proven}/{len(insts)} | {np.mean(ms):.4f} |",
+            f"{np.mean(cpu):.2f} | {np.mean(nodes):.0f} | {proven}/{len(insts)} | "
+            f"{np.mean(ms):.4f} |",
             flush=True,
         )
 

@@ -1,4 +1,4 @@
-"""``exact``: the optimum under the collision rule, by depth-first branch and bound.
+"""``exact``: the optimum under the collision rule, by branch and bound.
 
 The search runs over the SPEC section 4 decision process itself, through
 :class:`~marl_harvest.sim.HarvestSim` (numpy backend): at each decision the arm to act
@@ -8,11 +8,15 @@ the optimum over every plan the decision process can produce (what the reference
 call ``optimum``). Expansion is batched: a node's children are one ``take`` of its row, one
 ``step`` and one ``action_mask``, and are bounded all at once.
 
-Incumbent: the best of the nearest-neighbour plan, its local-search improvement (a short,
-size-dependent budget; the local search runs its routes through the simulator too) and an
-optional plan passed in (e.g. a learned planner's), so that the first dive already prunes.
-Children are searched in order of their bound, then their makespan so far. A node is pruned
-when its bound is not below the incumbent (less ``PRUNE_RTOL``).
+Order of search: depth-first passes under a rising threshold (iterative deepening on the
+bound, :meth:`ExactSolver._search`). A pass prunes nodes whose bound reaches the threshold or
+the incumbent; one that ends with the incumbent at or below its threshold proves it optimal,
+otherwise the threshold is a proven lower bound and the next one lies further up. The
+optimum is usually close to the root bound while the incumbent is not, and the proof itself
+is cheap once the optimum is known: plain depth first spent most of its nodes under a poor
+incumbent before finding the optimum. Children go in order of their bound, then makespan.
+Incumbent: the better of the nearest-neighbour plan and an optional plan passed in (e.g. a
+learned planner's), optionally improved by local search (``ls_time``).
 
 Lower bound (:class:`StateBound`): the larger of the makespan so far and the optimum of a
 relaxed remaining problem. Arm k's next action starts at ``avail_k = max(clock_k, now)`` from
@@ -24,13 +28,13 @@ every start point, built by a compiled kernel in increasing mask order).
 
 Which partitions are admissible comes from the rail: zones are disjoint and ordered by arm at
 every moment (SPEC section 4), so while arm k picks target j, arm k+1's zone lies more than
-``margin`` above ``z_j`` and arm k-1's more than ``margin`` below. That zone contains one of
-the arm's route points from now on (``pos`` or a target of its share: every zone is a point
-or an action between two of them, and a current action's start lies below/above its end or
-the end counts). So a partition is kept only if, for every pair of neighbours k, k+1,
+``margin`` above ``z_j`` and arm k-1's more than ``margin`` below. Each of those zones holds
+one of that arm's route points from now on: ``pos`` (the end of its current action, which
+is in its current zone) or a target of its share (every later zone is a point or an action
+between two of them). So a partition is kept only if, for every pair of neighbours k, k+1,
 ``max(z(pos_{k+1}), max z(S_{k+1})) - max z(S_k) > margin`` and
 ``min z(S_{k+1}) - min(z(pos_k), min z(S_k)) > margin`` (an empty share drops its own
-condition), e.g. the highest free target goes to the top arm unless that arm stands above it.
+condition): e.g. the highest free target goes to the top arm unless that arm stands above it.
 Admissible: every completion of the state under the collision rule assigns each free target
 to the arm that picks it; that partition passes these tests (the comparisons are the
 simulator's own ``z - hi > margin`` form, monotone under rounding), its arms start no earlier
@@ -38,21 +42,24 @@ than ``avail_k``, from the same points, with the same action times, so each arm'
 at least ``avail_k + C[pos_k, S_k]``; waiting only adds time, actions already started are
 never undone, and the makespan is a max. An arm given nothing contributes ``avail_k``, which
 is not above the makespan so far. With the geometric test off it is the collision-free
-relaxation of :mod:`~marl_harvest.solvers.relaxed_bound`. The kernel enumerates partitions arm
-by arm (m^|F| at most) and cuts a branch once its partial max reaches the best value so far
-or the makespan so far. Beyond ``bound_max_n`` targets (the table is ``(n + m) 2^n`` floats) a
-cheaper bound is used: the max of, for each unclaimed target j,
-``min_k(avail_k + d(pos_k, j) / v) + g`` (triangle inequality) and the total remaining work
-``W = sum_j (g + cheapest edge into j / v)`` spread over the arms by water filling
-(``sum_k max(0, M - avail_k) >= W``, least M is ``min_s (sum of the s smallest avail + W) / s``).
-Both bound the relaxation too.
+relaxation of :mod:`~marl_harvest.solvers.relaxed_bound`. The kernel places the free targets
+one by one from the highest down and cuts a branch once its partial max reaches the best
+value so far, which starts at the search's current cut (a bound at or above it only needs to
+be known as such; the result is then the cut, still a lower bound). Bounds are memoised by
+state, with the cut they were computed under.
+
+Beyond ``bound_max_n`` targets (the table is ``(n + m) 2^n`` floats) a cheaper bound is used:
+the max of, for each unclaimed target j, ``min_k(avail_k + d(pos_k, j) / v) + g`` (triangle
+inequality) and the total remaining work ``W = sum_j (g + cheapest edge into j / v)`` spread
+over the arms by water filling (``sum_k max(0, M - avail_k) >= W``, least M is
+``min_s (sum of the s smallest avail + W) / s``). Both bound the relaxation too.
 
 Duplicate states: two nodes whose simulator states are identical (claimed set, arm points,
 zones and clocks, waiting flags, time, actor, makespan so far) have identical subtrees,
-because the rules' future depends on nothing else, so a state already expanded is skipped.
-No dominance between *different* states is used: an arm being earlier is not provably
-better, since WAIT only sleeps until the next action end and cannot reproduce an arbitrary
-later start.
+because the rules' future depends on nothing else, so a state already expanded in a pass is
+skipped. No dominance between *different* states is used: an arm being earlier is not
+provably better, since WAIT only sleeps until the next action end and cannot reproduce an
+arbitrary later start.
 
 Limits: ``time_limit`` (seconds per instance, counting incumbent, tables and search) and
 ``node_limit`` stop the search; the best plan found is returned and marked not proven
@@ -444,8 +451,9 @@ class ExactSolver:
     search; then ``on_limit="return"`` (default) returns the best plan found, marked not
     proven, while ``on_limit="raise"`` raises :class:`SearchLimitExceeded` (carrying it).
     ``self.results`` holds one :class:`ExactResult` per solved instance and ``last_proven``
-    their flags. ``ls_time`` caps the local search that improves the first incumbent (None:
-    by size, at most a tenth of the time limit). ``dedup`` skips repeated states;
+    their flags. ``ls_time``: seconds of local search on the first incumbent (at most a tenth
+    of the time limit; off by default: the first passes search below any incumbent it finds,
+    and its result depends on the machine's speed). ``dedup`` skips repeated states;
     ``bound_max_n`` is the largest n for the Held-Karp bound (beyond it, the cheaper bound of
     the module doc); ``geometric`` enables the rail's partition test. These only change the
     speed. ``progress`` (None: when stderr is a terminal, or once an instance runs a minute)
@@ -459,7 +467,7 @@ class ExactSolver:
         time_limit: float | None = None,
         node_limit: int | None = None,
         on_limit: str = "return",
-        ls_time: float | None = None,
+        ls_time: float = 0.0,
         dedup: bool = True,
         bound_max_n: int = 20,
         geometric: bool = True,
@@ -510,10 +518,10 @@ class ExactSolver:
             plans.append(res.plan)
         return plans
 
-    def _ls_budget(self, n: int, left: float) -> float:
-        """Seconds of local search for the first incumbent: none where the search is quick."""
-        cap = self.ls_time if self.ls_time is not None else (0.0 if n < 14 else 0.02 * n)
-        return max(0.0, min(cap, 0.1 * left))
+    def _ls_budget(self, left: float) -> float:
+        """Seconds of local search for the first incumbent: ``ls_time``, at most a tenth of
+        what is left of the time limit."""
+        return max(0.0, min(self.ls_time, 0.1 * left))
 
     def solve_one(
         self, inst: Instance, where: str = "instance", incumbent: Plan | None = None
@@ -531,7 +539,7 @@ class ExactSolver:
                 raise HarvestError(f"{where}: the initial plan is invalid: {bad[0]}")
             starts.append(incumbent)
         starts = [p for p in starts if _complete(inst, p)]
-        budget = self._ls_budget(n, deadline - time.perf_counter())
+        budget = self._ls_budget(deadline - time.perf_counter())
         if starts and budget > 0:
             from marl_harvest.solvers.local_search import improve
 
@@ -613,9 +621,11 @@ class ExactSolver:
         prunes every node whose bound reaches ``min(threshold, incumbent)``. A pass that ends
         with the incumbent at or below its threshold has searched every node whose bound is
         below the incumbent: optimality is proven. Otherwise no plan is below the threshold,
-        which becomes a proven lower bound, and the next pass doubles the distance above it.
-        The first passes stay close to the root bound, where the optimum usually is, instead
-        of searching the subtrees of a poor incumbent depth first.
+        which becomes a proven lower bound, and the next pass sets it ``THRESHOLD_GROWTH``
+        times further above (the fourth power of that where the last pass did not at least
+        double the nodes: small steps would then mostly repeat earlier passes' work). The
+        first passes stay close to the root bound, where the optimum usually is, instead of
+        searching the subtrees of a poor incumbent depth first.
         """
         best_plan: Plan | None = None
         nodes = 0
