@@ -94,7 +94,10 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 #: smaller than this are not searched for (the vectors ask for 1e-9).
 PRUNE_RTOL = 1e-11
 #: Masks per call of the table kernel, so that a time limit is checked while it builds.
-TABLE_CHUNK = 1 << 16
+TABLE_CHUNK = 1 << 13
+#: Partition placements per second assumed, until measured, when a time limit caps one bound
+#: call (half the time left, at the slowest rate seen, so a call stops near the deadline).
+STEPS_PER_S = 1e6
 #: First threshold of the iterative deepening, relative to the root bound (doubles each pass).
 THRESHOLD_STEP = 1e-3
 #: Factor by which the distance of the threshold above the proven bound grows each pass.
@@ -222,7 +225,8 @@ def _partition_bounds(
     floor: np.ndarray,
     ceiling: np.ndarray,
     geometric: bool,
-) -> np.ndarray:  # pragma: no cover
+    budget: int,
+) -> tuple[np.ndarray, int]:  # pragma: no cover
     """(B,) ``min(ceiling, min over admissible partitions of free of max_k avail + cost)``.
 
     Depth first over the free targets from the highest down (``order``), each given to one
@@ -233,7 +237,8 @@ def _partition_bounds(
     (highest) target: the arm above must then stand, or have gone, more than margin higher,
     and targets given to it later are lower. A row stops once its value is at most
     ``floor`` (the makespan so far). The result is never above the true minimum, so it is an
-    admissible bound even where it is the ceiling.
+    admissible bound even where it is the ceiling. Returns (bounds, placements tried); it
+    stops once these pass ``budget`` (a time limit is near; the bounds are then unusable).
     """
     n_rows, m = point.shape
     n = order.shape[0]
@@ -244,6 +249,7 @@ def _partition_bounds(
     choice = np.empty(n + 1, np.int64)
     old_top = np.empty(n + 1)
     part = np.empty(n + 1)
+    steps = 0
     for b in range(n_rows):
         r = 0
         for i in range(n):
@@ -259,6 +265,9 @@ def _partition_bounds(
         t = 0
         choice[0] = -1
         while t >= 0:
+            steps += 1
+            if steps > budget:
+                return out, steps
             if t == r:  # every target placed: a partition
                 if part[r] < best:
                     ok = True
@@ -303,7 +312,7 @@ def _partition_bounds(
             t += 1
             choice[t] = -1
         out[b] = best
-    return out
+    return out, steps
 
 
 def _build_table(inst: Instance, deadline: float, buffer: np.ndarray | None) -> np.ndarray:
@@ -344,7 +353,8 @@ class StateBound:
     """Admissible lower bound on the final makespan of every row of a simulator (module doc).
 
     Built once per instance (``deadline``: a ``perf_counter`` time after which building stops
-    with ``_Limit``; ``buffer``: a previous table's array to reuse); calling it on a
+    with ``_Limit``, as does a bound call that would run past it; ``buffer``: a previous
+    table's array to reuse); calling it on a
     numpy-backend ``HarvestSim`` holding copies of that instance gives a (B,) array.
     ``geometric=False`` drops the rail's partition test (then the root value is the
     collision-free relaxation).
@@ -360,6 +370,8 @@ class StateBound:
     ) -> None:
         self.inst = inst
         self.geometric = geometric
+        self.deadline = deadline
+        self._rate = STEPS_PER_S
         n = inst.n_targets
         tg = inst.targets
         dtt = np.linalg.norm(tg[:, None] - tg[None], axis=-1) / inst.velocity
@@ -392,7 +404,12 @@ class StateBound:
         current = sim.current[rows]
         point = np.where(current < n, current, n + np.arange(m))  # (B, m)
         free = (~sim.claimed[rows]).astype(np.int64) @ self._bits  # (B,) the unclaimed
-        relaxed = _partition_bounds(
+        t0 = time.perf_counter()
+        left = self.deadline - t0
+        budget = int(min(left * 0.5 * self._rate, 2**62)) if left < math.inf else 2**62
+        if budget <= 0:
+            raise _Limit("time_limit")
+        relaxed, steps = _partition_bounds(
             self._cost,
             self._lo,
             self._hi,
@@ -406,7 +423,13 @@ class StateBound:
             np.ascontiguousarray(makespan),
             np.ascontiguousarray(np.broadcast_to(ceiling, (len(rows),)), dtype=np.float64),
             self.geometric,
+            budget,
         )
+        if steps > budget:
+            raise _Limit("time_limit")
+        dt = time.perf_counter() - t0
+        if steps > 100_000 and dt > 0:  # the slowest rate seen caps calls near a deadline
+            self._rate = min(self._rate, steps / dt) if self._rate != STEPS_PER_S else steps / dt
         return np.maximum(makespan, relaxed)
 
 
@@ -710,7 +733,12 @@ class ExactSolver:
             seen.clear()
             pruned = math.inf
             before = nodes
-            expand(root, 0, root.action_mask()[0])
+            try:
+                expand(root, 0, root.action_mask()[0])
+            except _Limit as e:
+                if len(e.args) == 1:  # from the bound: hand the search's state on
+                    raise _Limit(e.args[0], best_plan, nodes) from None
+                raise
             if DEBUG:
                 print(
                     "pass", limit, nodes, best_ms, pruned, time.perf_counter() - t0, file=sys.stderr
