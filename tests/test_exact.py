@@ -65,7 +65,7 @@ def test_reproduces_every_vector_optimum(solved, name):
         assert abs(plan.makespan - opt) <= TOL, f"instance {i}: {plan.makespan} vs {opt}"
         assert validate(inst, plan) == [], f"instance {i}"
         assert solver.results[i].optimal
-        assert solver.results[i].makespan == plan.makespan
+        assert solver.results[i].makespan == plan.makespan == solver.results[i].lower_bound
         assert plan.solve_time_s > 0
 
 
@@ -224,7 +224,7 @@ def test_time_limit_on_n20_returns_a_valid_unproven_plan_in_time(tmp_path):
     res = solver.results[0]
     assert validate(inst, plan) == [] and plan.makespan == res.makespan
     assert res.limit_hit == "time_limit" and solver.last_proven == [False]
-    assert res.root_bound <= plan.makespan <= res.incumbent
+    assert res.root_bound <= res.lower_bound <= plan.makespan <= res.incumbent
     # The flag reaches the plans file, whose readers ignore the extra key.
     write_plans(tmp_path / "p.json", "exact", [plan])
     with open(tmp_path / "p.json", encoding="utf-8") as f:

@@ -98,13 +98,13 @@ TABLE_CHUNK = 1 << 13
 #: Partition placements per second assumed, until measured, when a time limit caps one bound
 #: call (half the time left, at the slowest rate seen, so a call stops near the deadline).
 STEPS_PER_S = 1e6
-#: First threshold of the iterative deepening, relative to the root bound (doubles each pass).
+#: First threshold of the iterative deepening, above the root bound relative to it.
 THRESHOLD_STEP = 1e-3
 #: Factor by which the distance of the threshold above the proven bound grows each pass.
 THRESHOLD_GROWTH = 1.3
-#: Bounds remembered per instance (by state); the memo is emptied when it grows past this.
-CACHE_SIZE = 1 << 20
-DEBUG = False
+#: Bounds remembered per instance (by state, a few hundred bytes each); the memo is emptied
+#: when it grows past this.
+CACHE_SIZE = 1 << 18
 
 
 def _cut(best: float) -> float:
@@ -143,6 +143,7 @@ class ExactResult:
     root_bound: float
     limit_hit: str | None = None  # "node_limit" or "time_limit"
     incumbent: float = math.inf  # the makespan the search started from
+    lower_bound: float = -math.inf  # proven: no plan is shorter (the makespan once optimal)
 
     @property
     def proven(self) -> bool:
@@ -575,7 +576,7 @@ class ExactSolver:
         root = HarvestSim.from_instances([inst], backend="numpy")
         nodes = 0
         limit_hit = None
-        root_bound = -math.inf
+        root_bound = lower = -math.inf
         try:
             bound = StateBound(
                 inst,
@@ -592,12 +593,13 @@ class ExactSolver:
                     best_ms, best_plan = found.makespan, found
         except _Limit as e:
             limit_hit = e.args[0]
-            found, nodes = e.args[1:3] if len(e.args) == 3 else (None, 0)
+            found, nodes, lower = e.args[1:4] if len(e.args) == 4 else (None, 0, root_bound)
             if found is not None and found.makespan < best_ms:
                 best_ms, best_plan = found.makespan, found
         if root_bound == -math.inf:  # stopped while building the tables
             dtt = np.where(np.eye(n, dtype=bool), np.inf, _dist(inst))
             root_bound = float(np.maximum(0.0, _cheap_bound(root, inst, dtt))[0]) if n else 0.0
+        lower = best_ms if limit_hit is None else min(best_ms, max(lower, root_bound))
         dt = time.perf_counter() - t0
         plan = None
         if best_plan is not None:
@@ -616,13 +618,14 @@ class ExactSolver:
             root_bound=root_bound,
             limit_hit=limit_hit,
             incumbent=start_ms,
+            lower_bound=lower,
         )
         if limit_hit is not None and self.on_limit == "raise":
             lim = self.node_limit if limit_hit == "node_limit" else self.time_limit
             raise SearchLimitExceeded(
                 f"{where}: exact search stopped at its {limit_hit} ({lim}) after {nodes} nodes "
                 f"and {dt:.3g} s without proving optimality; best makespan so far {best_ms:.9g}, "
-                f"root lower bound {root_bound:.9g}. Raise the limit, or pass "
+                f"proven lower bound {lower:.9g}. Raise the limit, or pass "
                 f"on_limit='return' to get the best plan found.",
                 res,
             )
@@ -638,7 +641,7 @@ class ExactSolver:
         t0: float,
     ) -> tuple[Plan | None, int]:
         """Branch and bound below ``root``: (a plan better than ``best_ms`` or None, nodes
-        expanded). A limit raises ``_Limit(reason, plan, nodes)``.
+        expanded). A limit raises ``_Limit(reason, plan, nodes, proven lower bound)``.
 
         Depth-first passes under a rising threshold (iterative deepening on the bound): a pass
         prunes every node whose bound reaches ``min(threshold, incumbent)``. A pass that ends
@@ -735,14 +738,9 @@ class ExactSolver:
             before = nodes
             try:
                 expand(root, 0, root.action_mask()[0])
-            except _Limit as e:
-                if len(e.args) == 1:  # from the bound: hand the search's state on
-                    raise _Limit(e.args[0], best_plan, nodes) from None
-                raise
-            if DEBUG:
-                print(
-                    "pass", limit, nodes, best_ms, pruned, time.perf_counter() - t0, file=sys.stderr
-                )
+            except _Limit as e:  # hand the search's state on (the bound's carries none)
+                done = e.args[2] if len(e.args) > 2 else nodes
+                raise _Limit(e.args[0], best_plan, done, lower) from None
             if best_ms <= limit:
                 break  # every node below the incumbent was searched
             lower = max(limit, pruned if math.isfinite(pruned) else limit)
