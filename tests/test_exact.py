@@ -207,6 +207,17 @@ def test_limits_raise_or_flag(solved):
         ExactSolver(time_limit=-1.0)
 
 
+def test_progress_lines_on_stderr(solved, capsys, monkeypatch):
+    import marl_harvest.solvers.exact as exact
+
+    insts, _, solver, _ = solved["n8_m2"]
+    hard = int(np.argmax([r.nodes for r in solver.results]))
+    monkeypatch.setattr(exact, "PROGRESS_EVERY", 0.0)
+    ExactSolver(progress=True).solve([insts[hard]])
+    err = capsys.readouterr().err
+    assert "nodes, proven bound" in err and "incumbent" in err
+
+
 def hard_n20() -> Instance:
     """The second cube20_2arm instance of seed 0: seconds of search (thousands of nodes)."""
     return load_scenario(SCENARIOS_DIR / "cube20_2arm.toml").generate(2, seed=0)[1]

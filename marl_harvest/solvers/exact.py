@@ -102,6 +102,8 @@ STEPS_PER_S = 1e6
 THRESHOLD_STEP = 1e-3
 #: Factor by which the distance of the threshold above the proven bound grows each pass.
 THRESHOLD_GROWTH = 1.3
+#: Seconds between progress lines on stderr (a terminal; otherwise 12 times this).
+PROGRESS_EVERY = 5.0
 #: Bounds remembered per instance (by state, a few hundred bytes each); the memo is emptied
 #: when it grows past this.
 CACHE_SIZE = 1 << 18
@@ -656,7 +658,7 @@ class ExactSolver:
         best_plan: Plan | None = None
         nodes = 0
         show = self.progress if self.progress is not None else sys.stderr.isatty()
-        every = 5.0 if show else 60.0
+        every = PROGRESS_EVERY if show else 12 * PROGRESS_EVERY
         report_at = t0 + every
         cache: dict[bytes, tuple[float, float]] = {}
         seen: set[bytes] = set()
