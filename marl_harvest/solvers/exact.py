@@ -743,9 +743,9 @@ class ExactSolver:
             except _Limit as e:  # hand the search's state on (the bound's carries none)
                 done = e.args[2] if len(e.args) > 2 else nodes
                 raise _Limit(e.args[0], best_plan, done, lower) from None
-            if best_ms <= limit:
+            if best_ms <= limit or not math.isfinite(pruned):
                 break  # every node below the incumbent was searched
-            lower = max(limit, pruned if math.isfinite(pruned) else limit)
+            lower = max(limit, pruned)
             # Passes that barely grow would repeat the earlier ones' work: take bigger steps.
             grew = nodes - before >= 2 * size
             size = nodes - before
