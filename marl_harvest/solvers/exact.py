@@ -93,7 +93,8 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 #: Nodes whose bound is within this (relative) of the incumbent are pruned: improvements
 #: smaller than this are not searched for (the vectors ask for 1e-9).
 PRUNE_RTOL = 1e-11
-#: Masks per call of the table kernel, so that a time limit is checked while it builds.
+#: Most masks per call of the table kernel (calls grow to a few milliseconds each), so that a
+#: time limit is checked while it builds.
 TABLE_CHUNK = 1 << 13
 #: Partition placements per second assumed, until measured, when a time limit caps one bound
 #: call (half the time left, at the slowest rate seen, so a call stops near the deadline).
@@ -327,10 +328,15 @@ def _build_table(inst: Instance, deadline: float, buffer: np.ndarray | None) -> 
     tau_t = tau_t + inst.grasp_time
     shape = (1 << n, len(points))
     cost = buffer if buffer is not None and buffer.shape == shape else np.empty(shape)
-    for lo in range(0, 1 << n, TABLE_CHUNK):
-        if time.perf_counter() > deadline:
+    lo, chunk = 0, 64
+    while lo < 1 << n:
+        t = time.perf_counter()
+        if t > deadline:
             raise _Limit("time_limit")
-        _table_chunk(tau_t, cost, lo, min(lo + TABLE_CHUNK, 1 << n))
+        _table_chunk(tau_t, cost, lo, min(lo + chunk, 1 << n))
+        lo += chunk
+        if time.perf_counter() - t < 0.005:  # chunks of a few milliseconds
+            chunk = min(2 * chunk, TABLE_CHUNK)
     return cost
 
 
