@@ -437,7 +437,7 @@ class StateBound:
         if steps > budget:
             raise _Limit("time_limit")
         dt = time.perf_counter() - t0
-        if steps > 100_000 and dt > 0:  # the slowest rate seen caps calls near a deadline
+        if steps > 10_000 and dt > 0:  # the slowest rate seen caps calls near a deadline
             self._rate = min(self._rate, steps / dt) if self._rate != STEPS_PER_S else steps / dt
         return np.maximum(makespan, relaxed)
 
