@@ -124,7 +124,7 @@ def main(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list
 
 
 #: Where each exact method still runs in reasonable time (largest n at m = 2).
-SOLVER_LIMITS = {"exact": 10, "relaxed_bound": 16}
+SOLVER_LIMITS = {"exact": 20, "relaxed_bound": 16}
 
 
 def bench_solvers(

@@ -78,7 +78,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError, Instance, Plan, validate
+from marl_harvest.problem import HarvestError, Instance, Plan, travel_time, validate
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver
 
@@ -323,10 +323,10 @@ def _build_table(inst: Instance, deadline: float, buffer: np.ndarray | None) -> 
     """``C[S, p]`` for every mask S and point p (targets, then homes), by the kernel above,
     into ``buffer`` where it has the right shape (a new table costs page faults)."""
     n = inst.n_targets
-    points = np.concatenate([inst.targets, inst.homes])
-    tau_t = np.linalg.norm(inst.targets[:, None] - points[None], axis=-1) / inst.velocity
-    tau_t = tau_t + inst.grasp_time
-    shape = (1 << n, len(points))
+    m = inst.n_arms
+    # tau_t[j, p]: the action time into target j from point p (the targets, then the homes).
+    tau_t = np.ascontiguousarray(inst.travel_times()[np.r_[m : m + n, 0:m]].T)
+    shape = (1 << n, n + m)
     cost = buffer if buffer is not None and buffer.shape == shape else np.empty(shape)
     lo, chunk = 0, 64
     while lo < 1 << n:
@@ -345,7 +345,7 @@ def _cheap_bound(sim: HarvestSim, inst: Instance, dtt: np.ndarray) -> np.ndarray
     v, g = inst.velocity, inst.grasp_time
     free = ~sim.claimed  # (B, n)
     avail = np.maximum(sim.clock, sim.now[:, None])  # (B, m)
-    d_arm = np.linalg.norm(inst.targets[None, None] - sim.pos[:, :, None], axis=-1) / v
+    d_arm = travel_time(np.linalg.norm(inst.targets[None, None] - sim.pos[:, :, None], axis=-1), v)
     finish = (avail[:, :, None] + d_arm).min(1) + g  # (B, n)
     lb_target = np.where(free, finish, -np.inf).max(1)
     # Cheapest way into each target: from an arm's point or another unclaimed target.
@@ -383,7 +383,7 @@ class StateBound:
         self._rate = STEPS_PER_S
         n = inst.n_targets
         tg = inst.targets
-        dtt = np.linalg.norm(tg[:, None] - tg[None], axis=-1) / inst.velocity
+        dtt = travel_time(np.linalg.norm(tg[:, None] - tg[None], axis=-1), inst.velocity)
         np.fill_diagonal(dtt, np.inf)
         self._dtt = dtt
         self.exact_relaxation = n <= max_dp_n
@@ -761,7 +761,7 @@ class ExactSolver:
 
 def _dist(inst: Instance) -> np.ndarray:
     tg = inst.targets
-    return np.linalg.norm(tg[:, None] - tg[None], axis=-1) / inst.velocity
+    return travel_time(np.linalg.norm(tg[:, None] - tg[None], axis=-1), inst.velocity)
 
 
 def brute_force(

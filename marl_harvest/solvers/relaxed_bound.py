@@ -58,10 +58,8 @@ def _check_size(n: int, m: int) -> None:
 
 def _times(inst: Instance) -> tuple[np.ndarray, np.ndarray]:
     """Action times: ``first[k, j]`` from home k to target j, ``step[i, j]`` target to target."""
-    t, v, g = inst.targets, inst.velocity, inst.grasp_time
-    first = np.linalg.norm(t[None, :, :] - inst.homes[:, None, :], axis=-1) / v + g
-    step = np.linalg.norm(t[None, :, :] - t[:, None, :], axis=-1) / v + g
-    return first, step
+    times = inst.travel_times()  # from the homes, then from the targets
+    return times[: inst.n_arms], times[inst.n_arms :]
 
 
 def _held_karp(first: np.ndarray, step: np.ndarray) -> np.ndarray:
