@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from marl_harvest.argtypes import non_negative_int, positive_float, positive_int
 from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
 from marl_harvest.experiments import add_experiment_command
 from marl_harvest.main_job import add_command as add_main_job
@@ -210,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="write a SPEC instances file from a scenario")
     g.add_argument("--scenario", required=True, help="scenario TOML file")
     g.add_argument("--count", type=int, required=True)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=non_negative_int, default=0)
     g.add_argument("--out", required=True, help="instances JSON to write")
     g.set_defaults(func=cmd_generate)
 
@@ -218,21 +219,27 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="plan every instance of a file with one method")
     s.add_argument("--instances", required=True)
     s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
-    s.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    s.add_argument(
+        "--time-limit", type=positive_float, help="seconds per instance (ortools, exact, +ls)"
+    )
     s.add_argument("--improve", action="store_true", help="pass the plans through local search")
-    s.add_argument("--samples", type=int, default=0, help="policy: best of K sampled rollouts")
+    s.add_argument(
+        "--samples", type=non_negative_int, default=0, help="policy: best of K sampled rollouts"
+    )
     s.add_argument("--augment", action="store_true", help="policy: also decode the 8 symmetries")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=non_negative_int, default=0)
     s.add_argument("--out", required=True, help="plans JSON to write")
     s.set_defaults(func=cmd_solve)
 
     e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
     e.add_argument("--scenario", help="scenario TOML (default: SPEC default, 10 targets, 2 arms)")
     e.add_argument("--instances", help="read the test set from a file instead of generating it")
-    e.add_argument("--count", type=int, default=100)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--count", type=positive_int, default=100)
+    e.add_argument("--seed", type=non_negative_int, default=0)
     e.add_argument("--methods", help="comma-separated (default: all that are fast enough)")
-    e.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    e.add_argument(
+        "--time-limit", type=positive_float, help="seconds per instance (ortools, exact, +ls)"
+    )
     e.add_argument("--out-dir", default="logs/evaluate")
     e.set_defaults(func=cmd_evaluate)
 
@@ -242,13 +249,13 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_validate)
 
     b = sub.add_parser("bench", help="print simulator and AEC environment throughput")
-    b.add_argument("--batch", type=int, default=1024)
-    b.add_argument("--targets", type=int, default=20)
-    b.add_argument("--arms", type=int, default=2)
-    b.add_argument("--episodes", type=int, default=30, help="AEC episodes per repeat")
+    b.add_argument("--batch", type=positive_int, default=1024)
+    b.add_argument("--targets", type=positive_int, default=20)
+    b.add_argument("--arms", type=positive_int, default=2)
+    b.add_argument("--episodes", type=positive_int, default=30, help="AEC episodes per repeat")
     b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
-    b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
-    b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
+    b.add_argument("--count", type=positive_int, default=10, help="instances per n for --solvers")
+    b.add_argument("--time-limit", type=positive_float, help="for --solvers: ortools/exact limit")
     b.add_argument("--policy", help="instead: greedy inference time of this policy file")
     b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
     b.set_defaults(func=cmd_bench)
@@ -267,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("run", help="training run folder")
     pb.add_argument("--name", required=True, help="file name in policies/ (without .pt)")
     pb.add_argument("--out-dir", default="policies")
-    pb.add_argument("--count", type=int, default=100, help="test instances (seed 0)")
+    pb.add_argument("--count", type=positive_int, default=100, help="test instances (seed 0)")
     pb.set_defaults(func=cmd_publish)
     # Commands of other subsystems register here (one import and one call each).
     from marl_harvest.logging.commands import add_commands as add_logging_commands

@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import time
 from pathlib import Path
 from typing import Any
 
+from marl_harvest.argtypes import non_negative_int, positive_float
 from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver
@@ -41,14 +43,18 @@ def add_command(subparsers: Any) -> None:
         "run", help="the main job: plan a seeded apple tree, compare, simulate, log, report"
     )
     r.add_argument("--scenario", default=_rel(DEFAULT_SCENARIO), help="scenario TOML")
-    r.add_argument("--seed", type=int, default=0, help="seed of the tree and the methods")
+    r.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the tree and the methods"
+    )
     r.add_argument(
         "--policy",
         default=_rel(DEFAULT_POLICY),
         help="trained multi-agent policy (.pt) for the scenario's arm count",
     )
-    r.add_argument("--samples", type=int, default=32, help="policy rollouts per symmetry")
-    r.add_argument("--time-limit", type=float, default=1.0, help="seconds for ortools")
+    r.add_argument(
+        "--samples", type=non_negative_int, default=32, help="policy rollouts per symmetry"
+    )
+    r.add_argument("--time-limit", type=positive_float, default=1.0, help="seconds for ortools")
     r.add_argument(
         "--backend",
         choices=["pybullet", "analytic"],
@@ -68,6 +74,14 @@ def _one_arm(inst: Instance) -> Instance:
 
 def cmd_run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
+    if args.log and Path(args.log).is_dir():  # refuse before the work, not after it
+        raise HarvestError(f"--log {args.log}: is a directory; give the path of an .mcap file")
+    if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+        raise HarvestError(f"--out-dir {args.out_dir}: exists and is not a directory")
+    if args.backend == "pybullet" and importlib.util.find_spec("pybullet") is None:
+        raise HarvestError(
+            "--backend pybullet: pybullet is not installed (or use --backend analytic)"
+        )
     scenario = load_scenario(args.scenario)
     inst = scenario.generate(1, args.seed)[0]
     print(

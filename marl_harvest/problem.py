@@ -107,6 +107,18 @@ def check_instance(inst: Instance, where: str = "instance") -> None:
             f"{where}: key 'homes': neighbouring homes must be more than margin={inst.margin} "
             f"apart in z (got z = {z.tolist()})"
         )
+    # Every time a plan holds is at most n moves across the whole instance: keep that finite,
+    # computed the way the durations are, so no plan can say "makespan": Infinity.
+    pts = np.concatenate([inst.homes, inst.targets])
+    with np.errstate(over="ignore", invalid="ignore"):
+        longest = float(np.linalg.norm(pts.max(0) - pts.min(0))) / inst.velocity + inst.grasp_time
+        total = longest * inst.targets.shape[0]
+    if not math.isfinite(total):
+        raise HarvestError(
+            f"{where}: keys 'homes', 'targets', 'velocity', 'grasp_time': the action times "
+            f"overflow (one move across the instance takes {longest:g} s); coordinates and "
+            "times must stay finite"
+        )
 
 
 def default_homes(m: int) -> np.ndarray:
@@ -303,6 +315,10 @@ def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:
         raise FormatError(f"{path}: file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise FormatError(f"{path}: not valid UTF-8 JSON ({e})") from None
+    except RecursionError:
+        raise FormatError(
+            f"{path}: JSON nested too deeply to be an instances or plans file"
+        ) from None
     if not isinstance(data, dict):
         raise FormatError(f"{path}: top level must be a JSON object")
     if data.get("format") != fmt:
@@ -310,20 +326,71 @@ def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:
     return data
 
 
-def _points(where: str, key: str, value: Any, allow_empty: bool = False) -> np.ndarray:
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr`` cut to one short line, for error messages about arbitrary JSON values."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _float_array(where: str, key: str, value: list) -> np.ndarray:
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FormatError(f"{where}: key '{key}': expected a list of [x, y, z] numbers") from None
-    if arr.ndim != 2 or arr.shape[1] != 3 or (arr.shape[0] == 0 and not allow_empty):
-        raise FormatError(f"{where}: key '{key}': expected a non-empty list of [x, y, z] points")
+        arr = np.array(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float range
+        raise FormatError(f"{where}: key '{key}': a coordinate is too large") from None
+    if not np.all(np.isfinite(arr)):
+        raise FormatError(f"{where}: key '{key}': coordinates must be finite numbers")
     return arr
 
 
+def _check_point(where: str, key: str, i: int, p: Any) -> None:
+    if not isinstance(p, list) or len(p) != 3:
+        raise FormatError(f"{where}: key '{key}': item {i}: expected [x, y, z], got {_short(p)}")
+    for x in p:
+        if not _is_number(x):
+            raise FormatError(
+                f"{where}: key '{key}': item {i}: coordinates must be numbers, got {_short(x)}"
+            )
+
+
+def _points(where: str, key: str, value: Any, allow_empty: bool = False) -> np.ndarray:
+    """A list of [x, y, z] numbers; strings, booleans and nulls are refused, not converted."""
+    if not isinstance(value, list) or (not value and not allow_empty):
+        raise FormatError(f"{where}: key '{key}': expected a non-empty list of [x, y, z] points")
+    for i, p in enumerate(value):
+        _check_point(where, key, i, p)
+    return _float_array(where, key, value).reshape(-1, 3)
+
+
+def _segments(where: str, key: str, value: Any) -> np.ndarray:
+    """A list of segments [[x, y, z], [x, y, z]] (S, 2, 3); may be empty."""
+    if not isinstance(value, list):
+        raise FormatError(
+            f"{where}: key '{key}': expected a list of segments [[x, y, z], [x, y, z]]"
+        )
+    for i, seg in enumerate(value):
+        if not isinstance(seg, list) or len(seg) != 2:
+            raise FormatError(
+                f"{where}: key '{key}': item {i}: expected a segment [[x, y, z], [x, y, z]], "
+                f"got {_short(seg)}"
+            )
+        for p in seg:
+            _check_point(where, key, i, p)
+    return _float_array(where, key, value).reshape(-1, 2, 3)
+
+
 def _number(where: str, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise FormatError(f"{where}: key '{key}': expected a finite number, got {value!r}")
-    return float(value)
+    if _is_number(value):
+        try:
+            out = float(value)
+        except OverflowError:  # an integer beyond float range
+            out = math.inf
+        if math.isfinite(out):
+            return out
+    raise FormatError(f"{where}: key '{key}': expected a finite number, got {_short(value)}")
 
 
 def instance_from_json(d: Any, where: str = "instance") -> Instance:
@@ -340,7 +407,7 @@ def instance_from_json(d: Any, where: str = "instance") -> Instance:
             velocity=_number(where, "velocity", d["velocity"]),
             grasp_time=_number(where, "grasp_time", d["grasp_time"]),
             margin=_number(where, "margin", d.get("margin", 0.0)),
-            skeleton=None if skeleton is None else np.asarray(skeleton, dtype=np.float64),
+            skeleton=None if skeleton is None else _segments(where, "skeleton", skeleton),
         )
     except FormatError:
         raise
@@ -353,6 +420,8 @@ def read_instances(path: str | os.PathLike) -> list[Instance]:
     items = data.get("instances")
     if not isinstance(items, list):
         raise FormatError(f"{path}: key 'instances': expected a list")
+    if not items:
+        raise FormatError(f"{path}: key 'instances': the list is empty (at least one instance)")
     return [instance_from_json(d, f"{path}: instance {i}") for i, d in enumerate(items)]
 
 
@@ -381,7 +450,7 @@ def plan_from_json(d: Any, where: str = "plan") -> Plan:
                 raise FormatError(f"{w}: expected an object with keys 'target' and 'start'")
             t = p["target"]
             if isinstance(t, bool) or not isinstance(t, int):
-                raise FormatError(f"{w}: key 'target': expected an integer, got {t!r}")
+                raise FormatError(f"{w}: key 'target': expected an integer, got {_short(t)}")
             picks.append(Pick(target=t, start=_number(w, "start", p["start"])))
         out.append(picks)
     return Plan(
@@ -397,6 +466,8 @@ def read_plans(path: str | os.PathLike) -> tuple[str, list[Plan]]:
     items = data.get("plans")
     if not isinstance(items, list):
         raise FormatError(f"{path}: key 'plans': expected a list")
+    if not items:
+        raise FormatError(f"{path}: key 'plans': the list is empty (at least one plan)")
     method = data.get("method", "")
     if not isinstance(method, str):
         raise FormatError(f"{path}: key 'method': expected a string")

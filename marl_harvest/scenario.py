@@ -22,6 +22,7 @@ Instance ``i`` of ``generate(count, seed)`` depends only on ``(seed, i)``, so th
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -37,6 +38,11 @@ from marl_harvest.problem import HarvestError, Instance, default_homes
 class ScenarioError(HarvestError):
     """A scenario file with an unknown key, a wrong type or an impossible value."""
 
+
+#: The most arms and targets a scenario may ask for: beyond them generating (and every method
+#: after it) takes minutes to hours or runs out of memory instead of failing.
+MAX_ARMS = 64
+MAX_TARGETS = 100_000
 
 _TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution"}
 _DIST_KEYS = {
@@ -66,12 +72,17 @@ class Scenario:
 
     def generate(self, count: int, seed: int) -> list[Instance]:
         """``count`` instances; instance i is drawn from its own stream of ``seed``."""
+        for what, value, low in (("count", count, 1), ("seed", seed, 0)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+                raise ScenarioError(
+                    f"scenario {self.name}: {what} must be an integer >= {low}, got {value!r}"
+                )
         seqs = np.random.SeedSequence(seed).spawn(count)
         out = []
-        for s in seqs:
+        for i, s in enumerate(seqs):
             sample = self.generator.sample(np.random.default_rng(s), self.targets)
-            out.append(
-                Instance(
+            try:
+                inst = Instance(
                     homes=self.homes,
                     targets=sample.targets,
                     velocity=self.velocity,
@@ -79,7 +90,11 @@ class Scenario:
                     margin=self.margin,
                     skeleton=sample.skeleton,
                 )
-            )
+            except HarvestError as e:  # e.g. targets so far apart that times overflow
+                raise ScenarioError(
+                    f"scenario {self.name}: instance {i}{str(e).removeprefix('instance')}"
+                ) from None
+            out.append(inst)
         return out
 
 
@@ -87,12 +102,19 @@ def _err(path: str, key: str, msg: str) -> ScenarioError:
     return ScenarioError(f"{path}: key '{key}': {msg}")
 
 
-def _get_int(path: str, d: dict[str, Any], key: str, default: int, low: int) -> int:
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _get_int(path: str, d: dict[str, Any], key: str, default: int, low: int, high: int) -> int:
     v = d.get(key, default)
     if isinstance(v, bool) or not isinstance(v, int):
-        raise _err(path, key, f"expected an integer >= {low}, got {v!r}")
+        raise _err(path, key, f"expected an integer >= {low}, got {_short(v)}")
     if v < low:
         raise _err(path, key, f"must be an integer >= {low}, got {v}")
+    if v > high:
+        raise _err(path, key, f"must be an integer <= {high} (the most a scenario draws), got {v}")
     return v
 
 
@@ -100,8 +122,11 @@ def _get_float(path: str, d: dict[str, Any], key: str, default: float, strict: b
     v = d.get(key, default)
     allowed = "a number > 0" if strict else "a number >= 0"
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise _err(path, key, f"expected {allowed}, got {v!r}")
-    v = float(v)
+        raise _err(path, key, f"expected {allowed}, got {_short(v)}")
+    try:
+        v = float(v)
+    except OverflowError:  # an integer beyond float range
+        v = math.inf
     if not math.isfinite(v) or v < 0 or (strict and v == 0):
         raise _err(path, key, f"must be {allowed}, got {v}")
     return v
@@ -113,8 +138,14 @@ def _get_point(path: str, key: str, v: Any) -> tuple[float, float, float]:
         or len(v) != 3
         or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
     ):
-        raise _err(path, key, f"expected a list of 3 numbers [x, y, z], got {v!r}")
-    return (float(v[0]), float(v[1]), float(v[2]))
+        raise _err(path, key, f"expected a list of 3 numbers [x, y, z], got {_short(v)}")
+    try:
+        point = (float(v[0]), float(v[1]), float(v[2]))
+    except OverflowError:  # an integer beyond float range
+        point = (math.inf,) * 3
+    if not all(math.isfinite(x) for x in point):
+        raise _err(path, key, f"coordinates must be finite numbers, got {_short(v)}")
+    return point
 
 
 def _generator(path: str, d: Any) -> TargetGenerator:
@@ -137,6 +168,8 @@ def _generator(path: str, d: Any) -> TargetGenerator:
         high = _get_point(path, "distribution.high", d.get("high", [1.0, 1.0, 1.0]))
         if any(h < lo for lo, h in zip(low, high, strict=True)):
             raise _err(path, "distribution.high", f"must be >= low in every axis ({low} > {high})")
+        if not all(math.isfinite(h - lo) for lo, h in zip(low, high, strict=True)):
+            raise _err(path, "distribution.high", "the box is too large (high - low overflows)")
         return UniformBoxGenerator(low=low, high=high)
     offset = _get_point(path, "distribution.offset", d.get("offset", [0.0, 0.0, 0.0]))
     radius = _get_float(path, d, "apple_radius", 0.04, strict=False)
@@ -149,9 +182,9 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
         raise _err(path, sorted(unknown)[0], f"unknown key; allowed keys: {sorted(_TOP_KEYS)}")
     name = d.get("name", Path(path).stem)
     if not isinstance(name, str) or not name:
-        raise _err(path, "name", f"expected a non-empty string, got {name!r}")
-    arms = _get_int(path, d, "arms", 2, 1)
-    n = _get_int(path, d, "targets", 10, 1)
+        raise _err(path, "name", f"expected a non-empty string, got {_short(name)}")
+    arms = _get_int(path, d, "arms", 2, 1, MAX_ARMS)
+    n = _get_int(path, d, "targets", 10, 1, MAX_TARGETS)
     velocity = _get_float(path, d, "velocity", 1.0, strict=True)
     grasp = _get_float(path, d, "grasp_time", 1.0, strict=False)
     margin = _get_float(path, d, "margin", 0.0, strict=False)
@@ -193,4 +226,8 @@ def load_scenario(path: str | os.PathLike) -> Scenario:
         raise ScenarioError(f"{p}: file not found") from None
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{p}: not valid TOML ({e})") from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{p}: not UTF-8 text, so not a TOML file ({e.reason})") from None
+    except RecursionError:
+        raise ScenarioError(f"{p}: TOML nested too deeply to be a scenario") from None
     return scenario_from_dict(d, p)

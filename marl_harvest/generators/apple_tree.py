@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marl_harvest.generators.base import TargetSample
+from marl_harvest.generators.base import GenerationError, TargetSample
 
 Interval = tuple[float, float]
 
@@ -152,7 +152,7 @@ class AppleTreeGenerator:
             if all(abs(h - g) >= d for g in heights):
                 heights.append(h)
         if len(heights) < nb:
-            raise RuntimeError(
+            raise GenerationError(
                 f"placed only {len(heights)} of {nb} branches {d} m apart "
                 f"within branch_start_height {self.branch_start_height}"
             )
@@ -182,5 +182,8 @@ class AppleTreeGenerator:
                 centres[placed], segs[placed], pos[placed] = c, s, u
                 placed += 1
         if placed < n:
-            raise RuntimeError(f"placed only {placed} of {n} apples in {budget} attempts")
+            raise GenerationError(
+                f"placed only {placed} of {n} apples in {budget} attempts (apple_radius "
+                f"{r} m is too large for {n} apples on this tree)"
+            )
         return centres, segs, pos

@@ -7,6 +7,12 @@ from typing import Protocol
 
 import numpy as np
 
+from marl_harvest.problem import HarvestError
+
+
+class GenerationError(HarvestError, RuntimeError):
+    """A generator could not draw what was asked (its rejection sampling gave up)."""
+
 
 @dataclass(frozen=True)
 class TargetSample:

@@ -11,9 +11,12 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import time
+from pathlib import Path
 from typing import Any
 
+from marl_harvest.argtypes import non_negative_float, non_negative_int, positive_float
 from marl_harvest.problem import HarvestError, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
@@ -26,14 +29,18 @@ def add_commands(subparsers: Any) -> None:
     r.add_argument("log", help="an .mcap file written by simulate --log or the recorder")
     r.add_argument("--check", action="store_true", help="validate it (exit 1 if a check fails)")
     r.add_argument("--png", help="also draw the logged scene to this PNG (needs matplotlib)")
-    r.add_argument("--at", type=float, help="sim time of the drawing (default: half the run)")
+    r.add_argument(
+        "--at", type=non_negative_float, help="sim time of the drawing (default: half the run)"
+    )
     r.set_defaults(func=cmd_replay)
 
     s = subparsers.add_parser("simulate", help="run one episode with a method; --log writes MCAP")
     s.add_argument("--scenario", required=True, help="scenario TOML file")
     s.add_argument("--method", required=True, help="a method of 'solve' (e.g. nearest_neighbour)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the instance and the method")
-    s.add_argument("--time-limit", type=float, help="seconds for the methods that search")
+    s.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the instance and the method"
+    )
+    s.add_argument("--time-limit", type=positive_float, help="seconds for the methods that search")
     s.add_argument(
         "--log",
         nargs="?",
@@ -87,6 +94,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         record_physics_episode,
     )
 
+    if args.backend != "pybullet" and (args.gif or args.no_safety_mask):  # before the work
+        raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
+    for flag, path in (("--log", args.log), ("--plan-out", args.plan_out), ("--gif", args.gif)):
+        if path and Path(path).is_dir():
+            raise HarvestError(f"{flag} {path}: is a directory; give a file path")
+    for wanted, module, package in (
+        (args.backend == "pybullet", "pybullet", "pybullet"),
+        (bool(args.gif), "PIL", "Pillow"),
+    ):
+        if wanted and importlib.util.find_spec(module) is None:
+            raise HarvestError(
+                f"--backend pybullet / --gif: needs {package}, which is not installed"
+            )
     scenario = load_scenario(args.scenario)
     solver = get_solver(args.method, args.time_limit)
     if not is_valid_plan_method(solver):
