@@ -44,6 +44,7 @@ def solve_with_progress(
         file=sys.stderr,
         disable=not sys.stderr.isatty(),
         leave=False,
+        delay=2.0,  # only when it takes long
     ) as bar:
         for i in range(0, len(instances), chunk):
             plans += solver.solve(instances[i : i + chunk], seed=seed + i)

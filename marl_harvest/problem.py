@@ -7,6 +7,7 @@ plain numpy, so parity tests between the two catch a bug in either.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
@@ -219,6 +220,28 @@ def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> Plan:
     return Plan(routes=out, makespan=makespan)
 
 
+class _Timeline(list):
+    """An arm's pieces, with their start and end times apart, to find overlaps quickly."""
+
+    def __init__(self, pieces: list[tuple[float, float, float, float]]) -> None:
+        super().__init__(pieces)
+        self.t0 = [p[0] for p in pieces]
+        self.t1 = [p[1] for p in pieces]
+        # Starts and ends both in order (always, unless a plan starts actions early): then the
+        # pieces that overlap [s, e) are one contiguous run, found by bisection.
+        self.sorted = _nondecreasing(self.t0) and _nondecreasing(self.t1)
+
+    def overlapping(self, s: float, e: float) -> list[tuple[float, float, float, float]]:
+        """The pieces that may overlap [s, e) in time: every one that does, in order."""
+        if not self.sorted:
+            return self
+        return self[bisect.bisect_right(self.t1, s) : bisect.bisect_left(self.t0, e)]
+
+
+def _nondecreasing(xs: list[float]) -> bool:
+    return all(xs[i] <= xs[i + 1] for i in range(len(xs) - 1))
+
+
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
     """Every rule of SPEC section 5 the plan breaks (empty when valid)."""
     out: list[Violation] = []
@@ -270,11 +293,11 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
             p = q
 
     # Collision rule: zones of any two arms more than margin apart at every moment.
-    lines = [arm_timeline(inst, k, r) for k, r in enumerate(plan.routes)]
+    lines = [_Timeline(arm_timeline(inst, k, r)) for k, r in enumerate(plan.routes)]
     for a in range(m):
         for b in range(a + 1, m):
             for s0, e0, lo0, hi0 in lines[a]:
-                for s1, e1, lo1, hi1 in lines[b]:
+                for s1, e1, lo1, hi1 in lines[b].overlapping(s0, e0):
                     overlap = min(e0, e1) - max(s0, s1)
                     if overlap <= _tol(max(s0, s1)):
                         continue

@@ -280,6 +280,10 @@ def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
 
 
 def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
+    """A policy file's model, in eval mode; a file that does not fit raises one-line HarvestError.
+
+    The config is checked field by field and the weights' names and shapes against a model
+    built on the meta device first, so a hostile config cannot allocate a huge model."""
     from marl_harvest.problem import HarvestError
 
     try:
@@ -287,10 +291,78 @@ def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
     except FileNotFoundError:
         raise HarvestError(f"{path}: policy file not found") from None
     except Exception as e:  # noqa: BLE001 (any unpickling failure is a bad file)
-        raise HarvestError(f"{path}: not a policy file ({e})") from None
+        raise HarvestError(f"{path}: not a policy file ({_first_line(e)})") from None
     if not isinstance(blob, dict) or "config" not in blob or "state_dict" not in blob:
         raise HarvestError(f"{path}: not a policy file (needs 'config' and 'state_dict')")
-    policy = HarvestPolicy(PolicyConfig(**blob["config"]))
-    policy.load_state_dict(blob["state_dict"])
+    cfg = _config_from_file(path, blob["config"])
+    weights = blob["state_dict"]
+    if not isinstance(weights, dict) or not all(
+        isinstance(k, str) and isinstance(v, Tensor) for k, v in weights.items()
+    ):
+        raise HarvestError(f"{path}: key 'state_dict': expected a mapping of names to tensors")
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in HarvestPolicy(cfg).state_dict().items()}
+    missing = sorted(set(expected) - set(weights))
+    extra = sorted(set(weights) - set(expected))
+    if missing or extra:
+        which = f"missing {missing[0]!r}" if missing else f"unexpected {extra[0]!r}"
+        raise HarvestError(
+            f"{path}: its weights do not fit its config ({which}; {len(missing)} missing, "
+            f"{len(extra)} unexpected)"
+        )
+    for k, shape in expected.items():
+        if tuple(weights[k].shape) != shape:
+            raise HarvestError(
+                f"{path}: weight {k!r} has shape {list(weights[k].shape)}, its config needs "
+                f"{list(shape)}"
+            )
+        if weights[k].is_floating_point() and not bool(torch.isfinite(weights[k]).all()):
+            raise HarvestError(f"{path}: weight {k!r} holds NaN or infinity")
+    policy = HarvestPolicy(cfg)
+    try:
+        policy.load_state_dict(weights)
+    except (RuntimeError, TypeError) as e:  # e.g. a dtype torch cannot copy
+        raise HarvestError(f"{path}: its weights do not load ({_first_line(e)})") from None
     policy.eval()
     return policy
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[0][:200] if text else type(e).__name__
+
+
+def _config_from_file(path, raw) -> PolicyConfig:
+    """PolicyConfig from a file's dict: unknown keys, wrong types and bad values refused."""
+    from dataclasses import fields
+
+    from marl_harvest.problem import HarvestError
+
+    if not isinstance(raw, dict):
+        raise HarvestError(f"{path}: key 'config': expected a mapping, got {type(raw).__name__}")
+    kinds = {f.name: f.type for f in fields(PolicyConfig)}
+    for key, value in raw.items():
+        if key not in kinds:
+            raise HarvestError(f"{path}: config key {str(key)[:40]!r}: unknown (allowed: "
+                               f"{', '.join(kinds)})")  # fmt: skip
+        kind = str(kinds[key])
+        ok = {
+            "str": isinstance(value, str),
+            "bool": isinstance(value, bool),
+            "int": isinstance(value, int) and not isinstance(value, bool),
+            "float": isinstance(value, int | float) and not isinstance(value, bool),
+        }.get(kind, False)
+        if not ok:
+            raise HarvestError(f"{path}: config key {key!r}: expected {kind}, got {value!r:.40}")
+    for key in ("embed_dim", "hidden_dim", "n_heads", "n_arms", "max_arms"):
+        if key in raw and raw[key] < 1:
+            raise HarvestError(f"{path}: config key {key!r}: must be >= 1, got {raw[key]}")
+    if raw.get("n_layers", 0) < 0:
+        raise HarvestError(f"{path}: config key 'n_layers': must be >= 0, got {raw['n_layers']}")
+    clip = raw.get("tanh_clip", 1.0)
+    if not (math.isfinite(clip) and clip > 0):
+        raise HarvestError(f"{path}: config key 'tanh_clip': must be a finite number > 0")
+    try:
+        return PolicyConfig(**raw)
+    except ValueError as e:  # PolicyConfig's own checks (formulation, encoder, heads)
+        raise HarvestError(f"{path}: config: {e}") from None

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import torch
+from tqdm import tqdm
 
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim, rollout
@@ -37,6 +39,30 @@ def solve_by_shape(
     return [p for p in plans if p is not None]
 
 
+def rollout_with_progress(
+    sim: HarvestSim, decide: Callable[[HarvestSim], torch.Tensor], desc: str
+) -> None:
+    """``rollout``, with a bar of targets picked on stderr once a batch takes over 2 s.
+
+    Only on a terminal; the count is read every 64 decisions, outside the batched step."""
+    total = sim.B * sim.n
+    with tqdm(total=total, desc=desc, unit="pick", file=sys.stderr, delay=2.0, leave=False,
+              disable=not sys.stderr.isatty()) as bar:  # fmt: skip
+        if bar.disable:
+            rollout(sim, decide)
+            return
+        calls = 0
+
+        def policy(s: HarvestSim) -> torch.Tensor:
+            nonlocal calls
+            calls += 1
+            if calls % 64 == 0:
+                bar.update(total - int(s.n_left.sum()) - bar.n)
+            return decide(s)
+
+        rollout(sim, policy)
+
+
 class BatchedRuleSolver:
     """A method that is a batched decision rule: all instances of one shape step together.
 
@@ -55,7 +81,7 @@ class BatchedRuleSolver:
         def batch(group: Sequence[Instance]) -> list[Plan]:
             t0 = time.perf_counter()
             sim = HarvestSim.from_instances(group)
-            rollout(sim, lambda s: self.decide(s, gen))
+            rollout_with_progress(sim, lambda s: self.decide(s, gen), self.name)
             return sim.plans((time.perf_counter() - t0) / len(group))
 
         return solve_by_shape(instances, batch)

@@ -28,6 +28,7 @@ routing originally took.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -35,7 +36,7 @@ from collections.abc import Sequence
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
-from marl_harvest.problem import Instance, Plan, back_to_back
+from marl_harvest.problem import HarvestError, Instance, Plan, back_to_back
 from marl_harvest.solvers.base import solve_by_shape
 from marl_harvest.solvers.routes import Routes, execute_routes
 
@@ -59,7 +60,13 @@ def _transit_matrix(inst: Instance) -> list[list[int]]:
     m, n = inst.n_arms, inst.n_targets
     pts = np.concatenate([inst.homes, inst.targets])
     dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
-    ticks = np.rint(SCALE * (dist / inst.velocity + inst.grasp_time)).astype(np.int64)
+    seconds = dist / inst.velocity + inst.grasp_time
+    if float(seconds.max()) * SCALE * (m + n + 1) >= 2**62:  # the horizon must fit an int64
+        raise HarvestError(
+            f"instance of {n} targets: its action times (up to {float(seconds.max()):.3g} s) are "
+            f"too long for OR-Tools' integer ticks of 1/{SCALE} s"
+        )
+    ticks = np.rint(SCALE * seconds).astype(np.int64)
     mat = np.zeros((m + n + 1, m + n + 1), dtype=np.int64)
     mat[: m + n, m : m + n] = ticks[:, m:]  # into a target: travel + grasp; to the end: 0
     np.fill_diagonal(mat, 0)
@@ -94,7 +101,10 @@ def _solve_routing(
         params.solution_limit = solution_limit
     solution = routing.SolveWithParameters(params)
     if solution is None:
-        raise RuntimeError("OR-Tools found no routing (limit too small?)")
+        raise HarvestError(
+            f"OR-Tools found no routing within the time limit of {time_limit} s ({n} targets, "
+            f"{m} arms); give a larger --time-limit"
+        )
     routes: Routes = []
     for k in range(m):
         route, idx = [], solution.Value(routing.NextVar(routing.Start(k)))
@@ -141,6 +151,10 @@ class _OrtoolsBase:
     def __init__(self, time_limit: float | None = 1.0, solution_limit: int | None = None) -> None:
         if time_limit is None and solution_limit is None:
             raise ValueError("guided local search needs a time_limit or a solution_limit")
+        if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
+            raise HarvestError(f"--time-limit: must be a finite number > 0, got {time_limit}")
+        if solution_limit is not None and solution_limit < 1:
+            raise HarvestError(f"solution_limit: must be >= 1, got {solution_limit}")
         self.time_limit = time_limit
         self.solution_limit = solution_limit
 

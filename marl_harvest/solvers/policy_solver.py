@@ -14,7 +14,7 @@ import torch
 
 from marl_harvest.policies import load_policy
 from marl_harvest.policies.decoding import solve as decode
-from marl_harvest.problem import Instance, Plan
+from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.solvers.base import solve_by_shape
 
 
@@ -30,7 +30,26 @@ class PolicySolver:
         extra = ("" if not samples else f"+s{samples}") + ("+aug" if augment else "")
         self.name = f"policy:{path}{extra}"  # the same string get_solver parses
 
+    def check_arms(self, instances: Sequence[Instance]) -> None:
+        """Refuse, before any decoding, instances whose arm count the policy cannot serve."""
+        cfg = self.policy.cfg
+        per_arm = cfg.formulation == "multi" and not cfg.share_decoders
+        for i, inst in enumerate(instances):
+            m = inst.n_arms
+            if per_arm and m != cfg.n_arms:
+                raise HarvestError(
+                    f"policy {self.path}: has per-arm decoders for {cfg.n_arms} arms, instance {i} "
+                    f"has {m} arms; use a policy trained for {m} arms (or with share_decoders)"
+                )
+            if not per_arm and m > cfg.max_arms:
+                raise HarvestError(
+                    f"policy {self.path}: knows at most {cfg.max_arms} arms ({cfg.formulation} "
+                    f"formulation, arm-id table of {cfg.max_arms}), instance {i} has {m} arms"
+                )
+
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
+        self.check_arms(instances)
+
         def batch(group: Sequence[Instance]) -> list[Plan]:
             t0 = time.perf_counter()
             with torch.inference_mode():

@@ -20,7 +20,7 @@ Limits keep one instance within a few seconds and about half a GB on a slow 2-co
 (measured: n = 16, m = 2 in 0.3 s; n = 18, m = 2 in 2 s; n = 14, m = 3 in 1.2 s):
 n <= :data:`MAX_TARGETS_FEW_ARMS` (18) for m <= 2, n <= :data:`MAX_TARGETS_MANY_ARMS` (14)
 for m >= 3, and at most :data:`MAX_TABLE_FLOATS` Held-Karp entries (m n 2^n).  Time grows
-linearly in the number of middle arms.  Larger instances raise ValueError.
+linearly in the number of middle arms.  Larger instances raise HarvestError (a ValueError).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from marl_harvest.problem import Instance, Plan, back_to_back
+from marl_harvest.problem import HarvestError, Instance, Plan, back_to_back
 
 #: Largest n accepted when m <= 2 (Held-Karp: m n 2^n floats; n = 18 takes ~2 s, ~0.3 GB).
 MAX_TARGETS_FEW_ARMS = 18
@@ -45,12 +45,12 @@ def _check_size(n: int, m: int) -> None:
     """Refuse sizes whose tables would take minutes or gigabytes, rather than thrash."""
     limit = MAX_TARGETS_FEW_ARMS if m <= 2 else MAX_TARGETS_MANY_ARMS
     if n > limit:
-        raise ValueError(
+        raise HarvestError(
             f"relaxed_bound: instance with n={n} targets and m={m} arms is too large "
             f"(exact DP supports n <= {limit} for m {'<= 2' if m <= 2 else '>= 3'})"
         )
     if m * n * (1 << n) > MAX_TABLE_FLOATS:
-        raise ValueError(
+        raise HarvestError(
             f"relaxed_bound: instance with n={n} targets and m={m} arms is too large "
             f"(Held-Karp table m*n*2^n = {m * n * (1 << n)} > {MAX_TABLE_FLOATS} entries)"
         )
