@@ -109,10 +109,62 @@ class TrainConfig:
                 raise HarvestError(
                     f"--{k.replace('_', '-')}: must be one of {ok}, got {getattr(self, k)!r}"
                 )
+        _check_numbers(self)
+        _check_device(self.device)
         if self.baseline == "shared" and self.pomo < 2:
             raise HarvestError("--baseline shared needs --pomo >= 2 (a group mean of one is 0)")
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
+
+
+#: Lower bounds of TrainConfig's numbers (inclusive unless the key is in _POSITIVE).
+_AT_LEAST = {"updates": 1, "sample_size": 1, "pomo": 1, "batch_size": 1, "embed_dim": 1,
+             "hidden_dim": 1, "n_layers": 0, "ppo_steps": 1, "val_size": 1, "val_every": 1,
+             "val_seed": 0, "seed": 0, "threads": 0, "gamma": 0.0, "gae_lambda": 0.0,
+             "ent_coef": 0.0, "vf_coef": 0.0}  # fmt: skip
+_POSITIVE = ("time_limit_min", "lr", "clip", "target_kl", "max_grad_norm")
+
+
+def _check_numbers(cfg: TrainConfig) -> None:
+    """Every count and rate of a config in range (so a bad flag fails before any work)."""
+    for key in (*_AT_LEAST, *_POSITIVE):
+        v = getattr(cfg, key)
+        flag = "--" + key.replace("_", "-")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise HarvestError(f"{flag}: expected a finite number, got {v!r}")
+        if key in _POSITIVE and v <= 0:
+            raise HarvestError(f"{flag}: must be > 0, got {v}")
+        if key in _AT_LEAST and v < _AT_LEAST[key]:
+            raise HarvestError(f"{flag}: must be >= {_AT_LEAST[key]}, got {v}")
+    for key in ("gamma", "gae_lambda"):
+        if getattr(cfg, key) > 1:
+            raise HarvestError(
+                f"--{key.replace('_', '-')}: must be in [0, 1], got {getattr(cfg, key)}"
+            )
+    if cfg.embed_dim % PolicyConfig.n_heads:
+        raise HarvestError(
+            f"--embed-dim: must be a multiple of {PolicyConfig.n_heads} (the attention heads), "
+            f"got {cfg.embed_dim}"
+        )
+
+
+def _check_device(name: str) -> None:
+    """A device torch has here: 'cpu', or 'cuda[:i]' / 'mps' where one is available."""
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise HarvestError(f"--device: {name!r} is not a device (use cpu, cuda, cuda:N)") from None
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise HarvestError(f"--device {name}: no CUDA device on this machine (use cpu)")
+        if dev.index is not None and dev.index >= count:
+            raise HarvestError(f"--device {name}: this machine has {count} CUDA device(s)")
+    elif dev.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise HarvestError(f"--device {name}: MPS is not available here (use cpu)")
+    elif dev.type != "cpu":
+        raise HarvestError(f"--device: {name!r} is not supported (use cpu, cuda, cuda:N, mps)")
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -365,32 +365,43 @@ def _check_events(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
     out: list[str] = []
     n = inst.n_targets
     physics = ep.backend == "pybullet"
+    # One cause often breaks every apple (a run cut short): per kind of problem, a few lines
+    # as they are, else one line with the count and the first (see _once).
+    unknown, misplaced, malformed, counts, names, ends = [], [], [], [], [], []
     starts: dict[int, list[Event]] = defaultdict(list)
     dones: dict[int, list[Event]] = defaultdict(list)
     for e in ep.events:
         if e.kind not in tp.EVENT_KINDS:
-            out.append(f"/events: unknown event kind {e.kind!r}")
+            unknown.append(f"/events: unknown event kind {e.kind!r}")
         elif e.kind in tp.PHYSICS_EVENT_KINDS and not physics:
-            out.append(f"/events: {e.kind} (a failed physics move) in an {ep.backend} log")
+            misplaced.append(f"/events: {e.kind} (a failed physics move) in an {ep.backend} log")
         if e.kind in ("pick_start", "pick_done"):
             try:
                 j = int(e.fields["target"])
                 float(e.fields["t"])
             except (KeyError, ValueError):
-                out.append(f"/events: malformed {e.kind} line {e.fields}")
+                malformed.append(f"/events: malformed {e.kind} line {e.fields}")
                 continue
             (starts if e.kind == "pick_start" else dones)[j].append(e)
     for j in range(n):
         s, d = starts.get(j, []), dones.get(j, [])
         if len(s) != 1 or len(d) != 1:
-            out.append(f"apple {j}: {len(s)} pick_start and {len(d)} pick_done events, need 1 each")
+            counts.append(
+                f"apple {j}: {len(s)} pick_start and {len(d)} pick_done events, need 1 each"
+            )
             continue
         s0, d0 = s[0], d[0]
         if s0.name != d0.name:
-            out.append(f"apple {j}: started by {s0.name}, finished by {d0.name}")
+            names.append(f"apple {j}: started by {s0.name}, finished by {d0.name}")
         end = float(s0.fields["end"])
         if not _close(float(d0.fields["t"]), end):
-            out.append(f"apple {j}: pick_done at {d0.fields['t']}, pick_start said end={end!r}")
+            ends.append(f"apple {j}: pick_done at {d0.fields['t']}, pick_start said end={end!r}")
+    out += _once(unknown, "unknown event kinds")
+    out += _once(misplaced, "physics events in a non-physics log")
+    out += _once(malformed, "malformed pick events")
+    out += _once(counts, "apples without exactly one pick_start and one pick_done")
+    out += _once(names, "apples started and finished by different arms")
+    out += _once(ends, "apples whose pick_done is not at the end their pick_start said")
     extra = sorted(set(starts) - set(range(n)))
     if extra:
         out.append(f"/events: picks of targets not in the instance: {extra}")
@@ -400,6 +411,7 @@ def _check_events(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
         return out + _check_physics(inst, ep, log)
     # Ends follow from the instance (SPEC section 3), and the plan obeys every rule.
     plan = ep.plan()
+    wrong_end = []
     for k, route in enumerate(plan.routes):
         p = inst.homes[k]
         for pick in route:
@@ -408,11 +420,20 @@ def _check_events(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
             q = inst.targets[pick.target]
             said = float(starts[pick.target][0].fields["end"])
             if not _close(pick.start + inst.duration(p, q), said):
-                out.append(f"apple {pick.target}: end {said!r} is not start + |p-q|/v + g")
+                wrong_end.append(f"apple {pick.target}: end {said!r} is not start + |p-q|/v + g")
             p = q
+    out += _once(wrong_end, "apples whose end is not start + |p-q|/v + g")
     if not out:
-        out += [f"plan rebuilt from /events: {v}" for v in validate(inst, plan)]
+        broken = [f"plan rebuilt from /events: {v}" for v in validate(inst, plan)]
+        out += _once(broken, "rules the plan rebuilt from /events breaks")
     return out
+
+
+def _once(lines: list[str], what: str, keep: int = 3) -> list[str]:
+    """Up to ``keep`` problems as they are; more, as one line: how many, and the first."""
+    if len(lines) <= keep:
+        return lines
+    return [f"{len(lines)} {what} (first: {lines[0]})"]
 
 
 @dataclass
