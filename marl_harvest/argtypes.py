@@ -9,6 +9,17 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import NoReturn
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser whose errors are two lines: the usage, joined into one, and the error.
+
+    Subcommands inherit the class (``add_subparsers`` builds them with ``type(self)``)."""
+
+    def error(self, message: str) -> NoReturn:
+        usage = " ".join(self.format_usage().split())
+        self.exit(2, f"{usage}\n{self.prog}: error: {message}\n")
 
 
 def _int(text: str, what: str) -> int:
@@ -66,6 +77,7 @@ def positive_float(text: str) -> float:
 
 
 __all__ = [
+    "ArgumentParser",
     "finite_float",
     "non_negative_float",
     "non_negative_int",

@@ -22,7 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_harvest.argtypes import non_negative_int, positive_float, positive_int
+from marl_harvest.argtypes import (
+    ArgumentParser,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
 from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
 from marl_harvest.experiments import add_experiment_command
 from marl_harvest.main_job import add_command as add_main_job
@@ -96,6 +101,8 @@ def default_methods(n: int, m: int) -> list[str]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+        raise HarvestError(f"--out-dir {args.out_dir}: exists and is not a directory")
     if args.instances:
         instances = read_instances(args.instances)
         name = Path(args.instances).stem
@@ -148,6 +155,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from marl_harvest import benchmark
 
     if args.policy:
+        from marl_harvest.solvers.policy_solver import PolicySolver, check_arm_count
+
+        check_arm_count(PolicySolver(args.policy).policy, args.policy, args.arms, "--arms")
         print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
         ns = tuple(int(x) for x in (args.solvers or "10,20,50,100").split(","))
         print(benchmark.bench_policy(args.policy, ns, m=args.arms, count=args.count))
@@ -203,7 +213,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     add_main_job(sub)

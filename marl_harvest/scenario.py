@@ -43,6 +43,9 @@ class ScenarioError(HarvestError):
 #: after it) takes minutes to hours or runs out of memory instead of failing.
 MAX_ARMS = 64
 MAX_TARGETS = 100_000
+#: The most instances and target points one ``generate`` call draws (memory, and the file).
+MAX_COUNT = 1_000_000
+MAX_POINTS = 100_000_000
 
 _TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution"}
 _DIST_KEYS = {
@@ -77,6 +80,11 @@ class Scenario:
                 raise ScenarioError(
                     f"scenario {self.name}: {what} must be an integer >= {low}, got {value!r}"
                 )
+        if count > MAX_COUNT or count * self.targets > MAX_POINTS:
+            raise ScenarioError(
+                f"scenario {self.name}: {count} instances of {self.targets} targets is more than "
+                f"one call draws (at most {MAX_COUNT} instances and {MAX_POINTS} targets in all)"
+            )
         seqs = np.random.SeedSequence(seed).spawn(count)
         out = []
         for i, s in enumerate(seqs):
@@ -154,7 +162,7 @@ def _generator(path: str, d: Any) -> TargetGenerator:
     if not isinstance(d, dict):
         raise _err(path, "distribution", "expected a table [distribution] with a 'kind'")
     kind = d.get("kind", "uniform")
-    if kind not in _DIST_KEYS:
+    if not isinstance(kind, str) or kind not in _DIST_KEYS:
         raise _err(path, "distribution.kind", f"must be one of {sorted(_DIST_KEYS)}, got {kind!r}")
     unknown = set(d) - _DIST_KEYS[kind]
     if unknown:

@@ -25,6 +25,7 @@ All randomness comes from the ``rng`` passed to :meth:`AppleTreeGenerator.sample
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,6 +165,12 @@ class AppleTreeGenerator:
         seg_len = np.linalg.norm(skeleton[:, 1] - skeleton[:, 0], axis=1)
         p = seg_len / max(seg_len.sum(), 1e-300)
         r, (z_lo, z_hi) = self.apple_radius, self.apple_height
+        fit = _most_apples(skeleton, r, z_lo, z_hi)
+        if n > fit:  # the search below could only fail, after 10000 n attempts
+            raise GenerationError(
+                f"cannot place {n} apples on this tree: at most {fit} apples of radius {r} m fit "
+                f"{2 * r} m apart with centres in apple_height {self.apple_height}"
+            )
         centres, segs, pos = np.empty((n, 3)), np.empty(n, dtype=int), np.empty(n)
         placed, tried, budget, batch = 0, 0, 10000 * n, max(64, 4 * n)
         while placed < n and tried < budget:
@@ -187,3 +194,19 @@ class AppleTreeGenerator:
                 f"{r} m is too large for {n} apples on this tree)"
             )
         return centres, segs, pos
+
+
+def _most_apples(skeleton: np.ndarray, r: float, z_lo: float, z_hi: float) -> int | float:
+    """An upper bound on how many apple centres fit: pairwise >= 2r apart, in the box of the
+    skeleton lowered by r and clipped to the height band. Cubes of diagonal just under 2r hold
+    at most one centre each, so the bound never refuses a tree on which the apples fit."""
+    lo, hi = skeleton.reshape(-1, 3).min(0), skeleton.reshape(-1, 3).max(0)
+    lo[2], hi[2] = max(lo[2] - r, z_lo), min(hi[2] - r, z_hi)
+    if hi[2] < lo[2]:
+        return 0
+    if r <= 0:
+        return math.inf
+    side = 2 * r / math.sqrt(3) * (1 - 1e-9)
+    with np.errstate(over="ignore"):
+        count = float(np.prod(np.floor((hi - lo) / side) + 1))
+    return int(count) if count < 2**62 else math.inf

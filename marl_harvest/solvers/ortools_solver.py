@@ -151,8 +151,8 @@ class _OrtoolsBase:
     def __init__(self, time_limit: float | None = 1.0, solution_limit: int | None = None) -> None:
         if time_limit is None and solution_limit is None:
             raise ValueError("guided local search needs a time_limit or a solution_limit")
-        if time_limit is not None and not (math.isfinite(time_limit) and time_limit > 0):
-            raise HarvestError(f"--time-limit: must be a finite number > 0, got {time_limit}")
+        if time_limit is not None and not (math.isfinite(time_limit) and 0 < time_limit <= 1e9):
+            raise HarvestError(f"--time-limit: OR-Tools needs 0 < seconds <= 1e9, got {time_limit}")
         if solution_limit is not None and solution_limit < 1:
             raise HarvestError(f"solution_limit: must be >= 1, got {solution_limit}")
         self.time_limit = time_limit

@@ -14,8 +14,29 @@ import torch
 
 from marl_harvest.policies import load_policy
 from marl_harvest.policies.decoding import solve as decode
+from marl_harvest.policies.model import HarvestPolicy
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.solvers.base import solve_by_shape
+
+#: The most sampled rollouts per instance (and symmetry): all of them run as one batch.
+MAX_SAMPLES = 10_000
+
+
+def check_arm_count(policy: HarvestPolicy, path: str, m: int, where: str = "the instances") -> None:
+    """HarvestError naming the policy, its arm count and ``m`` when it cannot act for m arms:
+    per-arm decoders serve exactly their count, shared ones up to their arm-id table."""
+    cfg = policy.cfg
+    if cfg.formulation == "multi" and not cfg.share_decoders:
+        if m != cfg.n_arms:
+            raise HarvestError(
+                f"policy {path}: has per-arm decoders for {cfg.n_arms} arms, {where} has {m} "
+                f"arms; use a policy trained for {m} arms (or with share_decoders)"
+            )
+    elif m > cfg.max_arms:
+        raise HarvestError(
+            f"policy {path}: knows at most {cfg.max_arms} arms ({cfg.formulation} formulation, "
+            f"arm-id table of {cfg.max_arms}), {where} has {m} arms"
+        )
 
 
 class PolicySolver:
@@ -24,6 +45,8 @@ class PolicySolver:
 
     def __init__(self, path: str, samples: int = 0, augment: bool = False) -> None:
         self.path = path
+        if not 0 <= samples <= MAX_SAMPLES:
+            raise HarvestError(f"policy {path}: samples must be in 0..{MAX_SAMPLES}, got {samples}")
         self.policy = load_policy(path)
         self.samples = samples
         self.augment = augment
@@ -32,20 +55,8 @@ class PolicySolver:
 
     def check_arms(self, instances: Sequence[Instance]) -> None:
         """Refuse, before any decoding, instances whose arm count the policy cannot serve."""
-        cfg = self.policy.cfg
-        per_arm = cfg.formulation == "multi" and not cfg.share_decoders
         for i, inst in enumerate(instances):
-            m = inst.n_arms
-            if per_arm and m != cfg.n_arms:
-                raise HarvestError(
-                    f"policy {self.path}: has per-arm decoders for {cfg.n_arms} arms, instance {i} "
-                    f"has {m} arms; use a policy trained for {m} arms (or with share_decoders)"
-                )
-            if not per_arm and m > cfg.max_arms:
-                raise HarvestError(
-                    f"policy {self.path}: knows at most {cfg.max_arms} arms ({cfg.formulation} "
-                    f"formulation, arm-id table of {cfg.max_arms}), instance {i} has {m} arms"
-                )
+            check_arm_count(self.policy, self.path, inst.n_arms, f"instance {i}")
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
         self.check_arms(instances)
