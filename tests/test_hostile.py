@@ -126,149 +126,501 @@ class Case:
 
 CASES = [
     # Instances files: empty, malformed, strings, deep, overflowing.
-    Case("empty instances: solve", lambda t: solve(instances(t, lambda d: set_key(d, "instances", []))),
-         "key 'instances': the list is empty", subprocess=True),
-    Case("empty instances: evaluate", lambda t: ["evaluate", "--instances",
-         instances(t, lambda d: set_key(d, "instances", [])), "--methods", "random"],
-         "the list is empty"),
-    Case("empty files: validate", lambda t: ["validate", "--instances",
-         instances(t, lambda d: set_key(d, "instances", [])), "--plans", plans(t, [])],
-         "the list is empty"),
-    Case("empty plans: validate", lambda t: ["validate", "--instances", instances(t),
-         "--plans", plans(t, [])], "key 'plans': the list is empty"),
-    Case("skeleton a string", lambda t: solve(instances(t, lambda d: set_key(first(d), "skeleton", "tree"))),
-         "instance 0: key 'skeleton'"),
-    Case("skeleton wrong shape", lambda t: solve(instances(t, lambda d: set_key(first(d), "skeleton", [[1, 2]]))),
-         "key 'skeleton': item 0"),
-    Case("skeleton non-numeric", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "skeleton", [[[0, 0, "x"], [0, 0, 1]]]))), "key 'skeleton': item 0: coordinates"),
-    Case("JSON nested 100000 deep", lambda t: solve(instances(t, text=nested(100_000))),
-         "nested too deeply"),
-    Case("target coordinates as strings", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "targets", [["0.1", "0.2", "0.3"]]))), "key 'targets': item 0: coordinates must be numbers"),
-    Case("target coordinate null", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "targets", [[0.1, None, 0.3]]))), "key 'targets'"),
-    Case("target coordinate true", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "targets", [[0.1, True, 0.3]]))), "key 'targets'"),
-    Case("home coordinates as strings", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "homes", [["0.5", "0", "0.25"], [0.5, 0, 0.75]]))), "key 'homes'"),
-    Case("grasp_time a string", lambda t: solve(instances(t, lambda d: set_key(first(d), "grasp_time", "1"))),
-         "key 'grasp_time'"),
-    Case("distances overflow", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "targets", [[1e308, 0, 0.3], [-1e308, 0, 0.6]]))), "overflow"),
-    Case("velocity underflows times", lambda t: solve(instances(t, lambda d: set_key(first(d), "velocity", 1e-320))),
-         "overflow"),
-    Case("grasp times add up to infinity", lambda t: solve(instances(t, lambda d: set_key(
-         first(d), "grasp_time", 1e308))), "overflow"),
-    Case("integer beyond float range", lambda t: solve(instances(t, text=json.dumps(
-         {"format": "marl-harvest/instances@1", "instances": [first(_doc())]}).replace(
-         '"velocity": 1.0', '"velocity": 1' + "0" * 400))), "key 'velocity'"),
-    Case("coordinate beyond float range", lambda t: solve(instances(t, text=json.dumps(
-         {"format": "marl-harvest/instances@1", "instances": [first(_doc())]}).replace(
-         "[0.5, 0.0, 0.25]", "[1" + "0" * 400 + ", 0.0, 0.25]", 1))), "key 'homes'"),
+    Case(
+        "empty instances: solve",
+        lambda t: solve(instances(t, lambda d: set_key(d, "instances", []))),
+        "key 'instances': the list is empty",
+        subprocess=True,
+    ),
+    Case(
+        "empty instances: evaluate",
+        lambda t: [
+            "evaluate",
+            "--instances",
+            instances(t, lambda d: set_key(d, "instances", [])),
+            "--methods",
+            "random",
+        ],
+        "the list is empty",
+    ),
+    Case(
+        "empty files: validate",
+        lambda t: [
+            "validate",
+            "--instances",
+            instances(t, lambda d: set_key(d, "instances", [])),
+            "--plans",
+            plans(t, []),
+        ],
+        "the list is empty",
+    ),
+    Case(
+        "empty plans: validate",
+        lambda t: ["validate", "--instances", instances(t), "--plans", plans(t, [])],
+        "key 'plans': the list is empty",
+    ),
+    Case(
+        "skeleton a string",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "skeleton", "tree"))),
+        "instance 0: key 'skeleton'",
+    ),
+    Case(
+        "skeleton wrong shape",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "skeleton", [[1, 2]]))),
+        "key 'skeleton': item 0",
+    ),
+    Case(
+        "skeleton non-numeric",
+        lambda t: solve(
+            instances(t, lambda d: set_key(first(d), "skeleton", [[[0, 0, "x"], [0, 0, 1]]]))
+        ),
+        "key 'skeleton': item 0: coordinates",
+    ),
+    Case(
+        "JSON nested 100000 deep",
+        lambda t: solve(instances(t, text=nested(100_000))),
+        "nested too deeply",
+    ),
+    Case(
+        "target coordinates as strings",
+        lambda t: solve(
+            instances(t, lambda d: set_key(first(d), "targets", [["0.1", "0.2", "0.3"]]))
+        ),
+        "key 'targets': item 0: coordinates must be numbers",
+    ),
+    Case(
+        "target coordinate null",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "targets", [[0.1, None, 0.3]]))),
+        "key 'targets'",
+    ),
+    Case(
+        "target coordinate true",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "targets", [[0.1, True, 0.3]]))),
+        "key 'targets'",
+    ),
+    Case(
+        "home coordinates as strings",
+        lambda t: solve(
+            instances(
+                t, lambda d: set_key(first(d), "homes", [["0.5", "0", "0.25"], [0.5, 0, 0.75]])
+            )
+        ),
+        "key 'homes'",
+    ),
+    Case(
+        "grasp_time a string",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "grasp_time", "1"))),
+        "key 'grasp_time'",
+    ),
+    Case(
+        "distances overflow",
+        lambda t: solve(
+            instances(
+                t, lambda d: set_key(first(d), "targets", [[1e308, 0, 0.3], [-1e308, 0, 0.6]])
+            )
+        ),
+        "overflow",
+    ),
+    Case(
+        "velocity underflows times",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "velocity", 1e-320))),
+        "overflow",
+    ),
+    Case(
+        "grasp times add up to infinity",
+        lambda t: solve(instances(t, lambda d: set_key(first(d), "grasp_time", 1e308))),
+        "overflow",
+    ),
+    Case(
+        "integer beyond float range",
+        lambda t: solve(
+            instances(
+                t,
+                text=json.dumps(
+                    {"format": "marl-harvest/instances@1", "instances": [first(_doc())]}
+                ).replace('"velocity": 1.0', '"velocity": 1' + "0" * 400),
+            )
+        ),
+        "key 'velocity'",
+    ),
+    Case(
+        "coordinate beyond float range",
+        lambda t: solve(
+            instances(
+                t,
+                text=json.dumps(
+                    {"format": "marl-harvest/instances@1", "instances": [first(_doc())]}
+                ).replace("[0.5, 0.0, 0.25]", "[1" + "0" * 400 + ", 0.0, 0.25]", 1),
+            )
+        ),
+        "key 'homes'",
+    ),
     Case("instances not UTF-8", lambda t: solve(_bytes(t, b"\xff\xfe{]")), "UTF-8"),
     Case("instances file a directory", lambda t: solve(_mkdir(t, "a_dir")), "a_dir"),
-    Case("plan start a string", lambda t: ["validate", "--instances", instances(t), "--plans",
-         plans(t, [{"routes": [[{"target": 0, "start": "0"}], []], "makespan": 1.0}])],
-         "key 'start'"),
+    Case(
+        "plan start a string",
+        lambda t: [
+            "validate",
+            "--instances",
+            instances(t),
+            "--plans",
+            plans(t, [{"routes": [[{"target": 0, "start": "0"}], []], "makespan": 1.0}]),
+        ],
+        "key 'start'",
+    ),
     # Counts and seeds.
     Case("evaluate --count 0", lambda t: ["evaluate", "--count", "0"], "--count"),
     Case("evaluate --count -5", lambda t: ["evaluate", "--count", "-5"], "--count"),
-    Case("generate --seed -1", lambda t: ["generate", "--scenario", str(CUBE), "--count", "1",
-         "--seed", "-1", "--out", "i.json"], "--seed", subprocess=True),
-    Case("simulate --seed -1", lambda t: ["simulate", "--scenario", str(CUBE), "--method", "random",
-         "--seed", "-1"], "--seed"),
+    Case(
+        "generate --seed -1",
+        lambda t: [
+            "generate",
+            "--scenario",
+            str(CUBE),
+            "--count",
+            "1",
+            "--seed",
+            "-1",
+            "--out",
+            "i.json",
+        ],
+        "--seed",
+        subprocess=True,
+    ),
+    Case(
+        "simulate --seed -1",
+        lambda t: ["simulate", "--scenario", str(CUBE), "--method", "random", "--seed", "-1"],
+        "--seed",
+    ),
     Case("evaluate --seed -1", lambda t: ["evaluate", "--seed", "-1"], "--seed"),
     Case("run --seed -1", lambda t: ["run", "--seed", "-1"], "--seed"),
-    Case("solve --samples -1", lambda t: solve(str(INST), "random", "--samples", "-1"), "--samples"),
-    Case("solve +ls --time-limit nan", lambda t: solve(str(INST), "random+ls", "--time-limit", "nan"),
-         "--time-limit"),
+    Case(
+        "solve --samples -1", lambda t: solve(str(INST), "random", "--samples", "-1"), "--samples"
+    ),
+    Case(
+        "solve +ls --time-limit nan",
+        lambda t: solve(str(INST), "random+ls", "--time-limit", "nan"),
+        "--time-limit",
+    ),
     Case("bench --count 0", lambda t: ["bench", "--count", "0"], "--count"),
-    Case("generate: count * targets too large", lambda t: ["generate", "--scenario", scenario(
-         t, "targets = 100000\n"), "--count", "2000", "--out", "i.json"], "at most"),
+    Case(
+        "generate: count * targets too large",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "targets = 100000\n"),
+            "--count",
+            "2000",
+            "--out",
+            "i.json",
+        ],
+        "at most",
+    ),
     # Scenarios.
-    Case("scenario low NaN", lambda t: ["generate", "--scenario", scenario(
-         t, "[distribution]\nlow = [nan, 0.0, 0.0]\n"), "--count", "1", "--out", "i.json"],
-         "key 'distribution.low'"),
-    Case("scenario high infinite", lambda t: ["generate", "--scenario", scenario(
-         t, "[distribution]\nhigh = [inf, 1.0, 1.0]\n"), "--count", "1", "--out", "i.json"],
-         "key 'distribution.high'"),
-    Case("scenario box overflows", lambda t: ["generate", "--scenario", scenario(
-         t, "[distribution]\nlow = [-1e308, 0, 0]\nhigh = [1e308, 1, 1]\n"), "--count", "1",
-         "--out", "i.json"], "key 'distribution.high'"),
-    Case("scenario not UTF-8", lambda t: ["generate", "--scenario", scenario(t, b"name = '\xff'\n"),
-         "--count", "1", "--out", "i.json"], "not UTF-8"),
-    Case("scenario nested deep", lambda t: ["generate", "--scenario", scenario(
-         t, "x = " + "[" * 50_000 + "]" * 50_000 + "\n"), "--count", "1", "--out", "i.json"],
-         "nested too deeply"),
-    Case("scenario arms 10**6", lambda t: ["generate", "--scenario", scenario(t, "arms = 1000000\n"),
-         "--count", "1", "--out", "i.json"], "key 'arms'"),
-    Case("scenario integer beyond float", lambda t: ["generate", "--scenario", scenario(
-         t, "grasp_time = 1" + "0" * 400 + "\n"), "--count", "1", "--out", "i.json"], "grasp_time"),
-    Case("tree apples cannot fit", lambda t: ["generate", "--scenario", scenario(
-         t, "targets = 3\n[distribution]\nkind = 'apple_tree'\napple_radius = 5.0\n"), "--count",
-         "1", "--out", "i.json"], "apples"),
+    Case(
+        "scenario low NaN",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "[distribution]\nlow = [nan, 0.0, 0.0]\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "key 'distribution.low'",
+    ),
+    Case(
+        "scenario high infinite",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "[distribution]\nhigh = [inf, 1.0, 1.0]\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "key 'distribution.high'",
+    ),
+    Case(
+        "scenario box overflows",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "[distribution]\nlow = [-1e308, 0, 0]\nhigh = [1e308, 1, 1]\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "key 'distribution.high'",
+    ),
+    Case(
+        "scenario not UTF-8",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, b"name = '\xff'\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "not UTF-8",
+    ),
+    Case(
+        "scenario nested deep",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "x = " + "[" * 50_000 + "]" * 50_000 + "\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "nested too deeply",
+    ),
+    Case(
+        "scenario arms 10**6",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "arms = 1000000\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "key 'arms'",
+    ),
+    Case(
+        "scenario integer beyond float",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "grasp_time = 1" + "0" * 400 + "\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "grasp_time",
+    ),
+    Case(
+        "tree apples cannot fit",
+        lambda t: [
+            "generate",
+            "--scenario",
+            scenario(t, "targets = 3\n[distribution]\nkind = 'apple_tree'\napple_radius = 5.0\n"),
+            "--count",
+            "1",
+            "--out",
+            "i.json",
+        ],
+        "apples",
+    ),
     # Methods and their limits.
-    Case("ortools --time-limit 0", lambda t: solve(str(INST), "ortools", "--time-limit", "0"),
-         "--time-limit"),
-    Case("ortools limit too short", lambda t: solve(instances(t), "ortools", "--time-limit", "1e-9"),
-         "no routing within the time limit"),
-    Case("ortools limit too long", lambda t: solve(instances(t), "ortools", "--time-limit", "1e300"),
-         "1e9"),
-    Case("relaxed_bound beyond its size", lambda t: ["evaluate", "--scenario", scenario(
-         t, "targets = 19\n"), "--count", "1", "--methods", "relaxed_bound"], "too large"),
+    Case(
+        "ortools --time-limit 0",
+        lambda t: solve(str(INST), "ortools", "--time-limit", "0"),
+        "--time-limit",
+    ),
+    Case(
+        "ortools limit too short",
+        lambda t: solve(instances(t), "ortools", "--time-limit", "1e-9"),
+        "no routing within the time limit",
+    ),
+    Case(
+        "ortools limit too long",
+        lambda t: solve(instances(t), "ortools", "--time-limit", "1e300"),
+        "1e9",
+    ),
+    Case(
+        "relaxed_bound beyond its size",
+        lambda t: [
+            "evaluate",
+            "--scenario",
+            scenario(t, "targets = 19\n"),
+            "--count",
+            "1",
+            "--methods",
+            "relaxed_bound",
+        ],
+        "too large",
+    ),
     # Policy files.
-    Case("policy: unknown config key", lambda t: solve(instances(t), "policy:" + policy(
-         t, lambda b: set_key(b["config"], "colour", "red"))), "config key 'colour': unknown"),
-    Case("policy: renamed config key", lambda t: solve(instances(t), "policy:" + policy(t, rename_key)),
-         "config key 'embed_dims'"),
-    Case("policy: config not a dict", lambda t: solve(instances(t), "policy:" + policy(
-         t, lambda b: set_key(b, "config", [1, 2]))), "key 'config'"),
-    Case("policy: config value a string", lambda t: solve(instances(t), "policy:" + policy(
-         t, lambda b: set_key(b["config"], "embed_dim", "8"))), "config key 'embed_dim'"),
-    Case("policy: unknown formulation", lambda t: solve(instances(t), "policy:" + policy(
-         t, lambda b: set_key(b["config"], "formulation", "swarm"))), "formulation"),
-    Case("policy: weights of another shape", lambda t: solve(instances(t), "policy:" + policy(t, cut_weight)),
-         "'encoder.embed.weight' has shape [8, 4]"),
-    Case("policy: config says other widths", lambda t: solve(instances(t), "policy:" + policy(
-         t, lambda b: set_key(b["config"], "embed_dim", 16))), "has shape"),
-    Case("policy: weight missing", lambda t: solve(instances(t), "policy:" + policy(t, drop_weight)),
-         "missing 'encoder.embed.bias'"),
-    Case("policy: NaN weight", lambda t: solve(instances(t), "policy:" + policy(t, nan_weight)),
-         "NaN"),
-    Case("policy: not a policy file", lambda t: solve(instances(t), "policy:" + str(_bytes(
-         t, b"not a pickle", "junk.pt"))), "not a policy file"),
-    Case("per-arm policy, other arm count", lambda t: solve(str(INST3), f"policy:{POLICY_2ARM}"),
-         "per-arm decoders for 2 arms, instance 0 has 3 arms", subprocess=True),
-    Case("run: per-arm policy, 3-arm scenario", lambda t: ["run", "--scenario",
-         str(SCENARIOS_DIR / "cube10_3arm.toml"), "--policy", str(POLICY_2ARM)],
-         "cube10_2arm_multi.pt: has per-arm decoders for 2 arms"),
-    Case("single policy on more arms than it knows", lambda t: solve(str(INST3), "policy:" + policy(
-         t, formulation="single", max_arms=2)), "knows at most 2 arms"),
-    Case("shared decoders on more arms than they know", lambda t: solve(str(INST3), "policy:" + policy(
-         t, share_decoders=True, max_arms=2)), "knows at most 2 arms"),
-    Case("policy: samples beyond the limit", lambda t: solve(str(INST), f"policy:{POLICY_2ARM}",
-         "--samples", "100000000"), "samples must be in 0..10000"),
-    Case("bench --policy for other arms", lambda t: ["bench", "--policy", str(POLICY_2ARM), "--arms",
-         "3", "--solvers", "10", "--count", "1"], "per-arm decoders for 2 arms, --arms has 3"),
+    Case(
+        "policy: unknown config key",
+        lambda t: solve(
+            instances(t), "policy:" + policy(t, lambda b: set_key(b["config"], "colour", "red"))
+        ),
+        "config key 'colour': unknown",
+    ),
+    Case(
+        "policy: renamed config key",
+        lambda t: solve(instances(t), "policy:" + policy(t, rename_key)),
+        "config key 'embed_dims'",
+    ),
+    Case(
+        "policy: config not a dict",
+        lambda t: solve(
+            instances(t), "policy:" + policy(t, lambda b: set_key(b, "config", [1, 2]))
+        ),
+        "key 'config'",
+    ),
+    Case(
+        "policy: config value a string",
+        lambda t: solve(
+            instances(t), "policy:" + policy(t, lambda b: set_key(b["config"], "embed_dim", "8"))
+        ),
+        "config key 'embed_dim'",
+    ),
+    Case(
+        "policy: unknown formulation",
+        lambda t: solve(
+            instances(t),
+            "policy:" + policy(t, lambda b: set_key(b["config"], "formulation", "swarm")),
+        ),
+        "formulation",
+    ),
+    Case(
+        "policy: weights of another shape",
+        lambda t: solve(instances(t), "policy:" + policy(t, cut_weight)),
+        "'encoder.embed.weight' has shape [8, 4]",
+    ),
+    Case(
+        "policy: config says other widths",
+        lambda t: solve(
+            instances(t), "policy:" + policy(t, lambda b: set_key(b["config"], "embed_dim", 16))
+        ),
+        "has shape",
+    ),
+    Case(
+        "policy: weight missing",
+        lambda t: solve(instances(t), "policy:" + policy(t, drop_weight)),
+        "missing 'encoder.embed.bias'",
+    ),
+    Case(
+        "policy: NaN weight",
+        lambda t: solve(instances(t), "policy:" + policy(t, nan_weight)),
+        "NaN",
+    ),
+    Case(
+        "policy: not a policy file",
+        lambda t: solve(instances(t), "policy:" + str(_bytes(t, b"not a pickle", "junk.pt"))),
+        "not a policy file",
+    ),
+    Case(
+        "per-arm policy, other arm count",
+        lambda t: solve(str(INST3), f"policy:{POLICY_2ARM}"),
+        "per-arm decoders for 2 arms, instance 0 has 3 arms",
+        subprocess=True,
+    ),
+    Case(
+        "run: per-arm policy, 3-arm scenario",
+        lambda t: [
+            "run",
+            "--scenario",
+            str(SCENARIOS_DIR / "cube10_3arm.toml"),
+            "--policy",
+            str(POLICY_2ARM),
+        ],
+        "cube10_2arm_multi.pt: has per-arm decoders for 2 arms",
+    ),
+    Case(
+        "single policy on more arms than it knows",
+        lambda t: solve(str(INST3), "policy:" + policy(t, formulation="single", max_arms=2)),
+        "knows at most 2 arms",
+    ),
+    Case(
+        "shared decoders on more arms than they know",
+        lambda t: solve(str(INST3), "policy:" + policy(t, share_decoders=True, max_arms=2)),
+        "knows at most 2 arms",
+    ),
+    Case(
+        "policy: samples beyond the limit",
+        lambda t: solve(str(INST), f"policy:{POLICY_2ARM}", "--samples", "100000000"),
+        "samples must be in 0..10000",
+    ),
+    Case(
+        "bench --policy for other arms",
+        lambda t: [
+            "bench",
+            "--policy",
+            str(POLICY_2ARM),
+            "--arms",
+            "3",
+            "--solvers",
+            "10",
+            "--count",
+            "1",
+        ],
+        "per-arm decoders for 2 arms, --arms has 3",
+    ),
     # Training flags (TrainConfig refuses them before any work).
     Case("train --updates 0", lambda t: ["train", "--updates", "0"], "--updates"),
-    Case("train --pomo 0 with a critic", lambda t: ["train", "--pomo", "0", "--baseline", "critic",
-         "--algo", "a2c"], "--pomo"),
+    Case(
+        "train --pomo 0 with a critic",
+        lambda t: ["train", "--pomo", "0", "--baseline", "critic", "--algo", "a2c"],
+        "--pomo",
+    ),
     Case("train --lr nan", lambda t: ["train", "--lr", "nan"], "--lr"),
     Case("train --embed-dim 12", lambda t: ["train", "--embed-dim", "12"], "--embed-dim"),
     Case("train --device nonsense", lambda t: ["train", "--device", "quantum"], "--device"),
     Case("train --gamma 2", lambda t: ["train", "--gamma", "2"], "--gamma"),
     # Logs, animations, outputs: refused before the work.
-    Case("replay --png --at -5", lambda t: ["replay", "x.mcap", "--png", "x.png", "--at", "-5"], "--at"),
+    Case(
+        "replay --png --at -5",
+        lambda t: ["replay", "x.mcap", "--png", "x.png", "--at", "-5"],
+        "--at",
+    ),
     Case("run --log DIR", lambda t: ["run", "--log", _mkdir(t, "logdir")], "is a directory"),
-    Case("simulate --gif without pybullet", lambda t: ["simulate", "--scenario", str(CUBE),
-         "--method", "random", "--gif", "a.gif", "--plan-out", "p.json"], "--gif"),
-    Case("evaluate --out-dir a file", lambda t: ["evaluate", "--count", "2", "--methods", "random",
-         "--out-dir", _bytes(t, b"", "a_file")], "--out-dir"),
-    Case("simulate --log DIR", lambda t: ["simulate", "--scenario", str(CUBE), "--method", "random",
-         "--log", _mkdir(t, "logdir"), "--plan-out", "p.json"], "is a directory"),
-]  # fmt: skip
+    Case(
+        "simulate --gif without pybullet",
+        lambda t: [
+            "simulate",
+            "--scenario",
+            str(CUBE),
+            "--method",
+            "random",
+            "--gif",
+            "a.gif",
+            "--plan-out",
+            "p.json",
+        ],
+        "--gif",
+    ),
+    Case(
+        "evaluate --out-dir a file",
+        lambda t: [
+            "evaluate",
+            "--count",
+            "2",
+            "--methods",
+            "random",
+            "--out-dir",
+            _bytes(t, b"", "a_file"),
+        ],
+        "--out-dir",
+    ),
+    Case(
+        "simulate --log DIR",
+        lambda t: [
+            "simulate",
+            "--scenario",
+            str(CUBE),
+            "--method",
+            "random",
+            "--log",
+            _mkdir(t, "logdir"),
+            "--plan-out",
+            "p.json",
+        ],
+        "is a directory",
+    ),
+]
 
 
 def _bytes(tmp: Path, data: bytes, name: str = "raw.json") -> str:

@@ -40,7 +40,9 @@ SETTINGS = settings(
 def _paths(obj: Any, here: tuple = ()) -> list[tuple]:
     """Every location in a JSON tree (the root excluded), as key/index tuples."""
     out = []
-    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else []
+    items = (
+        obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, list) else []
+    )
     for k, v in items:
         out.append((*here, k))
         out += _paths(v, (*here, k))
@@ -137,7 +139,9 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+        return (
+            "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+        )
     if isinstance(v, int):
         return str(v)
     if isinstance(v, str):
