@@ -121,8 +121,8 @@ class TrainConfig:
 _AT_LEAST = {"updates": 1, "sample_size": 1, "pomo": 1, "batch_size": 1, "embed_dim": 1,
              "hidden_dim": 1, "n_layers": 0, "ppo_steps": 1, "val_size": 1, "val_every": 1,
              "val_seed": 0, "seed": 0, "threads": 0, "gamma": 0.0, "gae_lambda": 0.0,
-             "ent_coef": 0.0, "vf_coef": 0.0}  # fmt: skip
-_POSITIVE = ("time_limit_min", "lr", "clip", "target_kl", "max_grad_norm")
+             "ent_coef": 0.0, "vf_coef": 0.0, "lr": 0.0}  # fmt: skip
+_POSITIVE = ("time_limit_min", "clip", "target_kl", "max_grad_norm")
 
 
 def _check_numbers(cfg: TrainConfig) -> None:
