@@ -22,13 +22,14 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from marl_harvest.argtypes import ArgumentParser
 from marl_harvest.atomic import exit_on_sigterm
 from marl_harvest.commands import COMMAND_MODULES
 from marl_harvest.problem import HarvestError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
+    p = ArgumentParser(prog="marl-harvest", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     for module in COMMAND_MODULES:
         module.add_commands(sub)

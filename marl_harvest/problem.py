@@ -7,6 +7,7 @@ plain numpy, so parity tests between the two catch a bug in either.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
@@ -133,6 +134,18 @@ def check_instance(inst: Instance, where: str = "instance") -> None:
             f"{where}: key 'homes': neighbouring homes must be more than margin={inst.margin} "
             f"apart in z (got z = {z.tolist()})"
         )
+    # Every time a plan holds is at most n moves across the whole instance: keep that finite,
+    # computed the way the durations are, so no plan can say "makespan": Infinity.
+    pts = np.concatenate([inst.homes, inst.targets])
+    with np.errstate(over="ignore", invalid="ignore"):
+        longest = float(np.linalg.norm(pts.max(0) - pts.min(0))) / inst.velocity + inst.grasp_time
+        total = longest * inst.targets.shape[0]
+    if not math.isfinite(total):
+        raise HarvestError(
+            f"{where}: keys 'homes', 'targets', 'velocity', 'grasp_time': the action times "
+            f"overflow (one move across the instance takes {longest:g} s); coordinates and "
+            "times must stay finite"
+        )
 
 
 def default_homes(m: int) -> np.ndarray:
@@ -233,6 +246,28 @@ def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> Plan:
     return Plan(routes=out, makespan=makespan)
 
 
+class _Timeline(list):
+    """An arm's pieces, with their start and end times apart, to find overlaps quickly."""
+
+    def __init__(self, pieces: list[tuple[float, float, float, float]]) -> None:
+        super().__init__(pieces)
+        self.t0 = [p[0] for p in pieces]
+        self.t1 = [p[1] for p in pieces]
+        # Starts and ends both in order (always, unless a plan starts actions early): then the
+        # pieces that overlap [s, e) are one contiguous run, found by bisection.
+        self.sorted = _nondecreasing(self.t0) and _nondecreasing(self.t1)
+
+    def overlapping(self, s: float, e: float) -> list[tuple[float, float, float, float]]:
+        """The pieces that may overlap [s, e) in time: every one that does, in order."""
+        if not self.sorted:
+            return self
+        return self[bisect.bisect_right(self.t1, s) : bisect.bisect_left(self.t0, e)]
+
+
+def _nondecreasing(xs: list[float]) -> bool:
+    return all(xs[i] <= xs[i + 1] for i in range(len(xs) - 1))
+
+
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
     """Every rule of docs/rules.md §6 the plan breaks (empty when valid)."""
     out: list[Violation] = []
@@ -284,11 +319,11 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
             p = q
 
     # Collision rule: zones of any two arms more than margin apart at every moment.
-    lines = [arm_timeline(inst, k, r) for k, r in enumerate(plan.routes)]
+    lines = [_Timeline(arm_timeline(inst, k, r)) for k, r in enumerate(plan.routes)]
     for a in range(m):
         for b in range(a + 1, m):
             for s0, e0, lo0, hi0 in lines[a]:
-                for s1, e1, lo1, hi1 in lines[b]:
+                for s1, e1, lo1, hi1 in lines[b].overlapping(s0, e0):
                     overlap = min(e0, e1) - max(s0, s1)
                     if overlap <= _tol(max(s0, s1)):
                         continue
@@ -329,6 +364,10 @@ def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:
         raise FormatError(f"{path}: file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise FormatError(f"{path}: not valid UTF-8 JSON ({e})") from None
+    except RecursionError:
+        raise FormatError(
+            f"{path}: JSON nested too deeply to be an instances or plans file"
+        ) from None
     if not isinstance(data, dict):
         raise FormatError(f"{path}: top level must be a JSON object")
     if data.get("format") != fmt:
@@ -336,20 +375,71 @@ def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:
     return data
 
 
-def _points(where: str, key: str, value: Any, allow_empty: bool = False) -> np.ndarray:
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr`` cut to one short line, for error messages about arbitrary JSON values."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _float_array(where: str, key: str, value: list) -> np.ndarray:
     try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FormatError(f"{where}: key '{key}': expected a list of [x, y, z] numbers") from None
-    if arr.ndim != 2 or arr.shape[1] != 3 or (arr.shape[0] == 0 and not allow_empty):
-        raise FormatError(f"{where}: key '{key}': expected a non-empty list of [x, y, z] points")
+        arr = np.array(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond float range
+        raise FormatError(f"{where}: key '{key}': a coordinate is too large") from None
+    if not np.all(np.isfinite(arr)):
+        raise FormatError(f"{where}: key '{key}': coordinates must be finite numbers")
     return arr
 
 
+def _check_point(where: str, key: str, i: int, p: Any) -> None:
+    if not isinstance(p, list) or len(p) != 3:
+        raise FormatError(f"{where}: key '{key}': item {i}: expected [x, y, z], got {_short(p)}")
+    for x in p:
+        if not _is_number(x):
+            raise FormatError(
+                f"{where}: key '{key}': item {i}: coordinates must be numbers, got {_short(x)}"
+            )
+
+
+def _points(where: str, key: str, value: Any, allow_empty: bool = False) -> np.ndarray:
+    """A list of [x, y, z] numbers; strings, booleans and nulls are refused, not converted."""
+    if not isinstance(value, list) or (not value and not allow_empty):
+        raise FormatError(f"{where}: key '{key}': expected a non-empty list of [x, y, z] points")
+    for i, p in enumerate(value):
+        _check_point(where, key, i, p)
+    return _float_array(where, key, value).reshape(-1, 3)
+
+
+def _segments(where: str, key: str, value: Any) -> np.ndarray:
+    """A list of segments [[x, y, z], [x, y, z]] (S, 2, 3); may be empty."""
+    if not isinstance(value, list):
+        raise FormatError(
+            f"{where}: key '{key}': expected a list of segments [[x, y, z], [x, y, z]]"
+        )
+    for i, seg in enumerate(value):
+        if not isinstance(seg, list) or len(seg) != 2:
+            raise FormatError(
+                f"{where}: key '{key}': item {i}: expected a segment [[x, y, z], [x, y, z]], "
+                f"got {_short(seg)}"
+            )
+        for p in seg:
+            _check_point(where, key, i, p)
+    return _float_array(where, key, value).reshape(-1, 2, 3)
+
+
 def _number(where: str, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise FormatError(f"{where}: key '{key}': expected a finite number, got {value!r}")
-    return float(value)
+    if _is_number(value):
+        try:
+            out = float(value)
+        except OverflowError:  # an integer beyond float range
+            out = math.inf
+        if math.isfinite(out):
+            return out
+    raise FormatError(f"{where}: key '{key}': expected a finite number, got {_short(value)}")
 
 
 def instance_from_json(d: Any, where: str = "instance") -> Instance:
@@ -366,7 +456,7 @@ def instance_from_json(d: Any, where: str = "instance") -> Instance:
             velocity=_number(where, "velocity", d["velocity"]),
             grasp_time=_number(where, "grasp_time", d["grasp_time"]),
             margin=_number(where, "margin", d.get("margin", 0.0)),
-            skeleton=None if skeleton is None else np.asarray(skeleton, dtype=np.float64),
+            skeleton=None if skeleton is None else _segments(where, "skeleton", skeleton),
         )
     except FormatError:
         raise
@@ -379,6 +469,8 @@ def read_instances(path: str | os.PathLike) -> list[Instance]:
     items = data.get("instances")
     if not isinstance(items, list):
         raise FormatError(f"{path}: key 'instances': expected a list")
+    if not items:
+        raise FormatError(f"{path}: key 'instances': the list is empty (at least one instance)")
     return [instance_from_json(d, f"{path}: instance {i}") for i, d in enumerate(items)]
 
 
@@ -407,7 +499,7 @@ def plan_from_json(d: Any, where: str = "plan") -> Plan:
                 raise FormatError(f"{w}: expected an object with keys 'target' and 'start'")
             t = p["target"]
             if isinstance(t, bool) or not isinstance(t, int):
-                raise FormatError(f"{w}: key 'target': expected an integer, got {t!r}")
+                raise FormatError(f"{w}: key 'target': expected an integer, got {_short(t)}")
             picks.append(Pick(target=t, start=_number(w, "start", p["start"])))
         out.append(picks)
     return Plan(
@@ -423,6 +515,8 @@ def read_plans(path: str | os.PathLike) -> tuple[str, list[Plan]]:
     items = data.get("plans")
     if not isinstance(items, list):
         raise FormatError(f"{path}: key 'plans': expected a list")
+    if not items:
+        raise FormatError(f"{path}: key 'plans': the list is empty (at least one plan)")
     method = data.get("method", "")
     if not isinstance(method, str):
         raise FormatError(f"{path}: key 'method': expected a string")

@@ -61,3 +61,17 @@ def test_the_package_cites_only_its_own_rules(pattern):
         if pattern in line
     ]
     assert hits == []
+
+
+def test_every_module_has_a_layer():
+    import tomllib
+
+    contract = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    (layers,) = [c["layers"] for c in contract["contracts"] if c["type"] == "layers"]
+    named = {name.strip() for layer in layers for name in layer.split("|")}
+    top = {
+        f"marl_harvest.{p.stem}"
+        for p in (ROOT / "marl_harvest").iterdir()
+        if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").is_file()
+    }
+    assert top - named == set()

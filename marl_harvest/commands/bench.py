@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_harvest.argtypes import positive_float, positive_int
 from marl_harvest.scenario import Scenario
 
 
@@ -244,6 +245,9 @@ def _print(r: BenchResult) -> None:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.policy:
+        from marl_harvest.solvers.policy_solver import PolicySolver, check_arm_count
+
+        check_arm_count(PolicySolver(args.policy).policy, args.policy, args.arms, "--arms")
         print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
         ns = tuple(int(x) for x in (args.solvers or "10,20,50,100").split(","))
         print(bench_policy(args.policy, ns, m=args.arms, count=args.count))
@@ -263,13 +267,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def add_commands(sub: Any) -> None:
     b = sub.add_parser("bench", help="print simulator and AEC environment throughput")
-    b.add_argument("--batch", type=int, default=1024)
-    b.add_argument("--targets", type=int, default=20)
-    b.add_argument("--arms", type=int, default=2)
-    b.add_argument("--episodes", type=int, default=30, help="AEC episodes per repeat")
+    b.add_argument("--batch", type=positive_int, default=1024)
+    b.add_argument("--targets", type=positive_int, default=20)
+    b.add_argument("--arms", type=positive_int, default=2)
+    b.add_argument("--episodes", type=positive_int, default=30, help="AEC episodes per repeat")
     b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
-    b.add_argument("--count", type=int, default=10, help="instances per n for --solvers")
-    b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
+    b.add_argument("--count", type=positive_int, default=10, help="instances per n for --solvers")
+    b.add_argument("--time-limit", type=positive_float, help="for --solvers: ortools/exact limit")
     b.add_argument("--policy", help="instead: greedy inference time of this policy file")
     b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
     b.set_defaults(func=cmd_bench)

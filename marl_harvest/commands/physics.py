@@ -25,6 +25,12 @@ from typing import Any
 import numpy as np
 
 from marl_harvest import data
+from marl_harvest.argtypes import (
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
 from marl_harvest.atomic import atomic_text, check_output
 from marl_harvest.backends.control import is_online, play_in_physics
 from marl_harvest.problem import HarvestError
@@ -129,17 +135,19 @@ def add_commands(subparsers: Any) -> None:
         "physics-compare", help="makespans of methods analytically and in PyBullet (thesis 7.4.3)"
     )
     c.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
-    c.add_argument("--count", type=int, default=20, help="instances (default 20)")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--count", type=positive_int, default=20, help="instances (default 20)")
+    c.add_argument("--seed", type=non_negative_int, default=0)
     c.add_argument(
         "--methods",
         help="comma-separated methods; policy files that do not exist are skipped with a note "
         "(default: nearest_neighbour, ortools and the shipped tree_2arm_multi.pt)",
     )
-    c.add_argument("--time-limit", type=float, help="seconds per instance for ortools and +ls")
+    c.add_argument(
+        "--time-limit", type=positive_float, help="seconds per instance for ortools and +ls"
+    )
     c.add_argument(
         "--rule-margin",
-        type=float,
+        type=non_negative_float,
         help="margin of the safety mask in physics (default PhysicsConfig.rule_margin, 0.06 m; "
         "0 keeps the instance's zones; collisions count where the rule and the arms disagree)",
     )
@@ -150,8 +158,8 @@ def add_commands(subparsers: Any) -> None:
         "calibrate", help="fit d / v + g to PyBullet moves; write the calibrated scenario"
     )
     k.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
-    k.add_argument("--moves", type=int, default=200, help="single-arm moves to time")
-    k.add_argument("--seed", type=int, default=0)
+    k.add_argument("--moves", type=positive_int, default=200, help="single-arm moves to time")
+    k.add_argument("--seed", type=non_negative_int, default=0)
     k.add_argument("--out", help="calibrated scenario TOML (default: print only)")
     k.set_defaults(func=cmd_calibrate)
 

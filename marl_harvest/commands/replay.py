@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from marl_harvest.argtypes import non_negative_float
 from marl_harvest.problem import HarvestError
 
 
@@ -21,7 +22,9 @@ def add_commands(subparsers: Any) -> None:
     r.add_argument("log", help="an .mcap file written by simulate --log or the recorder")
     r.add_argument("--check", action="store_true", help="validate it (exit 1 if a check fails)")
     r.add_argument("--png", help="also draw the logged scene to this PNG (needs matplotlib)")
-    r.add_argument("--at", type=float, help="sim time of the drawing (default: half the run)")
+    r.add_argument(
+        "--at", type=non_negative_float, help="sim time of the drawing (default: half the run)"
+    )
     r.set_defaults(func=cmd_replay)
 
     lay = subparsers.add_parser("layout", help="write the Foxglove layout for M arms")

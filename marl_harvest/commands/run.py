@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import time
 from pathlib import Path
 from typing import Any
 
 from marl_harvest import data
+from marl_harvest.argtypes import non_negative_int, positive_float
 from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
@@ -44,14 +46,18 @@ def add_commands(subparsers: Any) -> None:
     r.add_argument(
         "--scenario", help=f"scenario TOML (default: the shipped {DEFAULT_SCENARIO}.toml)"
     )
-    r.add_argument("--seed", type=int, default=0, help="seed of the tree and the methods")
+    r.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the tree and the methods"
+    )
     r.add_argument(
         "--policy",
         help="trained multi-agent policy (.pt) for the scenario's arm count (default: the "
         "shipped <scenario name>_multi.pt, or nearest_neighbour+ls where none is shipped)",
     )
-    r.add_argument("--samples", type=int, default=32, help="policy rollouts per symmetry")
-    r.add_argument("--time-limit", type=float, default=1.0, help="seconds for ortools")
+    r.add_argument(
+        "--samples", type=non_negative_int, default=32, help="policy rollouts per symmetry"
+    )
+    r.add_argument("--time-limit", type=positive_float, default=1.0, help="seconds for ortools")
     r.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -71,6 +77,12 @@ def _one_arm(inst: Instance) -> Instance:
 
 def cmd_run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
+    if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+        raise HarvestError(f"--out-dir {args.out_dir}: exists and is not a directory")
+    if args.backend == "pybullet" and importlib.util.find_spec("pybullet") is None:
+        raise HarvestError(
+            "--backend pybullet: pybullet is not installed (or use --backend analytic)"
+        )
     scenario = load_scenario(args.scenario or data.scenario_path(DEFAULT_SCENARIO))
     backend = args.backend
     default = safe_file_name(

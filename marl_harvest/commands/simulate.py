@@ -7,9 +7,12 @@ marl-harvest simulate --scenario S --method M [--seed N] [--log [PATH]] [--plan-
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import time
+from pathlib import Path
 from typing import Any
 
+from marl_harvest.argtypes import non_negative_int, positive_float
 from marl_harvest.atomic import check_output
 from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, validate, write_plans
@@ -22,8 +25,10 @@ def add_commands(subparsers: Any) -> None:
     s = subparsers.add_parser("simulate", help="run one episode with a method; --log writes MCAP")
     s.add_argument("--scenario", required=True, help="scenario TOML file")
     s.add_argument("--method", required=True, help="a method of 'solve' (e.g. nearest_neighbour)")
-    s.add_argument("--seed", type=int, default=0, help="seed of the instance and the method")
-    s.add_argument("--time-limit", type=float, help="seconds for the methods that search")
+    s.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the instance and the method"
+    )
+    s.add_argument("--time-limit", type=positive_float, help="seconds for the methods that search")
     s.add_argument(
         "--log",
         nargs="?",
@@ -52,8 +57,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from marl_harvest.logging.episodes import default_log_path, play_and_record
     from marl_harvest.logging.layout import layout_beside
 
-    if args.backend != "pybullet" and (args.gif or args.no_safety_mask):
+    if args.backend != "pybullet" and (args.gif or args.no_safety_mask):  # before the work
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
+    for flag, path in (("--log", args.log), ("--plan-out", args.plan_out), ("--gif", args.gif)):
+        if path and Path(path).is_dir():
+            raise HarvestError(f"{flag} {path}: is a directory; give a file path")
+    for wanted, module, package in (
+        (args.backend == "pybullet", "pybullet", "pybullet"),
+        (bool(args.gif), "PIL", "Pillow"),
+    ):
+        if wanted and importlib.util.find_spec(module) is None:
+            raise HarvestError(
+                f"--backend pybullet / --gif: needs {package}, which is not installed"
+            )
     scenario = load_scenario(args.scenario)
     path = None  # every output is checked before the work starts
     if args.log is not None:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_harvest.argtypes import non_negative_int, positive_float, positive_int
 from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
 from marl_harvest.problem import (
@@ -91,6 +92,8 @@ def default_methods(n: int, m: int) -> list[str]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
+        raise HarvestError(f"--out-dir {args.out_dir}: exists and is not a directory")
     if args.instances:
         instances = read_instances(args.instances)
         name = safe_file_name(Path(args.instances).stem)
@@ -143,7 +146,7 @@ def add_commands(sub: Any) -> None:
     g = sub.add_parser("generate", help="write an instances file from a scenario")
     g.add_argument("--scenario", required=True, help="scenario TOML file")
     g.add_argument("--count", type=int, required=True)
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=non_negative_int, default=0)
     g.add_argument("--out", required=True, help="instances JSON to write")
     g.set_defaults(func=cmd_generate)
 
@@ -151,21 +154,27 @@ def add_commands(sub: Any) -> None:
     s = sub.add_parser("solve", help="plan every instance of a file with one method")
     s.add_argument("--instances", required=True)
     s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
-    s.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    s.add_argument(
+        "--time-limit", type=positive_float, help="seconds per instance (ortools, exact, +ls)"
+    )
     s.add_argument("--improve", action="store_true", help="pass the plans through local search")
-    s.add_argument("--samples", type=int, default=0, help="policy: best of K sampled rollouts")
+    s.add_argument(
+        "--samples", type=non_negative_int, default=0, help="policy: best of K sampled rollouts"
+    )
     s.add_argument("--augment", action="store_true", help="policy: also decode the 8 symmetries")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=non_negative_int, default=0)
     s.add_argument("--out", required=True, help="plans JSON to write")
     s.set_defaults(func=cmd_solve)
 
     e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
     e.add_argument("--scenario", help="scenario TOML (default: the unit cube, 10 targets, 2 arms)")
     e.add_argument("--instances", help="read the test set from a file instead of generating it")
-    e.add_argument("--count", type=int, default=100)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--count", type=positive_int, default=100)
+    e.add_argument("--seed", type=non_negative_int, default=0)
     e.add_argument("--methods", help="comma-separated (default: all that are fast enough)")
-    e.add_argument("--time-limit", type=float, help="seconds per instance (ortools, exact, +ls)")
+    e.add_argument(
+        "--time-limit", type=positive_float, help="seconds per instance (ortools, exact, +ls)"
+    )
     e.add_argument("--out-dir", default="logs/evaluate")
     e.set_defaults(func=cmd_evaluate)
 

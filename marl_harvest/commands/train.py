@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from marl_harvest.argtypes import positive_int
 from marl_harvest.problem import HarvestError
 
 
@@ -60,5 +61,5 @@ def add_commands(sub: Any) -> None:
     pb.add_argument("run", help="training run folder")
     pb.add_argument("--name", required=True, help="file name in policies/ (without .pt)")
     pb.add_argument("--out-dir", default="policies")
-    pb.add_argument("--count", type=int, default=100, help="test instances (seed 0)")
+    pb.add_argument("--count", type=positive_int, default=100, help="test instances (seed 0)")
     pb.set_defaults(func=cmd_publish)

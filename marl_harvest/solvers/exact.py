@@ -27,7 +27,7 @@ least time to pick all of S starting at p (open-path Held-Karp, one table per in
 every start point, built by a compiled kernel in increasing mask order).
 
 Which partitions are admissible comes from the rail: zones are disjoint and ordered by arm at
-every moment (SPEC section 4), so while arm k picks target j, arm k+1's zone lies more than
+every moment (docs/rules.md §4), so while arm k picks target j, arm k+1's zone lies more than
 ``margin`` above ``z_j`` and arm k-1's more than ``margin`` below. Each of those zones holds
 one of that arm's route points from now on: ``pos`` (the end of its current action, which
 is in its current zone) or a target of its share (every later zone is a point or an action
@@ -125,8 +125,8 @@ class SearchLimitExceeded(HarvestError):
 
 @dataclass
 class ExactPlan(Plan):
-    """A plan of the exact search; its file entry says whether it is proven optimal (SPEC
-    section 5: readers ignore unknown keys)."""
+    """A plan of the exact search; its file entry says whether it is proven optimal
+    (docs/rules.md §6: readers ignore unknown keys)."""
 
     proven_optimal: bool = True
 

@@ -28,6 +28,7 @@ routing originally took.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -35,7 +36,7 @@ from collections.abc import Sequence
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
-from marl_harvest.problem import Instance, Plan, back_to_back
+from marl_harvest.problem import HarvestError, Instance, Plan, back_to_back
 from marl_harvest.solvers.base import solve_by_shape
 from marl_harvest.solvers.routes import Routes, execute_routes
 
@@ -57,7 +58,13 @@ def clear_route_cache() -> None:
 def _transit_matrix(inst: Instance) -> list[list[int]]:
     """Node-indexed ticks: nodes 0..m-1 homes, m..m+n-1 targets, m+n the dummy end."""
     m, n = inst.n_arms, inst.n_targets
-    ticks = np.rint(SCALE * inst.travel_times()).astype(np.int64)
+    seconds = inst.travel_times()
+    if float(seconds.max()) * SCALE * (m + n + 1) >= 2**62:  # the horizon must fit an int64
+        raise HarvestError(
+            f"instance of {n} targets: its action times (up to {float(seconds.max()):.3g} s) are "
+            f"too long for OR-Tools' integer ticks of 1/{SCALE} s"
+        )
+    ticks = np.rint(SCALE * seconds).astype(np.int64)
     mat = np.zeros((m + n + 1, m + n + 1), dtype=np.int64)
     mat[: m + n, m : m + n] = ticks  # into a target: travel + grasp; to the end: 0
     np.fill_diagonal(mat, 0)
@@ -92,7 +99,10 @@ def _solve_routing(
         params.solution_limit = solution_limit
     solution = routing.SolveWithParameters(params)
     if solution is None:
-        raise RuntimeError("OR-Tools found no routing (limit too small?)")
+        raise HarvestError(
+            f"OR-Tools found no routing within the time limit of {time_limit} s ({n} targets, "
+            f"{m} arms); give a larger --time-limit"
+        )
     routes: Routes = []
     for k in range(m):
         route, idx = [], solution.Value(routing.NextVar(routing.Start(k)))
@@ -139,6 +149,10 @@ class _OrtoolsBase:
     def __init__(self, time_limit: float | None = 1.0, solution_limit: int | None = None) -> None:
         if time_limit is None and solution_limit is None:
             raise ValueError("guided local search needs a time_limit or a solution_limit")
+        if time_limit is not None and not (math.isfinite(time_limit) and 0 < time_limit <= 1e9):
+            raise HarvestError(f"--time-limit: OR-Tools needs 0 < seconds <= 1e9, got {time_limit}")
+        if solution_limit is not None and solution_limit < 1:
+            raise HarvestError(f"solution_limit: must be >= 1, got {solution_limit}")
         self.time_limit = time_limit
         self.solution_limit = solution_limit
 
