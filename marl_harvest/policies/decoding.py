@@ -26,7 +26,7 @@ from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 from marl_harvest.policies.model import Encoded, HarvestPolicy
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
-from marl_harvest.sim.simulator import ARM_FEATURES, TARGET_FEATURES
+from marl_harvest.sim import features as feat
 
 Tensor = torch.Tensor
 
@@ -192,11 +192,10 @@ class GreedyOne:
         and float32 additions, multiplications and divisions) is exact in both libraries.
         """
         n = len(mask) - 1
-        nt = TARGET_FEATURES * n
-        m = (len(obs) - nt - 1) // (ARM_FEATURES + 1)
-        na = nt + ARM_FEATURES * m
-        k = int(obs[na : na + m].argmax())
-        enc = self.encode(obs[:nt].reshape(n, TARGET_FEATURES)[:, :3])
+        m = feat.arms_in_observation(len(obs), n)
+        at = feat.observation_slices(n, m)
+        k = int(obs[at["me"]].argmax())
+        enc = self.encode(obs[at["targets"]].reshape(n, feat.TARGET_FEATURES)[:, feat.TARGET_XYZ])
         per_arm = len(self._weights)
         if per_arm > 1 and m != per_arm:
             raise ValueError(
@@ -205,28 +204,30 @@ class GreedyOne:
             )
         j = k if per_arm > 1 else 0
         w1, b1, w2, b2, wd, bd, wait, arm_id, scale, clip = self._weights[j]
-        targets = obs[:nt].reshape(1, n, TARGET_FEATURES)
+        targets = obs[at["targets"]].reshape(1, n, feat.TARGET_FEATURES)
         # The arm context (model._arm_context): own features and both neighbours', with
         # "busy until" made relative to now.
-        rel = obs[nt:na].reshape(m, ARM_FEATURES).copy()
-        rel[:, 5] = rel[:, 5] - obs[-1:]
+        rel = obs[at["arms"]].reshape(m, feat.ARM_FEATURES).copy()
+        busy = feat.ARM_BUSY_UNTIL
+        rel[:, busy] = rel[:, busy] - obs[at["now"]]
         parts = [rel[k]]
         for nb in (k - 1, k + 1):
             ok = np.float32(0 <= nb < m)
             parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]
         # The dynamic target features (model._dynamic); the norms are torch's reductions.
-        diff = targets[..., :3] - rel[k, :3][None, None, :]
+        diff = targets[..., feat.TARGET_XYZ] - rel[k, feat.ARM_XYZ][None, None, :]
         legal = mask[None, :n, None].astype(np.float32)
         # No grad mode needed: the weights are detached and the encodings inference tensors.
         norm = torch.linalg.vector_norm  # what Tensor.norm(dim=-1) calls
         d = torch.from_numpy(diff)
-        h_dist = norm(d[..., :2], 2, -1, True).numpy()
+        h_dist = norm(d[..., feat.HORIZONTAL], 2, -1, True).numpy()
         dist = norm(d, 2, -1, True).numpy()
-        dyn = np.concatenate([targets[..., 3:6], legal, diff[..., 2:3], h_dist, dist], -1)
+        status, height = targets[..., feat.TARGET_STATUS], diff[..., feat.HEIGHT]
+        dyn = np.concatenate([status, legal, height, h_dist, dist], -1)
         # Decoder.query; its einsums are these batched products (the same kernels)
-        free = torch.from_numpy(obs[:nt]).view(1, n, TARGET_FEATURES)[..., 3]
+        free = torch.from_numpy(targets)[..., feat.TARGET_FREE]
         graph = torch.bmm(free[:, None, :], enc.emb).numpy()[0]
-        graph = graph / max(np.float32(targets[0, :, 3].sum()), np.float32(1.0))
+        graph = graph / max(np.float32(targets[0, :, feat.TARGET_FREE].sum()), np.float32(1.0))
         x = torch.from_numpy(np.concatenate(parts + [graph[0]])[None])
         q = F.linear(torch.relu(F.linear(x, w1, b1)), w2, b2)
         if arm_id is not None:

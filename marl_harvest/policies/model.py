@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from marl_harvest.fields import knob
+from marl_harvest.sim import features as feat
 from marl_harvest.sim import split_observation, split_state
 
 Tensor = torch.Tensor
@@ -76,7 +77,8 @@ class Encoder(nn.Module):
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         d = cfg.embed_dim
-        self.embed = nn.Linear(3, d)  # == Conv1d(3, d, kernel_size=1)
+        xyz = feat.width(feat.TARGET_XYZ)
+        self.embed = nn.Linear(xyz, d)  # == Conv1d(xyz, d, kernel_size=1)
         self.layers = nn.ModuleList()
         if cfg.encoder == "attention":
             for _ in range(cfg.n_layers):
@@ -97,15 +99,18 @@ class Encoder(nn.Module):
         return h
 
 
-ARM_IN = 6 + 2 * 7  # own features, then the neighbour below and above (features + present flag)
-DYN_IN = 7  # free, being picked, picked, legal, dz, horizontal distance, distance
+#: Own features, then the neighbour below and above (features + a present flag).
+ARM_IN = feat.ARM_FEATURES + 2 * (feat.ARM_FEATURES + 1)
+#: The target's status (free, being picked, picked), legal, dz, horizontal distance, distance.
+DYN_IN = feat.width(feat.TARGET_STATUS) + 4
 
 
 def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
     """(B, ARM_IN): arm k's features and its neighbours', times relative to now."""
     B, m, _ = arms.shape
     rel = arms.clone()
-    rel[..., 5] = rel[..., 5] - now[:, None]  # busy until -> remaining busy time
+    busy = feat.ARM_BUSY_UNTIL
+    rel[..., busy] = rel[..., busy] - now[:, None]  # busy until -> remaining busy time
     ar = torch.arange(B, device=arms.device)
     own = rel[ar, k]
     parts = [own]
@@ -119,13 +124,13 @@ def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
 
 def _dynamic(targets: Tensor, me: Tensor, legal: Tensor) -> Tensor:
     """(B, n, DYN_IN) per-target features as seen from an arm at ``me`` (B, 3)."""
-    diff = targets[..., :3] - me[:, None, :]
+    diff = targets[..., feat.TARGET_XYZ] - me[:, None, :]
     return torch.cat(
         [
-            targets[..., 3:6],
+            targets[..., feat.TARGET_STATUS],
             legal[..., None].to(targets.dtype),
-            diff[..., 2:3],
-            diff[..., :2].norm(dim=-1, keepdim=True),
+            diff[..., feat.HEIGHT],
+            diff[..., feat.HORIZONTAL].norm(dim=-1, keepdim=True),
             diff.norm(dim=-1, keepdim=True),
         ],
         -1,
@@ -167,17 +172,19 @@ class Critic(nn.Module):
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         d, h = cfg.embed_dim, cfg.hidden_dim
-        self.target = nn.Sequential(nn.Linear(6, h), nn.ReLU(), nn.Linear(h, d))
-        self.arm = nn.Sequential(nn.Linear(7 + 1, h), nn.ReLU(), nn.Linear(h, d))
+        self.target = nn.Sequential(nn.Linear(feat.TARGET_FEATURES, h), nn.ReLU(), nn.Linear(h, d))
+        # An arm's features, then its waiting flag and whether it is the actor.
+        self.arm = nn.Sequential(nn.Linear(feat.ARM_FEATURES + 2, h), nn.ReLU(), nn.Linear(h, d))
         self.head = nn.Sequential(nn.Linear(3 * d + 1, h), nn.ReLU(), nn.Linear(h, 1))
 
     def forward(self, state: Tensor, n: int, m: int) -> Tensor:
         s = split_state(state, n, m)
         t = self.target(s["targets"])
-        free = s["targets"][..., 3:4]
+        free = s["targets"][..., feat.TARGET_FREE, None]
         pooled_t = (t * free).sum(1) / free.sum(1).clamp(min=1.0)
         arms = s["arms"].clone()
-        arms[..., 5] = arms[..., 5] - s["now"]
+        busy = feat.ARM_BUSY_UNTIL
+        arms[..., busy] = arms[..., busy] - s["now"]
         a = self.arm(torch.cat([arms, s["waiting"][..., None], s["actor"][..., None]], -1))
         x = torch.cat([pooled_t, a.mean(1), a.amax(1), free.sum(1) / n], 1)
         return self.head(x).squeeze(-1)
@@ -238,10 +245,10 @@ class HarvestPolicy(nn.Module):
             oj = o if sel is None else {key: v[sel] for key, v in o.items()}
             kj, rj = (k, r) if sel is None else (k[sel], r[sel])
             arm_ctx = _arm_context(oj["arms"], kj, oj["now"][:, 0])
-            me = oj["arms"][torch.arange(len(kj)), kj, :3]
+            me = oj["arms"][torch.arange(len(kj)), kj, feat.ARM_XYZ]
             mj = mask if sel is None else mask[sel]
             dyn = _dynamic(oj["targets"], me, mj[:, :n])
-            q = dec.query(enc.emb[rj], arm_ctx, oj["targets"][..., 3], kj)
+            q = dec.query(enc.emb[rj], arm_ctx, oj["targets"][..., feat.TARGET_FREE], kj)
             lj = dec.logits(q, enc.keys[j][rj], dyn)
             if sel is None:
                 out = lj
@@ -259,14 +266,14 @@ class HarvestPolicy(nn.Module):
         m = (mask.shape[-1] - 1) // n
         s = split_state(state, n, m)
         dec = self.decoders[0]
-        free = s["targets"][..., 3]
+        free = s["targets"][..., feat.TARGET_FREE]
         pair = mask[:, : m * n].view(B, m, n)
         out, qs = [], []
         for k in range(m):
             kk = torch.full((B,), k, dtype=torch.long, device=emb.device)
             arm_ctx = _arm_context(s["arms"], kk, s["now"][:, 0])
             q = dec.query(emb, arm_ctx, free, kk)
-            dyn = _dynamic(s["targets"], s["arms"][:, k, :3], pair[:, k])
+            dyn = _dynamic(s["targets"], s["arms"][:, k, feat.ARM_XYZ], pair[:, k])
             out.append(dec.logits(q, keys, dyn)[:, :n])
             qs.append(q)
         wait = dec.clip * torch.tanh(self.wait_head(torch.stack(qs, 1).mean(1)))
@@ -277,10 +284,7 @@ class HarvestPolicy(nn.Module):
 
     @staticmethod
     def _arms_in(obs_dim: int, n: int) -> int:
-        m = (obs_dim - 6 * n - 1) // 7
-        if 6 * n + 7 * m + 1 != obs_dim:
-            raise ValueError(f"observation of size {obs_dim} does not fit {n} targets")
-        return m
+        return feat.arms_in_observation(obs_dim, n)
 
 
 def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:

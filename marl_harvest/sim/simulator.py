@@ -44,17 +44,22 @@ import numpy as np
 import torch
 
 from marl_harvest.problem import HarvestError, Instance, Pick, Plan, action_end
+from marl_harvest.sim import features as feat
 from marl_harvest.sim.backend import Array, get_ops
+from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)
+    ARM_FEATURES,
+    TARGET_FEATURES,
+    observation_dim,
+    split_observation,
+    split_state,
+    state_dim,
+)
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
 
 #: Relative tolerance under which two action ends count as the same instant (far below the
 #: validator's 1e-9, so plans stay valid).
 TIE_RTOL = 1e-12
-#: Target features in observations: x, y, z, free, being picked, picked.
-TARGET_FEATURES = 6
-#: Arm features: x, y, z, zone low, zone high, busy until.
-ARM_FEATURES = 6
 
 
 class HarvestSim:
@@ -574,51 +579,60 @@ class HarvestSim:
     def _features(self) -> Tensor:
         """The (B, m, obs_dim) buffer of :meth:`observations`, filled in for this decision.
 
-        The static columns (coordinates, who observes) are written once; each decision writes
-        only the target flags, the arm features and the time, the same values into every arm's
-        row (strided columns: target j's feature f is column 6j + f). Callers copy it.
+        The layout is :mod:`marl_harvest.sim.features`. The static columns (coordinates, who
+        observes) are written once; each decision writes only the target flags, the arm
+        features and the time, the same values into every arm's row, through (B, m, n, 6) and
+        (B, m, m, 6) views of the buffer. Callers copy it.
         """
         B, m, n, ops = self.B, self.m, self.n, self.ops
-        nt, na = TARGET_FEATURES * n, TARGET_FEATURES * n + ARM_FEATURES * m
         buf = self._obs_buf
         if buf is None:
-            buf = ops.zeros((B, m, observation_dim(n, m)))
-            for f in range(3):
-                buf[:, :, f:nt:TARGET_FEATURES] = self.targets[:, None, :, f]
-            buf[:, :, na : na + m] = self._eye[None]
-            self._obs_buf, self._obs_for = buf, None
+            buf = ops.zeros((B, m, feat.observation_dim(n, m)))
+            at = feat.observation_slices(n, m)
+            tv = buf[:, :, at["targets"]].reshape(B, m, n, feat.TARGET_FEATURES)
+            av = buf[:, :, at["arms"]].reshape(B, m, m, feat.ARM_FEATURES)
+            tv[..., feat.TARGET_XYZ] = self.targets[:, None]
+            buf[:, :, at["me"]] = self._eye[None]
+            self._obs_buf, self._obs_views, self._obs_for = buf, (tv, av, at["now"]), None
         zones = self.zones()
         if self._obs_for is not zones:  # the zones are recomputed once per decision
+            tv, av, now = self._obs_views
             free, picking, picked = self.target_status()
-            buf[:, :, 3:nt:TARGET_FEATURES] = free[:, None, :]
-            buf[:, :, 4:nt:TARGET_FEATURES] = picking[:, None, :]
-            buf[:, :, 5:nt:TARGET_FEATURES] = picked[:, None, :]
+            tv[..., feat.TARGET_FREE] = free[:, None, :]
+            tv[..., feat.TARGET_BEING_PICKED] = picking[:, None, :]
+            tv[..., feat.TARGET_PICKED] = picked[:, None, :]
             _, lo, hi = zones
-            buf[:, :, nt:na] = self.arms.reshape(B, 1, ARM_FEATURES * m)  # x, y, z, then fixed:
-            buf[:, :, nt + 3 : na : ARM_FEATURES] = lo[:, None, :]
-            buf[:, :, nt + 4 : na : ARM_FEATURES] = hi[:, None, :]
+            av[..., feat.ARM_XYZ] = self.pos[:, None]
+            av[..., feat.ARM_ZONE_LOW] = lo[:, None, :]
+            av[..., feat.ARM_ZONE_HIGH] = hi[:, None, :]
             busy_until = self.xp.maximum(self.clock, self.now[:, None])
-            buf[:, :, nt + 5 : na : ARM_FEATURES] = busy_until[:, None, :]
-            buf[:, :, -1] = self.now[:, None]
+            av[..., feat.ARM_BUSY_UNTIL] = busy_until[:, None, :]
+            buf[:, :, now] = self.now[:, None, None]
             self._obs_for = zones
         return buf
 
     def observations(self) -> Tensor:
-        """(B, m, obs_dim) float: what each arm sees (the same layout for every arm).
-
-        Targets (x, y, z, free, being picked, picked), then every arm in index order
-        (x, y, z, zone lo, zone hi, busy until), then a one-hot of the observing arm, then now.
-        """
+        """(B, m, obs_dim) float: what each arm sees (the same layout for every arm), as
+        :mod:`marl_harvest.sim.features` describes and :func:`split_observation` splits it."""
         return self.ops.copy(self._features())
 
     def state(self) -> Tensor:
         """(B, state_dim) float: the global state for a centralised critic.
 
-        Targets (6 features), arms (6 features), arms waiting (m), one-hot of the actor (m), now.
+        Targets and arms as in the observation, arms waiting (m), one-hot of the actor (m),
+        now: :mod:`marl_harvest.sim.features`, split by :func:`split_state`.
         """
-        shared = self._features()[:, 0, : TARGET_FEATURES * self.n + ARM_FEATURES * self.m]
+        at = feat.observation_slices(self.n, self.m)
+        obs = self._features()[:, 0]
         f = self.ops.to_float
-        return self.ops.cat([shared, f(self.waiting), self._eye[self.actor], self.now[:, None]], 1)
+        blocks = {
+            "targets": obs[:, at["targets"]],
+            "arms": obs[:, at["arms"]],
+            "waiting": f(self.waiting),
+            "actor": self._eye[self.actor],
+            "now": self.now[:, None],
+        }
+        return self.ops.cat([blocks[name] for name, _, _ in feat.STATE_BLOCKS], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
         """The plan of each instance so far (routes in pick order, with start times)."""
@@ -635,40 +649,3 @@ class HarvestSim:
                 routes[arm[b, i]].append(Pick(int(act[b, i]), float(when[b, i])))
             out.append(Plan(routes=routes, makespan=float(ms[b]), solve_time_s=float(times[b])))
         return out
-
-
-def split_observation(obs: Any, n: int, m: int) -> dict[str, Any]:
-    """The named parts of observations (..., obs_dim): the inverse of :meth:`observations`.
-
-    ``targets`` (..., n, 6), ``arms`` (..., m, 6), ``me`` (..., m) one-hot, ``now`` (..., 1).
-    """
-    lead = obs.shape[:-1]
-    a, b = TARGET_FEATURES * n, TARGET_FEATURES * n + ARM_FEATURES * m
-    return {
-        "targets": obs[..., :a].reshape(*lead, n, TARGET_FEATURES),
-        "arms": obs[..., a:b].reshape(*lead, m, ARM_FEATURES),
-        "me": obs[..., b : b + m],
-        "now": obs[..., b + m :],
-    }
-
-
-def split_state(state: Any, n: int, m: int) -> dict[str, Any]:
-    """The named parts of states (..., state_dim): targets, arms, ``waiting`` (m), ``actor``
-    (m, one-hot), ``now``."""
-    lead = state.shape[:-1]
-    a, b = TARGET_FEATURES * n, TARGET_FEATURES * n + ARM_FEATURES * m
-    return {
-        "targets": state[..., :a].reshape(*lead, n, TARGET_FEATURES),
-        "arms": state[..., a:b].reshape(*lead, m, ARM_FEATURES),
-        "waiting": state[..., b : b + m],
-        "actor": state[..., b + m : b + 2 * m],
-        "now": state[..., b + 2 * m :],
-    }
-
-
-def observation_dim(n: int, m: int) -> int:
-    return TARGET_FEATURES * n + ARM_FEATURES * m + m + 1
-
-
-def state_dim(n: int, m: int) -> int:
-    return TARGET_FEATURES * n + ARM_FEATURES * m + 2 * m + 1
