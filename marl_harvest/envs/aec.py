@@ -20,6 +20,7 @@ a one-hot of the observing arm; the current time. ``action_mask`` (1 = legal) is
 the arm's legal targets and WAIT when it is the agent to act, all zeros otherwise.
 State: targets and arms as in the observation, then which arms are waiting, a
 one-hot of the agent to act, and the time.
+Both layouts, named and versioned, are in :mod:`marl_harvest.sim.features`.
 
 The episode ends for all arms at once when the last target has been started
 (``terminations``), or with ``truncations`` when ``max_cycles`` decisions have been

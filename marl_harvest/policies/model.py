@@ -288,10 +288,14 @@ class HarvestPolicy(nn.Module):
 
 
 def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
-    """Weights and config in one small file, loadable with ``torch.load(weights_only=True)``."""
+    """Weights and config in one small file, loadable with ``torch.load(weights_only=True)``.
+
+    The file records the observation layout the weights were trained on (see ``load_policy``).
+    """
     from marl_harvest.atomic import atomic_torch_save
 
     blob = {"config": asdict(policy.cfg), "state_dict": policy.state_dict(), "extra": extra or {}}
+    blob["observation_layout"] = feat.OBSERVATION_LAYOUT_VERSION
     atomic_torch_save(path, blob)
 
 
@@ -306,6 +310,12 @@ def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
         raise HarvestError(f"{path}: not a policy file ({e})") from None
     if not isinstance(blob, dict) or "config" not in blob or "state_dict" not in blob:
         raise HarvestError(f"{path}: not a policy file (needs 'config' and 'state_dict')")
+    layout = blob.get("observation_layout", 1)  # files from before the version was saved: 1
+    if layout != feat.OBSERVATION_LAYOUT_VERSION:
+        raise HarvestError(
+            f"{path}: trained on observation layout {layout!r}, this code has layout "
+            f"{feat.OBSERVATION_LAYOUT_VERSION} (see marl_harvest/sim/features.py): retrain it"
+        )
     policy = HarvestPolicy(PolicyConfig(**blob["config"]))
     policy.load_state_dict(blob["state_dict"])
     policy.eval()
