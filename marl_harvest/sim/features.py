@@ -98,6 +98,17 @@ def state_dim(n: int, m: int) -> int:
 
 
 @lru_cache(maxsize=256)
+def shared_prefix(n: int, m: int) -> tuple[slice, tuple[str, ...]]:
+    """The leading blocks that the state copies from the observation (its targets and arms), as
+    one slice of both, and the names of the state's blocks after it."""
+    k = 0
+    while k < len(STATE_BLOCKS) - 1 and OBSERVATION_BLOCKS[k] == STATE_BLOCKS[k]:
+        k += 1
+    stop = _slices(STATE_BLOCKS, n, m)[k][1].start
+    return slice(0, stop), tuple(name for name, _, _ in STATE_BLOCKS[k:])
+
+
+@lru_cache(maxsize=256)
 def arms_in_observation(dim: int, n: int) -> int:
     """The number of arms m whose observation of n targets has length ``dim``.
 

@@ -622,17 +622,10 @@ class HarvestSim:
         Targets and arms as in the observation, arms waiting (m), one-hot of the actor (m),
         now: :mod:`marl_harvest.sim.features`, split by :func:`split_state`.
         """
-        at = feat.observation_slices(self.n, self.m)
-        obs = self._features()[:, 0]
+        shared, rest = feat.shared_prefix(self.n, self.m)
         f = self.ops.to_float
-        blocks = {
-            "targets": obs[:, at["targets"]],
-            "arms": obs[:, at["arms"]],
-            "waiting": f(self.waiting),
-            "actor": self._eye[self.actor],
-            "now": self.now[:, None],
-        }
-        return self.ops.cat([blocks[name] for name, _, _ in feat.STATE_BLOCKS], 1)
+        own = {"waiting": f(self.waiting), "actor": self._eye[self.actor], "now": self.now[:, None]}
+        return self.ops.cat([self._features()[:, 0, shared], *(own[name] for name in rest)], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
         """The plan of each instance so far (routes in pick order, with start times)."""
