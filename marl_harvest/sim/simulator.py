@@ -171,6 +171,7 @@ class HarvestSim:
         self._masks: tuple[Tensor, Tensor] | None = None
         self._zones: tuple[Tensor, Tensor, Tensor] | None = None
         self._obs_buf: Tensor | None = None  # see _features()
+        self._obs_views: tuple | None = None  # its target and arm blocks, and now's slice
         self._obs_for: tuple | None = None
 
     #: The attributes that change as the episode goes on (``snapshot`` and ``take`` copy them).
