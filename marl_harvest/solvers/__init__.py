@@ -3,7 +3,8 @@
 Every method returns SPEC plans made through the one simulator, except the two whose
 ``valid_plans`` is False: ``ortools_relaxed`` and ``relaxed_bound`` ignore the collision
 rule and serve as references. ``<method>+ls`` passes a method's plans through the local
-search (:mod:`marl_harvest.solvers.local_search`).
+search (:mod:`marl_harvest.solvers.local_search`). ``policy:PATH+search`` is the anytime
+planner of :mod:`marl_harvest.solvers.policy_search`, bounded by time or by evaluations.
 """
 
 from __future__ import annotations
@@ -41,28 +42,47 @@ SOLVERS: dict[str, Callable[[float | None], Solver]] = {
 
 
 def get_solver(
-    name: str, time_limit: float | None = None, samples: int = 0, augment: bool = False
+    name: str,
+    time_limit: float | None = None,
+    samples: int = 0,
+    augment: bool = False,
+    budget_evals: int | None = None,
 ) -> Solver:
-    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools and ``+ls``;
-    ``policy:PATH`` loads a trained policy (``samples``, ``augment``: best-of decoding)."""
+    """A solver by name; ``time_limit`` (seconds per instance) applies to ortools, ``+ls`` and
+    ``+search``; ``policy:PATH`` loads a trained policy (``samples``, ``augment``: best-of
+    decoding). ``budget_evals`` (simulator evaluations per instance) bounds ``+search``
+    instead of the time, for reproducible runs; the other methods ignore it."""
     base = name.removesuffix("+ls")
-    if base.startswith("policy:"):  # policy:PATH[+sK][+aug][+ls]
+    if base.startswith("policy:"):  # policy:PATH[+sK][+aug][+ls] or policy:PATH+search
         from marl_harvest.solvers.policy_solver import PolicySolver
 
         path, *opts = base.removeprefix("policy:").split("+")
+        if "search" in opts:
+            if opts != ["search"] or base != name:
+                raise HarvestError(
+                    f"method {name!r}: +search does not combine with other options "
+                    "(it samples, augments and runs the local search itself)"
+                )
+            from marl_harvest.solvers.policy_search import PolicySearchSolver
+
+            limit = 1.0 if time_limit is None else time_limit
+            return PolicySearchSolver(path, time_limit=limit, budget_evals=budget_evals)
         for o in opts:
             if o == "aug":
                 augment = True
             elif o[:1] == "s" and o[1:].isdigit():
                 samples = int(o[1:])
             else:
-                raise HarvestError(f"method {name!r}: unknown option +{o} (use +sK, +aug, +ls)")
+                raise HarvestError(
+                    f"method {name!r}: unknown option +{o} (use +sK, +aug, +ls, or +search alone)"
+                )
         solver = PolicySolver(path, samples=samples, augment=augment)
         if base != name:
             return ImprovedSolver(solver, time_limit=1.0 if time_limit is None else time_limit)
         return solver
     if base not in SOLVERS:
-        known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)] + ["policy:PATH"]
+        known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)]
+        known += ["policy:PATH", "policy:PATH+search"]
         raise HarvestError(f"unknown method {name!r}; available: {', '.join(known)}")
     solver = SOLVERS[base](None if base != name else time_limit)  # +ls: the limit is its own
     if base != name:
