@@ -156,8 +156,9 @@ class SearchConfig:
     images: int = 2  # SGBS runs on this many images (the best after sampling)
     polish: int = 3  # the local search starts from this many of the best plans
     max_batch: int = 256  # rows of one sampling batch
-    max_neighbours: int = 512  # neighbours evaluated per descent step
-    kicks: int = 2  # random moves per kick of the iterated local search
+    chunk: int = 128  # neighbours evaluated per batch of the descent
+    kicks: int = 3  # random moves per kick of the iterated local search
+    walks: bool = False  # kick each start's local optimum in turn (default: only the best)
 
 
 class PolicySearchSolver:
@@ -287,35 +288,46 @@ def _polish(
     cost = [1e-3]  # seconds per neighbour evaluated (generated and executed), measured
 
     def descend(plan: Plan) -> Plan:
+        """First improvement over chunks of the shuffled neighbourhood: the best of the first
+        chunk that holds an improving neighbour is taken; a local optimum once none does."""
         cur = plan
         while True:
             t = time.perf_counter()
             cands = neighbours(plan_routes(cur))
-            # at most half of what is left, so a slow batch cannot overrun the budget by much
-            k = min(len(cands), cfg.max_neighbours, budget.rows(1.0, cost[0]) // 2)
-            if not cands or k < min(len(cands), 16):
-                return cur
-            if k < len(cands):
-                cands = [cands[i] for i in rng.choice(len(cands), k, replace=False)]
-            nxt = _best_of(inst, cands, budget)
-            cost[0] = (time.perf_counter() - t) / k
-            if nxt is None or nxt.makespan >= cur.makespan - 1e-12:
+            order = rng.permutation(len(cands))
+            nxt, done = None, 0
+            while done < len(cands):
+                # at most half of what is left, so a slow batch cannot overrun the budget much
+                k = min(len(cands) - done, cfg.chunk, budget.rows(1.0, cost[0]) // 2)
+                if k < min(len(cands) - done, 16):
+                    return cur
+                chunk = [cands[i] for i in order[done : done + k]]
+                done += k
+                nxt = _best_of(inst, chunk, budget)
+                cost[0] = (time.perf_counter() - t) / k
+                t = time.perf_counter()
+                if nxt is not None and nxt.makespan < cur.makespan - 1e-12:
+                    break
+            else:
                 return cur
             cur = nxt
 
     def run(routes: Routes) -> Plan | None:
         return _best_of(inst, [routes], budget)
 
+    local: list[Plan] = []  # one local optimum per start: the walks of the iterated search
     for p in starts:
         if budget.left() <= 0:
             break
         q = run(plan_routes(p))
         if q is not None:
-            q = descend(q)
-            if q.makespan < best.makespan - 1e-12:
-                best = q
+            local.append(descend(q))
+    local = local or [best]
+    walk = 0
     while budget.rows(1.0, cost[0]) >= 32:
-        routes = plan_routes(best)
+        i = walk % len(local) if cfg.walks else int(np.argmin([q.makespan for q in local]))
+        walk += 1
+        routes = plan_routes(local[i])
         for _ in range(cfg.kicks):
             cands = neighbours(routes)
             routes = cands[int(rng.integers(len(cands)))] if cands else routes
@@ -323,9 +335,9 @@ def _polish(
         if q is None:
             continue
         q = descend(q)
-        if q.makespan < best.makespan - 1e-12:
-            best = q
-    return best
+        if q.makespan < local[i].makespan - 1e-12:
+            local[i] = q
+    return min([best, *local], key=lambda q: q.makespan)
 
 
 def _best_of(inst: Instance, cands: list[Routes], budget: Budget) -> Plan | None:

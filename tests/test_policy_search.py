@@ -1,0 +1,92 @@
+"""``policy:PATH+search``: valid plans at any budget, within its time, better than greedy,
+reproducible under an evaluation budget, never below the proven optimum."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from marl_harvest.problem import HarvestError, read_instances, validate
+from marl_harvest.scenario import load_scenario
+from marl_harvest.solvers import get_solver
+from marl_harvest.solvers.policy_search import PolicySearchSolver
+from tests.helpers import SCENARIOS_DIR, VECTORS
+
+ROOT = Path(__file__).resolve().parents[1]
+POLICY = str(ROOT / "policies" / "cube10_2arm_multi.pt")
+METHOD = f"policy:{POLICY}+search"
+
+
+@pytest.fixture(scope="module")
+def cube10() -> list:
+    return load_scenario(SCENARIOS_DIR / "cube10_2arm.toml").generate(4, 0)
+
+
+@pytest.mark.parametrize("budget", [0.05, 0.3])
+def test_valid_plans_within_the_time_limit(cube10: list, budget: float) -> None:
+    solver = get_solver(METHOD, time_limit=budget)
+    assert isinstance(solver, PolicySearchSolver)
+    t0 = time.perf_counter()
+    plans = solver.solve(cube10, seed=0)
+    wall = time.perf_counter() - t0
+    assert len(plans) == len(cube10)
+    for inst, plan in zip(cube10, plans, strict=True):
+        assert validate(inst, plan) == []
+        assert plan.solve_time_s <= 1.1 * budget + 0.05
+    assert wall <= len(cube10) * (1.1 * budget + 0.05)
+
+
+def test_improves_on_greedy(cube10: list) -> None:
+    greedy = get_solver(f"policy:{POLICY}").solve(cube10, seed=0)
+    searched = get_solver(METHOD, time_limit=0.3).solve(cube10, seed=0)
+    g = np.array([p.makespan for p in greedy])
+    s = np.array([p.makespan for p in searched])
+    assert s.mean() <= g.mean()
+    assert (s <= g + 1e-9).all()  # greedy is its first plan
+    assert (s < g - 1e-9).any()
+
+
+def test_budget_evals_is_deterministic(cube10: list) -> None:
+    a = get_solver(METHOD, budget_evals=800)
+    b = get_solver(METHOD, budget_evals=800)
+    pa, pb = a.solve(cube10, seed=3), b.solve(cube10, seed=3)
+    assert [p.routes for p in pa] == [p.routes for p in pb]
+    assert [p.makespan for p in pa] == [p.makespan for p in pb]
+    assert 0 < a.stats["evals"] <= 800 + 1  # the greedy row is always run
+    for inst, plan in zip(cube10, pa, strict=True):
+        assert validate(inst, plan) == []
+
+
+def test_reaches_proven_optima_and_never_passes_them() -> None:
+    insts = read_instances(VECTORS / "n6_m2_instances.json")[:8]
+    opt = json.loads((VECTORS / "n6_m2_optimum.json").read_text())["optimum"][:8]
+    plans = get_solver(METHOD, budget_evals=1500).solve(insts, seed=0)
+    ms = np.array([p.makespan for p in plans])
+    assert (ms >= np.array(opt) * (1 - 1e-9)).all()
+    assert np.isclose(ms, opt, rtol=1e-9).sum() >= 6
+    assert np.mean(ms / np.array(opt) - 1) < 0.01
+
+
+def test_single_formulation_policy(cube10: list) -> None:
+    path = str(ROOT / "policies" / "cube10_2arm_single.pt")
+    plans = get_solver(f"policy:{path}+search", budget_evals=400).solve(cube10[:2], seed=0)
+    for inst, plan in zip(cube10[:2], plans, strict=True):
+        assert validate(inst, plan) == []
+
+
+@pytest.mark.parametrize(
+    "name,kw",
+    [
+        (f"{METHOD}+ls", {}),
+        (f"policy:{POLICY}+aug+search", {}),
+        (METHOD, {"budget_evals": 0}),
+        (METHOD, {"time_limit": 0.0}),
+    ],
+)
+def test_bad_methods_and_budgets(name: str, kw: dict) -> None:
+    with pytest.raises(HarvestError):
+        get_solver(name, **kw)
