@@ -56,7 +56,7 @@ def test_budget_evals_is_deterministic(cube10: list) -> None:
     pa, pb = a.solve(cube10, seed=3), b.solve(cube10, seed=3)
     assert [p.routes for p in pa] == [p.routes for p in pb]
     assert [p.makespan for p in pa] == [p.makespan for p in pb]
-    assert 0 < a.stats["evals"] <= 800 + 1  # the greedy row is always run
+    assert 0 < a.stats["evals"] <= len(cube10) * (800 + 1)  # the greedy row is always run
     for inst, plan in zip(cube10, pa, strict=True):
         assert validate(inst, plan) == []
 

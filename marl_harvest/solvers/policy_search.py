@@ -186,6 +186,7 @@ class PolicySearchSolver:
         """One plan per instance, each searched with its own budget (one at a time)."""
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
+        self.stats = {"evals": 0}  # evaluations spent on this call's instances
         try:
             with torch.inference_mode():
                 return [self._solve_one(inst, seed, i) for i, inst in enumerate(instances)]
@@ -212,7 +213,7 @@ class PolicySearchSolver:
         while budget.spent() < cfg.sample_frac:
             if greedy:
                 # seven rows cost about twice one row: the greedy row's time is the unit
-                if budget.rows(1.0, sec_row) < 4:
+                if budget.rows(1.0, sec_row) < (4 if budget.evals is None else 7):
                     break
                 batch = images[1:]
             else:
@@ -240,7 +241,7 @@ class PolicySearchSolver:
         starts = _replay(inst, pool.best(cfg.polish))
         best = _polish(inst, starts, budget, rng, cfg)
         best.solve_time_s = time.perf_counter() - budget.t0
-        self.stats = {"evals": budget.used}
+        self.stats["evals"] += budget.used
         return best
 
     def _sgbs(
