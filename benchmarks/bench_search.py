@@ -63,9 +63,9 @@ def main() -> None:
 
     scen = load_scenario(args.scenario)
     if args.arms or args.targets:
-        scen = dataclasses.replace(
-            scen, arms=args.arms or scen.arms, targets=args.targets or scen.targets, homes=None
-        )
+        arms, targets = args.arms or scen.arms, args.targets or scen.targets
+        name = f"{scen.name} with n = {targets}, m = {arms}"
+        scen = dataclasses.replace(scen, name=name, arms=arms, targets=targets, homes=None)
     instances = scen.generate(args.count, args.seed)
     budgets = [float(b) for b in args.budgets.split(",")]
     pol = f"policy:{args.policy}"
