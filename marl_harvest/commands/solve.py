@@ -65,7 +65,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
 def cmd_solve(args: argparse.Namespace) -> int:
     method = args.method + ("+ls" if args.improve and not args.method.endswith("+ls") else "")
     check_output(args.out, [args.instances])
-    solver = get_solver(method, args.time_limit, args.samples, args.augment)  # fails early
+    solver = get_solver(  # fails early
+        method, args.time_limit, args.samples, args.augment, budget_evals=args.budget_evals
+    )
     instances = read_instances(args.instances)
     plans = solve_with_progress(solver, instances, seed=args.seed)
     write_plans(args.out, method, plans)
@@ -155,13 +157,20 @@ def add_commands(sub: Any) -> None:
     s.add_argument("--instances", required=True)
     s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
     s.add_argument(
-        "--time-limit", type=positive_float, help="seconds per instance (ortools, exact, +ls)"
+        "--time-limit",
+        type=positive_float,
+        help="seconds per instance (ortools, exact, +ls, +search)",
     )
     s.add_argument("--improve", action="store_true", help="pass the plans through local search")
     s.add_argument(
         "--samples", type=non_negative_int, default=0, help="policy: best of K sampled rollouts"
     )
     s.add_argument("--augment", action="store_true", help="policy: also decode the 8 symmetries")
+    s.add_argument(
+        "--budget-evals",
+        type=positive_int,
+        help="+search: simulator evaluations per instance instead of --time-limit (reproducible)",
+    )
     s.add_argument("--seed", type=non_negative_int, default=0)
     s.add_argument("--out", required=True, help="plans JSON to write")
     s.set_defaults(func=cmd_solve)
@@ -173,7 +182,9 @@ def add_commands(sub: Any) -> None:
     e.add_argument("--seed", type=non_negative_int, default=0)
     e.add_argument("--methods", help="comma-separated (default: all that are fast enough)")
     e.add_argument(
-        "--time-limit", type=positive_float, help="seconds per instance (ortools, exact, +ls)"
+        "--time-limit",
+        type=positive_float,
+        help="seconds per instance (ortools, exact, +ls, +search)",
     )
     e.add_argument("--out-dir", default="logs/evaluate")
     e.set_defaults(func=cmd_evaluate)
