@@ -50,8 +50,8 @@ def get_solver(
 ) -> Solver:
     """A solver by name; ``time_limit`` (seconds per instance) applies to ortools, exact,
     ``+ls`` and ``+search``; ``policy:PATH`` loads a trained policy (``samples``,
-    ``augment``: best-of decoding). ``budget_evals`` (simulator evaluations per instance) bounds ``+search``
-    instead of the time, for reproducible runs; the other methods ignore it."""
+    ``augment``: best-of decoding). ``budget_evals`` (simulator evaluations per instance)
+    bounds ``+search`` instead of the time, for reproducible runs; others ignore it."""
     base = name.removesuffix("+ls")
     if base.startswith("policy:"):  # policy:PATH[+sK][+aug][+ls] or policy:PATH+search
         from marl_harvest.solvers.policy_solver import PolicySolver
