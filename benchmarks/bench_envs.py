@@ -10,6 +10,9 @@ from the action mask, in one process, one thread. An AEC agent-step is one ``ste
 act chooses, the others send WAIT). The envs run in turns, ``--rounds`` times
 ``--seconds`` each, and each keeps its best round, so a noisy machine hurts all alike.
 
+``marl-harvest bench --envs`` prints the same kind of table for every env API (the TorchRL
+and Gymnasium batched envs too), with the same runners.
+
 Table 2: planning one instance greedily with ``policy:policies/cube20_2arm_multi.pt``
 through the public solver API (new: the batch-of-one fast path) and through the batched
 ``rollout`` (old), median of 10 instances after a warm-up, one thread, the two in turns.
@@ -23,60 +26,16 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from marl_harvest import harvest_v0  # noqa: E402
+from marl_harvest.commands.bench import aec_runner, parallel_runner  # noqa: E402
 from marl_harvest.scenario import Scenario  # noqa: E402
 
 POLICY = ROOT / "policies" / "cube20_2arm_multi.pt"
-
-
-def aec_runner(make):
-    """A function running the AEC env ``make()`` with random legal actions for ``seconds``."""
-    env = make()
-    rng = np.random.default_rng(0)
-    state = {"seed": 0}
-
-    def run(seconds: float) -> float:
-        steps, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            env.reset(seed=state["seed"])
-            state["seed"] += 1
-            for _agent in env.agent_iter():
-                obs, _, term, trunc, _ = env.last()
-                if term or trunc:
-                    env.step(None)
-                else:
-                    env.step(int(rng.choice(np.flatnonzero(obs["action_mask"]))))
-                steps += 1
-        return steps / (time.perf_counter() - t0)
-
-    return run
-
-
-def parallel_runner(make):
-    env = make()
-    rng = np.random.default_rng(0)
-    state = {"seed": 0}
-
-    def run(seconds: float) -> float:
-        steps, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            obs, _ = env.reset(seed=state["seed"])
-            state["seed"] += 1
-            while env.agents:
-                actions = {
-                    a: int(rng.choice(np.flatnonzero(o["action_mask"]))) for a, o in obs.items()
-                }
-                obs, *_ = env.step(actions)
-                steps += 1
-        return steps / (time.perf_counter() - t0)
-
-    return run
 
 
 def env_table(seconds: float, rounds: int) -> str:

@@ -9,6 +9,7 @@ legal-action mask computed for the next decision.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,6 +122,155 @@ def main(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list
         results.append(bench_aec(n, m, episodes))
         _print(results[-1])
     return results
+
+
+# ---------------------------------------------------------------------- environment APIs
+# Each runner returns ``run(seconds) -> agent-steps per second`` with random legal actions
+# (uniform over the mask). An agent-step is one decision of one (sub-)environment: one AEC
+# ``step`` call (dead-agent steps included), one parallel ``step`` call (the arm to act chooses,
+# the others send WAIT), or one row of a batched step (B per call, minus rows restarting).
+
+
+def aec_runner(make: Any) -> Any:
+    """A function running the AEC env ``make()`` with random legal actions for ``seconds``."""
+    env = make()
+    rng = np.random.default_rng(0)
+    state = {"seed": 0}
+
+    def run(seconds: float) -> float:
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            env.reset(seed=state["seed"])
+            state["seed"] += 1
+            for _agent in env.agent_iter():
+                obs, _, term, trunc, _ = env.last()
+                if term or trunc:
+                    env.step(None)
+                else:
+                    env.step(int(rng.choice(np.flatnonzero(obs["action_mask"]))))
+                steps += 1
+        return steps / (time.perf_counter() - t0)
+
+    return run
+
+
+def parallel_runner(make: Any) -> Any:
+    """The same for a PettingZoo parallel env: one ``step`` call is one agent-step."""
+    env = make()
+    rng = np.random.default_rng(0)
+    state = {"seed": 0}
+
+    def run(seconds: float) -> float:
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            obs, _ = env.reset(seed=state["seed"])
+            state["seed"] += 1
+            while env.agents:
+                actions = {
+                    a: int(rng.choice(np.flatnonzero(o["action_mask"]))) for a, o in obs.items()
+                }
+                obs, *_ = env.step(actions)
+                steps += 1
+        return steps / (time.perf_counter() - t0)
+
+    return run
+
+
+def torchrl_runner(env: Any, rows: int) -> Any:
+    """A TorchRL env (batched or not) stepped with ``rand_action`` (the mask-aware spec) and
+    ``step_and_maybe_reset``; ``rows`` agent-steps per step (the batch size)."""
+    td = env.reset()
+
+    def run(seconds: float) -> float:
+        nonlocal td
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            td = env.rand_action(td)
+            _, td = env.step_and_maybe_reset(td)
+            steps += rows
+        return steps / (time.perf_counter() - t0)
+
+    return run
+
+
+def vector_runner(env: Any) -> Any:
+    """A Gymnasium vector env with random legal actions (argmax of uniform noise on the mask);
+    rows that restart (NEXT_STEP autoreset) are not counted."""
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    ended = np.zeros(env.num_envs, dtype=bool)
+
+    def run(seconds: float) -> float:
+        nonlocal obs, ended
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            mask = obs["action_mask"]
+            actions = np.argmax(rng.random(mask.shape) * mask, 1)
+            obs, _, term, trunc, _ = env.step(actions)
+            steps += int((~ended).sum())
+            ended = term | trunc
+        return steps / (time.perf_counter() - t0)
+
+    return run
+
+
+def bench_envs(
+    n: int = 20, m: int = 2, batch: int = 1024, seconds: float = 1.0, rounds: int = 3
+) -> str:
+    """Agent-steps/s of every environment API, as one Markdown table, in one run, one thread.
+
+    The envs run in turns, ``rounds`` times ``seconds`` each, and each keeps its best round, so
+    a noisy machine hurts all alike. Ratios are to the harvest_v0 AEC env.
+    """
+    import warnings
+
+    from marl_harvest import harvest_v0
+    from marl_harvest.envs.vector import HarvestVectorEnv
+
+    torch.set_num_threads(1)
+    sc = Scenario(name=f"bench{n}", arms=m, targets=n)
+    name = f"harvest_v0 (n = {n}, m = {m})"
+    runs: dict[tuple[str, str], Any] = {
+        (name, "AEC"): aec_runner(lambda: harvest_v0.env(scenario=sc)),
+        (name, "parallel"): parallel_runner(lambda: harvest_v0.parallel_env(scenario=sc)),
+    }
+    try:
+        from torchrl.envs import PettingZooWrapper
+
+        from marl_harvest.envs.torchrl_env import HarvestTorchRLEnv
+
+        runs[name, f"TorchRL batched env, B = {batch}"] = torchrl_runner(
+            HarvestTorchRLEnv(sc, batch_size=batch, seed=0), batch
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "tested with PettingZoo 1.24.3"
+            pz = PettingZooWrapper(
+                harvest_v0.parallel_env(scenario=sc),
+                use_mask=True, categorical_actions=True, return_state=True, seed=0,
+            )  # fmt: skip
+        runs[name, "TorchRL PettingZooWrapper (parallel)"] = torchrl_runner(pz, 1)
+    except ImportError as e:
+        print(f"(TorchRL envs not measured: {e})", file=sys.stderr)
+    runs[f"Harvest-v0 single policy (n = {n}, m = {m})", f"Gymnasium vector env, B = {batch}"] = (
+        vector_runner(HarvestVectorEnv(sc, num_envs=batch))
+    )
+    try:
+        from pettingzoo.classic import connect_four_v3
+
+        runs["connect_four_v3", "AEC"] = aec_runner(connect_four_v3.env)
+    except ImportError as e:  # pettingzoo[classic] needs pygame
+        print(f"(connect_four_v3 not measured: {e})", file=sys.stderr)
+    best = dict.fromkeys(runs, 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(rounds):
+            for key, run in runs.items():
+                best[key] = max(best[key], run(seconds))
+    ref = best[name, "AEC"]
+    lines = ["| env | API | agent-steps/s | ratio to harvest_v0 AEC |", "|---|---|---:|---:|"]
+    for (env_name, api), rate in best.items():
+        lines.append(f"| {env_name} | {api} | {rate:,.0f} | {rate / ref:.2f} |")
+    return "\n".join(lines)
 
 
 #: Where each exact method still runs in reasonable time (largest n at m = 2).
@@ -243,6 +393,10 @@ def _print(r: BenchResult) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.envs:
+        print(f"agent-steps/s, random legal actions, n = {args.targets}, m = {args.arms}, 1 thread")
+        print(bench_envs(args.targets, args.arms, args.batch, args.seconds, args.rounds))
+        return 0
     if args.policy:
         print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
         ns = tuple(int(x) for x in (args.solvers or "10,20,50,100").split(","))
@@ -272,4 +426,7 @@ def add_commands(sub: Any) -> None:
     b.add_argument("--time-limit", type=float, help="for --solvers: ortools/exact limit")
     b.add_argument("--policy", help="instead: greedy inference time of this policy file")
     b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
+    b.add_argument("--envs", action="store_true", help="instead: every env API's steps/s")
+    b.add_argument("--seconds", type=float, default=1.0, help="for --envs: per env and round")
+    b.add_argument("--rounds", type=int, default=3, help="for --envs: rounds (best kept)")
     b.set_defaults(func=cmd_bench)

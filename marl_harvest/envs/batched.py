@@ -57,6 +57,7 @@ class BatchedEpisodes:
         self.fixed = None if instances is None else self.check_instances(instances)
         self.seed(seed)
         self.sim = self._fresh(np.arange(self.B))
+        self.seed(seed)  # the first reset draws the stream's first instances, as after seed()
 
     def seed(self, seed: int | None) -> None:
         """Restart the instance stream (None: from fresh OS entropy)."""
