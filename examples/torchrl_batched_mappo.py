@@ -66,8 +66,10 @@ class CentralCritic(nn.Module):
     def __init__(self, state_dim: int, n_agents: int, hidden: int = 128) -> None:
         super().__init__()
         self.n = n_agents
-        self.net = nn.Sequential(nn.Linear(state_dim, hidden), nn.Tanh(),
-                                 nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, 1))  # fmt: skip
+        self.net = nn.Sequential(
+            nn.Linear(state_dim, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
+            nn.Linear(hidden, 1),
+        )  # fmt: skip
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         return self.net(state).unsqueeze(-2).expand(*state.shape[:-1], self.n, 1)
@@ -91,8 +93,10 @@ def build(env: HarvestTorchRLEnv):
         in_keys=["state"],
         out_keys=[(GROUP, "state_value")],
     )
-    loss = ClipPPOLoss(actor, critic, clip_epsilon=0.2, entropy_coeff=0.003,
-                       normalize_advantage=True, normalize_advantage_exclude_dims=(-2,))  # fmt: skip
+    loss = ClipPPOLoss(
+        actor, critic, clip_epsilon=0.2, entropy_coeff=0.003,
+        normalize_advantage=True, normalize_advantage_exclude_dims=(-2,),
+    )  # fmt: skip
     loss.set_keys(
         reward=(GROUP, "reward"), action=(GROUP, "action"),
         sample_log_prob=(GROUP, "action_log_prob"), value=(GROUP, "state_value"),
