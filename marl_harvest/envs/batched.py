@@ -103,20 +103,24 @@ class BatchedEpisodes:
             **self._kw,
         )
 
-    def reset_rows(self, rows: np.ndarray, instances: Sequence[Instance] | None = None) -> None:
+    def reset_rows(
+        self, rows: np.ndarray, instances: Sequence[Instance] | None = None
+    ) -> HarvestSim | None:
         """Start new episodes in the rows where ``rows`` (B,) bool is True; the others go on.
 
-        ``instances``: one per restarted row, instead of the fixed or drawn ones.
+        ``instances``: one per restarted row, instead of the fixed or drawn ones. Returns the
+        simulator of the restarted rows alone (``self.sim`` itself when all restarted; None when
+        none did), whose views are those rows' first observations.
         """
         idx = np.flatnonzero(rows)
         if instances is not None:
             instances = self.check_instances(instances, len(idx))
         if len(idx) == 0:
-            return
+            return None
         fresh = self._fresh(idx, instances)
         if len(idx) == self.B:
             self.sim = fresh
-            return
+            return fresh
         sim = self.sim
         at = sim.ops.asarray(idx, sim.ops.long)
         for k in HarvestSim._STATIC + HarvestSim._DYNAMIC:
@@ -125,7 +129,10 @@ class BatchedEpisodes:
         sim.log_arm[at] = -1
         sim.log_action[at] = -1
         sim.log_time[at] = 0
-        sim._masks = sim._zones = sim._obs_buf = sim._obs_for = None
+        sim._masks = sim._zones = sim._obs_for = None
+        if sim._obs_buf is not None:  # the observation buffer's rows, static columns included
+            sim._obs_buf[at] = fresh._features()
+        return fresh
 
     def compact_log(self) -> None:
         """Move each row's logged decisions to the front once the log is ``2 * max_steps`` long.

@@ -68,7 +68,7 @@ class HarvestTorchRLEnv(EnvBase):
         self.n_targets, self.n_agents = n, m
         dev = self.device
         self._arm_ids = torch.arange(m, device=dev)[None, :]
-        self._wait_only = torch.zeros(B, m, n + 1, dtype=torch.bool, device=dev)
+        self._wait_only = torch.zeros(1, m, n + 1, dtype=torch.bool, device=dev)
         self._wait_only[..., n] = True
         self._make_specs(B, n, m)
 
@@ -125,7 +125,7 @@ class HarvestTorchRLEnv(EnvBase):
 
     def _observe(self, reward: torch.Tensor | None, sim: HarvestSim) -> TensorDictBase:
         """The tensordict after a reset (``reward`` None) or a step."""
-        mask = self._masks(sim)
+        mask = self._last_mask = self._masks(sim)
         self.full_action_spec[GROUP, "action"].update_mask(mask)
         f = torch.float32
         group = {"observation": sim.observations().to(f), "action_mask": mask}
@@ -145,12 +145,43 @@ class HarvestTorchRLEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         rows = None if tensordict is None else tensordict.get("_reset", None)
+        B = self.batch_size[0]
         if rows is None:
-            restart = np.ones(self.batch_size[0], dtype=bool)
+            restart = np.ones(B, dtype=bool)
         else:
-            restart = rows.reshape(self.batch_size[0]).cpu().numpy()
-        self._episodes.reset_rows(restart)
-        return self._observe(None, self.sim)
+            restart = rows.reshape(B).cpu().numpy()
+        fresh = self._episodes.reset_rows(restart)
+        if (
+            fresh is None
+            or fresh is self.sim
+            or tensordict.get((GROUP, "observation"), None) is None
+        ):
+            return self._observe(None, self.sim)
+        # A partial reset: TorchRL keeps the other rows' entries of ``tensordict`` (see
+        # torchrl.envs.utils._update_during_reset), so only the restarted rows are observed.
+        at = torch.as_tensor(np.flatnonzero(restart), device=self.device)
+        mask = self._last_mask.clone()
+        mask[at] = self._masks(fresh)
+        self._last_mask = mask
+        self.full_action_spec[GROUP, "action"].update_mask(mask)
+        f = torch.float32
+
+        def rows_of(x: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros((B, *x.shape[1:]), dtype=x.dtype, device=self.device)
+            out[at] = x
+            return out
+
+        flag = torch.zeros((B, 1), dtype=torch.bool, device=self.device)
+        group = {"observation": rows_of(fresh.observations().to(f)), "action_mask": mask}
+        data = {
+            GROUP: TensorDict(group, batch_size=(B, self.n_agents)),
+            "state": rows_of(fresh.state().to(f)),
+            "makespan": torch.zeros((B, 1), device=self.device),
+            "done": flag,
+            "terminated": flag.clone(),
+            "truncated": flag.clone(),
+        }
+        return TensorDict(data, batch_size=self.batch_size, device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         sim = self.sim
