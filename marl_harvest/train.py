@@ -250,10 +250,11 @@ def train(cfg: TrainConfig) -> dict:
     start_update, best_val, metrics, wall_before = 0, math.inf, [], 0.0
     if cfg.init and not cfg.resume:
         src = load_policy(cfg.init)
-        if asdict(src.cfg) != asdict(pcfg):
-            diff = {
-                k: (v, asdict(pcfg)[k]) for k, v in asdict(src.cfg).items() if v != asdict(pcfg)[k]
-            }
+        # A shared decoder serves any arm count up to its arm-id table: n_arms may differ.
+        ignore = {"n_arms"} if pcfg.share_decoders else set()
+        theirs, ours = asdict(src.cfg), asdict(pcfg)
+        diff = {k: (v, ours[k]) for k, v in theirs.items() if v != ours[k] and k not in ignore}
+        if diff:
             raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
         policy.load_state_dict(src.state_dict())
     if cfg.resume:
