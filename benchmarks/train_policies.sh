@@ -2,7 +2,7 @@
 # Train and publish the shipped policies that issue 8 asks for, two runs at a time (one torch
 # thread each) on this 2-core machine. Each run is capped by wall time; a run that is cut off
 # can be continued with `marl-harvest train --resume logs/train/NAME/last.pt`.
-# Usage: benchmarks/train_policies.sh [A|B|C]   (A and B in parallel; C, the tree fine-tunes, once
+# Usage: benchmarks/train_policies.sh [A|B|C|D]   (A and B in parallel; C, the tree fine-tunes, once
 # the cube20_2arm policies exist). C overwrites the from-scratch tree policies of A and B when run.
 set -euo pipefail
 train() {  # NAME SCENARIO MINUTES [extra train flags...]
@@ -25,6 +25,13 @@ case "${1:-A}" in
     train cube20_1arm_single cube20_1arm 15 --formulation single
     train cube10_1arm_single cube10_1arm 10 --formulation single
     train cube20_4arm_multi cube20_4arm 25 --share-decoders
+    ;;
+  D)  # cube20_3arm, fine-tuned from the 4-arm shared-decoder policy (2026-12-16; 2 threads)
+    marl-harvest train --scenario scenarios/cube20_3arm.toml --share-decoders \
+      --init policies/cube20_4arm_multi.pt --updates 100000 --time-limit-min 24 --threads 2 \
+      --out logs/train/cube20_3arm_multi > logs/train/cube20_3arm_multi.log 2>&1
+    marl-harvest publish logs/train/cube20_3arm_multi --name cube20_3arm_multi \
+      >> logs/train/cube20_3arm_multi.log 2>&1
     ;;
   C)  # the tree, starting from the cube20 policies (the cube-trained ones already beat the
       # from-scratch tree runs on trees: 35 minutes is only ~150 updates at 30 apples)
