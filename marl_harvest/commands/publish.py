@@ -9,13 +9,13 @@ validation result, the git commit, and a fresh greedy evaluation on the scenario
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 
+from marl_harvest.atomic import atomic_text, atomic_write, check_output, safe_file_name
 from marl_harvest.problem import HarvestError, validate
 from marl_harvest.scenario import Scenario, load_scenario
 
@@ -52,8 +52,10 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
     cfg = summary["config"]
     scenario = load_scenario(cfg["scenario"]) if cfg.get("scenario") else Scenario()
     out_dir.mkdir(parents=True, exist_ok=True)
-    dest = out_dir / f"{name}.pt"
-    shutil.copyfile(run / "best.pt", dest)
+    dest = out_dir / f"{safe_file_name(name)}.pt"
+    for out in (dest, dest.with_suffix(".json"), dest.with_suffix(".md")):
+        check_output(out, [run / "best.pt"])
+    atomic_write(dest, lambda f: f.write((run / "best.pt").read_bytes()), binary=True)
     test = scenario.generate(count, 0)
     results = {}
     for method in (f"policy:{dest}", "nearest_neighbour"):
@@ -81,9 +83,12 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
         "test_set": {"instances": count, "seed": 0, **results},
         "git_commit": summary["git_commit"],
         "published": time.strftime("%Y-%m-%d"),
-        "machine": "this project's 2-core CPU machine, 1 torch thread",
+        "machine": "this project's 2-core CPU machine, "
+        + (
+            f"{cfg['threads']} torch thread(s)" if cfg.get("threads") else "torch's default threads"
+        ),
     }
-    (out_dir / f"{name}.json").write_text(json.dumps(card, indent=1) + "\n")
+    atomic_text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
     pol, nn = results["policy_greedy"], results["nearest_neighbour"]
     md = f"""# {name}
 
@@ -99,5 +104,5 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
 - Load with `marl_harvest.policies.load_policy("{dest}")` (plain `torch.load(weights_only=True)`
   works too); plan with `marl-harvest solve --method policy:{dest}`.
 """
-    (out_dir / f"{name}.md").write_text(md)
+    atomic_text(dest.with_suffix(".md"), md)
     return dest
