@@ -168,9 +168,11 @@ def test_an_output_equal_to_an_input_is_refused(tmp_path, capsys):
     assert "is the input" in capsys.readouterr().err and scenario.read_text() == text
     # The same file through another name (a hard link) is the same input.
     os.link(inst, tmp_path / "alias.json")
-    args[-1] = str(tmp_path / "alias.json")
     with pytest.raises(HarvestError, match="is the input"):
         check_output(tmp_path / "alias.json", [inst])
+    args = ["solve", "--instances", str(inst), "--method", "random"]
+    assert main([*args, "--out", str(tmp_path / "alias.json")]) == 2
+    assert inst.read_bytes() == before
 
 
 def _no_temp_files(folder) -> bool:
