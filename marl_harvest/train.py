@@ -11,9 +11,21 @@ Learning rules (``--algo``, ``--baseline``):
   (on its symmetric images when ``--augment``); every episode's advantage is its
   makespan's distance from its group's mean (POMO's shared baseline). One gradient step.
 * ``a2c`` + ``critic``: the thesis's A2C with GAE (gamma, lambda) on the per-step
-  rewards (minus the growth of the makespan) and a centralised critic V(state).
+  rewards (minus the growth of the makespan, so they are in makespan units already) and
+  the centralised critic V(state) (``--critic pointer``: a pointer-network critic for all
+  arms, see ``policies.model``). Centralised training made stable as MAPPO does it: value
+  normalisation (the critic learns normalised targets), a clipped value loss
+  (``--value-clip``), advantage normalisation, large updates, and linear learning-rate and
+  entropy schedules (``--schedule linear``).
 * ``ppo``: the same advantages, clipped surrogate (clip 0.2), up to ``--ppo-steps``
   gradient steps on minibatches, stopped early when the approximate KL passes 0.01.
+* ``shared+critic``: both baselines: each step's advantage is the sum of the normalised
+  POMO advantage of its episode and its normalised GAE advantage; the critic is trained too.
+* ``--critic-target mc``: the critic regresses on the Monte-Carlo returns of the pomo
+  rollouts instead of the GAE (lambda) returns.
+
+With a critic, every validation also reports the critic's explained variance on the held-out
+states of the greedy validation rollouts (``critic_ev`` in ``metrics.csv``).
 
 Both formulations train the same way: ``--formulation multi`` (per-arm actors reading
 their own observation, one shared critic) or ``single`` (the thesis's one pointer
@@ -48,6 +60,7 @@ from marl_harvest.atomic import atomic_text, atomic_torch_save
 from marl_harvest.fields import add_dataclass_arguments, from_args, knob
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
+    CRITICS,
     Architecture,
     HarvestPolicy,
     PolicyConfig,
@@ -60,7 +73,10 @@ from marl_harvest.sim import HarvestSim
 from marl_harvest.version import git_commit
 
 METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
-           "grad_norm", "kl", "lr"]  # fmt: skip
+           "grad_norm", "kl", "lr", "value_loss", "critic_ev"]  # fmt: skip
+
+#: The baselines (``--baseline``) and which of them train the critic.
+BASELINES = ("shared", "critic", "shared+critic")
 
 
 @dataclass
@@ -71,7 +87,9 @@ class TrainConfig(Architecture):
     scenario: str = knob("", "a scenario TOML; '' is the default (cube, 10 targets, 2 arms)")
     instances: str = knob("", "train on the instances of this file instead of fresh draws")
     algo: str = knob("reinforce", "reinforce | a2c | ppo")
-    baseline: str = knob("shared", "shared (POMO group mean) | critic")
+    baseline: str = knob("shared", "shared (POMO group mean) | critic | shared+critic (both)")
+    critic_target: str = knob("gae", "what the critic regresses on: gae (lambda) returns | mc")
+    value_clip: float = knob(0.2, "clip of the value loss around the old values (0: unclipped)")
     updates: int = knob(2000, "policy updates (the time limit may stop the run first)")
     time_limit_min: float = knob(30.0, "stop (and save) after this much wall time")
     sample_size: int = knob(1024, "episodes per update (thesis: 1024)")
@@ -87,6 +105,9 @@ class TrainConfig(Architecture):
     target_kl: float = knob(0.01, "PPO stops an update's epochs past this approximate KL")
     ppo_steps: int = knob(80, "PPO's gradient epochs per update (at most)")
     ent_coef: float = knob(0.0, "entropy bonus")
+    schedule: str = knob("constant", "constant | linear: lr and entropy bonus decay to the finals")
+    lr_final: float = knob(1e-4, "learning rate at the end of a linear schedule")
+    ent_final: float = knob(0.0, "entropy bonus at the end of a linear schedule")
     vf_coef: float = knob(0.5, "weight of the critic's loss")
     max_grad_norm: float = knob(1.0, "gradient norm clip")
     val_size: int = knob(100, "instances in the held-out validation set")
@@ -103,8 +124,11 @@ class TrainConfig(Architecture):
         allowed = {
             "formulation": ("multi", "single"),
             "algo": ("reinforce", "a2c", "ppo"),
-            "baseline": ("shared", "critic"),
+            "baseline": BASELINES,
             "encoder": ("attention", "nazari"),
+            "critic": CRITICS,
+            "critic_target": ("gae", "mc"),
+            "schedule": ("constant", "linear"),
         }
         for k, ok in allowed.items():
             if getattr(self, k) not in ok:
@@ -113,8 +137,10 @@ class TrainConfig(Architecture):
                 )
         _check_numbers(self)
         _check_device(self.device)
-        if self.baseline == "shared" and self.pomo < 2:
-            raise HarvestError("--baseline shared needs --pomo >= 2 (a group mean of one is 0)")
+        if self.baseline != "critic" and self.pomo < 2:
+            raise HarvestError(
+                f"--baseline {self.baseline} needs --pomo >= 2 (a group mean of one is 0)"
+            )
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
 
@@ -127,7 +153,8 @@ ARCHITECTURE = tuple(f.name for f in fields(Architecture))
 _AT_LEAST = {"updates": 1, "sample_size": 1, "pomo": 1, "batch_size": 1, "embed_dim": 1,
              "hidden_dim": 1, "n_layers": 0, "ppo_steps": 1, "val_size": 1, "val_every": 1,
              "val_seed": 0, "seed": 0, "threads": 0, "gamma": 0.0, "gae_lambda": 0.0,
-             "ent_coef": 0.0, "vf_coef": 0.0, "lr": 0.0}  # fmt: skip
+             "ent_coef": 0.0, "vf_coef": 0.0, "lr": 0.0, "value_clip": 0.0, "lr_final": 0.0,
+             "ent_final": 0.0}  # fmt: skip
 _POSITIVE = ("time_limit_min", "clip", "target_kl", "max_grad_norm")
 
 
@@ -192,6 +219,28 @@ def gae(
     return adv, adv + v
 
 
+def normalised(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``x`` with zero mean and unit spread over its valid entries (zero elsewhere)."""
+    sel = x[valid]
+    return (x - sel.mean()) / (sel.std() + 1e-8) * valid
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor, valid: torch.Tensor) -> float:
+    """1 - Var(returns - values) / Var(returns) over the valid entries (1: a perfect critic)."""
+    v, r = values[valid].double(), returns[valid].double()
+    var = r.var()
+    return float(1 - (r - v).var() / var) if var > 0 else float("nan")
+
+
+def scheduled(cfg: TrainConfig, progress: float) -> tuple[float, float]:
+    """(learning rate, entropy bonus) at ``progress`` in [0, 1] of the run (the larger of the
+    updates' and the time limit's fractions): constant, or linear to their finals."""
+    if cfg.schedule == "constant":
+        return cfg.lr, cfg.ent_coef
+    return (cfg.lr + (cfg.lr_final - cfg.lr) * progress,
+            cfg.ent_coef + (cfg.ent_final - cfg.ent_coef) * progress)  # fmt: skip
+
+
 class PolicyLoss(nn.Module):
     """Re-evaluates stored transitions; ``forward`` so DistributedDataParallel can wrap it."""
 
@@ -213,7 +262,10 @@ class PolicyLoss(nn.Module):
         logp = logp_all.gather(1, action[:, None]).squeeze(1)
         p = logp_all.exp()
         entropy = -(p * logp_all.masked_fill(~mask, 0.0)).sum(1)
-        value = self.policy.value(state, n, m) if critic else None
+        value = None
+        if critic:  # the raw (normalised) output, embeddings once per instance
+            emb = self.policy.critic_embeddings(xyz, enc)
+            value = self.policy.critic_output(state, n, m, emb, row)
         return logp, entropy, value
 
 
@@ -251,12 +303,22 @@ def train(cfg: TrainConfig) -> dict:
     if cfg.init and not cfg.resume:
         src = load_policy(cfg.init)
         # A shared decoder serves any arm count up to its arm-id table: n_arms may differ.
-        ignore = {"n_arms"} if pcfg.share_decoders else set()
+        # The critic may differ: the actors are what is fine-tuned, a new critic starts fresh.
+        ignore = ({"n_arms"} if pcfg.share_decoders else set()) | {"critic"}
         theirs, ours = asdict(src.cfg), asdict(pcfg)
         diff = {k: (v, ours[k]) for k, v in theirs.items() if v != ours[k] and k not in ignore}
         if diff:
             raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
-        policy.load_state_dict(src.state_dict())
+        weights = src.state_dict()
+        if src.cfg.critic != pcfg.critic:
+            print(f"train: --init {cfg.init}: its critic is {src.cfg.critic!r}, this run's "
+                  f"{pcfg.critic!r}: the actors are loaded, the critic starts fresh",
+                  file=sys.stderr)  # fmt: skip
+            own = policy.state_dict()
+            weights = {k: own[k] if k.startswith("critic.") else v for k, v in weights.items()
+                       if not k.startswith("critic.")} | {k: v for k, v in own.items()
+                                                         if k.startswith("critic.")}  # fmt: skip
+        policy.load_state_dict(weights)
     if cfg.resume:
         ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, world)
         where = f"--resume {cfg.resume}"
@@ -295,12 +357,31 @@ def train(cfg: TrainConfig) -> dict:
         pool[: cfg.val_size] if pool is not None else scenario.generate(cfg.val_size, cfg.val_seed)
     )
     n_inst = cfg.sample_size // cfg.pomo
+    uses_critic = cfg.baseline != "shared"
+    value_norm = policy.value_norm
 
-    def validate_greedy() -> float:
+    def validate_greedy() -> tuple[float, float | str]:
+        """Greedy mean makespan of the validation set, and (with a critic) the critic's
+        explained variance on the held-out states of those rollouts ('' without one)."""
         policy.eval()
-        ms = rollout(policy, HarvestSim.from_instances(val_set))
+        sim = HarvestSim.from_instances(val_set, dtype=torch.float32)
+        if not uses_critic:
+            ms = rollout(policy, sim)
+            policy.train()
+            return float(ms.mean()), ""
+        vt = rollout(policy, sim, record=True)
+        with torch.no_grad():
+            values = critic_values(vt)
+        returns = gae(vt, torch.zeros_like(values), cfg.gamma, 1.0)[1]  # Monte-Carlo
         policy.train()
-        return float(ms.mean())
+        return float(vt.makespan.mean()), round(explained_variance(values, returns, vt.valid), 6)
+
+    def critic_values(tr: Trajectory) -> torch.Tensor:
+        """V (T, B) of every recorded state, in makespan units; embeddings once per instance."""
+        with torch.no_grad():
+            emb = policy.critic_embeddings(tr.xyz.to(device))
+            return torch.stack([policy.value(tr.state[t].to(device), n, m, emb).cpu()
+                                for t in range(tr.state.shape[0])])  # fmt: skip
 
     def checkpoint(update: int) -> None:
         rngs = _gather(data_rng.bit_generator.state, world)  # every rank takes part
@@ -349,30 +430,47 @@ def train(cfg: TrainConfig) -> dict:
         # (POMO instead tries every start at inference). Left out, the overfit test stalls.
         learn = traj.valid
 
-        # 2. Advantages.
+        # 2. Advantages (and the critic's targets, normalised by the updated statistics).
+        progress = max((update + 1) / cfg.updates,
+                       (time.perf_counter() - t0) / (60 * cfg.time_limit_min))  # fmt: skip
+        lr, ent_coef = scheduled(cfg, min(progress, 1.0))
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         with torch.no_grad():
-            if cfg.baseline == "shared":
+            ret = old_v = torch.zeros(T, B)  # no critic to fit under the shared baseline
+            if cfg.baseline != "critic":
                 ms = traj.makespan.view(cfg.pomo, n_inst)
                 adv_ep = -(ms - ms.mean(0, keepdim=True)).reshape(-1)  # (B,)
                 adv = adv_ep[None, :].expand(T, B) * traj.valid
-                ret = torch.zeros_like(adv)  # no critic to fit
-            else:
-                flat = traj.state.reshape(T * B, -1)
-                values = policy.value(flat.to(device), n, m).view(T, B).cpu()
-                adv, ret = gae(traj, values, cfg.gamma, cfg.gae_lambda)
+                if cfg.baseline == "shared+critic":
+                    adv = normalised(adv, traj.valid)
+            if uses_critic:
+                values = critic_values(traj)
+                gae_adv, ret = gae(traj, values, cfg.gamma, cfg.gae_lambda)
+                if cfg.critic_target == "mc":
+                    ret = gae(traj, values, cfg.gamma, 1.0)[1]
+                if cfg.baseline == "critic":
+                    adv = gae_adv
+                else:
+                    adv = adv + normalised(gae_adv, traj.valid)
+                if value_norm is not None:
+                    value_norm.update(ret[traj.valid])
+                    ret, old_v = value_norm.normalize(ret), value_norm.normalize(values)
+                else:
+                    old_v = values
             if cfg.norm_adv:
-                sel = adv[traj.valid]
-                adv = (adv - sel.mean()) / (sel.std() + 1e-8) * traj.valid
+                adv = normalised(adv, traj.valid)
 
         # 3. Gradient steps on the valid transitions.
         idx = learn.nonzero()  # (N, 2): t, b
         tt, bb = idx[:, 0], idx[:, 1]
         flat = {"row": bb, "inputs": traj.inputs[tt, bb], "state": traj.state[tt, bb],
                 "mask": traj.mask[tt, bb], "action": traj.action[tt, bb],
-                "logp": traj.logp[tt, bb], "adv": adv[tt, bb], "ret": ret[tt, bb]}  # fmt: skip
+                "logp": traj.logp[tt, bb], "adv": adv[tt, bb], "ret": ret[tt, bb],
+                "old_v": old_v[tt, bb]}  # fmt: skip
         steps = 1 if cfg.algo == "reinforce" else (1 if cfg.algo == "a2c" else cfg.ppo_steps)
         ep_per_mb = B if cfg.algo == "reinforce" else min(cfg.batch_size, B)
-        loss_v = ent_v = gn_v = kl_v = 0.0
+        loss_v = ent_v = gn_v = kl_v = vloss_v = 0.0
         for _ in range(steps):
             order = torch.randperm(B, generator=sample_gen)
             kl_sum = 0.0
@@ -383,7 +481,7 @@ def train(cfg: TrainConfig) -> dict:
                 logp, ent, value = model(traj.xyz, flat["row"][sel], flat["inputs"][sel],
                                          flat["state"][sel], flat["mask"][sel],
                                          flat["action"][sel], n, m,
-                                         cfg.baseline == "critic")  # fmt: skip
+                                         uses_critic)  # fmt: skip
                 a = flat["adv"][sel].to(logp.device)
                 if cfg.algo == "reinforce":
                     # Sum of log-probs per episode times its advantage, averaged over episodes.
@@ -398,10 +496,17 @@ def train(cfg: TrainConfig) -> dict:
                     else:
                         pg = -(a * logp).mean()
                     kl_sum += float(((ratio - 1) - (logp - old)).mean().detach())
-                loss = pg - cfg.ent_coef * ent.mean()
-                if cfg.baseline == "critic":
+                loss = pg - ent_coef * ent.mean()
+                if uses_critic:
                     ret_t = flat["ret"][sel].to(value.device)
-                    loss = loss + cfg.vf_coef * (value - ret_t).pow(2).mean()
+                    vloss = (value - ret_t).pow(2)
+                    if cfg.value_clip > 0:  # PPO/MAPPO's clipped value loss
+                        old = flat["old_v"][sel].to(value.device)
+                        v_clip = old + (value - old).clamp(-cfg.value_clip, cfg.value_clip)
+                        vloss = torch.max(vloss, (v_clip - ret_t).pow(2))
+                    vloss = vloss.mean()
+                    loss = loss + cfg.vf_coef * vloss
+                    vloss_v = float(vloss.detach())
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
@@ -421,14 +526,15 @@ def train(cfg: TrainConfig) -> dict:
                "wall_s": round(time.perf_counter() - t0, 3),
                "train_makespan": round(float(traj.makespan.mean()), 6), "val_makespan": "",
                "loss": round(loss_v, 6), "entropy": round(ent_v, 6), "grad_norm": round(gn_v, 6),
-               "kl": round(kl_v, 6), "lr": cfg.lr}  # fmt: skip
+               "kl": round(kl_v, 6), "lr": lr, "value_loss": round(vloss_v, 6) if uses_critic
+               else "", "critic_ev": ""}  # fmt: skip
         last = update + 1 == cfg.updates or time.perf_counter() - t0 > 60 * cfg.time_limit_min
         if world > 1:  # every rank stops at the same update (clocks differ)
             flag = torch.tensor(float(last), device=device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             last = bool(flag)
         if (update + 1) % cfg.val_every == 0 or last:
-            v = validate_greedy()
+            v, row["critic_ev"] = validate_greedy()
             row["val_makespan"] = round(v, 6)
             if v < best_val and rank == 0:
                 best_val = v

@@ -16,7 +16,14 @@ execution).
   the free targets, then points at targets whose keys add dynamic features (free, being
   picked, legal for me, height and distance from me) to the static embedding; WAIT has
   a learned key.
-* **Critic**: one network for all arms, reading the global ``state()``: V(s).
+* **Critic**: one network for all arms, reading the global ``state()``: V(s). The default
+  (``critic="pointer"``) is a pointer-network critic: an encoder of the actors' architecture
+  over the targets (its own copy, or the actors' own with ``pointer_shared``), whose
+  embeddings carry each target's status, and attention glimpses over them from a query built
+  from every arm's state and which arm decides. It is permutation-invariant in the targets and
+  runs on any n and m. It predicts in normalised units (:class:`ValueNorm`, MAPPO's value
+  normalisation), whose running statistics are saved with the weights. ``pooled`` is the
+  earlier critic (pooled MLP features), kept so older policy files load.
 * **Single policy** (the thesis's formulation): one shared decoder queried for every arm;
   it points at (arm, target) pairs or WAIT, with its own critic.
 """
@@ -51,6 +58,11 @@ class Architecture:
     embed_dim: int = knob(128, "width of the target and arm embeddings")
     hidden_dim: int = knob(128, "width of the feed-forward layers")
     n_layers: int = knob(3, "attention layers of the encoder")
+    critic: str = knob(
+        "pointer",
+        "pointer (attention glimpses over its own encoder's target embeddings) | "
+        "pointer_shared (over the actors' encoder) | pooled (the earlier MLP critic)",
+    )
 
 
 @dataclass
@@ -69,6 +81,12 @@ class PolicyConfig(Architecture):
             raise ValueError(f"encoder must be 'attention' or 'nazari', got {self.encoder!r}")
         if self.embed_dim % self.n_heads:
             raise ValueError("embed_dim must be a multiple of n_heads")
+        if self.critic not in CRITICS:
+            raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+
+
+#: The critic architectures (``Architecture.critic``).
+CRITICS = ("pointer", "pointer_shared", "pooled")
 
 
 class Encoder(nn.Module):
@@ -190,6 +208,84 @@ class Critic(nn.Module):
         return self.head(x).squeeze(-1)
 
 
+class ValueNorm(nn.Module):
+    """Running mean and variance of the critic's targets (MAPPO's value normalisation): the
+    critic learns targets of unit scale whatever the makespans' scale, and its outputs are
+    mapped back to makespan units for the advantages. Debiased exponential averages, saved
+    as buffers, so a resumed run continues with the same statistics."""
+
+    def __init__(self, beta: float = 0.99) -> None:
+        super().__init__()
+        self.beta = beta
+        for name in ("mean", "mean_sq", "debias"):
+            self.register_buffer(name, torch.zeros((), dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: Tensor) -> None:
+        """Fold a batch of targets into the statistics."""
+        x = x.detach().to(torch.float64)
+        b = self.beta
+        self.mean.mul_(b).add_((1 - b) * x.mean())
+        self.mean_sq.mul_(b).add_((1 - b) * x.pow(2).mean())
+        self.debias.mul_(b).add_(1 - b)
+
+    def stats(self) -> tuple[Tensor, Tensor]:
+        """(mean, std); (0, 1) before the first update."""
+        d = self.debias.clamp(min=1e-5)
+        mean = self.mean / d
+        var = (self.mean_sq / d - mean.pow(2)).clamp(min=1e-4)
+        started = self.debias > 0
+        return torch.where(started, mean, 0.0), torch.where(started, var.sqrt(), 1.0)
+
+    def normalize(self, x: Tensor) -> Tensor:
+        mean, std = self.stats()
+        return ((x - mean) / std).to(x.dtype)
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        mean, std = self.stats()
+        return (x * std + mean).to(x.dtype)
+
+
+class PointerCritic(nn.Module):
+    """V(s) for every arm from the global state, by attention over the targets.
+
+    Target embeddings: the static encoding of their coordinates (an encoder of the actors'
+    architecture, or the actors' own) plus a learned map of their status (free, being picked,
+    picked). Query: the deciding arm's embedding with the mean and max of all arms'
+    (position, zone, remaining busy time, waiting flag, deciding flag), the share of free
+    targets and the time already committed beyond now. Two multi-head glimpses over the
+    target embeddings refine it; a small head maps it to the value in normalised units."""
+
+    def __init__(self, cfg: PolicyConfig, own_encoder: bool) -> None:
+        super().__init__()
+        d, h = cfg.embed_dim, cfg.hidden_dim
+        self.encoder = Encoder(cfg) if own_encoder else None
+        self.status = nn.Linear(feat.width(feat.TARGET_STATUS), d)
+        self.arm = nn.Sequential(nn.Linear(feat.ARM_FEATURES + 2, h), nn.ReLU(), nn.Linear(h, d))
+        self.query = nn.Sequential(nn.Linear(3 * d + 2, h), nn.ReLU(), nn.Linear(h, d))
+        self.glimpses = nn.ModuleList(
+            nn.MultiheadAttention(d, cfg.n_heads, batch_first=True) for _ in range(2)
+        )
+        self.head = nn.Sequential(nn.Linear(2 * d, h), nn.ReLU(), nn.Linear(h, 1))
+        self.norm = ValueNorm()
+
+    def forward(self, state: Tensor, n: int, m: int, emb: Tensor) -> Tensor:
+        """Normalised values (B,) of states (B, S); ``emb`` (B, n, d): the static embeddings."""
+        s = split_state(state, n, m)
+        t = emb + self.status(s["targets"][..., feat.TARGET_STATUS])
+        arms = s["arms"].clone()
+        busy = feat.ARM_BUSY_UNTIL
+        arms[..., busy] = arms[..., busy] - s["now"]
+        a = self.arm(torch.cat([arms, s["waiting"][..., None], s["actor"][..., None]], -1))
+        actor = torch.einsum("bm,bmd->bd", s["actor"], a)
+        free = s["targets"][..., feat.TARGET_FREE].mean(1, keepdim=True)
+        ahead = arms[..., busy].amax(1, keepdim=True)  # committed time beyond now
+        q = self.query(torch.cat([actor, a.mean(1), a.amax(1), free, ahead], 1))[:, None]
+        for glimpse in self.glimpses:
+            q = q + glimpse(q, t, t, need_weights=False)[0]
+        return self.head(torch.cat([q[:, 0], actor], 1)).squeeze(-1)
+
+
 @dataclass
 class Encoded:
     """Per-instance encodings: embeddings (B, n, d) and each decoder's static keys."""
@@ -214,7 +310,10 @@ class HarvestPolicy(nn.Module):
         shared = cfg.share_decoders or cfg.formulation == "single"
         n_dec = 1 if shared else cfg.n_arms
         self.decoders = nn.ModuleList(Decoder(cfg, with_arm_id=shared) for _ in range(n_dec))
-        self.critic = Critic(cfg)
+        if cfg.critic == "pooled":
+            self.critic: nn.Module = Critic(cfg)
+        else:
+            self.critic = PointerCritic(cfg, own_encoder=cfg.critic == "pointer")
         self.wait_head = nn.Linear(cfg.embed_dim, 1) if cfg.formulation == "single" else None
 
     def encode(self, xyz: Tensor) -> Encoded:
@@ -279,8 +378,40 @@ class HarvestPolicy(nn.Module):
         wait = dec.clip * torch.tanh(self.wait_head(torch.stack(qs, 1).mean(1)))
         return torch.cat(out + [wait], 1).masked_fill(~mask, -math.inf)
 
-    def value(self, state: Tensor, n: int, m: int) -> Tensor:
-        return self.critic(state, n, m)
+    @property
+    def value_norm(self) -> ValueNorm | None:
+        """The critic's target normaliser (None for the pooled critic, which predicts raw)."""
+        return getattr(self.critic, "norm", None)
+
+    def critic_embeddings(self, xyz: Tensor, enc: Encoded | None = None) -> Tensor | None:
+        """The static target embeddings (B, n, d) the critic attends over, once per instance;
+        ``enc``: the actors' encoding, reused when the critic shares their encoder."""
+        if isinstance(self.critic, Critic):
+            return None
+        if self.critic.encoder is not None:
+            return self.critic.encoder(xyz)
+        return (enc if enc is not None else self.encode(xyz)).emb
+
+    def critic_output(
+        self, state: Tensor, n: int, m: int, emb: Tensor | None = None, row: Tensor | None = None
+    ) -> Tensor:
+        """The critic's raw output (B,): normalised units for a pointer critic. ``emb``: from
+        :meth:`critic_embeddings` (computed from the state's coordinates when None);
+        ``row[i]``: which instance of ``emb`` state i belongs to (None: the same index)."""
+        if isinstance(self.critic, Critic):
+            return self.critic(state, n, m)
+        if emb is None:
+            xyz = split_state(state, n, m)["targets"][..., feat.TARGET_XYZ]
+            emb = self.critic_embeddings(xyz)
+        return self.critic(state, n, m, emb if row is None else emb[row])
+
+    def value(
+        self, state: Tensor, n: int, m: int, emb: Tensor | None = None, row: Tensor | None = None
+    ) -> Tensor:
+        """V(s) (B,) in makespan units (minus the expected growth of the makespan)."""
+        out = self.critic_output(state, n, m, emb, row)
+        norm = self.value_norm
+        return out if norm is None else norm.denormalize(out)
 
     @staticmethod
     def _arms_in(obs_dim: int, n: int) -> int:
@@ -380,6 +511,7 @@ def _config_from_file(path, raw) -> PolicyConfig:
         }.get(kind, False)
         if not ok:
             raise HarvestError(f"{path}: config key {key!r}: expected {kind}, got {value!r:.40}")
+    raw = {"critic": "pooled", **raw}  # files from before the pointer critic have the pooled one
     for key in ("embed_dim", "hidden_dim", "n_heads", "n_arms", "max_arms"):
         if key in raw and raw[key] < 1:
             raise HarvestError(f"{path}: config key {key!r}: must be >= 1, got {raw[key]}")
