@@ -253,7 +253,10 @@ class PolicyLoss(nn.Module):
         xyz, row, inputs, state, mask, action = (
             x.to(dev) for x in (xyz, row, inputs, state, mask, action)
         )
-        enc = self.policy.encode(xyz)  # once per instance, gathered per transition
+        # Encode once each instance this minibatch holds, gathered per transition.
+        used, row = torch.unique(row, return_inverse=True)
+        xyz = xyz[used]
+        enc = self.policy.encode(xyz)
         if self.policy.cfg.formulation == "single":
             logits = self.policy.single_logits(enc, inputs, mask, row)
         else:

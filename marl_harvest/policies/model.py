@@ -246,33 +246,65 @@ class ValueNorm(nn.Module):
         return (x * std + mean).to(x.dtype)
 
 
+class Glimpse(nn.Module):
+    """Multi-head attention of one query per state over the targets, whose keys and values add
+    a per-instance part (projected once per instance) and a per-state part (their status).
+
+    The same function as attention over ``emb + status`` embeddings; split so that a batch of
+    many states of few instances pays the d x d projections once per instance."""
+
+    def __init__(self, d: int, heads: int, dyn: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(d, d, bias=False)
+        self.k, self.v = nn.Linear(d, d), nn.Linear(d, d)
+        self.k_dyn = nn.Linear(dyn, d, bias=False)
+        self.v_dyn = nn.Linear(dyn, d, bias=False)
+        self.out = nn.Linear(d, d)
+
+    def forward(self, q: Tensor, emb: Tensor, dyn: Tensor, row: Tensor | None) -> Tensor:
+        """q (N, d), emb (B, n, d) per instance, dyn (N, n, dyn) per state -> (N, d)."""
+        ks, vs = self.k(emb), self.v(emb)
+        if row is not None:
+            ks, vs = ks[row], vs[row]
+        keys, vals = ks + self.k_dyn(dyn), vs + self.v_dyn(dyn)
+        N, n, d = keys.shape
+        h = self.heads
+        qh = self.q(q).view(N, h, 1, d // h)
+        kh = keys.view(N, n, h, d // h).transpose(1, 2)
+        vh = vals.view(N, n, h, d // h).transpose(1, 2)
+        att = (qh @ kh.transpose(-1, -2) / math.sqrt(d // h)).softmax(-1)  # (N, h, 1, n)
+        return self.out((att @ vh).reshape(N, d))
+
+
 class PointerCritic(nn.Module):
     """V(s) for every arm from the global state, by attention over the targets.
 
     Target embeddings: the static encoding of their coordinates (an encoder of the actors'
-    architecture, or the actors' own) plus a learned map of their status (free, being picked,
-    picked). Query: the deciding arm's embedding with the mean and max of all arms'
-    (position, zone, remaining busy time, waiting flag, deciding flag), the share of free
-    targets and the time already committed beyond now. Two multi-head glimpses over the
-    target embeddings refine it; a small head maps it to the value in normalised units."""
+    architecture, or the actors' own) plus their status (free, being picked, picked). Query:
+    the deciding arm's embedding with the mean and max of all arms' (position, zone,
+    remaining busy time, waiting flag, deciding flag), the share of free targets and the time
+    already committed beyond now. Two multi-head glimpses over the targets refine it; a small
+    head maps it to the value in normalised units."""
 
     def __init__(self, cfg: PolicyConfig, own_encoder: bool) -> None:
         super().__init__()
         d, h = cfg.embed_dim, cfg.hidden_dim
         self.encoder = Encoder(cfg) if own_encoder else None
-        self.status = nn.Linear(feat.width(feat.TARGET_STATUS), d)
         self.arm = nn.Sequential(nn.Linear(feat.ARM_FEATURES + 2, h), nn.ReLU(), nn.Linear(h, d))
         self.query = nn.Sequential(nn.Linear(3 * d + 2, h), nn.ReLU(), nn.Linear(h, d))
-        self.glimpses = nn.ModuleList(
-            nn.MultiheadAttention(d, cfg.n_heads, batch_first=True) for _ in range(2)
-        )
+        status = feat.width(feat.TARGET_STATUS)
+        self.glimpses = nn.ModuleList(Glimpse(d, cfg.n_heads, status) for _ in range(2))
         self.head = nn.Sequential(nn.Linear(2 * d, h), nn.ReLU(), nn.Linear(h, 1))
         self.norm = ValueNorm()
 
-    def forward(self, state: Tensor, n: int, m: int, emb: Tensor) -> Tensor:
-        """Normalised values (B,) of states (B, S); ``emb`` (B, n, d): the static embeddings."""
+    def forward(
+        self, state: Tensor, n: int, m: int, emb: Tensor, row: Tensor | None = None
+    ) -> Tensor:
+        """Normalised values (N,) of states (N, S). ``emb`` (B, n, d): the static embeddings
+        of the instances; ``row[i]``: the instance of state i (None: the same index)."""
         s = split_state(state, n, m)
-        t = emb + self.status(s["targets"][..., feat.TARGET_STATUS])
+        status = s["targets"][..., feat.TARGET_STATUS]
         arms = s["arms"].clone()
         busy = feat.ARM_BUSY_UNTIL
         arms[..., busy] = arms[..., busy] - s["now"]
@@ -280,10 +312,10 @@ class PointerCritic(nn.Module):
         actor = torch.einsum("bm,bmd->bd", s["actor"], a)
         free = s["targets"][..., feat.TARGET_FREE].mean(1, keepdim=True)
         ahead = arms[..., busy].amax(1, keepdim=True)  # committed time beyond now
-        q = self.query(torch.cat([actor, a.mean(1), a.amax(1), free, ahead], 1))[:, None]
+        q = self.query(torch.cat([actor, a.mean(1), a.amax(1), free, ahead], 1))
         for glimpse in self.glimpses:
-            q = q + glimpse(q, t, t, need_weights=False)[0]
-        return self.head(torch.cat([q[:, 0], actor], 1)).squeeze(-1)
+            q = q + glimpse(q, emb, status, row)
+        return self.head(torch.cat([q, actor], 1)).squeeze(-1)
 
 
 @dataclass
@@ -403,7 +435,7 @@ class HarvestPolicy(nn.Module):
         if emb is None:
             xyz = split_state(state, n, m)["targets"][..., feat.TARGET_XYZ]
             emb = self.critic_embeddings(xyz)
-        return self.critic(state, n, m, emb if row is None else emb[row])
+        return self.critic(state, n, m, emb, row)
 
     def value(
         self, state: Tensor, n: int, m: int, emb: Tensor | None = None, row: Tensor | None = None

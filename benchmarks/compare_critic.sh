@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Issue 18: the centralised pointer-network critic against POMO's shared baseline, at equal wall
+# time (MINUTES each, one torch thread, two runs at a time on this 2-core machine).
+#   POMO      REINFORCE + shared baseline (the default)
+#   A2C       A2C + GAE + pointer critic (value normalisation, clipped value loss, linear lr)
+#   PPO       PPO (4 epochs of minibatches, KL stop) + the same critic
+#   combo     REINFORCE with both baselines (shared + critic GAE advantages)
+# Then the curves (plot-training) and a table of the best validation makespans.
+set -euo pipefail
+MINUTES=${MINUTES:-15}
+OUT=${OUT:-logs/critic}
+SCENARIOS=${SCENARIOS:-"cube10_2arm cube20_2arm"}
+VARIANTS=${VARIANTS:-"pomo a2c ppo combo"}
+declare -A ARGS=(
+  [pomo]=""
+  [a2c]="--algo a2c --baseline critic --schedule linear"
+  [ppo]="--algo ppo --baseline critic --ppo-steps 4 --schedule linear"
+  [combo]="--baseline shared+critic"
+)
+mkdir -p "$OUT"
+for s in $SCENARIOS; do
+  for v in $VARIANTS; do
+    # shellcheck disable=SC2086
+    marl-harvest train --scenario "scenarios/$s.toml" --updates 100000 --time-limit-min "$MINUTES" \
+      --threads 1 --out "$OUT/${s}_$v" ${ARGS[$v]} > "$OUT/${s}_$v.log" 2>&1 &
+    while [ "$(jobs -rp | wc -l)" -ge 2 ]; do sleep 5; done
+  done
+done
+wait
+for s in $SCENARIOS; do
+  runs=(); labels=()
+  for v in $VARIANTS; do runs+=("$OUT/${s}_$v"); labels+=("$v"); done
+  marl-harvest plot-training "${runs[@]}" --labels "$(IFS=,; echo "${labels[*]}")" \
+    --out "docs/critic_${s}.png"
+done
+python - "$OUT" $SCENARIOS <<'PY'
+import csv, json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+print("| scenario | variant | updates | best validation | critic EV (last) |")
+print("|---|---|---|---|---|")
+for s in sys.argv[2:]:
+    for run in sorted(out.glob(f"{s}_*/summary.json")):
+        summ = json.loads(run.read_text())
+        rows = list(csv.DictReader(open(run.parent / "metrics.csv")))
+        ev = [r.get("critic_ev", "") for r in rows if r.get("critic_ev", "")]
+        print(f"| {s} | {run.parent.name[len(s) + 1:]} | {summ['updates']} | "
+              f"{summ['best_val_makespan']:.4f} | {ev[-1] if ev else '-'} |")
+PY
