@@ -123,7 +123,8 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     ticks = math.floor(ms * tp.RATE_HZ + 1e-9) + 1
     # /tf: far fewer messages than 30 Hz ticks (a still arm sends nothing), but a keyframe of
     # every frame each second and at the end.
-    full = [m[2] for m in msgs if m[0] == tp.TF and len(m[4].transforms) == 5 * inst.n_arms]
+    every = len(tp.FRAMES) * inst.n_arms
+    full = [m[2] for m in msgs if m[0] == tp.TF and len(m[4].transforms) == every]
     seconds = [tp.START_NS + round(s * 1e9) for s in range(math.floor(ms) + 1)]
     assert set(seconds) <= set(full) and full[-1] == tp.START_NS + round(ms * 1e9)
     assert len(seconds) + 1 < counts[tp.TF] < ticks / 2
@@ -176,14 +177,14 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
                 sent_at[k] = t
             elif not np.allclose(want, _expected_gripper(inst, plan, k, sent_at[k]), atol=1e-12):
                 continue  # moving, and not in this message (another arm's start or stop)
-            g, c = pos[tp.frame(k, "gripper")], pos[tp.frame(k, "carriage")]
+            g, c = pos[tp.frame(k, tp.GRIPPER)], pos[tp.frame(k, "carriage")]
             assert g[2] == pytest.approx(c[2], abs=1e-12)
             assert np.hypot(*(g[:2] - inst.homes[k, :2])) <= l1 + l2 + 1e-9
             assert np.allclose(g, want, atol=1e-9), (k, t)
             assert np.allclose(pos[tp.frame(k, "base")], [*inst.homes[k, :2], 0.0])
     for k, route in enumerate(plan.routes):
         want = inst.targets[route[-1].target] if route else inst.homes[k]
-        assert np.allclose(pos[tp.frame(k, "gripper")], want, atol=1e-9)
+        assert np.allclose(pos[tp.frame(k, tp.GRIPPER)], want, atol=1e-9)
     scenes = [m[4] for m in msgs if m[0] == tp.SCENE]
 
     def states(s):
@@ -561,8 +562,58 @@ def test_physics_episode_round_trips(cube_physics_log):
     for k in range(inst.n_arms):
         assert np.allclose(pos[tp.frame(k, "base")], [*facts["rails"][k], 0.0])
         # The last pose agrees with the physics' own (the tip ends within reach_tolerance).
-        assert np.linalg.norm(pos[tp.frame(k, "gripper")] - facts["grippers"][k]) < 0.01
+        assert np.linalg.norm(pos[tp.frame(k, tp.GRIPPER)] - facts["grippers"][k]) < 0.01
     assert check_log(log) == []
+
+
+def _recorded_motion_matches(path: Path, moves) -> tuple[float, float, float]:
+    """Read with the official reader and the Foxglove classes: at every instant the world
+    sampled a move (up to its end, or its failure), compose the log's /tf as it stands then and
+    compare its gripper_tip with the world's own link position. Returns the worst distance,
+    the widest gap between samples, and the largest distance of the world's path from the
+    straight line between a move's start and its arrival (or failure)."""
+    tf = [(m[2], m[4]) for m in _read_all(path) if m[0] == tp.TF]
+    worst, gap, bend = 0.0, 0.0, 0.0
+    for mv in moves:
+        stop = mv.failed_at if mv.failed else mv.end
+        samples = [s for s in mv.path if s.t <= stop]
+        assert samples and samples[0].t == mv.start and samples[-1].t == stop
+        gap = max(gap, max(np.diff([s.t for s in samples]), default=0.0))
+        latest, i = {}, 0
+        for s in samples:
+            ns = tp.START_NS + round(s.t * 1e9)
+            while i < len(tf) and tf[i][0] <= ns:
+                latest.update({tr.child_frame_id: tr for tr in tf[i][1].transforms})
+                i += 1
+            g = world_positions(latest.values())[tp.frame(mv.arm, tp.GRIPPER)]
+            worst = max(worst, float(np.linalg.norm(g - np.array(s.tip))))
+        arrive = mv.failed_at if mv.failed else mv.arrive
+        tips = np.array([s.tip for s in samples if s.t <= arrive])
+        a, b = tips[0], tips[-1]
+        u = (b - a) / max(np.linalg.norm(b - a), 1e-12)
+        off = (tips - a) - np.outer((tips - a) @ u, u)
+        bend = max(bend, float(np.linalg.norm(off, axis=1).max()))
+    return worst, gap, bend
+
+
+def test_a_pybullet_log_draws_the_motion_the_world_recorded(cube_physics_log, collision_log):
+    """/tf of a PyBullet log is the world's own motion, not a straight line: at every sample
+    the log's gripper is the physics' gripper_tip link to 1e-9 m (both compose the same joint
+    values; double rounding only), samples are at most 1/30 s apart, and the physics' paths
+    bend away from the straight line (by over a centimetre), which the log shows."""
+    for path, _, facts in (cube_physics_log, collision_log):
+        worst, gap, bend = _recorded_motion_matches(path, facts["moves"])
+        assert worst < 1e-9 and gap <= 1 / 30 + 1e-9 and bend > 0.01, (worst, gap, bend)
+        with open(path, "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        assert meta["marl-harvest"]["motion"] == "physics"
+    # The instants are the world's: arrival and failure on its MoveResult, passed on as is.
+    moves = {(mv.arm, mv.start): mv for mv in collision_log[2]["moves"]}
+    for k, _, t, measured in collision_log[2]["decisions"]:
+        if measured is not None and (k, t) in moves:
+            mv = moves[k, t]
+            got = measured.failed_at if mv.failed else measured.arrive
+            assert got == (mv.failed_at if mv.failed else mv.arrive) is not None
 
 
 def test_physics_collisions_are_logged_and_check(collision_log):
@@ -601,7 +652,7 @@ def test_physics_collisions_are_logged_and_check(collision_log):
         held = world_positions(
             transforms_at(tf, tp.START_NS + round((mv.failed_at + mv.end) / 2 * 1e9)).values()
         )
-        g = tp.frame(k, "gripper")
+        g = tp.frame(k, tp.GRIPPER)
         assert np.allclose(back[g], before[g]) and np.allclose(held[g], before[g])
         moved += not np.allclose(contact[g], before[g])
     assert checked == facts["failed"] and moved > 0
@@ -802,5 +853,5 @@ def test_a_pybullet_log_carries_the_robot_it_ran(collision_log):
     joints = {j.get("name") for j in robot.iter("joint")}
     assert set(JOINTS) <= joints, (JOINTS, joints)
     assert meta["marl-harvest"]["backend"] == "pybullet"
-    assert meta["marl-harvest"]["motion"].startswith("measured")
+    assert meta["marl-harvest"]["motion"] == "physics"
     assert json.loads(meta["marl-harvest"]["time_step"]) > 0

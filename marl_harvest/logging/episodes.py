@@ -13,7 +13,6 @@ episode into :class:`~marl_harvest.logging.recorder.Recorder` calls.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 import weakref
@@ -111,16 +110,15 @@ def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove 
 
     ``episode.sim.decisions(0)`` logs a move the physics rejected as action ``n + 1 + j``, and
     ``episode.record.moves`` holds the MoveResults in the order they ended; an arm has one move
-    at a time, so its moves pair with its target decisions in order. A successful move arrives
-    ``dwell`` before its end; a collision happened ``collision_penalty`` before its end (on the
-    physics step grid), a timeout at its end. A move still going when the episode was truncated
-    ends, as failed (reason "truncated"), at the makespan.
+    at a time, so its moves pair with its target decisions in order. The instants (arrival,
+    failure) and the recorded path are the world's own (``MoveResult.arrive``, ``failed_at``,
+    ``path``). A move still going when the episode was truncated ends, as failed (reason
+    "truncated"), at the makespan, with the path the world has so far.
     """
     world = episode.world
     if world is None:
         raise HarvestError("the physics episode is closed: record it before episode.close()")
-    cfg = episode.config
-    n, dt, penalty = episode.instance.n_targets, float(cfg.time_step), cfg.collision_penalty
+    n = episode.instance.n_targets
     moves: dict[int, list[Any]] = {}
     for mv in reversed(episode.record.moves):
         moves.setdefault(mv.arm, []).append(mv)  # reversed: pop() gives the earliest
@@ -136,7 +134,8 @@ def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove 
             if not episode.truncated:
                 raise HarvestError(f"arm {arm}: the move to target {j} at t={t!r} never ended")
             end = max(makespan, t)
-            out.append((arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated")))
+            path = world.move_path(arm)
+            out.append((arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated", path=path)))
             continue
         mv = queue.pop()
         if mv.target != j or mv.failed != (action > n) or abs(mv.start - t) > 1e-6 * max(1, t):
@@ -146,15 +145,12 @@ def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove 
             )
         end = float(mv.end)
         if not mv.failed:
-            out.append((arm, j, t, MeasuredMove(end, arrive=min(end, max(t, end - world.dwell)))))
+            out.append((arm, j, t, MeasuredMove(end, arrive=mv.arrive, path=mv.path)))
             continue
-        if mv.other_arm is not None:
-            contact = dt * math.floor((end - penalty) / dt + 1e-6)
-            reason = "collision"
-        else:
-            contact, reason = end, event_token(mv.reason)  # put back at once
-        contact = min(end, max(t, contact))
-        out.append((arm, j, t, MeasuredMove(end, None, contact, reason, mv.other_arm)))
+        reason = "collision" if mv.other_arm is not None else event_token(mv.reason)
+        out.append(
+            (arm, j, t, MeasuredMove(end, None, mv.failed_at, reason, mv.other_arm, mv.path))
+        )
     left = [mv for q in moves.values() for mv in q]
     if left:
         raise HarvestError(f"physics moves without a decision: {left[:3]}")
@@ -174,8 +170,10 @@ def record_physics_episode(
     """Write a finished :class:`~marl_harvest.backends.pybullet.PhysicsEpisode` (before its
     ``close()``: the geometry comes from its world) with the times PyBullet measured.
 
-    The arms stand on the world's rails with its link lengths; /episode says ``backend:
-    "pybullet"`` with the physics settings, and its summary the collisions and failed moves.
+    The arms stand on the world's rails with its link lengths and move as the world sampled
+    them (metadata ``motion: physics``; ``PhysicsConfig.motion_rate=0`` leaves the motion
+    modelled); /episode says ``backend: "pybullet"`` with the physics settings, and its summary
+    the collisions and failed moves.
     """
     world = episode.world
     decisions = physics_decisions(episode)
@@ -188,6 +186,7 @@ def record_physics_episode(
         "time_step": float(cfg.time_step),
     }
     name = episode.scenario.name if scenario is None else scenario
+    recorded = all(mv is None or mv.path for _, _, _, mv in decisions)
     with Recorder(
         path,
         episode.instance,
@@ -201,6 +200,7 @@ def record_physics_episode(
         rails=world.rail_axes,
         links=(world.l1, world.l2),
         extra=extra,
+        motion="physics" if recorded else "modelled",
     ) as rec:
         urdf = scara_urdf(world.robot.with_links(world.l1, world.l2))
         rec.attach("robot.urdf", "application/xml", urdf.encode())  # the arm PyBullet ran

@@ -1,15 +1,29 @@
 """Where each arm's frames are at any time of a logged episode: its actions, its zone, its
-gripper's path, and the protobuf fields of its transforms."""
+joints, and the protobuf fields of its transforms.
+
+Two kinds of motion. *Modelled* (analytic episodes, or a measured move given without a path):
+the gripper goes in a straight line at the instance's velocity and the joints follow from the
+closed-form IK. *Recorded* (PyBullet): the joints are the world's own samples
+(:attr:`MeasuredMove.path`), drawn at their instants.
+"""
 
 from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
+from marl_harvest import kinematics as kin
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging import wire
+from marl_harvest.physics.robot import ScaraParams
+
+#: (rail, shoulder, elbow, wrist, finger_left, finger_right): one arm's joints.
+Joints = tuple[float, float, float, float, float, float]
+#: Finger opening drawn for modelled motion (the physics arm's open gripper).
+MODEL_FINGER = ScaraParams().finger_open
 
 
 @dataclass(frozen=True)
@@ -27,6 +41,10 @@ class MeasuredMove:
     failed_at: float | None = None
     reason: str = "picked"
     other_arm: int | None = None
+    #: The arm's joints as the physics sampled them, (t, joints) pairs in time order (the
+    #: world's :class:`~marl_harvest.physics.world.MotionSample` fits); joints are rail,
+    #: shoulder, elbow, wrist, finger_left, finger_right. Empty: modelled motion.
+    path: Sequence[Any] = field(default=(), repr=False, compare=False)
 
     @property
     def failed(self) -> bool:
@@ -48,6 +66,8 @@ class Action:
     failed: bool = False
     reason: str = "picked"
     other: int | None = None
+    #: Recorded joints (t, joints) from the start to the end (a pick) or the failure.
+    path: Sequence[Any] = ()
 
     @property
     def zone(self) -> tuple[float, float]:
@@ -81,16 +101,28 @@ class ArmMotion:
         self.collisions = 0
         self.route: list[int] = []  # targets started, in order
         self.moving = (0.0, 0.0)  # (start, stop) of the current motion: ticks inside it only
-        self.sent: tuple[float, float, float] | None = None  # (z, shoulder, elbow) last sent
+        self.links = links
+        #: The joints last drawn from recorded motion (None: the motion is modelled).
+        self.joints: Joints | None = None
+        self.rest_joints: Joints | None = None  # where a failed recorded move is put back
+        self.path_i = 0  # the recorded sample scheduled next
+        self.sent: Joints | None = None  # the joints of the last transforms sent
         self.status: tuple[Any, ...] | None = None  # the fields of the last status sent
         self.status_t = -math.inf
-        names = [tp.frame(k, f) for f in tp.FRAMES]
-        parents = [tp.WORLD, *names[:-1]]
-        self.prefix = [wire.frame_prefix(a, b) for a, b in zip(parents, names, strict=True)]
+        names = {f: tp.frame(k, f) for f in tp.FRAMES}
+        parent = {f: names.get(p, p) for f, p in tp.FRAME_PARENTS.items()}
+        self.prefix = {f: wire.frame_prefix(parent[f], names[f]) for f in tp.FRAMES}
         l1, l2 = links
-        self.base_tail = self.prefix[0] + translation((rail[0], rail[1], 0.0)) + IDENTITY
-        self.elbow_translation = translation((l1, 0.0, 0.0))
-        self.gripper_translation = translation((l2, 0.0, 0.0))
+        self.base_tail = self.prefix["base"] + translation((rail[0], rail[1], 0.0)) + IDENTITY
+        self.tip_tail = self.prefix[tp.GRIPPER] + NO_TRANSLATION + IDENTITY
+        self.forearm_translation = translation((l1, 0.0, 0.0))
+        self.hand_translation = translation((l2, 0.0, 0.0))
+
+    def pose(self, t: float) -> Joints:
+        """The joints at ``t``: the latest recorded ones, or those of the modelled gripper."""
+        if self.joints is not None:
+            return self.joints
+        return model_joints(self.gripper(t), self.rail, self.links)
 
     def gripper(self, t: float) -> Point:
         a = self.action
@@ -107,6 +139,12 @@ class ArmMotion:
         return z, z
 
 
+def model_joints(g: Point, rail: tuple[float, float], links: tuple[float, float]) -> Joints:
+    """Modelled joints with the grasp point at ``g``: the SCARA IK, the hand along world x."""
+    sh, el = kin.scara_ik(g[0] - rail[0], g[1] - rail[1], *links)
+    return (g[2], sh, el, -(sh + el), MODEL_FINGER, MODEL_FINGER)
+
+
 _pack = struct.Struct("<d").pack
 IDENTITY = wire.length_delimited(5, wire.doubles((0.0, 0.0, 0.0, 1.0)))
 NO_TRANSLATION = wire.length_delimited(4, b"")
@@ -118,6 +156,11 @@ def translation(v: tuple[float, float, float]) -> bytes:
 
 def carriage_translation(z: float) -> bytes:
     return b"\x22\x09\x19" + _pack(z) if z != 0.0 else NO_TRANSLATION
+
+
+def finger_translation(y: float) -> bytes:
+    """(0, y, 0): a finger slides along the hand's y axis."""
+    return b"\x22\x09\x11" + _pack(y) if y != 0.0 else NO_TRANSLATION
 
 
 _YAW = struct.Struct("<BBBdBd").pack  # rotation field: quaternion (0, 0, sin, cos) of a yaw

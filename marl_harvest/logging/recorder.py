@@ -56,9 +56,11 @@ from marl_harvest.logging.motion import (
     NO_TRANSLATION,
     Action,
     ArmMotion,
+    Joints,
     MeasuredMove,
-    Point,
     carriage_translation,
+    finger_translation,
+    model_joints,
     yaw_rotation,
 )
 from marl_harvest.problem import PLANS_FORMAT, HarvestError, Instance, Plan, travel_time
@@ -73,6 +75,13 @@ CHUNK_SIZE = 256 * 1024
 SNAP_BACK_S = 1e-3
 #: Sim seconds between flushes: a killed recording loses at most this much of the episode.
 FLUSH_EVERY_S = 1.0
+#: How a log's /tf was obtained (metadata key ``motion``): ``modelled`` (straight lines at the
+#: instance's velocity, joints from the IK) or ``physics`` (the joints the physics world
+#: sampled, :attr:`MeasuredMove.path`).
+MOTIONS = {
+    "modelled": "straight lines at the instance's velocity (the duration model), joints by IK",
+    "physics": "the joints PyBullet sampled at >= 30 Hz of simulated time during every move",
+}
 #: Zone, time and makespan checks use the validator's tolerance.
 _TOL = 1e-9
 
@@ -164,9 +173,16 @@ class Recorder:
         rails: np.ndarray | None = None,
         links: tuple[float, float] | None = None,
         extra: dict[str, Any] | None = None,
+        motion: str = "modelled",
     ) -> None:
         if backend not in tp.BACKENDS:
             raise HarvestError(f"backend {backend!r} is not one of {', '.join(tp.BACKENDS)}")
+        if motion not in MOTIONS or (motion == "physics" and backend == "analytic"):
+            raise HarvestError(
+                f"motion {motion!r} is not one of {', '.join(MOTIONS)} (physics needs a physics "
+                "backend)"
+            )
+        self.motion = motion
         m = instance.n_arms
         rails = instance.homes[:, :2] if rails is None else np.asarray(rails, dtype=np.float64)
         if rails.shape != (m, 2):
@@ -299,6 +315,15 @@ class Recorder:
                 )
             )
         if measured is not None:
+            if (self.motion == "physics") != bool(measured.path):
+                raise HarvestError(
+                    f"decision at t={t:.9g}: arm {arm}: action {action}: "
+                    + (
+                        "a physics-motion log needs each move's recorded path"
+                        if self.motion == "physics"
+                        else "a recorded path only goes with motion='physics'"
+                    )
+                )
             self._check_measured(arm, t, measured)
         self._advance(t)  # a failed move frees its target before t
         if action < n and self._apple[action] != _WAITING:
@@ -413,6 +438,15 @@ class Recorder:
             raise HarvestError(f"{where}: {what}={inner!r} is not between start and end")
         if mv.other_arm is not None and not (0 <= mv.other_arm < len(self._arms)):
             raise HarvestError(f"{where}: other_arm {mv.other_arm} is not an arm")
+        last = t - tol
+        for s in mv.path:
+            ts, q = s[0], s[1]
+            if not (math.isfinite(ts) and last <= ts <= mv.end + tol) or len(q) != 6:
+                raise HarvestError(
+                    f"{where}: the recorded path has a sample at t={ts!r} that is not 6 joints "
+                    "in time order within the move"
+                )
+            last = ts
 
     def _start_action(self, a: ArmMotion, j: int, t: float, mv: MeasuredMove | None) -> None:
         inst = self.instance
@@ -428,9 +462,14 @@ class Recorder:
             stop = min(max(float(mv.failed_at), t), mv.end)  # type: ignore[arg-type]
             reason = "collision" if mv.other_arm is not None else event_token(mv.reason)
             act = Action(j, t, t + travel, stop, float(mv.end), p, q, True, reason, mv.other_arm)
+        if mv is not None and mv.path:
+            # Recorded motion: the samples up to the end (a pick) or the contact (a failure),
+            # each drawn at its instant; no ticks for this arm.
+            last = act.stop if act.failed else act.end
+            act.path = [s for s in mv.path if s[0] <= last + _TOL * max(1.0, last)]
         a.action, a.state = act, "moving"
         a.route.append(j)
-        a.moving = (act.start, act.stop)
+        a.moving = (0.0, 0.0) if act.path else (act.start, act.stop)
         self._push(act.stop, "fail" if act.failed else "arrive", a.k)
         self._push(act.end, "done", a.k)
         if act.failed:
@@ -439,7 +478,19 @@ class Recorder:
             text = tp.format_event("pick_start", target=j, t=t, arrive=act.stop, end=act.end)
         self._log(t, a.name, text)
         self._set_apple(j, a.k, t)
-        self._arm_tf(t, a, p)  # the motion starts here (Foxglove interpolates transforms)
+        if act.path:
+            a.joints = a.rest_joints = tuple(map(float, act.path[0][1]))  # type: ignore[assignment]
+            self._next_pose(a, 1)
+        else:
+            a.joints = None
+        self._arm_tf(t, a, a.pose(t))  # the motion starts here (Foxglove interpolates transforms)
+
+    def _next_pose(self, a: ArmMotion, i: int) -> None:
+        """Schedule sample ``i`` of the arm's recorded path (heap entries stay small)."""
+        path = a.action.path  # type: ignore[union-attr]
+        if i < len(path):
+            a.path_i = i
+            self._push(float(path[i][0]), "pose", a.k)
 
     def _push(self, t: float, kind: str, arm: int) -> None:
         heapq.heappush(self._heap, (t, self._seq, kind, arm))
@@ -479,15 +530,24 @@ class Recorder:
         act = a.action
         assert act is not None
         j = act.target
+        if kind == "pose":  # a recorded sample
+            a.joints = tuple(map(float, act.path[a.path_i][1]))  # type: ignore[assignment]
+            self._arm_tf(t, a, a.joints)  # type: ignore[arg-type]
+            self._next_pose(a, a.path_i + 1)
+            return
         if kind == "snap":
-            self._arm_tf(t, a, a.rest)
+            if a.rest_joints is not None and act.path:
+                a.joints = a.rest_joints
+            self._arm_tf(t, a, a.pose(t))
             return
         if kind == "arrive":
             a.state = "grasping"
             self._log(t, a.name, tp.format_event("grasp_start", target=j, t=t))
-            self._arm_tf(t, a, act.q)  # the motion stops here
+            if not act.path:
+                self._arm_tf(t, a, a.pose(t))  # the motion stops here
         elif kind == "fail":
-            self._arm_tf(t, a, act.heading(t))  # where it was when it failed ...
+            if not act.path:  # where it was when it failed (recorded: its sample at t) ...
+                self._arm_tf(t, a, model_joints(act.heading(t), a.rail, self.links))
             a.state = "holding"
             self._set_apple(j, _WAITING, t)
             if act.other is not None:
@@ -564,17 +624,16 @@ class Recorder:
     def _provenance(self) -> dict[str, str]:
         """The ``marl-harvest`` metadata record: which code wrote the file, from which command,
         and how its motion was obtained (every value a string, as MCAP metadata must be)."""
-        motion = (
-            "modelled: straight lines at the instance's velocity (the duration model)"
-            if self.backend == "analytic"
-            else "measured: move ends and failures as the physics reported them"
-        )
         out = {
             "version": package_version(),
             "commit": git_commit(),
             "command": shlex.join(sys.argv),
             "backend": self.backend,
-            "motion": motion,
+            "motion": self.motion,
+            "motion_source": MOTIONS[self.motion],
+            "times": "modelled (|p - q| / v + g)"
+            if self.backend == "analytic"
+            else "measured: move ends and failures as the physics reported them",
         }
         out.update({k: json.dumps(v) for k, v in self.meta.items() if k not in out})
         return out
@@ -615,37 +674,41 @@ class Recorder:
         self._emit_tick(0.0, keyframe=True)
         self._tick = 1
 
-    def _frames(self, ts: bytes, a: ArmMotion, g: Point, full: bool) -> list[bytes]:
-        """The encoded transforms of arm ``a`` with its gripper at ``g``: all five (``full``) or
-        those that changed since the arm's previous transforms."""
-        l1, l2 = self.links
-        sh, el = kin.scara_ik(g[0] - a.rail[0], g[1] - a.rail[1], l1, l2)
-        z = g[2]
+    def _frames(self, ts: bytes, a: ArmMotion, q: Joints, full: bool) -> list[bytes]:
+        """The encoded transforms of arm ``a`` at joints ``q``: every frame (``full``) or those
+        that changed since the arm's previous transforms."""
+        z, sh, el, wr, fl, fr = q
         prev = a.sent
         pre = a.prefix
         out = []
         if full:
             out.append(ts + a.base_tail)
         if full or prev is None or z != prev[0]:
-            out.append(ts + pre[1] + carriage_translation(z) + IDENTITY)
+            out.append(ts + pre["carriage"] + carriage_translation(z) + IDENTITY)
         if full or prev is None or sh != prev[1]:
-            out.append(ts + pre[2] + NO_TRANSLATION + yaw_rotation(sh))
+            out.append(ts + pre["upper_arm"] + NO_TRANSLATION + yaw_rotation(sh))
         if full or prev is None or el != prev[2]:
-            out.append(ts + pre[3] + a.elbow_translation + yaw_rotation(el))
-        if full or prev is None or sh != prev[1] or el != prev[2]:
-            out.append(ts + pre[4] + a.gripper_translation + yaw_rotation(-(sh + el)))
-        a.sent = (z, sh, el)
+            out.append(ts + pre["forearm"] + a.forearm_translation + yaw_rotation(el))
+        if full or prev is None or wr != prev[3]:
+            out.append(ts + pre["hand"] + a.hand_translation + yaw_rotation(wr))
+        if full or prev is None or fl != prev[4]:
+            out.append(ts + pre["finger_left_link"] + finger_translation(fl) + IDENTITY)
+        if full or prev is None or fr != prev[5]:
+            out.append(ts + pre["finger_right_link"] + finger_translation(-fr) + IDENTITY)
+        if full:
+            out.append(ts + a.tip_tail)
+        a.sent = q
         return out
 
-    def _arm_tf(self, t: float, a: ArmMotion, g: Point) -> None:
+    def _arm_tf(self, t: float, a: ArmMotion, q: Joints) -> None:
         """Arm ``a``'s changed frames at the instant ``t`` its motion starts, stops or snaps."""
         self._write_time(t)
         ns = _ns(t)
         ts = self._stamp(ns)
-        parts = self._frames(ts, a, g, full=False)
+        parts = self._frames(ts, a, q, full=False)
         if not parts:  # unchanged (a start from rest): resend its moving frames as the anchor
             a.sent = None
-            parts = self._frames(ts, a, g, full=False)
+            parts = self._frames(ts, a, q, full=False)
         self._tf(wire.frame_transforms(parts), ns)
 
     def _emit_tick(self, t: float, keyframe: bool) -> None:
@@ -659,7 +722,7 @@ class Recorder:
                 if not ts:
                     self._write_time(t)
                     ts = self._stamp(ns)
-                parts += self._frames(ts, a, a.gripper(t), keyframe)
+                parts += self._frames(ts, a, a.pose(t), keyframe)
         if parts:
             self._tf(wire.frame_transforms(parts), ns)
         if keyframe:
@@ -705,8 +768,8 @@ class Recorder:
             out.append(self._body(tp.WORLD, f"rail_{k}", cylinders=[rail]))
             for part, frame, x, size in (
                 ("carriage", "carriage", 0.0, (0.08, 0.08, 0.04)),
-                ("upper", "shoulder", l1 / 2, (l1, 0.035, 0.025)),
-                ("fore", "elbow", l2 / 2, (l2, 0.03, 0.02)),
+                ("upper", "upper_arm", l1 / 2, (l1, 0.035, 0.025)),
+                ("fore", "forearm", l2 / 2, (l2, 0.03, 0.02)),
             ):
                 cube = fm.CubePrimitive(
                     pose=_pose(x), size=fm.Vector3(x=size[0], y=size[1], z=size[2]), color=c
@@ -723,7 +786,7 @@ class Recorder:
             )
             out.append(
                 self._body(
-                    tp.frame(k, "gripper"), f"arm_{k}_gripper", frame_locked=True, spheres=[grip]
+                    tp.frame(k, tp.GRIPPER), f"arm_{k}_gripper", frame_locked=True, spheres=[grip]
                 )
             )
         if inst.skeleton is not None and len(inst.skeleton):

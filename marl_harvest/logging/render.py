@@ -154,7 +154,7 @@ def draw_scene(
             c = e.cubes[0].color
             colours[e.id.removesuffix("_upper")] = (c.r, c.g, c.b)
     for k in range(m):
-        chain = [frames[tp.frame(k, f)] for f in ("base", "carriage", "elbow", "gripper")]
+        chain = [frames[tp.frame(k, f)] for f in ("base", "carriage", "forearm", tp.GRIPPER)]
         col = colours.get(f"arm_{k}", "C0")
         ax.plot(*np.stack(chain[1:]).T, color=col, lw=4, solid_capstyle="round")
         ax.scatter(*chain[1], color=col, s=50, marker="s")

@@ -10,6 +10,7 @@ from typing import Any
 
 # The backends a log can come from: marl_harvest.backends.BACKENDS.
 from marl_harvest.backends import BACKENDS
+from marl_harvest.physics.robot import LINKS
 
 #: Log time = publish time = START_NS + sim time. Zero, so a log's timestamps read directly as
 #: simulated seconds in Foxglove and in ``mcap info``; fixed, so two runs give identical files.
@@ -44,8 +45,26 @@ def arm_name(arm: int) -> str:
     return f"arm_{arm}"
 
 
-#: Frames of arm k, parent first: world -> base -> carriage -> shoulder -> elbow -> gripper.
-FRAMES = ("base", "carriage", "shoulder", "elbow", "gripper")
+#: Frames of arm k, parent first: the links of the URDF PyBullet runs
+#: (:func:`marl_harvest.physics.robot.scara_urdf`), each prefixed ``arm_k/``, so Foxglove's URDF
+#: layer (frame prefix ``arm_k/``) poses the robot model from /tf. ``base`` is the rail's foot,
+#: ``carriage`` rides the rail, ``upper_arm`` turns at the shoulder, ``forearm`` at the elbow,
+#: ``hand`` at the wrist (its origin is the grasp point), the fingers slide in the hand, and
+#: ``gripper_tip`` is the grasp point.
+FRAMES = ("base", *LINKS)
+#: Each frame's parent (``world`` for the base), from the URDF's joints.
+FRAME_PARENTS = {
+    "base": WORLD,
+    "carriage": "base",
+    "upper_arm": "carriage",
+    "forearm": "upper_arm",
+    "hand": "forearm",
+    "finger_left_link": "hand",
+    "finger_right_link": "hand",
+    "gripper_tip": "hand",
+}
+#: The frame at the grasp point.
+GRIPPER = "gripper_tip"
 
 
 def frame(arm: int, part: str) -> str:

@@ -7,11 +7,12 @@ Needs ``pybullet``.
 
 from marl_harvest.physics.calibrate import Calibration, calibrate, fit_duration
 from marl_harvest.physics.robot import JOINTS, ScaraParams, load_scara, scara_urdf
-from marl_harvest.physics.world import MoveResult, PhysicsConfig, PhysicsWorld
+from marl_harvest.physics.world import MotionSample, MoveResult, PhysicsConfig, PhysicsWorld
 
 __all__ = [
     "JOINTS",
     "Calibration",
+    "MotionSample",
     "MoveResult",
     "PhysicsConfig",
     "PhysicsWorld",

@@ -41,6 +41,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from types import TracebackType
+from typing import NamedTuple
 
 import numpy as np
 
@@ -89,6 +90,9 @@ class PhysicsConfig:
     #: :meth:`PhysicsWorld.render`: they take no part in the physics but passive bodies still
     #: cost pybullet time every step (about 70 bodies almost double a 2-arm step).
     eager_visuals: bool = False
+    #: Hz of simulated time at which the joints and grasp point of every arm in a move are
+    #: sampled (:attr:`MoveResult.path`, what an episode log draws); 0 samples nothing.
+    motion_rate: float = 30.0
     #: Radius of the apple spheres (visual only, m).
     apple_radius: float = 0.04
     #: Radius of the tree skeleton's cylinders (visual only, m).
@@ -112,6 +116,7 @@ class PhysicsConfig:
             "gravity",
             "apple_radius",
             "branch_radius",
+            "motion_rate",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -126,10 +131,27 @@ class PhysicsConfig:
             raise ValueError(f"solver_iterations must be >= 1, got {self.solver_iterations}")
 
 
+class MotionSample(NamedTuple):
+    """One arm at one physics step, as PyBullet had it (what a log's /tf is drawn from)."""
+
+    t: float
+    #: Actuated joints: rail (m), shoulder, elbow, wrist (rad), finger_left, finger_right (m).
+    joints: tuple[float, ...]
+    #: World position of the grasp point (the ``gripper_tip`` link's frame).
+    tip: tuple[float, float, float]
+
+
 @dataclass(frozen=True)
 class MoveResult:
     """One finished move: ``failed`` with ``reason`` ("collision with arm_j", "timeout"), or
-    ``reason == "picked"``; ``other_arm`` is the arm it hit. ``end`` is the world time then."""
+    ``reason == "picked"``; ``other_arm`` is the arm it hit. ``end`` is the world time then.
+
+    The world says when things happened, so nobody re-derives it: ``arrive`` is the step the
+    grasp began (a pick), ``failed_at`` the step of the contact or the timeout (a failure; the
+    arm stands back at its start pose from then on). ``path``: the arm sampled at
+    ``PhysicsConfig.motion_rate`` from the start to the end, plus the start, the arrival, the
+    contact pose (before the arm is put back) and the end.
+    """
 
     arm: int
     target: int
@@ -138,6 +160,9 @@ class MoveResult:
     failed: bool
     reason: str
     other_arm: int | None = None
+    arrive: float | None = None
+    failed_at: float | None = None
+    path: tuple[MotionSample, ...] = field(default=(), repr=False, compare=False)
 
     @property
     def duration(self) -> float:
@@ -160,6 +185,15 @@ class _Move:
     until: float = math.inf  # end of the dwell, or of the hold after a failure
     reason: str = ""
     other: int | None = None
+    arrive: float | None = None
+    failed_at: float | None = None
+    path: list[MotionSample] = field(default_factory=list)
+
+    def result(self, end: float, failed: bool, reason: str, other: int | None) -> MoveResult:
+        return MoveResult(
+            self.arm, self.target, self.start, end, failed, reason, other,
+            self.arrive, self.failed_at, tuple(self.path),
+        )  # fmt: skip
 
 
 def _nearest_equivalent(angle: float, current: float, lo: float, hi: float) -> float | None:
@@ -264,6 +298,9 @@ class PhysicsWorld:
         #: Rail-height difference (m) beyond which two arms cannot touch (the pair pre-filter).
         self.clearance = self._z_skip
         self._moves: list[_Move | None] = [None] * m
+        rate = cfg.motion_rate
+        #: Physics steps between motion samples (0: none), so the rate is at least motion_rate.
+        self._sample_every = max(1, math.floor(1.0 / (rate * cfg.time_step) + 1e-9)) if rate else 0
         self._steps = 0
         self._collisions = 0
         self._failed = 0
@@ -456,6 +493,17 @@ class PhysicsWorld:
             pb.resetJointState(b, j, v, 0.0, physicsClientId=c)
         self._command(arm, q)
 
+    def _sample(self, mv: _Move, t: float) -> None:
+        """Append the arm's pose at ``t`` to its move's path (the first sample of a step wins:
+        a failure samples the contact pose before the arm is put back)."""
+        if self._sample_every and (not mv.path or mv.path[-1].t != t):
+            mv.path.append(MotionSample(t, self._joint_values(mv.arm), self._tip(mv.arm)))
+
+    def move_path(self, arm: int) -> tuple[MotionSample, ...]:
+        """The path so far of arm ``arm``'s move still under way (() when it has none)."""
+        mv = self._moves[arm]
+        return () if mv is None else tuple(mv.path)
+
     def _tip(self, arm: int) -> tuple[float, float, float]:
         return pb.getLinkState(
             self.bodies[arm],
@@ -529,7 +577,8 @@ class PhysicsWorld:
         grasp_q = self._ik(arm, q, pre_q, toward=(ux, uy))
         if pre_q is None or grasp_q is None:  # reachable says otherwise: a bug, not an input
             raise RuntimeError(f"no IK for arm {arm} target {target}")
-        self._moves[arm] = _Move(arm, target, self.time, now, pre, q, grasp_q)
+        mv = self._moves[arm] = _Move(arm, target, self.time, now, pre, q, grasp_q)
+        self._sample(mv, mv.start)
         self._command(arm, pre_q)
 
     def place_arm(self, arm: int, point: np.ndarray | tuple[float, float, float]) -> None:
@@ -609,8 +658,11 @@ class PhysicsWorld:
 
     # ----------------------------------------------------------------- the step
 
-    def _fail(self, mv: _Move, reason: str, until: float, other: int | None = None) -> None:
-        mv.phase, mv.reason, mv.other, mv.until = _HOLD, reason, other, until
+    def _fail(
+        self, mv: _Move, reason: str, t: float, until: float, other: int | None = None
+    ) -> None:
+        self._sample(mv, t)  # the contact pose, before the arm is put back
+        mv.phase, mv.reason, mv.other, mv.until, mv.failed_at = _HOLD, reason, other, until, t
         self._reset_to(mv.arm, mv.start_q)
 
     def _update(self) -> list[MoveResult]:
@@ -621,18 +673,22 @@ class PhysicsWorld:
             self._check_contacts(t, active)
         out: list[MoveResult] = []
         eps = 1e-9 * max(1.0, t)
+        every = self._sample_every
         for k, mv in enumerate(moves):
             if mv is None:
                 continue
+            if every and self._steps % every == 0:
+                self._sample(mv, t)
             if mv.phase == _HOLD:
                 if t >= mv.until - eps:
-                    out.append(MoveResult(k, mv.target, mv.start, t, True, mv.reason, mv.other))
+                    self._sample(mv, t)
+                    out.append(mv.result(t, True, mv.reason, mv.other))
                     moves[k] = None
                     self._failed += 1
                 continue
             if t - mv.start > cfg.move_timeout + eps:
-                self._fail(mv, "timeout", t)
-                out.append(MoveResult(k, mv.target, mv.start, t, True, "timeout", None))
+                self._fail(mv, "timeout", t, t)
+                out.append(mv.result(t, True, "timeout", None))
                 moves[k] = None
                 self._failed += 1
                 continue
@@ -644,11 +700,13 @@ class PhysicsWorld:
             if mv.phase == _GRASP:
                 if math.dist(self._tip(k), mv.grasp_point) > cfg.reach_tolerance:
                     continue
-                mv.phase, mv.until = _DWELL, t + self.dwell
+                mv.phase, mv.until, mv.arrive = _DWELL, t + self.dwell, t
+                self._sample(mv, t)
                 closed = self.robot.finger_closed
                 self._command(k, mv.grasp_q[:4] + (closed, closed))
             if mv.phase == _DWELL and t >= mv.until - eps:
-                out.append(MoveResult(k, mv.target, mv.start, t, False, "picked", None))
+                self._sample(mv, t)
+                out.append(mv.result(t, False, "picked", None))
                 moves[k] = None
                 self.picked[mv.target] = True
                 self._picked_count += 1
@@ -676,6 +734,7 @@ class PhysicsWorld:
                 mv = moves[k]
                 if mv is not None and mv.phase != _HOLD:
                     self._fail(
-                        mv, f"collision with arm_{other}", t + self.config.collision_penalty, other
-                    )
+                        mv, f"collision with arm_{other}", t, t + self.config.collision_penalty,
+                        other,
+                    )  # fmt: skip
         self._in_contact = touching
