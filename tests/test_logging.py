@@ -852,6 +852,25 @@ def test_a_pybullet_log_carries_the_robot_it_ran(collision_log):
     assert robot.tag == "robot" and attachments["robot.urdf"].media_type == "application/xml"
     joints = {j.get("name") for j in robot.iter("joint")}
     assert set(JOINTS) <= joints, (JOINTS, joints)
+    # /tf has every link of the URDF as a frame of every arm (prefixed arm_k/), with the
+    # URDF's parent of each (world for the root), the wrist's hand frame included.
+    links = {link.get("name") for link in robot.iter("link")}
+    parent = {
+        j.find("child").get("link"): j.find("parent").get("link") for j in robot.iter("joint")
+    }
+    assert {"base", "hand", "gripper_tip"} <= links and len(links) == 8
+    edges = {
+        (tr.child_frame_id, tr.parent_frame_id)
+        for topic, _, _, _, obj in _read_all(path)
+        if topic == tp.TF
+        for tr in obj.transforms
+    }
+    want = {
+        (f"arm_{k}/{name}", f"arm_{k}/{parent[name]}" if name in parent else tp.WORLD)
+        for k in range(2)
+        for name in links
+    }
+    assert edges == want
     assert meta["marl-harvest"]["backend"] == "pybullet"
     assert meta["marl-harvest"]["motion"] == "physics"
     assert json.loads(meta["marl-harvest"]["time_step"]) > 0
