@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from foxglove import messages as fm
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from helpers import SCENARIOS_DIR, instances, random_legal
@@ -58,6 +59,7 @@ PROTOBUF = {
     "foxglove.FrameTransforms": FrameTransforms,
     "foxglove.SceneUpdate": SceneUpdate,
     "foxglove.Log": Log,
+    "foxglove.JointStates": JointStates,
 }
 
 
@@ -229,6 +231,12 @@ def test_wire_encoding_is_the_sdks(tree_log):
         body = fm.SceneEntity(**entity).encode()
         want = fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, **entity)] * 2).encode()
         assert wire.scene_update(ts, [body, body]) == want
+        names, q = ("rail", "shoulder"), (0.0, float(values[0][0]))
+        sdk_joints = fm.JointStates(
+            timestamp=stamp,
+            joints=[fm.JointState(name=a, position=b) for a, b in zip(names, q, strict=True)],
+        )
+        assert wire.joint_states(ts, wire.joint_heads(names), q) == sdk_joints.encode()
     assert [wire.varint(v) for v in (0, 127, 128, 300, 2**35)] == [
         b"\x00",
         b"\x7f",
@@ -755,6 +763,50 @@ def test_render_draws_a_physics_log(collision_log, tmp_path):
     at = next(mv.failed_at for _, _, _, mv in facts["decisions"] if mv and mv.failed)
     out = draw_scene(path, tmp_path / "collision.png", at=at)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_4_arm_log_has_joint_topics_and_a_layout_that_plots_them(tmp_path):
+    """A 4-arm log: /arm_k/joints (foxglove.JointStates, read with the official reader) for
+    every arm, whose rail joint is the carriage height in /tf at that instant; the layout
+    written beside it references every /arm_k topic and plots each height with its zone."""
+    from marl_harvest.logging import play_and_record
+
+    scenario = load_scenario(SCENARIOS_DIR / "cube20_4arm.toml")
+    inst = scenario.generate(1, 0)[0]
+    plan = get_solver("nearest_neighbour").solve([inst], seed=0)[0]
+    log, _ = play_and_record(tmp_path / "four.mcap", scenario, inst, "nearest_neighbour", plan)
+    msgs = _read_all(log)
+    carriage: dict[str, list] = {}
+    for topic, _, t, _, obj in msgs:
+        if topic == tp.TF:
+            for tr in obj.transforms:
+                carriage.setdefault(tr.child_frame_id, []).append((t, tr.translation.z))
+    for k in range(4):
+        joints = [(t, obj) for topic, _, t, _, obj in msgs if topic == tp.joints_topic(k)]
+        assert len(joints) > 20
+        z = dict(carriage[tp.frame(k, "carriage")])
+        for t, obj in joints:
+            assert [j.name for j in obj.joints] == [
+                "rail", "shoulder", "elbow", "wrist", "finger_left", "finger_right"
+            ]  # fmt: skip
+            assert obj.timestamp.ToNanoseconds() == t
+            if t in z:
+                assert obj.joints[0].position == z[t]
+    layout = json.loads((tmp_path / "four.layout.json").read_text())
+    text = json.dumps(layout)
+    for k in range(4):
+        assert f"/arm_{k}/status" in text and f"/arm_{k}/joints" in text
+    heights = [p["value"] for p in layout["configById"]["Plot!heights"]["paths"]]
+    assert heights == [
+        v
+        for k in range(4)
+        for v in (
+            f"/arm_{k}/joints.joints[0].position",
+            f"/arm_{k}/status.zone_lo",
+            f"/arm_{k}/status.zone_hi",
+        )
+    ]
+    assert check_log(read_log(log)) == []
 
 
 def test_layout_command_and_the_layout_beside_a_log(tmp_path, capsys):

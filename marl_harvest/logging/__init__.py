@@ -1,11 +1,15 @@
 """Episode logs as MCAP files that replay in Foxglove.
 
 Every episode (any method, or the PettingZoo env wrapped in :class:`RecordEpisode`) becomes
-one ``.mcap`` file: /tf (each arm's frames), /scene (rails, tree, apples by state, planned
-routes), /arm_k/status, /events, /episode and /instance; the list with what each is for is in
-:mod:`marl_harvest.logging.topics` and the README. A PyBullet episode
-(:func:`record_physics_episode`) is logged with the times the physics measured, failed moves
-included. ``marl-harvest replay LOG --check`` reads a file back and checks it.
+one ``.mcap`` file: /tf (each arm's frames, the URDF's links), /scene (rails, tree, apples by
+state, planned routes), /arm_k/status, /arm_k/joints, /events, /episode and /instance; the
+registry with what each is for is :data:`marl_harvest.logging.topics.TOPICS` (listed in the
+README). One job per module: ``topics`` (the contract), ``wire`` (encoding), ``motion`` (where
+each arm is), ``scene`` (what /scene draws), ``recorder`` (the timeline and the file),
+``episodes`` (the drivers), ``replay`` (reader and checker), ``layout``, ``render``.
+A PyBullet episode (:func:`record_physics_episode`) is logged with the times the physics
+measured and the motion it recorded, failed moves included. ``marl-harvest replay LOG
+--check`` reads a file back and checks it.
 
 Why these libraries: the recorder writes with ``foxglove-sdk`` (typed channels per Foxglove
 schema, schema de-duplication, the chunk and message indexes Foxglove seeks with; one private
@@ -29,10 +33,11 @@ from marl_harvest.logging.episodes import (
 )
 from marl_harvest.logging.motion import MeasuredMove
 from marl_harvest.logging.recorder import Recorder
-from marl_harvest.logging.replay import EpisodeLog, check_log, episode_of, read_log
+from marl_harvest.logging.replay import EpisodeLog, LoggedEpisode, check_log, episode_of, read_log
 
 __all__ = [
     "EpisodeLog",
+    "LoggedEpisode",
     "MeasuredMove",
     "RecordEpisode",
     "Recorder",

@@ -1,7 +1,8 @@
 """The Foxglove layout shipped as ``docs/foxglove_layout.json`` (import it in Foxglove).
 
 Written in Foxglove's layout export format (``configById`` + a split tree): a 3D panel on
-/scene and /tf following the ``world`` frame, a Plot of each arm's finished picks, a State
+/scene and /tf following the ``world`` frame, a Plot of every arm's rail height with its
+current zone as a band, a Plot of each arm's finished picks, a State
 Transitions panel of each arm's state, and a Log panel on /events.
 """
 
@@ -15,7 +16,7 @@ from typing import Any
 from marl_harvest.atomic import atomic_text
 from marl_harvest.errors import HarvestError
 from marl_harvest.logging import topics as tp
-from marl_harvest.logging.recorder import arm_colour
+from marl_harvest.logging.scene import arm_colour
 
 
 def _hex(k: int) -> str:
@@ -85,6 +86,41 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
         "xAxisVal": "timestamp",
         "sidebarDimension": 240,
     }
+    # Every arm's rail height (its /arm_k/joints "rail" joint, at the motion rate) with the zone
+    # it currently keeps (/arm_k/status zone_lo, zone_hi) as a band of the same colour.
+    heights = {
+        "paths": [
+            path
+            for k in arms
+            for path in (
+                {
+                    "value": f"{tp.joints_topic(k)}.joints[0].position",
+                    "enabled": True,
+                    "timestampMethod": "receiveTime",
+                    "label": f"{tp.arm_name(k)} height",
+                    "color": _hex(k),
+                },
+                *(
+                    {
+                        "value": f"{tp.status_topic(k)}.{end}",
+                        "enabled": True,
+                        "timestampMethod": "receiveTime",
+                        "label": f"{tp.arm_name(k)} zone {end.removeprefix('zone_')}",
+                        "color": _hex(k) + "66",
+                    }
+                    for end in ("zone_lo", "zone_hi")
+                ),
+            )
+        ],
+        "showXAxisLabels": True,
+        "showYAxisLabels": True,
+        "showLegend": True,
+        "legendDisplay": "floating",
+        "showPlotValuesInLegend": False,
+        "isSynced": True,
+        "xAxisVal": "timestamp",
+        "sidebarDimension": 240,
+    }
     states = {
         "paths": [
             {
@@ -99,12 +135,19 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
     log = {"searchTerms": [], "minLogLevel": 2, "topicToRender": tp.EVENTS}
     ids = {
         "3d": "3D!harvest",
+        "heights": "Plot!heights",
         "plot": "Plot!picks",
         "st": "StateTransitions!arms",
         "log": "RosOut!events",
     }
     return {
-        "configById": {ids["3d"]: three_d, ids["plot"]: plot, ids["st"]: states, ids["log"]: log},
+        "configById": {
+            ids["3d"]: three_d,
+            ids["heights"]: heights,
+            ids["plot"]: plot,
+            ids["st"]: states,
+            ids["log"]: log,
+        },
         "globalVariables": {},
         "userNodes": {},
         "playbackConfig": {"speed": 1},
@@ -113,12 +156,17 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
             "first": ids["3d"],
             "second": {
                 "direction": "column",
-                "first": ids["plot"],
+                "first": ids["heights"],
                 "second": {
                     "direction": "column",
-                    "first": ids["st"],
-                    "second": ids["log"],
-                    "splitPercentage": 40,
+                    "first": ids["plot"],
+                    "second": {
+                        "direction": "column",
+                        "first": ids["st"],
+                        "second": ids["log"],
+                        "splitPercentage": 40,
+                    },
+                    "splitPercentage": 30,
                 },
                 "splitPercentage": 35,
             },

@@ -38,7 +38,6 @@ import os
 import shlex
 import sys
 import tempfile
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +62,8 @@ from marl_harvest.logging.motion import (
     model_joints,
     yaw_rotation,
 )
+from marl_harvest.logging.scene import PICKED, WAITING, SceneDrawing
+from marl_harvest.physics.robot import JOINTS
 from marl_harvest.problem import PLANS_FORMAT, HarvestError, Instance, Plan, travel_time
 from marl_harvest.version import git_commit, package_version
 
@@ -85,58 +86,37 @@ MOTIONS = {
 #: Zone, time and makespan checks use the validator's tolerance.
 _TOL = 1e-9
 
-ARM_COLOURS = (
-    (0.12, 0.47, 0.71), (1.00, 0.50, 0.05), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74),
-    (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.50, 0.50, 0.50), (0.09, 0.75, 0.81),
-)  # fmt: skip
-WAITING_COLOUR = (0.85, 0.12, 0.10, 1.0)
-PICKED_COLOUR = (0.55, 0.55, 0.55, 0.35)
-APPLE_SIZE = 0.07  # m, sphere diameter
-RAIL_DIAMETER = 0.03  # m
-
 _DEBUG, _INFO, _WARNING, _ERROR = (
     int(fm.LogLevel.Debug), int(fm.LogLevel.Info), int(fm.LogLevel.Warning), int(fm.LogLevel.Error)
 )  # fmt: skip
-_PICKED, _WAITING = -2, -1  # apple states besides "claimed by arm k"
-
-
-def arm_colour(arm: int, alpha: float = 1.0) -> tuple[float, float, float, float]:
-    return (*ARM_COLOURS[arm % len(ARM_COLOURS)], alpha)
+#: The SDK message class of every protobuf schema in the registry (its schema goes in the file).
+_SDK_MESSAGES: dict[str, Any] = {
+    "foxglove.FrameTransforms": fm.FrameTransforms,
+    "foxglove.SceneUpdate": fm.SceneUpdate,
+    "foxglove.Log": fm.Log,
+    "foxglove.JointStates": fm.JointStates,
+}
+assert set(_SDK_MESSAGES) == set(tp.PROTOBUF_SCHEMAS)
 
 
 def _ns(t: float) -> int:
     return tp.START_NS + round(t * 1e9)
 
 
-def _colour(c: Sequence[float]) -> fm.Color:
-    return fm.Color(r=c[0], g=c[1], b=c[2], a=c[3])
-
-
-def _pose(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> fm.Pose:
-    return fm.Pose(position=fm.Vector3(x=x, y=y, z=z), orientation=fm.Quaternion(w=1.0))
-
-
-def _point(p: Sequence[float]) -> fm.Point3:
-    return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-
-
 _SCHEMA_BYTES: dict[str, bytes] = {}  # title -> the JSON schema, serialised once per process
 
 
-def _json_channel(topic: str, schema: dict[str, Any], ctx: foxglove.Context) -> foxglove.Channel:
-    data = _SCHEMA_BYTES.get(schema["title"])
+def _channel(name: str, topic: tp.Topic, ctx: foxglove.Context) -> foxglove.Channel:
+    """A channel of registry entry ``topic``: protobuf with the SDK's own schema (it takes the
+    bytes :mod:`~marl_harvest.logging.wire` encodes), or JSON with the registry's schema."""
+    if topic.encoding == "protobuf":
+        schema = _SDK_MESSAGES[topic.schema].get_schema()
+        return foxglove.Channel(name, schema=schema, message_encoding="protobuf", context=ctx)
+    data = _SCHEMA_BYTES.get(topic.schema)
     if data is None:
-        data = _SCHEMA_BYTES[schema["title"]] = tp.schema_bytes(schema)
-    s = foxglove.Schema(name=schema["title"], encoding="jsonschema", data=data)
-    return foxglove.Channel(topic, schema=s, message_encoding="json", context=ctx)
-
-
-def _protobuf_channel(topic: str, message: Any, ctx: foxglove.Context) -> foxglove.Channel:
-    """A channel with the SDK's own schema of ``message`` (a foxglove.messages class) that takes
-    the bytes :mod:`~marl_harvest.logging.wire` encodes."""
-    return foxglove.Channel(
-        topic, schema=message.get_schema(), message_encoding="protobuf", context=ctx
-    )
+        data = _SCHEMA_BYTES[topic.schema] = tp.schema_bytes(tp.JSON_SCHEMAS[topic.schema])
+    s = foxglove.Schema(name=topic.schema, encoding="jsonschema", data=data)
+    return foxglove.Channel(name, schema=s, message_encoding="json", context=ctx)
 
 
 def _dumps(d: dict[str, Any]) -> bytes:
@@ -217,7 +197,7 @@ class Recorder:
         self._plan = plan
         self._planned = None if plan is None else [[p.target for p in r] for r in plan.routes]
         self._flushed_t = 0.0  # sim time of the last flush (a killed run keeps everything before)
-        self._apple = [_WAITING] * self._n  # _WAITING, _PICKED, or k: claimed by arm k
+        self._apple = [WAITING] * self._n  # WAITING, PICKED, or k: claimed by arm k
         self._heap: list[tuple[float, int, str, int]] = []  # (time, seq, kind, arm)
         self._seq = 0
         self._tick = 0  # index of the next /tf tick
@@ -226,8 +206,6 @@ class Recorder:
         self._written_t = 0.0  # time of the latest message written
         self._scene_dirty_t: float | None = None
         self._ts_ns, self._ts = -1, b""
-        self._apple_bodies: dict[tuple[int, int], bytes] = {}
-        self._route_bodies: dict[tuple[int, int], bytes] = {}
 
         check_output(self.path)
         ctx = self._ctx = foxglove.Context()
@@ -255,19 +233,17 @@ class Recorder:
             self.partial_path.unlink(missing_ok=True)
             raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
         try:
-            self._channels = [
-                _protobuf_channel(tp.TF, fm.FrameTransforms, ctx),
-                _protobuf_channel(tp.SCENE, fm.SceneUpdate, ctx),
-                _protobuf_channel(tp.EVENTS, fm.Log, ctx),
-                _json_channel(tp.EPISODE, tp.EPISODE_SCHEMA, ctx),
-                _json_channel(tp.INSTANCE, tp.INSTANCE_SCHEMA, ctx),
-            ] + [_json_channel(tp.status_topic(k), tp.ARM_STATUS_SCHEMA, ctx) for k in range(m)]
-            # ``base.log(bytes, log_time)``: Channel.log's checks cost more than the write.
-            logs = [c.base.log for c in self._channels]
-            self._tf, self._scene, self._events, self._episode, self._instance = logs[:5]
-            self._status = logs[5:]
-            self._static = self._static_bodies()
-            self._apple_now = [self._apple_body(j, _WAITING) for j in range(self._n)]
+            # One channel per registry entry and arm; ``base.log(bytes, log_time)`` (Channel.log's
+            # checks cost more than the write), looked up by topic, never by position.
+            out: dict[str, list[Any]] = {}
+            for topic in tp.TOPICS:
+                out[topic.name] = [_channel(name, topic, ctx).base.log for name in topic.names(m)]
+            self._tf, self._scene, self._events = out[tp.TF][0], out[tp.SCENE][0], out[tp.EVENTS][0]
+            self._episode, self._instance = out[tp.EPISODE][0], out[tp.INSTANCE][0]
+            self._status, self._joints = out["/arm_{k}/status"], out["/arm_{k}/joints"]
+            self._joint_heads = wire.joint_heads(JOINTS[:6])
+            self._drawing = SceneDrawing(instance, self.rails, self.links, self._planned)
+            self._apple_now = [self._drawing.apple(j, WAITING) for j in range(self._n)]
             self._writer.write_metadata("marl-harvest", self._provenance())
             self._begin()
         except BaseException:
@@ -326,7 +302,7 @@ class Recorder:
                 )
             self._check_measured(arm, t, measured)
         self._advance(t)  # a failed move frees its target before t
-        if action < n and self._apple[action] != _WAITING:
+        if action < n and self._apple[action] != WAITING:
             raise HarvestError(f"decision at t={t:.9g}: arm {arm}: target {action} was taken")
         self._now = max(self._now, t)
         self._log(
@@ -549,7 +525,7 @@ class Recorder:
             if not act.path:  # where it was when it failed (recorded: its sample at t) ...
                 self._arm_tf(t, a, model_joints(act.heading(t), a.rail, self.links))
             a.state = "holding"
-            self._set_apple(j, _WAITING, t)
+            self._set_apple(j, WAITING, t)
             if act.other is not None:
                 a.collisions += 1
                 text = tp.format_event("collision", target=j, t=t, other=tp.arm_name(act.other))
@@ -566,7 +542,7 @@ class Recorder:
         else:
             a.state, a.rest = "idle", act.q
             a.picks += 1
-            self._set_apple(j, _PICKED, t)
+            self._set_apple(j, PICKED, t)
             self._log(t, a.name, tp.format_event("pick_done", target=j, t=t))
         self._send_status(a, t)
 
@@ -710,6 +686,7 @@ class Recorder:
             a.sent = None
             parts = self._frames(ts, a, q, full=False)
         self._tf(wire.frame_transforms(parts), ns)
+        self._joints[a.k](wire.joint_states(ts, self._joint_heads, q), ns)
 
     def _emit_tick(self, t: float, keyframe: bool) -> None:
         """/tf at ``t``: the frames of the arms in motion, or everything (and status) in a
@@ -717,14 +694,19 @@ class Recorder:
         ns = _ns(t)
         parts: list[bytes] = []
         ts = b""
+        sent = []
         for a in self._arms:
             if keyframe or a.moving[0] < t < a.moving[1]:
                 if not ts:
                     self._write_time(t)
                     ts = self._stamp(ns)
-                parts += self._frames(ts, a, a.pose(t), keyframe)
+                q = a.pose(t)
+                parts += self._frames(ts, a, q, keyframe)
+                sent.append((a.k, q))
         if parts:
             self._tf(wire.frame_transforms(parts), ns)
+        for k, q in sent:  # each arm's joints go out with its transforms
+            self._joints[k](wire.joint_states(ts, self._joint_heads, q), ns)
         if keyframe:
             for a in self._arms:
                 self._send_status(a, t)
@@ -734,7 +716,7 @@ class Recorder:
     def _set_apple(self, j: int, state: int, t: float) -> None:
         self._flush_scene(t)  # changes at an earlier instant go out first
         self._apple[j] = state
-        self._apple_now[j] = self._apple_body(j, state)
+        self._apple_now[j] = self._drawing.apple(j, state)
         self._scene_dirty_t = t
 
     def _flush_scene(self, before: float) -> None:
@@ -744,104 +726,12 @@ class Recorder:
             self._scene_dirty_t = None
             self._publish_scene(t)
 
-    @staticmethod
-    def _body(frame: str, eid: str, **fields: Any) -> bytes:
-        """A SceneEntity without its timestamp, encoded by the SDK (see ``wire.scene_update``)."""
-        return fm.SceneEntity(frame_id=frame, id=eid, **fields).encode()
-
-    def _static_bodies(self) -> list[bytes]:
-        """What never changes: rails, tree, arm links, gripper."""
-        inst = self.instance
-        out: list[bytes] = []
-        top = float(max(inst.targets[:, 2].max(), inst.homes[:, 2].max())) + 0.2
-        l1, l2 = self.links
-        grey = _colour((0.4, 0.4, 0.45, 1.0))
-        for k, (rx, ry) in enumerate(self.rails):
-            c = _colour(arm_colour(k))
-            rail = fm.CylinderPrimitive(
-                pose=_pose(float(rx), float(ry), top / 2),
-                size=fm.Vector3(x=RAIL_DIAMETER, y=RAIL_DIAMETER, z=top),
-                bottom_scale=1.0,
-                top_scale=1.0,
-                color=grey,
-            )
-            out.append(self._body(tp.WORLD, f"rail_{k}", cylinders=[rail]))
-            for part, frame, x, size in (
-                ("carriage", "carriage", 0.0, (0.08, 0.08, 0.04)),
-                ("upper", "upper_arm", l1 / 2, (l1, 0.035, 0.025)),
-                ("fore", "forearm", l2 / 2, (l2, 0.03, 0.02)),
-            ):
-                cube = fm.CubePrimitive(
-                    pose=_pose(x), size=fm.Vector3(x=size[0], y=size[1], z=size[2]), color=c
-                )
-                out.append(
-                    self._body(
-                        tp.frame(k, frame), f"arm_{k}_{part}", frame_locked=True, cubes=[cube]
-                    )
-                )
-            grip = fm.SpherePrimitive(
-                pose=_pose(),
-                size=fm.Vector3(x=0.04, y=0.04, z=0.04),
-                color=_colour((0.1, 0.1, 0.1, 1.0)),
-            )
-            out.append(
-                self._body(
-                    tp.frame(k, tp.GRIPPER), f"arm_{k}_gripper", frame_locked=True, spheres=[grip]
-                )
-            )
-        if inst.skeleton is not None and len(inst.skeleton):
-            pts = [_point(p) for seg in np.asarray(inst.skeleton) for p in seg]
-            tree = fm.LinePrimitive(
-                type=fm.LinePrimitiveLineType.LineList,
-                pose=_pose(),
-                thickness=0.02,
-                points=pts,
-                color=_colour((0.45, 0.30, 0.15, 1.0)),
-            )
-            out.append(self._body(tp.WORLD, "tree", lines=[tree]))
-        return out
-
-    def _apple_body(self, j: int, state: int) -> bytes:
-        key = (j, state)
-        body = self._apple_bodies.get(key)
-        if body is None:
-            if state == _PICKED:
-                name, colour = "picked", PICKED_COLOUR
-            elif state == _WAITING:
-                name, colour = "waiting", WAITING_COLOUR
-            else:
-                name, colour = f"claimed by arm_{state}", arm_colour(state)
-            x, y, z = self._targets[j]
-            size = fm.Vector3(x=APPLE_SIZE, y=APPLE_SIZE, z=APPLE_SIZE)
-            body = self._apple_bodies[key] = self._body(
-                tp.WORLD,
-                f"apple_{j}",
-                metadata=[fm.KeyValuePair(key="state", value=name)],
-                spheres=[fm.SpherePrimitive(pose=_pose(x, y, z), size=size, color=_colour(colour))],
-            )
-        return body
-
-    def _route_body(self, a: ArmMotion) -> bytes:
-        route = self._planned[a.k] if self._planned is not None else a.route
-        key = (a.k, len(route))  # a route only grows
-        body = self._route_bodies.get(key)
-        if body is None:
-            pts = [a.home] + [self._targets[j] for j in route]
-            line = fm.LinePrimitive(
-                type=fm.LinePrimitiveLineType.LineStrip,
-                pose=_pose(),
-                thickness=0.008,
-                points=[_point(p) for p in pts],
-                color=_colour(arm_colour(a.k, 0.8)),
-            )
-            body = self._route_bodies[key] = self._body(tp.WORLD, f"route_{a.k}", lines=[line])
-        return body
-
     def _publish_scene(self, t: float) -> None:
         """The whole scene (so any single message shows it all, e.g. after a seek)."""
         self._written_t = max(self._written_t, t)
         ns = _ns(t)
-        bodies = self._static + self._apple_now + [self._route_body(a) for a in self._arms]
+        d = self._drawing
+        bodies = d.static + self._apple_now + [d.route(a.k, a.home, a.route) for a in self._arms]
         self._scene(wire.scene_update(self._stamp(ns), bodies), ns)
 
 

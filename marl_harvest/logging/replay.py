@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log as LogMsg
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.exceptions import McapError
@@ -44,7 +45,9 @@ PROTOBUF_CLASSES: dict[str, Any] = {
     "foxglove.FrameTransforms": FrameTransforms,
     "foxglove.SceneUpdate": SceneUpdate,
     "foxglove.Log": LogMsg,
+    "foxglove.JointStates": JointStates,
 }
+assert set(PROTOBUF_CLASSES) == set(tp.PROTOBUF_SCHEMAS)
 
 
 @dataclass(frozen=True)
@@ -174,7 +177,7 @@ class Event:
 
 
 @dataclass
-class Episode:
+class LoggedEpisode:
     """The episode a log tells: instance, header and summary, events, and the plan they make."""
 
     instance: Instance | None
@@ -229,7 +232,7 @@ class Episode:
         return Plan(routes=routes, makespan=float(ms) if ms is not None else max(ends, default=0.0))
 
 
-def episode_of(log: EpisodeLog) -> Episode:
+def episode_of(log: EpisodeLog) -> LoggedEpisode:
     problems: list[str] = []
     inst, links, header, summary, rails = None, None, None, None, None
     inst_msgs = log.on(tp.INSTANCE)
@@ -265,7 +268,7 @@ def episode_of(log: EpisodeLog) -> Episode:
             continue
         kind, fields = tp.parse_event(lm.message)
         events.append(Event(msg.log_time, lm.name, kind, fields))
-    return Episode(inst, links, header, summary, events, problems, rails)
+    return LoggedEpisode(inst, links, header, summary, events, problems, rails)
 
 
 # --------------------------------------------------------------------------- check
@@ -275,7 +278,7 @@ def _close(a: float, b: float, rtol: float = 1e-9) -> bool:
     return abs(a - b) <= rtol * max(1.0, abs(a), abs(b))
 
 
-def check_log(log: EpisodeLog, ep: Episode | None = None) -> list[str]:
+def check_log(log: EpisodeLog, ep: LoggedEpisode | None = None) -> list[str]:
     """Every way the log breaks its contract (empty when it is a complete, valid episode).
 
     An analytic log's plan must follow the rules (ends at ``start + |p - q| / v + g``, ``validate``
@@ -287,12 +290,20 @@ def check_log(log: EpisodeLog, ep: Episode | None = None) -> list[str]:
     out: list[str] = []
     if log.read_error:
         out.append(f"file cut short: {log.read_error} (its writer never closed it)")
-    # Every schema known, every message decodes, timestamps in order.
+    # Every channel as the registry says (for the instance's arm count), every message
+    # decodes, timestamps in order.
+    registry = tp.topic_names(ep.instance.n_arms) if ep.instance is not None else {}
     for topic, (enc, name, senc) in sorted(log.channels.items()):
-        ok = (enc == "protobuf" and senc == "protobuf" and name in PROTOBUF_CLASSES) or (
-            enc == "json" and senc == "jsonschema" and name in tp.JSON_SCHEMAS
-        )
-        if not ok:
+        entry = registry.get(topic)
+        want = "jsonschema" if enc == "json" else enc
+        known = name in (PROTOBUF_CLASSES if enc == "protobuf" else tp.JSON_SCHEMAS)
+        if entry is None and registry:
+            out.append(f"{topic}: not a topic of the registry (logging/topics.py)")
+        elif entry is not None and (entry.encoding, entry.schema) != (enc, name):
+            out.append(
+                f"{topic}: {enc} {name!r}, the registry says {entry.encoding} {entry.schema!r}"
+            )
+        elif not known or senc != want:
             out.append(f"{topic}: unknown schema {name!r} ({senc or 'none'}, messages {enc})")
     last, bad_order, bad_stamp, bad_decode = -1, 0, 0, 0
     first_problem: dict[str, str] = {}
@@ -334,9 +345,7 @@ def check_log(log: EpisodeLog, ep: Episode | None = None) -> list[str]:
     if inst is None:
         out.append("no instance in the log: cannot check the plan")
         return out
-    needed = [tp.TF, tp.SCENE, tp.EVENTS, tp.EPISODE, tp.INSTANCE]
-    needed += [tp.status_topic(k) for k in range(inst.n_arms)]
-    for topic in needed:
+    for topic in registry:
         if topic not in log.channels:
             out.append(f"{topic}: topic missing")
     why = ep.cut_short()
@@ -354,14 +363,14 @@ def _stamps(topic: str, obj: Any) -> list[int]:
         return [t.timestamp.ToNanoseconds() for t in obj.transforms]
     if isinstance(obj, SceneUpdate):
         return [e.timestamp.ToNanoseconds() for e in obj.entities]
-    if isinstance(obj, LogMsg):
+    if isinstance(obj, LogMsg | JointStates):
         return [obj.timestamp.ToNanoseconds()]
     if isinstance(obj, dict) and "clock" in obj:
         return [tp.START_NS + round(float(obj["clock"]) * 1e9)]
     return []
 
 
-def _check_events(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
+def _check_events(inst: Instance, ep: LoggedEpisode, log: EpisodeLog) -> list[str]:
     out: list[str] = []
     n = inst.n_targets
     physics = ep.backend == "pybullet"
@@ -457,7 +466,7 @@ def _floats(e: Event, *keys: str) -> list[float]:
     return [float(e.fields[k]) for k in keys]
 
 
-def _check_physics(inst: Instance, ep: Episode, log: EpisodeLog) -> list[str]:
+def _check_physics(inst: Instance, ep: LoggedEpisode, log: EpisodeLog) -> list[str]:
     """A physics log: each arm's moves never overlap; every failed move is followed by its
     failure (at ``failed_at``) and its end (``pick_failed`` at ``end``), and its apple is free
     again from the failure on (in /events and in /scene); a collision names another arm."""
@@ -586,7 +595,7 @@ def _state_at(scenes: list[tuple[int, dict[str, str]]], j: int, ns: int) -> str 
     return state
 
 
-def _check_final(log: EpisodeLog, inst: Instance, ep: Episode) -> list[str]:
+def _check_final(log: EpisodeLog, inst: Instance, ep: LoggedEpisode) -> list[str]:
     """The final state agrees with the summary's makespan, pick (and physics failure) counts."""
     out: list[str] = []
     summary = ep.summary or {}
@@ -648,7 +657,7 @@ def _check_final(log: EpisodeLog, inst: Instance, ep: Episode) -> list[str]:
 # --------------------------------------------------------------------------- summary
 
 
-def format_summary(log: EpisodeLog, ep: Episode | None = None) -> str:
+def format_summary(log: EpisodeLog, ep: LoggedEpisode | None = None) -> str:
     ep = episode_of(log) if ep is None else ep
     counts = log.counts()
     lines = [f"{log.path}: {log.size / 1024:.1f} KiB, written by {log.library or 'unknown'}"]

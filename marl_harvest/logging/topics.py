@@ -1,11 +1,14 @@
-"""The log's contract: topic names, JSON schemas, the /events grammar and the time base.
+"""The log's contract: the topic registry, JSON schemas, the /events grammar and the time base.
 
-The recorder writes and the replay checker reads exactly these, so the two cannot drift.
+The recorder opens a channel for every entry of :data:`TOPICS` and the replay checker checks
+every one, so the two cannot drift: a new topic costs one entry here plus the code that writes
+it. The README's topic list is :func:`topics_markdown` (a test compares them).
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Any
 
 # The backends a log can come from: marl_harvest.backends.BACKENDS.
@@ -39,6 +42,10 @@ INSTANCE = "/instance"
 
 def status_topic(arm: int) -> str:
     return f"/arm_{arm}/status"
+
+
+def joints_topic(arm: int) -> str:
+    return f"/arm_{arm}/joints"
 
 
 def arm_name(arm: int) -> str:
@@ -211,3 +218,70 @@ def parse_event(text: str) -> tuple[str, dict[str, str]]:
         if eq:
             fields[key] = value
     return kind, fields
+
+
+# --------------------------------------------------------------------------- the registry
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic of every log: ``name`` (with ``{k}`` for the arm when ``per_arm``), how its
+    messages are encoded, the schema they carry, and what it is for."""
+
+    name: str
+    encoding: str  # "protobuf" (a Foxglove schema) or "json" (a JSON schema of this module)
+    schema: str
+    per_arm: bool
+    purpose: str
+
+    def names(self, m: int) -> list[str]:
+        """The topic's names in a log of ``m`` arms."""
+        return [self.name.format(k=k) for k in range(m)] if self.per_arm else [self.name]
+
+
+TOPICS: tuple[Topic, ...] = (
+    Topic(
+        TF, "protobuf", "foxglove.FrameTransforms", False,
+        "every arm's frames (the URDF's links, prefixed arm_k/): the changed ones while "
+        "anything moves (30 Hz, or each PyBullet sample), all of them every second",
+    ),
+    Topic(
+        SCENE, "protobuf", "foxglove.SceneUpdate", False,
+        "rails, arm links, apples coloured by state, the tree, planned routes; on every change",
+    ),
+    Topic(
+        EVENTS, "protobuf", "foxglove.Log", False,
+        "decisions, waits, picks, collisions, rejections, the episode's start and end",
+    ),
+    Topic(
+        EPISODE, "json", EPISODE_SCHEMA["title"], False,
+        "the episode's header (running) and summary (complete or aborted, with counts)",
+    ),
+    Topic(
+        INSTANCE, "json", INSTANCE_SCHEMA["title"], False,
+        "the instance played and the arms' geometry (links, rail axes)",
+    ),
+    Topic(
+        "/arm_{k}/status", "json", ARM_STATUS_SCHEMA["title"], True,
+        "arm k's state, target, zone (zone_lo, zone_hi), picks; on every event and each second",
+    ),
+    Topic(
+        "/arm_{k}/joints", "protobuf", "foxglove.JointStates", True,
+        "arm k's rail height, shoulder, elbow, wrist and finger joints, with its /tf",
+    ),
+)  # fmt: skip
+assert TOPICS[5].names(1) == [status_topic(0)] and TOPICS[6].names(1) == [joints_topic(0)]
+
+
+def topic_names(m: int) -> dict[str, Topic]:
+    """Every topic name of a log of ``m`` arms -> its registry entry."""
+    return {name: t for t in TOPICS for name in t.names(m)}
+
+
+def topics_markdown() -> str:
+    """The README's topic list."""
+    return "\n".join(f"- `{t.name.replace('{k}', 'k')}` ({t.schema}): {t.purpose}" for t in TOPICS)
+
+
+#: Foxglove protobuf schemas the log uses.
+PROTOBUF_SCHEMAS = tuple(t.schema for t in TOPICS if t.encoding == "protobuf")

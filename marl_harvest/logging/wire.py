@@ -2,9 +2,9 @@
 
 Building a foxglove-sdk message object costs about a microsecond per nested object and the
 recorder would build thousands per episode (issue #6: writing must stay cheap next to the
-episode's compute), so the hot messages (FrameTransforms, SceneUpdate, Log) are encoded here
-directly, to the bytes the SDK's own ``encode()`` gives (proto3 canonical form: fields in
-number order, zero scalars left out, an unset message field absent, a set one present even
+episode's compute), so the hot messages (FrameTransforms, SceneUpdate, Log, JointStates) are
+encoded here directly, to the bytes the SDK's own ``encode()`` gives (proto3 canonical form:
+fields in number order, zero scalars left out, an unset message field absent, a set one present even
 when empty). ``tests/test_logging.py`` compares both byte for byte, and every message of a log
 decodes with the ``foxglove-schemas-protobuf`` classes. The schemas themselves still come from
 the SDK (``fm.FrameTransforms.get_schema()``), so Foxglove sees exactly the channels it knows.
@@ -18,6 +18,8 @@ import struct
 
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform as _FT
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms as _FTs
+from foxglove_schemas_protobuf.JointState_pb2 import JointState as _JS
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates as _JSs
 from foxglove_schemas_protobuf.Log_pb2 import Log as _Log
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity as _SE
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate as _SU
@@ -81,6 +83,7 @@ _FT_TRANSLATION = _num(_FT, "translation")
 _FT_ROTATION = _num(_FT, "rotation")
 _FTS_TRANSFORMS = _num(_FTs, "transforms")
 assert _num(_FT, "timestamp") == _num(_SE, "timestamp") == _num(_Log, "timestamp") == 1
+assert _num(_JSs, "timestamp") == 1
 
 
 def frame_prefix(parent: str, child: str) -> bytes:
@@ -141,4 +144,24 @@ def log(ts: bytes, level: int, message: str, name: str) -> bytes:
         + (tag(_LOG_LEVEL, _VARINT) + varint(level) if level else b"")
         + (length_delimited(_LOG_MESSAGE, message.encode()) if message else b"")
         + (length_delimited(_LOG_NAME, name.encode()) if name else b"")
+    )
+
+
+# --------------------------------------------------------------------------- JointStates
+
+_JSS_TAG = tag(_num(_JSs, "joints"), _LEN)
+_JS_NAME = _num(_JS, "name")
+_JS_POSITION = tag(_num(_JS, "position"), _I64)  # an optional double: written even when 0
+
+
+def joint_heads(names: tuple[str, ...]) -> list[bytes]:
+    """The constant part of each JointState (its name, then the position's tag)."""
+    return [length_delimited(_JS_NAME, n.encode()) + _JS_POSITION for n in names]
+
+
+def joint_states(ts: bytes, heads: list[bytes], positions: tuple[float, ...]) -> bytes:
+    """A foxglove.JointStates of the joints ``heads`` (:func:`joint_heads`) at ``positions``."""
+    t = _JSS_TAG
+    return ts + b"".join(
+        [t + varint(len(h) + 8) + h + _double(p) for h, p in zip(heads, positions, strict=True)]
     )
