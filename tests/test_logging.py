@@ -809,6 +809,24 @@ def test_a_4_arm_log_has_joint_topics_and_a_layout_that_plots_them(tmp_path):
     assert check_log(read_log(log)) == []
 
 
+def test_layout_keys_are_foxglove_s():
+    """The keys checked against foxglove-sdk's layout model (``foxglove.layouts``, generated
+    from Foxglove's panel settings): the 3D panel's transforms settings, and a panel's title,
+    which the export format keeps as ``foxglovePanelTitle`` in its config."""
+    import foxglove.layouts as fl
+
+    layout = foxglove_layout(3)
+    three_d = layout["configById"]["3D!harvest"]
+    sdk = fl.BaseRendererTransforms(axis_size=0.08, label_size=0.05)._to_dict()
+    assert set(three_d["scene"]["transforms"]) <= set(sdk), three_d["scene"]["transforms"]
+    assert {"axisSize", "labelSize"} <= set(sdk) and "axisScale" not in sdk
+    assert "transforms" in fl.BaseRendererSceneSettings()._to_dict()
+    for panel, config in layout["configById"].items():
+        assert "title" not in config, panel
+        if panel.startswith("Plot!"):
+            assert config["foxglovePanelTitle"]
+
+
 def test_layout_command_and_the_layout_beside_a_log(tmp_path, capsys):
     cli = main
     out = tmp_path / "four.json"

@@ -1,6 +1,8 @@
 """The Foxglove layout shipped as ``docs/foxglove_layout.json`` (import it in Foxglove).
 
-Written in Foxglove's layout export format (``configById`` + a split tree): a 3D panel on
+Written in Foxglove's layout export format (``configById`` + a split tree; a panel's title is
+its config's ``foxglovePanelTitle``, the 3D panel's frame axes ``scene.transforms.axisSize``
+and ``labelSize``, the keys of foxglove-sdk's own layout model, ``foxglove.layouts``): a 3D panel on
 /scene and /tf following the ``world`` frame, a Plot of every arm's rail height with its
 current zone as a band, a Plot of each arm's finished picks, a State
 Transitions panel of each arm's state, and a Log panel on /events.
@@ -66,7 +68,7 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
         },
     }
     plot = {
-        "title": "picks per arm",
+        "foxglovePanelTitle": "picks per arm",
         "paths": [
             {
                 "value": f"{tp.status_topic(k)}.picks",
@@ -89,6 +91,7 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
     # Every arm's rail height (its /arm_k/joints "rail" joint, at the motion rate) with the zone
     # it currently keeps (/arm_k/status zone_lo, zone_hi) as a band of the same colour.
     heights = {
+        "foxglovePanelTitle": "rail heights and zones",
         "paths": [
             path
             for k in arms
