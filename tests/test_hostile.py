@@ -716,3 +716,37 @@ def test_valid_inputs_still_pass(tmp_path, monkeypatch, capsys):
     first(doc)["skeleton"] = [[[0.5, 0.5, 0.0], [0.5, 0.5, 1.0]]]
     doc["instances"] = doc["instances"][:1]
     assert main(solve(instances(tmp_path, text=json.dumps(doc)))) == 0
+
+
+def test_replay_check_reads_on_past_a_corrupt_chunk(tmp_path, monkeypatch, capsys):
+    """One flipped byte inside one chunk of a properly closed log: the check names the chunk's
+    byte range once, reads the later chunks through the index, and counts what was lost."""
+    from mcap.reader import make_reader
+
+    from marl_harvest.logging import read_log
+    from marl_harvest.logging import topics as tp
+
+    monkeypatch.chdir(tmp_path)
+    tree = str(SCENARIOS_DIR / "tree_2arm.toml")
+    argv = ["simulate", "--scenario", tree, "--method", "nearest_neighbour", "--log", "t.mcap"]
+    assert main(argv) == 0
+    with open(tmp_path / "t.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3
+    ci = chunks[len(chunks) // 2]
+    data = bytearray((tmp_path / "t.mcap").read_bytes())
+    data[ci.chunk_start_offset + ci.chunk_length // 2] ^= 0xFF  # inside its compressed records
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    capsys.readouterr()
+    assert main(["replay", "bad.mcap", "--check"]) == 1
+    checks = [line for line in capsys.readouterr().out.splitlines() if line.startswith("check:")]
+    a, b = ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length
+    assert sum(f"corrupt chunk at bytes {a}..{b}" in line for line in checks) == 1, checks
+    assert not any("never closed" in line or "cut short" in line for line in checks), checks
+    assert len(checks) <= 6, checks
+    log = read_log(tmp_path / "bad.mcap")
+    total = sum(summary.statistics.channel_message_counts.values())
+    assert 0 < total - len(log.messages) < total / 2  # only that chunk's messages are lost
+    last = [m for m in log.messages if m.topic == tp.EPISODE][-1]  # read past the bad chunk
+    assert b'"status":"complete"' in last.data

@@ -3,7 +3,9 @@
 The reader walks the file's records in order (``mcap``'s StreamReader) rather than through
 its index, for two reasons: the check needs the messages in the order they were written
 (time order is one of the rules), and a file whose writer never closed (a killed run) has no
-index at all but its finished chunks still read. Protobuf messages are decoded with the
+index at all but its finished chunks still read. A closed file with a corrupt chunk is read
+again through its summary's chunk index, chunk by chunk, so only that chunk's messages are
+lost, and the check names its byte range. Protobuf messages are decoded with the
 Foxglove schema classes of ``foxglove-schemas-protobuf``; JSON messages against the schemas
 of :mod:`marl_harvest.logging.topics`.
 """
@@ -24,8 +26,9 @@ from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log as LogMsg
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Header, Message, Schema, Statistics
-from mcap.stream_reader import StreamReader
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Footer, Header, Message, Schema, Statistics
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from marl_harvest.logging import topics as tp
 from marl_harvest.problem import (
@@ -75,6 +78,9 @@ class EpisodeLog:
     read_error: str | None = None
     #: topic -> message count, from the summary's statistics record (None without one).
     indexed_counts: dict[str, int] | None = None
+    #: (first byte, end byte, error) of every chunk that could not be read, when the file was
+    #: read through its summary's chunk index (a closed file with corrupt bytes).
+    bad_chunks: list[tuple[int, int, str]] = field(default_factory=list)
 
     def counts(self) -> Counter[str]:
         return Counter(m.topic for m in self.messages)
@@ -98,7 +104,7 @@ def read_log(path: str | os.PathLike) -> EpisodeLog:
             raise HarvestError(f"{p}: not an MCAP file (it does not start with the MCAP magic)")
         f.seek(0)
         try:
-            for rec in StreamReader(f, record_size_limit=1 << 30).records:
+            for rec in StreamReader(f, record_size_limit=1 << 30, validate_crcs=True).records:
                 if isinstance(rec, Message):
                     ch = chans.get(rec.channel_id)
                     if ch is None:
@@ -136,9 +142,71 @@ def read_log(path: str | os.PathLike) -> EpisodeLog:
                     log.has_footer = True
         except Exception as e:  # a cut-off or corrupt tail: keep what was read
             log.read_error = f"{type(e).__name__}: {e}".strip()
+    if log.read_error is not None and _closed(p):
+        _read_indexed(p, log)  # corrupt, not cut: read on through the index
     if not log.has_footer and log.read_error is None:
         log.read_error = "the file ends before its footer"
     return log
+
+
+def _closed(p: Path) -> bool:
+    """The file ends with the MCAP magic: its writer closed it (footer and summary written)."""
+    size = p.stat().st_size
+    if size < 2 * len(MCAP_MAGIC):
+        return False
+    with open(p, "rb") as f:
+        f.seek(size - len(MCAP_MAGIC))
+        return f.read() == MCAP_MAGIC
+
+
+def _read_indexed(p: Path, log: EpisodeLog) -> None:
+    """Read a closed file chunk by chunk through its summary's chunk index, so a corrupt chunk
+    costs its own messages only; each unreadable chunk goes to ``log.bad_chunks`` with its
+    byte range. Leaves ``log`` as the stream read it when there is no usable summary."""
+    try:
+        with open(p, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - no summary to read through: the stream's result stands
+        return
+    if summary is None or not summary.chunk_indexes:
+        return
+    messages: list[LogMessage] = []
+    bad: list[tuple[int, int, str]] = []
+    chans, schemas = summary.channels, summary.schemas
+    with open(p, "rb") as f:
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            f.seek(ci.chunk_start_offset)
+            try:
+                reader = StreamReader(f, skip_magic=True, emit_chunks=True, validate_crcs=True)
+                chunk = next(iter(reader.records))
+                if not isinstance(chunk, Chunk):
+                    raise McapError(f"no chunk record at byte {ci.chunk_start_offset}")
+                got = []
+                for rec in breakup_chunk(chunk, validate_crc=True):
+                    if isinstance(rec, Message):
+                        ch = chans[rec.channel_id]
+                        sc = schemas.get(ch.schema_id)
+                        got.append(
+                            LogMessage(
+                                ch.topic, sc.name if sc else "", ch.message_encoding,
+                                rec.log_time, rec.publish_time, rec.data,
+                            )
+                        )  # fmt: skip
+            except Exception as e:  # noqa: BLE001 - any way a chunk is unreadable
+                end = ci.chunk_start_offset + ci.chunk_length
+                bad.append((ci.chunk_start_offset, end, f"{type(e).__name__}: {e}".strip()))
+                continue
+            messages += got
+    for ch in chans.values():
+        sc = schemas.get(ch.schema_id)
+        log.channels[ch.topic] = (
+            ch.message_encoding, sc.name if sc else "", sc.encoding if sc else ""
+        )  # fmt: skip
+    if summary.statistics is not None:
+        counts = summary.statistics.channel_message_counts
+        log.indexed_counts = {chans[c].topic: k for c, k in counts.items() if c in chans}
+    log.messages, log.bad_chunks = messages, bad
+    log.has_footer, log.read_error = True, None
 
 
 def decode(msg: LogMessage) -> Any:
@@ -281,15 +349,37 @@ def _close(a: float, b: float, rtol: float = 1e-9) -> bool:
 def check_log(log: EpisodeLog, ep: LoggedEpisode | None = None) -> list[str]:
     """Every way the log breaks its contract (empty when it is a complete, valid episode).
 
+    A file with corrupt chunks gets one line per chunk (its byte range), one with the count of
+    messages lost, and one counting what follows from the loss (with the first of them).
+
     An analytic log's plan must follow the rules (ends at ``start + |p - q| / v + g``, ``validate``
     clean). A physics log (``/episode`` backend ``pybullet``) has measured times and its safety
     mask's own margin, so instead: every apple picked once, each arm's moves in sequence,
     every failed move failing and ending as announced with its apple free again, a collision
     naming another arm, and the summary's collision and failure counts."""
+    out = _check_log(log, ep)
+    if not log.bad_chunks:
+        return out
+    causes = 1 + len(log.bad_chunks)
+    rest = out[causes:]
+    if rest:
+        return out[:causes] + [f"{len(rest)} problems follow from the lost messages ({rest[0]})"]
+    return out
+
+
+def _check_log(log: EpisodeLog, ep: LoggedEpisode | None) -> list[str]:
     ep = episode_of(log) if ep is None else ep
     out: list[str] = []
     if log.read_error:
         out.append(f"file cut short: {log.read_error} (its writer never closed it)")
+    for a, b, why in log.bad_chunks:
+        out.append(f"corrupt chunk at bytes {a}..{b} ({why}): its messages are lost")
+    if log.bad_chunks:
+        lost = sum((log.indexed_counts or {}).values()) - len(log.messages)
+        out.append(
+            f"read on through the index past {len(log.bad_chunks)} corrupt chunk(s): "
+            f"{len(log.messages)} messages read, {lost} lost"
+        )
     # Every channel as the registry says (for the instance's arm count), every message
     # decodes, timestamps in order.
     registry = tp.topic_names(ep.instance.n_arms) if ep.instance is not None else {}
@@ -333,7 +423,7 @@ def check_log(log: EpisodeLog, ep: LoggedEpisode | None = None) -> list[str]:
         if count:
             out.append(f"{count} messages {what} (first: {first_problem[key]})")
     counts = log.counts()
-    if log.indexed_counts is not None:
+    if log.indexed_counts is not None and not log.bad_chunks:  # else: counted above
         for topic in sorted(set(counts) | set(log.indexed_counts)):
             if counts.get(topic, 0) != log.indexed_counts.get(topic, 0):
                 out.append(
