@@ -944,3 +944,14 @@ def test_a_pybullet_log_carries_the_robot_it_ran(collision_log):
     assert meta["marl-harvest"]["backend"] == "pybullet"
     assert meta["marl-harvest"]["motion"] == "physics"
     assert json.loads(meta["marl-harvest"]["time_step"]) > 0
+
+
+def test_readme_lists_the_registry_s_topics():
+    """The README's topic list is the registry's (topics_markdown), entry for entry."""
+    text = (ROOT / "README.md").read_text()
+    listed = text.split("<!-- topics -->\n", 1)[1].split("\n<!-- /topics -->", 1)[0]
+    assert listed == tp.topics_markdown()
+    assert [line.split("`")[1] for line in listed.splitlines()] == [
+        t.name.replace("{k}", "k") for t in tp.TOPICS
+    ]
+    assert (ROOT / "docs" / "scene_pybullet_4arm.png").stat().st_size < 200_000
