@@ -236,7 +236,7 @@ def test_wire_encoding_is_the_sdks(tree_log):
             timestamp=stamp,
             joints=[fm.JointState(name=a, position=b) for a, b in zip(names, q, strict=True)],
         )
-        assert wire.joint_states(ts, wire.joint_heads(names), q) == sdk_joints.encode()
+        assert wire.JointStatesEncoder(names).encode(ts, q) == sdk_joints.encode()
     assert [wire.varint(v) for v in (0, 127, 128, 300, 2**35)] == [
         b"\x00",
         b"\x7f",

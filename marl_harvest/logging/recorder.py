@@ -241,7 +241,7 @@ class Recorder:
             self._tf, self._scene, self._events = out[tp.TF][0], out[tp.SCENE][0], out[tp.EVENTS][0]
             self._episode, self._instance = out[tp.EPISODE][0], out[tp.INSTANCE][0]
             self._status, self._joints = out["/arm_{k}/status"], out["/arm_{k}/joints"]
-            self._joint_heads = wire.joint_heads(JOINTS[:6])
+            self._joint_msg = wire.JointStatesEncoder(JOINTS[:6]).encode
             self._drawing = SceneDrawing(instance, self.rails, self.links, self._planned)
             self._apple_now = [self._drawing.apple(j, WAITING) for j in range(self._n)]
             self._writer.write_metadata("marl-harvest", self._provenance())
@@ -686,7 +686,7 @@ class Recorder:
             a.sent = None
             parts = self._frames(ts, a, q, full=False)
         self._tf(wire.frame_transforms(parts), ns)
-        self._joints[a.k](wire.joint_states(ts, self._joint_heads, q), ns)
+        self._joints[a.k](self._joint_msg(ts, q), ns)
 
     def _emit_tick(self, t: float, keyframe: bool) -> None:
         """/tf at ``t``: the frames of the arms in motion, or everything (and status) in a
@@ -706,7 +706,7 @@ class Recorder:
         if parts:
             self._tf(wire.frame_transforms(parts), ns)
         for k, q in sent:  # each arm's joints go out with its transforms
-            self._joints[k](wire.joint_states(ts, self._joint_heads, q), ns)
+            self._joints[k](self._joint_msg(ts, q), ns)
         if keyframe:
             for a in self._arms:
                 self._send_status(a, t)

@@ -154,14 +154,17 @@ _JS_NAME = _num(_JS, "name")
 _JS_POSITION = tag(_num(_JS, "position"), _I64)  # an optional double: written even when 0
 
 
-def joint_heads(names: tuple[str, ...]) -> list[bytes]:
-    """The constant part of each JointState (its name, then the position's tag)."""
-    return [length_delimited(_JS_NAME, n.encode()) + _JS_POSITION for n in names]
+class JointStatesEncoder:
+    """foxglove.JointStates of fixed joint names: each JointState's bytes up to its position
+    never change, so one ``struct`` packs the whole message body after its timestamp."""
 
+    def __init__(self, names: tuple[str, ...]) -> None:
+        heads = [length_delimited(_JS_NAME, n.encode()) + _JS_POSITION for n in names]
+        prefixes = [_JSS_TAG + varint(len(h) + 8) + h for h in heads]
+        self._prefixes = prefixes
+        self._struct = struct.Struct("<" + "".join(f"{len(p)}sd" for p in prefixes))
 
-def joint_states(ts: bytes, heads: list[bytes], positions: tuple[float, ...]) -> bytes:
-    """A foxglove.JointStates of the joints ``heads`` (:func:`joint_heads`) at ``positions``."""
-    t = _JSS_TAG
-    return ts + b"".join(
-        [t + varint(len(h) + 8) + h + _double(p) for h, p in zip(heads, positions, strict=True)]
-    )
+    def encode(self, ts: bytes, positions: tuple[float, ...]) -> bytes:
+        """The message at ``ts`` (:func:`timestamp_field`) with the joints at ``positions``."""
+        values = [v for pair in zip(self._prefixes, positions, strict=True) for v in pair]
+        return ts + self._struct.pack(*values)
