@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from foxglove import messages as fm
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from helpers import SCENARIOS_DIR, instances, random_legal
@@ -58,6 +59,7 @@ PROTOBUF = {
     "foxglove.FrameTransforms": FrameTransforms,
     "foxglove.SceneUpdate": SceneUpdate,
     "foxglove.Log": Log,
+    "foxglove.JointStates": JointStates,
 }
 
 
@@ -123,7 +125,8 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     ticks = math.floor(ms * tp.RATE_HZ + 1e-9) + 1
     # /tf: far fewer messages than 30 Hz ticks (a still arm sends nothing), but a keyframe of
     # every frame each second and at the end.
-    full = [m[2] for m in msgs if m[0] == tp.TF and len(m[4].transforms) == 5 * inst.n_arms]
+    every = len(tp.FRAMES) * inst.n_arms
+    full = [m[2] for m in msgs if m[0] == tp.TF and len(m[4].transforms) == every]
     seconds = [tp.START_NS + round(s * 1e9) for s in range(math.floor(ms) + 1)]
     assert set(seconds) <= set(full) and full[-1] == tp.START_NS + round(ms * 1e9)
     assert len(seconds) + 1 < counts[tp.TF] < ticks / 2
@@ -176,14 +179,14 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
                 sent_at[k] = t
             elif not np.allclose(want, _expected_gripper(inst, plan, k, sent_at[k]), atol=1e-12):
                 continue  # moving, and not in this message (another arm's start or stop)
-            g, c = pos[tp.frame(k, "gripper")], pos[tp.frame(k, "carriage")]
+            g, c = pos[tp.frame(k, tp.GRIPPER)], pos[tp.frame(k, "carriage")]
             assert g[2] == pytest.approx(c[2], abs=1e-12)
             assert np.hypot(*(g[:2] - inst.homes[k, :2])) <= l1 + l2 + 1e-9
             assert np.allclose(g, want, atol=1e-9), (k, t)
             assert np.allclose(pos[tp.frame(k, "base")], [*inst.homes[k, :2], 0.0])
     for k, route in enumerate(plan.routes):
         want = inst.targets[route[-1].target] if route else inst.homes[k]
-        assert np.allclose(pos[tp.frame(k, "gripper")], want, atol=1e-9)
+        assert np.allclose(pos[tp.frame(k, tp.GRIPPER)], want, atol=1e-9)
     scenes = [m[4] for m in msgs if m[0] == tp.SCENE]
 
     def states(s):
@@ -228,6 +231,12 @@ def test_wire_encoding_is_the_sdks(tree_log):
         body = fm.SceneEntity(**entity).encode()
         want = fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, **entity)] * 2).encode()
         assert wire.scene_update(ts, [body, body]) == want
+        names, q = ("rail", "shoulder"), (0.0, float(values[0][0]))
+        sdk_joints = fm.JointStates(
+            timestamp=stamp,
+            joints=[fm.JointState(name=a, position=b) for a, b in zip(names, q, strict=True)],
+        )
+        assert wire.JointStatesEncoder(names).encode(ts, q) == sdk_joints.encode()
     assert [wire.varint(v) for v in (0, 127, 128, 300, 2**35)] == [
         b"\x00",
         b"\x7f",
@@ -561,8 +570,58 @@ def test_physics_episode_round_trips(cube_physics_log):
     for k in range(inst.n_arms):
         assert np.allclose(pos[tp.frame(k, "base")], [*facts["rails"][k], 0.0])
         # The last pose agrees with the physics' own (the tip ends within reach_tolerance).
-        assert np.linalg.norm(pos[tp.frame(k, "gripper")] - facts["grippers"][k]) < 0.01
+        assert np.linalg.norm(pos[tp.frame(k, tp.GRIPPER)] - facts["grippers"][k]) < 0.01
     assert check_log(log) == []
+
+
+def _recorded_motion_matches(path: Path, moves) -> tuple[float, float, float]:
+    """Read with the official reader and the Foxglove classes: at every instant the world
+    sampled a move (up to its end, or its failure), compose the log's /tf as it stands then and
+    compare its gripper_tip with the world's own link position. Returns the worst distance,
+    the widest gap between samples, and the largest distance of the world's path from the
+    straight line between a move's start and its arrival (or failure)."""
+    tf = [(m[2], m[4]) for m in _read_all(path) if m[0] == tp.TF]
+    worst, gap, bend = 0.0, 0.0, 0.0
+    for mv in moves:
+        stop = mv.failed_at if mv.failed else mv.end
+        samples = [s for s in mv.path if s.t <= stop]
+        assert samples and samples[0].t == mv.start and samples[-1].t == stop
+        gap = max(gap, max(np.diff([s.t for s in samples]), default=0.0))
+        latest, i = {}, 0
+        for s in samples:
+            ns = tp.START_NS + round(s.t * 1e9)
+            while i < len(tf) and tf[i][0] <= ns:
+                latest.update({tr.child_frame_id: tr for tr in tf[i][1].transforms})
+                i += 1
+            g = world_positions(latest.values())[tp.frame(mv.arm, tp.GRIPPER)]
+            worst = max(worst, float(np.linalg.norm(g - np.array(s.tip))))
+        arrive = mv.failed_at if mv.failed else mv.arrive
+        tips = np.array([s.tip for s in samples if s.t <= arrive])
+        a, b = tips[0], tips[-1]
+        u = (b - a) / max(np.linalg.norm(b - a), 1e-12)
+        off = (tips - a) - np.outer((tips - a) @ u, u)
+        bend = max(bend, float(np.linalg.norm(off, axis=1).max()))
+    return worst, gap, bend
+
+
+def test_a_pybullet_log_draws_the_motion_the_world_recorded(cube_physics_log, collision_log):
+    """/tf of a PyBullet log is the world's own motion, not a straight line: at every sample
+    the log's gripper is the physics' gripper_tip link to 1e-9 m (both compose the same joint
+    values; double rounding only), samples are at most 1/30 s apart, and the physics' paths
+    bend away from the straight line (by over a centimetre), which the log shows."""
+    for path, _, facts in (cube_physics_log, collision_log):
+        worst, gap, bend = _recorded_motion_matches(path, facts["moves"])
+        assert worst < 1e-9 and gap <= 1 / 30 + 1e-9 and bend > 0.01, (worst, gap, bend)
+        with open(path, "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+        assert meta["marl-harvest"]["motion"] == "physics"
+    # The instants are the world's: arrival and failure on its MoveResult, passed on as is.
+    moves = {(mv.arm, mv.start): mv for mv in collision_log[2]["moves"]}
+    for k, _, t, measured in collision_log[2]["decisions"]:
+        if measured is not None and (k, t) in moves:
+            mv = moves[k, t]
+            got = measured.failed_at if mv.failed else measured.arrive
+            assert got == (mv.failed_at if mv.failed else mv.arrive) is not None
 
 
 def test_physics_collisions_are_logged_and_check(collision_log):
@@ -601,7 +660,7 @@ def test_physics_collisions_are_logged_and_check(collision_log):
         held = world_positions(
             transforms_at(tf, tp.START_NS + round((mv.failed_at + mv.end) / 2 * 1e9)).values()
         )
-        g = tp.frame(k, "gripper")
+        g = tp.frame(k, tp.GRIPPER)
         assert np.allclose(back[g], before[g]) and np.allclose(held[g], before[g])
         moved += not np.allclose(contact[g], before[g])
     assert checked == facts["failed"] and moved > 0
@@ -706,6 +765,68 @@ def test_render_draws_a_physics_log(collision_log, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_a_4_arm_log_has_joint_topics_and_a_layout_that_plots_them(tmp_path):
+    """A 4-arm log: /arm_k/joints (foxglove.JointStates, read with the official reader) for
+    every arm, whose rail joint is the carriage height in /tf at that instant; the layout
+    written beside it references every /arm_k topic and plots each height with its zone."""
+    from marl_harvest.logging import play_and_record
+
+    scenario = load_scenario(SCENARIOS_DIR / "cube20_4arm.toml")
+    inst = scenario.generate(1, 0)[0]
+    plan = get_solver("nearest_neighbour").solve([inst], seed=0)[0]
+    log, _ = play_and_record(tmp_path / "four.mcap", scenario, inst, "nearest_neighbour", plan)
+    msgs = _read_all(log)
+    carriage: dict[str, list] = {}
+    for topic, _, t, _, obj in msgs:
+        if topic == tp.TF:
+            for tr in obj.transforms:
+                carriage.setdefault(tr.child_frame_id, []).append((t, tr.translation.z))
+    for k in range(4):
+        joints = [(t, obj) for topic, _, t, _, obj in msgs if topic == tp.joints_topic(k)]
+        assert len(joints) > 20
+        z = dict(carriage[tp.frame(k, "carriage")])
+        for t, obj in joints:
+            assert [j.name for j in obj.joints] == [
+                "rail", "shoulder", "elbow", "wrist", "finger_left", "finger_right"
+            ]  # fmt: skip
+            assert obj.timestamp.ToNanoseconds() == t
+            if t in z:
+                assert obj.joints[0].position == z[t]
+    layout = json.loads((tmp_path / "four.layout.json").read_text())
+    text = json.dumps(layout)
+    for k in range(4):
+        assert f"/arm_{k}/status" in text and f"/arm_{k}/joints" in text
+    heights = [p["value"] for p in layout["configById"]["Plot!heights"]["paths"]]
+    assert heights == [
+        v
+        for k in range(4)
+        for v in (
+            f"/arm_{k}/joints.joints[0].position",
+            f"/arm_{k}/status.zone_lo",
+            f"/arm_{k}/status.zone_hi",
+        )
+    ]
+    assert check_log(read_log(log)) == []
+
+
+def test_layout_keys_are_foxglove_s():
+    """The keys checked against foxglove-sdk's layout model (``foxglove.layouts``, generated
+    from Foxglove's panel settings): the 3D panel's transforms settings, and a panel's title,
+    which the export format keeps as ``foxglovePanelTitle`` in its config."""
+    import foxglove.layouts as fl
+
+    layout = foxglove_layout(3)
+    three_d = layout["configById"]["3D!harvest"]
+    sdk = fl.BaseRendererTransforms(axis_size=0.08, label_size=0.05)._to_dict()
+    assert set(three_d["scene"]["transforms"]) <= set(sdk), three_d["scene"]["transforms"]
+    assert {"axisSize", "labelSize"} <= set(sdk) and "axisScale" not in sdk
+    assert "transforms" in fl.BaseRendererSceneSettings()._to_dict()
+    for panel, config in layout["configById"].items():
+        assert "title" not in config, panel
+        if panel.startswith("Plot!"):
+            assert config["foxglovePanelTitle"]
+
+
 def test_layout_command_and_the_layout_beside_a_log(tmp_path, capsys):
     cli = main
     out = tmp_path / "four.json"
@@ -801,6 +922,36 @@ def test_a_pybullet_log_carries_the_robot_it_ran(collision_log):
     assert robot.tag == "robot" and attachments["robot.urdf"].media_type == "application/xml"
     joints = {j.get("name") for j in robot.iter("joint")}
     assert set(JOINTS) <= joints, (JOINTS, joints)
+    # /tf has every link of the URDF as a frame of every arm (prefixed arm_k/), with the
+    # URDF's parent of each (world for the root), the wrist's hand frame included.
+    links = {link.get("name") for link in robot.iter("link")}
+    parent = {
+        j.find("child").get("link"): j.find("parent").get("link") for j in robot.iter("joint")
+    }
+    assert {"base", "hand", "gripper_tip"} <= links and len(links) == 8
+    edges = {
+        (tr.child_frame_id, tr.parent_frame_id)
+        for topic, _, _, _, obj in _read_all(path)
+        if topic == tp.TF
+        for tr in obj.transforms
+    }
+    want = {
+        (f"arm_{k}/{name}", f"arm_{k}/{parent[name]}" if name in parent else tp.WORLD)
+        for k in range(2)
+        for name in links
+    }
+    assert edges == want
     assert meta["marl-harvest"]["backend"] == "pybullet"
-    assert meta["marl-harvest"]["motion"].startswith("measured")
+    assert meta["marl-harvest"]["motion"] == "physics"
     assert json.loads(meta["marl-harvest"]["time_step"]) > 0
+
+
+def test_readme_lists_the_registry_s_topics():
+    """The README's topic list is the registry's (topics_markdown), entry for entry."""
+    text = (ROOT / "README.md").read_text()
+    listed = text.split("<!-- topics -->\n", 1)[1].split("\n<!-- /topics -->", 1)[0]
+    assert listed == tp.topics_markdown()
+    assert [line.split("`")[1] for line in listed.splitlines()] == [
+        t.name.replace("{k}", "k") for t in tp.TOPICS
+    ]
+    assert (ROOT / "docs" / "scene_pybullet_4arm.png").stat().st_size < 200_000
