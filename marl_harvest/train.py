@@ -54,6 +54,7 @@ from marl_harvest.policies.model import (
     load_policy,
     save_policy,
 )
+from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import HarvestError, read_instances
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
@@ -70,6 +71,12 @@ class TrainConfig(Architecture):
 
     scenario: str = knob("", "a scenario TOML; '' is the default (cube, 10 targets, 2 arms)")
     instances: str = knob("", "train on the instances of this file instead of fresh draws")
+    pool_epochs: bool = knob(
+        False, "--instances: go through the pool in shuffled epochs (thesis 7.2), not at random"
+    )
+    val_on_pool: bool = knob(
+        True, "--instances: validate on the pool's first instances (else the scenario's draws)"
+    )
     algo: str = knob("reinforce", "reinforce | a2c | ppo")
     baseline: str = knob("shared", "shared (POMO group mean) | critic")
     updates: int = knob(2000, "policy updates (the time limit may stop the run first)")
@@ -105,6 +112,7 @@ class TrainConfig(Architecture):
             "algo": ("reinforce", "a2c", "ppo"),
             "baseline": ("shared", "critic"),
             "encoder": ("attention", "nazari"),
+            "decoder": ("pointer", "gru"),
         }
         for k, ok in allowed.items():
             if getattr(self, k) not in ok:
@@ -112,6 +120,15 @@ class TrainConfig(Architecture):
                     f"--{k.replace('_', '-')}: must be one of {ok}, got {getattr(self, k)!r}"
                 )
         _check_numbers(self)
+        if self.decoder == "gru" and self.formulation != "single":
+            raise HarvestError("--decoder gru: the thesis's network is a single policy (add "
+                               "--formulation single)")  # fmt: skip
+        if self.decoder == "gru" and self.encoder != "nazari":
+            raise HarvestError("--decoder gru: embeds with the thesis's 1-d convolution (add "
+                               "--encoder nazari)")  # fmt: skip
+        if self.decoder == "gru" and self.hidden_dim != self.embed_dim:
+            raise HarvestError("--decoder gru: the GRU starts from the embeddings, so "
+                               "--hidden-dim must equal --embed-dim")  # fmt: skip
         _check_device(self.device)
         if self.baseline == "shared" and self.pomo < 2:
             raise HarvestError("--baseline shared needs --pomo >= 2 (a group mean of one is 0)")
@@ -199,14 +216,18 @@ class PolicyLoss(nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, xyz, row, inputs, state, mask, action, n: int, m: int, critic: bool):
+    def forward(self, xyz, row, inputs, state, mask, action, n: int, m: int, critic: bool,
+                hidden=None, prev=None):  # fmt: skip
         dev = next(self.policy.parameters()).device  # rollouts live on the CPU
         xyz, row, inputs, state, mask, action = (
             x.to(dev) for x in (xyz, row, inputs, state, mask, action)
         )
         enc = self.policy.encode(xyz)  # once per instance, gathered per transition
+        # A recurrent decoder: one GRU step from each decision's recorded hidden state (policies/
+        # thesis.py: truncated BPTT of one step).
+        carry = None if hidden is None else Carry(hidden.to(dev), prev.to(dev))
         if self.policy.cfg.formulation == "single":
-            logits = self.policy.single_logits(enc, inputs, mask, row)
+            logits = self.policy.single_logits(enc, inputs, mask, row, carry=carry)
         else:
             logits = self.policy.actor_logits(enc, inputs, mask, row)
         logp_all = logits.log_softmax(1)
@@ -215,6 +236,23 @@ class PolicyLoss(nn.Module):
         entropy = -(p * logp_all.masked_fill(~mask, 0.0)).sum(1)
         value = self.policy.value(state, n, m) if critic else None
         return logp, entropy, value
+
+
+def _epoch_draw(size: int, seed: int, rank: int, start: int, count: int) -> list[int]:
+    """Pool indices ``start .. start + count - 1`` of a stream of shuffled epochs (each a
+    fresh permutation of the pool, from the seed, the rank and the epoch: resumes exactly)."""
+    out = []
+    for pos in range(start, start + count):
+        epoch, i = divmod(pos, size)
+        if i == 0 or not out:
+            perm = np.random.default_rng([seed, rank, epoch]).permutation(size)
+        out.append(int(perm[i]))
+    return out
+
+
+def _carry_rows(flat: dict, sel: torch.Tensor) -> dict:
+    """The recorded carry of the selected transitions, as PolicyLoss's keyword arguments."""
+    return {k: flat[k][sel] for k in ("hidden", "prev") if k in flat}
 
 
 # ----------------------------------------------------------------------------- training
@@ -291,9 +329,8 @@ def train(cfg: TrainConfig) -> dict:
     model = loss_mod
     if world > 1:
         model = nn.parallel.DistributedDataParallel(loss_mod, find_unused_parameters=True)
-    val_set = (
-        pool[: cfg.val_size] if pool is not None else scenario.generate(cfg.val_size, cfg.val_seed)
-    )
+    on_pool = pool is not None and cfg.val_on_pool
+    val_set = pool[: cfg.val_size] if on_pool else scenario.generate(cfg.val_size, cfg.val_seed)
     n_inst = cfg.sample_size // cfg.pomo
 
     def validate_greedy() -> float:
@@ -335,6 +372,9 @@ def train(cfg: TrainConfig) -> dict:
         if pool is None:
             seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
             base = [scenario.generate(1, int(s))[0] for s in seeds]
+        elif cfg.pool_epochs:
+            at = update * n_inst
+            base = [pool[i] for i in _epoch_draw(len(pool), cfg.seed, rank, at, n_inst)]
         else:
             base = [pool[int(i)] for i in data_rng.integers(0, len(pool), size=n_inst)]
         copies = [
@@ -370,6 +410,8 @@ def train(cfg: TrainConfig) -> dict:
         flat = {"row": bb, "inputs": traj.inputs[tt, bb], "state": traj.state[tt, bb],
                 "mask": traj.mask[tt, bb], "action": traj.action[tt, bb],
                 "logp": traj.logp[tt, bb], "adv": adv[tt, bb], "ret": ret[tt, bb]}  # fmt: skip
+        if traj.hidden is not None:  # a recurrent decoder's carry (see PolicyLoss)
+            flat |= {"hidden": traj.hidden[tt, bb], "prev": traj.prev[tt, bb]}
         steps = 1 if cfg.algo == "reinforce" else (1 if cfg.algo == "a2c" else cfg.ppo_steps)
         ep_per_mb = B if cfg.algo == "reinforce" else min(cfg.batch_size, B)
         loss_v = ent_v = gn_v = kl_v = 0.0
@@ -383,7 +425,8 @@ def train(cfg: TrainConfig) -> dict:
                 logp, ent, value = model(traj.xyz, flat["row"][sel], flat["inputs"][sel],
                                          flat["state"][sel], flat["mask"][sel],
                                          flat["action"][sel], n, m,
-                                         cfg.baseline == "critic")  # fmt: skip
+                                         cfg.baseline == "critic",
+                                         **_carry_rows(flat, sel))  # fmt: skip
                 a = flat["adv"][sel].to(logp.device)
                 if cfg.algo == "reinforce":
                     # Sum of log-probs per episode times its advantage, averaged over episodes.
@@ -500,7 +543,10 @@ def load_checkpoint(path: Path, cfg: TrainConfig, world: int) -> dict:
             f"--resume: {path} was written by {len(ck['data_rng'])} rank(s), this run has {world}"
         )
     theirs, ours = ck["config"], asdict(cfg)
-    diff = {k: (theirs.get(k), ours[k]) for k in ARCHITECTURE if theirs.get(k) != ours[k]}
+    # A key missing from an older checkpoint has its default (e.g. decoder: pointer).
+    default = asdict(Architecture())
+    diff = {k: (theirs.get(k, default[k]), ours[k]) for k in ARCHITECTURE
+            if theirs.get(k, default[k]) != ours[k]}  # fmt: skip
     if diff:
         raise HarvestError(f"--resume: {path}: its architecture differs (file, run): {diff}")
     return ck

@@ -24,6 +24,7 @@ import torch
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
 from marl_harvest.policies.model import Encoded, HarvestPolicy
+from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
 from marl_harvest.sim import features as feat
@@ -64,6 +65,9 @@ class Trajectory:
     reward: Tensor  # (T, B)
     valid: Tensor  # (T, B) bool
     makespan: Tensor  # (B,)
+    # The GRU decoder's carry before each decision (policies/thesis.py); None without one.
+    hidden: Tensor | None = None  # (T, B, H)
+    prev: Tensor | None = None  # (T, B) long
 
 
 def rollout(
@@ -89,6 +93,9 @@ def rollout(
     ar = torch.arange(B)
     with torch.no_grad():
         enc = policy.encode(xyz)
+        carry = policy.initial_carry(enc) if single else None  # None: no recurrence
+        if carry is not None and record:
+            rec |= {"hidden": [], "prev": []}
         for step in range(64 * sim.max_steps):
             live = ~sim.done
             if not bool(live.any()):
@@ -102,7 +109,7 @@ def rollout(
                 inputs = sim.observations()[ar, sim.actor].to(dt)
             mask = mask | ~live[:, None] & (torch.arange(mask.shape[1]) == mask.shape[1] - 1)
             logits = (
-                policy.single_logits(enc, inputs.to(dev), mask.to(dev))
+                policy.single_logits(enc, inputs.to(dev), mask.to(dev), carry=carry)
                 if single
                 else policy.actor_logits(enc, inputs.to(dev), mask.to(dev))
             ).cpu()
@@ -119,6 +126,11 @@ def rollout(
                 for k, v in (("inputs", inputs), ("state", state), ("mask", mask), ("action", a),
                              ("logp", logp), ("reward", r.to(dt)), ("valid", live)):  # fmt: skip
                     rec[k].append(v)
+                if carry is not None:
+                    rec["hidden"].append(carry.hidden.cpu())
+                    rec["prev"].append(carry.prev.cpu())
+            if carry is not None:
+                carry = policy.advance(enc, carry, a.to(dev), sim.m)
         else:
             raise RuntimeError("decoding did not finish")
     makespan = sim.makespan.clone()  # the simulator's precision, on the CPU
@@ -249,6 +261,29 @@ class GreedyOne:
             logits = self.policy.single_logits(enc, st, mk).numpy()[0]
         return int(logits.argmax())  # illegal actions are -inf already
 
+    def initial_carry(self, xyz: np.ndarray) -> Carry | None:
+        """A recurrent policy's carry at the start of an episode on targets ``xyz``; None for
+        the pointer decoder (use :meth:`act_single`)."""
+        if self.policy.thesis is None:
+            return None
+        enc = self.encode(xyz)
+        with torch.inference_mode():
+            return self.policy.initial_carry(enc)
+
+    def act_recurrent(
+        self, state: np.ndarray, mask: np.ndarray, xyz: np.ndarray, carry: Carry
+    ) -> tuple[int, Carry]:
+        """:meth:`act_single` for a recurrent (gru-decoder) policy: the action and the carry
+        after it, the operations of :func:`rollout` on a batch of one."""
+        enc = self.encode(xyz)
+        with torch.inference_mode():
+            st = torch.from_numpy(state)[None]
+            mk = torch.from_numpy(mask)[None]
+            logits = self.policy.single_logits(enc, st, mk, carry=carry)
+            a = logits.argmax(1)
+            n = len(xyz)
+            return int(a[0]), self.policy.advance(enc, carry, a, (len(mask) - 1) // n)
+
 
 def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
     """The greedy plan of one instance: :func:`rollout`'s decisions, decoded on a batch-of-one
@@ -257,13 +292,17 @@ def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
     sim = HarvestSim.from_instances([instance], backend="numpy")
     xyz = instance.targets.astype(np.float32)
     one = np.zeros(1, dtype=np.int64)
+    carry = actor.initial_carry(xyz) if actor.single else None  # None: no recurrence
     for _ in range(64 * sim.max_steps):
         if sim.done[0]:
             break
         if actor.single:
             mask = sim.pair_mask()[0]
             state = sim.state()[0].astype(np.float32)
-            one[0] = actor.act_single(state, mask, xyz)
+            if carry is None:
+                one[0] = actor.act_single(state, mask, xyz)
+            else:
+                one[0], carry = actor.act_recurrent(state, mask, xyz, carry)
             sim.step_pair(one)
         else:
             k = int(sim.actor[0])

@@ -18,13 +18,16 @@ execution).
   a learned key.
 * **Critic**: one network for all arms, reading the global ``state()``: V(s).
 * **Single policy** (the thesis's formulation): one shared decoder queried for every arm;
-  it points at (arm, target) pairs or WAIT, with its own critic.
+  it points at (arm, target) pairs or WAIT, with its own critic. With ``decoder="gru"`` the
+  thesis's own network instead (Nazari et al.'s GRU decoder and critic,
+  :mod:`marl_harvest.policies.thesis`), whose recurrent state decoding carries along.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
@@ -34,6 +37,9 @@ from marl_harvest.sim import features as feat
 from marl_harvest.sim import split_observation, split_state
 
 Tensor = torch.Tensor
+
+if TYPE_CHECKING:
+    from marl_harvest.policies.thesis import Carry
 
 
 @dataclass
@@ -51,6 +57,10 @@ class Architecture:
     embed_dim: int = knob(128, "width of the target and arm embeddings")
     hidden_dim: int = knob(128, "width of the feed-forward layers")
     n_layers: int = knob(3, "attention layers of the encoder")
+    decoder: str = knob(
+        "pointer",
+        "pointer (the project's) | gru (the thesis's: Nazari et al.'s GRU decoder; single only)",
+    )
 
 
 @dataclass
@@ -69,6 +79,12 @@ class PolicyConfig(Architecture):
             raise ValueError(f"encoder must be 'attention' or 'nazari', got {self.encoder!r}")
         if self.embed_dim % self.n_heads:
             raise ValueError("embed_dim must be a multiple of n_heads")
+        if self.decoder not in ("pointer", "gru"):
+            raise ValueError(f"decoder must be 'pointer' or 'gru', got {self.decoder!r}")
+        if self.decoder == "gru":
+            from marl_harvest.policies.thesis import check_config
+
+            check_config(self)
 
 
 class Encoder(nn.Module):
@@ -211,6 +227,13 @@ class HarvestPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = Encoder(cfg)
+        self.thesis = None  # the thesis's GRU decoder (policies/thesis.py) when decoder == gru
+        if cfg.decoder == "gru":
+            from marl_harvest.policies.thesis import ThesisCritic, ThesisDecoder
+
+            self.thesis, self.critic = ThesisDecoder(cfg), ThesisCritic(cfg)
+            self.decoders, self.wait_head = nn.ModuleList(), None
+            return
         shared = cfg.share_decoders or cfg.formulation == "single"
         n_dec = 1 if shared else cfg.n_arms
         self.decoders = nn.ModuleList(Decoder(cfg, with_arm_id=shared) for _ in range(n_dec))
@@ -220,6 +243,8 @@ class HarvestPolicy(nn.Module):
     def encode(self, xyz: Tensor) -> Encoded:
         """Static target embeddings and keys; compute once per episode (per instance)."""
         emb = self.encoder(xyz)
+        if self.thesis is not None:
+            return self.thesis.encode(emb, xyz)
         return Encoded(emb, [dec.key(emb) for dec in self.decoders])
 
     def actor_logits(
@@ -257,10 +282,22 @@ class HarvestPolicy(nn.Module):
         return out.masked_fill(~mask, -math.inf)
 
     def single_logits(
-        self, enc: Encoded, state: Tensor, mask: Tensor, row: Tensor | None = None
+        self,
+        enc: Encoded,
+        state: Tensor,
+        mask: Tensor,
+        row: Tensor | None = None,
+        carry: Carry | None = None,
     ) -> Tensor:
-        """Single policy: logits (B, m * n + 1) over (arm, target) pairs and WAIT."""
+        """Single policy: logits (B, m * n + 1) over (arm, target) pairs and WAIT.
+
+        ``carry``: the GRU decoder's recurrent state (see :meth:`initial_carry`); the pointer
+        decoder has none (None)."""
         enc = enc.rows(row)
+        if self.thesis is not None:
+            if carry is None:
+                raise ValueError("a gru-decoder policy needs its carry (initial_carry, advance)")
+            return self.thesis.logits(enc, self.encoder.embed, state, mask, carry)
         emb, keys = enc.emb, enc.keys[0]
         B, n, _ = emb.shape
         m = (mask.shape[-1] - 1) // n
@@ -278,6 +315,17 @@ class HarvestPolicy(nn.Module):
             qs.append(q)
         wait = dec.clip * torch.tanh(self.wait_head(torch.stack(qs, 1).mean(1)))
         return torch.cat(out + [wait], 1).masked_fill(~mask, -math.inf)
+
+    def initial_carry(self, enc: Encoded) -> Carry | None:
+        """The decoder's recurrent state before an episode's first decision (one per encoded
+        instance); None for the pointer decoder, which has no recurrence."""
+        return None if self.thesis is None else self.thesis.initial_carry(enc)
+
+    def advance(self, enc: Encoded, carry: Carry | None, action: Tensor, m: int) -> Carry | None:
+        """The carry after ``action`` (B,) of m arms was taken from ``carry`` (None stays None)."""
+        if carry is None or self.thesis is None:
+            return None
+        return self.thesis.advance(enc, carry, action, m)
 
     def value(self, state: Tensor, n: int, m: int) -> Tensor:
         return self.critic(state, n, m)

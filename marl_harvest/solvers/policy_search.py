@@ -176,6 +176,11 @@ class PolicySearchSolver:
     ) -> None:
         self.path = path
         self.policy = load_policy(path)
+        if self.policy.cfg.decoder != "pointer":  # SGBS branches mid-episode: no carry there
+            raise HarvestError(
+                f"policy {path}: +search needs a pointer-decoder policy; this one has the "
+                f"{self.policy.cfg.decoder} decoder (recurrent): use policy:{path} (greedy or +sN)"
+            )
         self.time_limit = 1.0 if time_limit is None else time_limit
         self.budget_evals = budget_evals
         self.cfg = config or SearchConfig()
