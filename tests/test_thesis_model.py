@@ -175,3 +175,58 @@ def test_a_short_a2c_run_with_the_thesis_settings_improves_on_its_start(tmp_path
     print(f"greedy validation makespan: start {before:.4f}, after 40 updates "
           f"{summary['best_val_makespan']:.4f}")  # fmt: skip
     assert summary["best_val_makespan"] < before - 0.05
+
+
+@pytest.fixture(scope="module")
+def thesis_policies(tmp_path_factory):
+    """A folder with tiny gru policies under the thesis rows' names (a few A2C updates)."""
+    folder = tmp_path_factory.mktemp("policies")
+    for name, m, n in (("cube10_1arm_thesis", 1, 10), ("cube10_2arm_thesis", 2, 10),
+                       ("cube20_2arm_thesis", 2, 20)):  # fmt: skip
+        scen = Scenario(arms=m, targets=n)
+        write_instances(folder / f"{name}.json.pool", scen.generate(16, seed=1))
+        cfg = TrainConfig(instances=str(folder / f"{name}.json.pool"), updates=2, sample_size=16,
+                          pomo=1, augment=False, batch_size=16, algo="a2c", baseline="critic",
+                          norm_adv=False, val_every=1, val_size=4, embed_dim=16, hidden_dim=16,
+                          threads=1, out=str(folder / f"run_{name}"), **GRU)  # fmt: skip
+        train(cfg)
+        (folder / f"{name}.pt").write_bytes((folder / f"run_{name}" / "best.pt").read_bytes())
+    return folder
+
+
+def _experiment(name: str, out, policies, *extra: str) -> tuple[dict, str]:
+    import json
+
+    argv = ["experiment", name, "--quick", "--out-dir", str(out), "--policies-dir", str(policies)]
+    assert main([*argv, *extra]) == 0
+    return json.loads((out / f"{name}.json").read_text()), (out / f"{name}.md").read_text()
+
+
+def test_generalisation_has_thesis_rows_where_the_files_are(thesis_policies, tmp_path):
+    data, md = _experiment("generalisation", tmp_path, thesis_policies, "--count", "1")
+    for k in ("cube10_2arm_thesis", "cube20_2arm_thesis"):
+        assert set(data["results"][k]) == {"5", "10"} and f"| {k}" in md
+        assert all(r["invalid"] == 0 for r in data["results"][k].values())
+    assert any("GRU decoder" in note for note in data["notes"])
+    empty = tmp_path / "none"
+    empty.mkdir()
+    data, md = _experiment("generalisation", tmp_path / "b", empty, "--count", "1")
+    assert not any("thesis" in k for k in data["results"]) and "GRU decoder" not in md
+
+
+def test_inference_time_times_the_thesis_network(thesis_policies, tmp_path):
+    data, md = _experiment("inference_time", tmp_path, thesis_policies, "--count", "2")
+    assert data["thesis_policy"]["decoder"] == "gru"
+    per = data["results"]["thesis network greedy, one at a time"]
+    assert set(per) == {"5", "20"} and all(r["mean_s"] > 0 for r in per.values())
+    assert "thesis network greedy, batched" in md
+    assert not any(k.startswith("policy ") for k in data["results"])  # no multi policy here
+
+
+def test_arm_improvement_has_a_thesis_row_with_both_files(thesis_policies, tmp_path):
+    data, md = _experiment("arm_improvement", tmp_path, thesis_policies, "--count", "2")
+    assert data["invalid_plans"]["thesis"] == 0
+    imp = np.array(data["results"]["thesis"]["improvement"], dtype=float)
+    assert imp.shape == (2, 2) and np.all(np.isfinite(imp))
+    assert data["point_v1_g1"]["thesis"]["thesis_table5"] == [14.16, 8.03]
+    assert "| **thesis** |" in md

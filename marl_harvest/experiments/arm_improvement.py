@@ -35,6 +35,11 @@ GRASP_TIMES = [0.5 * k for k in range(10)]
 
 #: Thesis Table 5 (10 targets, v = 1 m/s, g = 1 s): mean makespans, 1 arm and 2 arms.
 THESIS_TABLE5 = {"policy": (14.16, 8.03), "nearest_neighbour": (14.25, 8.10)}
+THESIS_TABLE5["thesis"] = THESIS_TABLE5["policy"]  # our reproduction of that same policy
+
+#: The thesis's own network with its training (issue 19), 1 arm and 2 arms: a "thesis" row
+#: where both files are in the policies folder.
+THESIS_POLICIES = ("cube10_1arm_thesis", "cube10_2arm_thesis")
 
 
 @dataclass
@@ -92,6 +97,12 @@ def compute(opts: Options) -> ArmImprovement:
     methods: dict[str, tuple[str, str]] = {"nearest_neighbour": ("nearest_neighbour",) * 2}
     if p1 is not None and p2 is not None:
         methods = {"policy": (_policy_method(p1), _policy_method(p2)), **methods}
+    if not opts.policies:  # the thesis's own network, where both of its files are
+        th = resolve_policies(opts, THESIS_POLICIES, [])
+        if len(th) == 2:
+            methods = {"thesis": (_policy_method(th[0]), _policy_method(th[1])), **methods}
+        elif th:
+            skipped.append(f"the thesis row needs both {' and '.join(THESIS_POLICIES)}: skipped")
     base = {
         m: Scenario(name=f"cube10_{m}arm", arms=m, targets=10).generate(count, opts.seed)
         for m in (1, 2)
@@ -162,6 +173,13 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
         - Difference panel: policy improvement minus nearest-neighbour improvement (percentage
           points). Second figure (thesis Fig 15-16): 2-arm makespans and policy / NN - 1.
     """)
+    if "thesis" in res:
+        notes += _bullets("""
+        - thesis: the thesis's own network (Nazari et al.'s pointer network with a GRU decoder,
+          marl_harvest/policies/thesis.py), trained with its A2C settings for 1 and for 2 arms
+          (policies/cube10_1arm_thesis.pt, cube10_2arm_thesis.pt): our reproduction of the
+          thesis's policy, its Table 5 figures in brackets.
+        """)
     if gs[0] == 0.0:
         notes.append("g = 0 is the thesis's theoretical edge case (travel only).")
     obj = {
@@ -231,7 +249,7 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
 def figures(data: ArmImprovement, path_prefix: Path) -> list[Path]:
     """Fig 14 (improvement heat maps and their difference) and Fig 15-16 (2-arm makespans)."""
     res, vs, gs, at = data.results, data.velocities, data.grasp_times, data.at
-    keys = [k for k in ("policy", "nearest_neighbour") if k in res]
+    keys = [k for k in ("policy", "thesis", "nearest_neighbour") if k in res]
     improvement = _heatmaps(
         vs,
         gs,

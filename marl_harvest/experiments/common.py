@@ -94,6 +94,7 @@ class PolicyRef:
     max_arms: int
     trained_targets: int | None  # from the model card's scenario, when there is one
     trained_scenario: str | None
+    decoder: str = "pointer"  # gru: the thesis's own network (policies/thesis.py)
 
     def serves(self, m: int) -> bool:
         """Whether the network can act with ``m`` arms (per-arm decoders need exactly theirs)."""
@@ -116,7 +117,15 @@ def _policy_ref(path: Path) -> PolicyRef:
             targets = load_scenario(sc_path).targets
     shared = cfg.share_decoders or cfg.formulation == "single"
     return PolicyRef(
-        path.stem, _show(path), cfg.formulation, cfg.n_arms, shared, cfg.max_arms, targets, scenario
+        path.stem,
+        _show(path),
+        cfg.formulation,
+        cfg.n_arms,
+        shared,
+        cfg.max_arms,
+        targets,
+        scenario,
+        cfg.decoder,
     )
 
 

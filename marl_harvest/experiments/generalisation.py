@@ -34,6 +34,9 @@ GEN_POLICIES = [
     "cube20_2arm_multi",
     "cube10_2arm_single",
     "cube20_2arm_single",
+    # The thesis's own network with its A2C training (issue 19); rows only where the files are.
+    "cube10_2arm_thesis",
+    "cube20_2arm_thesis",
 ]
 BASELINES = ["nearest_neighbour", "ortools", "ortools_relaxed"]
 PANELS = [
@@ -114,6 +117,13 @@ def report(data: Generalisation, opts: Options) -> tuple[str, dict[str, Any]]:
         - Policies decode greedily. The networks are size-agnostic (set encoder, pointer
           decoder), so any n runs unchanged.
     """)
+    if any(r.decoder == "gru" for r in data.policies):
+        notes += _bullets("""
+        - *_thesis: the thesis's own network (Nazari et al.'s pointer network with its GRU
+          decoder, marl_harvest/policies/thesis.py) trained with the thesis's A2C + GAE
+          settings (benchmarks/train_thesis.sh): the thesis's Fig 19 model, reproduced on this
+          project's instances, homes and collision rule.
+        """)
     ns, rows = data.ns, data.rows
     obj = {
         "ns": ns,

@@ -43,6 +43,7 @@ class InferenceTime:
     labels: dict[str, int]  # method label -> instances timed per n
     rows: dict[str, dict[int, dict[str, float]]]
     skipped: list[str]
+    thesis: PolicyRef | None = None  # the thesis's own network (a gru-decoder policy)
 
     @property
     def ok(self) -> bool:
@@ -60,27 +61,38 @@ def compute(opts: Options) -> InferenceTime:
     batch = 5 * count
     ns = [5, 20] if opts.quick else TIME_NS
     skipped: list[str] = []
-    refs = resolve_policies(opts, ["cube20_2arm_multi"], skipped)
+    refs = resolve_policies(opts, ["cube20_2arm_multi", "cube20_2arm_thesis"], skipped)
+    # The thesis's own network (a gru-decoder policy, issue 19), timed beside ours where its
+    # file is (by default; or a second --policy).
+    if opts.policies:
+        thesis = next((r for r in refs[1:] if r.decoder == "gru"), None)
+    else:
+        thesis = next((r for r in refs if r.label == "cube20_2arm_thesis"), None)
+    refs = [r for r in refs if r is not thesis]
     ref = refs[0] if refs else None
-    if ref is not None and not ref.serves(2):
-        raise HarvestError(f"{ref.path}: cannot act with 2 arms (trained for {ref.n_arms})")
+    for r in (ref, thesis):
+        if r is not None and not r.serves(2):
+            raise HarvestError(f"{r.path}: cannot act with 2 arms (trained for {r.n_arms})")
     samples = "+s64+aug" if not opts.quick else "+s4+aug"
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     limit = opts.limit()
     rows: dict[str, dict[int, dict[str, float]]] = {}
-    labels = {
-        "policy greedy, one at a time": count,
-        f"policy greedy, batched ({batch} at once)": batch,
-        f"policy {samples.lstrip('+')}, one at a time": few,
-        f"ortools ({limit:g} s guided local search)": few,
-        "ortools first solution": few,
-    }
+    one, batched_key = "policy greedy, one at a time", f"policy greedy, batched ({batch} at once)"
+    sampled_key = f"policy {samples.lstrip('+')}, one at a time"
+    th_one = "thesis network greedy, one at a time"
+    th_batched = f"thesis network greedy, batched ({batch} at once)"
+    gls_key, first_key = f"ortools ({limit:g} s guided local search)", "ortools first solution"
+    labels = {one: count, batched_key: batch, sampled_key: few, th_one: count, th_batched: batch,
+              gls_key: few, first_key: few}  # fmt: skip
     if ref is None:
-        labels = {k: v for k, v in labels.items() if not k.startswith("policy")}
+        labels = {k: v for k, v in labels.items() if k not in (one, batched_key, sampled_key)}
+    if thesis is None:
+        labels = {k: v for k, v in labels.items() if k not in (th_one, th_batched)}
     try:
         greedy = get_solver(_policy_method(ref)) if ref else None
         sampled = get_solver(_policy_method(ref, samples)) if ref else None
+        th_greedy = get_solver(_policy_method(thesis)) if thesis else None
         gls = OrtoolsSolver(time_limit=limit)
         first = OrtoolsSolver(time_limit=None, solution_limit=1)
         with _bar(len(ns) * len(labels), "inference_time") as bar:
@@ -90,13 +102,15 @@ def compute(opts: Options) -> InferenceTime:
                 )
                 clear_route_cache()
                 solvers: dict[str, tuple[Solver, Sequence[Instance], bool]] = {}
-                keys = list(labels)
                 if ref is not None:
-                    solvers[keys[0]] = (greedy, insts[:count], False)
-                    solvers[keys[1]] = (greedy, insts[:batch], True)
-                    solvers[keys[2]] = (sampled, insts[:few], False)
-                solvers[keys[-2]] = (gls, insts[:few], False)
-                solvers[keys[-1]] = (first, insts[:few], False)
+                    solvers[one] = (greedy, insts[:count], False)
+                    solvers[batched_key] = (greedy, insts[:batch], True)
+                    solvers[sampled_key] = (sampled, insts[:few], False)
+                if thesis is not None:
+                    solvers[th_one] = (th_greedy, insts[:count], False)
+                    solvers[th_batched] = (th_greedy, insts[:batch], True)
+                solvers[gls_key] = (gls, insts[:few], False)
+                solvers[first_key] = (first, insts[:few], False)
                 for k, (solver, group, batched) in solvers.items():
                     solver.solve(insts[:1], seed=opts.seed)  # warm-up (imports, caches)
                     clear_route_cache()
@@ -115,7 +129,7 @@ def compute(opts: Options) -> InferenceTime:
     finally:
         torch.set_num_threads(threads)
         clear_route_cache()
-    return InferenceTime(ns, ref, samples, limit, labels, rows, skipped)
+    return InferenceTime(ns, ref, samples, limit, labels, rows, skipped, thesis)
 
 
 def report(data: InferenceTime, opts: Options) -> tuple[str, dict[str, Any]]:
@@ -136,9 +150,16 @@ def report(data: InferenceTime, opts: Options) -> tuple[str, dict[str, Any]]:
           n = 50 on a 2014 MacBook Pro CPU.
         - Instance counts per n: {counts}.
     """)
+    if data.thesis is not None:
+        notes += _bullets(f"""
+        - thesis network: {data.thesis.path}, the thesis's own network (Nazari et al.'s
+          pointer network with a GRU decoder, marl_harvest/policies/thesis.py) trained with
+          its A2C settings; the thesis's Fig 20 timed this model (149 ms at n = 50 there).
+        """)
     obj = {
         "ns": ns,
         "policy": data.policy.info() if data.policy else None,
+        "thesis_policy": data.thesis.info() if data.thesis else None,
         "sampled_decoding": data.samples.lstrip("+"),
         "instances": {"scenario": "cube, 2 arms", "seed": opts.seed, "per_method": data.labels},
         "time_limit": limit,

@@ -27,19 +27,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from marl_harvest.fields import knob
+from marl_harvest.policies import thesis
+from marl_harvest.policies.thesis import Carry
 from marl_harvest.sim import features as feat
 from marl_harvest.sim import split_observation, split_state
 
 Tensor = torch.Tensor
-
-if TYPE_CHECKING:
-    from marl_harvest.policies.thesis import Carry
 
 
 @dataclass
@@ -82,9 +80,7 @@ class PolicyConfig(Architecture):
         if self.decoder not in ("pointer", "gru"):
             raise ValueError(f"decoder must be 'pointer' or 'gru', got {self.decoder!r}")
         if self.decoder == "gru":
-            from marl_harvest.policies.thesis import check_config
-
-            check_config(self)
+            thesis.check_config(self)
 
 
 class Encoder(nn.Module):
@@ -229,9 +225,7 @@ class HarvestPolicy(nn.Module):
         self.encoder = Encoder(cfg)
         self.thesis = None  # the thesis's GRU decoder (policies/thesis.py) when decoder == gru
         if cfg.decoder == "gru":
-            from marl_harvest.policies.thesis import ThesisCritic, ThesisDecoder
-
-            self.thesis, self.critic = ThesisDecoder(cfg), ThesisCritic(cfg)
+            self.thesis, self.critic = thesis.ThesisDecoder(cfg), thesis.ThesisCritic(cfg)
             self.decoders, self.wait_head = nn.ModuleList(), None
             return
         shared = cfg.share_decoders or cfg.formulation == "single"
@@ -244,7 +238,7 @@ class HarvestPolicy(nn.Module):
         """Static target embeddings and keys; compute once per episode (per instance)."""
         emb = self.encoder(xyz)
         if self.thesis is not None:
-            return self.thesis.encode(emb, xyz)
+            return Encoded(emb, self.thesis.encode(emb, xyz))
         return Encoded(emb, [dec.key(emb) for dec in self.decoders])
 
     def actor_logits(

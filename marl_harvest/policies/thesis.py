@@ -48,12 +48,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
-from marl_harvest.policies.model import Encoded, PolicyConfig
 from marl_harvest.sim import features as feat
 from marl_harvest.sim import split_state
 
@@ -63,8 +63,8 @@ Tensor = torch.Tensor
 THESIS_WEIGHTS = 165_888
 
 
-def check_config(cfg: PolicyConfig) -> None:
-    """ValueError (one line) for a config the GRU decoder cannot have."""
+def check_config(cfg: Any) -> None:
+    """ValueError (one line) for a ``PolicyConfig`` the GRU decoder cannot have."""
     if cfg.formulation != "single":
         raise ValueError("decoder 'gru' is the thesis's single policy: needs formulation 'single'")
     if cfg.encoder != "nazari":
@@ -91,9 +91,12 @@ def _uniform(d: int) -> nn.Parameter:
 
 
 class ThesisDecoder(nn.Module):
-    """GRU decoder, Nazari's attention and the pair pointer (see the module docstring)."""
+    """GRU decoder, Nazari's attention and the pair pointer (see the module docstring).
 
-    def __init__(self, cfg: PolicyConfig) -> None:
+    It works on the ``Encoded`` of ``HarvestPolicy.encode``: the target embeddings ``emb``
+    (B, n, d) and the static ``keys`` that :meth:`encode` makes."""
+
+    def __init__(self, cfg: Any) -> None:
         super().__init__()
         d = cfg.embed_dim
         self.d = d
@@ -104,19 +107,19 @@ class ThesisDecoder(nn.Module):
         self.ptr_v, self.ptr_w = _uniform(d), nn.Linear(3 * d, d, bias=False)  # [e_i ; c_t ; g_k]
         self.wait = _uniform(d)  # WAIT's embedding, in place of a target's e_i
 
-    def encode(self, emb: Tensor, xyz: Tensor) -> Encoded:
+    def encode(self, emb: Tensor, xyz: Tensor) -> list[Tensor]:
         """The static parts, once per instance: W_a e_i, W_p e_i and the decoder inputs."""
         d = self.d
         att_keys = F.linear(emb, self.att_w.weight[:, :d])
         ptr_keys = F.linear(emb, self.ptr_w.weight[:, :d])
-        return Encoded(emb, [att_keys, ptr_keys, self.dec_embed(xyz)])
+        return [att_keys, ptr_keys, self.dec_embed(xyz)]
 
-    def initial_carry(self, enc: Encoded) -> Carry:
+    def initial_carry(self, enc: Any) -> Carry:
         B = enc.emb.shape[0]
         prev = torch.full((B,), -1, dtype=torch.long, device=enc.emb.device)
         return Carry(enc.emb.mean(1), prev)
 
-    def _step(self, enc: Encoded, carry: Carry) -> Tensor:
+    def _step(self, enc: Any, carry: Carry) -> Tensor:
         """h_t: one GRU step from the carry (the input: the previous target, or the start)."""
         dec_in = enc.keys[2]
         B = dec_in.shape[0]
@@ -126,7 +129,7 @@ class ThesisDecoder(nn.Module):
         return self.gru(x, carry.hidden)
 
     def logits(
-        self, enc: Encoded, embed: nn.Module, state: Tensor, mask: Tensor, carry: Carry
+        self, enc: Any, embed: nn.Module, state: Tensor, mask: Tensor, carry: Carry
     ) -> Tensor:
         """Logits (B, m * n + 1) over (arm, target) pairs and WAIT; illegal ones -inf."""
         emb, att_keys, ptr_keys, _ = enc.emb, *enc.keys
@@ -148,7 +151,7 @@ class ThesisDecoder(nn.Module):
         out = torch.cat([u.reshape(B, m * n), uw[:, None]], 1)
         return out.masked_fill(~mask, -math.inf)
 
-    def advance(self, enc: Encoded, carry: Carry, action: Tensor, m: int) -> Carry:
+    def advance(self, enc: Any, carry: Carry, action: Tensor, m: int) -> Carry:
         """The carry after ``action``: h_t (recomputed, the same operation on the same
         inputs) and the chosen target (-1 after WAIT: the start vector is the next input)."""
         n = enc.emb.shape[1]
@@ -161,7 +164,7 @@ class ThesisDecoder(nn.Module):
 class ThesisCritic(nn.Module):
     """Nazari et al.'s critic: attention-weighted sum of embeddings, two dense layers: V(s)."""
 
-    def __init__(self, cfg: PolicyConfig) -> None:
+    def __init__(self, cfg: Any) -> None:
         super().__init__()
         d, h = cfg.embed_dim, cfg.hidden_dim
         self.embed = nn.Linear(feat.width(feat.TARGET_XYZ), d)
