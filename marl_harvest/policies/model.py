@@ -25,7 +25,9 @@ execution).
   normalisation), whose running statistics are saved with the weights. ``pooled`` is the
   earlier critic (pooled MLP features), kept so older policy files load.
 * **Single policy** (the thesis's formulation): one shared decoder queried for every arm;
-  it points at (arm, target) pairs or WAIT, with its own critic.
+  it points at (arm, target) pairs or WAIT, with its own critic. With ``decoder="gru"`` the
+  thesis's own network instead (Nazari et al.'s GRU decoder and critic,
+  :mod:`marl_harvest.policies.thesis`), whose recurrent state decoding carries along.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ import torch
 from torch import nn
 
 from marl_harvest.fields import knob
+from marl_harvest.policies import thesis
+from marl_harvest.policies.thesis import Carry
 from marl_harvest.sim import features as feat
 from marl_harvest.sim import split_observation, split_state
 
@@ -63,6 +67,10 @@ class Architecture:
         "pointer (attention glimpses over its own encoder's target embeddings) | "
         "pointer_shared (over the actors' encoder) | pooled (the earlier MLP critic)",
     )
+    decoder: str = knob(
+        "pointer",
+        "pointer (the project's) | gru (the thesis's: Nazari et al.'s GRU decoder; single only)",
+    )
 
 
 @dataclass
@@ -83,6 +91,10 @@ class PolicyConfig(Architecture):
             raise ValueError("embed_dim must be a multiple of n_heads")
         if self.critic not in CRITICS:
             raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
+        if self.decoder not in ("pointer", "gru"):
+            raise ValueError(f"decoder must be 'pointer' or 'gru', got {self.decoder!r}")
+        if self.decoder == "gru":
+            thesis.check_config(self)
 
 
 #: The critic architectures (``Architecture.critic``).
@@ -339,6 +351,11 @@ class HarvestPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = Encoder(cfg)
+        self.thesis = None  # the thesis's GRU decoder (policies/thesis.py) when decoder == gru
+        if cfg.decoder == "gru":
+            self.thesis, self.critic = thesis.ThesisDecoder(cfg), thesis.ThesisCritic(cfg)
+            self.decoders, self.wait_head = nn.ModuleList(), None
+            return
         shared = cfg.share_decoders or cfg.formulation == "single"
         n_dec = 1 if shared else cfg.n_arms
         self.decoders = nn.ModuleList(Decoder(cfg, with_arm_id=shared) for _ in range(n_dec))
@@ -351,6 +368,8 @@ class HarvestPolicy(nn.Module):
     def encode(self, xyz: Tensor) -> Encoded:
         """Static target embeddings and keys; compute once per episode (per instance)."""
         emb = self.encoder(xyz)
+        if self.thesis is not None:
+            return Encoded(emb, self.thesis.encode(emb, xyz))
         return Encoded(emb, [dec.key(emb) for dec in self.decoders])
 
     def actor_logits(
@@ -388,10 +407,22 @@ class HarvestPolicy(nn.Module):
         return out.masked_fill(~mask, -math.inf)
 
     def single_logits(
-        self, enc: Encoded, state: Tensor, mask: Tensor, row: Tensor | None = None
+        self,
+        enc: Encoded,
+        state: Tensor,
+        mask: Tensor,
+        row: Tensor | None = None,
+        carry: Carry | None = None,
     ) -> Tensor:
-        """Single policy: logits (B, m * n + 1) over (arm, target) pairs and WAIT."""
+        """Single policy: logits (B, m * n + 1) over (arm, target) pairs and WAIT.
+
+        ``carry``: the GRU decoder's recurrent state (see :meth:`initial_carry`); the pointer
+        decoder has none (None)."""
         enc = enc.rows(row)
+        if self.thesis is not None:
+            if carry is None:
+                raise ValueError("a gru-decoder policy needs its carry (initial_carry, advance)")
+            return self.thesis.logits(enc, self.encoder.embed, state, mask, carry)
         emb, keys = enc.emb, enc.keys[0]
         B, n, _ = emb.shape
         m = (mask.shape[-1] - 1) // n
@@ -412,14 +443,15 @@ class HarvestPolicy(nn.Module):
 
     @property
     def value_norm(self) -> ValueNorm | None:
-        """The critic's target normaliser (None for the pooled critic, which predicts raw)."""
+        """The critic's target normaliser (None for the pooled and the thesis's critics, which
+        predict in makespan units)."""
         return getattr(self.critic, "norm", None)
 
     def critic_embeddings(self, xyz: Tensor, enc: Encoded | None = None) -> Tensor | None:
         """The static target embeddings (B, n, d) the critic attends over, once per instance;
         ``enc``: the actors' encoding, reused when the critic shares their encoder."""
-        if isinstance(self.critic, Critic):
-            return None
+        if not isinstance(self.critic, PointerCritic):
+            return None  # the pooled and the thesis's critics read the state alone
         if self.critic.encoder is not None:
             return self.critic.encoder(xyz)
         return (enc if enc is not None else self.encode(xyz)).emb
@@ -430,7 +462,7 @@ class HarvestPolicy(nn.Module):
         """The critic's raw output (B,): normalised units for a pointer critic. ``emb``: from
         :meth:`critic_embeddings` (computed from the state's coordinates when None);
         ``row[i]``: which instance of ``emb`` state i belongs to (None: the same index)."""
-        if isinstance(self.critic, Critic):
+        if not isinstance(self.critic, PointerCritic):
             return self.critic(state, n, m)
         if emb is None:
             xyz = split_state(state, n, m)["targets"][..., feat.TARGET_XYZ]
@@ -444,6 +476,17 @@ class HarvestPolicy(nn.Module):
         out = self.critic_output(state, n, m, emb, row)
         norm = self.value_norm
         return out if norm is None else norm.denormalize(out)
+
+    def initial_carry(self, enc: Encoded) -> Carry | None:
+        """The decoder's recurrent state before an episode's first decision (one per encoded
+        instance); None for the pointer decoder, which has no recurrence."""
+        return None if self.thesis is None else self.thesis.initial_carry(enc)
+
+    def advance(self, enc: Encoded, carry: Carry | None, action: Tensor, m: int) -> Carry | None:
+        """The carry after ``action`` (B,) of m arms was taken from ``carry`` (None stays None)."""
+        if carry is None or self.thesis is None:
+            return None
+        return self.thesis.advance(enc, carry, action, m)
 
     @staticmethod
     def _arms_in(obs_dim: int, n: int) -> int:
