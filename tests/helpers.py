@@ -5,9 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import strategies as st
 
-from marl_harvest.problem import Instance, default_homes
+from marl_harvest.problem import Instance, Plan, default_homes
 
 #: Reference instances with their proven optima (a clean clone runs the tests with them).
 VECTORS = Path(__file__).resolve().parent / "vectors"
@@ -47,3 +48,12 @@ def random_legal(mask: np.ndarray, rng: np.random.Generator) -> int:
     legal = np.flatnonzero(mask)
     assert legal.size > 0, "the agent to act must always have a legal action"
     return int(legal[rng.integers(legal.size)])
+
+
+def assert_same_plan(a: Plan, b: Plan) -> None:
+    """Same picks in the same order; times equal up to rounding (torch may fuse multiply-adds)."""
+    assert [[p.target for p in r] for r in a.routes] == [[p.target for p in r] for r in b.routes]
+    starts = [[p.start for p in r] for r in a.routes], [[p.start for p in r] for r in b.routes]
+    for x, y in zip(*starts, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+    assert a.makespan == pytest.approx(b.makespan, rel=1e-12, abs=1e-12)

@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import assert_same_plan
 
 from marl_harvest import harvest_v0
 from marl_harvest.envs.single_policy import HarvestSingleEnv
@@ -72,7 +73,8 @@ def test_same_plans_as_aec_env_and_simulator() -> None:
             assert agent == f"arm_{int(actor[b])}"
             np.testing.assert_allclose(aec.observe(agent)["observation"], obs[b, int(actor[b])])
             aec.step(int(chosen[b]))
-        assert aec.unwrapped._episode.plan() == plans[b]
+        # The AEC env runs the numpy simulator: equal up to rounding (a last-bit difference).
+        assert_same_plan(aec.unwrapped._episode.plan(), plans[b])
         assert validate(inst, plans[b]) == []
 
 

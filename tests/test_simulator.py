@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import VECTOR_SETS, VECTORS, instances, random_legal
+from helpers import VECTOR_SETS, VECTORS, assert_same_plan, instances, random_legal
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -172,15 +172,6 @@ def batches(draw, size: int = 3):
         targets = np.resize(o.targets, first.targets.shape)
         out.append(Instance(first.homes, targets, o.velocity, o.grasp_time, margin))
     return out
-
-
-def assert_same_plan(a: Plan, b: Plan) -> None:
-    """Same picks in the same order; times equal up to rounding (torch may fuse multiply-adds)."""
-    assert [[p.target for p in r] for r in a.routes] == [[p.target for p in r] for r in b.routes]
-    starts = [[p.start for p in r] for r in a.routes], [[p.start for p in r] for r in b.routes]
-    for x, y in zip(*starts, strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
-    assert a.makespan == pytest.approx(b.makespan, rel=1e-12, abs=1e-12)
 
 
 def drive(sim: HarvestSim, rng: np.random.Generator) -> tuple[list[np.ndarray], np.ndarray]:
