@@ -121,17 +121,7 @@ class BatchedEpisodes:
         if len(idx) == self.B:
             self.sim = fresh
             return fresh
-        sim = self.sim
-        at = sim.ops.asarray(idx, sim.ops.long)
-        for k in HarvestSim._STATIC + HarvestSim._DYNAMIC:
-            if not k.startswith("log_"):
-                getattr(sim, k)[at] = getattr(fresh, k)
-        sim.log_arm[at] = -1
-        sim.log_action[at] = -1
-        sim.log_time[at] = 0
-        sim._masks = sim._zones = sim._obs_for = None
-        if sim._obs_buf is not None:  # the observation buffer's rows, static columns included
-            sim._obs_buf[at] = fresh._features()
+        self.sim.replace_rows(idx, fresh)
         return fresh
 
     def compact_log(self) -> None:

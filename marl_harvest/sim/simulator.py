@@ -211,6 +211,21 @@ class HarvestSim:
         new._masks = new._zones = new._obs_buf = None
         return new
 
+    def replace_rows(self, rows: Any, fresh: HarvestSim) -> None:
+        """Start ``fresh``'s episodes (one row each) in the rows ``rows`` (indices) of this
+        simulator, whose other rows go on: auto-reset for vector environments. The restarted
+        rows' decision logs are emptied; the log's length (``t``) is shared, so it stays."""
+        at = self.ops.asarray(rows, self.ops.long)
+        for k in self._STATIC + self._DYNAMIC:
+            if not k.startswith("log_"):
+                getattr(self, k)[at] = getattr(fresh, k)
+        self.log_arm[at] = -1
+        self.log_action[at] = -1
+        self.log_time[at] = 0
+        self._masks = self._zones = self._obs_for = None
+        if self._obs_buf is not None:  # the observation buffer's rows, static columns included
+            self._obs_buf[at] = fresh._features()
+
     # ------------------------------------------------------------------ rules
 
     @property
