@@ -198,6 +198,11 @@ def test_publish_writes_policy_and_model_card(tmp_path):
     assert "nearest neighbour" in (tmp_path / "pol" / "tiny.md").read_text()
     torch.load(tmp_path / "pol" / "tiny.pt", weights_only=True)
     assert main(["publish", str(tmp_path), "--name", "x"]) == 2
+    assert main(["publish", str(run), "--name", "noted", "--out-dir", str(tmp_path / "pol"),
+                 "--count", "2", "--note", "resumed once"]) == 0  # fmt: skip
+    assert "- **Note**: resumed once\n" in (tmp_path / "pol" / "noted.md").read_text()
+    assert json.loads((tmp_path / "pol" / "noted.json").read_text())["note"] == "resumed once"
+    assert main(["publish", str(run), "--name", "y", "--note", "two\nlines"]) == 2
 
 
 def test_init_fine_tunes_from_a_policy_file_and_refuses_another_architecture(tmp_path):

@@ -40,8 +40,13 @@ def training_command(config: dict) -> str:
     return " ".join(parts)
 
 
-def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count: int = 100) -> Path:
-    """Copy ``run/best.pt`` to ``out_dir/name.pt`` and write ``name.json`` and ``name.md``."""
+def publish(
+    run: str | Path, name: str, out_dir: str | Path = "policies", count: int = 100, note: str = ""
+) -> Path:
+    """Copy ``run/best.pt`` to ``out_dir/name.pt`` and write ``name.json`` and ``name.md``;
+    ``note``: one line of the card for what the run's config does not say."""
+    if "\n" in note or len(note) > 2000:
+        raise HarvestError("--note: one line of at most 2000 characters")
     from marl_harvest.solvers import get_solver
 
     run, out_dir = Path(run), Path(out_dir)
@@ -82,6 +87,7 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
         },  # fmt: skip
         "test_set": {"instances": count, "seed": 0, **results},
         "git_commit": summary["git_commit"],
+        "note": note,
         "published": time.strftime("%Y-%m-%d"),
         "machine": "this project's 2-core CPU machine, "
         + (
@@ -90,6 +96,7 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
     }
     atomic_text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
     pol, nn = results["policy_greedy"], results["nearest_neighbour"]
+    note_line = f"- **Note**: {note}\n" if note else ""
     md = f"""# {name}
 
 - **Formulation**: {card["formulation"]}; scenario `{card["scenario"]}`
@@ -101,8 +108,8 @@ def publish(run: str | Path, name: str, out_dir: str | Path = "policies", count:
 - **Test set** ({count} instances, seed 0): greedy {pol["mean"]:.4f} ± {pol["std"]:.4f}
   (all valid: {pol["all_valid"]}); nearest neighbour {nn["mean"]:.4f} ± {nn["std"]:.4f}
 - **Git commit** of the training code: `{card["git_commit"]}`
-- Load with `marl_harvest.policies.load_policy("{dest}")` (plain `torch.load(weights_only=True)`
-  works too); plan with `marl-harvest solve --method policy:{dest}`.
+{note_line}- Load with `marl_harvest.policies.load_policy("{dest}")` (plain
+  `torch.load(weights_only=True)` works too); plan with `marl-harvest solve --method policy:{dest}`.
 """
     atomic_text(dest.with_suffix(".md"), md)
     return dest

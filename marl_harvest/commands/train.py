@@ -40,7 +40,7 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
 def cmd_publish(args: argparse.Namespace) -> int:
     from marl_harvest.commands.publish import publish
 
-    dest = publish(args.run, args.name, args.out_dir, args.count)
+    dest = publish(args.run, args.name, args.out_dir, args.count, args.note or "")
     print(f"wrote {dest} and its model card {dest.with_suffix('.md')}")
     return 0
 
@@ -62,4 +62,6 @@ def add_commands(sub: Any) -> None:
     pb.add_argument("--name", required=True, help="file name in policies/ (without .pt)")
     pb.add_argument("--out-dir", default="policies")
     pb.add_argument("--count", type=positive_int, default=100, help="test instances (seed 0)")
+    pb.add_argument("--note", help="a line for the card: what the config does not say (e.g. a "
+                    "resumed interruption, where the run started from)")  # fmt: skip
     pb.set_defaults(func=cmd_publish)
