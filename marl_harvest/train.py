@@ -74,7 +74,7 @@ from marl_harvest.sim import HarvestSim
 from marl_harvest.version import git_commit
 
 METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
-           "grad_norm", "kl", "lr", "value_loss", "critic_ev"]  # fmt: skip
+           "grad_norm", "kl", "lr", "value_loss", "critic_ev", "cpu_s"]  # fmt: skip
 
 #: The baselines (``--baseline``) and which of them train the critic.
 BASELINES = ("shared", "critic", "shared+critic")
@@ -98,7 +98,10 @@ class TrainConfig(Architecture):
     critic_target: str = knob("gae", "what the critic regresses on: gae (lambda) returns | mc")
     value_clip: float = knob(0.2, "clip of the value loss around the old values (0: unclipped)")
     updates: int = knob(2000, "policy updates (the time limit may stop the run first)")
-    time_limit_min: float = knob(30.0, "stop (and save) after this much wall time")
+    time_limit_min: float = knob(30.0, "stop (and save) after this much time (see --clock)")
+    clock: str = knob(
+        "wall", "wall | cpu: the limit counts this process's CPU time (fair on a shared machine)"
+    )
     sample_size: int = knob(1024, "episodes per update (thesis: 1024)")
     pomo: int = knob(8, "rollouts per instance for the shared baseline")
     augment: bool = knob(True, "roll the pomo copies out on the instance's symmetric images")
@@ -136,6 +139,7 @@ class TrainConfig(Architecture):
             "critic": CRITICS,
             "critic_target": ("gae", "mc"),
             "schedule": ("constant", "linear"),
+            "clock": ("wall", "cpu"),
             "decoder": ("pointer", "gru"),
         }
         for k, ok in allowed.items():
@@ -447,6 +451,13 @@ def train(cfg: TrainConfig) -> dict:
         except ImportError:
             tb = None
     t0 = time.perf_counter() - wall_before
+    # This process's CPU time: on a shared machine the fair clock for comparing runs.
+    c0 = time.process_time() - (float(metrics[-1].get("cpu_s") or 0.0) if metrics else 0.0)
+
+    def elapsed() -> float:
+        """Seconds of the run so far on the time limit's clock."""
+        return time.process_time() - c0 if cfg.clock == "cpu" else time.perf_counter() - t0
+
     quiet = rank != 0 or not sys.stderr.isatty()
     bar = tqdm(range(start_update, cfg.updates), initial=start_update, total=cfg.updates,
                desc="train", file=sys.stderr, disable=quiet)  # fmt: skip
@@ -474,8 +485,7 @@ def train(cfg: TrainConfig) -> dict:
         learn = traj.valid
 
         # 2. Advantages (and the critic's targets, normalised by the updated statistics).
-        progress = max((update + 1) / cfg.updates,
-                       (time.perf_counter() - t0) / (60 * cfg.time_limit_min))  # fmt: skip
+        progress = max((update + 1) / cfg.updates, elapsed() / (60 * cfg.time_limit_min))
         lr, ent_coef = scheduled(cfg, min(progress, 1.0))
         for group in optimizer.param_groups:
             group["lr"] = lr
@@ -570,11 +580,12 @@ def train(cfg: TrainConfig) -> dict:
         # 4. Metrics, validation, checkpoints.
         row = {"update": update + 1, "episodes": (update + 1) * cfg.sample_size * world,
                "wall_s": round(time.perf_counter() - t0, 3),
+               "cpu_s": round(time.process_time() - c0, 3),
                "train_makespan": round(float(traj.makespan.mean()), 6), "val_makespan": "",
                "loss": round(loss_v, 6), "entropy": round(ent_v, 6), "grad_norm": round(gn_v, 6),
                "kl": round(kl_v, 6), "lr": lr, "value_loss": round(vloss_v, 6) if uses_critic
                else "", "critic_ev": ""}  # fmt: skip
-        last = update + 1 == cfg.updates or time.perf_counter() - t0 > 60 * cfg.time_limit_min
+        last = update + 1 == cfg.updates or elapsed() > 60 * cfg.time_limit_min
         if world > 1:  # every rank stops at the same update (clocks differ)
             flag = torch.tensor(float(last), device=device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
