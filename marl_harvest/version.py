@@ -8,7 +8,10 @@ from importlib import metadata
 from pathlib import Path
 
 
+@functools.cache
 def package_version() -> str:
+    """The installed distribution's version. Cached: reading its metadata costs ~0.7 ms, and
+    every log file asks (issue #6: writing must stay cheap)."""
     try:
         return metadata.version("marl-harvest")
     except metadata.PackageNotFoundError:

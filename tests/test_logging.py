@@ -123,13 +123,18 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     counts = Counter(m[0] for m in msgs)
     ms = plan.makespan
     ticks = math.floor(ms * tp.RATE_HZ + 1e-9) + 1
-    # /tf: far fewer messages than 30 Hz ticks (a still arm sends nothing), but a keyframe of
-    # every frame each second and at the end.
-    every = len(tp.FRAMES) * inst.n_arms
-    full = [m[2] for m in msgs if m[0] == tp.TF and len(m[4].transforms) == every]
+    # /tf: far fewer messages than 30 Hz ticks (a still arm sends nothing), at most one per
+    # instant (all arms' transforms of an instant in one message), but a keyframe of every
+    # frame each second and at the end (with, at that instant, an arm's start or stop).
+    every = {tp.frame(k, f) for k in range(inst.n_arms) for f in tp.FRAMES}
+    tf_times = [m[2] for m in msgs if m[0] == tp.TF]
+    full = [
+        m[2] for m in msgs if m[0] == tp.TF and {x.child_frame_id for x in m[4].transforms} == every
+    ]
     seconds = [tp.START_NS + round(s * 1e9) for s in range(math.floor(ms) + 1)]
     assert set(seconds) <= set(full) and full[-1] == tp.START_NS + round(ms * 1e9)
     assert len(seconds) + 1 < counts[tp.TF] < ticks / 2
+    assert len(set(tf_times)) == len(tf_times)
     assert counts[tp.INSTANCE] == 1 and counts[tp.EPISODE] == 2
     waits = sum(1 for _, a, _ in decisions if a == inst.n_targets)
     # episode start/done, one decide per decision, wait per WAIT, start/grasp/done per apple
@@ -231,12 +236,14 @@ def test_wire_encoding_is_the_sdks(tree_log):
         body = fm.SceneEntity(**entity).encode()
         want = fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, **entity)] * 2).encode()
         assert wire.scene_update(ts, [body, body]) == want
-        names, q = ("rail", "shoulder"), (0.0, float(values[0][0]))
-        sdk_joints = fm.JointStates(
-            timestamp=stamp,
-            joints=[fm.JointState(name=a, position=b) for a, b in zip(names, q, strict=True)],
-        )
-        assert wire.JointStatesEncoder(names).encode(ts, q) == sdk_joints.encode()
+        six = ("rail", "shoulder", "elbow", "wrist", "finger_left", "finger_right")
+        for names in (("rail", "shoulder"), six):  # any names, and an arm's six (spelled out)
+            q = (0.0, float(values[0][0]), *rng.normal(size=len(names) - 2))
+            sdk_joints = fm.JointStates(
+                timestamp=stamp,
+                joints=[fm.JointState(name=a, position=b) for a, b in zip(names, q, strict=True)],
+            )
+            assert wire.JointStatesEncoder(names).encode(ts, q) == sdk_joints.encode()
     assert [wire.varint(v) for v in (0, 127, 128, 300, 2**35)] == [
         b"\x00",
         b"\x7f",
@@ -251,6 +258,72 @@ def test_wire_encoding_is_the_sdks(tree_log):
             if channel.topic in (tp.TF, tp.SCENE, tp.EVENTS):
                 decoded = PROTOBUF[schema.name].FromString(msg.data)
                 assert decoded.SerializeToString(deterministic=True) == msg.data
+
+
+def test_arm_transforms_are_the_sdks_encoding():
+    """An arm's /tf entries (one pack when every joint moved, else frame by frame; zeros left
+    out as protobuf does) are byte for byte the SDK's FrameTransforms of the URDF's frames."""
+    from marl_harvest.logging.motion import ArmMotion
+
+    l1, l2, rail = 0.41, 0.37, (0.6, -0.25)
+    arm = ArmMotion(2, (0.6, 0.1, 0.9), rail, (l1, l2))
+    rng = np.random.default_rng(3)
+
+    def yaw(a):
+        return fm.Quaternion(z=math.sin(a / 2), w=math.cos(a / 2))
+
+    def sdk(stamp, q, frames):
+        z, sh, el, wr, fl, fr = q
+        pose = {
+            "base": (fm.Vector3(x=rail[0], y=rail[1]), fm.Quaternion(w=1)),
+            "carriage": (fm.Vector3(z=z), fm.Quaternion(w=1)),
+            "upper_arm": (fm.Vector3(), yaw(sh)),
+            "forearm": (fm.Vector3(x=l1), yaw(el)),
+            "hand": (fm.Vector3(x=l2), yaw(wr)),
+            "finger_left_link": (fm.Vector3(y=fl), fm.Quaternion(w=1)),
+            "finger_right_link": (fm.Vector3(y=-fr), fm.Quaternion(w=1)),
+            "gripper_tip": (fm.Vector3(), fm.Quaternion(w=1)),
+        }
+        parent = {f: tp.frame(2, p) if p != tp.WORLD else p for f, p in tp.FRAME_PARENTS.items()}
+        return fm.FrameTransforms(
+            transforms=[
+                fm.FrameTransform(
+                    timestamp=stamp,
+                    parent_frame_id=parent[f],
+                    child_frame_id=tp.frame(2, f),
+                    translation=pose[f][0],
+                    rotation=pose[f][1],
+                )
+                for f in frames
+            ]
+        ).encode()
+
+    moving = tp.FRAMES[1:-1]
+    prev = None
+    for i in range(200):
+        ns = int(rng.integers(0, 10**11)) if i % 7 else 10**9 * i
+        ts = wire.timestamp_field(ns)
+        stamp = fm.Timestamp(sec=ns // 10**9, nsec=ns % 10**9)
+        q = rng.uniform(-3, 3, 6)
+        q[rng.random(6) < 0.1] = 0.0  # a zero leaves its field out: the slow path
+        if prev is not None and i % 5 == 0:
+            q[:3] = prev[:3]  # some joints unchanged: only the changed frames
+        q = tuple(float(v) for v in q)
+        full = i % 11 == 0
+        if full:
+            frames = tp.FRAMES
+        else:
+            changed = [prev is None or q[j] != prev[j] for j in range(6)]
+            frames = tuple(f for f, c in zip(moving, changed, strict=True) if c)
+        got = arm.frames(ts, q, full)
+        assert got == sdk(stamp, q, frames), (i, q, full)
+        assert arm.sent == q
+        prev = q
+    # Entries of two arms joined are one FrameTransforms message holding both.
+    other = ArmMotion(0, (0.0, 0.1, 0.9), (0.0, 0.0), (l1, l2))
+    ts = wire.timestamp_field(5)
+    both = FrameTransforms.FromString(other.frames(ts, prev, True) + arm.frames(ts, prev, True))
+    assert len(both.transforms) == 2 * len(tp.FRAMES)
 
 
 def test_status_draws_steps_in_plot(tree_log):
@@ -825,6 +898,54 @@ def test_layout_keys_are_foxglove_s():
         assert "title" not in config, panel
         if panel.startswith("Plot!"):
             assert config["foxglovePanelTitle"]
+
+
+def test_layout_has_a_urdf_layer_per_arm_on_the_logs_urdf_topic(tree_log, collision_log):
+    """One URDF layer per arm, each as foxglove-sdk's layout model writes it (source: the /urdf
+    topic, frame prefix arm_k/, posed by /tf); /urdf has the schema name the 3D panel's URDF
+    layer offers (std_msgs/String) and its one message's text is the URDF: its links are the
+    /tf frames and its joints their parents; a PyBullet log's is the robot it ran."""
+    import xml.etree.ElementTree as ET
+
+    import foxglove.layouts as fl
+
+    from marl_harvest.logging.layout import _hex
+
+    layers = foxglove_layout(3)["configById"]["3D!harvest"]["layers"]
+    urdf = {key: v for key, v in layers.items() if v["layerId"] == "foxglove.Urdf"}
+    assert sorted(urdf) == [f"urdf_arm_{k}" for k in range(3)]
+    for k in range(3):
+        sdk = fl.BaseRendererUrdfLayerSettings(
+            visible=True,
+            instance_id=f"urdf_arm_{k}",
+            label=f"arm_{k} URDF",
+            order=k + 1,
+            source_type="topic",
+            topic="/urdf",
+            frame_prefix=f"arm_{k}/",
+            control_mode="transforms",
+            display_mode="auto",
+            fallback_color=_hex(k),
+        )
+        assert urdf[f"urdf_arm_{k}"] == json.loads(sdk.to_json())
+        assert urdf[f"urdf_arm_{k}"]["framePrefix"] + "base" == tp.frame(k, "base")
+    assert tp.topic_names(3)[tp.URDF].schema == "std_msgs/String"
+    for path in (tree_log[0], collision_log[0]):
+        msgs = [m for m in _read_all(path) if m[0] == tp.URDF]
+        assert len(msgs) == 1 and msgs[0][1] == "std_msgs/String" and msgs[0][2] == tp.START_NS
+        robot = ET.fromstring(msgs[0][4]["data"])
+        assert robot.tag == "robot"
+        assert [link.get("name") for link in robot.iter("link")] == list(tp.FRAMES)
+        parents = {
+            j.find("child").get("link"): j.find("parent").get("link") for j in robot.iter("joint")
+        }
+        assert parents == {f: p for f, p in tp.FRAME_PARENTS.items() if p != tp.WORLD}
+        with open(path, "rb") as f:
+            attached = {a.name: a.data for a in make_reader(f).iter_attachments()}
+        if path == collision_log[0]:
+            assert msgs[0][4]["data"].encode() == attached["robot.urdf"]
+        else:
+            assert "robot.urdf" not in attached
 
 
 def test_layout_command_and_the_layout_beside_a_log(tmp_path, capsys):

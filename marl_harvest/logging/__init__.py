@@ -2,10 +2,12 @@
 
 Every episode (any method, or the PettingZoo env wrapped in :class:`RecordEpisode`) becomes
 one ``.mcap`` file: /tf (each arm's frames, the URDF's links), /scene (rails, tree, apples by
-state, planned routes), /arm_k/status, /arm_k/joints, /events, /episode and /instance; the
+state, planned routes), /arm_k/status, /arm_k/joints, /events, /episode, /instance and
+/urdf; the
 registry with what each is for is :data:`marl_harvest.logging.topics.TOPICS` (listed in the
 README). One job per module: ``topics`` (the contract), ``wire`` (encoding), ``motion`` (where
-each arm is), ``scene`` (what /scene draws), ``recorder`` (the timeline and the file),
+each arm is, and its transforms), ``scene`` (what /scene draws), ``timeline`` (what happens
+when), ``channels`` (the file and its channels), ``recorder`` (an episode's messages),
 ``episodes`` (the drivers), ``replay`` (reader and checker), ``layout``, ``render``.
 A PyBullet episode (:func:`record_physics_episode`) is logged with the times the physics
 measured and the motion it recorded, failed moves included. ``marl-harvest replay LOG

@@ -13,6 +13,7 @@ episode into :class:`~marl_harvest.logging.recorder.Recorder` calls.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 import weakref
@@ -187,6 +188,7 @@ def record_physics_episode(
     }
     name = episode.scenario.name if scenario is None else scenario
     recorded = all(mv is None or mv.path for _, _, _, mv in decisions)
+    urdf = scara_urdf(world.robot.with_links(world.l1, world.l2))  # the arm PyBullet ran
     with Recorder(
         path,
         episode.instance,
@@ -201,8 +203,11 @@ def record_physics_episode(
         links=(world.l1, world.l2),
         extra=extra,
         motion="physics" if recorded else "modelled",
+        urdf=urdf,
+        # The episode is over: it is written in one go (tens of ms), so flushing each simulated
+        # second would protect nothing and cost a chunk each (a tenth of the write).
+        flush_every_s=math.inf,
     ) as rec:
-        urdf = scara_urdf(world.robot.with_links(world.l1, world.l2))
         rec.attach("robot.urdf", "application/xml", urdf.encode())  # the arm PyBullet ran
         for arm, action, t, measured in decisions:
             rec.decide(arm, action, t, measured)

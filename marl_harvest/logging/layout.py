@@ -3,9 +3,10 @@
 Written in Foxglove's layout export format (``configById`` + a split tree; a panel's title is
 its config's ``foxglovePanelTitle``, the 3D panel's frame axes ``scene.transforms.axisSize``
 and ``labelSize``, the keys of foxglove-sdk's own layout model, ``foxglove.layouts``): a 3D panel on
-/scene and /tf following the ``world`` frame, a Plot of every arm's rail height with its
-current zone as a band, a Plot of each arm's finished picks, a State
-Transitions panel of each arm's state, and a Log panel on /events.
+/scene and /tf following the ``world`` frame, with one URDF layer per arm (the robot model
+of /urdf, posed by /tf through the frame prefix ``arm_k/``), a Plot of every arm's rail height
+with its current zone as a band, a Plot of each arm's finished picks, a State Transitions
+panel of each arm's state, and a Log panel on /events.
 """
 
 from __future__ import annotations
@@ -24,6 +25,26 @@ from marl_harvest.logging.scene import arm_colour
 def _hex(k: int) -> str:
     r, g, b, _ = arm_colour(k)
     return "#{:02x}{:02x}{:02x}".format(*(round(255 * c) for c in (r, g, b)))
+
+
+def urdf_layer(k: int) -> dict[str, Any]:
+    """Arm ``k``'s URDF layer (``foxglove.Urdf``, the layout model's
+    ``BaseRendererUrdfLayerSettings``): the URDF of topic /urdf, its links posed by the /tf
+    frames ``arm_k/<link>`` (control mode ``transforms``), in the arm's colour where a link
+    has none."""
+    return {
+        "visible": True,
+        "instanceId": f"urdf_{tp.arm_name(k)}",
+        "layerId": "foxglove.Urdf",
+        "label": f"{tp.arm_name(k)} URDF",
+        "order": k + 1,
+        "sourceType": "topic",
+        "topic": tp.URDF,
+        "framePrefix": tp.frame(k, ""),
+        "controlMode": "transforms",
+        "displayMode": "auto",
+        "fallbackColor": _hex(k),
+    }
 
 
 def foxglove_layout(m: int = 2) -> dict[str, Any]:
@@ -59,6 +80,7 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
                 "position": [0, 0, 0],
                 "rotation": [0, 0, 0],
             },
+            **{f"urdf_{tp.arm_name(k)}": urdf_layer(k) for k in arms},
         },
         "publish": {
             "type": "point",

@@ -21,57 +21,49 @@ successful picks only.
 What goes out when (issue #6: writing must stay cheap next to the episode's compute): /tf at
 ``topics.RATE_HZ`` holds only the frames that changed since the arm's previous transform, plus
 each arm's frames at the instants its motion starts, stops or snaps back (Foxglove interpolates
-between transforms), and every frame of every arm each ``topics.KEYFRAME_S`` and at the end.
-/arm_k/status goes out at every event and with the keyframes. The hot protobuf messages are
-encoded by :mod:`marl_harvest.logging.wire` (what never changes is encoded once).
+between transforms), and every frame of every arm each ``topics.KEYFRAME_S`` and at the end;
+one /tf message per instant holds every arm's transforms of that instant. /arm_k/status goes
+out at every event and with the keyframes. The hot protobuf messages are encoded by
+:mod:`marl_harvest.logging.wire` and :meth:`ArmMotion.frames` (what never changes is encoded
+once).
 
-The episode drivers that feed it are in :mod:`marl_harvest.logging.episodes`; the per-arm
-motion model (where each frame is at any time) in :mod:`marl_harvest.logging.motion`.
+This module decides what each event writes; the order of the events and ticks is
+:mod:`marl_harvest.logging.timeline`'s, the file and its channels
+:mod:`marl_harvest.logging.channels`', the per-arm motion (where each frame is at any time)
+:mod:`marl_harvest.logging.motion`'s; the episode drivers that feed it are in
+:mod:`marl_harvest.logging.episodes`.
 """
 
 from __future__ import annotations
 
-import heapq
 import json
 import math
 import os
 import shlex
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
-import foxglove
 import numpy as np
 from foxglove import messages as fm
-from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from marl_harvest import kinematics as kin
-from marl_harvest.atomic import check_output, give_plain_mode
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging import wire
+from marl_harvest.logging.channels import CHUNK_SIZE, LogFile
 from marl_harvest.logging.motion import (
-    IDENTITY,
-    NO_TRANSLATION,
     Action,
     ArmMotion,
     Joints,
     MeasuredMove,
-    carriage_translation,
-    finger_translation,
     model_joints,
-    yaw_rotation,
 )
 from marl_harvest.logging.scene import PICKED, WAITING, SceneDrawing
-from marl_harvest.physics.robot import JOINTS
+from marl_harvest.logging.timeline import TICK, TOL, Timeline
+from marl_harvest.physics.robot import JOINTS, ScaraParams, scara_urdf
 from marl_harvest.problem import PLANS_FORMAT, HarvestError, Instance, Plan, travel_time
 from marl_harvest.version import git_commit, package_version
 
-#: Target uncompressed chunk size. A 2-arm tree episode logs ~25 KiB per simulated second (most
-#: of it /scene), so a killed run loses at most ~10 s of it; each chunk is compressed alone, so
-#: smaller chunks make a bigger file (the tree episode's: 65 KiB with 256 KiB chunks, 81 KiB
-#: with 64 KiB, 62 KiB with 1 MiB; ``benchmarks/bench_logging.py --compare``).
-CHUNK_SIZE = 256 * 1024
 #: How long after a failed move's contact its arm is drawn back at its start pose.
 SNAP_BACK_S = 1e-3
 #: Sim seconds between flushes: a killed recording loses at most this much of the episode.
@@ -84,39 +76,15 @@ MOTIONS = {
     "physics": "the joints PyBullet sampled at >= 30 Hz of simulated time during every move",
 }
 #: Zone, time and makespan checks use the validator's tolerance.
-_TOL = 1e-9
+_TOL = TOL
 
 _DEBUG, _INFO, _WARNING, _ERROR = (
     int(fm.LogLevel.Debug), int(fm.LogLevel.Info), int(fm.LogLevel.Warning), int(fm.LogLevel.Error)
 )  # fmt: skip
-#: The SDK message class of every protobuf schema in the registry (its schema goes in the file).
-_SDK_MESSAGES: dict[str, Any] = {
-    "foxglove.FrameTransforms": fm.FrameTransforms,
-    "foxglove.SceneUpdate": fm.SceneUpdate,
-    "foxglove.Log": fm.Log,
-    "foxglove.JointStates": fm.JointStates,
-}
-assert set(_SDK_MESSAGES) == set(tp.PROTOBUF_SCHEMAS)
 
 
 def _ns(t: float) -> int:
     return tp.START_NS + round(t * 1e9)
-
-
-_SCHEMA_BYTES: dict[str, bytes] = {}  # title -> the JSON schema, serialised once per process
-
-
-def _channel(name: str, topic: tp.Topic, ctx: foxglove.Context) -> foxglove.Channel:
-    """A channel of registry entry ``topic``: protobuf with the SDK's own schema (it takes the
-    bytes :mod:`~marl_harvest.logging.wire` encodes), or JSON with the registry's schema."""
-    if topic.encoding == "protobuf":
-        schema = _SDK_MESSAGES[topic.schema].get_schema()
-        return foxglove.Channel(name, schema=schema, message_encoding="protobuf", context=ctx)
-    data = _SCHEMA_BYTES.get(topic.schema)
-    if data is None:
-        data = _SCHEMA_BYTES[topic.schema] = tp.schema_bytes(tp.JSON_SCHEMAS[topic.schema])
-    s = foxglove.Schema(name=topic.schema, encoding="jsonschema", data=data)
-    return foxglove.Channel(name, schema=s, message_encoding="json", context=ctx)
 
 
 def _dumps(d: dict[str, Any]) -> bytes:
@@ -134,7 +102,10 @@ class Recorder:
     ``backend="pybullet"`` needs every target decision's :class:`MeasuredMove`, and takes the
     physics' geometry: ``rails`` ((m, 2) rail axes, the base frames; default the homes' x, y)
     and ``links`` ((l1, l2); default :func:`~marl_harvest.kinematics.link_lengths`).
-    ``extra`` goes into every /episode message (e.g. the physics settings).
+    ``extra`` goes into every /episode message (e.g. the physics settings). ``urdf`` goes out
+    on /urdf (default: :func:`~marl_harvest.physics.robot.scara_urdf` of the default arm with
+    ``links``), for the layout's URDF layers. ``flush_every_s``: simulated seconds between
+    flushes, the most a killed recording loses (``math.inf``: a chunk is cut by size only).
     """
 
     def __init__(
@@ -154,6 +125,8 @@ class Recorder:
         links: tuple[float, float] | None = None,
         extra: dict[str, Any] | None = None,
         motion: str = "modelled",
+        urdf: str | None = None,
+        flush_every_s: float = FLUSH_EVERY_S,
     ) -> None:
         if backend not in tp.BACKENDS:
             raise HarvestError(f"backend {backend!r} is not one of {', '.join(tp.BACKENDS)}")
@@ -162,6 +135,8 @@ class Recorder:
                 f"motion {motion!r} is not one of {', '.join(MOTIONS)} (physics needs a physics "
                 "backend)"
             )
+        if not flush_every_s > 0:  # also NaN
+            raise HarvestError(f"flush_every_s must be > 0 (inf: never), got {flush_every_s!r}")
         self.motion = motion
         m = instance.n_arms
         rails = instance.homes[:, :2] if rails is None else np.asarray(rails, dtype=np.float64)
@@ -184,6 +159,8 @@ class Recorder:
         self.rate_hz = float(rate_hz)
         self.links = kin.link_lengths(instance) if links is None else tuple(map(float, links))
         self.rails = rails
+        #: The arms' URDF on /urdf: the default arm with these links unless given.
+        self.urdf = scara_urdf(ScaraParams().with_links(*self.links)) if urdf is None else urdf
         self.closed = False
         self.finished = False
         self.makespan: float | None = None
@@ -197,54 +174,32 @@ class Recorder:
         self._plan = plan
         self._planned = None if plan is None else [[p.target for p in r] for r in plan.routes]
         self._flushed_t = 0.0  # sim time of the last flush (a killed run keeps everything before)
+        self.flush_every_s = float(flush_every_s)
         self._apple = [WAITING] * self._n  # WAITING, PICKED, or k: claimed by arm k
-        self._heap: list[tuple[float, int, str, int]] = []  # (time, seq, kind, arm)
-        self._seq = 0
-        self._tick = 0  # index of the next /tf tick
-        self._key_every = max(1, round(tp.KEYFRAME_S * self.rate_hz))
+        arms = self._arms
+        self._timeline = Timeline(
+            self.rate_hz,
+            round(tp.KEYFRAME_S * self.rate_hz),
+            lambda t: any(a.moving[0] < t < a.moving[1] for a in arms),
+        )
         self._now = 0.0  # time of the latest decision
         self._written_t = 0.0  # time of the latest message written
         self._scene_dirty_t: float | None = None
         self._ts_ns, self._ts = -1, b""
+        self._tf_ns, self._tf_parts = -1, []  # /tf of the latest instant, not written yet
 
-        check_output(self.path)
-        ctx = self._ctx = foxglove.Context()
-        options = MCAPWriteOptions(
-            compression=MCAPCompression.Zstd, chunk_size=chunk_size, compression_threads=0
-        )
-        # Our own file object (the SDK closes a writer it opened from a path on helper threads,
-        # which costs ~3 ms a file), under a temporary name beside the target: the target is
-        # replaced only when the file is closed (see ``_close_file``), so an old log survives a
-        # failed rewrite, and a killed process leaves the readable temporary file.
+        self._out = LogFile(self.path, m, chunk_size)
+        self.partial_path = self._out.partial_path
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(
-                prefix=f".{self.path.stem}.", suffix=f".partial{self.path.suffix}",
-                dir=self.path.parent,
-            )  # fmt: skip
-            self.partial_path = Path(tmp)
-            self._file = os.fdopen(fd, "wb")
-        except OSError as e:
-            raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
-        try:
-            self._writer = foxglove.open_mcap(self._file, context=ctx, writer_options=options)
-        except Exception as e:  # the SDK's errors are plain exceptions
-            self._file.close()
-            self.partial_path.unlink(missing_ok=True)
-            raise HarvestError(f"{self.path}: cannot open for writing ({e})") from None
-        try:
-            # One channel per registry entry and arm; ``base.log(bytes, log_time)`` (Channel.log's
-            # checks cost more than the write), looked up by topic, never by position.
-            out: dict[str, list[Any]] = {}
-            for topic in tp.TOPICS:
-                out[topic.name] = [_channel(name, topic, ctx).base.log for name in topic.names(m)]
+            out = self._out.channels
             self._tf, self._scene, self._events = out[tp.TF][0], out[tp.SCENE][0], out[tp.EVENTS][0]
             self._episode, self._instance = out[tp.EPISODE][0], out[tp.INSTANCE][0]
+            self._urdf = out[tp.URDF][0]
             self._status, self._joints = out["/arm_{k}/status"], out["/arm_{k}/joints"]
             self._joint_msg = wire.JointStatesEncoder(JOINTS[:6]).encode
             self._drawing = SceneDrawing(instance, self.rails, self.links, self._planned)
             self._apple_now = [self._drawing.apple(j, WAITING) for j in range(self._n)]
-            self._writer.write_metadata("marl-harvest", self._provenance())
+            self._out.metadata("marl-harvest", self._provenance())
             self._begin()
         except BaseException:
             self._close_file()
@@ -290,6 +245,7 @@ class Recorder:
                     else "a measured outcome only goes with a target decision of a physics log"
                 )
             )
+        path: list[tuple[float, Joints]] = []  # a recorded move's samples, checked
         if measured is not None:
             if (self.motion == "physics") != bool(measured.path):
                 raise HarvestError(
@@ -300,7 +256,7 @@ class Recorder:
                         else "a recorded path only goes with motion='physics'"
                     )
                 )
-            self._check_measured(arm, t, measured)
+            path = self._check_measured(arm, t, measured)
         self._advance(t)  # a failed move frees its target before t
         if action < n and self._apple[action] != WAITING:
             raise HarvestError(f"decision at t={t:.9g}: arm {arm}: target {action} was taken")
@@ -316,7 +272,7 @@ class Recorder:
             a.waits += 1
             self._log(t, a.name, tp.format_event("wait", t=t))
         else:
-            self._start_action(a, action, t, measured)
+            self._start_action(a, action, t, measured, path)
         self._send_status(a, t)
         self._advance(t)  # a zero-duration action ends at once
 
@@ -324,10 +280,7 @@ class Recorder:
         """Store a file in the log (an MCAP attachment), e.g. the URDF the physics ran."""
         if self.closed:
             raise HarvestError(f"{self.path}: the recording is already closed")
-        ns = _ns(time)
-        self._writer.attach(
-            log_time=ns, create_time=ns, name=name, media_type=media_type, data=data
-        )
+        self._out.attach(name, media_type, data, _ns(time))
 
     def finish(self, makespan: float | None = None, truncated: bool = False) -> Path:
         """Write the rest of the episode (until the last action ends), the summary, and close."""
@@ -345,6 +298,7 @@ class Recorder:
                 self._send_status(a, self._now)
         self._advance(end)
         self._emit_tick(end, keyframe=True)  # every frame and status at the end
+        self._flush_tf()
         self._flush_scene(math.inf)
         self._log(end, "episode", tp.format_event("episode_done", makespan=end))
         self.makespan = end
@@ -364,6 +318,7 @@ class Recorder:
         try:
             if not self.finished:
                 t = self._written_t
+                self._flush_tf()
                 self._flush_scene(math.inf)
                 text = "closed before the episode finished" if error is None else repr(error)
                 self._log(t, "episode", tp.format_event("episode_aborted", t=t, error=text), _ERROR)
@@ -378,32 +333,15 @@ class Recorder:
         self.close(exc)
 
     def _close_file(self, error: BaseException | str | None = None) -> None:
-        """Close, then put the file in its place: a finished episode replaces the target; an
-        interrupted one (Ctrl-C, SIGTERM) is deleted, leaving any old log as it was; one that
-        aborted for another reason is kept as evidence, at the target when nothing is there,
-        else beside it as ``<name>.aborted.mcap`` (``self.path`` then says where)."""
+        """Close the file and put it in its place (:meth:`LogFile.close`: an aborted log may
+        end up beside the target, and ``self.path`` then says where)."""
         self.closed = True
-        try:
-            self._writer.close()
-        finally:
-            self._file.close()
-            tmp = self.partial_path
-            if not self.finished and isinstance(error, KeyboardInterrupt | SystemExit):
-                tmp.unlink(missing_ok=True)
-            else:
-                if not self.finished and self.path.exists():
-                    self.path = self.path.with_name(f"{self.path.stem}.aborted{self.path.suffix}")
-                try:
-                    give_plain_mode(tmp)
-                    check_output(self.path)
-                    os.replace(tmp, self.path)
-                except BaseException:
-                    tmp.unlink(missing_ok=True)
-                    raise
+        self.path = self._out.close(self.finished, error)
 
     # ------------------------------------------------------------------ timeline
 
-    def _check_measured(self, arm: int, t: float, mv: MeasuredMove) -> None:
+    def _check_measured(self, arm: int, t: float, mv: MeasuredMove) -> list[tuple[float, Joints]]:
+        """The move's recorded path as (time, joints) floats, after checking the move."""
         tol = _TOL * max(1.0, abs(mv.end))
         inner = mv.failed_at if mv.failed else mv.arrive
         where = f"decision at t={t:.9g}: arm {arm}"
@@ -414,17 +352,30 @@ class Recorder:
             raise HarvestError(f"{where}: {what}={inner!r} is not between start and end")
         if mv.other_arm is not None and not (0 <= mv.other_arm < len(self._arms)):
             raise HarvestError(f"{where}: other_arm {mv.other_arm} is not an arm")
-        last = t - tol
+        last, end = t - tol, mv.end + tol
+        path: list[tuple[float, Joints]] = []
         for s in mv.path:
-            ts, q = s[0], s[1]
-            if not (math.isfinite(ts) and last <= ts <= mv.end + tol) or len(q) != 6:
+            try:
+                ts, q = float(s[0]), tuple(map(float, s[1]))
+            except (TypeError, ValueError, IndexError):
+                ts, q = math.nan, ()
+            if not (last <= ts <= end) or len(q) != 6:  # NaN fails the first
                 raise HarvestError(
-                    f"{where}: the recorded path has a sample at t={ts!r} that is not 6 joints "
-                    "in time order within the move"
+                    f"{where}: the recorded path has a sample at t={s[0]!r} that is not 6 "
+                    "joints in time order within the move"
                 )
+            path.append((ts, q))  # type: ignore[arg-type]
             last = ts
+        return path
 
-    def _start_action(self, a: ArmMotion, j: int, t: float, mv: MeasuredMove | None) -> None:
+    def _start_action(
+        self,
+        a: ArmMotion,
+        j: int,
+        t: float,
+        mv: MeasuredMove | None,
+        path: list[tuple[float, Joints]],
+    ) -> None:
         inst = self.instance
         p, q = a.rest, self._targets[j]
         travel = travel_time(math.dist(p, q), inst.velocity)
@@ -438,16 +389,16 @@ class Recorder:
             stop = min(max(float(mv.failed_at), t), mv.end)  # type: ignore[arg-type]
             reason = "collision" if mv.other_arm is not None else event_token(mv.reason)
             act = Action(j, t, t + travel, stop, float(mv.end), p, q, True, reason, mv.other_arm)
-        if mv is not None and mv.path:
+        if path:
             # Recorded motion: the samples up to the end (a pick) or the contact (a failure),
             # each drawn at its instant; no ticks for this arm.
             last = act.stop if act.failed else act.end
-            act.path = [s for s in mv.path if s[0] <= last + _TOL * max(1.0, last)]
+            act.path = [s for s in path if s[0] <= last + _TOL * max(1.0, last)]
         a.action, a.state = act, "moving"
         a.route.append(j)
         a.moving = (0.0, 0.0) if act.path else (act.start, act.stop)
-        self._push(act.stop, "fail" if act.failed else "arrive", a.k)
-        self._push(act.end, "done", a.k)
+        self._timeline.push(act.stop, "fail" if act.failed else "arrive", a.k)
+        self._timeline.push(act.end, "done", a.k)
         if act.failed:
             text = tp.format_event("attempt_start", target=j, t=t, failed_at=act.stop, end=act.end)
         else:
@@ -455,7 +406,7 @@ class Recorder:
         self._log(t, a.name, text)
         self._set_apple(j, a.k, t)
         if act.path:
-            a.joints = a.rest_joints = tuple(map(float, act.path[0][1]))  # type: ignore[assignment]
+            a.joints = a.rest_joints = act.path[0][1]
             self._next_pose(a, 1)
         else:
             a.joints = None
@@ -466,51 +417,31 @@ class Recorder:
         path = a.action.path  # type: ignore[union-attr]
         if i < len(path):
             a.path_i = i
-            self._push(float(path[i][0]), "pose", a.k)
-
-    def _push(self, t: float, kind: str, arm: int) -> None:
-        heapq.heappush(self._heap, (t, self._seq, kind, arm))
-        self._seq += 1
+            self._timeline.push(path[i][0], "pose", a.k)
 
     def _advance(self, t: float) -> None:
-        """Emit every event at or before ``t`` and every tick before ``t``.
-
-        Events within the validator's tolerance after ``t`` count as at ``t``: the simulator
-        lets an arm decide at an instant its action ends up to rounding (``TIE_RTOL``).
-        """
-        heap = self._heap
-        until = t + _TOL * max(1.0, abs(t))
-        while True:
-            te = heap[0][0] if heap else math.inf
-            tt = self._tick / self.rate_hz
-            tick_due = tt < t
-            if te <= until and (te <= tt or not tick_due):
-                _, _, kind, k = heapq.heappop(heap)
-                self._apply(kind, self._arms[k], te)
-            elif tick_due:
-                i, key = self._tick, self._key_every
-                if i % key:
-                    if not any(a.moving[0] < tt < a.moving[1] for a in self._arms):
-                        # Nothing moves until the next decision (only decisions start motion):
-                        # skip to the next keyframe, or towards the first tick not before t.
-                        self._tick = min(
-                            (i // key + 1) * key, max(i + 1, math.floor(t * self.rate_hz))
-                        )
-                        continue
-                self._emit_tick(tt, keyframe=i % key == 0)
-                self._tick += 1
+        """Write every event at or before ``t`` and every tick before ``t``, in time order."""
+        arms, push = self._arms, self._timeline.push
+        for kind, te, k in self._timeline.due(t):
+            if kind == "pose":  # a recorded sample: the hot path of a physics log
+                a = arms[k]
+                path = a.action.path  # type: ignore[union-attr]
+                i = a.path_i
+                a.joints = q = path[i][1]
+                self._arm_tf(te, a, q)
+                i += 1
+                if i < len(path):  # the next sample (heap entries stay small)
+                    a.path_i = i
+                    push(path[i][0], "pose", k)
+            elif k < 0:
+                self._emit_tick(te, keyframe=kind != TICK)
             else:
-                return
+                self._apply(kind, arms[k], te)
 
     def _apply(self, kind: str, a: ArmMotion, t: float) -> None:
         act = a.action
         assert act is not None
         j = act.target
-        if kind == "pose":  # a recorded sample
-            a.joints = tuple(map(float, act.path[a.path_i][1]))  # type: ignore[assignment]
-            self._arm_tf(t, a, a.joints)  # type: ignore[arg-type]
-            self._next_pose(a, a.path_i + 1)
-            return
         if kind == "snap":
             if a.rest_joints is not None and act.path:
                 a.joints = a.rest_joints
@@ -534,7 +465,7 @@ class Recorder:
             self._log(t, a.name, text, _WARNING)
             # ... and where it is put back, SNAP_BACK_S later: Foxglove keeps only the last of
             # two transforms with one timestamp, so the contact pose would never show.
-            self._push(t + SNAP_BACK_S, "snap", a.k)
+            self._timeline.push(t + SNAP_BACK_S, "snap", a.k)
         elif act.failed:
             a.state = "idle"
             a.failed += 1
@@ -553,18 +484,21 @@ class Recorder:
             self._ts_ns, self._ts = ns, wire.timestamp_field(ns)
         return self._ts
 
-    def _write_time(self, t: float) -> None:
+    def _write_time(self, t: float, ns: int) -> None:
+        """A message at ``t`` (``ns``) is next: write what is pending from before it first."""
+        if self._tf_parts and ns > self._tf_ns:
+            self._flush_tf()
         if self._scene_dirty_t is not None:
             self._flush_scene(t)
         if t > self._written_t:
             self._written_t = t
-            if t >= self._flushed_t + FLUSH_EVERY_S:  # out to the file: a SIGKILL keeps it
+            if t >= self._flushed_t + self.flush_every_s:  # out to the file: a SIGKILL keeps it
                 self._flushed_t = t
-                self._writer.flush()
+                self._out.flush()
 
     def _log(self, t: float, name: str, text: str, level: int = _INFO) -> None:
-        self._write_time(t)
         ns = _ns(t)
+        self._write_time(t, ns)
         self._events(wire.log(self._stamp(ns), level, text, name), ns)
 
     def _send_status(self, a: ArmMotion, t: float) -> None:
@@ -587,7 +521,8 @@ class Recorder:
         self._write_status(a, t, fields)
 
     def _write_status(self, a: ArmMotion, t: float, f: tuple[Any, ...]) -> None:
-        self._write_time(t)
+        ns = _ns(t)
+        self._write_time(t, ns)
         a.status, a.status_t = f, t
         # Formatted by hand (floats as reprs: exact, valid JSON): 3x faster than json.dumps.
         text = (
@@ -595,7 +530,7 @@ class Recorder:
             f'"zone_lo":{f[2]!r},"zone_hi":{f[3]!r},"picks":{f[4]},'
             f'"busy_until":{f[5]!r},"failed":{f[6]}}}'
         )
-        self._status[a.k](text.encode(), _ns(t))
+        self._status[a.k](text.encode(), ns)
 
     def _provenance(self) -> dict[str, str]:
         """The ``marl-harvest`` metadata record: which code wrote the file, from which command,
@@ -624,14 +559,16 @@ class Recorder:
             d["collisions"] = sum(a.collisions for a in self._arms)
             d["failed"] = sum(a.failed for a in self._arms)
         d.update(extra)
-        self._write_time(t)
-        self._episode(_dumps(d), _ns(t))
+        ns = _ns(t)
+        self._write_time(t, ns)
+        self._episode(_dumps(d), ns)
 
     def _begin(self) -> None:
         d = self.instance.to_json()
         d["links"] = list(self.links)
         d["rail_axes"] = self.rails.tolist()
         self._instance(_dumps(d), _ns(0.0))
+        self._urdf(_dumps({"data": self.urdf}), _ns(0.0))
         self._send_episode(0.0, "running")
         meta = self.meta
         self._log(
@@ -647,64 +584,47 @@ class Recorder:
             ),
         )
         self._publish_scene(0.0)
-        self._emit_tick(0.0, keyframe=True)
-        self._tick = 1
-
-    def _frames(self, ts: bytes, a: ArmMotion, q: Joints, full: bool) -> list[bytes]:
-        """The encoded transforms of arm ``a`` at joints ``q``: every frame (``full``) or those
-        that changed since the arm's previous transforms."""
-        z, sh, el, wr, fl, fr = q
-        prev = a.sent
-        pre = a.prefix
-        out = []
-        if full:
-            out.append(ts + a.base_tail)
-        if full or prev is None or z != prev[0]:
-            out.append(ts + pre["carriage"] + carriage_translation(z) + IDENTITY)
-        if full or prev is None or sh != prev[1]:
-            out.append(ts + pre["upper_arm"] + NO_TRANSLATION + yaw_rotation(sh))
-        if full or prev is None or el != prev[2]:
-            out.append(ts + pre["forearm"] + a.forearm_translation + yaw_rotation(el))
-        if full or prev is None or wr != prev[3]:
-            out.append(ts + pre["hand"] + a.hand_translation + yaw_rotation(wr))
-        if full or prev is None or fl != prev[4]:
-            out.append(ts + pre["finger_left_link"] + finger_translation(fl) + IDENTITY)
-        if full or prev is None or fr != prev[5]:
-            out.append(ts + pre["finger_right_link"] + finger_translation(-fr) + IDENTITY)
-        if full:
-            out.append(ts + a.tip_tail)
-        a.sent = q
-        return out
+        self._emit_tick(0.0, keyframe=True)  # tick 0 (the timeline hands out the rest)
 
     def _arm_tf(self, t: float, a: ArmMotion, q: Joints) -> None:
         """Arm ``a``'s changed frames at the instant ``t`` its motion starts, stops or snaps."""
-        self._write_time(t)
         ns = _ns(t)
+        self._write_time(t, ns)
         ts = self._stamp(ns)
-        parts = self._frames(ts, a, q, full=False)
+        parts = a.frames(ts, q, full=False)
         if not parts:  # unchanged (a start from rest): resend its moving frames as the anchor
             a.sent = None
-            parts = self._frames(ts, a, q, full=False)
-        self._tf(wire.frame_transforms(parts), ns)
+            parts = a.frames(ts, q, full=False)
+        self._queue_tf(ns, parts)
         self._joints[a.k](self._joint_msg(ts, q), ns)
+
+    def _queue_tf(self, ns: int, entries: bytes) -> None:
+        """/tf at ``ns`` gets ``entries``: one message per instant holds every arm's transforms
+        (the arms' samples share instants), written once a later instant is written."""
+        if ns != self._tf_ns:
+            self._flush_tf()
+            self._tf_ns = ns
+        self._tf_parts.append(entries)
+
+    def _flush_tf(self) -> None:
+        if self._tf_parts:
+            self._tf(b"".join(self._tf_parts), self._tf_ns)
+            self._tf_parts.clear()
 
     def _emit_tick(self, t: float, keyframe: bool) -> None:
         """/tf at ``t``: the frames of the arms in motion, or everything (and status) in a
         keyframe."""
         ns = _ns(t)
-        parts: list[bytes] = []
         ts = b""
         sent = []
         for a in self._arms:
             if keyframe or a.moving[0] < t < a.moving[1]:
                 if not ts:
-                    self._write_time(t)
+                    self._write_time(t, ns)
                     ts = self._stamp(ns)
                 q = a.pose(t)
-                parts += self._frames(ts, a, q, keyframe)
+                self._queue_tf(ns, a.frames(ts, q, keyframe))
                 sent.append((a.k, q))
-        if parts:
-            self._tf(wire.frame_transforms(parts), ns)
         for k, q in sent:  # each arm's joints go out with its transforms
             self._joints[k](self._joint_msg(ts, q), ns)
         if keyframe:
@@ -730,6 +650,8 @@ class Recorder:
         """The whole scene (so any single message shows it all, e.g. after a seek)."""
         self._written_t = max(self._written_t, t)
         ns = _ns(t)
+        if self._tf_parts and ns > self._tf_ns:
+            self._flush_tf()
         d = self._drawing
         bodies = d.static + self._apple_now + [d.route(a.k, a.home, a.route) for a in self._arms]
         self._scene(wire.scene_update(self._stamp(ns), bodies), ns)

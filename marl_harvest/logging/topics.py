@@ -38,6 +38,10 @@ SCENE = "/scene"
 EVENTS = "/events"
 EPISODE = "/episode"
 INSTANCE = "/instance"
+#: The arm's URDF, for the layout's URDF layers (one per arm, frame prefix ``arm_k/``). Not
+#: ``/robot_description``: Foxglove's 3D panel shows that topic as a robot of its own, with
+#: unprefixed frames that /tf never poses.
+URDF = "/urdf"
 
 
 def status_topic(arm: int) -> str:
@@ -149,9 +153,20 @@ INSTANCE_SCHEMA: dict[str, Any] = {
     "required": ["homes", "targets", "velocity", "grasp_time", "margin", "links"],
 }
 
+#: The schema Foxglove's URDF layer reads a topic of (``sourceType: "topic"``): its 3D panel
+#: offers the topics whose schema is named ``std_msgs/String`` (or ``std_msgs/msg/String``)
+#: and loads the message's ``data`` string. Here as JSON: ``{"data": "<?xml ..."}``.
+URDF_SCHEMA: dict[str, Any] = {
+    "title": "std_msgs/String",
+    "description": "The URDF of the arms (XML text), for the 3D panel's URDF layers",
+    "type": "object",
+    "properties": {"data": {"type": "string", "description": "the URDF"}},
+    "required": ["data"],
+}
+
 #: Schema name -> JSON schema, for every JSON topic.
 JSON_SCHEMAS: dict[str, dict[str, Any]] = {
-    s["title"]: s for s in (ARM_STATUS_SCHEMA, EPISODE_SCHEMA, INSTANCE_SCHEMA)
+    s["title"]: s for s in (ARM_STATUS_SCHEMA, EPISODE_SCHEMA, INSTANCE_SCHEMA, URDF_SCHEMA)
 }
 #: Foxglove protobuf schemas the log uses.
 PROTOBUF_SCHEMAS = ("foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log")
@@ -262,6 +277,11 @@ TOPICS: tuple[Topic, ...] = (
         "the instance played and the arms' geometry (links, rail axes)",
     ),
     Topic(
+        URDF, "json", URDF_SCHEMA["title"], False,
+        "the arms' URDF (the links /tf poses; the PyBullet episode's own), once at the start: "
+        "the layout's URDF layer of arm k draws it with frame prefix arm_k/",
+    ),
+    Topic(
         "/arm_{k}/status", "json", ARM_STATUS_SCHEMA["title"], True,
         "arm k's state, target, zone (zone_lo, zone_hi), picks; on every event and each second",
     ),
@@ -270,7 +290,7 @@ TOPICS: tuple[Topic, ...] = (
         "arm k's rail height, shoulder, elbow, wrist and finger joints, with its /tf",
     ),
 )  # fmt: skip
-assert TOPICS[5].names(1) == [status_topic(0)] and TOPICS[6].names(1) == [joints_topic(0)]
+assert TOPICS[6].names(1) == [status_topic(0)] and TOPICS[7].names(1) == [joints_topic(0)]
 
 
 def topic_names(m: int) -> dict[str, Topic]:

@@ -15,6 +15,7 @@ Field numbers are read from those classes' descriptors, not typed in.
 from __future__ import annotations
 
 import struct
+from itertools import chain
 
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform as _FT
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms as _FTs
@@ -25,6 +26,7 @@ from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity as _SE
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate as _SU
 
 _LEN, _I64, _VARINT = 2, 1, 0
+_chain = chain.from_iterable
 _double = struct.Struct("<d").pack
 
 
@@ -112,6 +114,12 @@ def frame_transform(
 _FTS_TAG = tag(_FTS_TRANSFORMS, _LEN)
 
 
+def frame_transforms_tag() -> bytes:
+    """The tag of FrameTransforms' ``transforms`` field: an encoded FrameTransform ``body`` is
+    the entry ``tag + varint(len(body)) + body``, and entries joined are one message."""
+    return _FTS_TAG
+
+
 def frame_transforms(transforms: list[bytes]) -> bytes:
     """A FrameTransforms message of encoded FrameTransform bodies."""
     t = _FTS_TAG
@@ -164,7 +172,14 @@ class JointStatesEncoder:
         self._prefixes = prefixes
         self._struct = struct.Struct("<" + "".join(f"{len(p)}sd" for p in prefixes))
 
+        if len(names) == 6:  # an arm's joints: the arguments spelled out pack 4x faster
+            self.encode = self._encode6  # type: ignore[method-assign]
+
     def encode(self, ts: bytes, positions: tuple[float, ...]) -> bytes:
         """The message at ``ts`` (:func:`timestamp_field`) with the joints at ``positions``."""
-        values = [v for pair in zip(self._prefixes, positions, strict=True) for v in pair]
-        return ts + self._struct.pack(*values)
+        return ts + self._struct.pack(*_chain(zip(self._prefixes, positions, strict=True)))
+
+    def _encode6(self, ts: bytes, positions: tuple[float, ...]) -> bytes:
+        p = self._prefixes
+        q0, q1, q2, q3, q4, q5 = positions
+        return ts + self._struct.pack(p[0], q0, p[1], q1, p[2], q2, p[3], q3, p[4], q4, p[5], q5)
