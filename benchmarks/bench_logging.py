@@ -15,11 +15,14 @@ Medians of ``--repeats`` warm runs (after one untimed warm-up), single thread, b
 time and as CPU time of this process (``time.process_time``: on a machine shared with other
 work, the wall time of a few milliseconds mostly measures the others).
 
-``--compare`` also writes one synthetic stream shaped like that episode (30 Hz /tf with 10
-frames, 2 JSON status topics, 61 full scene updates, 150 log lines over 25 s) with the two
+``--compare`` also writes one synthetic stream shaped like that episode (30 Hz /tf with each
+arm's frames as the recorder names them, ``topics.FRAMES`` under ``arm_k/`` with their URDF
+parents: 16 transforms a message, 2 JSON status topics, 61 full scene updates, 150 log lines
+over 25 s) with the two
 candidate libraries, each building its own message objects: ``foxglove-sdk`` and ``mcap`` +
 ``mcap-protobuf-support`` + ``foxglove-schemas-protobuf`` (skipped if not installed), and the
-recorder at two chunk sizes.
+recorder itself: flushing each simulated second (the default, for a live recording) against
+chunks cut by size only (how a finished PyBullet episode is written), at two chunk sizes.
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ import numpy as np
 import torch
 
 from marl_harvest.logging import record_episode, record_physics_episode
-from marl_harvest.logging.recorder import Recorder
+from marl_harvest.logging import topics as tp
+from marl_harvest.logging.recorder import CHUNK_SIZE, FLUSH_EVERY_S, Recorder
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver
@@ -145,7 +149,13 @@ def bench_physics(repeats: int, folder: Path) -> Row:
 # --------------------------------------------------------------------------- --compare
 
 T, HZ, M, N = 25.0, 30, 2, 30
-FRAMES = ["base", "carriage", "shoulder", "elbow", "gripper"]
+#: (parent, child) of every frame of every arm, as the recorder's /tf has them.
+FRAMES = [
+    (p if p == tp.WORLD else tp.frame(k, p), tp.frame(k, f))
+    for k in range(M)
+    for f, p in tp.FRAME_PARENTS.items()
+]
+assert [f for f in tp.FRAME_PARENTS] == list(tp.FRAMES)
 
 
 def _stream() -> list[tuple[float, str, int]]:
@@ -184,13 +194,12 @@ def write_sdk(path: str, apples: np.ndarray, skel: np.ndarray) -> None:
             trs = [
                 fm.FrameTransform(
                     timestamp=ts,
-                    parent_frame_id="world",
-                    child_frame_id=f"a{k}/{f}",
-                    translation=V(x=math.sin(t + k), y=0.1, z=math.cos(t + k)),
+                    parent_frame_id=parent,
+                    child_frame_id=child,
+                    translation=V(x=math.sin(t + i), y=0.1, z=math.cos(t + i)),
                     rotation=Q(z=math.sin(t / 2), w=math.cos(t / 2)),
                 )
-                for k in range(M)
-                for f in FRAMES
+                for i, (parent, child) in enumerate(FRAMES)
             ]
             tf.log(fm.FrameTransforms(transforms=trs), log_time=ns)
             for k in range(M):
@@ -255,13 +264,12 @@ def write_mcap_python(path: str, apples: np.ndarray, skel: np.ndarray) -> None:
             ns = round(t * 1e9)
             if kind == "tick":
                 m = FrameTransforms()
-                for k in range(M):
-                    for fr in FRAMES:
-                        x = m.transforms.add(parent_frame_id="world", child_frame_id=f"a{k}/{fr}")
-                        x.timestamp.FromNanoseconds(ns)
-                        x.translation.x, x.translation.y = math.sin(t + k), 0.1
-                        x.translation.z = math.cos(t + k)
-                        x.rotation.z, x.rotation.w = math.sin(t / 2), math.cos(t / 2)
+                for j, (parent, child) in enumerate(FRAMES):
+                    x = m.transforms.add(parent_frame_id=parent, child_frame_id=child)
+                    x.timestamp.FromNanoseconds(ns)
+                    x.translation.x, x.translation.y = math.sin(t + j), 0.1
+                    x.translation.z = math.cos(t + j)
+                    x.rotation.z, x.rotation.w = math.sin(t / 2), math.cos(t / 2)
                 w.write_message("/tf", m, log_time=ns, publish_time=ns)
                 for k in range(M):
                     raw.add_message(cids[k], ns, _status(t, i), ns)
@@ -315,22 +323,29 @@ def compare(repeats: int, folder: Path) -> list[tuple[str, float, float]]:
         path = str(folder / f"{name.split()[0]}.mcap")
         dt = _time(lambda fn=fn, path=path: fn(path, apples, skel), repeats)
         rows.append((name, 1e3 * dt, os.path.getsize(path) / 1024))
-    # The recorder itself at two chunk sizes (the size cost of crash safety).
+    # The recorder itself (the tree episode): flushing each simulated second (a live recording,
+    # the default) against chunks cut by size only (a finished episode, as the PyBullet
+    # driver writes it), at two chunk sizes: the size cost of crash safety.
     inst = load_scenario(ROOT / "scenarios" / "tree_2arm.toml").generate(1, 0)[0]
     plan = get_solver("nearest_neighbour").solve([inst], seed=0)[0]
     sim = HarvestSim.from_instances([inst], backend="numpy")
     follow_plans(sim, [plan])
-    for chunk in (64 * 1024, 1024 * 1024):
-        path = folder / f"chunk{chunk}.mcap"
+    variants = (
+        ("recorder, flush each sim second", CHUNK_SIZE, FLUSH_EVERY_S),
+        (f"recorder, {CHUNK_SIZE // 1024} KiB chunks, no flush", CHUNK_SIZE, math.inf),
+        ("recorder, 64 KiB chunks, no flush", 64 * 1024, math.inf),
+    )
+    for i, (name, chunk, every) in enumerate(variants):
+        path = folder / f"recorder{i}.mcap"
 
-        def run(path: Path = path, chunk: int = chunk) -> None:
-            with Recorder(path, inst, chunk_size=chunk) as rec:
+        def run(path: Path = path, chunk: int = chunk, every: float = every) -> None:
+            with Recorder(path, inst, chunk_size=chunk, flush_every_s=every) as rec:
                 for d in sim.decisions(0):
                     rec.decide(*d)
                 rec.finish()
 
         dt = _time(run, repeats)
-        rows.append((f"recorder, {chunk // 1024} KiB chunks", 1e3 * dt, path.stat().st_size / 1024))
+        rows.append((name, 1e3 * dt, path.stat().st_size / 1024))
     return rows
 
 
@@ -363,7 +378,7 @@ def main() -> None:
         if args.compare:
             print(f"synthetic 25 s, 2-arm stream (median of {args.repeats}):")
             for name, ms, kib in compare(args.repeats, folder):
-                print(f"  {name:<32} {ms:7.1f} ms {kib:8.1f} KiB")
+                print(f"  {name:<40} {ms:7.1f} ms {kib:8.1f} KiB")
 
 
 if __name__ == "__main__":
