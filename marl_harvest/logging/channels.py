@@ -23,10 +23,10 @@ from marl_harvest.atomic import check_output, give_plain_mode
 from marl_harvest.errors import HarvestError
 from marl_harvest.logging import topics as tp
 
-#: Target uncompressed chunk size. A 2-arm tree episode logs ~25 KiB per simulated second (most
-#: of it /scene), so a killed run loses at most ~10 s of it; each chunk is compressed alone, so
-#: smaller chunks make a bigger file (the tree episode's: 65 KiB with 256 KiB chunks, 81 KiB
-#: with 64 KiB, 62 KiB with 1 MiB; ``benchmarks/bench_logging.py --compare``).
+#: Target uncompressed chunk size (a live recording also cuts one at each flush). Each chunk is
+#: compressed alone, so smaller chunks make a bigger file: the tree episode is 84 KiB with
+#: 256 KiB chunks, 103 KiB with 64 KiB, 135 KiB flushing every simulated second
+#: (``benchmarks/bench_logging.py --compare``).
 CHUNK_SIZE = 256 * 1024
 
 #: The SDK message class of every protobuf schema in the registry (its schema goes in the file).
