@@ -796,6 +796,15 @@ def test_physics_checks_catch_a_broken_log(tmp_path):
             rec.decide(0, 0, 0.0, MeasuredMove(1.0, arrive=2.0))
     with Recorder(tmp_path / "y.mcap", inst) as rec, pytest.raises(HarvestError):
         rec.decide(0, 0, 0.0, MeasuredMove(1.0, arrive=0.5))  # analytic: no measured moves
+    for every in (0.0, -1.0, math.nan):
+        with pytest.raises(HarvestError, match="flush_every_s must be > 0"):
+            Recorder(tmp_path / "z.mcap", inst, flush_every_s=every)
+    assert not (tmp_path / "z.mcap").exists()
+    # A recorded sample that is not numbers is a bad input, named, not a TypeError.
+    bad = MeasuredMove(1.0, arrive=0.5, path=[(0.0, ("a",) * 6)])
+    with Recorder(tmp_path / "w.mcap", inst, backend="pybullet", motion="physics") as rec:
+        with pytest.raises(HarvestError, match="not 6 joints"):
+            rec.decide(0, 0, 0.0, bad)
 
 
 def test_simulate_pybullet_writes_the_physics_log(tmp_path, capsys, monkeypatch):
