@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Issue 18: the centralised pointer-network critic against POMO's shared baseline, at equal wall
-# time (MINUTES each, one torch thread, two runs at a time on this 2-core machine).
+# Issue 18: the centralised pointer-network critic against POMO's shared baseline, at equal time
+# (MINUTES each, one torch thread). The limit is on each process's CPU time (--clock cpu): on a
+# shared 2-core machine wall time would favour whichever run had the machine to itself. PAR runs
+# at a time (default 4).
 #   POMO      REINFORCE + shared baseline (the default)
 #   A2C       A2C + GAE + pointer critic (value normalisation, clipped value loss, linear lr)
 #   PPO       PPO (4 epochs of minibatches, KL stop) + the same critic
@@ -8,6 +10,7 @@
 # Then the curves (plot-training) and a table of the best validation makespans.
 set -euo pipefail
 MINUTES=${MINUTES:-15}
+PAR=${PAR:-4}
 OUT=${OUT:-logs/critic}
 SCENARIOS=${SCENARIOS:-"cube10_2arm cube20_2arm"}
 VARIANTS=${VARIANTS:-"pomo a2c ppo combo"}
@@ -22,8 +25,8 @@ for s in $SCENARIOS; do
   for v in $VARIANTS; do
     # shellcheck disable=SC2086
     marl-harvest train --scenario "scenarios/$s.toml" --updates 100000 --time-limit-min "$MINUTES" \
-      --threads 1 --out "$OUT/${s}_$v" ${ARGS[$v]} > "$OUT/${s}_$v.log" 2>&1 &
-    while [ "$(jobs -rp | wc -l)" -ge 2 ]; do sleep 5; done
+      --clock cpu --threads 1 --out "$OUT/${s}_$v" ${ARGS[$v]} > "$OUT/${s}_$v.log" 2>&1 &
+    while [ "$(jobs -rp | wc -l)" -ge "$PAR" ]; do sleep 5; done
   done
 done
 wait
