@@ -6,17 +6,30 @@ import csv
 from collections.abc import Sequence
 from pathlib import Path
 
+#: The x axes of :func:`plot_training`: metrics column, divisor, label.
+X_AXES = {
+    "wall": ("wall_s", 60, "wall time (min, this machine)"),
+    "cpu": ("cpu_s", 60, "CPU time of the run (min, one torch thread)"),
+    "updates": ("update", 1, "updates"),
+}
+
 
 def plot_training(
     runs: Sequence[str | Path],
     out: str | Path,
     labels: Sequence[str] | None = None,
     references: dict[str, float] | None = None,
+    x: str = "wall",
 ) -> Path:
-    """Validation (and training) makespan against wall time for each run folder, one PNG.
+    """Validation (and training) makespan against time for each run folder, one PNG.
 
     ``references``: horizontal lines, e.g. ``{"nearest_neighbour": 8.15}`` on the same set.
+    ``x``: the axis, ``wall`` (minutes), ``cpu`` (the run's CPU minutes: runs with
+    ``--clock cpu``) or ``updates``.
     """
+    if x not in X_AXES:
+        raise ValueError(f"x must be one of {tuple(X_AXES)}, got {x!r}")
+    column, scale, xlabel = X_AXES[x]
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,14 +40,17 @@ def plot_training(
     for i, run in enumerate(runs):
         rows = list(csv.DictReader(open(Path(run) / "metrics.csv", encoding="utf-8")))
         label = labels[i] if labels else Path(run).name
-        t = [float(r["wall_s"]) / 60 for r in rows]
+        if any(not r.get(column) for r in rows):
+            raise ValueError(f"{run}: metrics.csv has no {column!r} column (older run)")
+        t = [float(r[column]) / scale for r in rows]
         ax.plot(t, [float(r["train_makespan"]) for r in rows], alpha=0.25, lw=0.8, color=f"C{i}")
-        v = [(float(r["wall_s"]) / 60, float(r["val_makespan"])) for r in rows if r["val_makespan"]]
+        v = [(ti, float(r["val_makespan"])) for ti, r in zip(t, rows, strict=True)
+             if r["val_makespan"]]  # fmt: skip
         ax.plot(*zip(*v, strict=True), color=f"C{i}", lw=1.8, label=f"{label} (validation, greedy)")
         lows += [y for _, y in v]
     for j, (name, value) in enumerate((references or {}).items()):
         ax.axhline(value, ls="--", lw=1, color=f"C{len(runs) + j}", label=name)
-    ax.set_xlabel("wall time (min, this machine)")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("mean makespan (s)")
     ax.set_title("training: faint = sampled training episodes, bold = greedy validation")
     ax.grid(alpha=0.3)

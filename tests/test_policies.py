@@ -184,6 +184,21 @@ def test_train_command_and_training_plot(tmp_path, capsys):
     assert main(["plot-training", str(out), "--reference", "nn=8.0", "--out", str(png)]) == 0
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert main(["plot-training", str(tmp_path), "--out", str(png)]) == 2  # not a run folder
+    for x in ("cpu", "updates"):  # the run's CPU time and updates as the x axis
+        cpu_png = tmp_path / f"{x}.png"
+        assert main(["plot-training", str(out), "--x", x, "--out", str(cpu_png)]) == 0
+        assert cpu_png.read_bytes()[:4] == b"\x89PNG"
+    rows = (out / "metrics.csv").read_text().splitlines()
+    old = tmp_path / "old"
+    old.mkdir()
+    header = rows[0].split(",")
+    keep = [i for i, h in enumerate(header) if h != "cpu_s"]
+    (old / "metrics.csv").write_text(
+        "\n".join(",".join(r.split(",")[i] for i in keep) for r in rows) + "\n"
+    )
+    assert main(["plot-training", str(old), "--x", "cpu", "--out", str(png)]) == 2
+    assert "no 'cpu_s' column" in capsys.readouterr().err
+    assert main(["plot-training", str(out), str(out), "--labels", "one", "--out", str(png)]) == 2
     assert main(["train", "--algo", "magic", "--out", str(out)]) == 2
 
 

@@ -33,7 +33,13 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
         if not (Path(run) / "metrics.csv").exists():
             raise HarvestError(f"{run}: no metrics.csv (not a training run folder)")
     labels = args.labels.split(",") if args.labels else None
-    print(f"wrote {plot_training(args.runs, args.out, labels, refs)}")
+    if labels and len(labels) != len(args.runs):
+        raise HarvestError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
+    try:
+        out = plot_training(args.runs, args.out, labels, refs, args.x)
+    except ValueError as e:
+        raise HarvestError(str(e)) from None
+    print(f"wrote {out}")
     return 0
 
 
@@ -56,6 +62,8 @@ def add_commands(sub: Any) -> None:
     pt.add_argument("--out", default="docs/training.png")
     pt.add_argument("--labels", help="comma-separated, one per run")
     pt.add_argument("--reference", action="append", help="NAME=MAKESPAN line, repeatable")
+    pt.add_argument("--x", choices=("wall", "cpu", "updates"), default="wall",
+                    help="x axis: wall time, CPU time (--clock cpu runs), updates")  # fmt: skip
     pt.set_defaults(func=cmd_plot_training)
     pb = sub.add_parser("publish", help="copy a run's best policy to policies/ with a model card")
     pb.add_argument("run", help="training run folder")
