@@ -34,7 +34,7 @@ wait
 for s in $SCENARIOS; do
   runs=(); labels=()
   for v in $VARIANTS; do  # the runs there are (this session ran pomo and ppo on cube20)
-    [ -f "$OUT/${s}_$v/summary.json" ] && runs+=("$OUT/${s}_$v") && labels+=("$v")
+    if [ -f "$OUT/${s}_$v/summary.json" ]; then runs+=("$OUT/${s}_$v"); labels+=("$v"); fi
   done
   marl-harvest plot-training "${runs[@]}" --labels "$(IFS=,; echo "${labels[*]}")" \
     --x cpu --out "docs/critic_${s}.png"
