@@ -10,6 +10,9 @@
 * ``tree`` (7.4.2): the apple-tree distribution, baselines against cube- and tree-trained
   policies (the cube ones as they are and with the exact change of length unit).
 * ``arms`` (beyond the thesis): 1-4 arms on 20 targets.
+* ``pareto`` (beyond the thesis): the quality-time front, every method at the budgets it
+  supports (greedy, 10 ms ... 10 s per instance) on eight scenarios, gap to the best known
+  (``--budgets``, ``--scenarios``, ``--exact-limit``; ``--instances`` is ``--count``).
 
 Each writes ``NAME.png`` (and sometimes a second figure), ``NAME.json`` and ``NAME.md`` into
 ``--out-dir`` (default ``docs/experiments``), atomically, and prints the Markdown. Instances
@@ -34,7 +37,14 @@ from types import ModuleType
 from typing import Any
 
 from marl_harvest.atomic import atomic_text
-from marl_harvest.experiments import arm_improvement, arms, generalisation, inference_time, tree
+from marl_harvest.experiments import (
+    arm_improvement,
+    arms,
+    generalisation,
+    inference_time,
+    pareto,
+    tree,
+)
 from marl_harvest.experiments.common import (
     DEFAULT_OUT_DIR,
     REPO,
@@ -75,7 +85,11 @@ EXPERIMENTS: dict[str, ModuleType] = {
     "inference_time": inference_time,
     "tree": tree,
     "arms": arms,
+    "pareto": pareto,
 }
+#: The options only some experiments take (Options field -> its flag), and which take them.
+ONLY_SOME = {"budgets": "--budgets", "scenarios": "--scenarios", "exact_limit": "--exact-limit"}
+TAKES = {"pareto": {"budgets", "scenarios", "exact_limit"}}
 
 
 def run_experiment(opts: Options) -> Output:
@@ -83,6 +97,10 @@ def run_experiment(opts: Options) -> Output:
     if opts.name not in EXPERIMENTS:
         raise HarvestError(f"unknown experiment {opts.name!r}; available: {', '.join(EXPERIMENTS)}")
     experiment = EXPERIMENTS[opts.name]
+    for key, flag in ONLY_SOME.items():
+        if getattr(opts, key) is not None and key not in TAKES.get(opts.name, set()):
+            users = ", ".join(k for k, v in TAKES.items() if key in v)
+            raise HarvestError(f"{flag} applies to the {users} experiment only, not {opts.name}")
     import torch
 
     threads = torch.get_num_threads()
@@ -134,6 +152,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         time_limit=args.time_limit,
         policies=args.policy,
         policies_dir=Path(args.policies_dir) if args.policies_dir else REPO / "policies",
+        budgets=args.budgets.split(",") if args.budgets is not None else None,
+        scenarios=args.scenarios.split(",") if args.scenarios is not None else None,
+        exact_limit=args.exact_limit,
     )
     out = run_experiment(opts)
     print(out.markdown)
@@ -149,7 +170,11 @@ def add_experiment_command(subparsers: Any) -> None:
     )
     x.add_argument("name", choices=list(EXPERIMENTS), help="which experiment")
     x.add_argument(
-        "--count", type=int, help="instances per point (default: 100; inference_time 20)"
+        "--count",
+        "--instances",
+        dest="count",
+        type=int,
+        help="instances per point (default: 100; inference_time 20)",
     )
     x.add_argument("--seed", type=int, default=0, help="seed of instances and solvers (0)")
     x.add_argument("--quick", action="store_true", help="a tiny grid and count (for tests)")
@@ -169,5 +194,20 @@ def add_experiment_command(subparsers: Any) -> None:
     x.add_argument(
         "--policies-dir",
         help="where the default policies are looked up (default: the repository's policies/)",
+    )
+    x.add_argument(
+        "--budgets",
+        help="pareto: budgets per instance, comma-separated: greedy and/or seconds "
+        f"(default {','.join(pareto.BUDGETS)})",
+    )
+    x.add_argument(
+        "--scenarios",
+        help="pareto: the scenarios to run, comma-separated (default all: "
+        f"{','.join(s[0] for s in pareto.SCENARIOS)})",
+    )
+    x.add_argument(
+        "--exact-limit",
+        type=float,
+        help=f"pareto: seconds per instance for exact (default {pareto.EXACT_LIMIT:g})",
     )
     x.set_defaults(func=cmd_experiment)

@@ -47,6 +47,10 @@ class Options:
     time_limit: float | None = None  # None: 1 s (0.05 s with --quick)
     policies: list[str] | None = None  # --policy, explicit: missing ones are errors
     policies_dir: Path = REPO / "policies"
+    # pareto only (an experiment lists the ones it takes in its OPTIONS)
+    budgets: list[str] | None = None  # "greedy" and/or seconds per instance
+    scenarios: list[str] | None = None
+    exact_limit: float | None = None
 
     def n(self, default: int, quick: int) -> int:
         if self.count is not None:
@@ -298,6 +302,12 @@ def _command(opts: Options) -> str:
         parts += ["--policy", p]
     if opts.policies_dir != REPO / "policies":
         parts += ["--policies-dir", _show(opts.policies_dir)]
+    if opts.budgets is not None:
+        parts += ["--budgets", ",".join(opts.budgets)]
+    if opts.scenarios is not None:
+        parts += ["--scenarios", ",".join(opts.scenarios)]
+    if opts.exact_limit is not None:
+        parts += ["--exact-limit", f"{opts.exact_limit:g}"]
     if opts.out_dir != Path(DEFAULT_OUT_DIR):
         parts += ["--out-dir", str(opts.out_dir)]
     return " ".join(parts)

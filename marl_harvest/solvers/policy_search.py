@@ -155,7 +155,8 @@ class SearchConfig:
     beam: int = 4  # SGBS beam width per image
     expand: int = 4  # SGBS children per node (the policy's top-k actions)
     images: int = 2  # SGBS runs on this many images (the best after sampling)
-    polish: int = 3  # the local search starts from this many of the best plans
+    polish: int = 3  # the local search starts from this many of the best plans (0: none,
+    # the best plan of the policy's rollouts is returned as it is: sampling alone)
     max_batch: int = 256  # rows of one sampling batch
     chunk: int = 128  # neighbours evaluated per batch of the descent
     kicks: int = 3  # random moves per kick of the iterated local search
@@ -245,8 +246,8 @@ class PolicySearchSolver:
             order = torch.argsort(image_best, stable=True)[: cfg.images].tolist()
             self._sgbs([images[k] for k in order], budget, pool, sec_row)
         # 4. local search from the best plans
-        starts = _replay(inst, pool.best(cfg.polish))
-        best = _polish(inst, starts, budget, rng, cfg)
+        starts = _replay(inst, pool.best(max(cfg.polish, 1)))
+        best = _polish(inst, starts, budget, rng, cfg) if cfg.polish > 0 else starts[0]
         best.solve_time_s = time.perf_counter() - budget.t0
         self.stats["evals"] += budget.used
         return best
