@@ -139,3 +139,86 @@ def test_scaling_changes_the_length_unit_only():
         assert s.duration(s.homes[0], s.targets[3]) == pytest.approx(
             inst.duration(inst.homes[0], inst.targets[3]), rel=1e-12
         )
+
+
+PARETO_SCENARIOS = ["cube10_2arm", "cube20_2arm"]
+
+
+def test_pareto(tmp_path):
+    """A tiny front: 2 instances, greedy and 10 ms, two scenarios; gaps against the best known."""
+    scen = ",".join(PARETO_SCENARIOS)
+    args = ["--instances", "2", "--budgets", "greedy,0.01", "--scenarios", scen]
+    data = _run("pareto", tmp_path, *args, "--exact-limit", "10")
+    md = (tmp_path / "pareto.md").read_text()
+    assert "| method | greedy / first | 10 ms |" in md and "| scenario (policy; reference) |" in md
+    assert data["budgets"] == ["greedy", "0.01"] and data["invalid_plans"] == 0
+    assert data["below_proven_optimum"] == 0
+    assert [s["name"] for s in data["scenarios"]] == PARETO_SCENARIOS
+    for sc in data["scenarios"]:
+        pts = {(p["method"], p["budget"]): p for p in sc["points"]}
+        gaps = np.array([p["gaps"] for p in pts.values() if p["error"] is None], dtype=float)
+        assert (gaps >= -1e-12).all(), sc["name"]  # the reference is the best known
+        assert np.allclose(gaps.min(0), 0, atol=1e-12)  # and some method (or exact) made it
+        ref = np.array(sc["reference_makespans"])
+        for p in pts.values():
+            if p["error"] is not None:  # e.g. OR-Tools without a routing in 10 ms, when loaded
+                assert p["method"] == "ortools" and p["gaps"] is None
+                continue
+            assert np.allclose(np.array(p["makespans"]) / ref - 1, p["gaps"], atol=1e-12)
+        # anytime methods: a larger budget never does worse than the plan they start from
+        nn = np.array(pts[("nearest_neighbour", "greedy")]["makespans"])
+        ls = np.array(pts[("nearest_neighbour+ls", "0.01")]["makespans"])
+        assert (ls <= nn + 1e-9).all()
+        if sc["policy"] is not None:
+            g = np.array(pts[("policy greedy", "greedy")]["makespans"])
+            for k in ("policy sampled", "policy+search"):
+                assert (np.array(pts[(k, "0.01")]["makespans"]) <= g + 1e-9).all(), k
+        assert pts[("exact", "exact")]["proven"] is not None
+    # n = 10, m = 2: exact proves both instances, so the reference is the optimum
+    c10 = data["scenarios"][0]
+    assert c10["proven"] == 2 and c10["reference"] == "the proven optimum"
+    exact = next(p for p in c10["points"] if p["method"] == "exact")
+    assert exact["gaps"] == [0.0, 0.0] and exact["proven"] == [True, True]
+    assert any(g["goal"].startswith("exact proves n = 20") for g in data["goals"])
+
+
+@pytest.mark.skipif(
+    not all((POLICIES / f"{p}.pt").exists() for p in ("cube20_4arm_multi", "tree_2arm_multi")),
+    reason="no policies",
+)
+def test_pareto_picks_the_policy_of_the_closest_arm_count():
+    from marl_harvest.experiments import Options, resolve_policies
+    from marl_harvest.experiments.pareto import POLICIES as NAMES
+    from marl_harvest.experiments.pareto import load_case, pick_policy
+
+    refs = resolve_policies(Options("pareto"), NAMES, [])
+    want = {
+        "cube10_2arm": "cube10_2arm_multi",
+        "cube10_4arm": "cube20_4arm_multi",  # no 10-target 4-arm policy: the arm count wins
+        "cube50_2arm": "cube20_2arm_multi",  # closest n of the cube ones, not the 30-apple tree
+        "tree_2arm": "tree_2arm_multi",
+    }
+    for name, label in want.items():
+        scen, _ = load_case(name)
+        assert pick_policy(scen, refs).label == label, name
+    scen, source = load_case("cube10_4arm")
+    assert (scen.arms, scen.targets) == (4, 10) and "built in code" in source
+
+
+@pytest.mark.parametrize(
+    "args,says",
+    [
+        (["pareto", "--budgets", "greedy,fast"], "--budgets: 'fast'"),
+        (["pareto", "--budgets", "0.1,0.10"], "--budgets: 0.1 given twice"),
+        (["pareto", "--budgets", "-1"], "--budgets: '-1'"),
+        (["pareto", "--scenarios", "cube99_2arm"], "unknown scenario 'cube99_2arm'"),
+        (["pareto", "--exact-limit", "0"], "--exact-limit must be > 0"),
+        (["pareto", "--time-limit", "1"], "--time-limit does not apply"),
+        (["arms", "--budgets", "0.1"], "--budgets applies to the pareto experiment only"),
+    ],
+)
+def test_pareto_bad_options_are_one_line_errors(tmp_path, capsys, args, says):
+    assert main(["experiment", *args, "--quick", "--out-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert says in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / f"{args[0]}.json").exists()

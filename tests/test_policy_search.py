@@ -97,3 +97,21 @@ def test_single_formulation_policy(cube10: list) -> None:
 def test_bad_methods_and_budgets(name: str, kw: dict) -> None:
     with pytest.raises(HarvestError):
         get_solver(name, **kw)
+
+
+def test_sampling_alone_keeps_the_best_rollout(cube10: list) -> None:
+    """polish=0, beam=0: sampling on the images only (the pareto experiment's 'sampled')."""
+    from marl_harvest.solvers.policy_search import SearchConfig
+
+    only = SearchConfig(sample_frac=1.0, search_frac=1.0, beam=0, polish=0)
+    greedy = get_solver(f"policy:{POLICY}").solve(cube10, seed=0)
+    one = PolicySearchSolver(POLICY, budget_evals=1, config=only).solve(cube10, seed=0)
+    assert [p.routes for p in one] == [p.routes for p in greedy]  # one evaluation: greedy
+    runs = [PolicySearchSolver(POLICY, budget_evals=300, config=only) for _ in range(2)]
+    a, b = (s.solve(cube10, seed=1) for s in runs)
+    assert [p.routes for p in a] == [p.routes for p in b]
+    assert runs[0].stats["evals"] <= len(cube10) * 300
+    ga, gg = np.array([p.makespan for p in a]), np.array([p.makespan for p in greedy])
+    assert (ga <= gg + 1e-9).all() and (ga < gg - 1e-9).any()
+    for inst, plan in zip(cube10, a, strict=True):
+        assert validate(inst, plan) == []
