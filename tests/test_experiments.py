@@ -165,6 +165,7 @@ def test_pareto(tmp_path):
                 assert p["method"] == "ortools" and p["gaps"] is None
                 continue
             assert np.allclose(np.array(p["makespans"]) / ref - 1, p["gaps"], atol=1e-12)
+            assert 0 < p["cpu_share"] <= 1.5  # one thread: CPU time at most about the wall
         # anytime methods: a larger budget never does worse than the plan they start from
         nn = np.array(pts[("nearest_neighbour", "greedy")]["makespans"])
         ls = np.array(pts[("nearest_neighbour+ls", "0.01")]["makespans"])

@@ -210,6 +210,13 @@ class Point:
     error: str | None = None  # a method that failed at this budget (e.g. no routing in time)
     proven: np.ndarray | None = None  # exact only
     gaps: np.ndarray | None = None  # filled once the reference is known
+    cpu: np.ndarray | None = None  # CPU seconds of this process per instance (its share)
+
+    def cpu_share(self) -> float | None:
+        """CPU time over wall time: below 1 where the machine's load took the CPU away."""
+        if self.cpu is None or not len(self.times) or self.times.sum() <= 0:
+            return None
+        return float(self.cpu.sum() / self.times.sum())
 
     def info(self) -> dict[str, Any]:
         ok = self.error is None
@@ -226,6 +233,7 @@ class Point:
             "makespans": self.makespans if ok else None,
             "times_s": self.times if ok else None,
             "gaps": self.gaps if ok else None,
+            "cpu_share": self.cpu_share(),
             **({"proven": self.proven} if self.proven is not None else {}),
         }
 
@@ -234,35 +242,45 @@ def _solve_point(
     solver: Solver, method: str, budget: str, insts: Sequence[Instance], seed: int, tick: Callable
 ) -> Point:
     """Solve the instances one at a time (a budget is per instance), timing each call."""
-    ms, ts, bad = [], [], 0
+    ms, ts, cpu, bad = [], [], [], 0
     for i, inst in enumerate(insts):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             plan = solver.solve([inst], seed=seed + i)[0]
         except HarvestError as e:
             tick(len(insts) - i)
             return Point(method, budget, np.array([]), np.array([]), error=str(e).splitlines()[0])
         ts.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         bad += bool(validate(inst, plan))
         ms.append(plan.makespan)
         tick(1)
-    return Point(method, budget, np.array(ms), np.array(ts), invalid=bad)
+    return Point(method, budget, np.array(ms), np.array(ts), invalid=bad, cpu=np.array(cpu))
 
 
 def _solve_exact(insts: Sequence[Instance], limit: float, tick: Callable) -> Point:
     from marl_harvest.solvers.exact import ExactSolver
 
     solver = ExactSolver(time_limit=limit, on_limit="return", progress=False)
-    ms, ts, proven, bad = [], [], [], 0
+    ms, ts, cpu, proven, bad = [], [], [], [], 0
     for inst in insts:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         plan = solver.solve([inst])[0]
         ts.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         bad += bool(validate(inst, plan))
         ms.append(plan.makespan)
         proven.append(bool(solver.last_proven[0]))
         tick(1)
-    return Point("exact", "exact", np.array(ms), np.array(ts), bad, proven=np.array(proven))
+    return Point(
+        "exact",
+        "exact",
+        np.array(ms),
+        np.array(ts),
+        bad,
+        proven=np.array(proven),
+        cpu=np.array(cpu),
+    )
 
 
 @dataclass
@@ -367,7 +385,8 @@ def compute(opts: Options) -> Pareto:
                     p = _solve_point(solver, method, b, insts, opts.seed, tick)
                 points.append(p)
                 if not tty:  # a log line per point for runs in the background
-                    what = p.error or f"mean makespan {p.makespans.mean():.4f}"
+                    share = p.cpu_share()
+                    what = p.error or f"mean makespan {p.makespans.mean():.4f}, CPU {share:.0%}"
                     print(
                         f"pareto: {name} {method} {b}: {what} "
                         f"({time.perf_counter() - t0:.1f} s, {done[0]}/{total} solves)",
@@ -486,6 +505,17 @@ def goals(data: Pareto) -> list[dict[str, Any]]:
     return out
 
 
+def _share_text(c: Case) -> str:
+    """The CPU this process got over a scenario's timed solves: mean (lowest point)."""
+    pts = [p for p in c.points if p.budget not in ("greedy", "exact") and p.cpu is not None]
+    shares = [x for x in (p.cpu_share() for p in pts) if x is not None]
+    if not shares:
+        return "–"
+    cpu = sum(float(p.cpu.sum()) for p in pts)
+    wall = sum(float(p.times.sum()) for p in pts)
+    return f"{cpu / wall:.0%} (lowest {min(shares):.0%})"
+
+
 def headline(data: Pareto) -> list[str]:
     """One row per scenario: the greedy plans, and each anytime method at the timed budgets."""
     timed = [b for b in data.budgets if b != "greedy"]
@@ -499,8 +529,8 @@ def headline(data: Pareto) -> list[str]:
     head = "| scenario (policy; reference) | " + " | ".join(
         m if k == "greedy" else f"{m} {bud}" for m, k in cols
     )
-    head += " | exact proven |" if data.cases else " |"
-    lines = [head, "|---|" + "---|" * (len(cols) + 1)]
+    head += " | exact proven | CPU share |"
+    lines = [head, "|---|" + "---|" * (len(cols) + 2)]
     for c in data.cases:
         ref = "optimum" if c.proven == data.count else ("partly optimum" if c.proven else "best")
         pol = c.policy.label if c.policy else "no policy"
@@ -520,7 +550,8 @@ def headline(data: Pareto) -> list[str]:
             "–" if e is None
             else f"{int(e.proven.sum())}/{data.count} ({float(e.times.mean()):.2g} s)"
         )  # fmt: skip
-        lines.append(f"| {c.name} (`{pol}`; {ref}) | " + " | ".join(cells) + f" | {ex} |")
+        cpu = _share_text(c)
+        lines.append(f"| {c.name} (`{pol}`; {ref}) | " + " | ".join(cells) + f" | {ex} | {cpu} |")
     return lines
 
 
@@ -550,6 +581,8 @@ def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
           budget than on an idle one; all methods ran interleaved in the same process, so they
           share the load. Instances and solver seeds follow --seed; the timed searches are not
           reproducible run to run (their work depends on the speed), the greedy ones are.
+          'CPU share' is this process's CPU time over the wall time of the timed solves (1
+          thread: 100 % at most): well below 100 %, the budgets bought that much less work.
     """)
     obj: dict[str, Any] = {
         "test_sets": {"instances": data.count, "seed": opts.seed},
@@ -619,6 +652,7 @@ def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
                 f"{data.exact_limit:g} s, mean {_ms(float(e.times.mean()))}, max "
                 f"{_ms(float(e.times.max()))}; mean gap {_gap(float(e.gaps.mean()))}.",
             ]
+        md += ["", f"CPU share of the timed solves (CPU time / wall time): {_share_text(c)}."]
         if c.below_optimum:
             md += ["", f"**{c.below_optimum} valid plans are shorter than a proven optimum.**"]
         md.append("")
