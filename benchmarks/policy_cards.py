@@ -25,11 +25,19 @@ def main() -> None:
             if "--init" in c["training_command"]
             else ""
         )
-        shared = " (shared decoders)" if "--share-decoders" in c["training_command"] else ""
+        cmd = c["training_command"]
+        shared = " (shared decoders)" if "--share-decoders" in cmd else ""
+        if "--decoder gru" in cmd:
+            shared = " (the thesis's GRU network, A2C)"
+        elif "--baseline critic" in cmd:
+            shared += " (PPO + pointer critic)" if "--algo ppo" in cmd else " (critic)"
+        cpu = ""
+        if "--clock cpu" in cmd:
+            cpu = f" ({float(cmd.split('--time-limit-min ')[1].split()[0]):.0f} CPU min)"
         print(
             f"| [`{c['file']}`](policies/{Path(c['file']).stem}.md) | {c['formulation']}{shared} "
             f"| `{Path(c['scenario']).stem}`{f', from `{Path(init).stem}`' if init else ''} "
-            f"| {c['updates']} | {c['wall_time_s'] / 60:.0f} min "
+            f"| {c['updates']} | {c['wall_time_s'] / 60:.0f} min{cpu} "
             f"| {c['validation']['best_greedy_makespan']:.3f} | {t['policy_greedy']['mean']:.3f} "
             f"| {t['nearest_neighbour']['mean']:.3f} |"
         )
