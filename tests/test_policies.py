@@ -122,8 +122,10 @@ def test_resume_continues_exactly(tmp_path, kw):
     b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
-    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in a["metrics"]]
-    assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in b["metrics"]]
+    strip = [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in a["metrics"]]
+    assert strip == [
+        {k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in b["metrics"]
+    ]
     header = (tmp_path / "b" / "metrics.csv").read_text().splitlines()[0]
     assert header.startswith("update,episodes,wall_s,train_makespan,val_makespan")
 
