@@ -28,7 +28,10 @@ def test_policies_are_shipped():
 def test_shipped_policy_loads_plans_validly_and_matches_its_card(path):
     blob = torch.load(path, map_location="cpu", weights_only=True)  # plain weights and config
     assert set(blob) >= {"config", "state_dict"}
-    assert path.stat().st_size < 5 * 2**20
+    # Small files (they ship in the wheel); one that keeps its pointer critic (its own encoder,
+    # so training can go on under either baseline) is about twice an actor-only file.
+    own_critic_encoder = any(k.startswith("critic.encoder.") for k in blob["state_dict"])
+    assert path.stat().st_size < (8 if own_critic_encoder else 5) * 2**20
     card = json.loads(path.with_suffix(".json").read_text())
     assert path.with_suffix(".md").exists()
     assert card["file"] == path.name
