@@ -693,7 +693,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="marl_harvest.train", description=__doc__.split("\n\n")[0])
+    from marl_harvest.argtypes import ArgumentParser  # errors: the usage on one line, then one
+
+    p = ArgumentParser(prog="marl_harvest.train", description=__doc__.split("\n\n")[0])
     add_arguments(p)
     args = p.parse_args(argv)
     try:

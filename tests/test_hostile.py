@@ -750,3 +750,14 @@ def test_replay_check_reads_on_past_a_corrupt_chunk(tmp_path, monkeypatch, capsy
     assert 0 < total - len(log.messages) < total / 2  # only that chunk's messages are lost
     last = [m for m in log.messages if m.topic == tp.EPISODE][-1]  # read past the bad chunk
     assert b'"status":"complete"' in last.data
+
+
+def test_the_training_module_s_own_parser_errors_in_two_lines(tmp_path):
+    """``python -m marl_harvest.train`` (for torchrun) errs like the CLI: usage on one line, then
+    one error line, exit code 2."""
+    for argv in (["--updates", "x"], ["--algo", "magic", "--out", str(tmp_path / "r")]):
+        r = subprocess.run([sys.executable, "-m", "marl_harvest.train", *argv],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert 1 <= len(lines) <= 2 and "error:" in lines[-1], r.stderr
