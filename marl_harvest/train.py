@@ -359,10 +359,8 @@ def train(cfg: TrainConfig) -> dict:
             print(f"train: --init {cfg.init}: its critic is {src.cfg.critic!r}, this run's "
                   f"{pcfg.critic!r}: the actors are loaded, the critic starts fresh",
                   file=sys.stderr)  # fmt: skip
-            own = policy.state_dict()
-            weights = {k: own[k] if k.startswith("critic.") else v for k, v in weights.items()
-                       if not k.startswith("critic.")} | {k: v for k, v in own.items()
-                                                         if k.startswith("critic.")}  # fmt: skip
+            fresh = {k: v for k, v in policy.state_dict().items() if k.startswith("critic.")}
+            weights = {k: v for k, v in weights.items() if not k.startswith("critic.")} | fresh
         policy.load_state_dict(weights)
     if cfg.resume:
         ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, world)
@@ -421,7 +419,8 @@ def train(cfg: TrainConfig) -> dict:
         return float(vt.makespan.mean()), round(explained_variance(values, returns, vt.valid), 6)
 
     def critic_values(tr: Trajectory) -> torch.Tensor:
-        """V (T, B) of every recorded state, in makespan units; embeddings once per instance."""
+        """V (T, B) of every recorded state, in makespan units; embeddings once per instance.
+        One batched call per step: all T * B states at once would hold T * B * n * d floats."""
         with torch.no_grad():
             emb = policy.critic_embeddings(tr.xyz.to(device))
             return torch.stack([policy.value(tr.state[t].to(device), n, m, emb).cpu()

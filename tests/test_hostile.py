@@ -761,3 +761,24 @@ def test_the_training_module_s_own_parser_errors_in_two_lines(tmp_path):
         assert r.returncode == 2, r.stderr
         lines = r.stderr.strip().splitlines()
         assert 1 <= len(lines) <= 2 and "error:" in lines[-1], r.stderr
+
+
+def test_publish_and_plot_refuse_bad_runs_and_outputs_before_writing(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best.pt").write_bytes(b"")  # an empty policy file
+    summary = {"config": {"formulation": "multi", "seed": 0, "val_size": 1}, "updates": 1,
+               "episodes": 1, "wall_s": 1.0, "best_val_makespan": 1.0,
+               "git_commit": "x"}  # fmt: skip
+    for text, why in (("{}", "no 'config'"), ("[1", "not readable JSON"),
+                      (json.dumps(summary), "not a policy file")):  # fmt: skip
+        (run / "summary.json").write_text(text)
+        assert main(["publish", str(run), "--name", "p", "--out-dir", str(tmp_path / "pol")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], err
+    assert not (tmp_path / "pol").exists()
+    (run / "metrics.csv").write_text("update,wall_s,train_makespan,val_makespan\n1,1,9,9\n")
+    (tmp_path / "out").mkdir()
+    assert main(["plot-training", str(run), "--out", str(tmp_path / "out")]) == 2
+    assert "is a directory" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "run"]  # no temp file left

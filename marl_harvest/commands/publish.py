@@ -47,14 +47,26 @@ def publish(
     ``note``: one line of the card for what the run's config does not say."""
     if "\n" in note or len(note) > 2000:
         raise HarvestError("--note: one line of at most 2000 characters")
+    from marl_harvest.policies.model import load_policy
     from marl_harvest.solvers import get_solver
 
     run, out_dir = Path(run), Path(out_dir)
     for f in ("best.pt", "summary.json"):
         if not (run / f).exists():
             raise HarvestError(f"{run}: no {f} (not a finished training run)")
-    summary = json.loads((run / "summary.json").read_text())
+    try:
+        summary = json.loads((run / "summary.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise HarvestError(f"{run}/summary.json: not readable JSON ({e})") from None
+    need = ("config", "updates", "episodes", "wall_s", "best_val_makespan", "git_commit")
+    missing = [k for k in need if not isinstance(summary, dict) or k not in summary]
+    if not missing:
+        config = summary["config"] if isinstance(summary["config"], dict) else {}
+        missing = [f"config.{k}" for k in ("formulation", "seed", "val_size") if k not in config]
+    if missing:
+        raise HarvestError(f"{run}/summary.json: not a training summary (no {missing[0]!r})")
     cfg = summary["config"]
+    load_policy(run / "best.pt")  # a one-line error for a bad file, before anything is written
     scenario = load_scenario(cfg["scenario"]) if cfg.get("scenario") else Scenario()
     out_dir.mkdir(parents=True, exist_ok=True)
     dest = out_dir / f"{safe_file_name(name)}.pt"

@@ -35,6 +35,9 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
     labels = args.labels.split(",") if args.labels else None
     if labels and len(labels) != len(args.runs):
         raise HarvestError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
+    from marl_harvest.atomic import check_output
+
+    check_output(args.out, [Path(r) / "metrics.csv" for r in args.runs])  # before any drawing
     try:
         out = plot_training(args.runs, args.out, labels, refs, args.x)
     except ValueError as e:
