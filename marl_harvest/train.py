@@ -62,6 +62,7 @@ from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
     CRITICS,
     Architecture,
+    Encoded,
     HarvestPolicy,
     PolicyConfig,
     load_policy,
@@ -270,15 +271,18 @@ class PolicyLoss(nn.Module):
         self.policy = policy
 
     def forward(self, xyz, row, inputs, state, mask, action, n: int, m: int, critic: bool,
-                hidden=None, prev=None):  # fmt: skip
+                hidden=None, prev=None, enc: Encoded | None = None):  # fmt: skip
+        """``enc``: the encoding of every instance of ``xyz`` with its graph, when the caller
+        kept the rollout's (one minibatch of the whole batch); else each instance this
+        minibatch holds is encoded here, once."""
         dev = next(self.policy.parameters()).device  # rollouts live on the CPU
         xyz, row, inputs, state, mask, action = (
             x.to(dev) for x in (xyz, row, inputs, state, mask, action)
         )
-        # Encode once each instance this minibatch holds, gathered per transition.
-        used, row = torch.unique(row, return_inverse=True)
-        xyz = xyz[used]
-        enc = self.policy.encode(xyz)
+        if enc is None:
+            used, row = torch.unique(row, return_inverse=True)
+            xyz = xyz[used]
+            enc = self.policy.encode(xyz)
         # A recurrent decoder: one GRU step from each decision's recorded hidden state (policies/
         # thesis.py: truncated BPTT of one step).
         carry = None if hidden is None else Carry(hidden.to(dev), prev.to(dev))
@@ -476,7 +480,13 @@ def train(cfg: TrainConfig) -> dict:
         ]
         sim = HarvestSim.from_instances(copies, dtype=torch.float32)
         first = torch.arange(len(copies)) // n_inst if cfg.pomo_starts else None
-        traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True, first=first)
+        # One gradient step over the whole batch (reinforce): the rollout's encoding, kept
+        # with its graph, is the one the loss differentiates (one encoder pass, not two).
+        enc = None
+        if cfg.algo == "reinforce" and world == 1:
+            enc = policy.encode(sim.targets.to(device, next(policy.parameters()).dtype))
+        traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True, first=first,
+                       enc=None if enc is None else enc.detached())  # fmt: skip
         T, B = traj.valid.shape
         # Forced first actions (pomo_starts) stay in the loss although they were not sampled:
         # the shared baseline then ranks the starts, which teaches the greedy first decision
@@ -535,7 +545,7 @@ def train(cfg: TrainConfig) -> dict:
                 logp, ent, value = model(traj.xyz, flat["row"][sel], flat["inputs"][sel],
                                          flat["state"][sel], flat["mask"][sel],
                                          flat["action"][sel], n, m,
-                                         uses_critic,
+                                         uses_critic, enc=enc,
                                          **_carry_rows(flat, sel))  # fmt: skip
                 a = flat["adv"][sel].to(logp.device)
                 if cfg.algo == "reinforce":

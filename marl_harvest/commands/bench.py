@@ -9,6 +9,7 @@ legal-action mask computed for the next decision.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -358,28 +359,119 @@ def bench_policy(
     return "\n".join(lines)
 
 
-def bench_training(scenarios: tuple[str, ...] = ("scenarios/cube10_2arm.toml",
-                                                  "scenarios/cube20_2arm.toml"),
-                   updates: int = 3, formulation: str = "multi") -> str:  # fmt: skip
-    """Training throughput (episodes and decisions per second) of the default config."""
+#: Run by a fresh interpreter for each training measurement, so that the code under test (this
+#: checkout, or an older revision's files on PYTHONPATH) is the only thing that differs.
+_TRAIN_PROBE = """
+import csv, json, sys, tempfile
+from marl_harvest.train import TrainConfig, train
+scenario, formulation = sys.argv[1], sys.argv[2]
+updates, threads = int(sys.argv[3]), int(sys.argv[4])
+with tempfile.TemporaryDirectory() as d:
+    train(TrainConfig(scenario=scenario, formulation=formulation, updates=updates + 1,
+                      val_every=10**9, out=d, threads=threads))
+    rows = list(csv.DictReader(open(d + "/metrics.csv")))
+clock = "cpu_s" if rows[0].get("cpu_s") else "wall_s"
+print(json.dumps([clock, [float(r[clock]) for r in rows]]))
+"""
+
+
+def _code_at(revision: str, into: Path) -> Path:
+    """The package as it was at git ``revision``, extracted under ``into`` (for --against)."""
+    import subprocess
+    import tarfile
+
+    from marl_harvest.problem import HarvestError
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"],
+                             capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+        archive = subprocess.run(["git", "-C", top, "archive", revision, "marl_harvest"],
+                                 capture_output=True, check=True).stdout  # fmt: skip
+    except (OSError, subprocess.CalledProcessError) as e:
+        err = getattr(e, "stderr", b"") or b""
+        why = (err.decode(errors="replace") if isinstance(err, bytes) else err).strip()
+        raise HarvestError(
+            f"--against {revision}: not a git revision of this checkout "
+            f"({(why.splitlines() or [str(e)])[0]})"
+        ) from None
+    import io
+
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def _train_probe(code: Path | None, scenario: str, formulation: str, updates: int,
+                 threads: int) -> tuple[str, float]:  # fmt: skip
+    """Seconds per update (the first, warm-up update left out) of a fresh training process."""
+    import json
+    import os
+    import subprocess
+
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
+    else:  # this checkout's package, whatever the working directory
+        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2])
+    # -P: the working directory is not put first on sys.path, so PYTHONPATH decides the code.
+    args = [
+        sys.executable,
+        "-P",
+        "-c",
+        _TRAIN_PROBE,
+        scenario,
+        formulation,
+        str(updates),
+        str(threads),
+    ]
+    out = subprocess.run(args, env=env, capture_output=True, text=True, check=True).stdout
+    clock, times = json.loads(out.strip().splitlines()[-1])
+    return clock, (times[-1] - times[0]) / updates
+
+
+def bench_training(
+    scenarios: tuple[str, ...] = ("scenarios/cube10_2arm.toml", "scenarios/cube20_2arm.toml"),
+    updates: int = 3,
+    formulation: str = "multi",
+    against: str | None = None,
+    rounds: int = 1,
+    threads: int = 1,
+) -> str:
+    """Training throughput (episodes per second) of the default config, each measurement in a
+    fresh process. ``against``: also the code of that git revision, in alternating turns in the
+    same run (best of ``rounds`` each), and the ratio."""
     import tempfile
 
-    from marl_harvest.train import TrainConfig, train
+    from marl_harvest.train import TrainConfig
 
-    lines = ["| scenario | episodes / s | s / update |", "|---|---|---|"]
-    for sc in scenarios:
-        with tempfile.TemporaryDirectory() as d:
-            cfg = TrainConfig(scenario=sc, formulation=formulation, updates=updates + 1,
-                              val_every=10**9, out=d, threads=1)  # fmt: skip
-            summary = train(cfg)
-            import csv
-
-            rows = list(csv.DictReader(open(Path(d) / "metrics.csv")))
-        dt = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])  # skip the first update
-        eps = cfg.sample_size * updates
-        lines.append(f"| {Path(sc).stem} | {eps / dt:,.0f} | {dt / updates:.2f} |")
-        del summary
-    return "\n".join(lines)
+    episodes = TrainConfig().sample_size
+    with tempfile.TemporaryDirectory() as tmp:
+        old = _code_at(against, Path(tmp)) if against else None
+        head = "| scenario | episodes / s | s / update |"
+        if against:
+            head = f"| scenario | {against}: episodes / s | this code: episodes / s | ratio |"
+        lines = [head, "|" + "---|" * (head.count("|") - 1)]
+        for sc in scenarios:
+            best_new = best_old = math.inf
+            clock = ""
+            for _ in range(rounds):  # alternating turns, so load affects both alike
+                clock, t = _train_probe(None, sc, formulation, updates, threads)
+                best_new = min(best_new, t)
+                if old is not None:
+                    best_old = min(
+                        best_old, _train_probe(old, sc, formulation, updates, threads)[1]
+                    )
+            name = Path(sc).stem
+            if old is None:
+                lines.append(f"| {name} | {episodes / best_new:,.0f} | {best_new:.2f} |")
+            else:
+                lines.append(f"| {name} | {episodes / best_old:,.0f} | {episodes / best_new:,.0f} "
+                             f"| {best_old / best_new:.2f}x |")  # fmt: skip
+    unit = "CPU" if clock == "cpu_s" else "wall"
+    return (
+        "\n".join(lines) + f"\n({unit} seconds per update, {threads} thread(s), best of {rounds})"
+    )
 
 
 def _ms(t: float) -> str:
@@ -407,8 +499,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(bench_policy(args.policy, ns, m=args.arms, count=args.count))
         return 0
     if args.training:
-        print("training throughput, default config, 1 thread")
-        print(bench_training(formulation=args.training))
+        print(f"training throughput, default config, {args.threads} thread(s)")
+        scenarios = tuple(args.scenarios.split(",")) if args.scenarios else None
+        kw = {"scenarios": scenarios} if scenarios else {}
+        print(bench_training(formulation=args.training, against=args.against,
+                             rounds=args.rounds, threads=args.threads, **kw))  # fmt: skip
         return 0
     if args.solvers:
         ns = tuple(int(x) for x in args.solvers.split(","))
@@ -430,7 +525,11 @@ def add_commands(sub: Any) -> None:
     b.add_argument("--time-limit", type=positive_float, help="for --solvers: ortools/exact limit")
     b.add_argument("--policy", help="instead: greedy inference time of this policy file")
     b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
+    b.add_argument("--against", metavar="REV", help="for --training: also this git revision")
+    b.add_argument("--scenarios", metavar="TOML,...", help="for --training: these scenarios")
+    b.add_argument("--threads", type=positive_int, default=1, help="for --training: torch threads")
     b.add_argument("--envs", action="store_true", help="instead: every env API's steps/s")
     b.add_argument("--seconds", type=float, default=1.0, help="for --envs: per env and round")
-    b.add_argument("--rounds", type=int, default=3, help="for --envs: rounds (best kept)")
+    b.add_argument("--rounds", type=positive_int, default=3,
+                   help="for --envs and --training: rounds (best kept)")  # fmt: skip
     b.set_defaults(func=cmd_bench)

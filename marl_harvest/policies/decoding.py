@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
-from marl_harvest.policies.model import Encoded, HarvestPolicy
+from marl_harvest.policies.model import Encoded, HarvestPolicy, pointer_logits, rail_context
 from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
@@ -77,12 +77,14 @@ def rollout(
     generator: torch.Generator | None = None,
     record: bool = False,
     first: Tensor | None = None,
+    enc: Encoded | None = None,
 ) -> Trajectory | Tensor:
     """Decode every instance of ``sim`` to the end. Returns the makespans (B,), or the
     :class:`Trajectory` when ``record``. No gradients are kept (learning re-evaluates).
 
     ``first`` (B,) forces each row's first decision to its ``first[b] % L``-th legal action
-    (L legal actions): POMO's diverse starts, so copies of one instance explore apart."""
+    (L legal actions): POMO's diverse starts, so copies of one instance explore apart.
+    ``enc``: the policy's encoding of ``sim``'s targets, when the caller already has it."""
     single = policy.cfg.formulation == "single"
     B = sim.B
     param = next(policy.parameters())
@@ -92,7 +94,8 @@ def rollout(
                                                       "logp", "reward", "valid")}  # fmt: skip
     ar = torch.arange(B)
     with torch.no_grad():
-        enc = policy.encode(xyz)
+        if enc is None:
+            enc = policy.encode(xyz)
         carry = policy.initial_carry(enc) if single else None  # None: no recurrence
         if carry is not None and record:
             rec |= {"hidden": [], "prev": []}
@@ -167,6 +170,7 @@ class GreedyOne:
     def __init__(self, policy: HarvestPolicy) -> None:
         self.policy = policy.eval()
         self.single = policy.cfg.formulation == "single"
+        self.relative = policy.cfg.arm_context == "relative"
         self._key: bytes | None = None
         self._enc: Encoded | None = None
         self._ids = [torch.tensor([k]) for k in range(max(policy.cfg.max_arms, policy.cfg.n_arms))]
@@ -178,7 +182,7 @@ class GreedyOne:
             ws = (lin1.weight, lin1.bias, lin2.weight, lin2.bias, dec.dyn.weight, dec.dyn.bias)
             # (detached: no autograd work per decision, and no grad mode to enter)
             arm_id = None if dec.arm_id is None else dec.arm_id.weight.detach()
-            wait = dec.wait_key.detach()[:, None]
+            wait = dec.wait_key.detach()
             self._weights.append((*(w.detach() for w in ws), wait, arm_id, dec.scale, dec.clip))
 
     def encode(self, xyz: np.ndarray) -> Encoded:
@@ -226,6 +230,10 @@ class GreedyOne:
         for nb in (k - 1, k + 1):
             ok = np.float32(0 <= nb < m)
             parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]
+        if self.relative:  # the rail features, by the model's own function on a batch of one
+            arms = torch.from_numpy(obs[at["arms"]].reshape(1, m, feat.ARM_FEATURES))
+            rail = rail_context(arms, torch.from_numpy(targets), self._ids[k])
+            parts.append(rail.numpy()[0])
         # The dynamic target features (model._dynamic); the norms are torch's reductions.
         diff = targets[..., feat.TARGET_XYZ] - rel[k, feat.ARM_XYZ][None, None, :]
         legal = mask[None, :n, None].astype(np.float32)
@@ -236,7 +244,7 @@ class GreedyOne:
         dist = norm(d, 2, -1, True).numpy()
         status, height = targets[..., feat.TARGET_STATUS], diff[..., feat.HEIGHT]
         dyn = np.concatenate([status, legal, height, h_dist, dist], -1)
-        # Decoder.query; its einsums are these batched products (the same kernels)
+        # Decoder.query; its products are these batched ones (the same kernels)
         free = torch.from_numpy(targets)[..., feat.TARGET_FREE]
         graph = torch.bmm(free[:, None, :], enc.emb).numpy()[0]
         graph = graph / max(np.float32(targets[0, :, feat.TARGET_FREE].sum()), np.float32(1.0))
@@ -244,12 +252,8 @@ class GreedyOne:
         q = F.linear(torch.relu(F.linear(x, w1, b1)), w2, b2)
         if arm_id is not None:
             q = q + arm_id[k]
-        # Decoder.logits
-        keys = enc.keys[j] + F.linear(torch.from_numpy(dyn), wd, bd)
-        u = torch.bmm(keys, q[:, :, None]).numpy()[0, :, 0] * scale
-        uw = (q @ wait[:, 0]).numpy() * scale
-        t = torch.tanh(torch.from_numpy(np.concatenate([u, uw]))).numpy()
-        return clip * t
+        logits = pointer_logits(q, enc.keys[j], torch.from_numpy(dyn), wd, bd, wait, scale, clip)
+        return logits.numpy()[0]
 
     def act_single(self, state: np.ndarray, mask: np.ndarray, xyz: np.ndarray) -> int:
         """Single policy: the greedy (arm, target) pair or WAIT for ``state`` (state_dim,)

@@ -59,6 +59,12 @@ class Architecture:
     )
     encoder: str = knob("attention", "attention (Kool et al.) | nazari (1-d conv embedding)")
     share_decoders: bool = knob(False, "one decoder with an arm-id embedding, for every arm")
+    arm_context: str = knob(
+        "id",
+        "id: a shared decoder adds an arm-id embedding | relative: no arm id, but where the arm "
+        "is on the rail and the free band of heights between its neighbours (any arm count; "
+        "needs share_decoders)",
+    )
     embed_dim: int = knob(128, "width of the target and arm embeddings")
     hidden_dim: int = knob(128, "width of the feed-forward layers")
     n_layers: int = knob(3, "attention layers of the encoder")
@@ -95,10 +101,18 @@ class PolicyConfig(Architecture):
             raise ValueError(f"decoder must be 'pointer' or 'gru', got {self.decoder!r}")
         if self.decoder == "gru":
             thesis.check_config(self)
+        if self.arm_context not in ARM_CONTEXTS:
+            raise ValueError(f"arm_context must be one of {ARM_CONTEXTS}, got {self.arm_context!r}")
+        if self.arm_context == "relative" and not (
+            self.share_decoders or self.formulation == "single"
+        ):
+            raise ValueError("arm_context 'relative' needs share_decoders (one decoder, any arm)")
 
 
 #: The critic architectures (``Architecture.critic``).
 CRITICS = ("pointer", "pointer_shared", "pooled")
+#: How a decoder knows which arm it decides for (``Architecture.arm_context``).
+ARM_CONTEXTS = ("id", "relative")
 
 
 class Encoder(nn.Module):
@@ -131,6 +145,8 @@ class Encoder(nn.Module):
 
 #: Own features, then the neighbour below and above (features + a present flag).
 ARM_IN = feat.ARM_FEATURES + 2 * (feat.ARM_FEATURES + 1)
+#: The relative arm context's rail features (see :func:`rail_context`).
+RAIL_IN = 4
 #: The target's status (free, being picked, picked), legal, dz, horizontal distance, distance.
 DYN_IN = feat.width(feat.TARGET_STATUS) + 4
 
@@ -152,6 +168,74 @@ def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
     return torch.cat(parts, 1)
 
 
+def rail_context(arms: Tensor, targets: Tensor, k: Tensor) -> Tensor:
+    """(B, RAIL_IN): where arm k is on the rail, with no arm id, so one decoder serves any m.
+
+    Its rail position (k + 0.5) / m (its home height in the default scenario, in (0, 1) for
+    every m); the free band of heights between its neighbours' zones (the floor and ceiling of
+    the targets where it has none), as offsets from its own height; and the share of the free
+    targets inside that band, the ones only it can reach now."""
+    B, m, _ = arms.shape
+    ar = torch.arange(B, device=arms.device)
+    z = arms[ar, k, feat.ARM_XYZ.start + 2]
+    tz = targets[..., feat.TARGET_XYZ.start + 2]
+    free = targets[..., feat.TARGET_FREE]
+    floor = torch.minimum(tz.amin(1), z)
+    ceiling = torch.maximum(tz.amax(1), z)
+    below, above = k - 1, k + 1
+    low = torch.where(below >= 0, arms[ar, below.clamp(0, m - 1), feat.ARM_ZONE_HIGH], floor)
+    high = torch.where(above < m, arms[ar, above.clamp(0, m - 1), feat.ARM_ZONE_LOW], ceiling)
+    # A neighbour's zone bounds the band exclusively (clear means not touching), the targets'
+    # floor and ceiling inclusively.
+    above_low = torch.where((below >= 0)[:, None], tz > low[:, None], tz >= low[:, None])
+    below_high = torch.where((above < m)[:, None], tz < high[:, None], tz <= high[:, None])
+    inside = (above_low & below_high).to(free.dtype) * free
+    share = inside.sum(1) / free.sum(1).clamp(min=1.0)
+    pos = (k.to(arms.dtype) + 0.5) / m
+    return torch.stack([pos, low - z, high - z, share], 1)
+
+
+class RowGroups:
+    """Rows of many states over few instances (``row[i]``: the instance of state i), laid out
+    as (instances, L) with L the most states of one instance, so a product with per-instance
+    tensors (B, n, d) is one batched matmul instead of a gather of (N, n, d) copies.
+
+    The products are the same sums as with the gathered copies, in the same order per entry."""
+
+    def __init__(self, row: Tensor, instances: int) -> None:
+        N = row.shape[0]
+        counts = torch.bincount(row, minlength=instances)
+        order = torch.argsort(row, stable=True)
+        starts = counts.cumsum(0) - counts
+        pos = torch.empty_like(row)
+        pos[order] = torch.arange(N, device=row.device) - starts[row[order]]
+        self.row, self.pos, self.instances = row, pos, instances
+        self.width = int(counts.max()) if N else 0  # the layout's L, once per loss call
+
+    def pad(self, x: Tensor) -> Tensor:
+        """(N, ...) -> (instances, L, ...), zeros where an instance has fewer states."""
+        out = x.new_zeros(self.instances, self.width, *x.shape[1:])
+        return out.index_put((self.row, self.pos), x)
+
+    def take(self, y: Tensor) -> Tensor:
+        """(instances, L, ...) -> (N, ...): each state's entry."""
+        return y[self.row, self.pos]
+
+
+def _per_row(x: Tensor, per_instance: Tensor, groups: RowGroups | None) -> Tensor:
+    """x (N, n) times per_instance (B, n, d) of each row's instance -> (N, d)."""
+    if groups is None:
+        return torch.bmm(x[:, None, :], per_instance)[:, 0]
+    return groups.take(torch.bmm(groups.pad(x), per_instance))
+
+
+def _per_row_t(q: Tensor, per_instance: Tensor, groups: RowGroups | None) -> Tensor:
+    """q (N, d) dotted with per_instance (B, n, d) of each row's instance -> (N, n)."""
+    if groups is None:
+        return torch.bmm(per_instance, q[:, :, None])[..., 0]
+    return groups.take(torch.bmm(groups.pad(q), per_instance.transpose(1, 2)))
+
+
 def _dynamic(targets: Tensor, me: Tensor, legal: Tensor) -> Tensor:
     """(B, n, DYN_IN) per-target features as seen from an arm at ``me`` (B, 3)."""
     diff = targets[..., feat.TARGET_XYZ] - me[:, None, :]
@@ -168,13 +252,19 @@ def _dynamic(targets: Tensor, me: Tensor, legal: Tensor) -> Tensor:
 
 
 class Decoder(nn.Module):
-    """Points from one arm's context at the targets and WAIT: logits (B, n + 1)."""
+    """Points from one arm's context at the targets and WAIT: logits (B, n + 1).
+
+    A target's key is its static key (once per instance) plus a linear map of its dynamic
+    features, so q . key = q . static + (q W) . dynamic + q . b: computed in that order, the
+    (states, n, d) keys are never built (they dominated training's time and memory)."""
 
     def __init__(self, cfg: PolicyConfig, with_arm_id: bool) -> None:
         super().__init__()
         d = cfg.embed_dim
-        self.ctx = nn.Sequential(nn.Linear(ARM_IN + d, cfg.hidden_dim), nn.ReLU(),
+        extra = RAIL_IN if cfg.arm_context == "relative" else 0
+        self.ctx = nn.Sequential(nn.Linear(ARM_IN + extra + d, cfg.hidden_dim), nn.ReLU(),
                                  nn.Linear(cfg.hidden_dim, d))  # fmt: skip
+        with_arm_id = with_arm_id and cfg.arm_context == "id"
         self.arm_id = nn.Embedding(cfg.max_arms, d) if with_arm_id else None
         self.dyn = nn.Linear(DYN_IN, d)  # dynamic part of the keys
         self.key = nn.Linear(d, d, bias=False)  # static part, computed once per instance
@@ -182,18 +272,43 @@ class Decoder(nn.Module):
         self.clip = cfg.tanh_clip
         self.scale = 1 / math.sqrt(d)
 
-    def query(self, emb: Tensor, arm_ctx: Tensor, free: Tensor, k: Tensor) -> Tensor:
-        graph = torch.einsum("bn,bnd->bd", free, emb) / free.sum(1, keepdim=True).clamp(min=1.0)
+    def query(
+        self, emb: Tensor, arm_ctx: Tensor, free: Tensor, k: Tensor, groups: RowGroups | None = None
+    ) -> Tensor:
+        """The query (N, d); ``emb`` (B, n, d) per instance, ``groups``: the instance of each
+        row (None: row i is instance i)."""
+        graph = _per_row(free, emb, groups) / free.sum(1, keepdim=True).clamp(min=1.0)
         q = self.ctx(torch.cat([arm_ctx, graph], 1))
         if self.arm_id is not None:
             q = q + self.arm_id(k)
         return q
 
-    def logits(self, q: Tensor, static_keys: Tensor, dyn: Tensor) -> Tensor:
-        keys = static_keys + self.dyn(dyn)  # (B, n, d)
-        u = torch.einsum("bd,bnd->bn", q, keys) * self.scale
-        uw = (q @ self.wait_key)[:, None] * self.scale
-        return self.clip * torch.tanh(torch.cat([u, uw], 1))
+    def logits(
+        self, q: Tensor, static_keys: Tensor, dyn: Tensor, groups: RowGroups | None = None
+    ) -> Tensor:
+        return pointer_logits(q, static_keys, dyn, self.dyn.weight, self.dyn.bias,
+                              self.wait_key, self.scale, self.clip, groups)  # fmt: skip
+
+
+def pointer_logits(
+    q: Tensor,
+    static_keys: Tensor,
+    dyn: Tensor,
+    w_dyn: Tensor,
+    b_dyn: Tensor,
+    wait_key: Tensor,
+    scale: float,
+    clip: float,
+    groups: RowGroups | None = None,
+) -> Tensor:
+    """:meth:`Decoder.logits` on its weights (also what the batch-of-one fast path calls):
+    clipped scores (N, n + 1) of the targets' keys ``static_keys`` (B, n, d) plus
+    ``dyn`` (N, n, DYN_IN) @ ``w_dyn``.T + ``b_dyn``, and of WAIT's key."""
+    u = _per_row_t(q, static_keys, groups)
+    u = u + torch.bmm(dyn, (q @ w_dyn)[:, :, None])[..., 0]
+    u = (u + (q @ b_dyn)[:, None]) * scale
+    uw = (q @ wait_key)[:, None] * scale
+    return clip * torch.tanh(torch.cat([u, uw], 1))
 
 
 class Critic(nn.Module):
@@ -337,6 +452,10 @@ class Encoded:
     emb: Tensor
     keys: list[Tensor]
 
+    def detached(self) -> Encoded:
+        """The same encodings without their graph (for decoding under no_grad)."""
+        return Encoded(self.emb.detach(), [k.detach() for k in self.keys])
+
     def rows(self, row: Tensor | None) -> Encoded:
         """The encodings of the instances ``row`` (one per input row); None: as they are."""
         if row is None:
@@ -390,16 +509,24 @@ class HarvestPolicy(nn.Module):
             )
         out = torch.empty(B, n + 1, dtype=enc.emb.dtype, device=enc.emb.device)
         r = torch.arange(B, device=obs.device) if row is None else row
+        relative = self.cfg.arm_context == "relative"
         for j, dec in enumerate(self.decoders):  # m is small; each row uses its arm's own
             sel = (k == j).nonzero().squeeze(1) if len(self.decoders) > 1 else None
             oj = o if sel is None else {key: v[sel] for key, v in o.items()}
             kj, rj = (k, r) if sel is None else (k[sel], r[sel])
+            groups = None if row is None else RowGroups(rj, enc.emb.shape[0])
             arm_ctx = _arm_context(oj["arms"], kj, oj["now"][:, 0])
+            if relative:
+                arm_ctx = torch.cat([arm_ctx, rail_context(oj["arms"], oj["targets"], kj)], 1)
             me = oj["arms"][torch.arange(len(kj)), kj, feat.ARM_XYZ]
             mj = mask if sel is None else mask[sel]
             dyn = _dynamic(oj["targets"], me, mj[:, :n])
-            q = dec.query(enc.emb[rj], arm_ctx, oj["targets"][..., feat.TARGET_FREE], kj)
-            lj = dec.logits(q, enc.keys[j][rj], dyn)
+            if groups is None and sel is not None:  # one state per instance: its rows
+                emb, keys = enc.emb[rj], enc.keys[j][rj]
+            else:
+                emb, keys = enc.emb, enc.keys[j]
+            q = dec.query(emb, arm_ctx, oj["targets"][..., feat.TARGET_FREE], kj, groups)
+            lj = dec.logits(q, keys, dyn, groups)
             if sel is None:
                 out = lj
             else:
@@ -434,6 +561,8 @@ class HarvestPolicy(nn.Module):
         for k in range(m):
             kk = torch.full((B,), k, dtype=torch.long, device=emb.device)
             arm_ctx = _arm_context(s["arms"], kk, s["now"][:, 0])
+            if self.cfg.arm_context == "relative":
+                arm_ctx = torch.cat([arm_ctx, rail_context(s["arms"], s["targets"], kk)], 1)
             q = dec.query(emb, arm_ctx, free, kk)
             dyn = _dynamic(s["targets"], s["arms"][:, k, feat.ARM_XYZ], pair[:, k])
             out.append(dec.logits(q, keys, dyn)[:, :n])
