@@ -73,6 +73,16 @@ class Scenario:
         # Reuse the instance checks on a dummy target so the rules are stated once.
         Instance(homes, np.zeros((1, 3)), self.velocity, self.grasp_time, self.margin)
 
+    def sized(self, arms: int, targets: int) -> Scenario:
+        """The same scenario with another arm and target count (default homes when the arm
+        count changes), named like the shipped ones, e.g. ``cube30_5arm``."""
+        from dataclasses import replace
+
+        homes = self.homes if arms == self.arms else None
+        prefix = self.name.split("_")[0].rstrip("0123456789") or "cube"
+        name = f"{prefix}{targets}_{arms}arm"
+        return replace(self, name=name, arms=arms, targets=targets, homes=homes)
+
     def generate(self, count: int, seed: int) -> list[Instance]:
         """``count`` instances; instance i is drawn from its own stream of ``seed``."""
         for what, value, low in (("count", count, 1), ("seed", seed, 0)):

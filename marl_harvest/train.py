@@ -67,10 +67,11 @@ from marl_harvest.policies.model import (
     PolicyConfig,
     load_policy,
     save_policy,
+    widen_to_relative,
 )
 from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import HarvestError, read_instances
-from marl_harvest.scenario import Scenario, load_scenario
+from marl_harvest.scenario import MAX_ARMS, MAX_TARGETS, Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.version import git_commit
 
@@ -88,6 +89,14 @@ class TrainConfig(Architecture):
 
     scenario: str = knob("", "a scenario TOML; '' is the default (cube, 10 targets, 2 arms)")
     instances: str = knob("", "train on the instances of this file instead of fresh draws")
+    mix_arms: str = knob(
+        "",
+        "LO-HI: each update draws its arm count from this range (default homes; needs a "
+        "shared decoder); '' : the scenario's",
+    )
+    mix_targets: str = knob(
+        "", "LO-HI: each update draws its target count from this range; '' : the scenario's"
+    )
     pool_epochs: bool = knob(
         False, "--instances: go through the pool in shuffled epochs (thesis 7.2), not at random"
     )
@@ -165,6 +174,52 @@ class TrainConfig(Architecture):
             )
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
+        arms = _range("--mix-arms", self.mix_arms, 1, MAX_ARMS)
+        _range("--mix-targets", self.mix_targets, 1, MAX_TARGETS)
+        if (self.mix_arms or self.mix_targets) and self.instances:
+            raise HarvestError(
+                "--mix-arms/--mix-targets draw fresh instances: not with --instances"
+            )
+        per_arm = self.formulation == "multi" and not self.share_decoders
+        if arms and arms[0] != arms[1] and per_arm:
+            raise HarvestError(
+                "--mix-arms: per-arm decoders serve one arm count (add --share-decoders, and "
+                "--arm-context relative for any count)"
+            )
+        if arms and self.formulation == "single":
+            raise HarvestError(
+                "--mix-arms: the single policy's (arm, target) output is sized by the arm "
+                "count; mix arm counts with --formulation multi"
+            )
+
+
+def _range(flag: str, text: str, low: int, high: int) -> tuple[int, int] | None:
+    """'LO-HI' (or 'N') as (LO, HI) within [low, high]; '' is None."""
+    if not text:
+        return None
+    parts = text.split("-")
+    try:
+        lo, hi = (int(parts[0]), int(parts[-1])) if len(parts) <= 2 else (0, -1)
+    except ValueError:
+        lo, hi = 0, -1
+    if not (low <= lo <= hi <= high):
+        raise HarvestError(f"{flag}: expected LO-HI with {low} <= LO <= HI <= {high}, got {text!r}")
+    return lo, hi
+
+
+def mix_sizes(cfg: TrainConfig, scenario: Scenario) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The (arms, targets) ranges a run draws from: its mix, else the scenario's own sizes."""
+    arms = _range("--mix-arms", cfg.mix_arms, 1, MAX_ARMS) or (scenario.arms,) * 2
+    targets = _range("--mix-targets", cfg.mix_targets, 1, MAX_TARGETS) or (scenario.targets,) * 2
+    return arms, targets
+
+
+def validation_grid(cfg: TrainConfig, scenario: Scenario) -> list[Scenario]:
+    """A mixed run's validation (and model card) scenarios: every arm count of the mix at its
+    smallest, middle and largest target counts."""
+    (alo, ahi), (nlo, nhi) = mix_sizes(cfg, scenario)
+    ns = sorted({nlo, (nlo + nhi) // 2, nhi})
+    return [scenario.sized(m, n) for m in range(alo, ahi + 1) for n in ns]
 
 
 #: Config fields that fix the network's shape: a resumed run must keep them.
@@ -354,11 +409,19 @@ def train(cfg: TrainConfig) -> dict:
         # A shared decoder serves any arm count up to its arm-id table: n_arms may differ.
         # The critic may differ: the actors are what is fine-tuned, a new critic starts fresh.
         ignore = ({"n_arms"} if pcfg.share_decoders else set()) | {"critic"}
+        # A shared arm-id decoder warm-starts a relative-context one (see widen_to_relative).
+        to_relative = src.cfg.arm_context == "id" and pcfg.arm_context == "relative"
+        ignore |= {"arm_context", "max_arms"} if to_relative and src.cfg.share_decoders else set()
         theirs, ours = asdict(src.cfg), asdict(pcfg)
         diff = {k: (v, ours[k]) for k, v in theirs.items() if v != ours[k] and k not in ignore}
         if diff:
             raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
         weights = src.state_dict()
+        if to_relative:
+            print(f"train: --init {cfg.init}: its shared decoder uses arm ids; the run's is "
+                  "relative: the arm-id table is dropped, the rail features start at weight 0",
+                  file=sys.stderr)  # fmt: skip
+            weights = widen_to_relative(weights)
         if src.cfg.critic != pcfg.critic:
             print(f"train: --init {cfg.init}: its critic is {src.cfg.critic!r}, this run's "
                   f"{pcfg.critic!r}: the actors are loaded, the critic starts fresh",
@@ -402,6 +465,18 @@ def train(cfg: TrainConfig) -> dict:
         model = nn.parallel.DistributedDataParallel(loss_mod, find_unused_parameters=True)
     on_pool = pool is not None and cfg.val_on_pool
     val_set = pool[: cfg.val_size] if on_pool else scenario.generate(cfg.val_size, cfg.val_seed)
+    # A mix of sizes validates on a grid of them: the mean over the sets of the greedy mean
+    # makespan divided by nearest neighbour's (scales differ by 20x across the grid).
+    mixed = bool(cfg.mix_arms or cfg.mix_targets)
+    (arms_lo, arms_hi), (targets_lo, targets_hi) = mix_sizes(cfg, scenario)
+    val_grid: list[tuple[list, float]] = []
+    if mixed:
+        from marl_harvest.solvers import get_solver
+
+        for sc in validation_grid(cfg, scenario):
+            vs = sc.generate(cfg.val_size, cfg.val_seed)
+            nn_ms = [p.makespan for p in get_solver("nearest_neighbour").solve(vs)]
+            val_grid.append((vs, float(np.mean(nn_ms))))
     n_inst = cfg.sample_size // cfg.pomo
     uses_critic = cfg.baseline != "shared"
     value_norm = policy.value_norm
@@ -410,6 +485,11 @@ def train(cfg: TrainConfig) -> dict:
         """Greedy mean makespan of the validation set, and (with a critic) the critic's
         explained variance on the held-out states of those rollouts ('' without one)."""
         policy.eval()
+        if mixed:  # the critic's EV is left out (its states differ in shape across the grid)
+            ratios = [float(rollout(policy, HarvestSim.from_instances(vs, dtype=torch.float32))
+                            .mean()) / nn_mean for vs, nn_mean in val_grid]  # fmt: skip
+            policy.train()
+            return float(np.mean(ratios)), ""
         sim = HarvestSim.from_instances(val_set, dtype=torch.float32)
         if not uses_critic:
             ms = rollout(policy, sim)
@@ -468,8 +548,13 @@ def train(cfg: TrainConfig) -> dict:
     for update in bar:
         # 1. Instances: n_inst fresh draws, each rolled out pomo times (on its images).
         if pool is None:
+            drawn = scenario
+            if mixed:  # this update's sizes (drawn only in mixed runs: others stay as they were)
+                m = int(data_rng.integers(arms_lo, arms_hi + 1))
+                n = int(data_rng.integers(targets_lo, targets_hi + 1))
+                drawn = scenario.sized(m, n)
             seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
-            base = [scenario.generate(1, int(s))[0] for s in seeds]
+            base = [drawn.generate(1, int(s))[0] for s in seeds]
         elif cfg.pool_epochs:
             at = update * n_inst
             base = [pool[i] for i in _epoch_draw(len(pool), cfg.seed, rank, at, n_inst)]

@@ -622,6 +622,21 @@ class HarvestPolicy(nn.Module):
         return feat.arms_in_observation(obs_dim, n)
 
 
+def widen_to_relative(weights: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Weights of an ``arm_context="id"`` policy for the same policy with ``"relative"``: the
+    arm-id tables dropped and zero input weights for the rail features, so the new network
+    starts as the old one without its arm ids (a warm start for ``train --init``)."""
+    out = {}
+    for k, v in weights.items():
+        if k.startswith("decoders.") and k.endswith(".arm_id.weight"):
+            continue
+        if k.startswith("decoders.") and k.endswith(".ctx.0.weight"):
+            zeros = v.new_zeros(v.shape[0], RAIL_IN)
+            v = torch.cat([v[:, :ARM_IN], zeros, v[:, ARM_IN:]], 1)
+        out[k] = v
+    return out
+
+
 def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
     """Weights and config in one small file, loadable with ``torch.load(weights_only=True)``.
 
