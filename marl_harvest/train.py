@@ -60,6 +60,7 @@ from marl_harvest.atomic import atomic_text, atomic_torch_save
 from marl_harvest.fields import add_dataclass_arguments, from_args, knob
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
+    ARM_CONTEXTS,
     CRITICS,
     Architecture,
     Encoded,
@@ -151,6 +152,7 @@ class TrainConfig(Architecture):
             "schedule": ("constant", "linear"),
             "clock": ("wall", "cpu"),
             "decoder": ("pointer", "gru"),
+            "arm_context": ARM_CONTEXTS,
         }
         for k, ok in allowed.items():
             if getattr(self, k) not in ok:
@@ -174,6 +176,13 @@ class TrainConfig(Architecture):
             )
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
+        if (
+            self.arm_context == "relative"
+            and self.formulation == "multi"
+            and not self.share_decoders
+        ):
+            raise HarvestError("--arm-context relative: one decoder for every arm; it needs "
+                               "--share-decoders")  # fmt: skip
         arms = _range("--mix-arms", self.mix_arms, 1, MAX_ARMS)
         _range("--mix-targets", self.mix_targets, 1, MAX_TARGETS)
         if (self.mix_arms or self.mix_targets) and self.instances:

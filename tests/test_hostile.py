@@ -570,6 +570,44 @@ CASES = [
     Case("train --embed-dim 12", lambda t: ["train", "--embed-dim", "12"], "--embed-dim"),
     Case("train --device nonsense", lambda t: ["train", "--device", "quantum"], "--device"),
     Case("train --gamma 2", lambda t: ["train", "--gamma", "2"], "--gamma"),
+    Case("train --mix-arms 0-3", lambda t: ["train", "--mix-arms", "0-3"], "--mix-arms"),
+    Case(
+        "train --mix-arms 4-2",
+        lambda t: ["train", "--mix-arms", "4-2", "--share-decoders"],
+        "1 <= LO <= HI",
+    ),  # fmt: skip
+    Case("train --mix-targets ten", lambda t: ["train", "--mix-targets", "ten"], "--mix-targets"),
+    Case("train --mix-arms 1-2-3", lambda t: ["train", "--mix-arms", "1-2-3"], "--mix-arms"),
+    Case(
+        "train --mix-arms per-arm",
+        lambda t: ["train", "--mix-arms", "1-4"],
+        "per-arm decoders serve one arm count",
+    ),  # fmt: skip
+    Case(
+        "train --mix-arms single",
+        lambda t: ["train", "--mix-arms", "1-4", "--formulation", "single"],
+        "--mix-arms",
+    ),  # fmt: skip
+    Case(
+        "train --mix with --instances",
+        lambda t: ["train", "--mix-targets", "5-9", "--instances", str(INST)],
+        "--instances",
+    ),  # fmt: skip
+    Case(
+        "train --arm-context sideways",
+        lambda t: ["train", "--arm-context", "sideways"],
+        "--arm-context",
+    ),  # fmt: skip
+    Case(
+        "train --arm-context relative per-arm",
+        lambda t: ["train", "--arm-context", "relative"],
+        "needs --share-decoders",
+    ),  # fmt: skip
+    Case(
+        "bench --against nonsense",
+        lambda t: ["bench", "--training", "multi", "--against", "no-such-revision-x"],
+        "--against no-such-revision-x",
+    ),  # fmt: skip
     # Logs, animations, outputs: refused before the work.
     Case(
         "replay --png --at -5",

@@ -365,10 +365,11 @@ _TRAIN_PROBE = """
 import csv, json, sys, tempfile
 from marl_harvest.train import TrainConfig, train
 scenario, formulation = sys.argv[1], sys.argv[2]
-updates, threads = int(sys.argv[3]), int(sys.argv[4])
+updates, threads, sample = int(sys.argv[3]), int(sys.argv[4]), sys.argv[5:]
+size = {"sample_size": int(sample[0])} if sample else {}
 with tempfile.TemporaryDirectory() as d:
     train(TrainConfig(scenario=scenario, formulation=formulation, updates=updates + 1,
-                      val_every=10**9, out=d, threads=threads))
+                      val_every=10**9, out=d, threads=threads, **size))
     rows = list(csv.DictReader(open(d + "/metrics.csv")))
 clock = "cpu_s" if rows[0].get("cpu_s") else "wall_s"
 print(json.dumps([clock, [float(r[clock]) for r in rows]]))
@@ -403,7 +404,7 @@ def _code_at(revision: str, into: Path) -> Path:
 
 
 def _train_probe(code: Path | None, scenario: str, formulation: str, updates: int,
-                 threads: int) -> tuple[str, float]:  # fmt: skip
+                 threads: int, sample_size: int | None = None) -> tuple[str, float]:  # fmt: skip
     """Seconds per update (the first, warm-up update left out) of a fresh training process."""
     import json
     import os
@@ -425,6 +426,7 @@ def _train_probe(code: Path | None, scenario: str, formulation: str, updates: in
         str(updates),
         str(threads),
     ]
+    args += [str(sample_size)] if sample_size else []
     out = subprocess.run(args, env=env, capture_output=True, text=True, check=True).stdout
     clock, times = json.loads(out.strip().splitlines()[-1])
     return clock, (times[-1] - times[0]) / updates
@@ -437,15 +439,17 @@ def bench_training(
     against: str | None = None,
     rounds: int = 1,
     threads: int = 1,
+    sample_size: int | None = None,
 ) -> str:
     """Training throughput (episodes per second) of the default config, each measurement in a
     fresh process. ``against``: also the code of that git revision, in alternating turns in the
-    same run (best of ``rounds`` each), and the ratio."""
+    same run (best of ``rounds`` each), and the ratio. ``sample_size``: episodes per update
+    (default: the config's)."""
     import tempfile
 
     from marl_harvest.train import TrainConfig
 
-    episodes = TrainConfig().sample_size
+    episodes = sample_size or TrainConfig().sample_size
     with tempfile.TemporaryDirectory() as tmp:
         old = _code_at(against, Path(tmp)) if against else None
         head = "| scenario | episodes / s | s / update |"
@@ -455,13 +459,16 @@ def bench_training(
         for sc in scenarios:
             best_new = best_old = math.inf
             clock = ""
-            for _ in range(rounds):  # alternating turns, so load affects both alike
-                clock, t = _train_probe(None, sc, formulation, updates, threads)
-                best_new = min(best_new, t)
-                if old is not None:
-                    best_old = min(
-                        best_old, _train_probe(old, sc, formulation, updates, threads)[1]
-                    )
+            for r in range(rounds):  # alternating turns (and order), so load hits both alike
+                for code in (None, old) if r % 2 == 0 else (old, None):
+                    if code is None:
+                        clock, t = _train_probe(
+                            None, sc, formulation, updates, threads, sample_size
+                        )
+                        best_new = min(best_new, t)
+                    elif old is not None:
+                        t = _train_probe(old, sc, formulation, updates, threads, sample_size)[1]
+                        best_old = min(best_old, t)
             name = Path(sc).stem
             if old is None:
                 lines.append(f"| {name} | {episodes / best_new:,.0f} | {best_new:.2f} |")

@@ -83,6 +83,19 @@ def publish(
         t = float(np.mean([p.solve_time_s for p in plans]))
         results[key] = {"mean": float(ms.mean()), "std": float(ms.std()), "all_valid": ok,
                         "time_per_instance_s": t}  # fmt: skip
+    # A run on a mix of sizes: its test set on each scenario of its validation grid too.
+    grid = []
+    if cfg.get("mix_arms") or cfg.get("mix_targets"):
+        from marl_harvest.train import TrainConfig, validation_grid
+
+        known = {k: v for k, v in cfg.items() if k in TrainConfig.__dataclass_fields__}
+        for sc in validation_grid(TrainConfig(**known), scenario):
+            insts = sc.generate(count, 0)
+            pol_ms, nn_ms = ([p.makespan for p in get_solver(m).solve(insts)]
+                             for m in (f"policy:{dest}", "nearest_neighbour"))  # fmt: skip
+            grid.append({"arms": sc.arms, "targets": sc.targets,
+                         "policy_greedy": float(np.mean(pol_ms)),
+                         "nearest_neighbour": float(np.mean(nn_ms))})  # fmt: skip
     card = {
         "file": dest.name,
         "formulation": cfg["formulation"],
@@ -98,6 +111,7 @@ def publish(
             "best_greedy_makespan": summary["best_val_makespan"],
         },  # fmt: skip
         "test_set": {"instances": count, "seed": 0, **results},
+        "test_grid": grid,
         "git_commit": summary["git_commit"],
         "note": note,
         "published": time.strftime("%Y-%m-%d"),
@@ -109,14 +123,37 @@ def publish(
     atomic_text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
     pol, nn = results["policy_greedy"], results["nearest_neighbour"]
     note_line = f"- **Note**: {note}\n" if note else ""
+    validation_line = (
+        f"- **Validation** ({cfg['val_size']} instances, seed {cfg['val_seed']}): best greedy "
+        f"mean\n  makespan {summary['best_val_makespan']:.4f}"
+    )
+    if grid:
+        validation_line = (
+            f"- **Trained on a mix**: arm counts {cfg.get('mix_arms') or 'fixed'}, target counts "
+            f"{cfg.get('mix_targets') or 'fixed'} (drawn per update)\n"
+            f"- **Validation** ({cfg['val_size']} instances per scenario of the grid below, seed "
+            f"{cfg['val_seed']}): best mean ratio of greedy to nearest neighbour "
+            f"{summary['best_val_makespan']:.4f}"
+        )
+        rows = "\n".join(
+            f"| {g['arms']} | {g['targets']} | {g['policy_greedy']:.4f} | "
+            f"{g['nearest_neighbour']:.4f} | "
+            f"{g['policy_greedy'] / g['nearest_neighbour'] - 1:+.2%} |"
+            for g in grid
+        )
+        note_line += (
+            f"\nTest sets of the grid ({count} instances each, seed 0, greedy):\n\n"
+            "| arms | targets | policy | nearest neighbour | policy vs nn |\n"
+            "|---|---|---|---|---|\n"
+            f"{rows}\n\n"
+        )
     md = f"""# {name}
 
 - **Formulation**: {card["formulation"]}; scenario `{card["scenario"]}`
 - **Trained by**: `{card["training_command"]}`
 - **Seed** {card["seed"]}, **updates** {card["updates"]} ({card["episodes"]:,} episodes),
   **wall time** {card["wall_time_s"] / 60:.1f} min on {card["machine"]}
-- **Validation** ({cfg["val_size"]} instances, seed {cfg["val_seed"]}): best greedy mean
-  makespan {summary["best_val_makespan"]:.4f}
+{validation_line}
 - **Test set** ({count} instances, seed 0): greedy {pol["mean"]:.4f} ± {pol["std"]:.4f}
   (all valid: {pol["all_valid"]}); nearest neighbour {nn["mean"]:.4f} ± {nn["std"]:.4f}
 - **Git commit** of the training code: `{card["git_commit"]}`

@@ -9,7 +9,7 @@
 * ``inference_time`` (Fig 20): seconds per instance against n, one CPU thread.
 * ``tree`` (7.4.2): the apple-tree distribution, baselines against cube- and tree-trained
   policies (the cube ones as they are and with the exact change of length unit).
-* ``arms`` (beyond the thesis): 1-4 arms on 20 targets.
+* ``arms`` (beyond the thesis): 1-6 arms on 20 targets, and the general policy's goals.
 * ``pareto`` (beyond the thesis): the quality-time front, every method at the budgets it
   supports (greedy, 10 ms ... 10 s per instance) on eight scenarios, gap to the best known
   (``--budgets``, ``--scenarios``, ``--exact-limit``; ``--instances`` is ``--count``).

@@ -1,8 +1,14 @@
-"""Beyond the thesis: 1 to 4 arms on 20 targets; what each extra arm buys.
+"""Beyond the thesis: 1 to 6 arms on 20 targets; what each extra arm buys; one policy for all.
 
 The thesis compares one arm with two; this extends the comparison to m arms on the same
 targets (homes recomputed for each m), for the baselines and the policies that can act with
 that arm count, relative to one arm (the ideal improvement is m - 1).
+
+When the general policy (``general_multi``: one relative-context decoder trained on a mix of
+1-4 arms and 10-50 targets) is there, a second part measures it against its goals: each
+specialist on the specialist's own scenario, 5 and 6 arms (never trained on) against nearest
+neighbour and against nearest_neighbour+ls given the time its sampling takes, and 100 targets
+against the 20-target specialist.
 """
 
 from __future__ import annotations
@@ -13,7 +19,6 @@ from typing import Any
 
 from marl_harvest.experiments.common import (
     Options,
-    PolicyRef,
     Run,
     Runner,
     _bar,
@@ -25,16 +30,29 @@ from marl_harvest.experiments.common import (
     _trained_tag,
     resolve_policies,
 )
+from marl_harvest.experiments.common import PolicyRef as PolicyRef
 from marl_harvest.experiments.plotting import _plt, _png, _save_figure
 from marl_harvest.scenario import Scenario
 
-ARM_COUNTS = [1, 2, 3, 4]
+ARM_COUNTS = [1, 2, 3, 4, 5, 6]
+GENERAL = "general_multi"
 ARM_POLICIES = [
     "cube20_1arm_multi",
     "cube20_2arm_multi",
     "cube10_3arm_multi",
     "cube20_4arm_multi",
+    GENERAL,
 ]
+#: (specialist, arms, targets): the general policy against each on its own scenario.
+SPECIALISTS = [
+    ("cube10_2arm_multi", 2, 10),
+    ("cube10_3arm_multi", 3, 10),
+    ("cube20_2arm_multi", 2, 20),
+    ("cube20_4arm_multi", 4, 20),
+]
+UNSEEN = [(5, 20), (5, 30), (6, 20), (6, 30)]  # (arms, targets) it never trained on
+LARGE = (2, 100, "cube20_2arm_multi")  # (arms, targets, the specialist it is compared with)
+SAMPLES = "+s32+aug"  # the general policy's sampling on the unseen arm counts
 BASELINES = ["nearest_neighbour", "nearest_neighbour+ls", "ortools", "ortools_relaxed"]
 
 
@@ -50,6 +68,7 @@ class Arms:
     best_one: float  # the best valid 1-arm mean
     invalid: int
     skipped: list[str]
+    general: dict[str, Any] | None = None  # the general policy's goals (see general_goals)
 
     @property
     def ok(self) -> bool:
@@ -107,7 +126,68 @@ def compute(opts: Options) -> Arms:
             },
         }
     invalid = sum(run.invalid for k in methods for run in res[k].values() if k != "ortools_relaxed")
-    return Arms(count, ms, refs, methods, rows, best_one, invalid, skipped)
+    general = None
+    gen = next((r for r in refs if r.label == GENERAL), None)
+    if gen is not None and not opts.quick:
+        general = general_goals(gen, opts, count, skipped)
+        invalid += general.pop("invalid")
+    return Arms(count, ms, refs, methods, rows, best_one, invalid, skipped, general)
+
+
+def general_goals(gen: PolicyRef, opts: Options, count: int, skipped: list[str]) -> dict[str, Any]:
+    """The general policy's figures for its goals, on test sets of ``count`` instances."""
+    from marl_harvest.experiments.common import _policy_ref
+
+    runner = Runner(opts.limit(), opts.seed)
+    out: dict[str, Any] = {"specialists": [], "unseen": [], "large": None, "invalid": 0}
+
+    def sets(m: int, n: int):
+        return Scenario(name=f"cube{n}_{m}arm", arms=m, targets=n).generate(count, opts.seed)
+
+    def spec_ref(name: str) -> PolicyRef | None:
+        path = opts.policies_dir / f"{name}.pt"
+        if not path.exists():
+            skipped.append(f"{name} (not in {opts.policies_dir})")
+            return None
+        return _policy_ref(path)
+
+    tasks = len(SPECIALISTS) * 2 + len(UNSEEN) * 4 + 2
+    with _bar(tasks, "general") as bar:
+        for name, m, n in SPECIALISTS:
+            ref = spec_ref(name)
+            if ref is None:
+                continue
+            insts = sets(m, n)
+            g, s = runner.run(_policy_method(gen), insts), runner.run(_policy_method(ref), insts)
+            bar.update(2)
+            out["invalid"] += g.invalid + s.invalid
+            out["specialists"].append({"specialist": name, "arms": m, "targets": n,
+                                       "general": g.mean, "specialist_mean": s.mean,
+                                       "gap": g.mean / s.mean - 1})  # fmt: skip
+        for m, n in UNSEEN:
+            insts = sets(m, n)
+            greedy = runner.run(_policy_method(gen), insts)
+            nn = runner.run("nearest_neighbour", insts)
+            sampled = runner.run(_policy_method(gen, SAMPLES), insts)
+            # nearest_neighbour+ls given the time the sampling took per instance
+            ls = Runner(max(sampled.time_s, 1e-3), opts.seed).run("nearest_neighbour+ls", insts)
+            bar.update(4)
+            out["invalid"] += greedy.invalid + nn.invalid + sampled.invalid + ls.invalid
+            out["unseen"].append({"arms": m, "targets": n, "general": greedy.mean,
+                                  "nearest_neighbour": nn.mean, "sampled": sampled.mean,
+                                  "sampled_time_s": sampled.time_s, "nn_ls": ls.mean,
+                                  "nn_ls_time_s": ls.time_s,
+                                  "gain_vs_nn": 1 - greedy.mean / nn.mean})  # fmt: skip
+        m, n, name = LARGE
+        ref = spec_ref(name)
+        if ref is not None:
+            insts = sets(m, n)
+            g, s = runner.run(_policy_method(gen), insts), runner.run(_policy_method(ref), insts)
+            out["invalid"] += g.invalid + s.invalid
+            out["large"] = {"arms": m, "targets": n, "specialist": name, "general": g.mean,
+                            "specialist_mean": s.mean, "gap": g.mean / s.mean - 1}  # fmt: skip
+        bar.update(2)
+    return out
 
 
 def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
@@ -120,9 +200,11 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
           valid 1-arm mean of the table.
         - Homes are the default homes recomputed for each m: (0.5, 0, (k + 0.5) / m).
         - Policies with per-arm decoders act only with the arm count they were trained for.
-          Shared-decoder policies (share_decoders) act with any count, but an arm index at or
-          beyond the trained count uses an arm-id embedding that training never updated, and
-          the trained n may differ from 20: both are generalisation.
+          Shared-decoder policies with arm ids act with any count up to their table, but an arm
+          index at or beyond the trained count uses an arm-id embedding that training never
+          updated; {GENERAL} has no arm ids (a relative context: its rail position, its
+          neighbours and the free band of heights between them) and was trained on a mix of
+          1-4 arms and 10-50 targets, so 5 and 6 arms are generalisation for it too.
         - nearest_neighbour+ls and ortools: {opts.limit():g} s per instance; ortools_relaxed
           ignores the collision rule (a reference, not a valid plan). Both searches stop at a
           wall-clock limit, so on a loaded machine their results vary slightly run to run.
@@ -139,6 +221,7 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
         "invalid_plans": data.invalid,
         "notes": notes,
         "skipped": data.skipped,
+        "general_policy": data.general,
     }
     head = "| method | " + " | ".join(f"m = {m}" for m in ms) + " |"
     md = [
@@ -157,7 +240,37 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
             cells = [f(by[m][key]) if m in by else "–" for m in ms]
             md.append(f"| {k}{_trained_tag(data.policies, k)} | " + " | ".join(cells) + " |")
         md.append("")
+    if data.general is not None:
+        md += _general_tables(data.general, data.count, opts.seed)
     return "\n".join(md) + _notes_section(notes, data.skipped), obj
+
+
+def _general_tables(g: dict[str, Any], count: int, seed: int) -> list[str]:
+    """The general policy's goals as three tables."""
+    md = [f"### one policy for any rail: `{GENERAL}` ({count} instances per row, seed {seed})",
+          "", "Against each specialist on its own scenario (greedy; goal: within 1.5 %):", "",
+          "| scenario | specialist | general | specialist's | general vs specialist |",
+          "|---|---|---|---|---|"]  # fmt: skip
+    for r in g["specialists"]:
+        md.append(f"| cube{r['targets']}_{r['arms']}arm | {r['specialist']} | {r['general']:.3f} "
+                  f"| {r['specialist_mean']:.3f} | {_pct(r['gap'])} |")  # fmt: skip
+    md += ["", f"Arm counts it never trained on (goal: greedy at least 8 % better than nearest "
+           f"neighbour; `{SAMPLES}` at least as good as nearest_neighbour+ls given its time):",
+           "", "| arms | targets | nearest neighbour | general (greedy) | gain vs nn | "
+           f"general {SAMPLES} | its time / instance | nn+ls in that time |",
+           "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in g["unseen"]:
+        md.append(f"| {r['arms']} | {r['targets']} | {r['nearest_neighbour']:.3f} | "
+                  f"{r['general']:.3f} | {_pct(r['gain_vs_nn'])} | {r['sampled']:.3f} | "
+                  f"{r['sampled_time_s'] * 1e3:.0f} ms | {r['nn_ls']:.3f} |")  # fmt: skip
+    if g["large"]:
+        r = g["large"]
+        md += ["", f"{r['targets']} targets, {r['arms']} arms (goal: within 2 % of the 20-target "
+               "specialist):", "", "| general | specialist | general vs specialist |",
+               "|---|---|---|",
+               f"| {r['general']:.3f} | {r['specialist_mean']:.3f} ({r['specialist']}) | "
+               f"{_pct(r['gap'])} |"]  # fmt: skip
+    return md + [""]
 
 
 def figures(data: Arms, path_prefix: Path) -> list[Path]:

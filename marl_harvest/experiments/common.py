@@ -13,6 +13,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 import textwrap
 from collections.abc import Sequence
@@ -99,9 +100,14 @@ class PolicyRef:
     trained_targets: int | None  # from the model card's scenario, when there is one
     trained_scenario: str | None
     decoder: str = "pointer"  # gru: the thesis's own network (policies/thesis.py)
+    relative: bool = False  # arm_context "relative": no arm-id table, any arm count
+    mix: str | None = None  # trained on a mix of sizes, e.g. "n=10-50, m=1-4" (its card)
 
     def serves(self, m: int) -> bool:
-        """Whether the network can act with ``m`` arms (per-arm decoders need exactly theirs)."""
+        """Whether the network can act with ``m`` arms (per-arm decoders need exactly theirs,
+        an arm-id table its size; a relative context serves any count)."""
+        if self.relative:
+            return True
         return m <= self.max_arms if self.shared else m == self.n_arms
 
     def info(self) -> dict[str, Any]:
@@ -113,9 +119,14 @@ def _policy_ref(path: Path) -> PolicyRef:
 
     cfg = load_policy(str(path)).cfg
     card = path.with_suffix(".json")
-    scenario, targets = None, None
+    scenario, targets, mix = None, None, None
     if card.exists():
-        scenario = json.loads(card.read_text(encoding="utf-8")).get("scenario")
+        card_data = json.loads(card.read_text(encoding="utf-8"))
+        scenario = card_data.get("scenario")
+        cmd = str(card_data.get("training_command", ""))
+        sizes = dict(re.findall(r"--mix-(arms|targets) (\S+)", cmd))
+        if sizes:
+            mix = f"n={sizes.get('targets', 'fixed')}, m={sizes.get('arms', 'fixed')}"
         sc_path = REPO / scenario if scenario else None
         if sc_path is not None and sc_path.exists():
             targets = load_scenario(sc_path).targets
@@ -130,6 +141,8 @@ def _policy_ref(path: Path) -> PolicyRef:
         targets,
         scenario,
         cfg.decoder,
+        cfg.arm_context == "relative",
+        mix,
     )
 
 
@@ -325,6 +338,8 @@ def _repaired(run: Run) -> dict[str, int]:
 
 def _trained_tag(refs: Sequence[PolicyRef], label: str) -> str:
     for r in refs:
+        if r.label == label and r.mix:
+            return f" (trained on a mix: {r.mix})"
         if r.label == label:
             n = f"n={r.trained_targets}, " if r.trained_targets else ""
             return f" (trained {n}m={r.n_arms})"
