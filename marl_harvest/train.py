@@ -428,9 +428,9 @@ def train(cfg: TrainConfig) -> dict:
         weights = src.state_dict()
         if to_relative:
             print(f"train: --init {cfg.init}: its shared decoder uses arm ids; the run's is "
-                  "relative: the arm-id table is dropped, the rail features start at weight 0",
+                  "relative: its roles start as the arm ids that had them, the rail features at 0",
                   file=sys.stderr)  # fmt: skip
-            weights = widen_to_relative(weights)
+            weights = widen_to_relative(weights, src.cfg.n_arms)
         if src.cfg.critic != pcfg.critic:
             print(f"train: --init {cfg.init}: its critic is {src.cfg.critic!r}, this run's "
                   f"{pcfg.critic!r}: the actors are loaded, the critic starts fresh",

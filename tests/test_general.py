@@ -69,11 +69,14 @@ def test_init_from_an_arm_id_decoder_warm_starts_a_relative_one(tmp_path):
     torch.manual_seed(0)
     src = HarvestPolicy(PolicyConfig(share_decoders=True, n_arms=2, critic="pooled", **TINY))
     save_policy(tmp_path / "src.pt", src)
-    widened = widen_to_relative(src.state_dict())
+    widened = widen_to_relative(src.state_dict(), 2)
     w = widened["decoders.0.ctx.0.weight"]
     assert w.shape[1] == src.state_dict()["decoders.0.ctx.0.weight"].shape[1] + RAIL_IN
     assert torch.count_nonzero(w[:, ARM_IN : ARM_IN + RAIL_IN]) == 0
     assert not any("arm_id" in k for k in widened)
+    ids, roles = src.state_dict()["decoders.0.arm_id.weight"], widened["decoders.0.role.weight"]
+    # two arms: bottom is arm 0, top arm 1 (alone starts as arm 0, between as their mean)
+    assert torch.equal(roles[2], ids[0]) and torch.equal(roles[1], ids[1])
     train(_mixed(tmp_path, "w", updates=1, lr=0.0, init=str(tmp_path / "src.pt")))
     got = torch.load(tmp_path / "w" / "last.pt", weights_only=False)["model"]
     for k, v in widened.items():

@@ -23,7 +23,13 @@ import numpy as np
 import torch
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
-from marl_harvest.policies.model import Encoded, HarvestPolicy, pointer_logits, rail_context
+from marl_harvest.policies.model import (
+    Encoded,
+    HarvestPolicy,
+    arm_role,
+    pointer_logits,
+    rail_context,
+)
 from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
@@ -182,6 +188,8 @@ class GreedyOne:
             ws = (lin1.weight, lin1.bias, lin2.weight, lin2.bias, dec.dyn.weight, dec.dyn.bias)
             # (detached: no autograd work per decision, and no grad mode to enter)
             arm_id = None if dec.arm_id is None else dec.arm_id.weight.detach()
+            if dec.role is not None:  # a relative context's role table, indexed the same way
+                arm_id = dec.role.weight.detach()
             wait = dec.wait_key.detach()
             self._weights.append((*(w.detach() for w in ws), wait, arm_id, dec.scale, dec.clip))
 
@@ -251,7 +259,7 @@ class GreedyOne:
         x = torch.from_numpy(np.concatenate(parts + [graph[0]])[None])
         q = F.linear(torch.relu(F.linear(x, w1, b1)), w2, b2)
         if arm_id is not None:
-            q = q + arm_id[k]
+            q = q + arm_id[int(arm_role(torch.tensor(k), m)) if self.relative else k]
         logits = pointer_logits(q, enc.keys[j], torch.from_numpy(dyn), wd, bd, wait, scale, clip)
         return logits.numpy()[0]
 

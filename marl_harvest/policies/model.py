@@ -195,6 +195,16 @@ def rail_context(arms: Tensor, targets: Tensor, k: Tensor) -> Tensor:
     return torch.stack([pos, low - z, high - z, share], 1)
 
 
+#: Roles on the rail (:func:`arm_role`): alone, top, bottom, between two neighbours.
+ROLES = 4
+
+
+def arm_role(k: Tensor, m: int) -> Tensor:
+    """Each arm's role among m: 0 alone, 1 top (a neighbour below only), 2 bottom (one above
+    only), 3 between two. For two arms these are the arm ids; more arms add middle ones."""
+    return (k > 0).long() + 2 * (k < m - 1).long()
+
+
 class RowGroups:
     """Rows of many states over few instances (``row[i]``: the instance of state i), laid out
     as (instances, L) with L the most states of one instance, so a product with per-instance
@@ -266,6 +276,9 @@ class Decoder(nn.Module):
                                  nn.Linear(cfg.hidden_dim, d))  # fmt: skip
         with_arm_id = with_arm_id and cfg.arm_context == "id"
         self.arm_id = nn.Embedding(cfg.max_arms, d) if with_arm_id else None
+        # The relative context's counterpart of the arm id: the arm's role on the rail
+        # (alone, top, bottom, between two), which every arm count has (see arm_role).
+        self.role = nn.Embedding(ROLES, d) if cfg.arm_context == "relative" else None
         self.dyn = nn.Linear(DYN_IN, d)  # dynamic part of the keys
         self.key = nn.Linear(d, d, bias=False)  # static part, computed once per instance
         self.wait_key = nn.Parameter(torch.randn(d) / math.sqrt(d))
@@ -273,14 +286,22 @@ class Decoder(nn.Module):
         self.scale = 1 / math.sqrt(d)
 
     def query(
-        self, emb: Tensor, arm_ctx: Tensor, free: Tensor, k: Tensor, groups: RowGroups | None = None
+        self,
+        emb: Tensor,
+        arm_ctx: Tensor,
+        free: Tensor,
+        k: Tensor,
+        m: int,
+        groups: RowGroups | None = None,
     ) -> Tensor:
-        """The query (N, d); ``emb`` (B, n, d) per instance, ``groups``: the instance of each
-        row (None: row i is instance i)."""
+        """The query (N, d) of arms ``k`` (N,) of ``m``; ``emb`` (B, n, d) per instance,
+        ``groups``: the instance of each row (None: row i is instance i)."""
         graph = _per_row(free, emb, groups) / free.sum(1, keepdim=True).clamp(min=1.0)
         q = self.ctx(torch.cat([arm_ctx, graph], 1))
         if self.arm_id is not None:
             q = q + self.arm_id(k)
+        if self.role is not None:
+            q = q + self.role(arm_role(k, m))
         return q
 
     def logits(
@@ -525,7 +546,7 @@ class HarvestPolicy(nn.Module):
                 emb, keys = enc.emb[rj], enc.keys[j][rj]
             else:
                 emb, keys = enc.emb, enc.keys[j]
-            q = dec.query(emb, arm_ctx, oj["targets"][..., feat.TARGET_FREE], kj, groups)
+            q = dec.query(emb, arm_ctx, oj["targets"][..., feat.TARGET_FREE], kj, m, groups)
             lj = dec.logits(q, keys, dyn, groups)
             if sel is None:
                 out = lj
@@ -563,7 +584,7 @@ class HarvestPolicy(nn.Module):
             arm_ctx = _arm_context(s["arms"], kk, s["now"][:, 0])
             if self.cfg.arm_context == "relative":
                 arm_ctx = torch.cat([arm_ctx, rail_context(s["arms"], s["targets"], kk)], 1)
-            q = dec.query(emb, arm_ctx, free, kk)
+            q = dec.query(emb, arm_ctx, free, kk, m)
             dyn = _dynamic(s["targets"], s["arms"][:, k, feat.ARM_XYZ], pair[:, k])
             out.append(dec.logits(q, keys, dyn)[:, :n])
             qs.append(q)
@@ -622,13 +643,17 @@ class HarvestPolicy(nn.Module):
         return feat.arms_in_observation(obs_dim, n)
 
 
-def widen_to_relative(weights: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Weights of an ``arm_context="id"`` policy for the same policy with ``"relative"``: the
-    arm-id tables dropped and zero input weights for the rail features, so the new network
-    starts as the old one without its arm ids (a warm start for ``train --init``)."""
+def widen_to_relative(weights: dict[str, Tensor], trained_arms: int) -> dict[str, Tensor]:
+    """Weights of an ``arm_context="id"`` shared-decoder policy trained on ``trained_arms`` arms
+    for the same policy with ``"relative"``: each role embedding starts as the arm id that had
+    the role (bottom: arm 0, top: the last arm, between: the mean of the middle ones, alone:
+    arm 0), the rail features' input weights at 0. A warm start for ``train --init``."""
     out = {}
+    m = max(trained_arms, 1)
     for k, v in weights.items():
         if k.startswith("decoders.") and k.endswith(".arm_id.weight"):
+            middle = v[1 : m - 1].mean(0) if m > 2 else v[: min(m, 2)].mean(0)
+            out[k.replace(".arm_id.", ".role.")] = torch.stack([v[0], v[m - 1], v[0], middle])
             continue
         if k.startswith("decoders.") and k.endswith(".ctx.0.weight"):
             zeros = v.new_zeros(v.shape[0], RAIL_IN)
