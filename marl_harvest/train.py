@@ -195,11 +195,6 @@ class TrainConfig(Architecture):
                 "--mix-arms: per-arm decoders serve one arm count (add --share-decoders, and "
                 "--arm-context relative for any count)"
             )
-        if arms and self.formulation == "single":
-            raise HarvestError(
-                "--mix-arms: the single policy's (arm, target) output is sized by the arm "
-                "count; mix arm counts with --formulation multi"
-            )
 
 
 def _range(flag: str, text: str, low: int, high: int) -> tuple[int, int] | None:
@@ -420,7 +415,8 @@ def train(cfg: TrainConfig) -> dict:
         ignore = ({"n_arms"} if pcfg.share_decoders else set()) | {"critic"}
         # A shared arm-id decoder warm-starts a relative-context one (see widen_to_relative).
         to_relative = src.cfg.arm_context == "id" and pcfg.arm_context == "relative"
-        ignore |= {"arm_context", "max_arms"} if to_relative and src.cfg.share_decoders else set()
+        shared_src = src.cfg.share_decoders or src.cfg.formulation == "single"
+        ignore |= {"arm_context", "max_arms"} if to_relative and shared_src else set()
         theirs, ours = asdict(src.cfg), asdict(pcfg)
         diff = {k: (v, ours[k]) for k, v in theirs.items() if v != ours[k] and k not in ignore}
         if diff:

@@ -584,11 +584,6 @@ CASES = [
         "per-arm decoders serve one arm count",
     ),  # fmt: skip
     Case(
-        "train --mix-arms single",
-        lambda t: ["train", "--mix-arms", "1-4", "--formulation", "single"],
-        "--mix-arms",
-    ),  # fmt: skip
-    Case(
         "train --mix with --instances",
         lambda t: ["train", "--mix-targets", "5-9", "--instances", str(INST)],
         "--instances",
