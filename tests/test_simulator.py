@@ -479,3 +479,48 @@ def test_a_refused_target_is_blocked_for_its_arm_until_a_move_succeeds(backend):
     sim.finish(f([[1.5, inf]]), f([[True, False]], sim.ops.bool))
     assert float(sim.now[0]) == 1.5 and int(sim.actor[0]) == 0 and mask(sim) == [1, 0, 0, 0]
     assert bool(sim.blocked[0, 0, 0]) and not bool(sim.done[0])
+
+
+# ---------------------------------------------------------------- the one-instance path
+def _assert_same_sim(fast: HarvestSim, slow: HarvestSim) -> None:
+    """Every array of the episode, the masks, zones, observations and state: equal exactly."""
+    assert fast.t == slow.t
+    for k in HarvestSim._DYNAMIC:
+        a, b = getattr(fast, k), getattr(slow, k)
+        assert a.dtype == b.dtype and a.shape == b.shape, k
+        assert np.array_equal(a, b), (k, a, b)
+    for views in ("masks", "zones", "observations", "state"):
+        got, want = getattr(fast, views)(), getattr(slow, views)()
+        got, want = (x if isinstance(x, tuple) else (x,) for x in (got, want))
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), views
+
+
+@settings(max_examples=150, deadline=None)
+@given(inst=instances(max_n=8, max_m=4), seed=st.integers(0, 2**32 - 1), pairs=st.booleans())
+def test_the_one_instance_path_matches_the_batched_code_bit_for_bit(inst, seed, pairs):
+    """One numpy instance runs on Python floats (_step_one, _masks_one, ...); the batched code
+    (``_fast = False``) must give the same arrays after every decision, margins, zero-length
+    moves, the single policy's pairs and steps after the end included."""
+    fast = HarvestSim.from_instances([inst], backend="numpy")
+    slow = HarvestSim.from_instances([inst], backend="numpy")
+    slow._fast = False
+    assert fast._one_ready() and not slow._one_ready()
+    rng = np.random.default_rng(seed)
+    _assert_same_sim(fast, slow)
+    extra = 2  # decisions sent after the episode is over
+    while extra:
+        extra -= bool(slow.done[0])
+        if pairs:
+            a = np.array([random_legal(slow.pair_mask()[0], rng)]) if not slow.done[0] else None
+            if a is None:
+                a = np.array([slow.m * slow.n])
+            got, want = fast.step_pair(a), slow.step_pair(a)
+        else:
+            a = np.array([random_legal(slow.action_mask()[0], rng)]) if not slow.done[0] else None
+            if a is None:
+                a = np.array([slow.n])
+            got, want = fast.step(a), slow.step(a)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        _assert_same_sim(fast, slow)
+    assert_same_plan(fast.plans()[0], slow.plans()[0])

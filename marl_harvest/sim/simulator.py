@@ -33,10 +33,20 @@ and fine for training rollouts, but its start times are too coarse for the valid
 1e-9 tolerance. ``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` runs the same
 code on numpy arrays, which is faster for the batch-of-one environments (see
 :mod:`marl_harvest.sim.backend`). Parity tests run both.
+
+Batch of one. A numpy simulator of one analytic float64 instance (the environments, the exact
+solver, plan replays) makes its decisions on Python floats (``_step_one``, ``_zones_one``,
+``_masks_one``, ``_features_one``): at B = 1 the batched code's ~150 numpy calls per decision
+cost far more than their arithmetic. These methods do the batched operations in the same
+order on IEEE doubles, so the results are the same to the bit, and a hypothesis test replays
+random episodes on both paths and compares every array after every decision. Every other
+case (B > 1, torch, float32, open-ended moves, given durations or failures, ``rows``) runs
+the batched code.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -56,6 +66,9 @@ from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-export
 )
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
+
+#: Whether the arm features are in the order _features_one writes from its lists.
+_ARM_ORDER = feat.ARM_FIELDS == ("x", "y", "z", "zone_low", "zone_high", "busy_until")
 
 #: Relative tolerance under which two action ends count as the same instant (far below the
 #: validator's 1e-9, so plans stay valid).
@@ -103,6 +116,9 @@ class HarvestSim:
         self._inf = ops.full((self.B, 1), float("inf"), ops.float)
         self._ninf = -self._inf
         self._nan = ops.full((1, 1, 1), float("nan"), ops.float)
+        self._one: tuple | None = None  # see _one_ready()
+        self._zone_lists: tuple | None = None  # see _zones_one()
+        self._tz_for = self._tz_open = None  # see _masks_one()
         self.reset()
 
     # ------------------------------------------------------------------ construction
@@ -208,7 +224,7 @@ class HarvestSim:
         new._ar = self.ops.arange(new.B)
         new._inf = self.ops.full((new.B, 1), float("inf"), self.ops.float)
         new._ninf = -new._inf
-        new._masks = new._zones = new._obs_buf = None
+        new._masks = new._zones = new._obs_buf = new._one = None
         return new
 
     def replace_rows(self, rows: Any, fresh: HarvestSim) -> None:
@@ -222,7 +238,7 @@ class HarvestSim:
         self.log_arm[at] = -1
         self.log_action[at] = -1
         self.log_time[at] = 0
-        self._masks = self._zones = self._obs_for = None
+        self._masks = self._zones = self._obs_for = self._one = self._tz_for = None
         if self._obs_buf is not None:  # the observation buffer's rows, static columns included
             self._obs_buf[at] = fresh._features()
 
@@ -248,6 +264,8 @@ class HarvestSim:
 
     def zones(self) -> tuple[Tensor, Tensor, Tensor]:
         """(busy, lo, hi), each (B, m): busy arms occupy their action's interval, others a point."""
+        if self._zones is None and self._one_ready():
+            self._zones = self._zones_one()
         if self._zones is None:  # once per decision: masks, observations and views share it
             z = self.pos[..., 2]
             busy = self.clock > self.now[:, None]
@@ -267,6 +285,8 @@ class HarvestSim:
         arm a-1 and more than margin below the zone of arm a+1.
         ``wait_ok[b, a]``: arm a may WAIT (docs/rules.md §5).
         """
+        if self._masks is None and self._one_ready():
+            self._masks = self._masks_one()
         if self._masks is None:
             busy, lo, hi = self.zones()
             cat, pad, w, ops = self.ops.cat, self._inf, self.xp.where, self.ops
@@ -323,6 +343,10 @@ class HarvestSim:
         Actions are not checked here (that would need a host sync): call :meth:`check` first
         when they come from outside (the environments do).
         """
+        if rows is None and duration is None and failed is None and self._one_ready():
+            one = self._step_one(action, arm)
+            if one is not None:
+                return one
         if self.t >= self.log_arm.shape[1]:  # steps that skip rows use log columns too: grow
             if self.t >= 64 * self.max_steps:
                 raise RuntimeError(f"{self.t} decisions: the actions were not checked")
@@ -471,6 +495,157 @@ class HarvestSim:
         self.done = self.done | finished | stuck
         self._masks = self._zones = None
 
+    # ------------------------------------------------------------------ one instance, on floats
+
+    #: Switch off on an instance (``sim._fast = False``) to run one instance through the batched
+    #: code: tests compare the two paths step by step, bit for bit.
+    _fast = True
+
+    def _one_ready(self) -> bool:
+        """Whether this simulator takes the batch-of-one path: numpy, B = 1, float64, analytic.
+
+        With one instance each numpy call costs more than the arithmetic it does (about 150
+        calls per decision), so :meth:`_step_one`, :meth:`_zones_one` and :meth:`_masks_one`
+        do the batched code's operations on Python floats, in the same order (IEEE float64
+        gives the same bits), and leave the same arrays. ``tests/test_simulator.py`` replays
+        random episodes on both paths and compares every array after every decision.
+        """
+        one = self._one
+        if one is None:
+            ok = self._fast and self.backend == "numpy" and self.B == 1 and not self.open_ended
+            if ok and self.dtype == np.float64:
+                one = (self.targets[0].tolist(), float(self.velocity[0]),
+                       float(self.grasp_time[0]), self._tz[0, 0])  # fmt: skip
+            else:
+                one = ()
+            self._one = one
+        return bool(one)
+
+    def _step_one(self, action: Tensor, arm: Tensor | None) -> Tensor | None:
+        """:meth:`step` of the one instance (None: out of range or log full, use the batched)."""
+        a = int(action[0])
+        k = int(self.actor[0] if arm is None else arm[0])
+        n, m, t = self.n, self.m, self.t
+        if not (0 <= a <= n and 0 <= k < m) or t >= self.log_arm.shape[1]:
+            return None
+        targets, v, g, _ = self._one
+        now, ms = float(self.now[0]), float(self.makespan[0])
+        arms = self.arms[0].tolist()
+        waiting = self.waiting[0].tolist()
+        done = bool(self.done[0])
+        n_left = int(self.n_left[0])
+        reward = 0.0
+        self.log_time[0, t] = now
+        if done:
+            self.log_arm[0, t] = self.log_action[0, t] = -1
+        else:
+            self.log_arm[0, t], self.log_action[0, t] = k, a
+            if a < n:
+                p, q = arms[k], targets[a]
+                x, y, z = q[0] - p[0], q[1] - p[1], q[2] - p[2]
+                end = now + math.sqrt(x * x + y * y + z * z) / v + g  # action_end's order
+                pz, qz = p[2], q[2]
+                arms[k] = [q[0], q[1], qz, min(pz, qz), max(pz, qz), end]
+                current = self.current.copy()
+                current[0, k] = a
+                self.current = current
+                claimed = self.claimed.copy()
+                claimed[0, a] = True
+                if self._tz_for is self.claimed:  # keep _masks_one's open heights up to date
+                    self._tz_open = self._tz_open.copy()
+                    self._tz_open[a] = np.nan
+                    self._tz_for = claimed
+                self.claimed = claimed
+                if end <= now * (1 + TIE_RTOL) + TIE_RTOL:  # an instant action wakes the waiters
+                    waiting = [False] * m
+                new_ms = max(ms, end)
+                reward = ms - new_ms
+                ms = new_ms
+                n_left -= 1
+                self.n_left = np.array([n_left])
+            else:
+                waiting[k] = True
+                reward = ms - ms
+        self.t = t + 1
+        # _advance, on the one instance.
+        inf = math.inf
+        clock = [r[5] for r in arms]
+        tmin = min(inf if w_ else c for w_, c in zip(waiting, clock, strict=True))
+        finished = n_left == 0
+        advance = tmin > now and not done and not finished
+        stuck = advance and tmin == inf
+        if advance and not stuck:
+            now = tmin
+            near = now + TIE_RTOL * (abs(now) + 1.0)
+            for j in range(m):
+                if waiting[j] or clock[j] <= near:
+                    clock[j] = arms[j][5] = now
+            waiting = [False] * m
+        asleep = [inf if w_ else c for w_, c in zip(waiting, clock, strict=True)]
+        self.arms = np.array([arms])
+        self.waiting = np.array([waiting])
+        self.now = np.array([now])
+        self.makespan = np.array([ms])
+        self.actor = np.array([asleep.index(min(asleep))])  # argmin: the first of the earliest
+        if stuck:
+            self.truncated = np.array([True])
+        if finished or stuck:
+            self.done = np.array([True])
+        self._masks = self._zones = None
+        return np.array([reward])
+
+    def _zones_one(self) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`zones` of the one instance (its lists kept for :meth:`_masks_one`)."""
+        now = float(self.now[0])
+        busy, lo, hi = [], [], []
+        for x in self.arms[0].tolist():
+            b = x[5] > now
+            busy.append(b)
+            lo.append(x[3] if b else x[2])
+            hi.append(x[4] if b else x[2])
+        lohi = np.array([[lo], [hi]])  # one array, two (1, m) views
+        zones = np.array([busy]), lohi[0], lohi[1]
+        self._zone_lists = zones, busy, lo, hi
+        return zones
+
+    def _masks_one(self) -> tuple[Tensor, Tensor]:
+        """:meth:`masks` of the one instance: each idle arm's window, one row compare each."""
+        zones = self.zones()
+        kept = self._zone_lists
+        if kept is not None and kept[0] is zones:
+            _, busy, lo, hi = kept
+        else:
+            busy, lo, hi = (x[0].tolist() for x in zones)
+        m, inf = self.m, math.inf
+        done = bool(self.done[0])
+        idle = [not (b or w_ or done) for b, w_ in zip(busy, self.waiting[0].tolist(), strict=True)]
+        legal = np.zeros((1, m, self.n), dtype=bool)
+        ready = [False] * m
+        if any(idle):
+            if self._tz_for is not self.claimed:  # claimed heights become NaN, as in masks()
+                self._tz_open = np.where(self.claimed[0], np.nan, self._one[3])
+                self._tz_for = self.claimed
+            tz, margin = self._tz_open, float(self.margin[0])
+            for j in range(m):
+                if not idle[j]:
+                    continue
+                below = hi[j - 1] if j > 0 else -inf
+                above = lo[j + 1] if j < m - 1 else inf
+                row = legal[0, j]
+                if self._zero_margin:
+                    np.greater(tz, below, out=row)
+                    row &= above > tz
+                else:
+                    np.greater(tz - below, margin, out=row)
+                    row &= (above - tz) > margin
+                ready[j] = bool(row[row.argmax()])  # row.any(), without its dispatch
+        moving = [b or r for b, r in zip(busy, ready, strict=True)]
+        count = sum(moving)
+        wait_ok = [
+            i and (not r or count - mv > 0) for i, r, mv in zip(idle, ready, moving, strict=True)
+        ]
+        return legal, np.array([wait_ok])
+
     # ------------------------------------------------------------------ the single policy
 
     def pair_mask(self) -> Tensor:
@@ -611,6 +786,9 @@ class HarvestSim:
             buf[:, :, at["me"]] = self._eye[None]
             self._obs_buf, self._obs_views, self._obs_for = buf, (tv, av, at["now"]), None
         zones = self.zones()
+        if self._obs_for is not zones and self._one_ready():
+            self._features_one(zones)
+            self._obs_for = zones
         if self._obs_for is not zones:  # the zones are recomputed once per decision
             tv, av, now = self._obs_views
             free, picking, picked = self.target_status()
@@ -626,6 +804,40 @@ class HarvestSim:
             buf[:, :, now] = self.now[:, None, None]
             self._obs_for = zones
         return buf
+
+    def _features_one(self, zones: tuple[Tensor, Tensor, Tensor]) -> None:
+        """:meth:`_features` of the one instance: arm 0's row, then copied to the other rows."""
+        tv, av, now_at = self._obs_views
+        n, buf = self.n, self._obs_buf
+        busy, lo, hi = zones
+        kept = self._zone_lists
+        if kept is None or kept[0] is not zones:
+            kept = None
+        claimed = self.claimed[0]
+        picking = np.zeros(n, dtype=bool)
+        busy_l = busy[0].tolist() if kept is None else kept[1]
+        for b, c in zip(busy_l, self.current[0].tolist(), strict=True):
+            if b and c < n:  # the target of each busy arm
+                picking[c] = True
+        t = tv[0, 0]
+        t[:, feat.TARGET_FREE] = ~claimed
+        t[:, feat.TARGET_BEING_PICKED] = picking
+        t[:, feat.TARGET_PICKED] = claimed & ~picking
+        a, arms, now = av[0, 0], self.arms[0], self.now[0]
+        if kept is not None and _ARM_ORDER:
+            t_now = float(now)  # one write of the whole block, from the zones' lists
+            a[:] = [
+                [x[0], x[1], x[2], lo_, hi_, x[5] if x[5] > t_now else t_now]
+                for x, lo_, hi_ in zip(arms.tolist(), kept[2], kept[3], strict=True)
+            ]
+        else:
+            a[:, feat.ARM_XYZ] = arms[:, :3]
+            a[:, feat.ARM_ZONE_LOW] = lo[0]
+            a[:, feat.ARM_ZONE_HIGH] = hi[0]
+            a[:, feat.ARM_BUSY_UNTIL] = np.maximum(arms[:, 5], now)
+        shared = feat.shared_prefix(n, self.m)[0]  # the targets and arms blocks
+        buf[0, 1:, shared] = buf[0, 0, shared]
+        buf[0, :, now_at] = now
 
     def observations(self) -> Tensor:
         """(B, m, obs_dim) float: what each arm sees (the same layout for every arm), as
