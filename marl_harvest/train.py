@@ -31,6 +31,15 @@ Both formulations train the same way: ``--formulation multi`` (per-arm actors re
 their own observation, one shared critic) or ``single`` (the thesis's one pointer
 network over (arm, target) pairs).
 
+Sizes: one scenario's, or a mix (``--mix-arms 1-4 --mix-targets 10-50``): each update draws
+its arm and target counts from the ranges (every instance of an update has the same sizes,
+so the batch stays one simulator), and validation runs on a grid of sizes, its figure the
+mean over the grid of the greedy mean makespan divided by nearest neighbour's.
+
+Speed: reinforce differentiates the rollout's own encoding (one encoder pass per update),
+and re-evaluates all stored states of an instance against its encoding in one batched
+product (``policies.model.RowGroups``) rather than gathering a copy per state.
+
 Checkpoints (``last.pt``, ``best.pt``) hold the model, optimizer and every random
 generator's state, written atomically, so ``--resume DIR`` continues exactly (with the same
 ``--threads``: torch's multi-threaded CPU kernels are not bit-reproducible). Data

@@ -11,11 +11,14 @@ execution).
   al. 2018 and the thesis) or ``attention`` (multi-head self-attention layers as in
   Kool et al. 2019).
 * **Actor decoders** (multi-agent): one per arm, or one shared with an arm-id embedding
-  (``share_decoders``). A decoder forms a query from its arm's own state, its two
-  neighbours on the rail (the only arms that can block it) and the mean embedding of
-  the free targets, then points at targets whose keys add dynamic features (free, being
-  picked, legal for me, height and distance from me) to the static embedding; WAIT has
-  a learned key.
+  (``share_decoders``), or one shared with a relative arm context and no arm ids
+  (``arm_context="relative"``: the arm's role on the rail, alone, top, bottom or between two,
+  its rail position and the free band of heights between its neighbours; it serves any arm
+  count). A decoder forms a query from its arm's own state, its two neighbours on the rail
+  (the only arms that can block it) and the mean embedding of the free targets, then points
+  at targets whose keys add dynamic features (free, being picked, legal for me, height and
+  distance from me) to the static embedding; WAIT has a learned key. The dynamic part of
+  the scores is computed as (q W) . features, never as (states, n, d) keys.
 * **Critic**: one network for all arms, reading the global ``state()``: V(s). The default
   (``critic="pointer"``) is a pointer-network critic: an encoder of the actors' architecture
   over the targets (its own copy, or the actors' own with ``pointer_shared``), whose
