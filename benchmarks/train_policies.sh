@@ -2,7 +2,7 @@
 # Train and publish the shipped policies that issue 8 asks for, two runs at a time (one torch
 # thread each) on this 2-core machine. Each run is capped by wall time; a run that is cut off
 # can be continued with `marl-harvest train --resume logs/train/NAME/last.pt`.
-# Usage: benchmarks/train_policies.sh [A|B|C|D]   (A and B in parallel; C, the tree fine-tunes, once
+# Usage: benchmarks/train_policies.sh [A|B|C|D|E]   (A and B in parallel; C, the tree fine-tunes, once
 # the cube20_2arm policies exist). C overwrites the from-scratch tree policies of A and B when run.
 set -euo pipefail
 train() {  # NAME SCENARIO MINUTES [extra train flags...]
@@ -32,6 +32,23 @@ case "${1:-A}" in
       --out logs/train/cube20_3arm_multi > logs/train/cube20_3arm_multi.log 2>&1
     marl-harvest publish logs/train/cube20_3arm_multi --name cube20_3arm_multi \
       >> logs/train/cube20_3arm_multi.log 2>&1
+    ;;
+  E)  # one policy for any rail (issue 14): a relative-context decoder on a mix of 1-4 arms and
+      # 10-50 targets, warm-started from the 4-arm policy; stage 1 at lr 1e-3 (stopped at its
+      # plateau, update 181, then finished with --resume --updates 181), stage 2 at a decaying
+      # lr from stage 1's best. The single policy beside stage 1, for the comparison at equal
+      # CPU time (2026-12-21, one thread each).
+    mix=(--share-decoders --arm-context relative --critic pooled --mix-arms 1-4
+         --mix-targets 10-50 --val-size 50)
+    train general_multi_stage1 cube20_2arm 45 "${mix[@]}" --init policies/cube20_4arm_multi.pt &
+    mkdir -p logs/train
+    marl-harvest train --scenario scenarios/cube20_2arm.toml --formulation single \
+      --arm-context relative --critic pooled --mix-arms 1-4 --mix-targets 10-50 --val-size 50 \
+      --init policies/cube20_2arm_single.pt --updates 100000 --time-limit-min 40 --clock cpu \
+      --threads 1 --out logs/train/general_single > logs/train/general_single.log 2>&1 &
+    wait
+    train general_multi cube20_2arm 40 "${mix[@]}" --init policies/general_multi_stage1.pt \
+      --lr 3e-4 --schedule linear --lr-final 3e-5
     ;;
   C)  # the tree, starting from the cube20 policies (the cube-trained ones already beat the
       # from-scratch tree runs on trees: 35 minutes is only ~150 updates at 30 apples)

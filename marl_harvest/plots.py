@@ -20,12 +20,15 @@ def plot_training(
     labels: Sequence[str] | None = None,
     references: dict[str, float] | None = None,
     x: str = "wall",
+    ratio: bool = False,
 ) -> Path:
     """Validation (and training) makespan against time for each run folder, one PNG.
 
     ``references``: horizontal lines, e.g. ``{"nearest_neighbour": 8.15}`` on the same set.
     ``x``: the axis, ``wall`` (minutes), ``cpu`` (the run's CPU minutes: runs with
-    ``--clock cpu``) or ``updates``.
+    ``--clock cpu``) or ``updates``. ``ratio``: the runs trained on a mix of sizes, whose
+    validation figure is the mean ratio to nearest neighbour over a grid (and whose training
+    makespans, of a different size each update, are left out).
     """
     if x not in X_AXES:
         raise ValueError(f"x must be one of {tuple(X_AXES)}, got {x!r}")
@@ -43,7 +46,9 @@ def plot_training(
         if any(not r.get(column) for r in rows):
             raise ValueError(f"{run}: metrics.csv has no {column!r} column (older run)")
         t = [float(r[column]) / scale for r in rows]
-        ax.plot(t, [float(r["train_makespan"]) for r in rows], alpha=0.25, lw=0.8, color=f"C{i}")
+        if not ratio:
+            train = [float(r["train_makespan"]) for r in rows]
+            ax.plot(t, train, alpha=0.25, lw=0.8, color=f"C{i}")
         v = [(ti, float(r["val_makespan"])) for ti, r in zip(t, rows, strict=True)
              if r["val_makespan"]]  # fmt: skip
         ax.plot(*zip(*v, strict=True), color=f"C{i}", lw=1.8, label=f"{label} (validation, greedy)")
@@ -51,12 +56,17 @@ def plot_training(
     for j, (name, value) in enumerate((references or {}).items()):
         ax.axhline(value, ls="--", lw=1, color=f"C{len(runs) + j}", label=name)
     ax.set_xlabel(xlabel)
-    ax.set_ylabel("mean makespan (s)")
-    ax.set_title("training: faint = sampled training episodes, bold = greedy validation")
+    if ratio:
+        ax.set_ylabel("greedy / nearest neighbour (mean over the grid)")
+        ax.set_title("training on a mix of sizes: greedy validation")
+    else:
+        ax.set_ylabel("mean makespan (s)")
+        ax.set_title("training: faint = sampled training episodes, bold = greedy validation")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     if lows:
-        ax.set_ylim(min(lows) * 0.97, max((references or {}).values(), default=min(lows)) * 1.3)
+        top = max((references or {}).values(), default=min(lows)) * (1.05 if ratio else 1.3)
+        ax.set_ylim(min(lows) * (0.99 if ratio else 0.97), top)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()

@@ -48,6 +48,9 @@ def test_a_mixed_run_validates_on_the_grid_as_a_ratio_and_resumes_exactly(tmp_pa
     rows = list(csv.DictReader(open(tmp_path / "a" / "metrics.csv")))
     ratio = float(rows[-1]["val_makespan"])
     assert 0.5 < ratio < 2.0 and summary["best_val_makespan"] == pytest.approx(ratio)
+    png = tmp_path / "curve.png"
+    assert main(["plot-training", str(tmp_path / "a"), "--ratio", "--out", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
     # Resuming continues the same draws of sizes and instances: two runs of 2 + 1 updates and
     # one of 3 end with the same weights.
     train(_mixed(tmp_path, "b", updates=2, val_every=1))

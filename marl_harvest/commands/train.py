@@ -39,7 +39,7 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
 
     check_output(args.out, [Path(r) / "metrics.csv" for r in args.runs])  # before any drawing
     try:
-        out = plot_training(args.runs, args.out, labels, refs, args.x)
+        out = plot_training(args.runs, args.out, labels, refs, args.x, args.ratio)
     except ValueError as e:
         raise HarvestError(str(e)) from None
     print(f"wrote {out}")
@@ -67,6 +67,9 @@ def add_commands(sub: Any) -> None:
     pt.add_argument("--reference", action="append", help="NAME=MAKESPAN line, repeatable")
     pt.add_argument("--x", choices=("wall", "cpu", "updates"), default="wall",
                     help="x axis: wall time, CPU time (--clock cpu runs), updates")  # fmt: skip
+    pt.add_argument("--ratio", action="store_true",
+                    help="runs on a mix of sizes (--mix-arms/--mix-targets): their validation "
+                    "is a ratio to nearest neighbour; no training curves")  # fmt: skip
     pt.set_defaults(func=cmd_plot_training)
     pb = sub.add_parser("publish", help="copy a run's best policy to policies/ with a model card")
     pb.add_argument("run", help="training run folder")
