@@ -31,14 +31,23 @@ def main() -> None:
             shared = " (the thesis's GRU network, A2C)"
         elif "--baseline critic" in cmd:
             shared += " (PPO + pointer critic)" if "--algo ppo" in cmd else " (critic)"
+        if "--arm-context relative" in cmd:
+            shared = " (one relative-context decoder, any arm count)"
         cpu = ""
         if "--clock cpu" in cmd:
             cpu = f" ({float(cmd.split('--time-limit-min ')[1].split()[0]):.0f} CPU min)"
+        trained = f"`{Path(c['scenario']).stem}`"
+        val = f"{c['validation']['best_greedy_makespan']:.3f}"
+        if c.get("test_grid"):  # a mix of sizes: validated as the mean ratio to nn on a grid
+            arms = cmd.split("--mix-arms ")[1].split()[0] if "--mix-arms" in cmd else "fixed"
+            targets = cmd.split("--mix-targets ")[1].split()[0] if "--mix-targets" in cmd else "-"
+            trained = f"a mix: {arms} arms, {targets} targets (test: `{Path(c['scenario']).stem}`)"
+            val += " (ratio to nn)"
         print(
             f"| [`{c['file']}`](policies/{Path(c['file']).stem}.md) | {c['formulation']}{shared} "
-            f"| `{Path(c['scenario']).stem}`{f', from `{Path(init).stem}`' if init else ''} "
+            f"| {trained}{f', from `{Path(init).stem}`' if init else ''} "
             f"| {c['updates']} | {c['wall_time_s'] / 60:.0f} min{cpu} "
-            f"| {c['validation']['best_greedy_makespan']:.3f} | {t['policy_greedy']['mean']:.3f} "
+            f"| {val} | {t['policy_greedy']['mean']:.3f} "
             f"| {t['nearest_neighbour']['mean']:.3f} |"
         )
 

@@ -52,7 +52,7 @@ SPECIALISTS = [
 ]
 UNSEEN = [(5, 20), (5, 30), (6, 20), (6, 30)]  # (arms, targets) it never trained on
 LARGE = (2, 100, "cube20_2arm_multi")  # (arms, targets, the specialist it is compared with)
-SAMPLES = "+s32+aug"  # the general policy's sampling on the unseen arm counts
+SAMPLES = "+s8+aug"  # the general policy's sampling on the unseen arm counts (8 x 8 rollouts)
 BASELINES = ["nearest_neighbour", "nearest_neighbour+ls", "ortools", "ortools_relaxed"]
 
 
