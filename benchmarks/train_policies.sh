@@ -35,9 +35,9 @@ case "${1:-A}" in
     ;;
   E)  # one policy for any rail (issue 14): a relative-context decoder on a mix of 1-4 arms and
       # 10-50 targets, warm-started from the 4-arm policy; stage 1 at lr 1e-3 (stopped at its
-      # plateau, update 181, then finished with --resume --updates 181), stage 2 at a decaying
-      # lr from stage 1's best. The single policy beside stage 1, for the comparison at equal
-      # CPU time (2026-12-21, one thread each).
+      # plateau, update 181, then finished with --resume --updates 181), stage 2 from stage 1's
+      # best. The single policy beside stage 1, for the comparison at equal CPU time
+      # (2026-12-21, one thread each; the single run was stopped after 20 CPU minutes).
     mix=(--share-decoders --arm-context relative --critic pooled --mix-arms 1-4
          --mix-targets 10-50 --val-size 50)
     train general_multi_stage1 cube20_2arm 45 "${mix[@]}" --init policies/cube20_4arm_multi.pt &
@@ -47,8 +47,13 @@ case "${1:-A}" in
       --init policies/cube20_2arm_single.pt --updates 100000 --time-limit-min 40 --clock cpu \
       --threads 1 --out logs/train/general_single > logs/train/general_single.log 2>&1 &
     wait
-    train general_multi cube20_2arm 40 "${mix[@]}" --init policies/general_multi_stage1.pt \
-      --lr 3e-4 --schedule linear --lr-final 3e-5
+    # stage 2: a curriculum step to 10-30 targets (updates twice as cheap), two threads
+    marl-harvest train --scenario scenarios/cube20_2arm.toml --share-decoders \
+      --arm-context relative --critic pooled --mix-arms 1-4 --mix-targets 10-30 --val-size 50 \
+      --init policies/general_multi_stage1.pt --lr 5e-4 --schedule linear --lr-final 5e-5 \
+      --updates 100000 --time-limit-min 40 --threads 2 --out logs/train/general_multi \
+      > logs/train/general_multi.log 2>&1
+    marl-harvest publish logs/train/general_multi --name general_multi
     ;;
   C)  # the tree, starting from the cube20 policies (the cube-trained ones already beat the
       # from-scratch tree runs on trees: 35 minutes is only ~150 updates at 30 apples)
