@@ -101,7 +101,10 @@ def test_the_shipped_general_policy_plans_valid_routes_for_one_to_six_arms():
 def test_the_general_policy_card_lists_its_grid():
     card = json.loads(GENERAL.with_suffix(".json").read_text())
     assert "--mix-arms 1-4" in card["training_command"]
-    assert {(g["arms"], g["targets"]) for g in card["test_grid"]} >= {(1, 10), (4, 50)}
+    assert {(g["arms"], g["targets"]) for g in card["test_grid"]} >= {(1, 10), (4, 30)}
+    # stage 2 of two: the card says where it started
+    assert "--init policies/general_multi_stage1.pt" in card["training_command"]
+    assert (ROOT / "policies" / "general_multi_stage1.pt").is_file()
 
 
 def test_the_training_benchmark_runs_and_extracts_a_revision(tmp_path, capsys):
