@@ -204,7 +204,7 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
           index at or beyond the trained count uses an arm-id embedding that training never
           updated; {GENERAL} has no arm ids (a relative context: its rail position, its
           neighbours and the free band of heights between them) and was trained on a mix of
-          1-4 arms and 10-50 targets, so 5 and 6 arms are generalisation for it too.
+          1-4 arms and 10-50 (then 10-30) targets, so 5 and 6 arms are generalisation for it.
         - nearest_neighbour+ls and ortools: {opts.limit():g} s per instance; ortools_relaxed
           ignores the collision rule (a reference, not a valid plan). Both searches stop at a
           wall-clock limit, so on a loaded machine their results vary slightly run to run.
