@@ -332,13 +332,18 @@ def test_row_groups_lay_rows_out_per_instance():
     assert torch.equal(g.take(padded), x)
 
 
-@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6])
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 5, 6, 9])
 def test_a_relative_context_decoder_serves_any_arm_count(m):
     policy = tiny_policy(2, share_decoders=True, arm_context="relative").eval()
     assert policy.decoders[0].arm_id is None  # no arm-id table: nothing limits m
     insts = Scenario(arms=m, targets=7 + m).generate(3, seed=m)
-    plans = solve(policy, insts)
+    plans = solve(policy, insts)  # batched
     assert all(validate(i, p) == [] for i, p in zip(insts, plans, strict=True))
+    # one instance: the batch-of-one fast path, beyond the arm-id table's 8 arms too
+    one = solve(policy, insts[:1])[0]  # (start times may differ in the last bit: numpy's sqrt)
+    assert [[p.target for p in r] for r in one.routes] == [
+        [p.target for p in r] for r in plans[0].routes
+    ]
 
 
 def test_the_rail_context_describes_the_free_band_between_neighbours():

@@ -378,6 +378,7 @@ print(json.dumps([clock, [float(r[clock]) for r in rows]]))
 
 def _code_at(revision: str, into: Path) -> Path:
     """The package as it was at git ``revision``, extracted under ``into`` (for --against)."""
+    import io
     import subprocess
     import tarfile
 
@@ -396,8 +397,6 @@ def _code_at(revision: str, into: Path) -> Path:
             f"--against {revision}: not a git revision of this checkout "
             f"({(why.splitlines() or [str(e)])[0]})"
         ) from None
-    import io
-
     with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
         tar.extractall(into, filter="data")
     return into

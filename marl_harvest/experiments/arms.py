@@ -19,6 +19,7 @@ from typing import Any
 
 from marl_harvest.experiments.common import (
     Options,
+    PolicyRef,
     Run,
     Runner,
     _bar,
@@ -26,11 +27,11 @@ from marl_harvest.experiments.common import (
     _notes_section,
     _pct,
     _policy_method,
+    _policy_ref,
     _repaired,
     _trained_tag,
     resolve_policies,
 )
-from marl_harvest.experiments.common import PolicyRef as PolicyRef
 from marl_harvest.experiments.plotting import _plt, _png, _save_figure
 from marl_harvest.scenario import Scenario
 
@@ -136,8 +137,6 @@ def compute(opts: Options) -> Arms:
 
 def general_goals(gen: PolicyRef, opts: Options, count: int, skipped: list[str]) -> dict[str, Any]:
     """The general policy's figures for its goals, on test sets of ``count`` instances."""
-    from marl_harvest.experiments.common import _policy_ref
-
     runner = Runner(opts.limit(), opts.seed)
     out: dict[str, Any] = {"specialists": [], "unseen": [], "large": None, "invalid": 0}
 

@@ -179,7 +179,6 @@ class GreedyOne:
         self.relative = policy.cfg.arm_context == "relative"
         self._key: bytes | None = None
         self._enc: Encoded | None = None
-        self._ids = [torch.tensor([k]) for k in range(max(policy.cfg.max_arms, policy.cfg.n_arms))]
         # Each decoder's weights, looked up once (nn.Module attribute access is slow); detached
         # views of the parameters, so they follow any later update of the weights.
         self._weights = []
@@ -240,7 +239,7 @@ class GreedyOne:
             parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]
         if self.relative:  # the rail features, by the model's own function on a batch of one
             arms = torch.from_numpy(obs[at["arms"]].reshape(1, m, feat.ARM_FEATURES))
-            rail = rail_context(arms, torch.from_numpy(targets), self._ids[k])
+            rail = rail_context(arms, torch.from_numpy(targets), torch.tensor([k]))
             parts.append(rail.numpy()[0])
         # The dynamic target features (model._dynamic); the norms are torch's reductions.
         diff = targets[..., feat.TARGET_XYZ] - rel[k, feat.ARM_XYZ][None, None, :]
