@@ -183,6 +183,21 @@ def test_pareto(tmp_path):
     assert any(g["goal"].startswith("exact proves n = 20") for g in data["goals"])
 
 
+def test_pareto_jobs_run_the_scenarios_in_processes(tmp_path):
+    """--jobs 2: the scenarios in two processes; the deterministic points equal --jobs 1's."""
+    args = ["--instances", "2", "--budgets", "greedy", "--scenarios", ",".join(PARETO_SCENARIOS)]
+    one = _run("pareto", tmp_path / "one", *args, "--exact-limit", "0.2")
+    two = _run("pareto", tmp_path / "two", *args, "--exact-limit", "0.2", "--jobs", "2")
+    assert "--jobs 2" in two["command"]
+    assert [s["name"] for s in two["scenarios"]] == [s["name"] for s in one["scenarios"]]
+    for a, b in zip(one["scenarios"], two["scenarios"], strict=True):
+        pa = {(p["method"], p["budget"]): p["makespans"] for p in a["points"]}
+        pb = {(p["method"], p["budget"]): p["makespans"] for p in b["points"]}
+        assert pa.keys() == pb.keys()
+        for key in ("nearest_neighbour", "greedy"), ("policy greedy", "greedy"):
+            assert pa[key] == pb[key], (a["name"], key)
+
+
 @pytest.mark.skipif(
     not all((POLICIES / f"{p}.pt").exists() for p in ("cube20_4arm_multi", "tree_2arm_multi")),
     reason="no policies",
@@ -215,6 +230,8 @@ def test_pareto_picks_the_policy_of_the_closest_arm_count():
         (["pareto", "--scenarios", "cube99_2arm"], "unknown scenario 'cube99_2arm'"),
         (["pareto", "--exact-limit", "0"], "--exact-limit must be > 0"),
         (["pareto", "--time-limit", "1"], "--time-limit does not apply"),
+        (["pareto", "--jobs", "0"], "--jobs must be between 1 and 64"),
+        (["arms", "--jobs", "2"], "--jobs applies to the pareto experiment only"),
         (["arms", "--budgets", "0.1"], "--budgets applies to the pareto experiment only"),
     ],
 )

@@ -115,3 +115,23 @@ def test_sampling_alone_keeps_the_best_rollout(cube10: list) -> None:
     assert (ga <= gg + 1e-9).all() and (ga < gg - 1e-9).any()
     for inst, plan in zip(cube10, a, strict=True):
         assert validate(inst, plan) == []
+
+
+def test_default_schedule_follows_the_instance_size() -> None:
+    """The measured schedule: local search at n <= 12, SGBS at two arms, sampling beyond."""
+    from marl_harvest.solvers.policy_search import SearchConfig
+
+    cfg = SearchConfig()
+    assert cfg.fractions(10, 2) == (0.2, 0.2) and cfg.fractions(12, 4) == (0.2, 0.2)
+    assert cfg.fractions(20, 2) == (0.2, 0.6) and cfg.fractions(50, 1) == (0.2, 0.6)
+    assert cfg.fractions(20, 3) == (0.6, 0.7) and cfg.fractions(30, 6) == (0.6, 0.7)
+    assert SearchConfig(sample_frac=0.5).fractions(10, 2) == (0.5, 0.5)  # SGBS never before
+    assert SearchConfig(search_frac=0.9).fractions(20, 4) == (0.6, 0.9)
+
+
+def test_first_plan_is_the_fast_greedy_plan(cube10: list) -> None:
+    """Step 1 runs the batch-of-one greedy decoder: with one evaluation, the greedy plan."""
+    greedy = get_solver(f"policy:{POLICY}").solve(cube10, seed=0)
+    one = get_solver(METHOD, budget_evals=1).solve(cube10, seed=0)
+    assert [p.routes for p in one] == [p.routes for p in greedy]
+    assert [p.makespan for p in one] == pytest.approx([p.makespan for p in greedy], abs=1e-12)

@@ -12,7 +12,7 @@
 * ``arms`` (beyond the thesis): 1-6 arms on 20 targets, and the general policy's goals.
 * ``pareto`` (beyond the thesis): the quality-time front, every method at the budgets it
   supports (greedy, 10 ms ... 10 s per instance) on eight scenarios, gap to the best known
-  (``--budgets``, ``--scenarios``, ``--exact-limit``; ``--instances`` is ``--count``).
+  (``--budgets``, ``--scenarios``, ``--exact-limit``, ``--jobs``; ``--instances`` is ``--count``).
 
 Each writes ``NAME.png`` (and sometimes a second figure), ``NAME.json`` and ``NAME.md`` into
 ``--out-dir`` (default ``docs/experiments``), atomically, and prints the Markdown. Instances
@@ -88,8 +88,13 @@ EXPERIMENTS: dict[str, ModuleType] = {
     "pareto": pareto,
 }
 #: The options only some experiments take (Options field -> its flag), and which take them.
-ONLY_SOME = {"budgets": "--budgets", "scenarios": "--scenarios", "exact_limit": "--exact-limit"}
-TAKES = {"pareto": {"budgets", "scenarios", "exact_limit"}}
+ONLY_SOME = {
+    "budgets": "--budgets",
+    "scenarios": "--scenarios",
+    "exact_limit": "--exact-limit",
+    "jobs": "--jobs",
+}
+TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs"}}
 
 
 def run_experiment(opts: Options) -> Output:
@@ -155,6 +160,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         budgets=args.budgets.split(",") if args.budgets is not None else None,
         scenarios=args.scenarios.split(",") if args.scenarios is not None else None,
         exact_limit=args.exact_limit,
+        jobs=args.jobs,
     )
     out = run_experiment(opts)
     print(out.markdown)
@@ -209,5 +215,11 @@ def add_experiment_command(subparsers: Any) -> None:
         "--exact-limit",
         type=float,
         help=f"pareto: seconds per instance for exact (default {pareto.EXACT_LIMIT:g})",
+    )
+    x.add_argument(
+        "--jobs",
+        type=int,
+        help="pareto: run the scenarios in this many processes, one thread each (default 1; "
+        "a scenario's methods always share one process, so their ratios hold)",
     )
     x.set_defaults(func=cmd_experiment)

@@ -52,6 +52,7 @@ class Options:
     budgets: list[str] | None = None  # "greedy" and/or seconds per instance
     scenarios: list[str] | None = None
     exact_limit: float | None = None
+    jobs: int | None = None  # processes (one thread each) the scenarios are shared among
 
     def n(self, default: int, quick: int) -> int:
         if self.count is not None:
@@ -321,6 +322,8 @@ def _command(opts: Options) -> str:
         parts += ["--scenarios", ",".join(opts.scenarios)]
     if opts.exact_limit is not None:
         parts += ["--exact-limit", f"{opts.exact_limit:g}"]
+    if opts.jobs is not None:
+        parts += ["--jobs", str(opts.jobs)]
     if opts.out_dir != Path(DEFAULT_OUT_DIR):
         parts += ["--out-dir", str(opts.out_dir)]
     return " ".join(parts)

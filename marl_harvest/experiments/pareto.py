@@ -342,6 +342,103 @@ def _reference(points: Sequence[Point], n: int) -> tuple[np.ndarray, int, int]:
     return ref, proven, below
 
 
+def _workers(opts: Options, n_cases: int) -> int:
+    jobs = 1 if opts.jobs is None else opts.jobs
+    if not 1 <= jobs <= 64:
+        raise HarvestError(f"--jobs must be between 1 and 64, got {jobs}")
+    return min(jobs, n_cases)
+
+
+def _run_case(
+    name: str,
+    scen: Scenario,
+    source: str,
+    ref: PolicyRef | None,
+    jobs: list[tuple[str, str]],
+    run_exact: bool,
+    count: int,
+    seed: int,
+    limit: float,
+    tick: Callable[..., None],
+) -> Case:
+    """One scenario's front: every job in turn on the same instances, one at a time."""
+    insts = scen.generate(count, seed)
+    points: list[Point] = []
+    tty = sys.stderr.isatty()
+    solves = [0]
+
+    def count_tick(k: int) -> None:
+        solves[0] += k
+        tick(k)
+
+    for method, b in jobs + ([("exact", "exact")] if run_exact else []):
+        tick(0, f"{name} {method} {b}")
+        t0 = time.perf_counter()
+        if method == "exact":
+            p = _solve_exact(insts, limit, count_tick)
+        else:
+            solver = make_solver(method, b, ref)
+            if b == "greedy":  # compile / cache warm-up outside the timing
+                solver.solve([insts[0]], seed=seed)
+            p = _solve_point(solver, method, b, insts, seed, count_tick)
+        points.append(p)
+        if not tty:  # a log line per point for runs in the background
+            share = p.cpu_share()
+            what = p.error or f"mean makespan {p.makespans.mean():.4f}, CPU {share:.0%}"
+            print(
+                f"pareto: {name} {method} {b}: {what} "
+                f"({time.perf_counter() - t0:.1f} s, {solves[0]} solves of this scenario)",
+                file=sys.stderr,
+                flush=True,
+            )
+    reference, proven, below = _reference(points, count)
+    for p in points:
+        if p.error is None:
+            p.gaps = p.makespans / reference - 1
+    return Case(name, source, scen.arms, scen.targets, ref, points, reference, proven, below)
+
+
+def _case_in_process(args: tuple, progress: Any) -> Case:
+    """:func:`_run_case` in a worker process: one thread, progress through the queue."""
+    import torch
+
+    torch.set_num_threads(1)
+
+    def tick(k: int, where: str = "") -> None:
+        progress.put((k, where))
+
+    return _run_case(*args, tick)
+
+
+def _run_cases_in_processes(
+    plan: list, count: int, seed: int, limit: float, workers: int, bar: Any
+) -> list[Case]:
+    """The scenarios in ``workers`` processes of one thread each (spawned: no shared state);
+    every scenario's methods still alternate on the same process, so its ratios hold."""
+    import multiprocessing as mp
+    import queue
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        progress = manager.Queue()
+        futures = [
+            pool.submit(_case_in_process, (*case, count, seed, limit), progress) for case in plan
+        ]
+        while True:
+            finished = all(f.done() for f in futures)
+            try:
+                k, where = progress.get(timeout=0.5)
+            except queue.Empty:
+                if finished:
+                    break
+                continue
+            bar.update(k)
+            if where:
+                bar.set_postfix_str(where)
+        return [f.result() for f in futures]  # a worker's error is raised here
+
+
 def compute(opts: Options) -> Pareto:
     """Every method at every budget it supports, on every scenario, one instance at a time."""
     count = opts.n(100, 2)
@@ -362,44 +459,20 @@ def compute(opts: Options) -> Pareto:
         run_exact = next(s[3] for s in SCENARIOS if s[0] == name)
         plan.append((name, scen, source, ref, _jobs(budget_list, ref), run_exact))
     total = count * sum(len(jobs) + run_exact for *_, jobs, run_exact in plan)
-    cases: list[Case] = []
-    tty, done = sys.stderr.isatty(), [0]
+    workers = _workers(opts, len(plan))
     with _bar(total, "pareto") as bar:
+        if workers == 1:
+            done = [0]
 
-        def tick(k: int) -> None:
-            done[0] += k
-            bar.update(k)
+            def tick(k: int, where: str = "") -> None:
+                done[0] += k
+                bar.update(k)
+                if where:
+                    bar.set_postfix_str(where)
 
-        for name, scen, source, ref, jobs, run_exact in plan:
-            insts = scen.generate(count, opts.seed)
-            points: list[Point] = []
-            for method, b in jobs + ([("exact", "exact")] if run_exact else []):
-                bar.set_postfix_str(f"{name} {method} {b}")
-                t0 = time.perf_counter()
-                if method == "exact":
-                    p = _solve_exact(insts, limit, tick)
-                else:
-                    solver = make_solver(method, b, ref)
-                    if b == "greedy":  # compile / cache warm-up outside the timing
-                        solver.solve([insts[0]], seed=opts.seed)
-                    p = _solve_point(solver, method, b, insts, opts.seed, tick)
-                points.append(p)
-                if not tty:  # a log line per point for runs in the background
-                    share = p.cpu_share()
-                    what = p.error or f"mean makespan {p.makespans.mean():.4f}, CPU {share:.0%}"
-                    print(
-                        f"pareto: {name} {method} {b}: {what} "
-                        f"({time.perf_counter() - t0:.1f} s, {done[0]}/{total} solves)",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-            reference, proven, below = _reference(points, count)
-            for p in points:
-                if p.error is None:
-                    p.gaps = p.makespans / reference - 1
-            cases.append(
-                Case(name, source, scen.arms, scen.targets, ref, points, reference, proven, below)
-            )
+            cases = [_run_case(*case, count, opts.seed, limit, tick) for case in plan]
+        else:
+            cases = _run_cases_in_processes(plan, count, opts.seed, limit, workers, bar)
     invalid = sum(p.invalid for c in cases for p in c.points)
     below = sum(c.below_optimum for c in cases)
     return Pareto(count, budget_list, limit, cases, skipped, invalid, below)
@@ -578,10 +651,11 @@ def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
           decoders only with their own), trained on the same distribution, then the closest arm
           count, then the closest target count.
         - Every budget is wall clock: on a shared machine a timed method does less in its
-          budget than on an idle one; all methods ran interleaved in the same process, so they
-          share the load. Instances and solver seeds follow --seed; the timed searches are not
+          budget than on an idle one; a scenario's methods ran one after the other in one
+          process of one thread (with --jobs N, N such processes shared the scenarios), so
+          they share the load. Instances and solver seeds follow --seed; the timed searches are not
           reproducible run to run (their work depends on the speed), the greedy ones are.
-          'CPU share' is this process's CPU time over the wall time of the timed solves (1
+          'CPU share' is the process's CPU time over the wall time of the timed solves (1
           thread: 100 % at most): well below 100 %, the budgets bought that much less work.
     """)
     obj: dict[str, Any] = {

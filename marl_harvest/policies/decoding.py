@@ -299,6 +299,11 @@ class GreedyOne:
 def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
     """The greedy plan of one instance: :func:`rollout`'s decisions, decoded on a batch-of-one
     numpy simulator with :class:`GreedyOne` (for repeated calls, pass one ``GreedyOne``)."""
+    return greedy_episode(policy, instance).plans()[0]
+
+
+def greedy_episode(policy: HarvestPolicy | GreedyOne, instance: Instance) -> HarvestSim:
+    """The finished batch-of-one simulator of :func:`plan_greedy` (its decisions, its plan)."""
     actor = policy if isinstance(policy, GreedyOne) else GreedyOne(policy)
     sim = HarvestSim.from_instances([instance], backend="numpy")
     xyz = instance.targets.astype(np.float32)
@@ -322,7 +327,7 @@ def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
             sim.step(one)
     else:
         raise RuntimeError("decoding did not finish")
-    return sim.plans()[0]
+    return sim
 
 
 def solve_batched(

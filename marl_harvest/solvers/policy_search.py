@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from marl_harvest.policies import load_policy
-from marl_harvest.policies.decoding import rollout, transform
+from marl_harvest.policies.decoding import GreedyOne, greedy_episode, rollout, transform
 from marl_harvest.policies.model import HarvestPolicy
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.sim import HarvestSim
@@ -150,8 +150,10 @@ def _apply(policy: HarvestPolicy, sim: HarvestSim, action: Tensor) -> None:
 class SearchConfig:
     """How ``+search`` splits its budget and shapes its searches (see the module docstring)."""
 
-    sample_frac: float = 0.2  # sampling ends at this fraction of the budget
-    search_frac: float = 0.6  # SGBS ends here; the local search has the rest
+    # sampling ends at sample_frac of the budget, SGBS at search_frac, the local search has the
+    # rest; None: by the instance's size (:meth:`fractions`)
+    sample_frac: float | None = None
+    search_frac: float | None = None
     beam: int = 4  # SGBS beam width per image
     expand: int = 4  # SGBS children per node (the policy's top-k actions)
     images: int = 2  # SGBS runs on this many images (the best after sampling)
@@ -161,6 +163,25 @@ class SearchConfig:
     chunk: int = 128  # neighbours evaluated per batch of the descent
     kicks: int = 3  # random moves per kick of the iterated local search
     walks: bool = False  # kick each start's local optimum in turn (default: only the best)
+
+    def fractions(self, n_targets: int, n_arms: int) -> tuple[float, float]:
+        """Where sampling and SGBS end, as fractions of the budget.
+
+        The default schedule was measured at 1 s on 20 instances of each size (seed 0, see the
+        README): up to 12 targets the local search converges, so it gets 80 % (sampling 20 %,
+        no SGBS); at more targets and two arms SGBS helps (sampling 20 %, SGBS 40 %, local
+        search 40 %); at three arms and more the local search's moves rarely pass the arms'
+        collisions, and sampling on the eight images is what finds better plans (60 %, SGBS
+        10 %, local search 30 %)."""
+        if n_targets <= 12:
+            auto = (0.2, 0.2)
+        elif n_arms <= 2:
+            auto = (0.2, 0.6)
+        else:
+            auto = (0.6, 0.7)
+        sample = auto[0] if self.sample_frac is None else self.sample_frac
+        search = auto[1] if self.search_frac is None else self.search_frac
+        return sample, max(search, sample)
 
 
 class PolicySearchSolver:
@@ -177,6 +198,7 @@ class PolicySearchSolver:
     ) -> None:
         self.path = path
         self.policy = load_policy(path)
+        self._greedy = GreedyOne(self.policy)  # the batch-of-one fast path for step 1
         if self.policy.cfg.decoder != "pointer":  # SGBS branches mid-episode: no carry there
             raise HarvestError(
                 f"policy {path}: +search needs a pointer-decoder policy; this one has the "
@@ -204,28 +226,29 @@ class PolicySearchSolver:
         check_arm_count(self.policy, self.path, inst.n_arms, f"instance {index}")
         budget = Budget(self.time_limit, self.budget_evals)
         cfg = self.cfg
+        sample_frac, search_frac = cfg.fractions(inst.n_targets, inst.n_arms)
         gen = torch.Generator().manual_seed(seed * 1_000_003 + index)
         rng = np.random.default_rng([seed, index])
         pool = _Pool(max(cfg.polish, 1))
-        # 1. greedy on the instance itself
+        # 1. greedy on the instance itself (the batch-of-one path: the same plan, faster)
         t = time.perf_counter()
-        sim = HarvestSim.from_instances([inst])
-        ms = rollout(self.policy, sim).to(torch.float64)
+        sim = greedy_episode(self._greedy, inst)
+        ms = torch.as_tensor(np.asarray(sim.makespan, dtype=np.float64))
         pool.add(sim, ms)
         budget.charge(1)
-        sec_row = time.perf_counter() - t  # an upper bound on the cost of a row in a batch
+        # a batch of the other seven costs two to six fast rows (measured at n = 10 to 20)
+        sec_row = 6 * (time.perf_counter() - t) / 7
         # 2. greedy on the other images, then samples of all eight
         images = [transform(inst, k) for k in range(8)]
         image_best = torch.cat([ms, torch.full((7,), float("inf"), dtype=torch.float64)])
         greedy = True  # the first batch: the other seven images, greedy
-        while budget.spent() < cfg.sample_frac:
+        while budget.spent() < sample_frac:
             if greedy:
-                # seven rows cost about twice one row: the greedy row's time is the unit
-                if budget.rows(1.0, sec_row) < (4 if budget.evals is None else 7):
+                if budget.rows(1.0, sec_row) < 7:
                     break
                 batch = images[1:]
             else:
-                fit = min(budget.rows(cfg.sample_frac, sec_row), budget.rows(1.0, sec_row) // 2)
+                fit = min(budget.rows(sample_frac, sec_row), budget.rows(1.0, sec_row) // 2)
                 reps = min(cfg.max_batch, fit) // 8
                 if reps < 1:
                     break
@@ -242,9 +265,9 @@ class PolicySearchSolver:
                 image_best = torch.minimum(image_best, ms.view(-1, 8).amin(0))
             greedy = False
         # 3. SGBS on the best images
-        if budget.spent() < cfg.search_frac and cfg.beam > 0 and cfg.images > 0:
+        if budget.spent() < search_frac and cfg.beam > 0 and cfg.images > 0:
             order = torch.argsort(image_best, stable=True)[: cfg.images].tolist()
-            self._sgbs([images[k] for k in order], budget, pool, sec_row)
+            self._sgbs([images[k] for k in order], budget, pool, sec_row, search_frac)
         # 4. local search from the best plans
         starts = _replay(inst, pool.best(max(cfg.polish, 1)))
         best = _polish(inst, starts, budget, rng, cfg) if cfg.polish > 0 else starts[0]
@@ -253,7 +276,12 @@ class PolicySearchSolver:
         return best
 
     def _sgbs(
-        self, images: Sequence[Instance], budget: Budget, pool: _Pool, sec_row: float
+        self,
+        images: Sequence[Instance],
+        budget: Budget,
+        pool: _Pool,
+        sec_row: float,
+        search_frac: float,
     ) -> None:
         """Simulation-guided beam search, one beam per image, all in one batch."""
         cfg = self.cfg
@@ -264,9 +292,9 @@ class PolicySearchSolver:
             vals, acts = logits.topk(min(cfg.expand, logits.shape[1]), dim=1)
             rows, j = torch.isfinite(vals).nonzero(as_tuple=True)
             # A level costs about one rollout of its children from here (sec_row from the last).
-            if budget.rows(cfg.search_frac, sec_row) < len(rows) or budget.rows(
-                1.0, sec_row
-            ) < 2 * len(rows):
+            if budget.rows(search_frac, sec_row) < len(rows) or budget.rows(1.0, sec_row) < 2 * len(
+                rows
+            ):
                 break
             child = beam.take(rows)
             _apply(self.policy, child, acts[rows, j])
