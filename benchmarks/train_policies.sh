@@ -2,7 +2,7 @@
 # Train and publish the shipped policies that issue 8 asks for, two runs at a time (one torch
 # thread each) on this 2-core machine. Each run is capped by wall time; a run that is cut off
 # can be continued with `marl-harvest train --resume logs/train/NAME/last.pt`.
-# Usage: benchmarks/train_policies.sh [A|B|C|D|E]   (A and B in parallel; C, the tree fine-tunes, once
+# Usage: benchmarks/train_policies.sh [A|B|C|D|E|F]   (A and B in parallel; C, the tree fine-tunes, once
 # the cube20_2arm policies exist). C overwrites the from-scratch tree policies of A and B when run.
 set -euo pipefail
 train() {  # NAME SCENARIO MINUTES [extra train flags...]
@@ -54,6 +54,16 @@ case "${1:-A}" in
       --updates 100000 --time-limit-min 40 --threads 2 --out logs/train/general_multi \
       > logs/train/general_multi.log 2>&1
     marl-harvest publish logs/train/general_multi --name general_multi
+    ;;
+  F)  # more training for the 4-arm policy (issue 13, item 4): a fine-tune of cube20_4arm_multi
+      # at a decaying learning rate, two threads (2026-12-21; after the pareto runs, which use
+      # cube20_4arm_multi itself)
+    marl-harvest train --scenario scenarios/cube20_4arm.toml --share-decoders --critic pooled \
+      --init policies/cube20_4arm_multi.pt --lr 5e-4 --schedule linear --lr-final 5e-5 \
+      --updates 100000 --time-limit-min 30 --threads 2 --out logs/train/cube20_4arm_multi_stage2 \
+      > logs/train/cube20_4arm_multi_stage2.log 2>&1
+    marl-harvest publish logs/train/cube20_4arm_multi_stage2 --name cube20_4arm_multi_stage2 \
+      >> logs/train/cube20_4arm_multi_stage2.log 2>&1
     ;;
   C)  # the tree, starting from the cube20 policies (the cube-trained ones already beat the
       # from-scratch tree runs on trees: 35 minutes is only ~150 updates at 30 apples)

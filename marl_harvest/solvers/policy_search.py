@@ -3,7 +3,8 @@
 One instance at a time, within a budget per instance (``time_limit`` seconds, or
 ``budget_evals`` simulator evaluations for reproducible runs):
 
-1. **Greedy** decoding of the instance, so a plan exists from the first milliseconds.
+1. **Greedy** decoding of the instance (the batch-of-one decoder of ``policy:PATH``, the same
+   plan), so a plan exists from the first milliseconds.
 2. **Sampling** on the eight symmetric images (:func:`~marl_harvest.policies.decoding.transform`):
    the greedy rollout of every image, then sampled rollouts of all eight in batches, until
    ``sample_frac`` of the budget is spent.
@@ -15,8 +16,9 @@ One instance at a time, within a budget per instance (``time_limit`` seconds, or
    ``polish`` best distinct plans found so far: a descent from each, then iterated local search
    (kick the best with random moves, descend again) for the rest of the budget.
 
-The phases split the budget at fixed fractions (of the time, or of the evaluations), and a
-phase that ends early leaves its share to the next. An evaluation is one rollout of one row
+The phases split the budget at fractions (of the time, or of the evaluations) that depend on
+the instance's size (:meth:`SearchConfig.fractions`), and a phase that ends early leaves its
+share to the next. An evaluation is one rollout of one row
 through the simulator: a policy rollout (steps 1 to 3) or one executed route set (step 4).
 With ``budget_evals`` the time is not looked at, batches are sized by evaluations only, and
 the plan depends only on the instance, the policy and the seed. With a time limit each batch
@@ -167,12 +169,12 @@ class SearchConfig:
     def fractions(self, n_targets: int, n_arms: int) -> tuple[float, float]:
         """Where sampling and SGBS end, as fractions of the budget.
 
-        The default schedule was measured at 1 s on 20 instances of each size (seed 0, see the
-        README): up to 12 targets the local search converges, so it gets 80 % (sampling 20 %,
-        no SGBS); at more targets and two arms SGBS helps (sampling 20 %, SGBS 40 %, local
-        search 40 %); at three arms and more the local search's moves rarely pass the arms'
-        collisions, and sampling on the eight images is what finds better plans (60 %, SGBS
-        10 %, local search 30 %)."""
+        Chosen at 1 s per instance (README, "Equal time"): up to 12 targets the local search
+        converges and needs the time, so it gets 80 % (sampling 20 %, no SGBS), which held on
+        held-out instances; at more targets with two arms sampling 20 %, SGBS 40 %, local
+        search 40 %; with three arms or more sampling 60 %, SGBS 10 %, local search 30 % (the
+        local search's moves rarely pass the arms' collisions). At n = 20 the splits measured
+        within the noise of a timed search of each other on held-out instances."""
         if n_targets <= 12:
             auto = (0.2, 0.2)
         elif n_arms <= 2:
@@ -198,12 +200,12 @@ class PolicySearchSolver:
     ) -> None:
         self.path = path
         self.policy = load_policy(path)
-        self._greedy = GreedyOne(self.policy)  # the batch-of-one fast path for step 1
         if self.policy.cfg.decoder != "pointer":  # SGBS branches mid-episode: no carry there
             raise HarvestError(
                 f"policy {path}: +search needs a pointer-decoder policy; this one has the "
                 f"{self.policy.cfg.decoder} decoder (recurrent): use policy:{path} (greedy or +sN)"
             )
+        self._greedy = GreedyOne(self.policy)  # the batch-of-one fast path for step 1
         self.time_limit = 1.0 if time_limit is None else time_limit
         self.budget_evals = budget_evals
         self.cfg = config or SearchConfig()
