@@ -27,22 +27,45 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from marl_harvest.experiments.common import Options, resolve_policies  # noqa: E402
-from marl_harvest.experiments.pareto import POLICIES, load_case, pick_policy  # noqa: E402
+from marl_harvest.experiments.pareto import (  # noqa: E402
+    POLICIES,
+    SCENARIOS,
+    load_case,
+    pick_policy,
+)
 from marl_harvest.problem import validate  # noqa: E402
 from marl_harvest.solvers.local_search import ImprovedSolver  # noqa: E402
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver  # noqa: E402
 from marl_harvest.solvers.policy_search import PolicySearchSolver, SearchConfig  # noqa: E402
 
 
+def split(text: str) -> tuple[float, float]:
+    """``SAMPLE:SEARCH``, two fractions with 0 <= SAMPLE <= SEARCH <= 1."""
+    try:
+        a, b = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not SAMPLE:SEARCH") from None
+    if not 0 <= a <= b <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: need 0 <= SAMPLE <= SEARCH <= 1")
+    return a, b
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenario", required=True, help="a pareto scenario, e.g. cube20_4arm")
+    ap.add_argument("--scenario", required=True, choices=[s[0] for s in SCENARIOS])
     ap.add_argument("--count", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--budget", type=float, default=1.0, help="seconds per instance")
-    ap.add_argument("--splits", default="0.2:0.2,0.2:0.6,0.6:0.7", help="SAMPLE:SEARCH,...")
+    ap.add_argument(
+        "--splits",
+        type=lambda t: [split(x) for x in t.split(",")],
+        default="0.2:0.2,0.2:0.6,0.6:0.7",
+        help="SAMPLE:SEARCH,... (fractions of the budget)",
+    )
     ap.add_argument("--exact", action="store_true", help="gaps to the proven optimum")
     args = ap.parse_args()
+    if args.count < 1 or not args.budget > 0:
+        ap.error("--count must be >= 1 and --budget > 0")
     torch.set_num_threads(1)
     scen, _ = load_case(args.scenario)
     policy = pick_policy(scen, resolve_policies(Options("pareto"), POLICIES, []))
@@ -51,8 +74,7 @@ def main() -> None:
         "default": PolicySearchSolver(policy.path, time_limit=args.budget),
         "nearest_neighbour+ls": ImprovedSolver(NearestNeighbourSolver(), args.budget),
     }
-    for split in args.splits.split(","):
-        a, b = (float(x) for x in split.split(":"))
+    for a, b in args.splits:
         cfg = SearchConfig(sample_frac=a, search_frac=b)
         methods[f"split {a:g}:{b:g}"] = PolicySearchSolver(policy.path, args.budget, config=cfg)
     ms = {k: np.zeros(len(insts)) for k in methods}

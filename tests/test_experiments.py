@@ -240,3 +240,17 @@ def test_pareto_bad_options_are_one_line_errors(tmp_path, capsys, args, says):
     err = capsys.readouterr().err
     assert says in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / f"{args[0]}.json").exists()
+
+
+def test_an_output_that_cannot_be_written_fails_before_the_work(tmp_path, capsys):
+    """--out-dir a regular file, or NAME.md a directory: one line, exit 2, before computing
+    (a run that had started would have logged a line per point on the captured stderr)."""
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    (tmp_path / "od" / "pareto.md").mkdir(parents=True)
+    for out, says in ((afile, "Not a directory"), (tmp_path / "od", "is a directory")):
+        assert main(["experiment", "pareto", "--quick", "--jobs", "2", "--out-dir", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1 and "pareto:" not in err
+    assert afile.read_text() == "keep"
+    assert sorted(p.name for p in (tmp_path / "od").iterdir()) == ["pareto.md"]

@@ -36,7 +36,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from marl_harvest.atomic import atomic_text
+from marl_harvest.atomic import atomic_text, check_output
 from marl_harvest.experiments import (
     arm_improvement,
     arms,
@@ -106,6 +106,8 @@ def run_experiment(opts: Options) -> Output:
         if getattr(opts, key) is not None and key not in TAKES.get(opts.name, set()):
             users = ", ".join(k for k, v in TAKES.items() if key in v)
             raise HarvestError(f"{flag} applies to the {users} experiment only, not {opts.name}")
+    for suffix in (".json", ".md", ".png"):  # before the hours of work, not after
+        check_output(Path(opts.out_dir) / f"{opts.name}{suffix}")
     import torch
 
     threads = torch.get_num_threads()

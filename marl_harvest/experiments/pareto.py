@@ -365,29 +365,23 @@ def _run_case(
     insts = scen.generate(count, seed)
     points: list[Point] = []
     tty = sys.stderr.isatty()
-    solves = [0]
-
-    def count_tick(k: int) -> None:
-        solves[0] += k
-        tick(k)
-
     for method, b in jobs + ([("exact", "exact")] if run_exact else []):
         tick(0, f"{name} {method} {b}")
         t0 = time.perf_counter()
         if method == "exact":
-            p = _solve_exact(insts, limit, count_tick)
+            p = _solve_exact(insts, limit, tick)
         else:
             solver = make_solver(method, b, ref)
             if b == "greedy":  # compile / cache warm-up outside the timing
                 solver.solve([insts[0]], seed=seed)
-            p = _solve_point(solver, method, b, insts, seed, count_tick)
+            p = _solve_point(solver, method, b, insts, seed, tick)
         points.append(p)
         if not tty:  # a log line per point for runs in the background
             share = p.cpu_share()
             what = p.error or f"mean makespan {p.makespans.mean():.4f}, CPU {share:.0%}"
             print(
                 f"pareto: {name} {method} {b}: {what} "
-                f"({time.perf_counter() - t0:.1f} s, {solves[0]} solves of this scenario)",
+                f"({time.perf_counter() - t0:.1f} s, {len(points) * count} solves of {name})",
                 file=sys.stderr,
                 flush=True,
             )
@@ -462,10 +456,8 @@ def compute(opts: Options) -> Pareto:
     workers = _workers(opts, len(plan))
     with _bar(total, "pareto") as bar:
         if workers == 1:
-            done = [0]
 
             def tick(k: int, where: str = "") -> None:
-                done[0] += k
                 bar.update(k)
                 if where:
                     bar.set_postfix_str(where)

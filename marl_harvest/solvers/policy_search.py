@@ -238,7 +238,8 @@ class PolicySearchSolver:
         ms = torch.as_tensor(np.asarray(sim.makespan, dtype=np.float64))
         pool.add(sim, ms)
         budget.charge(1)
-        # a batch of the other seven costs two to six fast rows (measured at n = 10 to 20)
+        # the batched rollout of the other seven costs up to six fast rows at n = 10 to 20:
+        # budget for six, so the batch does not overrun
         sec_row = 6 * (time.perf_counter() - t) / 7
         # 2. greedy on the other images, then samples of all eight
         images = [transform(inst, k) for k in range(8)]
