@@ -8,8 +8,17 @@ is refused before any work is done or any file is written.
 from __future__ import annotations
 
 import argparse
-import math
-from typing import NoReturn
+from typing import Any, NoReturn
+
+from marl_harvest.errors import HarvestError
+from marl_harvest.inputs import (
+    MAX_ARMS,
+    MAX_INSTANCES,
+    MAX_SEED,
+    MAX_TARGETS,
+    MAX_TIME_LIMIT,
+    number,
+)
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -22,65 +31,74 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{usage}\n{self.prog}: error: {message}\n")
 
 
-def _int(text: str, what: str) -> int:
+def _arg(text: str, **bounds: Any) -> Any:
+    """:func:`marl_harvest.inputs.number` (digits, finite, range) as argparse wants it."""
     try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-
-
-def _float(text: str, what: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r} (not finite)")
-    return value
+        return number(text, "expected", text=True, **bounds)
+    except HarvestError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("expected: ")) from None
 
 
 def non_negative_int(text: str) -> int:
-    """An integer >= 0 (seeds, sample counts)."""
-    value = _int(text, "an integer >= 0")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+    """An integer >= 0 (sample counts)."""
+    return _arg(text, integer=True, low=0)
 
 
 def positive_int(text: str) -> int:
     """An integer >= 1 (counts, sizes)."""
-    value = _int(text, "an integer >= 1")
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+    return _arg(text, integer=True, low=1)
 
 
 def finite_float(text: str) -> float:
     """Any finite number (no nan, no inf)."""
-    return _float(text, "a finite number")
+    return _arg(text)
 
 
 def non_negative_float(text: str) -> float:
     """A finite number >= 0 (times on a timeline)."""
-    value = _float(text, "a finite number >= 0")
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value:g}")
-    return value
+    return _arg(text, low=0)
 
 
 def positive_float(text: str) -> float:
-    """A finite number > 0 (time limits, rates)."""
-    value = _float(text, "a finite number > 0")
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {value:g}")
-    return value
+    """A finite number > 0 (rates)."""
+    return _arg(text, low=0, low_open=True)
+
+
+def seed(text: str) -> int:
+    """A seed: an integer in 0..MAX_SEED (2^31 - 1: OR-Tools' 32 bits, torch's 64)."""
+    return _arg(text, integer=True, low=0, high=MAX_SEED)
+
+
+def time_limit(text: str) -> float:
+    """Seconds per instance of any method: > 0 and at most MAX_TIME_LIMIT (one day)."""
+    return _arg(text, low=0, low_open=True, high=MAX_TIME_LIMIT)
+
+
+def arm_count(text: str) -> int:
+    """Arms of an instance: 1..MAX_ARMS (the documented limit)."""
+    return _arg(text, integer=True, low=1, high=MAX_ARMS)
+
+
+def target_count(text: str) -> int:
+    """Targets of an instance: 1..MAX_TARGETS (the documented limit)."""
+    return _arg(text, integer=True, low=1, high=MAX_TARGETS)
+
+
+def instance_count(text: str) -> int:
+    """Instances of one call: 1..MAX_INSTANCES (the documented limit)."""
+    return _arg(text, integer=True, low=1, high=MAX_INSTANCES)
 
 
 __all__ = [
     "ArgumentParser",
+    "arm_count",
     "finite_float",
+    "instance_count",
     "non_negative_float",
     "non_negative_int",
     "positive_float",
     "positive_int",
+    "seed",
+    "target_count",
+    "time_limit",
 ]

@@ -140,6 +140,12 @@ def _fmt_time(t: float) -> str:
     return f"{t * 1e3:.2f} ms" if t < 1 else f"{t:.2f} s"
 
 
+def results_files(methods: Sequence[str]) -> list[str]:
+    """The files :func:`write_results` writes in its folder, for these methods."""
+    plans = [f"plans_{safe_file_name(name)}.json" for name in methods]
+    return ["instances.json", *plans, "summary.json", "summary.csv", "makespans.csv"]
+
+
 def write_results(
     out: Path,
     instances: Sequence[Instance],
@@ -150,8 +156,8 @@ def write_results(
     """summary.json, summary.csv, makespans.csv (instance x method), instances and plans."""
     out.mkdir(parents=True, exist_ok=True)
     write_instances(out / "instances.json", instances)
-    for name, ps in plans.items():
-        write_plans(out / f"plans_{safe_file_name(name)}.json", name, ps)
+    for (name, ps), file in zip(plans.items(), results_files(list(plans))[1:], strict=False):
+        write_plans(out / file, name, ps)
     summary = {
         **meta,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),

@@ -6,6 +6,8 @@ import csv
 from collections.abc import Sequence
 from pathlib import Path
 
+from marl_harvest.atomic import atomic_write
+
 #: The x axes of :func:`plot_training`: metrics column, divisor, label.
 X_AXES = {
     "wall": ("wall_s", 60, "wall time (min, this machine)"),
@@ -68,10 +70,11 @@ def plot_training(
         top = max((references or {}).values(), default=min(lows)) * (1.05 if ratio else 1.3)
         ax.set_ylim(min(lows) * (0.99 if ratio else 0.97), top)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(out)
+    fmt = out.suffix.lstrip(".").lower() or "png"
+    inputs = [Path(run) / "metrics.csv" for run in runs]
+    try:  # a temp file, then a rename: never through a link, never over a run's metrics
+        atomic_write(out, lambda f: fig.savefig(f, format=fmt), binary=True, inputs=inputs)
+    finally:
+        plt.close(fig)
     return out

@@ -8,6 +8,7 @@ plain numpy, so parity tests between the two catch a bug in either.
 from __future__ import annotations
 
 import bisect
+import heapq
 import json
 import math
 import os
@@ -19,6 +20,16 @@ import numpy as np
 
 from marl_harvest.atomic import atomic_write
 from marl_harvest.errors import HarvestError
+from marl_harvest.inputs import (
+    MAX_ARMS,
+    MAX_DATA_BYTES,
+    MAX_INSTANCES,
+    MAX_PICKS,
+    MAX_SEGMENTS,
+    MAX_TARGETS,
+    load_json,
+    number,
+)
 
 INSTANCES_FORMAT = "marl-harvest/instances@1"
 PLANS_FORMAT = "marl-harvest/plans@1"
@@ -109,7 +120,17 @@ class Instance:
 
 
 def check_instance(inst: Instance, where: str = "instance") -> None:
-    """Raise HarvestError naming the key when an instance breaks docs/rules.md §2."""
+    """Raise HarvestError naming the key when an instance breaks docs/rules.md §2 or a
+    documented limit (at most MAX_ARMS arms and MAX_TARGETS targets)."""
+    if inst.homes.shape[0] > MAX_ARMS:
+        raise HarvestError(
+            f"{where}: key 'homes': {inst.homes.shape[0]} arms, more than the limit of {MAX_ARMS}"
+        )
+    if inst.targets.shape[0] > MAX_TARGETS:
+        raise HarvestError(
+            f"{where}: key 'targets': {inst.targets.shape[0]} targets, more than the limit of "
+            f"{MAX_TARGETS}"
+        )
     if inst.homes.shape[0] < 1:
         raise HarvestError(f"{where}: key 'homes': at least one arm is required")
     if inst.targets.shape[0] < 1:
@@ -246,26 +267,121 @@ def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> Plan:
     return Plan(routes=out, makespan=makespan)
 
 
-class _Timeline(list):
-    """An arm's pieces, with their start and end times apart, to find overlaps quickly."""
+#: Collisions :func:`validate` lists at most: a plan whose actions all overlap in time would
+#: otherwise list every pair of them, quadratic in its picks.
+MAX_COLLISIONS_LISTED = 1000
+#: Active pieces of one arm above which the sweep looks them up by height (module doc of
+#: :func:`_collisions`); at or below it, it compares them one by one.
+_INDEX_FROM = 16
+
+
+class _HeightIndex:
+    """One arm's pieces by their lower height, with the top of each active one (a max segment
+    tree over the pieces ranked by ``lo``): the active pieces whose zone reaches a height
+    interval are found in O((1 + found) log K)."""
 
     def __init__(self, pieces: list[tuple[float, float, float, float]]) -> None:
-        super().__init__(pieces)
-        self.t0 = [p[0] for p in pieces]
-        self.t1 = [p[1] for p in pieces]
-        # Starts and ends both in order (always, unless a plan starts actions early): then the
-        # pieces that overlap [s, e) are one contiguous run, found by bisection.
-        self.sorted = _nondecreasing(self.t0) and _nondecreasing(self.t1)
+        order = sorted(range(len(pieces)), key=lambda i: pieces[i][2])
+        self.ids = order
+        self.lows = [pieces[i][2] for i in order]
+        self.rank = [0] * len(pieces)
+        for r, i in enumerate(order):
+            self.rank[i] = r
+        self.tops = [p[3] for p in pieces]
+        self.size = 1 << max(0, (len(pieces) - 1).bit_length())
+        self.tree = [-math.inf] * (2 * self.size)
 
-    def overlapping(self, s: float, e: float) -> list[tuple[float, float, float, float]]:
-        """The pieces that may overlap [s, e) in time: every one that does, in order."""
-        if not self.sorted:
-            return self
-        return self[bisect.bisect_right(self.t1, s) : bisect.bisect_left(self.t0, e)]
+    def set(self, i: int, active: bool) -> None:
+        tree = self.tree
+        j = self.rank[i] + self.size
+        tree[j] = self.tops[i] if active else -math.inf
+        j >>= 1
+        while j:
+            v = max(tree[2 * j], tree[2 * j + 1])
+            if tree[j] == v:
+                break  # the ancestors' maxima are unchanged
+            tree[j] = v
+            j >>= 1
+
+    def reaching(self, lo_at_most: float, hi_at_least: float) -> list[int]:
+        """The active pieces with ``lo <= lo_at_most`` and ``hi >= hi_at_least``."""
+        r = bisect.bisect_right(self.lows, lo_at_most)  # leaves [0, r)
+        tree, size, out = self.tree, self.size, []
+        stack = [(1, 0, size)]
+        while stack:
+            node, a, b = stack.pop()
+            if a >= r or tree[node] < hi_at_least:
+                continue
+            if node >= size:
+                out.append(self.ids[node - size])
+                continue
+            mid = (a + b) // 2
+            stack.append((2 * node + 1, mid, b))
+            stack.append((2 * node, a, mid))
+        return out
 
 
-def _nondecreasing(xs: list[float]) -> bool:
-    return all(xs[i] <= xs[i + 1] for i in range(len(xs) - 1))
+def _pair_order(pair: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    a, i, b, j = pair
+    return a, b, i, j  # arms, then the pieces of the first, then of the second
+
+
+def _collisions(inst: Instance, lines: list[list[tuple[float, float, float, float]]]) -> list:
+    """Every pair of pieces of two different arms that overlap in time (by more than the
+    tolerance) with zones at most ``margin`` apart, as (a, i, b, j) with a < b, in the order
+    of (a, b, i, j); at
+    most MAX_COLLISIONS_LISTED + 1 of them.
+
+    A sweep over the pieces of all arms in order of their start, not a comparison of
+    neighbouring arms only: each piece is compared, as it starts, with the pieces of every
+    other arm still active then (which overlap it in time), looked up by height where an arm
+    has many at once (a plan that starts actions early). O(P m + P log P) for P pieces and m
+    arms, plus the pairs found.
+    """
+    margin = inst.margin
+    pieces = [(s, e, lo, hi, a, i) for a, line in enumerate(lines)
+              for i, (s, e, lo, hi) in enumerate(line) if math.isfinite(s)]  # fmt: skip
+    pieces.sort(key=lambda p: (p[0], p[4], p[5]))
+    active: list[dict[int, tuple]] = [{} for _ in lines]
+    index: list[_HeightIndex | None] = [None] * len(lines)
+    ends: list[tuple[float, int, int]] = []  # (end, arm, piece) of the active pieces
+    found: list[tuple[int, int, int, int]] = []
+    for piece in pieces:
+        s, e, lo, hi, a, i = piece
+        # A piece that ends within the tolerance of this start overlaps nothing from here on.
+        while ends and (ends[0][0] - s <= _tol(s) if s >= 0 else ends[0][0] <= s):
+            _, b, j = heapq.heappop(ends)
+            del active[b][j]
+            if index[b] is not None:
+                index[b].set(j, False)
+        if e - s > _tol(s):
+            slack = 1e-9 * (1.0 + abs(lo) + abs(hi) + margin)  # a superset; exact test below
+            for b, others in enumerate(active):
+                if b == a or not others:
+                    continue
+                if index[b] is None:
+                    near = others.values()
+                else:
+                    near = [others[j] for j in index[b].reaching(hi + margin + slack,
+                                                                 lo - margin - slack)]  # fmt: skip
+                for s1, e1, lo1, hi1, _, j in near:
+                    overlap = min(e, e1) - max(s, s1)
+                    if overlap <= _tol(max(s, s1)):
+                        continue
+                    if max(lo - hi1, lo1 - hi) <= margin:
+                        found.append((a, i, b, j) if a < b else (b, j, a, i))
+                        if len(found) > MAX_COLLISIONS_LISTED:
+                            return sorted(found, key=_pair_order)
+        if s < 0 or e - s > _tol(s):
+            active[a][i] = piece
+            heapq.heappush(ends, (e, a, i))
+            if index[a] is None and len(active[a]) > _INDEX_FROM:
+                index[a] = _HeightIndex(lines[a])
+                for j in active[a]:
+                    index[a].set(j, True)
+            elif index[a] is not None:
+                index[a].set(i, True)
+    return sorted(found, key=_pair_order)
 
 
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
@@ -301,6 +417,8 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
     missing = sorted(set(range(n)) - set(seen))
     if missing:
         out.append(Violation("missing", f"targets never picked: {missing}"))
+    if sum(len(r) for r in plan.routes) > n:
+        return out  # more picks than targets: the duplicates above; no timeline to check
 
     # Each start no earlier than the end of the same arm's previous action.
     for k, route in enumerate(plan.routes):
@@ -319,24 +437,27 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
             p = q
 
     # Collision rule: zones of any two arms more than margin apart at every moment.
-    lines = [_Timeline(arm_timeline(inst, k, r)) for k, r in enumerate(plan.routes)]
-    for a in range(m):
-        for b in range(a + 1, m):
-            for s0, e0, lo0, hi0 in lines[a]:
-                for s1, e1, lo1, hi1 in lines[b].overlapping(s0, e0):
-                    overlap = min(e0, e1) - max(s0, s1)
-                    if overlap <= _tol(max(s0, s1)):
-                        continue
-                    sep = max(lo0 - hi1, lo1 - hi0)
-                    if sep <= inst.margin:
-                        out.append(
-                            Violation(
-                                "collision",
-                                f"arms {a} and {b} during [{max(s0, s1):.6g}, {min(e0, e1):.6g}]: "
-                                f"zones [{lo0:.6g}, {hi0:.6g}] and [{lo1:.6g}, {hi1:.6g}] are "
-                                f"{sep:.6g} apart, need > {inst.margin:g}",
-                            )
-                        )
+    lines = [arm_timeline(inst, k, r) for k, r in enumerate(plan.routes)]
+    found = _collisions(inst, lines)
+    for a, i, b, j in found[:MAX_COLLISIONS_LISTED]:
+        s0, e0, lo0, hi0 = lines[a][i]
+        s1, e1, lo1, hi1 = lines[b][j]
+        sep = max(lo0 - hi1, lo1 - hi0)
+        out.append(
+            Violation(
+                "collision",
+                f"arms {a} and {b} during [{max(s0, s1):.6g}, {min(e0, e1):.6g}]: "
+                f"zones [{lo0:.6g}, {hi0:.6g}] and [{lo1:.6g}, {hi1:.6g}] are "
+                f"{sep:.6g} apart, need > {inst.margin:g}",
+            )
+        )
+    if len(found) > MAX_COLLISIONS_LISTED:
+        out.append(
+            Violation(
+                "collision",
+                f"more collisions than the {MAX_COLLISIONS_LISTED} listed (the list stops there)",
+            )
+        )
     true_ms = plan_makespan(inst, plan)
     off = abs(plan.makespan - true_ms) > MAKESPAN_RTOL * max(abs(true_ms), 1e-12)
     if off or not math.isfinite(plan.makespan):
@@ -357,17 +478,9 @@ def _atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
 
 
 def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise FormatError(f"{path}: file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise FormatError(f"{path}: not valid UTF-8 JSON ({e})") from None
-    except RecursionError:
-        raise FormatError(
-            f"{path}: JSON nested too deeply to be an instances or plans file"
-        ) from None
+    """An instances or plans file, read through the input gate (size limit, parse errors)."""
+    what = "an instances or plans file"
+    data = load_json(path, what, limit=MAX_DATA_BYTES, error=FormatError)
     if not isinstance(data, dict):
         raise FormatError(f"{path}: top level must be a JSON object")
     if data.get("format") != fmt:
@@ -405,10 +518,15 @@ def _check_point(where: str, key: str, i: int, p: Any) -> None:
             )
 
 
-def _points(where: str, key: str, value: Any, allow_empty: bool = False) -> np.ndarray:
-    """A list of [x, y, z] numbers; strings, booleans and nulls are refused, not converted."""
-    if not isinstance(value, list) or (not value and not allow_empty):
+def _points(where: str, key: str, value: Any, most: int, what: str) -> np.ndarray:
+    """A list of at most ``most`` [x, y, z] numbers (``what``: arms or targets); strings,
+    booleans and nulls are refused, not converted."""
+    if not isinstance(value, list) or not value:
         raise FormatError(f"{where}: key '{key}': expected a non-empty list of [x, y, z] points")
+    if len(value) > most:  # before anything is converted or allocated
+        raise FormatError(
+            f"{where}: key '{key}': {len(value)} {what}, more than the limit of {most}"
+        )
     for i, p in enumerate(value):
         _check_point(where, key, i, p)
     return _float_array(where, key, value).reshape(-1, 3)
@@ -419,6 +537,10 @@ def _segments(where: str, key: str, value: Any) -> np.ndarray:
     if not isinstance(value, list):
         raise FormatError(
             f"{where}: key '{key}': expected a list of segments [[x, y, z], [x, y, z]]"
+        )
+    if len(value) > MAX_SEGMENTS:
+        raise FormatError(
+            f"{where}: key '{key}': {len(value)} segments, more than the limit of {MAX_SEGMENTS}"
         )
     for i, seg in enumerate(value):
         if not isinstance(seg, list) or len(seg) != 2:
@@ -432,14 +554,10 @@ def _segments(where: str, key: str, value: Any) -> np.ndarray:
 
 
 def _number(where: str, key: str, value: Any) -> float:
-    if _is_number(value):
-        try:
-            out = float(value)
-        except OverflowError:  # an integer beyond float range
-            out = math.inf
-        if math.isfinite(out):
-            return out
-    raise FormatError(f"{where}: key '{key}': expected a finite number, got {_short(value)}")
+    try:
+        return number(value, f"{where}: key '{key}'")
+    except HarvestError as e:
+        raise FormatError(str(e)) from None
 
 
 def instance_from_json(d: Any, where: str = "instance") -> Instance:
@@ -451,8 +569,8 @@ def instance_from_json(d: Any, where: str = "instance") -> Instance:
     skeleton = d.get("skeleton")
     try:
         return Instance(
-            homes=_points(where, "homes", d["homes"]),
-            targets=_points(where, "targets", d["targets"]),
+            homes=_points(where, "homes", d["homes"], MAX_ARMS, "arms"),
+            targets=_points(where, "targets", d["targets"], MAX_TARGETS, "targets"),
             velocity=_number(where, "velocity", d["velocity"]),
             grasp_time=_number(where, "grasp_time", d["grasp_time"]),
             margin=_number(where, "margin", d.get("margin", 0.0)),
@@ -471,6 +589,11 @@ def read_instances(path: str | os.PathLike) -> list[Instance]:
         raise FormatError(f"{path}: key 'instances': expected a list")
     if not items:
         raise FormatError(f"{path}: key 'instances': the list is empty (at least one instance)")
+    if len(items) > MAX_INSTANCES:
+        raise FormatError(
+            f"{path}: key 'instances': {len(items)} instances, more than the limit of "
+            f"{MAX_INSTANCES}"
+        )
     return [instance_from_json(d, f"{path}: instance {i}") for i, d in enumerate(items)]
 
 
@@ -490,6 +613,15 @@ def plan_from_json(d: Any, where: str = "plan") -> Plan:
     routes = d["routes"]
     if not isinstance(routes, list) or not all(isinstance(r, list) for r in routes):
         raise FormatError(f"{where}: key 'routes': expected a list of lists (one per arm)")
+    if len(routes) > MAX_ARMS:
+        raise FormatError(
+            f"{where}: key 'routes': {len(routes)} routes, more than the limit of {MAX_ARMS} arms"
+        )
+    picks = sum(len(r) for r in routes)
+    if picks > MAX_PICKS:
+        raise FormatError(
+            f"{where}: key 'routes': {picks} picks, more than the limit of {MAX_PICKS}"
+        )
     out: list[list[Pick]] = []
     for k, r in enumerate(routes):
         picks = []
@@ -517,6 +649,10 @@ def read_plans(path: str | os.PathLike) -> tuple[str, list[Plan]]:
         raise FormatError(f"{path}: key 'plans': expected a list")
     if not items:
         raise FormatError(f"{path}: key 'plans': the list is empty (at least one plan)")
+    if len(items) > MAX_INSTANCES:
+        raise FormatError(
+            f"{path}: key 'plans': {len(items)} plans, more than the limit of {MAX_INSTANCES}"
+        )
     method = data.get("method", "")
     if not isinstance(method, str):
         raise FormatError(f"{path}: key 'method': expected a string")

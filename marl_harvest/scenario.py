@@ -24,14 +24,24 @@ from __future__ import annotations
 import math
 import numbers
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from marl_harvest.atomic import PLAIN_NAME_RULE, is_plain_name
 from marl_harvest.generators import AppleTreeGenerator, TargetGenerator, UniformBoxGenerator
+from marl_harvest.inputs import (
+    MAX_ARMS,
+    MAX_INSTANCES,
+    MAX_POINTS,
+    MAX_TARGETS,
+    MAX_TEXT_BYTES,
+    check_seed,
+    load_toml,
+    number,
+)
 from marl_harvest.problem import HarvestError, Instance, default_homes
 
 
@@ -39,13 +49,9 @@ class ScenarioError(HarvestError):
     """A scenario file with an unknown key, a wrong type or an impossible value."""
 
 
-#: The most arms and targets a scenario may ask for: beyond them generating (and every method
-#: after it) takes minutes to hours or runs out of memory instead of failing.
-MAX_ARMS = 64
-MAX_TARGETS = 100_000
-#: The most instances and target points one ``generate`` call draws (memory, and the file).
-MAX_COUNT = 1_000_000
-MAX_POINTS = 100_000_000
+#: The limits (arms, targets, instances and target points of one ``generate`` call) are the
+#: documented ones of :mod:`marl_harvest.inputs`, for every path in; named here as before.
+MAX_COUNT = MAX_INSTANCES
 
 _TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution"}
 _DIST_KEYS = {
@@ -68,6 +74,18 @@ class Scenario:
     generator: TargetGenerator = field(default_factory=UniformBoxGenerator)
 
     def __post_init__(self) -> None:
+        for what, value, high in (
+            ("arms", self.arms, MAX_ARMS),
+            ("targets", self.targets, MAX_TARGETS),
+        ):
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, numbers.Integral)
+                or not 1 <= value <= high
+            ):
+                raise ScenarioError(
+                    f"scenario {self.name}: {what} must be an integer in 1..{high}, got {value!r}"
+                )
         homes = default_homes(self.arms) if self.homes is None else np.asarray(self.homes, float)
         object.__setattr__(self, "homes", homes)
         # Reuse the instance checks on a dummy target so the rules are stated once.
@@ -84,7 +102,18 @@ class Scenario:
         return replace(self, name=name, arms=arms, targets=targets, homes=homes)
 
     def generate(self, count: int, seed: int) -> list[Instance]:
-        """``count`` instances; instance i is drawn from its own stream of ``seed``."""
+        """``count`` instances; instance i is drawn from its own stream of ``seed`` (an integer
+        in 0..MAX_SEED, as every seed)."""
+        try:
+            check_seed(seed, f"scenario {self.name}: seed")
+        except HarvestError as e:
+            raise ScenarioError(str(e)) from None
+        return self.draw(count, seed)
+
+    def draw(self, count: int, seed: int) -> list[Instance]:
+        """:meth:`generate` for a seed that a generator drew (any integer >= 0, e.g. the 63-bit
+        streams of training and of the analytic backend); seeds from users go through
+        :meth:`generate`."""
         for what, value, low in (("count", count, 1), ("seed", seed, 0)):
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
                 raise ScenarioError(
@@ -126,28 +155,17 @@ def _short(value: Any, limit: int = 60) -> str:
 
 
 def _get_int(path: str, d: dict[str, Any], key: str, default: int, low: int, high: int) -> int:
-    v = d.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise _err(path, key, f"expected an integer >= {low}, got {_short(v)}")
-    if v < low:
-        raise _err(path, key, f"must be an integer >= {low}, got {v}")
-    if v > high:
-        raise _err(path, key, f"must be an integer <= {high} (the most a scenario draws), got {v}")
-    return v
+    try:
+        return number(d.get(key, default), f"{path}: key '{key}'", integer=True, low=low, high=high)
+    except HarvestError as e:
+        raise ScenarioError(str(e)) from None
 
 
 def _get_float(path: str, d: dict[str, Any], key: str, default: float, strict: bool) -> float:
-    v = d.get(key, default)
-    allowed = "a number > 0" if strict else "a number >= 0"
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise _err(path, key, f"expected {allowed}, got {_short(v)}")
     try:
-        v = float(v)
-    except OverflowError:  # an integer beyond float range
-        v = math.inf
-    if not math.isfinite(v) or v < 0 or (strict and v == 0):
-        raise _err(path, key, f"must be {allowed}, got {v}")
-    return v
+        return number(d.get(key, default), f"{path}: key '{key}'", low=0, low_open=strict)
+    except HarvestError as e:
+        raise ScenarioError(str(e)) from None
 
 
 def _get_point(path: str, key: str, v: Any) -> tuple[float, float, float]:
@@ -201,6 +219,8 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
     name = d.get("name", Path(path).stem)
     if not isinstance(name, str) or not name:
         raise _err(path, "name", f"expected a non-empty string, got {_short(name)}")
+    if "name" in d and not is_plain_name(name):  # it names files and looks up the policy
+        raise _err(path, "name", f"{_short(name)} is not a plain name ({PLAIN_NAME_RULE})")
     arms = _get_int(path, d, "arms", 2, 1, MAX_ARMS)
     n = _get_int(path, d, "targets", 10, 1, MAX_TARGETS)
     velocity = _get_float(path, d, "velocity", 1.0, strict=True)
@@ -237,17 +257,7 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
 def load_scenario(path: str | os.PathLike) -> Scenario:
     """Read a scenario TOML file; errors name the file, the key and what is allowed."""
     p = str(path)
-    try:
-        with open(p, "rb") as f:
-            d = tomllib.load(f)
-    except FileNotFoundError:
-        raise ScenarioError(f"{p}: file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{p}: not valid TOML ({e})") from None
-    except UnicodeDecodeError as e:
-        raise ScenarioError(f"{p}: not UTF-8 text, so not a TOML file ({e.reason})") from None
-    except RecursionError:
-        raise ScenarioError(f"{p}: TOML nested too deeply to be a scenario") from None
+    d = load_toml(p, "a scenario", limit=MAX_TEXT_BYTES, error=ScenarioError)
     return scenario_from_dict(d, p)
 
 

@@ -55,7 +55,10 @@ import io
 import json
 import math
 import os
+import re
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -65,8 +68,9 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from marl_harvest.atomic import atomic_text, atomic_torch_save
+from marl_harvest.atomic import OutputGate, Terminated, atomic_text, atomic_torch_save
 from marl_harvest.fields import add_dataclass_arguments, from_args, knob
+from marl_harvest.inputs import check_seed
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
     ARM_CONTEXTS,
@@ -75,8 +79,10 @@ from marl_harvest.policies.model import (
     Encoded,
     HarvestPolicy,
     PolicyConfig,
+    check_weights,
     load_policy,
     save_policy,
+    size_problem,
     widen_to_relative,
 )
 from marl_harvest.policies.thesis import Carry
@@ -240,11 +246,11 @@ ARCHITECTURE = tuple(f.name for f in fields(Architecture))
 
 
 #: Lower bounds of TrainConfig's numbers (inclusive unless the key is in _POSITIVE).
-_AT_LEAST = {"updates": 1, "sample_size": 1, "pomo": 1, "batch_size": 1, "embed_dim": 1,
-             "hidden_dim": 1, "n_layers": 0, "ppo_steps": 1, "val_size": 1, "val_every": 1,
-             "val_seed": 0, "seed": 0, "threads": 0, "gamma": 0.0, "gae_lambda": 0.0,
-             "ent_coef": 0.0, "vf_coef": 0.0, "lr": 0.0, "value_clip": 0.0, "lr_final": 0.0,
-             "ent_final": 0.0}  # fmt: skip
+#: (The network's sizes are bounded by ``policies.model.size_problem``.)
+_AT_LEAST = {"updates": 1, "sample_size": 1, "pomo": 1, "batch_size": 1, "ppo_steps": 1,
+             "val_size": 1, "val_every": 1, "val_seed": 0, "seed": 0, "threads": 0,
+             "gamma": 0.0, "gae_lambda": 0.0, "ent_coef": 0.0, "vf_coef": 0.0, "lr": 0.0,
+             "value_clip": 0.0, "lr_final": 0.0, "ent_final": 0.0}  # fmt: skip
 _POSITIVE = ("time_limit_min", "clip", "target_kl", "max_grad_norm")
 
 
@@ -259,11 +265,17 @@ def _check_numbers(cfg: TrainConfig) -> None:
             raise HarvestError(f"{flag}: must be > 0, got {v}")
         if key in _AT_LEAST and v < _AT_LEAST[key]:
             raise HarvestError(f"{flag}: must be >= {_AT_LEAST[key]}, got {v}")
+    for key in ("seed", "val_seed"):  # the one seed bound (OR-Tools' 32 bits, torch's 64)
+        check_seed(getattr(cfg, key), "--" + key.replace("_", "-"))
     for key in ("gamma", "gae_lambda"):
         if getattr(cfg, key) > 1:
             raise HarvestError(
                 f"--{key.replace('_', '-')}: must be in [0, 1], got {getattr(cfg, key)}"
             )
+    for key in ("embed_dim", "hidden_dim", "n_layers"):  # the policy's documented sizes
+        problem = size_problem(key, getattr(cfg, key))
+        if problem:
+            raise HarvestError(f"--{key.replace('_', '-')}: {problem}")
     if cfg.embed_dim % PolicyConfig.n_heads:
         raise HarvestError(
             f"--embed-dim: must be a multiple of {PolicyConfig.n_heads} (the attention heads), "
@@ -389,17 +401,92 @@ def _carry_rows(flat: dict, sel: torch.Tensor) -> dict:
 # ----------------------------------------------------------------------------- training
 
 
+#: The most processes of a data-parallel run (``WORLD_SIZE``).
+MAX_WORLD_SIZE = 1024
+
+
+def dist_env() -> tuple[int, int, int]:
+    """(WORLD_SIZE, RANK, LOCAL_RANK) as torchrun sets them (unset or empty: 1, 0, 0); each a
+    plain decimal integer, 1 <= WORLD_SIZE <= MAX_WORLD_SIZE and both ranks below it, else a
+    one-line HarvestError naming the variable."""
+
+    def read(name: str, default: int, lo: int, hi: int) -> int:
+        text = os.environ.get(name, "").strip()
+        if not text:
+            return default
+        if not re.fullmatch(r"[0-9]{1,7}", text) or not lo <= int(text) <= hi:
+            raise HarvestError(f"environment variable {name}: expected an integer in {lo}..{hi}, "
+                               f"got {text[:40]!r}")  # fmt: skip
+        return int(text)
+
+    world = read("WORLD_SIZE", 1, 1, MAX_WORLD_SIZE)
+    return world, read("RANK", 0, 0, world - 1), read("LOCAL_RANK", 0, 0, world - 1)
+
+
+class StopRequest:
+    """SIGTERM or SIGINT during training (also a SIGINT that the shell set to be ignored, as it
+    does for a background job ``train ... &``): the first asks the run to stop after the update
+    in progress, which then validates, checkpoints and writes its summary as at the time limit
+    (so it can be resumed with ``--resume`` and published); a second stops it at once
+    (:class:`~marl_harvest.atomic.Terminated`: temp files removed, the last checkpoint kept).
+    The handlers are installed in the main thread only, and restored afterwards."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None  # the signal that asked, once one did
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old if old is not None else signal.SIG_DFL)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.signum is not None:
+            raise Terminated(128 + signum)
+        self.signum = signum
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else ""
+
+
+def exit_code(summary: dict) -> int:
+    """The process's exit status for a run's summary: 0, or 128 + the signal that stopped it
+    (143 for SIGTERM, 130 for SIGINT), the status a signal's default action would give."""
+    name = summary.get("stopped_by")
+    return 128 + int(signal.Signals[name]) if name else 0
+
+
 def train(cfg: TrainConfig) -> dict:
-    """Run the training; returns a summary (also written to ``summary.json``)."""
+    """Run the training; returns a summary (also written to ``summary.json``). A SIGTERM or
+    SIGINT stops it after the update in progress, checkpointed, its summary written (see
+    :class:`StopRequest`); the summary's ``stopped_by`` then names the signal."""
+    with StopRequest() as stop:
+        return _train(cfg, stop)
+
+
+def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     commit = git_commit()  # the code this run trains with, recorded before anything changes
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
+    world, rank, local_rank = dist_env()
     device = torch.device(cfg.device)
     if world > 1:
         if device.type == "cuda":  # one GPU per rank
-            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            device = torch.device("cuda", local_rank)
             torch.cuda.set_device(device)
-        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        try:
+            torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        except (ValueError, RuntimeError) as e:  # e.g. no MASTER_ADDR: not started by torchrun
+            raise HarvestError(
+                f"WORLD_SIZE={world}: cannot join the process group ({_first_line(e)}); start a "
+                "data-parallel run with torchrun"
+            ) from None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     scenario = load_scenario(cfg.scenario) if cfg.scenario else Scenario()
@@ -407,8 +494,7 @@ def train(cfg: TrainConfig) -> dict:
     pool = read_instances(cfg.instances) if cfg.instances else None
     if pool is not None:
         n, m = pool[0].n_targets, pool[0].n_arms
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = run_folder(cfg)  # its files checked against the run's inputs, before the work
 
     torch.manual_seed(cfg.seed)
     pcfg = PolicyConfig(n_arms=m, **{k: getattr(cfg, k) for k in ARCHITECTURE})
@@ -442,9 +528,13 @@ def train(cfg: TrainConfig) -> dict:
                   file=sys.stderr)  # fmt: skip
             fresh = {k: v for k, v in policy.state_dict().items() if k.startswith("critic.")}
             weights = {k: v for k, v in weights.items() if not k.startswith("critic.")} | fresh
-        policy.load_state_dict(weights)
+        try:  # (load_policy checked the file's weights against its own config)
+            policy.load_state_dict(weights)
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            raise HarvestError(f"--init {cfg.init}: its weights do not fit this run "
+                               f"({_first_line(e)})") from None  # fmt: skip
     if cfg.resume:
-        ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, world)
+        ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, world, policy, optimizer)
         where = f"--resume {cfg.resume}"
         try:
             policy.load_state_dict(ck["model"])
@@ -568,7 +658,7 @@ def train(cfg: TrainConfig) -> dict:
                 n = int(data_rng.integers(targets_lo, targets_hi + 1))
                 drawn = scenario.sized(m, n)
             seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
-            base = [drawn.generate(1, int(s))[0] for s in seeds]
+            base = [drawn.draw(1, int(s))[0] for s in seeds]
         elif cfg.pool_epochs:
             at = update * n_inst
             base = [pool[i] for i in _epoch_draw(len(pool), cfg.seed, rank, at, n_inst)]
@@ -694,7 +784,8 @@ def train(cfg: TrainConfig) -> dict:
                "kl": round(kl_v, 6), "lr": lr, "value_loss": round(vloss_v, 6) if uses_critic
                else "", "critic_ev": ""}  # fmt: skip
         last = update + 1 == cfg.updates or elapsed() > 60 * cfg.time_limit_min
-        if world > 1:  # every rank stops at the same update (clocks differ)
+        last = last or stop.signum is not None  # a SIGTERM/SIGINT: stop as at the time limit
+        if world > 1:  # every rank stops at the same update (clocks differ, signals too)
             flag = torch.tensor(float(last), device=device)
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             last = bool(flag)
@@ -721,6 +812,8 @@ def train(cfg: TrainConfig) -> dict:
     summary = {"config": asdict(cfg), "updates": update + 1, "wall_s": metrics[-1]["wall_s"],
                "best_val_makespan": best_val, "git_commit": commit,
                "episodes": metrics[-1]["episodes"], "world_size": world}  # fmt: skip
+    if stop.signum is not None:
+        summary["stopped_by"] = stop.name
     if world > 1:  # the replicas must hold the same parameters after every update
         flat = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
         every = [torch.zeros_like(flat) for _ in range(world)]
@@ -728,9 +821,35 @@ def train(cfg: TrainConfig) -> dict:
         summary["replicas_identical"] = all(torch.equal(every[0], x) for x in every[1:])
     if rank == 0:
         atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+        if stop.signum is not None:
+            print(f"train: stopped by {stop.name} after update {update + 1}: {out}/last.pt and "
+                  f"{out}/summary.json written (continue with --resume {out})",
+                  file=sys.stderr)  # fmt: skip
     if world > 1:
         torch.distributed.destroy_process_group()
     return summary
+
+
+#: The files a run writes in its folder (and ``tensorboard/``).
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv", "summary.json")
+
+
+def run_folder(cfg: TrainConfig) -> Path:
+    """``cfg.out``, made, once its files may be written: none a link or another kind of file,
+    none the scenario, instances or ``--init`` file; ``--resume``'s own files only when the
+    run continues in its own folder."""
+    out = Path(cfg.out)
+    gate = OutputGate(cfg.scenario, cfg.instances, "" if cfg.resume else cfg.init)
+    resume = Path(cfg.resume) if cfg.resume else None
+    in_place = resume is not None and resume.is_dir() and out.is_dir() and resume.samefile(out)
+    if resume is not None and not in_place:
+        gate.add_inputs(*(resume / f for f in RUN_FILES))
+    gate.folder(out, "--out")
+    gate.folder(out / "tensorboard", "--out", derived=True)
+    for name in RUN_FILES:
+        gate.check(out / name, "--out")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
 
 
 CHECKPOINT_KEYS = {
@@ -749,9 +868,21 @@ def _first_line(e: BaseException) -> str:
     return (str(e).strip().splitlines() or [type(e).__name__])[0]
 
 
-def load_checkpoint(path: Path, cfg: TrainConfig, world: int) -> dict:
+def load_checkpoint(
+    path: Path,
+    cfg: TrainConfig,
+    world: int,
+    policy: HarvestPolicy | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+) -> dict:
     """A run's ``last.pt``, loaded with ``weights_only=True`` (no code runs from the file) and
-    checked against the run: every key with its type, the architecture, the world size."""
+    checked against the run, by content: every key with its type, the architecture, the world
+    size; the counters (``update`` >= 0, one metrics row per update, numbered, with finite
+    times; ``best_val`` >= 0 and not NaN); every random generator's state (of this run's
+    kinds, in range); with ``policy`` its weights (:func:`~marl_harvest.policies.model.
+    check_weights`: the policy's names, shapes and dtypes, dense CPU tensors, finite) and with
+    ``optimizer`` its state (the policy's parameters, finite moments, step counts >= 0).
+    Each failure is one HarvestError line naming the file and the key."""
     if not path.is_file():
         raise HarvestError(f"--resume: {path} not found (a run folder holds last.pt)")
     try:
@@ -773,11 +904,150 @@ def load_checkpoint(path: Path, cfg: TrainConfig, world: int) -> dict:
     theirs, ours = ck["config"], asdict(cfg)
     # A key missing from an older checkpoint has its default (e.g. decoder: pointer).
     default = asdict(Architecture())
+    for k in ARCHITECTURE:
+        if type(theirs.get(k, default[k])) is not type(default[k]):
+            raise HarvestError(f"--resume: {path}: key 'config': {k!r} is not a "
+                               f"{type(default[k]).__name__}")  # fmt: skip
     diff = {k: (theirs.get(k, default[k]), ours[k]) for k in ARCHITECTURE
             if theirs.get(k, default[k]) != ours[k]}  # fmt: skip
     if diff:
         raise HarvestError(f"--resume: {path}: its architecture differs (file, run): {diff}")
+    where = f"--resume: {path}: key"
+    _check_counters(where, ck)
+    for i, st in enumerate(ck["data_rng"]):
+        _check_numpy_rng(f"{where} 'data_rng': rank {i}", st)
+    for i, st in enumerate(ck["sample_gen"]):
+        _check_torch_rng(f"{where} 'sample_gen': rank {i}", st)
+    if policy is not None:
+        ck["model"] = check_weights(f"{where} 'model'", ck["model"], policy.state_dict())
+        if optimizer is not None:
+            _check_optimizer(f"{where} 'optimizer'", ck["optimizer"], optimizer, policy)
     return ck
+
+
+#: The most updates a checkpoint may count.
+MAX_UPDATES = 10**9
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _check_counters(where: str, ck: dict) -> None:
+    """``update``, ``best_val`` and ``metrics``: in range and consistent with each other."""
+    update = ck["update"]
+    if not 0 <= update <= MAX_UPDATES:
+        raise HarvestError(f"{where} 'update': must be in 0..{MAX_UPDATES}, got {update}")
+    best = ck["best_val"]
+    if math.isnan(best) or best < 0:
+        raise HarvestError(f"{where} 'best_val': must be a makespan >= 0 (or inf), got {best}")
+    rows = ck["metrics"]
+    if len(rows) != update:
+        raise HarvestError(f"{where} 'metrics': {len(rows)} rows for update {update} (one per "
+                           "update)")  # fmt: skip
+    for i, row in enumerate(rows):
+        at = f"{where} 'metrics': row {i}"
+        if not isinstance(row, dict) or not all(k in METRICS for k in row):
+            raise HarvestError(f"{at}: expected a mapping of the columns {METRICS}")
+        if not all(_number(v) or isinstance(v, str) for v in row.values()):
+            raise HarvestError(f"{at}: values must be numbers or ''")
+        if row.get("update") != i + 1 or not _number(row.get("update")):
+            raise HarvestError(f"{at}: 'update' must be {i + 1}, got {row.get('update')!r:.40}")
+        for k in ("episodes", "wall_s", "cpu_s"):
+            v = row.get(k, 0)
+            if k == "cpu_s" and v == "":  # not measured (older runs)
+                continue
+            if not (_number(v) and math.isfinite(v) and v >= 0):
+                raise HarvestError(f"{at}: {k!r} must be a finite number >= 0, got {v!r:.40}")
+
+
+def _check_numpy_rng(where: str, state: object) -> None:
+    """A numpy bit generator's state, of the kind this run draws with, in range."""
+    kind = type(np.random.default_rng(0).bit_generator)
+    if not (isinstance(state, dict) and set(state) == {"bit_generator", "state", "has_uint32",
+                                                        "uinteger"}):  # fmt: skip
+        raise HarvestError(f"{where}: not a numpy generator state")
+    inner = state["state"]
+    ints = [state["has_uint32"], state["uinteger"]]
+    if isinstance(inner, dict) and set(inner) == {"state", "inc"}:
+        ints += [inner["state"], inner["inc"]]
+    if state["bit_generator"] != kind.__name__ or len(ints) != 4:
+        raise HarvestError(f"{where}: not a {kind.__name__} generator state")
+    highs = (2, 2**32, 2**128, 2**128)
+    if not all(type(v) is int and 0 <= v < hi for v, hi in zip(ints, highs, strict=True)):
+        raise HarvestError(f"{where}: its numbers must be integers in range")
+    try:
+        kind().state = state
+    except (ValueError, TypeError, OverflowError) as e:
+        raise HarvestError(f"{where}: {_first_line(e)}") from None
+
+
+def _check_torch_rng(where: str, state: object) -> None:
+    """A torch CPU generator's state: a dense uint8 CPU tensor torch accepts."""
+    want = torch.Generator().get_state()
+    ok = isinstance(state, torch.Tensor) and state.layout == torch.strided
+    ok = ok and state.device.type == "cpu" and state.dtype == want.dtype
+    if not ok or tuple(state.shape) != tuple(want.shape):
+        raise HarvestError(f"{where}: expected a torch generator state (uint8, "
+                           f"{want.numel()} bytes)")  # fmt: skip
+    try:
+        torch.Generator().set_state(state)
+    except RuntimeError as e:
+        raise HarvestError(f"{where}: {_first_line(e)}") from None
+
+
+def _check_optimizer(
+    where: str, state: dict, optimizer: torch.optim.Optimizer, policy: HarvestPolicy
+) -> None:
+    """An Adam state dict for ``policy``'s parameters: the groups' parameter indices and
+    hyperparameters (finite numbers >= 0, flags), and per parameter its moments (dense
+    finite float tensors of the parameter's shape, ``exp_avg_sq`` >= 0) and its step count
+    (a whole number >= 0)."""
+    fresh = optimizer.state_dict()["param_groups"]
+    groups, per_param = state.get("param_groups"), state.get("state")
+    if not isinstance(groups, list) or len(groups) != len(fresh) or not isinstance(per_param, dict):
+        raise HarvestError(f"{where}: expected 'state' and {len(fresh)} 'param_groups'")
+    for g, (got, want) in enumerate(zip(groups, fresh, strict=True)):
+        if not isinstance(got, dict) or got.get("params") != want["params"]:
+            raise HarvestError(f"{where}: param group {g}: not this policy's parameters")
+        for k, v in got.items():
+            ref = want.get(k)
+            if k == "params" or k not in want:
+                continue
+            if isinstance(ref, bool) or ref is None:
+                ok = v is None or isinstance(v, bool)
+            elif _number(ref):
+                ok = _number(v) and math.isfinite(v) and v >= 0
+            else:  # betas
+                ok = isinstance(v, tuple | list) and len(v) == len(ref)
+                ok = ok and all(_number(b) and 0 <= b < 1 for b in v)
+            if not ok:
+                raise HarvestError(f"{where}: param group {g}: {k!r} is {v!r:.40}")
+    params = dict(enumerate(p for _, p in policy.named_parameters()))
+    names = dict(enumerate(n for n, _ in policy.named_parameters()))
+    for i, st in per_param.items():
+        if type(i) is not int or i not in params or not isinstance(st, dict):
+            raise HarvestError(f"{where}: state {str(i)[:20]!r}: not a parameter's state")
+        at = f"{where}: state of {names[i]!r}"
+        for k, v in st.items():
+            if not isinstance(v, torch.Tensor):
+                if k == "step" and _number(v) and v >= 0 and float(v).is_integer():
+                    continue
+                raise HarvestError(f"{at}: {str(k)[:20]!r} is not a tensor")
+            ok = v.layout == torch.strided and v.device.type == "cpu"
+            ok = ok and not v.is_quantized and v.is_floating_point()
+            if not ok:
+                raise HarvestError(f"{at}: {str(k)[:20]!r}: expected a dense float CPU tensor")
+            shape = () if k == "step" else tuple(params[i].shape)
+            if tuple(v.shape) != shape:
+                raise HarvestError(f"{at}: {k!r} has shape {list(v.shape)}, expected "
+                                   f"{list(shape)}")  # fmt: skip
+            if not bool(torch.isfinite(v).all()):
+                raise HarvestError(f"{at}: {k!r} holds NaN or infinity")
+            if k == "step" and not (float(v) >= 0 and float(v).is_integer()):
+                raise HarvestError(f"{at}: 'step' must be a whole number >= 0, got {float(v)}")
+            if k in ("exp_avg_sq", "max_exp_avg_sq") and bool((v < 0).any()):
+                raise HarvestError(f"{at}: {k!r} holds negative values")
 
 
 def _gather(obj, world: int) -> list:
@@ -811,9 +1081,9 @@ def main(argv: list[str] | None = None) -> int:
     except HarvestError as e:
         print(f"train: error: {e}", file=sys.stderr)
         return 2
-    if int(os.environ.get("RANK", "0")) == 0:
+    if dist_env()[1] == 0:
         print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
-    return 0
+    return exit_code(summary)
 
 
 if __name__ == "__main__":

@@ -57,3 +57,27 @@ def assert_same_plan(a: Plan, b: Plan) -> None:
     for x, y in zip(*starts, strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
     assert a.makespan == pytest.approx(b.makespan, rel=1e-12, abs=1e-12)
+
+
+class WorkClock:
+    """A clock on which time passes only with work, for budget tests without wall time: each
+    reading adds ``tick`` seconds, and :meth:`charging` wraps a function so that each call adds
+    ``fixed + per_row * rows(args)`` (``rows``: of the call's positional arguments; default 1).
+    Under it a budget's logic is deterministic, however loaded the machine."""
+
+    def __init__(self, tick: float = 1e-5) -> None:
+        self.now = 0.0
+        self.tick = tick
+        self.reads = 0
+
+    def __call__(self) -> float:
+        self.now += self.tick
+        self.reads += 1
+        return self.now
+
+    def charging(self, fn, fixed: float, per_row: float = 0.0, rows=None):
+        def timed(*args, **kwargs):
+            self.now += fixed + per_row * (1 if rows is None else rows(args))
+            return fn(*args, **kwargs)
+
+        return timed

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import numpy as np
 import pytest
-from helpers import SCENARIOS_DIR, VECTOR_SETS, VECTORS, instances, random_legal
+from helpers import SCENARIOS_DIR, VECTOR_SETS, VECTORS, WorkClock, instances, random_legal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -224,15 +223,16 @@ def hard_n20() -> Instance:
 
 
 def test_time_limit_on_n20_returns_a_valid_unproven_plan_in_time(tmp_path):
+    """On a clock that advances a millisecond per reading (no wall time), the search stops at
+    its limit with a valid plan, flagged as not proven."""
     inst = hard_n20()
     limit = 1.0
     solver = get_solver("exact", time_limit=limit)
     assert solver.time_limit == limit
-    t0 = time.perf_counter()
+    solver.clock = WorkClock(tick=1e-3)
     plan = solver.solve([inst])[0]
-    wall = time.perf_counter() - t0
-    assert wall <= 1.1 * limit + 0.05, wall
     res = solver.results[0]
+    assert plan.solve_time_s <= limit + 0.01  # the clock's own time: every step looked at it
     assert validate(inst, plan) == [] and plan.makespan == res.makespan
     assert res.limit_hit == "time_limit" and solver.last_proven == [False]
     assert res.root_bound <= res.lower_bound <= plan.makespan <= res.incumbent
@@ -243,7 +243,16 @@ def test_time_limit_on_n20_returns_a_valid_unproven_plan_in_time(tmp_path):
     assert read_plans(tmp_path / "p.json")[1][0].makespan == plan.makespan
 
 
-def test_cli_time_limit_flows_to_exact(tmp_path):
+def test_cli_time_limit_flows_to_exact(tmp_path, monkeypatch):
+    seen = []
+    real = ExactSolver.__init__
+
+    def init(self, *args, **kwargs):
+        real(self, *args, **kwargs)
+        seen.append(self.time_limit)
+        self.clock = WorkClock(tick=1e-3)  # the outcome does not hang on the machine's load
+
+    monkeypatch.setattr(ExactSolver, "__init__", init)
     inst = hard_n20()
     write_instances(tmp_path / "i.json", [inst])
     out = tmp_path / "p.json"
@@ -251,7 +260,61 @@ def test_cli_time_limit_flows_to_exact(tmp_path):
     assert main([*args, "--time-limit", "0.5", "--out", str(out)]) == 0
     with open(out, encoding="utf-8") as f:
         entry = json.load(f)["plans"][0]
-    assert entry["proven_optimal"] is False and entry["solve_time_s"] <= 0.55 + 0.05
+    assert seen == [0.5]
+    assert entry["proven_optimal"] is False and entry["solve_time_s"] <= 0.5 + 0.01
+
+
+def _record_anytime(monkeypatch) -> list[tuple[float, float]]:
+    """(seconds given, makespan returned) of every run of exact's anytime planner."""
+    runs = []
+    real = ExactSolver._anytime
+
+    def anytime(self, inst, start, seconds, seed):
+        plan = real(self, inst, start, seconds, seed)
+        runs.append((seconds, plan.makespan))
+        return plan
+
+    monkeypatch.setattr(ExactSolver, "_anytime", anytime)
+    return runs
+
+
+@pytest.mark.parametrize("policy", [None, "cube20_2arm_multi"])
+def test_exact_returns_at_least_the_anytime_planner_s_plan(monkeypatch, policy):
+    """Unproven after its first share of the limit, the search hands the next share to the
+    anytime planner (nearest_neighbour+ls, or policy:PATH+search) and resumes from its plan:
+    the result is never worse than that plan. A WorkClock makes it deterministic."""
+    from marl_harvest.solvers.exact import ANYTIME_SHARE
+
+    runs = _record_anytime(monkeypatch)
+    inst = hard_n20()
+    path = None if policy is None else str(SCENARIOS_DIR.parent / "policies" / f"{policy}.pt")
+    solver = ExactSolver(time_limit=2.0, policy=path, clock=WorkClock(tick=1e-3))
+    plan = solver.solve([inst])[0]
+    assert len(runs) == 1 and runs[0][0] == pytest.approx(ANYTIME_SHARE * 2.0, abs=1e-9)
+    assert plan.makespan <= runs[0][1] + TOL and validate(inst, plan) == []
+    nn = NearestNeighbourSolver().solve([inst])[0]
+    assert runs[0][1] < nn.makespan  # the planner did improve on the first incumbent
+    assert plan.solve_time_s <= 2.0 + 0.01
+
+
+def test_an_instance_proven_early_never_runs_the_anytime_planner(monkeypatch, solved):
+    runs = _record_anytime(monkeypatch)
+    insts, ref = load("n6_m2")
+    plans = ExactSolver(time_limit=60).solve(insts[:5])
+    assert runs == []
+    for p, opt in zip(plans, ref["optimum"][:5], strict=False):
+        assert abs(p.makespan - opt) <= TOL
+
+
+def test_anytime_share_zero_turns_it_off(monkeypatch):
+    runs = _record_anytime(monkeypatch)
+    solver = ExactSolver(time_limit=0.5, anytime_share=0.0, clock=WorkClock(tick=1e-3))
+    solver.solve([hard_n20()])
+    assert runs == [] and solver.results[0].limit_hit == "time_limit"
+    with pytest.raises(HarvestError, match="anytime_share"):
+        ExactSolver(anytime_share=0.9)
+    with pytest.raises(HarvestError, match="<= 86400"):
+        ExactSolver(time_limit=1e300)
 
 
 def test_initial_plan_is_an_incumbent():

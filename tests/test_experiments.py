@@ -248,7 +248,7 @@ def test_an_output_that_cannot_be_written_fails_before_the_work(tmp_path, capsys
     afile = tmp_path / "afile"
     afile.write_text("keep")
     (tmp_path / "od" / "pareto.md").mkdir(parents=True)
-    for out, says in ((afile, "Not a directory"), (tmp_path / "od", "is a directory")):
+    for out, says in ((afile, "is not a directory"), (tmp_path / "od", "is a directory")):
         assert main(["experiment", "pareto", "--quick", "--jobs", "2", "--out-dir", str(out)]) == 2
         err = capsys.readouterr().err
         assert says in err and len(err.strip().splitlines()) == 1 and "pareto:" not in err

@@ -4,17 +4,17 @@ reproducible under an evaluation budget, never below the proven optimum."""
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import marl_harvest.solvers.policy_search as ps
 from marl_harvest.problem import HarvestError, read_instances, validate
 from marl_harvest.scenario import load_scenario
-from marl_harvest.solvers import get_solver
+from marl_harvest.solvers import get_solver, local_search
 from marl_harvest.solvers.policy_search import PolicySearchSolver
-from tests.helpers import SCENARIOS_DIR, VECTORS
+from tests.helpers import SCENARIOS_DIR, VECTORS, WorkClock
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = str(ROOT / "policies" / "cube10_2arm_multi.pt")
@@ -36,15 +36,84 @@ def test_valid_plans(cube10: list, budget: float) -> None:
         assert validate(inst, plan) == []
 
 
-def test_stays_within_the_time_limit(cube10: list) -> None:
-    # 0.3 s: the greedy rollout that always runs first is well inside it, even on a busy machine
-    budget = 0.3
-    t0 = time.perf_counter()
-    plans = get_solver(METHOD, time_limit=budget).solve(cube10, seed=0)
-    wall = time.perf_counter() - t0
-    for plan in plans:
-        assert plan.solve_time_s <= 1.1 * budget + 0.05
-    assert wall <= len(cube10) * (1.1 * budget + 0.05)
+def model_machine(monkeypatch, n: int) -> WorkClock:
+    """A WorkClock charged by the search's work, at about what n targets cost here (greedy
+    episode, batched rollouts, replay, executed route sets: a cost per call and per row)."""
+    clock = WorkClock()
+    f = n / 10
+    monkeypatch.setattr(ps, "greedy_episode", clock.charging(ps.greedy_episode, 0.005 * f))
+    rows = lambda a: a[1].B  # noqa: E731  (the simulator argument's batch size)
+    monkeypatch.setattr(ps, "rollout", clock.charging(ps.rollout, 0.004 * f, 2e-4 * f, rows))
+    monkeypatch.setattr(ps, "_decide_logits", clock.charging(ps._decide_logits, 5e-4 * f))
+    replay = clock.charging(ps._replay, 0.004 * f, 2e-4 * f, rows=lambda a: len(a[1]))
+    monkeypatch.setattr(ps, "_replay", replay)
+    routes = lambda a: len(a[1])  # noqa: E731
+    execute = clock.charging(local_search.execute_routes, 0.004 * f, 5e-4 * f, routes)
+    monkeypatch.setattr(local_search, "execute_routes", execute)
+    monkeypatch.setattr(ps, "execute_routes", execute)
+    return clock
+
+
+@pytest.mark.parametrize("budget", [0.01, 0.1, 0.3, 1.0])
+def test_stays_within_the_time_limit_on_a_model_machine(cube10, monkeypatch, budget) -> None:
+    """Every batch is sized to the time left and the deadline is looked at inside the loops:
+    on a machine whose costs are known (WorkClock), each plan's time is within 10 % + 50 ms
+    of the budget, and a budget with room is used. No wall time: the outcome is the same on
+    a loaded machine."""
+    clock = model_machine(monkeypatch, 10)
+    solver = PolicySearchSolver(POLICY, time_limit=budget, clock=clock)
+    plans = solver.solve(cube10, seed=0)
+    for inst, plan in zip(cube10, plans, strict=True):
+        assert validate(inst, plan) == []
+        assert plan.solve_time_s <= 1.1 * budget + 0.05, plan.solve_time_s
+        if budget >= 0.1:
+            assert plan.solve_time_s >= 0.6 * budget, plan.solve_time_s
+
+
+def test_a_budget_the_greedy_plan_uses_up_returns_that_plan(cube10, monkeypatch) -> None:
+    """A deadline already past once the greedy plan is made: that plan, as it is (no batched
+    rollout, no replay, no local search)."""
+    clock = model_machine(monkeypatch, 10)
+    calls = []
+
+    def counted(f):
+        def g(*a, **k):
+            calls.append(f.__name__)
+            return f(*a, **k)
+
+        return g
+
+    for name in ("rollout", "_replay"):
+        monkeypatch.setattr(ps, name, counted(getattr(ps, name)))
+    greedy = get_solver(f"policy:{POLICY}").solve(cube10, seed=0)
+    solver = PolicySearchSolver(POLICY, time_limit=0.001, clock=clock)
+    calls.clear()  # the warm-up's
+    plans = solver.solve(cube10, seed=0)
+    assert calls == []
+    assert [p.routes for p in plans] == [p.routes for p in greedy]
+
+
+def test_warm_up_is_paid_before_the_clock_starts(monkeypatch) -> None:
+    """The constructor runs every phase once on a tiny instance (first torch calls, the
+    first garbage collection after the imports) without reading the budget's clock; the
+    first instance's clock starts after it."""
+    import marl_harvest.solvers.base as base
+
+    clock = WorkClock()
+    calls = {"rollout": 0, "execute": 0}
+
+    def count(name, f):
+        def g(*a, **k):
+            calls[name] += 1
+            return f(*a, **k)
+
+        return g
+
+    monkeypatch.setattr(ps, "rollout", count("rollout", ps.rollout))
+    monkeypatch.setattr(ps, "execute_routes", count("execute", ps.execute_routes))
+    PolicySearchSolver(POLICY, time_limit=0.3, clock=clock)
+    assert calls["rollout"] >= 2 and calls["execute"] >= 1 and base._SETTLED
+    assert clock.reads == 0  # the warm-up runs on an evaluation budget, not on the clock
 
 
 def test_improves_on_greedy(cube10: list) -> None:

@@ -5,7 +5,6 @@ Each test plays an attacker or a careless user against the real commands and fil
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 import signal
@@ -268,8 +267,12 @@ def test_names_never_become_paths(tmp_path, capsys):
     assert 'name = "../../escaped"' in evil.read_text()
     out = tmp_path / "deep" / "er" / "out"
     args = ["evaluate", "--scenario", str(evil), "--count", "2", "--methods", "random"]
-    assert main([*args, "--out-dir", str(out)]) == 0
+    assert main([*args, "--out-dir", str(out)]) == 2  # a scenario name is a plain name or refused
+    assert "key 'name': '../../escaped' is not a plain name" in capsys.readouterr().err
+    assert [p for p in tmp_path.rglob("*")] == [evil]
+    # A method's label (free text) still becomes a file name only after sanitising.
+    args = ["evaluate", "--scenario", str(SCENARIOS_DIR / "cube10_2arm.toml"), "--count", "2"]
+    assert main([*args, "--methods", "nearest_neighbour+ls", "--out-dir", str(out)]) == 0
     written = [p for p in tmp_path.rglob("*") if p.is_file() and p != evil]
     assert written and all(out in p.parents for p in written), written
-    summary = json.loads(next(p for p in written if p.name == "summary.json").read_text())
-    assert summary["methods"] == ["random"]
+    assert any(p.name == "plans_nearest_neighbour+ls.json" for p in written), written

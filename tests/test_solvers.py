@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import VECTORS, instances
+from helpers import VECTORS, WorkClock, instances
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -14,9 +14,10 @@ from marl_harvest.cli import main
 from marl_harvest.problem import HarvestError, Instance, default_homes, read_instances, validate
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
-from marl_harvest.solvers import get_solver
+from marl_harvest.solvers import get_solver, local_search
+from marl_harvest.solvers.base import Deadline
 from marl_harvest.solvers.divide import divide_routes
-from marl_harvest.solvers.local_search import improve, neighbours, plan_routes
+from marl_harvest.solvers.local_search import OutOfTime, improve, neighbours, plan_routes
 from marl_harvest.solvers.routes import execute_routes
 
 FAST = ["random", "divide", "nearest_neighbour"]
@@ -186,3 +187,126 @@ def test_exact_and_local_search_give_valid_plans_for_any_arm_count(m):
     for inst, e, q in zip(insts, exact, ls, strict=True):
         assert validate(inst, e) == [] and validate(inst, q) == []
         assert e.makespan <= q.makespan + 1e-9  # nothing beats the optimum
+
+
+# ----------------------------------------------------------------------------- budgets
+# No wall time: a WorkClock advances with the work done (a batch of k executed route sets
+# costs FIXED + PER_ROW * k, about what n = 20 costs here), so each outcome is deterministic.
+FIXED, PER_ROW = 0.01, 0.001
+
+
+def model_machine(monkeypatch) -> tuple[WorkClock, list[int]]:
+    """A WorkClock charged by every batch the local search executes; the batch sizes."""
+    clock, sizes = WorkClock(), []
+    real = local_search.execute_routes
+
+    def execute(instances, routes):
+        sizes.append(len(routes))
+        return real(instances, routes)
+
+    charged = clock.charging(execute, FIXED, PER_ROW, rows=lambda a: len(a[1]))
+    monkeypatch.setattr(local_search, "execute_routes", charged)
+    return clock, sizes
+
+
+def n20(count: int = 1) -> list[Instance]:
+    return Scenario(arms=2, targets=20).generate(count, seed=0)
+
+
+def test_local_search_with_no_time_left_returns_the_plan_unexecuted(monkeypatch):
+    clock, sizes = model_machine(monkeypatch)
+    inst = n20()[0]
+    plan = get_solver("nearest_neighbour").solve([inst])[0]
+    out = improve(inst, plan, deadline=Deadline(-1.0, clock))
+    assert sizes == [] and out.routes == plan.routes and out.makespan == plan.makespan
+
+
+@pytest.mark.parametrize("budget", [0.01, 0.1, 1.0])
+def test_local_search_keeps_its_budget_on_a_model_machine(monkeypatch, budget):
+    """Batches are sized from the measured costs to fit the time left; the first batch (the
+    start plan, one row) always runs. A budget with room is used, not left idle."""
+    clock, sizes = model_machine(monkeypatch)
+    inst = n20()[0]
+    plan = get_solver("nearest_neighbour").solve([inst])[0]
+    out = improve(inst, plan, deadline=Deadline(budget, clock))
+    spent = out.solve_time_s - plan.solve_time_s
+    assert validate(inst, out) == [] and out.makespan <= plan.makespan
+    assert spent <= max(budget, FIXED + PER_ROW) + 1e-3, (spent, sizes)
+    assert max(sizes) <= local_search.MAX_CHUNK
+    if budget >= 0.1:
+        assert spent >= 0.8 * budget and len(sizes) > 3
+
+
+def test_the_old_loop_would_overrun_this_budget(monkeypatch):
+    """The check above has teeth: one step of 512 neighbours as a single batch costs half a
+    second on the model machine, fifty times a 10 ms budget."""
+    clock, _ = model_machine(monkeypatch)
+    inst = n20()[0]
+    routes = plan_routes(get_solver("nearest_neighbour").solve([inst])[0])
+    t = clock()
+    local_search.execute_routes([inst] * 512, neighbours(routes)[:512])
+    assert clock() - t > 50 * 0.01
+
+
+def test_neighbour_generation_looks_at_the_deadline():
+    routes = plan_routes(get_solver("nearest_neighbour").solve(n20())[0])
+    asked = []
+    everything = neighbours(routes, lambda: asked.append(1) or False)
+    assert len(asked) >= len(everything) // local_search.CHECK_EVERY >= 1
+    with pytest.raises(OutOfTime):
+        neighbours(routes, lambda: True)
+
+
+class _SlowBase:
+    """A method whose plans report ``seconds`` of solve time."""
+
+    name = "slow"
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+
+    def solve(self, instances, seed=0):
+        plans = get_solver("nearest_neighbour").solve(instances)
+        for p in plans:
+            p.solve_time_s = self.seconds
+        return plans
+
+
+def test_plus_ls_counts_the_method_s_own_time(monkeypatch):
+    """The budget covers the method's plan: a plan that took longer than the limit leaves the
+    local search nothing to do."""
+    clock, sizes = model_machine(monkeypatch)
+    insts = n20(2)
+    solver = local_search.ImprovedSolver(_SlowBase(0.2), time_limit=0.1, clock=clock)
+    sizes.clear()  # the warm-up's
+    plans = solver.solve(insts)
+    assert sizes == [] and all(p.solve_time_s == pytest.approx(0.2, abs=1e-3) for p in plans)
+    solver = local_search.ImprovedSolver(_SlowBase(0.05), time_limit=0.1, clock=clock)
+    plans = solver.solve(insts)
+    assert sizes and all(p.solve_time_s <= 0.1 + FIXED + 1e-3 for p in plans)
+
+
+@pytest.mark.parametrize("method", ["ortools", "ortools_relaxed", "exact"])
+def test_plus_ls_gives_a_timed_method_its_share(method):
+    from marl_harvest.solvers import BASE_SHARE
+
+    solver = get_solver(f"{method}+ls", time_limit=0.4)
+    assert solver.time_limit == 0.4 and solver.base.time_limit == pytest.approx(BASE_SHARE * 0.4)
+
+
+@pytest.mark.parametrize(
+    "method,limit,says",
+    [
+        ("nearest_neighbour+ls", 1e300, "<= 86400"),
+        ("nearest_neighbour+ls", float("nan"), "not finite"),
+        ("nearest_neighbour+ls", -1.0, ">= 0"),
+        ("exact", 1e300, "<= 86400"),
+        ("ortools", 1e300, "<= 86400"),
+        ("ortools", 0.0, "> 0"),
+        ("ortools", 0.001, "at least 0.01 s"),
+        ("ortools_relaxed", 0.005, "at least 0.01 s"),
+    ],
+)
+def test_time_limits_outside_the_bounds_are_refused_up_front(method, limit, says):
+    with pytest.raises(HarvestError, match=says):
+        get_solver(method, time_limit=limit)

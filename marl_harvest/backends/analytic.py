@@ -28,7 +28,7 @@ class Episode:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         if instance is None:
-            instance = self.scenario.generate(1, int(self._rng.integers(2**63 - 1)))[0]
+            instance = self.scenario.draw(1, int(self._rng.integers(2**63 - 1)))[0]
         elif (instance.n_arms, instance.n_targets) != (self.m, self.n):
             raise HarvestError(
                 f"options['instance'] has {instance.n_arms} arms and {instance.n_targets} "

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 
 from marl_harvest.backends.analytic import Episode
-from marl_harvest.problem import Instance, Plan
+from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.solvers import get_solver
 from marl_harvest.solvers.base import BatchedRuleSolver
@@ -131,10 +131,17 @@ def run_episode(
     ``after_step(ep)`` is called after every decision (e.g. to grab a frame).
     """
     limit = 64 * ep.sim.max_steps
-    for _ in range(limit):
+    for step in range(limit):
         if ep.done:
             break
-        ep.step(controller.act(ep))
+        k = ep.actor
+        action = int(controller.act(ep))
+        mask = ep.mask(k)
+        if not (0 <= action < len(mask) and mask[action]):  # checked before it is played
+            what = "WAIT" if action == ep.n else f"action {action}"
+            raise HarvestError(f"{type(controller).__name__}, decision {step}: arm {k} picked "
+                               f"{what}, which its mask forbids")  # fmt: skip
+        ep.step(action)
         if after_step is not None:
             after_step(ep)
     else:

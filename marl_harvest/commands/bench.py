@@ -19,7 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_harvest.argtypes import positive_float, positive_int
+from marl_harvest.argtypes import (
+    arm_count,
+    instance_count,
+    positive_int,
+    target_count,
+    time_limit,
+)
 from marl_harvest.scenario import Scenario
 
 
@@ -522,20 +528,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def add_commands(sub: Any) -> None:
     b = sub.add_parser("bench", help="print simulator and AEC environment throughput")
-    b.add_argument("--batch", type=positive_int, default=1024)
-    b.add_argument("--targets", type=positive_int, default=20)
-    b.add_argument("--arms", type=positive_int, default=2)
+    b.add_argument("--batch", type=instance_count, default=1024)
+    b.add_argument("--targets", type=target_count, default=20)
+    b.add_argument("--arms", type=arm_count, default=2)
     b.add_argument("--episodes", type=positive_int, default=30, help="AEC episodes per repeat")
     b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
-    b.add_argument("--count", type=positive_int, default=10, help="instances per n for --solvers")
-    b.add_argument("--time-limit", type=positive_float, help="for --solvers: ortools/exact limit")
+    b.add_argument("--count", type=instance_count, default=10, help="instances per n for --solvers")
+    b.add_argument("--time-limit", type=time_limit, help="for --solvers: ortools/exact limit")
     b.add_argument("--policy", help="instead: greedy inference time of this policy file")
     b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
     b.add_argument("--against", metavar="REV", help="for --training: also this git revision")
     b.add_argument("--scenarios", metavar="TOML,...", help="for --training: these scenarios")
     b.add_argument("--threads", type=positive_int, default=1, help="for --training: torch threads")
     b.add_argument("--envs", action="store_true", help="instead: every env API's steps/s")
-    b.add_argument("--seconds", type=float, default=1.0, help="for --envs: per env and round")
+    b.add_argument("--seconds", type=time_limit, default=1.0, help="for --envs: per env and round")
     b.add_argument("--rounds", type=positive_int, default=3,
                    help="for --envs and --training: rounds (best kept)")  # fmt: skip
     b.set_defaults(func=cmd_bench)

@@ -26,16 +26,18 @@ import numpy as np
 
 from marl_harvest import data
 from marl_harvest.argtypes import (
+    instance_count,
     non_negative_float,
-    non_negative_int,
-    positive_float,
     positive_int,
+    seed,
+    time_limit,
 )
-from marl_harvest.atomic import atomic_text, check_output
+from marl_harvest.atomic import OutputGate, plain_name
 from marl_harvest.backends.control import is_online, play_in_physics
+from marl_harvest.inputs import MAX_TEXT_BYTES, read_file
 from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario, load_scenario
-from marl_harvest.solvers import get_solver, is_valid_plan_method
+from marl_harvest.solvers import get_solver, is_valid_plan_method, method_file
 
 
 @dataclasses.dataclass
@@ -135,16 +137,14 @@ def add_commands(subparsers: Any) -> None:
         "physics-compare", help="makespans of methods analytically and in PyBullet (thesis 7.4.3)"
     )
     c.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
-    c.add_argument("--count", type=positive_int, default=20, help="instances (default 20)")
-    c.add_argument("--seed", type=non_negative_int, default=0)
+    c.add_argument("--count", type=instance_count, default=20, help="instances (default 20)")
+    c.add_argument("--seed", type=seed, default=0)
     c.add_argument(
         "--methods",
         help="comma-separated methods; policy files that do not exist are skipped with a note "
         "(default: nearest_neighbour, ortools and the shipped tree_2arm_multi.pt)",
     )
-    c.add_argument(
-        "--time-limit", type=positive_float, help="seconds per instance for ortools and +ls"
-    )
+    c.add_argument("--time-limit", type=time_limit, help="seconds per instance for ortools and +ls")
     c.add_argument(
         "--rule-margin",
         type=non_negative_float,
@@ -159,7 +159,7 @@ def add_commands(subparsers: Any) -> None:
     )
     k.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
     k.add_argument("--moves", type=positive_int, default=200, help="single-arm moves to time")
-    k.add_argument("--seed", type=non_negative_int, default=0)
+    k.add_argument("--seed", type=seed, default=0)
     k.add_argument("--out", help="calibrated scenario TOML (default: print only)")
     k.set_defaults(func=cmd_calibrate)
 
@@ -167,8 +167,8 @@ def add_commands(subparsers: Any) -> None:
 def _methods(spec: str) -> list[str]:
     out = []
     for m in (s.strip() for s in spec.split(",") if s.strip()):
-        path = m.removeprefix("policy:").split("+")[0]
-        if m.startswith("policy:") and not Path(path).exists():
+        path = method_file(m)
+        if path is not None and not Path(path).exists():
             print(f"note: {path} does not exist; skipping {m}")
             continue
         out.append(m)
@@ -176,10 +176,14 @@ def _methods(spec: str) -> list[str]:
 
 
 def cmd_physics_compare(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario or data.scenario_path("tree_2arm"))
+    source = args.scenario or data.scenario_path("tree_2arm")
+    scenario = load_scenario(source)
     shipped = data.policy_path("tree_2arm_multi")
     default = "nearest_neighbour,ortools" + (f",policy:{shipped}" if shipped else "")
     methods = _methods(args.methods or default)
+    gate = OutputGate(source, *(method_file(m) for m in methods))
+    if args.out:  # before the work, against every input
+        gate.check(args.out, "--out")
     t0 = time.perf_counter()
     from marl_harvest.physics.world import PhysicsConfig
 
@@ -193,7 +197,7 @@ def cmd_physics_compare(args: argparse.Namespace) -> int:
     )
     print(format_compare(rows))
     if args.out:
-        atomic_text(args.out, json.dumps([dataclasses.asdict(r) for r in rows], indent=1) + "\n")
+        gate.text(args.out, json.dumps([dataclasses.asdict(r) for r in rows], indent=1) + "\n")
         print(f"wrote {args.out}")
     return 0
 
@@ -203,8 +207,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from marl_harvest.physics.world import PhysicsConfig, PhysicsWorld
 
     source = args.scenario or str(data.scenario_path("tree_2arm"))
+    gate = OutputGate(source)
     if args.out:
-        check_output(args.out, [source])
+        gate.check(args.out, "--out")
+        plain_name(Path(args.out).stem, f"--out {args.out}: the calibrated scenario's name")
     scenario = load_scenario(source)
     inst = scenario.generate(1, args.seed)[0]
     t0 = time.perf_counter()
@@ -220,7 +226,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{scenario.velocity:g}, g = {scenario.grasp_time:g}"
     )
     if args.out:
-        write_calibrated_scenario(source, args.out, cal)
+        with gate:
+            write_calibrated_scenario(source, args.out, cal)
         print(f"wrote {args.out}")
     return 0
 
@@ -231,7 +238,7 @@ def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
     from marl_harvest.physics.world import PhysicsConfig
 
     rule_margin = PhysicsConfig().rule_margin
-    text = Path(src).read_text()
+    text = read_file(src, MAX_TEXT_BYTES, "a scenario").decode("utf-8", errors="replace")
     lines, done = [], set()
     for line in text.splitlines():
         key = line.split("=")[0].strip()
@@ -251,4 +258,4 @@ def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
         f"\n# d / v + g fit to timed single-arm moves, R^2 {cal.r2:.4f}, mean abs error "
         f"{cal.mae:.4f} s; margin raised to the physics' rule_margin ({rule_margin:g} m).\n"
     )
-    atomic_text(out, head + "\n".join(lines) + "\n")
+    OutputGate(src).text(out, head + "\n".join(lines) + "\n")  # never over its source

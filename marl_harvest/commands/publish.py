@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from marl_harvest.atomic import atomic_text, atomic_write, check_output, safe_file_name
+from marl_harvest.atomic import OutputGate, plain_name
+from marl_harvest.inputs import MAX_TEXT_BYTES, load_json
 from marl_harvest.problem import HarvestError, validate
 from marl_harvest.scenario import Scenario, load_scenario
 
@@ -47,6 +48,7 @@ def publish(
     ``note``: one line of the card for what the run's config does not say."""
     if "\n" in note or len(note) > 2000:
         raise HarvestError("--note: one line of at most 2000 characters")
+    plain_name(name, "--name")  # a file name in out_dir, never a path out of it
     from marl_harvest.policies.model import load_policy
     from marl_harvest.solvers import get_solver
 
@@ -54,10 +56,12 @@ def publish(
     for f in ("best.pt", "summary.json"):
         if not (run / f).exists():
             raise HarvestError(f"{run}: no {f} (not a finished training run)")
+    path = run / "summary.json"
     try:
-        summary = json.loads((run / "summary.json").read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise HarvestError(f"{run}/summary.json: not readable JSON ({e})") from None
+        summary = load_json(path, "a training summary", limit=MAX_TEXT_BYTES)
+    except HarvestError as e:
+        why = str(e).removeprefix(f"{path}: ")
+        raise HarvestError(f"{run}/summary.json: not readable JSON ({why})") from None
     need = ("config", "updates", "episodes", "wall_s", "best_val_makespan", "git_commit")
     missing = [k for k in need if not isinstance(summary, dict) or k not in summary]
     if not missing:
@@ -68,11 +72,16 @@ def publish(
     cfg = summary["config"]
     load_policy(run / "best.pt")  # a one-line error for a bad file, before anything is written
     scenario = load_scenario(cfg["scenario"]) if cfg.get("scenario") else Scenario()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    dest = out_dir / f"{safe_file_name(name)}.pt"
+    # The outputs, before anything is written: a plain name, in out_dir, none of them a file
+    # of the run (publish RUN --out-dir RUN --name summary would replace its summary.json),
+    # the scenario or a link.
+    gate = OutputGate(cfg.get("scenario")).add_folder_inputs(run)
+    gate.folder(out_dir, "--out-dir")
+    dest = out_dir / f"{name}.pt"
     for out in (dest, dest.with_suffix(".json"), dest.with_suffix(".md")):
-        check_output(out, [run / "best.pt"])
-    atomic_write(dest, lambda f: f.write((run / "best.pt").read_bytes()), binary=True)
+        gate.check(out, "--name")
+    best = (run / "best.pt").read_bytes()
+    gate.write(dest, lambda f: f.write(best), binary=True)
     test = scenario.generate(count, 0)
     results = {}
     for method in (f"policy:{dest}", "nearest_neighbour"):
@@ -120,7 +129,7 @@ def publish(
             f"{cfg['threads']} torch thread(s)" if cfg.get("threads") else "torch's default threads"
         ),
     }
-    atomic_text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
+    gate.text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
     pol, nn = results["policy_greedy"], results["nearest_neighbour"]
     note_line = f"- **Note**: {note}\n" if note else ""
     validation_line = (
@@ -160,5 +169,5 @@ def publish(
 {note_line}- Load with `marl_harvest.policies.load_policy("{dest}")` (plain
   `torch.load(weights_only=True)` works too); plan with `marl-harvest solve --method policy:{dest}`.
 """
-    atomic_text(dest.with_suffix(".md"), md)
+    gate.text(dest.with_suffix(".md"), md)
     return dest

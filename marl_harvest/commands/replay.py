@@ -14,6 +14,7 @@ import argparse
 from typing import Any
 
 from marl_harvest.argtypes import non_negative_float
+from marl_harvest.atomic import OutputGate
 from marl_harvest.problem import HarvestError
 
 
@@ -36,6 +37,9 @@ def add_commands(subparsers: Any) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     from marl_harvest.logging.replay import check_log, episode_of, format_summary, read_log
 
+    gate = OutputGate(args.log)
+    if args.png:  # before the reading: never over the log itself, never through a link
+        gate.check(args.png, "--png")
     log = read_log(args.log)
     ep = episode_of(log)
     print(format_summary(log, ep))
@@ -43,7 +47,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from marl_harvest.logging.render import draw_scene
 
         try:
-            print(f"drew {draw_scene(log, args.png, at=args.at)}")
+            with gate:
+                print(f"drew {draw_scene(log, args.png, at=args.at)}")
         except ValueError as e:
             raise HarvestError(str(e)) from None
     if not args.check:
@@ -58,5 +63,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_layout(args: argparse.Namespace) -> int:
     from marl_harvest.logging.layout import write_layout
 
+    OutputGate().check(args.out, "--out")
     print(f"wrote {write_layout(args.out, args.arms)} ({args.arms} arms)")
     return 0

@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from marl_harvest import data
-from marl_harvest.argtypes import non_negative_int, positive_float
-from marl_harvest.atomic import check_output, safe_file_name
+from marl_harvest.argtypes import non_negative_int, seed, time_limit
+from marl_harvest.atomic import OutputGate, safe_file_name
 from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
 from marl_harvest.scenario import load_scenario
@@ -46,9 +46,7 @@ def add_commands(subparsers: Any) -> None:
     r.add_argument(
         "--scenario", help=f"scenario TOML (default: the shipped {DEFAULT_SCENARIO}.toml)"
     )
-    r.add_argument(
-        "--seed", type=non_negative_int, default=0, help="seed of the tree and the methods"
-    )
+    r.add_argument("--seed", type=seed, default=0, help="seed of the tree and the methods")
     r.add_argument(
         "--policy",
         help="trained multi-agent policy (.pt) for the scenario's arm count (default: the "
@@ -57,7 +55,7 @@ def add_commands(subparsers: Any) -> None:
     r.add_argument(
         "--samples", type=non_negative_int, default=32, help="policy rollouts per symmetry"
     )
-    r.add_argument("--time-limit", type=positive_float, default=1.0, help="seconds for ortools")
+    r.add_argument("--time-limit", type=time_limit, default=1.0, help="seconds for ortools")
     r.add_argument(
         "--backend",
         choices=BACKENDS,
@@ -77,23 +75,29 @@ def _one_arm(inst: Instance) -> Instance:
 
 def cmd_run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
-    if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
-        raise HarvestError(f"--out-dir {args.out_dir}: exists and is not a directory")
+    gate = OutputGate()
+    gate.folder(args.out_dir, "--out-dir")
     if args.backend == "pybullet" and importlib.util.find_spec("pybullet") is None:
         raise HarvestError(
             "--backend pybullet: pybullet is not installed (or use --backend analytic)"
         )
-    scenario = load_scenario(args.scenario or data.scenario_path(DEFAULT_SCENARIO))
+    scenario_path = args.scenario or data.scenario_path(DEFAULT_SCENARIO)
+    scenario = load_scenario(scenario_path)
     backend = args.backend
-    default = safe_file_name(
-        f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
-    )
-    log = check_output(Path(args.log) if args.log else Path("logs") / f"{default}.mcap")
-    out = Path(args.out_dir)
-    check_output(out / "plan.json")
     policy = args.policy or data.policy_path(f"{scenario.name}_multi")
     if policy is not None and not Path(policy).is_file():
         raise HarvestError(f"--policy {policy}: no such policy file")
+    # Every output, before the work, against every input: the scenario and the policy.
+    gate.add_inputs(scenario_path, policy)
+    default = safe_file_name(
+        f"run_{scenario.name}{'_pybullet' if backend == 'pybullet' else ''}_s{args.seed}"
+    )
+    log = gate.check(Path(args.log) if args.log else Path("logs") / f"{default}.mcap", "--log")
+    from marl_harvest.logging.layout import layout_beside
+
+    gate.check(layout_beside(log), "--log")
+    out = Path(args.out_dir)
+    gate.check(out / "plan.json", "--out-dir")
     inst = scenario.generate(1, args.seed)[0]
     print(
         f"{scenario.name}, seed {args.seed}: {inst.n_targets} apples, {inst.n_arms} arms, "
@@ -124,7 +128,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     chosen = methods[0]
     plan = plans[chosen]
-    write_plans(out / "plan.json", chosen, [plan])
+    with gate:
+        write_plans(out / "plan.json", chosen, [plan])
     others = {m: p.makespan for m, p in plans.items() if m != chosen}
     best_other = min(others, key=others.get)
     gain = 100 * (1 - plan.makespan / others[best_other])
@@ -140,7 +145,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
 
     from marl_harvest.logging.episodes import play_and_record
-    from marl_harvest.logging.layout import layout_beside
 
     def report(ep: Any, wall: float) -> None:
         phys = float(ep.sim.makespan[0])
@@ -150,10 +154,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"{[len(r) for r in ep.plan().routes]}, {wall:.1f} s wall"
         )
 
-    play_and_record(
-        log, scenario, inst, chosen, plan, backend=backend, seed=args.seed,
-        time_limit=args.time_limit, plan_path=out / "plan.json", report=report,
-    )  # fmt: skip
+    with gate:  # the log and its layout are held to the inputs when written, too
+        play_and_record(
+            log, scenario, inst, chosen, plan, backend=backend, seed=args.seed,
+            time_limit=args.time_limit, plan_path=out / "plan.json", report=report,
+        )  # fmt: skip
     print(
         f"log ({backend}): {log} ({log.stat().st_size / 1024:.0f} KiB; open it in Foxglove with "
         f"{layout_beside(log)}); plan: {out / 'plan.json'}"

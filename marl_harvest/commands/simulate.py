@@ -9,26 +9,23 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import time
-from pathlib import Path
 from typing import Any
 
-from marl_harvest.argtypes import non_negative_int, positive_float
-from marl_harvest.atomic import check_output
+from marl_harvest.argtypes import seed, time_limit
+from marl_harvest.atomic import OutputGate
 from marl_harvest.backends import BACKENDS
 from marl_harvest.problem import HarvestError, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
-from marl_harvest.solvers import get_solver, is_valid_plan_method
+from marl_harvest.solvers import get_solver, is_valid_plan_method, method_file
 
 
 def add_commands(subparsers: Any) -> None:
     s = subparsers.add_parser("simulate", help="run one episode with a method; --log writes MCAP")
     s.add_argument("--scenario", required=True, help="scenario TOML file")
     s.add_argument("--method", required=True, help="a method of 'solve' (e.g. nearest_neighbour)")
-    s.add_argument(
-        "--seed", type=non_negative_int, default=0, help="seed of the instance and the method"
-    )
-    s.add_argument("--time-limit", type=positive_float, help="seconds for the methods that search")
+    s.add_argument("--seed", type=seed, default=0, help="seed of the instance and the method")
+    s.add_argument("--time-limit", type=time_limit, help="seconds for the methods that search")
     s.add_argument(
         "--log",
         nargs="?",
@@ -59,9 +56,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if args.backend != "pybullet" and (args.gif or args.no_safety_mask):  # before the work
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
-    for flag, path in (("--log", args.log), ("--plan-out", args.plan_out), ("--gif", args.gif)):
-        if path and Path(path).is_dir():
-            raise HarvestError(f"{flag} {path}: is a directory; give a file path")
     for wanted, module, package in (
         (args.backend == "pybullet", "pybullet", "pybullet"),
         (bool(args.gif), "PIL", "Pillow"),
@@ -71,13 +65,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 f"--backend pybullet / --gif: needs {package}, which is not installed"
             )
     scenario = load_scenario(args.scenario)
-    path = None  # every output is checked before the work starts
+    # Every output is checked before the work starts, against every input (the scenario, the
+    # method's policy file) and against each other.
+    gate = OutputGate(args.scenario, method_file(args.method))
+    path = None
     if args.log is not None:
         backend = args.backend
         path = args.log or default_log_path(scenario.name, args.method, args.seed, backend=backend)
-    for out in (path, args.plan_out, args.gif):
-        if out is not None:
-            check_output(out, [args.scenario])
+        gate.check(path, "--log")
+        gate.check(layout_beside(path), "--log")
+    for flag, out in (("--plan-out", args.plan_out), ("--gif", args.gif)):
+        if out:
+            gate.check(out, flag)
     solver = get_solver(args.method, args.time_limit)
     if not is_valid_plan_method(solver):
         raise HarvestError(
@@ -116,16 +115,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     for v in violations:
         print(f"  {v}")
-    if args.plan_out:
-        write_plans(args.plan_out, args.method, [played])
-        print(f"wrote {args.plan_out}")
-    frames: list | None = [] if args.gif else None
-    out, write_s = play_and_record(
-        path, scenario, inst, args.method, played if args.backend == "analytic" else plan,
-        backend=args.backend, seed=args.seed, time_limit=args.time_limit,
-        safety_mask=not args.no_safety_mask, frames=frames, plan_path=args.plan_out,
-        report=lambda ep, wall: _report_physics(args, ep, inst, plan, wall, frames),
-    )  # fmt: skip
+    with gate:  # every write below is held to the inputs too
+        if args.plan_out:
+            write_plans(args.plan_out, args.method, [played])
+            print(f"wrote {args.plan_out}")
+        frames: list | None = [] if args.gif else None
+        out, write_s = play_and_record(
+            path, scenario, inst, args.method, played if args.backend == "analytic" else plan,
+            backend=args.backend, seed=args.seed, time_limit=args.time_limit,
+            safety_mask=not args.no_safety_mask, frames=frames, plan_path=args.plan_out,
+            report=lambda ep, wall: _report_physics(args, ep, inst, plan, wall, frames),
+        )  # fmt: skip
     if out is not None:
         print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB in {1e3 * write_s:.1f} ms)")
         print(f"wrote {layout_beside(out)} (its Foxglove layout)")

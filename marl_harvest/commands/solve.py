@@ -17,9 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from marl_harvest.argtypes import non_negative_int, positive_float, positive_int
-from marl_harvest.atomic import check_output, safe_file_name
-from marl_harvest.evaluation import evaluate, format_table, solve_with_progress, write_results
+from marl_harvest.argtypes import instance_count, non_negative_int, positive_int, seed, time_limit
+from marl_harvest.atomic import OutputGate, safe_file_name
+from marl_harvest.evaluation import (
+    evaluate,
+    format_table,
+    results_files,
+    solve_with_progress,
+    write_results,
+)
 from marl_harvest.problem import (
     HarvestError,
     Instance,
@@ -31,7 +37,7 @@ from marl_harvest.problem import (
     write_plans,
 )
 from marl_harvest.scenario import Scenario, load_scenario
-from marl_harvest.solvers import SOLVERS, get_solver
+from marl_harvest.solvers import SOLVERS, get_solver, method_file
 
 
 def _scenario(path: str | None) -> Scenario:
@@ -52,25 +58,29 @@ def _summary(instances: Sequence[Instance], plans: Sequence[Plan]) -> dict[str, 
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    check_output(args.out, [args.scenario])
+    gate = OutputGate(args.scenario)
+    gate.check(args.out, "--out")
     scenario = load_scenario(args.scenario)
     if args.count < 1:
         raise HarvestError(f"--count must be >= 1, got {args.count}")
     instances = scenario.generate(args.count, args.seed)
-    write_instances(args.out, instances)
+    with gate:
+        write_instances(args.out, instances)
     print(f"wrote {len(instances)} instances of {scenario.name} (seed {args.seed}) to {args.out}")
     return 0
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
     method = args.method + ("+ls" if args.improve and not args.method.endswith("+ls") else "")
-    check_output(args.out, [args.instances])
+    gate = OutputGate(args.instances, method_file(method))
+    gate.check(args.out, "--out")
     solver = get_solver(  # fails early
         method, args.time_limit, args.samples, args.augment, budget_evals=args.budget_evals
     )
     instances = read_instances(args.instances)
     plans = solve_with_progress(solver, instances, seed=args.seed)
-    write_plans(args.out, method, plans)
+    with gate:
+        write_plans(args.out, method, plans)
     s = _summary(instances, plans)
     print(
         f"{method}: {len(plans)} plans, makespan {s['mean']:.4f} ± {s['std']:.4f}, "
@@ -94,8 +104,8 @@ def default_methods(n: int, m: int) -> list[str]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    if Path(args.out_dir).exists() and not Path(args.out_dir).is_dir():
-        raise HarvestError(f"--out-dir {args.out_dir}: exists and is not a directory")
+    gate = OutputGate(args.scenario, args.instances)
+    gate.folder(args.out_dir, "--out-dir")
     if args.instances:
         instances = read_instances(args.instances)
         name = safe_file_name(Path(args.instances).stem)
@@ -107,13 +117,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     methods = args.methods.split(",") if args.methods else default_methods(n, m)
     for k in methods:
         get_solver(k)  # fail early on an unknown name
+    gate.add_inputs(*(method_file(k) for k in methods))
+    out = Path(args.out_dir) / name  # its files, before the work, against every input
+    gate.folder(out, "--out-dir", derived=True)
+    for file in results_files(methods):
+        gate.check(out / file, "--out-dir")
     t0 = time.perf_counter()
     rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
-    out = Path(args.out_dir) / name
     meta = {"test_set": name, "instances": len(instances), "arms": m, "targets": n,
             "seed": args.seed, "methods": methods, "time_limit": args.time_limit,
             "reference": ref, "command": " ".join(["marl-harvest", *sys.argv[1:]])}  # fmt: skip
-    write_results(out, instances, rows, plans, meta)
+    with gate:
+        write_results(out, instances, rows, plans, meta)
     print(f"{name}: {len(instances)} instances, {m} arms, {n} targets, seed {args.seed}")
     print(format_table(rows, ref))
     print(
@@ -147,8 +162,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def add_commands(sub: Any) -> None:
     g = sub.add_parser("generate", help="write an instances file from a scenario")
     g.add_argument("--scenario", required=True, help="scenario TOML file")
-    g.add_argument("--count", type=int, required=True)
-    g.add_argument("--seed", type=non_negative_int, default=0)
+    g.add_argument("--count", type=instance_count, required=True)
+    g.add_argument("--seed", type=seed, default=0)
     g.add_argument("--out", required=True, help="instances JSON to write")
     g.set_defaults(func=cmd_generate)
 
@@ -158,7 +173,7 @@ def add_commands(sub: Any) -> None:
     s.add_argument("--method", required=True, help=f"{methods}; append +ls for local search")
     s.add_argument(
         "--time-limit",
-        type=positive_float,
+        type=time_limit,
         help="seconds per instance (ortools, exact, +ls, +search)",
     )
     s.add_argument("--improve", action="store_true", help="pass the plans through local search")
@@ -171,19 +186,19 @@ def add_commands(sub: Any) -> None:
         type=positive_int,
         help="+search: simulator evaluations per instance instead of --time-limit (reproducible)",
     )
-    s.add_argument("--seed", type=non_negative_int, default=0)
+    s.add_argument("--seed", type=seed, default=0)
     s.add_argument("--out", required=True, help="plans JSON to write")
     s.set_defaults(func=cmd_solve)
 
     e = sub.add_parser("evaluate", help="compare methods on a test set (thesis Tables 5-6)")
     e.add_argument("--scenario", help="scenario TOML (default: the unit cube, 10 targets, 2 arms)")
     e.add_argument("--instances", help="read the test set from a file instead of generating it")
-    e.add_argument("--count", type=positive_int, default=100)
-    e.add_argument("--seed", type=non_negative_int, default=0)
+    e.add_argument("--count", type=instance_count, default=100)
+    e.add_argument("--seed", type=seed, default=0)
     e.add_argument("--methods", help="comma-separated (default: all that are fast enough)")
     e.add_argument(
         "--time-limit",
-        type=positive_float,
+        type=time_limit,
         help="seconds per instance (ortools, exact, +ls, +search)",
     )
     e.add_argument("--out-dir", default="logs/evaluate")

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from marl_harvest.argtypes import positive_int
+from marl_harvest.argtypes import instance_count
 from marl_harvest.problem import HarvestError
 
 
@@ -16,7 +16,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     summary = train.train(train.config_from_args(args))
     print(f"{summary['updates']} updates in {summary['wall_s']:.0f} s, best validation makespan "
           f"{summary['best_val_makespan']:.4f}; files in {args.out}/")  # fmt: skip
-    return 0
+    return train.exit_code(summary)  # 128 + the signal when a SIGTERM/SIGINT stopped it
 
 
 def cmd_plot_training(args: argparse.Namespace) -> int:
@@ -35,11 +35,13 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
     labels = args.labels.split(",") if args.labels else None
     if labels and len(labels) != len(args.runs):
         raise HarvestError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
-    from marl_harvest.atomic import check_output
+    from marl_harvest.atomic import OutputGate
 
-    check_output(args.out, [Path(r) / "metrics.csv" for r in args.runs])  # before any drawing
+    gate = OutputGate([Path(r) / "metrics.csv" for r in args.runs])
+    gate.check(args.out, "--out")  # before any drawing
     try:
-        out = plot_training(args.runs, args.out, labels, refs, args.x, args.ratio)
+        with gate:
+            out = plot_training(args.runs, args.out, labels, refs, args.x, args.ratio)
     except ValueError as e:
         raise HarvestError(str(e)) from None
     print(f"wrote {out}")
@@ -75,7 +77,7 @@ def add_commands(sub: Any) -> None:
     pb.add_argument("run", help="training run folder")
     pb.add_argument("--name", required=True, help="file name in policies/ (without .pt)")
     pb.add_argument("--out-dir", default="policies")
-    pb.add_argument("--count", type=positive_int, default=100, help="test instances (seed 0)")
+    pb.add_argument("--count", type=instance_count, default=100, help="test instances (seed 0)")
     pb.add_argument("--note", help="a line for the card: what the config does not say (e.g. a "
                     "resumed interruption, where the run started from)")  # fmt: skip
     pb.set_defaults(func=cmd_publish)

@@ -26,9 +26,27 @@ def _folder(name: str) -> Path:
     return Path(__file__).resolve().parents[2] / REPOSITORY_FOLDERS[name]
 
 
+def _inside(folder: str, name: str, suffix: str) -> Path:
+    """``folder/name[suffix]``, where ``name`` must name a file directly in the folder: a name
+    holding a separator, ``..`` or a leading dot, or one that resolves outside, is refused."""
+    base = _folder(folder)
+    file = name if name.endswith(suffix) else f"{name}{suffix}"
+    path = base / file
+    if (
+        file.startswith(".")
+        or Path(file).name != file
+        or "/" in file
+        or "\\" in file
+        or path.resolve().parent != base.resolve()
+    ):
+        kind = {"scenarios": "scenario", "policies": "policy"}.get(folder, folder)
+        raise HarvestError(f"{name!r}: not the name of a shipped {kind} (it leaves {base})")
+    return path
+
+
 def scenario_path(name: str) -> Path:
     """A shipped scenario by name (``tree_2arm``) or file name (``tree_2arm.toml``)."""
-    path = _folder("scenarios") / (name if name.endswith(".toml") else f"{name}.toml")
+    path = _inside("scenarios", name, ".toml")
     if not path.is_file():
         known = ", ".join(p.stem for p in shipped_scenarios())
         raise HarvestError(f"no shipped scenario {name!r}; shipped: {known}")
@@ -41,7 +59,7 @@ def shipped_scenarios() -> list[Path]:
 
 def policy_path(name: str) -> Path | None:
     """A shipped policy file by name (``tree_2arm_multi``), or None when there is none."""
-    path = _folder("policies") / (name if name.endswith(".pt") else f"{name}.pt")
+    path = _inside("policies", name, ".pt")
     return path if path.is_file() else None
 
 

@@ -36,7 +36,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from marl_harvest.atomic import atomic_text, check_output
+from marl_harvest.argtypes import seed, time_limit
+from marl_harvest.atomic import OutputGate
 from marl_harvest.experiments import (
     arm_improvement,
     arms,
@@ -97,6 +98,21 @@ ONLY_SOME = {
 TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs"}}
 
 
+def experiment_outputs(opts: Options, experiment: ModuleType) -> OutputGate:
+    """The experiment's files in ``opts.out_dir`` (NAME.json, NAME.md and its figures),
+    checked against everything it may read: the policies named or looked up (and their
+    cards) and the repository's scenarios."""
+    gate = OutputGate(opts.policies, [Path(p).with_suffix(".json") for p in opts.policies or []])
+    for pattern in ("*.pt", "*.json"):
+        gate.add_folder_inputs(opts.policies_dir, pattern)
+    gate.add_folder_inputs(REPO / "scenarios", "*.toml")
+    out_dir = gate.folder(opts.out_dir, "--out-dir")
+    names = [f"{opts.name}{s}.png" for s in getattr(experiment, "FIGURES", ("",))]
+    for name in (f"{opts.name}.json", f"{opts.name}.md", *names):
+        gate.check(out_dir / name, "--out-dir")
+    return gate
+
+
 def run_experiment(opts: Options) -> Output:
     """Run one experiment and write NAME.json, NAME.md and its PNG(s) into ``opts.out_dir``."""
     if opts.name not in EXPERIMENTS:
@@ -106,8 +122,7 @@ def run_experiment(opts: Options) -> Output:
         if getattr(opts, key) is not None and key not in TAKES.get(opts.name, set()):
             users = ", ".join(k for k, v in TAKES.items() if key in v)
             raise HarvestError(f"{flag} applies to the {users} experiment only, not {opts.name}")
-    for suffix in (".json", ".md", ".png"):  # before the hours of work, not after
-        check_output(Path(opts.out_dir) / f"{opts.name}{suffix}")
+    gate = experiment_outputs(opts, experiment)  # before the hours of work, not after
     import torch
 
     threads = torch.get_num_threads()
@@ -121,7 +136,8 @@ def run_experiment(opts: Options) -> Output:
     finally:
         torch.set_num_threads(threads)
     out_dir = Path(opts.out_dir)
-    figures = experiment.figures(data, out_dir / opts.name)
+    with gate:  # every figure is held to the inputs when written, too
+        figures = experiment.figures(data, out_dir / opts.name)
     pngs = [p.name for p in figures]
     obj = {
         "experiment": opts.name,
@@ -144,8 +160,8 @@ def run_experiment(opts: Options) -> Output:
         f"{machine['cpu_count']} shared CPUs, load {_load(machine)})\n\n"
     )
     markdown = header + body + "\n\n" + "".join(f"![{p}]({p})\n" for p in pngs)
-    atomic_text(out_dir / f"{opts.name}.json", json.dumps(_clean(obj), indent=1) + "\n")
-    atomic_text(out_dir / f"{opts.name}.md", markdown)
+    gate.text(out_dir / f"{opts.name}.json", json.dumps(_clean(obj), indent=1) + "\n")
+    gate.text(out_dir / f"{opts.name}.md", markdown)
     return Output(obj, markdown, figures, ok=bool(data.ok))
 
 
@@ -184,12 +200,12 @@ def add_experiment_command(subparsers: Any) -> None:
         type=int,
         help="instances per point (default: 100; inference_time 20)",
     )
-    x.add_argument("--seed", type=int, default=0, help="seed of instances and solvers (0)")
+    x.add_argument("--seed", type=seed, default=0, help="seed of instances and solvers (0)")
     x.add_argument("--quick", action="store_true", help="a tiny grid and count (for tests)")
     x.add_argument("--out-dir", default=DEFAULT_OUT_DIR, help=f"default {DEFAULT_OUT_DIR}")
     x.add_argument(
         "--time-limit",
-        type=float,
+        type=time_limit,
         help="seconds per instance for ortools and +ls (default 1; 0.05 with --quick)",
     )
     x.add_argument(
@@ -215,7 +231,7 @@ def add_experiment_command(subparsers: Any) -> None:
     )
     x.add_argument(
         "--exact-limit",
-        type=float,
+        type=time_limit,
         help=f"pareto: seconds per instance for exact (default {pareto.EXACT_LIMIT:g})",
     )
     x.add_argument(

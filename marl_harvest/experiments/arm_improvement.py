@@ -246,6 +246,10 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
     return "\n".join(md) + _notes_section(notes, data.skipped), obj
 
 
+#: The figures' file names after the experiment's name (``NAME.png``, ``NAME_makespan.png``).
+FIGURES = ("", "_makespan")
+
+
 def figures(data: ArmImprovement, path_prefix: Path) -> list[Path]:
     """Fig 14 (improvement heat maps and their difference) and Fig 15-16 (2-arm makespans)."""
     res, vs, gs, at = data.results, data.velocities, data.grasp_times, data.at
@@ -258,7 +262,7 @@ def figures(data: ArmImprovement, path_prefix: Path) -> list[Path]:
         at,
         "Improvement of two arms over one, 10 targets (thesis Fig 14)",
     )
-    paths = [_png(path_prefix), _png(path_prefix, "_makespan")]
+    paths = [_png(path_prefix, suffix) for suffix in FIGURES]
     _save_figure(improvement, paths[0])
     makespan = _heatmaps(
         vs,

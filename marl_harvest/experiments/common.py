@@ -9,7 +9,6 @@ from the same seeded instances and solver seed.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import platform
@@ -25,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from marl_harvest.evaluation import solve_with_progress
+from marl_harvest.inputs import MAX_TEXT_BYTES, load_json
 from marl_harvest.problem import HarvestError, Instance, Plan, validate
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
@@ -115,6 +115,16 @@ class PolicyRef:
         return dataclasses.asdict(self)
 
 
+def repository_file(name: object) -> Path | None:
+    """A card's ``scenario`` (a path in the repository, e.g. ``scenarios/tree_2arm.toml``) as
+    a path if it names a file inside the repository, else None (the default cube's words, or
+    a path that would send the look-up out of the repository)."""
+    if not isinstance(name, str) or not name or Path(name).is_absolute():
+        return None
+    path = REPO / name
+    return path if path.resolve().is_relative_to(REPO.resolve()) and path.is_file() else None
+
+
 def _policy_ref(path: Path) -> PolicyRef:
     from marl_harvest.policies import load_policy
 
@@ -122,14 +132,16 @@ def _policy_ref(path: Path) -> PolicyRef:
     card = path.with_suffix(".json")
     scenario, targets, mix = None, None, None
     if card.exists():
-        card_data = json.loads(card.read_text(encoding="utf-8"))
+        card_data = load_json(card, "a model card", limit=MAX_TEXT_BYTES)
+        if not isinstance(card_data, dict):
+            raise HarvestError(f"{card}: not a model card (expected a JSON object)")
         scenario = card_data.get("scenario")
         cmd = str(card_data.get("training_command", ""))
         sizes = dict(re.findall(r"--mix-(arms|targets) (\S+)", cmd))
         if sizes:
             mix = f"n={sizes.get('targets', 'fixed')}, m={sizes.get('arms', 'fixed')}"
-        sc_path = REPO / scenario if scenario else None
-        if sc_path is not None and sc_path.exists():
+        sc_path = repository_file(scenario)
+        if sc_path is not None:
             targets = load_scenario(sc_path).targets
     shared = cfg.share_decoders or cfg.formulation == "single"
     return PolicyRef(

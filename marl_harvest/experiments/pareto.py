@@ -28,6 +28,7 @@ from marl_harvest.experiments.common import (
     _bullets,
     _ms,
     _notes_section,
+    repository_file,
     resolve_policies,
 )
 from marl_harvest.experiments.plotting import _plt, _png, _save_figure
@@ -155,8 +156,9 @@ def pick_policy(scenario: Scenario, refs: Sequence[PolicyRef]) -> PolicyRef | No
 
     def key(r: PolicyRef) -> tuple[int, int, float, str]:
         kind = None
-        if r.trained_scenario and (REPO / r.trained_scenario).exists():
-            kind = _kind(load_scenario(REPO / r.trained_scenario))
+        trained = repository_file(r.trained_scenario)  # never a file outside the repository
+        if trained is not None:
+            kind = _kind(load_scenario(trained))
         n = r.trained_targets
         return (
             int(kind != _kind(scenario)),

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_harvest.atomic import atomic_write
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.replay import EpisodeLog, decode, episode_of, read_log
 
@@ -53,14 +54,22 @@ def world_positions(transforms: Any) -> dict[str, np.ndarray]:
         tp.WORLD: (np.zeros(3), (0.0, 0.0, 0.0, 1.0))
     }
 
-    def pose(name: str) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    def pose(name: str) -> tuple[np.ndarray, tuple[float, float, float, float]] | None:
         if name not in out:
+            if name not in edges or name in busy:  # a parent never sent, or a loop
+                return None
+            busy.add(name)
             parent, trans, rot = edges[name]
-            ppos, prot = pose(parent)
+            above = pose(parent)
+            if above is None:
+                return None
+            ppos, prot = above
             out[name] = (ppos + _rotate(prot, trans), _mul(prot, rot))
         return out[name]
 
-    return {name: pose(name)[0] for name in edges}
+    busy: set[str] = set()
+    # A frame whose chain does not reach ``world`` (cut from a damaged log) has no position.
+    return {name: p[0] for name in edges if (p := pose(name)) is not None}
 
 
 def transforms_at(tf_msgs: Iterable[Any], at_ns: int) -> dict[str, Any]:
@@ -103,7 +112,10 @@ def draw_scene(
     if not tf_msgs or not scenes:
         raise ValueError(f"{log.path}: no /tf or /scene messages to draw")
     end_ns = tf_msgs[-1].log_time
-    at_ns = end_ns // 2 if at is None else tp.START_NS + round(at * 1e9)
+    if at is None:
+        at_ns = end_ns // 2
+    else:  # after the end: the end (so a huge ``at`` has nanoseconds too)
+        at_ns = min(tp.START_NS + round(min(at, (end_ns - tp.START_NS) / 1e9) * 1e9), end_ns)
     before = [s for s in scenes if s.log_time <= at_ns]
     scene = decode(before[-1] if before else scenes[0])
     frames = world_positions(transforms_at(tf_msgs, at_ns).values())
@@ -125,9 +137,11 @@ def draw_scene(
             ax.plot([p.x, p.x], [p.y, p.y], [p.z - h / 2, p.z + h / 2], color="0.4", lw=3)
         for ln in e.lines:
             pts = np.array([[q.x, q.y, q.z] for q in ln.points])
+            if len(pts) == 0:
+                continue
             col = (ln.color.r, ln.color.g, ln.color.b, ln.color.a)
             if ln.type == ln.LINE_LIST:
-                for a, b in zip(pts[0::2], pts[1::2], strict=True):
+                for a, b in zip(pts[0::2], pts[1::2], strict=False):  # as Foxglove: odd one out
                     ax.plot(*np.stack([a, b]).T, color=col, lw=2.5)
             else:
                 ax.plot(*pts.T, color=col, lw=1.0, ls="--")
@@ -154,7 +168,10 @@ def draw_scene(
             c = e.cubes[0].color
             colours[e.id.removesuffix("_upper")] = (c.r, c.g, c.b)
     for k in range(m):
-        chain = [frames[tp.frame(k, f)] for f in ("base", "carriage", "forearm", tp.GRIPPER)]
+        parts = [tp.frame(k, f) for f in ("base", "carriage", "forearm", tp.GRIPPER)]
+        if not all(f in frames for f in parts):
+            continue  # no pose of this arm at ``at`` in the log (a damaged one): not drawn
+        chain = [frames[f] for f in parts]
         col = colours.get(f"arm_{k}", "C0")
         ax.plot(*np.stack(chain[1:]).T, color=col, lw=4, solid_capstyle="round")
         ax.scatter(*chain[1], color=col, s=50, marker="s")
@@ -193,7 +210,13 @@ def draw_scene(
     )
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, bbox_inches="tight")
-    plt.close(fig)
+    fmt = out.suffix.lstrip(".").lower() or "png"  # the format the name asks for, as before
+
+    def save(f: Any) -> None:
+        fig.savefig(f, format=fmt, bbox_inches="tight")
+
+    try:  # a temp file, then a rename: never through a link, never over the log it draws
+        atomic_write(out, save, binary=True, inputs=[log.path])
+    finally:
+        plt.close(fig)
     return out

@@ -5,14 +5,21 @@ its index, for two reasons: the check needs the messages in the order they were 
 (time order is one of the rules), and a file whose writer never closed (a killed run) has no
 index at all but its finished chunks still read. A closed file with a corrupt chunk is read
 again through its summary's chunk index, chunk by chunk, so only that chunk's messages are
-lost, and the check names its byte range. Protobuf messages are decoded with the
-Foxglove schema classes of ``foxglove-schemas-protobuf``; JSON messages against the schemas
-of :mod:`marl_harvest.logging.topics`.
+lost, and the check names its byte range.
+
+Every message goes through one decoding layer, :func:`marl_harvest.logging.decoding.decode_message`
+(Foxglove protobuf classes of ``foxglove-schemas-protobuf``, the JSON schemas of
+:mod:`marl_harvest.logging.topics`, the reader's ranges), once, as it is read: a message that
+does not decode or breaks its schema is a :class:`HarvestError` naming the file, the
+message's index (in file order, from 0) and its topic, and so is a file beyond the reader's
+limits (:data:`MAX_LOG_BYTES`, :data:`MAX_LOG_MESSAGES`, :data:`MAX_MESSAGE_BYTES`,
+:data:`MAX_CHUNK_BYTES`). The summary, the check and the drawing then only meet valid
+messages. Damage that only loses messages (a file cut short, a chunk whose CRC fails) is not
+an error: the check reports it.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections import Counter, defaultdict
@@ -31,26 +38,32 @@ from mcap.records import Channel, Chunk, Footer, Header, Message, Schema, Statis
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from marl_harvest.logging import topics as tp
+from marl_harvest.logging.decoding import (
+    PROTOBUF_CLASSES,
+    decode_message,
+    logged_instance,
+    plain_name,
+    registry_entry,
+)
 from marl_harvest.problem import (
     MAKESPAN_RTOL,
     HarvestError,
     Instance,
     Pick,
     Plan,
-    instance_from_json,
     validate,
 )
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
-#: Protobuf schema name -> the Foxglove class that decodes it.
-PROTOBUF_CLASSES: dict[str, Any] = {
-    "foxglove.FrameTransforms": FrameTransforms,
-    "foxglove.SceneUpdate": SceneUpdate,
-    "foxglove.Log": LogMsg,
-    "foxglove.JointStates": JointStates,
-}
-assert set(PROTOBUF_CLASSES) == set(tp.PROTOBUF_SCHEMAS)
+#: The reader's limits: the largest file, and the most bytes all its messages hold together.
+MAX_LOG_BYTES = 1 << 30
+#: The most messages a log may hold.
+MAX_LOG_MESSAGES = 2_000_000
+#: The largest single message.
+MAX_MESSAGE_BYTES = 64 << 20
+#: The most bytes one chunk may inflate to.
+MAX_CHUNK_BYTES = 256 << 20
 
 
 @dataclass(frozen=True)
@@ -61,6 +74,9 @@ class LogMessage:
     log_time: int
     publish_time: int
     data: bytes
+    #: The decoded, checked message (None on a topic the registry does not know).
+    value: Any = None
+    schema_encoding: str = ""
 
 
 @dataclass
@@ -89,64 +105,121 @@ class EpisodeLog:
         return [m for m in self.messages if m.topic == topic]
 
 
+class _Messages:
+    """The messages of one file as they are read: each decoded and checked once
+    (:func:`decode_message`), counted against the reader's limits; errors name the file, the
+    message's index and its topic."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.items: list[LogMessage] = []
+        self.bytes = 0
+        self.seen: set[bytes] = set()  # parts of messages already checked (decode_message)
+
+    def add(self, rec: Message, ch: Channel | None, sc: Schema | None) -> LogMessage:
+        i = len(self.items)
+        if ch is None:
+            raise HarvestError(
+                f"{self.path}: message {i}: on channel {rec.channel_id}, which the file never "
+                "defines"
+            )
+        where = f"{self.path}: message {i} ({plain_name(ch.topic)})"
+        if i >= MAX_LOG_MESSAGES:
+            raise HarvestError(
+                f"{self.path}: more than {MAX_LOG_MESSAGES} messages, the reader's limit"
+            )
+        size = len(rec.data)
+        self.bytes += size
+        if size > MAX_MESSAGE_BYTES or self.bytes > MAX_LOG_BYTES:
+            raise HarvestError(
+                f"{where}: {size} bytes; the reader's limits are {MAX_MESSAGE_BYTES} bytes per "
+                f"message and {MAX_LOG_BYTES} bytes in all"
+            )
+        name, senc = (sc.name, sc.encoding) if sc is not None else ("", "")
+        try:
+            value = decode_message(ch.topic, ch.message_encoding, name, senc, rec.data, self.seen)
+        except HarvestError as e:
+            raise HarvestError(f"{where}: {e}") from None
+        msg = LogMessage(
+            ch.topic, name, ch.message_encoding, rec.log_time, rec.publish_time, rec.data,
+            value, senc,
+        )  # fmt: skip
+        self.items.append(msg)
+        return msg
+
+
+def _records(chunk: Chunk, path: Path) -> list[Any]:
+    """A chunk's records, once its inflated size is within the reader's limit."""
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise HarvestError(
+            f"{path}: a chunk inflates to {chunk.uncompressed_size} bytes, more than the "
+            f"reader's limit of {MAX_CHUNK_BYTES}"
+        )
+    return breakup_chunk(chunk, validate_crc=True)
+
+
 def read_log(path: str | os.PathLike) -> EpisodeLog:
-    """Read every record; HarvestError (one line, naming the file) if it is not an MCAP file."""
+    """Read every record and decode every message; HarvestError (one line, naming the file,
+    and for a message its index and topic) if it is not an MCAP file, exceeds the reader's
+    limits or holds a message that breaks its schema."""
     p = Path(path)
     if not p.exists():
         raise HarvestError(f"{p}: file not found")
     if not p.is_file():
         raise HarvestError(f"{p}: not a file")
-    log = EpisodeLog(path=p, size=p.stat().st_size)
+    size = p.stat().st_size
+    if size > MAX_LOG_BYTES:
+        raise HarvestError(f"{p}: {size} bytes, more than the reader's limit of {MAX_LOG_BYTES}")
+    log = EpisodeLog(path=p, size=size)
     schemas: dict[int, Schema] = {}
     chans: dict[int, Channel] = {}
+    out = _Messages(p)
     with open(p, "rb") as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise HarvestError(f"{p}: not an MCAP file (it does not start with the MCAP magic)")
         f.seek(0)
+        reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=size)
         try:
-            for rec in StreamReader(f, record_size_limit=1 << 30, validate_crcs=True).records:
-                if isinstance(rec, Message):
-                    ch = chans.get(rec.channel_id)
-                    if ch is None:
-                        raise McapError(f"message on unknown channel {rec.channel_id}")
-                    sc = schemas.get(ch.schema_id)
-                    log.messages.append(
-                        LogMessage(
-                            ch.topic,
+            for top in reader.records:
+                for rec in _records(top, p) if isinstance(top, Chunk) else (top,):
+                    if isinstance(rec, Message):
+                        ch = chans.get(rec.channel_id)
+                        out.add(rec, ch, schemas.get(ch.schema_id) if ch else None)
+                    elif isinstance(rec, Schema):
+                        schemas[rec.id] = rec
+                    elif isinstance(rec, Channel):
+                        chans[rec.id] = rec
+                        sc = schemas.get(rec.schema_id)
+                        log.channels[rec.topic] = (
+                            rec.message_encoding,
                             sc.name if sc else "",
-                            ch.message_encoding,
-                            rec.log_time,
-                            rec.publish_time,
-                            rec.data,
+                            sc.encoding if sc else "",
                         )
-                    )
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    chans[rec.id] = rec
-                    sc = schemas.get(rec.schema_id)
-                    log.channels[rec.topic] = (
-                        rec.message_encoding,
-                        sc.name if sc else "",
-                        sc.encoding if sc else "",
-                    )
-                elif isinstance(rec, Header):
-                    log.library = rec.library
-                elif isinstance(rec, Statistics):
-                    log.indexed_counts = {
-                        chans[c].topic: k
-                        for c, k in rec.channel_message_counts.items()
-                        if c in chans
-                    }
-                elif isinstance(rec, Footer):
-                    log.has_footer = True
-        except Exception as e:  # a cut-off or corrupt tail: keep what was read
-            log.read_error = f"{type(e).__name__}: {e}".strip()
+                    elif isinstance(rec, Header):
+                        log.library = rec.library
+                    elif isinstance(rec, Statistics):
+                        log.indexed_counts = {
+                            chans[c].topic: k
+                            for c, k in rec.channel_message_counts.items()
+                            if c in chans
+                        }
+                    elif isinstance(rec, Footer):
+                        log.has_footer = True
+        except HarvestError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a cut-off or corrupt tail: keep what was read
+            log.read_error = _why(e)
+    log.messages = out.items
     if log.read_error is not None and _closed(p):
         _read_indexed(p, log)  # corrupt, not cut: read on through the index
     if not log.has_footer and log.read_error is None:
         log.read_error = "the file ends before its footer"
     return log
+
+
+def _why(e: BaseException) -> str:
+    """An error of the mcap reader, on one line."""
+    return " ".join(f"{type(e).__name__}: {e}".split())[:300]
 
 
 def _closed(p: Path) -> bool:
@@ -170,33 +243,30 @@ def _read_indexed(p: Path, log: EpisodeLog) -> None:
         return
     if summary is None or not summary.chunk_indexes:
         return
-    messages: list[LogMessage] = []
+    out = _Messages(p)
     bad: list[tuple[int, int, str]] = []
     chans, schemas = summary.channels, summary.schemas
     with open(p, "rb") as f:
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             f.seek(ci.chunk_start_offset)
             try:
-                reader = StreamReader(f, skip_magic=True, emit_chunks=True, validate_crcs=True)
+                reader = StreamReader(
+                    f, skip_magic=True, emit_chunks=True, validate_crcs=True,
+                    record_size_limit=log.size,
+                )  # fmt: skip
                 chunk = next(iter(reader.records))
                 if not isinstance(chunk, Chunk):
                     raise McapError(f"no chunk record at byte {ci.chunk_start_offset}")
-                got = []
-                for rec in breakup_chunk(chunk, validate_crc=True):
-                    if isinstance(rec, Message):
-                        ch = chans[rec.channel_id]
-                        sc = schemas.get(ch.schema_id)
-                        got.append(
-                            LogMessage(
-                                ch.topic, sc.name if sc else "", ch.message_encoding,
-                                rec.log_time, rec.publish_time, rec.data,
-                            )
-                        )  # fmt: skip
+                got = [r for r in _records(chunk, p) if isinstance(r, Message)]
+            except HarvestError:
+                raise
             except Exception as e:  # noqa: BLE001 - any way a chunk is unreadable
                 end = ci.chunk_start_offset + ci.chunk_length
-                bad.append((ci.chunk_start_offset, end, f"{type(e).__name__}: {e}".strip()))
+                bad.append((ci.chunk_start_offset, end, _why(e)))
                 continue
-            messages += got
+            for rec in got:
+                ch = chans.get(rec.channel_id)
+                out.add(rec, ch, schemas.get(ch.schema_id) if ch else None)
     for ch in chans.values():
         sc = schemas.get(ch.schema_id)
         log.channels[ch.topic] = (
@@ -205,29 +275,20 @@ def _read_indexed(p: Path, log: EpisodeLog) -> None:
     if summary.statistics is not None:
         counts = summary.statistics.channel_message_counts
         log.indexed_counts = {chans[c].topic: k for c, k in counts.items() if c in chans}
-    log.messages, log.bad_chunks = messages, bad
+    log.messages, log.bad_chunks = out.items, bad
     log.has_footer, log.read_error = True, None
 
 
 def decode(msg: LogMessage) -> Any:
-    """The message as a Foxglove protobuf object or a JSON dict; ValueError if it cannot be."""
-    if msg.encoding == "protobuf":
-        cls = PROTOBUF_CLASSES.get(msg.schema)
-        if cls is None:
-            raise ValueError(f"unknown protobuf schema {msg.schema!r}")
-        return cls.FromString(msg.data)
-    if msg.encoding == "json":
-        d = json.loads(msg.data)
-        schema = tp.JSON_SCHEMAS.get(msg.schema)
-        if schema is None:
-            raise ValueError(f"unknown JSON schema {msg.schema!r}")
-        if not isinstance(d, dict):
-            raise ValueError("expected a JSON object")
-        missing = [k for k in schema["required"] if k not in d]
-        if missing:
-            raise ValueError(f"missing keys {missing}")
-        return d
-    raise ValueError(f"unknown message encoding {msg.encoding!r}")
+    """The message as a Foxglove protobuf object or a JSON dict, checked against its schema
+    (as :func:`read_log` decoded it; a message made by hand is decoded now). HarvestError if
+    it cannot be, or if its topic is not in the registry."""
+    if msg.value is not None:
+        return msg.value
+    value = decode_message(msg.topic, msg.encoding, msg.schema, msg.schema_encoding, msg.data)
+    if value is None:
+        raise HarvestError(f"{plain_name(msg.topic)}: not a topic of the registry")
+    return value
 
 
 # --------------------------------------------------------------------------- the episode
@@ -307,15 +368,9 @@ def episode_of(log: EpisodeLog) -> LoggedEpisode:
     if len(inst_msgs) != 1:
         problems.append(f"{tp.INSTANCE}: expected 1 message, found {len(inst_msgs)}")
     if inst_msgs:
-        try:
-            d = decode(inst_msgs[0])
-            inst = instance_from_json(d, f"{log.path}: {tp.INSTANCE}")
-            links = (float(d["links"][0]), float(d["links"][1]))
-            axes = d.get("rail_axes")
-            rails = inst.homes[:, :2].copy() if axes is None else np.asarray(axes, dtype=float)
-            if rails.shape != (inst.n_arms, 2):
-                raise ValueError(f"rail_axes: expected ({inst.n_arms}, 2), got {rails.shape}")
-        except (ValueError, HarvestError, KeyError, IndexError, TypeError) as e:
+        try:  # read_log checked it (decoding.logged_instance); a hand-made log may fail here
+            inst, links, rails = logged_instance(decode(inst_msgs[0]))
+        except HarvestError as e:
             problems.append(f"{tp.INSTANCE}: {e}")
     eps = []
     for msg in log.on(tp.EPISODE):
@@ -405,9 +460,11 @@ def _check_log(log: EpisodeLog, ep: LoggedEpisode | None) -> list[str]:
         if msg.publish_time != msg.log_time:
             bad_stamp += 1
             first_problem.setdefault("stamp", f"{msg.topic}: publish time != log time")
+        if msg.value is None and registry_entry(msg.topic) is None:
+            continue  # not decoded: its topic is reported above
         try:
-            obj = decode(msg)
-        except Exception as e:  # protobuf's DecodeError, JSON errors, missing keys
+            obj = decode(msg)  # decoded by read_log already, unless the log was made by hand
+        except HarvestError as e:
             bad_decode += 1
             first_problem.setdefault("decode", f"{msg.topic}: {e}")
             continue

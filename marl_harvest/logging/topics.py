@@ -208,6 +208,24 @@ EVENT_KINDS = (
 )  # fmt: skip
 #: The kinds only a physics log may hold.
 PHYSICS_EVENT_KINDS = ("attempt_start", "collision", "rejected", "pick_failed")
+#: The fields each kind must have, as above (the reader refuses a line without one):
+#: ``target`` a target index (or WAIT in ``decide``), the :data:`EVENT_TIMES` times in
+#: seconds, the others free tokens. ``episode_start`` is free text.
+EVENT_FIELDS: dict[str, tuple[str, ...]] = {
+    "decide": ("target", "t"),
+    "wait": ("t",),
+    "pick_start": ("target", "t", "arrive", "end"),
+    "grasp_start": ("target", "t"),
+    "pick_done": ("target", "t"),
+    "attempt_start": ("target", "t", "failed_at", "end"),
+    "collision": ("target", "t", "other"),
+    "rejected": ("target", "t", "reason"),
+    "pick_failed": ("target", "t", "reason"),
+    "episode_done": ("makespan",),
+    "episode_aborted": ("t",),
+}
+EVENT_TIMES = ("t", "arrive", "end", "failed_at", "makespan")
+assert set(EVENT_FIELDS) <= set(EVENT_KINDS)
 
 
 def format_event(kind: str, **fields: Any) -> str:

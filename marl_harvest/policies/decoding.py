@@ -27,11 +27,12 @@ from marl_harvest.policies.model import (
     Encoded,
     HarvestPolicy,
     arm_role,
+    masked_logits,
     pointer_logits,
     rail_context,
 )
 from marl_harvest.policies.thesis import Carry
-from marl_harvest.problem import Instance, Plan
+from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.sim import HarvestSim
 from marl_harvest.sim import features as feat
 
@@ -74,6 +75,49 @@ class Trajectory:
     # The GRU decoder's carry before each decision (policies/thesis.py); None without one.
     hidden: Tensor | None = None  # (T, B, H)
     prev: Tensor | None = None  # (T, B) long
+
+
+def illegal_pick(
+    row: int | None, decision: int | None, arm: int, action: int, n: int, m: int | None = None
+) -> str:
+    """The one line of a decoder's illegal pick, naming the row (None: a batch of one), the
+    decision (None: not counted), the arm and the action; ``m``: a single policy's arm count,
+    whose actions are (arm, target) pairs, then WAIT."""
+    who = f"arm {arm}"
+    if m is not None and 0 <= action < m * n:  # a pair names its arm
+        arm, action = divmod(action, n)
+        who = f"arm {arm}"
+    elif m is not None:  # m * n: WAIT for every idle arm
+        who, action = "the single policy", n + action - m * n
+    what = "WAIT" if action == n else f"target {action}"
+    at = "".join(f", {k} {v}" for k, v in (("row", row), ("decision", decision)) if v is not None)
+    return (f"policy decoding{at}: {who} picked {what}, which its mask forbids (no legal "
+            "action has a usable logit)")  # fmt: skip
+
+
+def _check_one(
+    action: int, mask: np.ndarray, decision: int | None, arm: int, n: int, m: int | None = None
+) -> int:
+    """``action`` if ``mask`` (one row, numpy bool) allows it; else :func:`illegal_pick`."""
+    if not (0 <= action < len(mask) and mask[action]):
+        raise HarvestError(illegal_pick(None, decision, arm, action, n, m))
+    return action
+
+
+def check_picks(
+    mask: Tensor, action: Tensor, actor: Tensor, decision: int, n: int, m: int | None = None
+) -> None:
+    """HarvestError naming the first row whose pick ``action`` (B,) its ``mask`` (B, A) forbids:
+    one vectorised reduction and one read on the host per call (batch-safe, no per-row
+    Python). ``actor`` (B,): the deciding arms; ``m``: the arm count of pair actions (single
+    policy), None for a multi-agent decoder's (targets, then WAIT)."""
+    width = mask.shape[1]
+    ok = mask.gather(1, action.clamp(0, width - 1)[:, None])[:, 0]
+    ok &= (action >= 0) & (action < width)
+    if bool(ok.all()):
+        return
+    b = int((~ok).nonzero()[0, 0])
+    raise HarvestError(illegal_pick(b, decision, int(actor[b]), int(action[b]), n, m))
 
 
 def rollout(
@@ -125,10 +169,14 @@ def rollout(
             if greedy:
                 a = logits.argmax(1)
             else:
-                a = torch.multinomial(logits.softmax(1), 1, generator=generator).squeeze(1)
+                try:
+                    a = torch.multinomial(logits.softmax(1), 1, generator=generator).squeeze(1)
+                except RuntimeError:  # only a row with no legal action has no distribution:
+                    a = logits.argmax(1)  # its pick is illegal, and check_picks names it
             if first is not None and step == 0:
-                want = first % mask.sum(1)
+                want = first % mask.sum(1).clamp(min=1)
                 a = ((mask.cumsum(1) == (want + 1)[:, None]) & mask).int().argmax(1)
+            check_picks(mask, a, sim.actor, step, sim.n, sim.m if single else None)
             r = sim.step_pair(a) if single else sim.step(a)
             if record:
                 logp = logits.log_softmax(1).gather(1, a[:, None]).squeeze(1)
@@ -201,10 +249,13 @@ class GreedyOne:
             self._key = key
         return self._enc
 
-    def act(self, obs: np.ndarray, mask: np.ndarray) -> int:
+    def act(self, obs: np.ndarray, mask: np.ndarray, decision: int | None = None) -> int:
         """Multi-agent: the greedy action of the arm whose observation (obs_dim,) float32 this
-        is, among ``mask`` (n + 1,) bool."""
-        return int(np.where(mask, self.logits(obs, mask), -np.inf).argmax())
+        is, among ``mask`` (n + 1,) bool; HarvestError if the pick is illegal (``decision``:
+        its index, for the message)."""
+        logits, k = self._logits(obs, mask)
+        a = int(masked_logits(logits, torch.from_numpy(mask)[None]).argmax())
+        return _check_one(a, mask, decision, k, len(mask) - 1)
 
     def logits(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """The logits (n + 1,) that ``HarvestPolicy.actor_logits`` gives this observation
@@ -214,6 +265,10 @@ class GreedyOne:
         the shapes a batch of one has there; what numpy does instead (slicing, concatenating,
         and float32 additions, multiplications and divisions) is exact in both libraries.
         """
+        return self._logits(obs, mask)[0].numpy()[0]
+
+    def _logits(self, obs: np.ndarray, mask: np.ndarray) -> tuple[Tensor, int]:
+        """:meth:`logits` as a (1, n + 1) tensor, and the deciding arm."""
         n = len(mask) - 1
         m = feat.arms_in_observation(len(obs), n)
         at = feat.observation_slices(n, m)
@@ -259,18 +314,21 @@ class GreedyOne:
         q = F.linear(torch.relu(F.linear(x, w1, b1)), w2, b2)
         if arm_id is not None:
             q = q + arm_id[int(arm_role(torch.tensor(k), m)) if self.relative else k]
-        logits = pointer_logits(q, enc.keys[j], torch.from_numpy(dyn), wd, bd, wait, scale, clip)
-        return logits.numpy()[0]
+        return pointer_logits(q, enc.keys[j], torch.from_numpy(dyn), wd, bd, wait, scale, clip), k
 
-    def act_single(self, state: np.ndarray, mask: np.ndarray, xyz: np.ndarray) -> int:
+    def act_single(
+        self, state: np.ndarray, mask: np.ndarray, xyz: np.ndarray, decision: int | None = None
+    ) -> int:
         """Single policy: the greedy (arm, target) pair or WAIT for ``state`` (state_dim,)
-        float32 among ``mask`` (m * n + 1,) bool; ``xyz`` (n, 3) float32 are the targets."""
+        float32 among ``mask`` (m * n + 1,) bool; ``xyz`` (n, 3) float32 are the targets.
+        HarvestError if the pick is illegal."""
         enc = self.encode(xyz)
         with torch.inference_mode():
             st = torch.from_numpy(state)[None]
             mk = torch.from_numpy(mask)[None]
             logits = self.policy.single_logits(enc, st, mk).numpy()[0]
-        return int(logits.argmax())  # illegal actions are -inf already
+        n = len(xyz)  # illegal actions are -inf already; the pick is checked all the same
+        return _check_one(int(logits.argmax()), mask, decision, -1, n, (len(mask) - 1) // n)
 
     def initial_carry(self, xyz: np.ndarray) -> Carry | None:
         """A recurrent policy's carry at the start of an episode on targets ``xyz``; None for
@@ -282,7 +340,12 @@ class GreedyOne:
             return self.policy.initial_carry(enc)
 
     def act_recurrent(
-        self, state: np.ndarray, mask: np.ndarray, xyz: np.ndarray, carry: Carry
+        self,
+        state: np.ndarray,
+        mask: np.ndarray,
+        xyz: np.ndarray,
+        carry: Carry,
+        decision: int | None = None,
     ) -> tuple[int, Carry]:
         """:meth:`act_single` for a recurrent (gru-decoder) policy: the action and the carry
         after it, the operations of :func:`rollout` on a batch of one."""
@@ -292,8 +355,9 @@ class GreedyOne:
             mk = torch.from_numpy(mask)[None]
             logits = self.policy.single_logits(enc, st, mk, carry=carry)
             a = logits.argmax(1)
-            n = len(xyz)
-            return int(a[0]), self.policy.advance(enc, carry, a, (len(mask) - 1) // n)
+            n, m = len(xyz), (len(mask) - 1) // len(xyz)
+            _check_one(int(a[0]), mask, decision, -1, n, m)
+            return int(a[0]), self.policy.advance(enc, carry, a, m)
 
 
 def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
@@ -309,21 +373,21 @@ def greedy_episode(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Har
     xyz = instance.targets.astype(np.float32)
     one = np.zeros(1, dtype=np.int64)
     carry = actor.initial_carry(xyz) if actor.single else None  # None: no recurrence
-    for _ in range(64 * sim.max_steps):
+    for step in range(64 * sim.max_steps):  # every pick is checked against its mask
         if sim.done[0]:
             break
         if actor.single:
             mask = sim.pair_mask()[0]
             state = sim.state()[0].astype(np.float32)
             if carry is None:
-                one[0] = actor.act_single(state, mask, xyz)
+                one[0] = actor.act_single(state, mask, xyz, step)
             else:
-                one[0], carry = actor.act_recurrent(state, mask, xyz, carry)
+                one[0], carry = actor.act_recurrent(state, mask, xyz, carry, step)
             sim.step_pair(one)
         else:
             k = int(sim.actor[0])
             obs = sim.observations()[0, k].astype(np.float32)
-            one[0] = actor.act(obs, sim.action_mask()[0])
+            one[0] = actor.act(obs, sim.action_mask()[0], step)
             sim.step(one)
     else:
         raise RuntimeError("decoding did not finish")

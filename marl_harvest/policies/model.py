@@ -44,6 +44,8 @@ from torch import nn
 from marl_harvest.fields import knob
 from marl_harvest.policies import thesis
 from marl_harvest.policies.thesis import Carry
+from marl_harvest.problem import HarvestError
+from marl_harvest.scenario import MAX_ARMS
 from marl_harvest.sim import features as feat
 from marl_harvest.sim import split_observation, split_state
 
@@ -92,6 +94,10 @@ class PolicyConfig(Architecture):
     tanh_clip: float = 10.0
 
     def __post_init__(self) -> None:
+        for key in (*SIZE_LIMITS, "tanh_clip"):  # before anything divides by a size or builds
+            problem = size_problem(key, getattr(self, key))
+            if problem:
+                raise ValueError(f"{key}: {problem}")
         if self.formulation not in ("multi", "single"):
             raise ValueError(f"formulation must be 'multi' or 'single', got {self.formulation!r}")
         if self.encoder not in ("attention", "nazari"):
@@ -110,6 +116,30 @@ class PolicyConfig(Architecture):
             self.share_decoders or self.formulation == "single"
         ):
             raise ValueError("arm_context 'relative' needs share_decoders (one decoder, any arm)")
+
+
+#: The documented range (inclusive) of every size of a policy: a config beyond them (a policy
+#: file's, a training run's) is refused before any module is built, so none can take minutes or
+#: GiB to build (the largest, 64 per-arm decoders, has 39 M weights, 150 MiB, and builds in
+#: under a second; the shipped policies are 128 wide with 3 layers).
+SIZE_LIMITS = {"embed_dim": (1, 256), "hidden_dim": (1, 512), "n_layers": (0, 6),
+               "n_heads": (1, 64), "n_arms": (1, MAX_ARMS), "max_arms": (1, MAX_ARMS)}  # fmt: skip
+#: ``tanh_clip`` lies in (0, TANH_CLIP_MAX]: the logits stay far from float32's overflow.
+TANH_CLIP_MAX = 100.0
+
+
+def size_problem(key: str, value: object) -> str | None:
+    """What is wrong with ``value`` for the size or the clip ``key`` (None: nothing). A bool, a
+    float or a tensor where an int belongs is wrong, whatever its value."""
+    if key == "tanh_clip":
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not (number and math.isfinite(value) and 0 < value <= TANH_CLIP_MAX):
+            return f"must be a finite number in (0, {TANH_CLIP_MAX:g}], got {value!r:.40}"
+        return None
+    lo, hi = SIZE_LIMITS[key]
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        return f"must be an integer in {lo}..{hi}, got {value!r:.40}"
+    return None
 
 
 #: The critic architectures (``Architecture.critic``).
@@ -335,6 +365,17 @@ def pointer_logits(
     return clip * torch.tanh(torch.cat([u, uw], 1))
 
 
+def masked_logits(logits: Tensor, mask: Tensor) -> Tensor:
+    """``logits`` with every action ``mask`` forbids at -inf and every legal one finite: NaN
+    and -inf become the lowest finite number, +inf the highest. So whatever the weights, an
+    argmax or a sample over a row that has a legal action picks a legal one (the decoders
+    check their picks all the same, see ``decoding.check_picks``). Finite logits are unchanged,
+    bit for bit."""
+    info = torch.finfo(logits.dtype)
+    legal = torch.nan_to_num(logits, nan=info.min, posinf=info.max, neginf=info.min)
+    return legal.masked_fill(~mask, -math.inf)
+
+
 class Critic(nn.Module):
     """V(s) from the global state: pooled target and arm features."""
 
@@ -555,7 +596,7 @@ class HarvestPolicy(nn.Module):
                 out = lj
             else:
                 out[sel] = lj
-        return out.masked_fill(~mask, -math.inf)
+        return masked_logits(out, mask)
 
     def single_logits(
         self,
@@ -573,7 +614,8 @@ class HarvestPolicy(nn.Module):
         if self.thesis is not None:
             if carry is None:
                 raise ValueError("a gru-decoder policy needs its carry (initial_carry, advance)")
-            return self.thesis.logits(enc, self.encoder.embed, state, mask, carry)
+            return masked_logits(self.thesis.logits(enc, self.encoder.embed, state, mask, carry),
+                                 mask)  # fmt: skip
         emb, keys = enc.emb, enc.keys[0]
         B, n, _ = emb.shape
         m = (mask.shape[-1] - 1) // n
@@ -592,7 +634,7 @@ class HarvestPolicy(nn.Module):
             out.append(dec.logits(q, keys, dyn)[:, :n])
             qs.append(q)
         wait = dec.clip * torch.tanh(self.wait_head(torch.stack(qs, 1).mean(1)))
-        return torch.cat(out + [wait], 1).masked_fill(~mask, -math.inf)
+        return masked_logits(torch.cat(out + [wait], 1), mask)
 
     @property
     def value_norm(self) -> ValueNorm | None:
@@ -680,12 +722,14 @@ def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
 def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
     """A policy file's model, in eval mode; a file that does not fit raises one-line HarvestError.
 
-    The config is checked field by field and the weights' names and shapes against a model
-    built on the meta device first, so a hostile config cannot allocate a huge model."""
-    from marl_harvest.problem import HarvestError
-
+    One schema, checked by content: the config field by field (types, and the documented
+    ranges of :data:`SIZE_LIMITS` and ``tanh_clip``) before any module is built, then every
+    weight against the config's model (:func:`check_weights`: names, shapes,
+    dense floating-point CPU tensors, finite), so a hostile file cannot allocate a huge model,
+    end in a traceback, or load weights that decode to NaN. The checked model then moves to
+    ``map_location``."""
     try:
-        blob = torch.load(path, map_location=map_location, weights_only=True)
+        blob = torch.load(path, map_location="cpu", weights_only=True)  # checked there
     except FileNotFoundError:
         raise HarvestError(f"{path}: policy file not found") from None
     except Exception as e:  # noqa: BLE001 (any unpickling failure is a bad file)
@@ -693,42 +737,69 @@ def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
     if not isinstance(blob, dict) or "config" not in blob or "state_dict" not in blob:
         raise HarvestError(f"{path}: not a policy file (needs 'config' and 'state_dict')")
     layout = blob.get("observation_layout", 1)  # files from before the version was saved: 1
+    if isinstance(layout, bool) or not isinstance(layout, int):
+        raise HarvestError(f"{path}: key 'observation_layout': expected an int, got "
+                           f"{type(layout).__name__}")  # fmt: skip
     if layout != feat.OBSERVATION_LAYOUT_VERSION:
         raise HarvestError(
             f"{path}: trained on observation layout {layout!r}, this code has layout "
             f"{feat.OBSERVATION_LAYOUT_VERSION} (see marl_harvest/sim/features.py): retrain it"
         )
     cfg = _config_from_file(path, blob["config"])
-    weights = blob["state_dict"]
-    if not isinstance(weights, dict) or not all(
-        isinstance(k, str) and isinstance(v, Tensor) for k, v in weights.items()
-    ):
-        raise HarvestError(f"{path}: key 'state_dict': expected a mapping of names to tensors")
-    with torch.device("meta"):
-        expected = {k: tuple(v.shape) for k, v in HarvestPolicy(cfg).state_dict().items()}
+    # Its sizes are bounded, so the model itself is small and quick to build (a model on the
+    # meta device would cost seconds: its first use in a process imports torch's references).
+    policy = HarvestPolicy(cfg)
+    weights = check_weights(f"{path}: key 'state_dict'", blob["state_dict"], policy.state_dict())
+    try:
+        policy.load_state_dict(weights)
+    except (RuntimeError, TypeError) as e:  # kept for safety: check_weights refuses these
+        raise HarvestError(f"{path}: its weights do not load ({_first_line(e)})") from None
+    policy.eval()
+    return policy if torch.device(map_location).type == "cpu" else policy.to(map_location)
+
+
+def check_weights(where: str, weights: object, expected: dict[str, Tensor]) -> dict[str, Tensor]:
+    """``weights`` (a file's state dict) checked by content against ``expected`` (a model's
+    state dict, on any device: only names, shapes and dtypes are read): the same names, each
+    a dense strided CPU tensor (not sparse, meta or quantized) of exactly the expected shape,
+    floating-point where a float belongs (any float dtype: it is cast as it loads) and of the
+    same dtype otherwise, and finite once cast. Returns the weights cast to the expected
+    dtypes; HarvestError naming ``where`` and the key otherwise."""
+    if not isinstance(weights, dict) or not all(isinstance(k, str) for k in weights):
+        raise HarvestError(f"{where}: expected a mapping of names to tensors")
     missing = sorted(set(expected) - set(weights))
     extra = sorted(set(weights) - set(expected))
     if missing or extra:
-        which = f"missing {missing[0]!r}" if missing else f"unexpected {extra[0]!r}"
-        raise HarvestError(
-            f"{path}: its weights do not fit its config ({which}; {len(missing)} missing, "
-            f"{len(extra)} unexpected)"
-        )
-    for k, shape in expected.items():
-        if tuple(weights[k].shape) != shape:
+        which = f"missing {missing[0]!r}" if missing else f"unexpected {extra[0][:60]!r}"
+        raise HarvestError(f"{where}: the weights do not fit the config ({which}; "
+                           f"{len(missing)} missing, {len(extra)} unexpected)")  # fmt: skip
+    out = {}
+    for k, want in expected.items():
+        v = weights[k]
+        head = f"{where}: weight {k!r}"
+        if not isinstance(v, Tensor):
+            raise HarvestError(f"{head}: expected a tensor, got {type(v).__name__}")
+        if v.layout != torch.strided:
+            raise HarvestError(f"{head}: a sparse tensor ({v.layout}); expected a dense one")
+        if v.is_quantized:
+            raise HarvestError(f"{head}: a quantized tensor ({v.dtype}); expected floats")
+        if v.device.type != "cpu":
+            raise HarvestError(f"{head}: a tensor on the {v.device.type} device; expected one "
+                               "with its values (on the CPU)")  # fmt: skip
+        if tuple(v.shape) != tuple(want.shape):
             raise HarvestError(
-                f"{path}: weight {k!r} has shape {list(weights[k].shape)}, its config needs "
-                f"{list(shape)}"
+                f"{head} has shape {list(v.shape)}, its config needs {list(want.shape)}"
             )
-        if weights[k].is_floating_point() and not bool(torch.isfinite(weights[k]).all()):
-            raise HarvestError(f"{path}: weight {k!r} holds NaN or infinity")
-    policy = HarvestPolicy(cfg)
-    try:
-        policy.load_state_dict(weights)
-    except (RuntimeError, TypeError) as e:  # e.g. a dtype torch cannot copy
-        raise HarvestError(f"{path}: its weights do not load ({_first_line(e)})") from None
-    policy.eval()
-    return policy
+        if want.is_floating_point() != v.is_floating_point() or (
+            not want.is_floating_point() and v.dtype != want.dtype
+        ):
+            raise HarvestError(f"{head}: dtype {str(v.dtype).removeprefix('torch.')}, expected "
+                               f"{str(want.dtype).removeprefix('torch.')}")  # fmt: skip
+        v = v.detach().to(want.dtype)
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise HarvestError(f"{head} holds NaN or infinity (as {want.dtype})")
+        out[k] = v
+    return out
 
 
 def _first_line(e: BaseException) -> str:
@@ -737,10 +808,9 @@ def _first_line(e: BaseException) -> str:
 
 
 def _config_from_file(path, raw) -> PolicyConfig:
-    """PolicyConfig from a file's dict: unknown keys, wrong types and bad values refused."""
+    """PolicyConfig from a file's dict: unknown keys, wrong types and bad values refused, the
+    sizes within :data:`SIZE_LIMITS` (checked before anything is built)."""
     from dataclasses import fields
-
-    from marl_harvest.problem import HarvestError
 
     if not isinstance(raw, dict):
         raise HarvestError(f"{path}: key 'config': expected a mapping, got {type(raw).__name__}")
@@ -758,15 +828,10 @@ def _config_from_file(path, raw) -> PolicyConfig:
         }.get(kind, False)
         if not ok:
             raise HarvestError(f"{path}: config key {key!r}: expected {kind}, got {value!r:.40}")
+        problem = size_problem(key, value) if key in (*SIZE_LIMITS, "tanh_clip") else None
+        if problem:
+            raise HarvestError(f"{path}: config key {key!r}: {problem}")
     raw = {"critic": "pooled", **raw}  # files from before the pointer critic have the pooled one
-    for key in ("embed_dim", "hidden_dim", "n_heads", "n_arms", "max_arms"):
-        if key in raw and raw[key] < 1:
-            raise HarvestError(f"{path}: config key {key!r}: must be >= 1, got {raw[key]}")
-    if raw.get("n_layers", 0) < 0:
-        raise HarvestError(f"{path}: config key 'n_layers': must be >= 0, got {raw['n_layers']}")
-    clip = raw.get("tanh_clip", 1.0)
-    if not (math.isfinite(clip) and clip > 0):
-        raise HarvestError(f"{path}: config key 'tanh_clip': must be a finite number > 0")
     try:
         return PolicyConfig(**raw)
     except ValueError as e:  # PolicyConfig's own checks (formulation, encoder, heads)

@@ -5,6 +5,13 @@ Every method returns plans made through the one simulator, except the two whose
 rule and serve as references. ``<method>+ls`` passes a method's plans through the local
 search (:mod:`marl_harvest.solvers.local_search`). ``policy:PATH+search`` is the anytime
 planner of :mod:`marl_harvest.solvers.policy_search`, bounded by time or by evaluations.
+
+Time limits (seconds per instance; budgets are described in :mod:`marl_harvest.solvers.base`)
+apply to ``ortools``, ``ortools_relaxed``, ``exact``, ``+ls`` and ``+search``, and cover
+everything each does for an instance. ``<method>+ls`` counts the method's plan inside its
+limit: a timed method gets :data:`BASE_SHARE` of it as its own limit, the local search the
+rest. The other methods (``random``, ``divide``, ``nearest_neighbour``, ``relaxed_bound``,
+``policy:PATH`` greedy, ``+sK``, ``+aug``) do a fixed amount of work and take no limit.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from marl_harvest.problem import HarvestError
-from marl_harvest.solvers.base import Solver
+from marl_harvest.solvers.base import Solver, check_time_limit
 from marl_harvest.solvers.divide import DivideSolver
 from marl_harvest.solvers.local_search import ImprovedSolver
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver
@@ -28,6 +35,9 @@ def _lazy(module: str, cls: str, timed: bool) -> Callable[[float | None], Solver
 
     return make
 
+
+#: Share of a ``+ls`` time limit that a timed method (ortools, exact) gets for its own plan.
+BASE_SHARE = 0.5
 
 #: name -> factory(time_limit); time_limit applies to the methods that search.
 SOLVERS: dict[str, Callable[[float | None], Solver]] = {
@@ -56,7 +66,7 @@ def get_solver(
     if base.startswith("policy:"):  # policy:PATH[+sK][+aug][+ls] or policy:PATH+search
         from marl_harvest.solvers.policy_solver import PolicySolver
 
-        path, *opts = base.removeprefix("policy:").split("+")
+        path, *opts = _policy_spec(base)
         if "search" in opts:
             if opts != ["search"] or base != name:
                 raise HarvestError(
@@ -84,10 +94,23 @@ def get_solver(
         known = sorted(SOLVERS) + [f"{k}+ls" for k in sorted(SOLVERS)]
         known += ["policy:PATH", "policy:PATH+search"]
         raise HarvestError(f"unknown method {name!r}; available: {', '.join(known)}")
-    solver = SOLVERS[base](None if base != name else time_limit)  # +ls: the limit is its own
-    if base != name:
-        return ImprovedSolver(solver, time_limit=1.0 if time_limit is None else time_limit)
-    return solver
+    if base == name:
+        return SOLVERS[base](time_limit)
+    limit = 1.0 if time_limit is None else time_limit
+    check_time_limit(name, limit, allow_zero=True)
+    # +ls: the limit covers the method's plan; a timed one plans within its share of it
+    return ImprovedSolver(SOLVERS[base](BASE_SHARE * limit), time_limit=limit)
+
+
+def _policy_spec(base: str) -> list[str]:
+    """``policy:PATH+opt+opt`` (without ``+ls``) as ``[PATH, opt, opt]``."""
+    return base.removeprefix("policy:").split("+")
+
+
+def method_file(name: str) -> str | None:
+    """The policy file a method reads (``policy:PATH...``), or None: an input of the command."""
+    base = name.removesuffix("+ls")
+    return _policy_spec(base)[0] if base.startswith("policy:") else None
 
 
 def is_valid_plan_method(solver: Solver) -> bool:
@@ -95,4 +118,4 @@ def is_valid_plan_method(solver: Solver) -> bool:
     return bool(getattr(solver, "valid_plans", True))
 
 
-__all__ = ["SOLVERS", "Solver", "get_solver", "is_valid_plan_method"]
+__all__ = ["SOLVERS", "Solver", "get_solver", "is_valid_plan_method", "method_file"]

@@ -1,17 +1,95 @@
-"""The common interface of every method: instances in, plans out, through the simulator."""
+"""The common interface of every method: instances in, plans out, through the simulator.
+
+Budgets. A method with a time limit (``ortools``, ``ortools_relaxed``, ``exact``, ``+ls``,
+``+search``) counts everything it does for an instance inside that instance's limit: building
+matrices or tables, its first plan, and every later batch. It checks a :class:`Deadline`
+inside its inner loops and sizes each batch from the measured cost of the last, so a limit
+holds to within 10 % + 50 ms from the first plan on (the first plan always comes out, however
+small the limit). Start-up costs of a fresh process (numba compiling or loading its kernels,
+torch's first calls, the first full garbage collection after the imports) are paid in the
+solver's constructor (:func:`settle` and each method's warm-up), before any clock starts.
+A limit is checked by :func:`check_time_limit`: finite, above zero (or zero where that means
+"the first plan only"), at most :data:`MAX_TIME_LIMIT`.
+"""
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
-from marl_harvest.problem import Instance, Plan
+from marl_harvest.inputs import MAX_TIME_LIMIT, number  # the largest time limit of any method
+from marl_harvest.problem import Instance, Plan, default_homes
 from marl_harvest.sim import HarvestSim, rollout
+
+Clock = Callable[[], float]
+
+
+def check_time_limit(method: str, seconds: float | None, allow_zero: bool = False) -> None:
+    """HarvestError naming ``method`` unless ``seconds`` is None or a finite number > 0 (>= 0
+    with ``allow_zero``: the first plan only) and at most :data:`MAX_TIME_LIMIT`: every timed
+    method's rule, through the one bounded-number parser."""
+    if seconds is not None:
+        what = f"{method}: time limit"
+        number(seconds, what, low=0, low_open=not allow_zero, high=MAX_TIME_LIMIT)
+
+
+class Timer(Protocol):
+    """What a batch sizer needs of a budget: its clock, the time left, whether it is up."""
+
+    clock: Clock
+
+    def left(self) -> float: ...
+
+    def expired(self) -> bool: ...
+
+
+class Deadline:
+    """A time budget that starts now: ``seconds`` on ``clock`` (``time.perf_counter``; tests
+    inject their own, so that a budget's logic can be checked without wall time)."""
+
+    def __init__(self, seconds: float, clock: Clock | None = None) -> None:
+        self.clock = clock or time.perf_counter
+        self.start = self.clock()
+        self.at = self.start + seconds
+
+    def left(self) -> float:
+        """Seconds left (negative once past)."""
+        return self.at - self.clock()
+
+    def expired(self) -> bool:
+        return self.clock() >= self.at
+
+    def elapsed(self) -> float:
+        return self.clock() - self.start
+
+
+_SETTLED = False
+
+
+def settle() -> None:
+    """Pay a fresh process's garbage-collection debt before a budget's clock starts.
+
+    The first full collection after importing torch walks its ~170,000 objects (about 0.1 s)
+    and would otherwise land inside whichever budget runs next; after one, CPython waits for a
+    quarter as many new long-lived objects before the next. Timed solvers' constructors call
+    this; it collects once per process."""
+    global _SETTLED
+    if not _SETTLED:
+        gc.collect()
+        _SETTLED = True
+
+
+def tiny_instance(m: int) -> Instance:
+    """Three targets for ``m`` arms: what warm-ups run on (every code path, milliseconds)."""
+    targets = [[0.2, 0.3, 0.1], [0.4, 0.1, 0.9], [0.6, 0.2, 0.5]]
+    return Instance(default_homes(m), np.array(targets, dtype=np.float64))
 
 
 class Solver(Protocol):

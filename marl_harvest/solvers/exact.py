@@ -80,6 +80,8 @@ import numpy as np
 
 from marl_harvest.problem import HarvestError, Instance, Plan, travel_time, validate
 from marl_harvest.sim import HarvestSim
+from marl_harvest.solvers.base import Clock, Deadline, check_time_limit
+from marl_harvest.solvers.local_search import improve, warm_up
 from marl_harvest.solvers.nearest_neighbour import NearestNeighbourSolver
 
 try:  # the kernels below are plain Python too; numba only makes them fast
@@ -105,9 +107,26 @@ THRESHOLD_STEP = 1e-3
 THRESHOLD_GROWTH = 1.3
 #: Seconds between progress lines on stderr (a terminal; otherwise 12 times this).
 PROGRESS_EVERY = 5.0
+#: With a time limit, the share of it after which an unproven search hands over to the anytime
+#: planner, and the share that planner gets (:class:`ExactSolver`).
+ANYTIME_SHARE = 0.1
 #: Bounds remembered per instance (by state, a few hundred bytes each); the memo is emptied
 #: when it grows past this.
 CACHE_SIZE = 1 << 18
+#: The most targets the exact search accepts: above ``bound_max_n`` its bound works on (B, n, n)
+#: arrays for the B children of a node, about n^3 floats (64 MB at 200 targets, 8 GB at
+#: 1,000), and its depth-first search recurses once per decision. Larger instances are refused
+#: before any work.
+MAX_TARGETS = 200
+
+
+def check_size(inst: Instance, where: str = "instance") -> None:
+    """HarvestError when ``inst`` has more targets than the exact search accepts."""
+    if inst.n_targets > MAX_TARGETS:
+        raise HarvestError(
+            f"{where}: {inst.n_targets} targets, more than the {MAX_TARGETS} that exact accepts "
+            "(its bound needs about n^3 floats)"
+        )
 
 
 def _cut(best: float) -> float:
@@ -319,9 +338,12 @@ def _partition_bounds(
     return out, steps
 
 
-def _build_table(inst: Instance, deadline: float, buffer: np.ndarray | None) -> np.ndarray:
+def _build_table(
+    inst: Instance, deadline: float, buffer: np.ndarray | None, clock: Clock = time.perf_counter
+) -> np.ndarray:
     """``C[S, p]`` for every mask S and point p (targets, then homes), by the kernel above,
-    into ``buffer`` where it has the right shape (a new table costs page faults)."""
+    into ``buffer`` where it has the right shape (a new table costs page faults); ``clock``
+    reads the time that ``deadline`` is on."""
     n = inst.n_targets
     m = inst.n_arms
     # tau_t[j, p]: the action time into target j from point p (the targets, then the homes).
@@ -330,12 +352,12 @@ def _build_table(inst: Instance, deadline: float, buffer: np.ndarray | None) -> 
     cost = buffer if buffer is not None and buffer.shape == shape else np.empty(shape)
     lo, chunk = 0, 64
     while lo < 1 << n:
-        t = time.perf_counter()
+        t = clock()
         if t > deadline:
             raise _Limit("time_limit")
         _table_chunk(tau_t, cost, lo, min(lo + chunk, 1 << n))
         lo += chunk
-        if time.perf_counter() - t < 0.005:  # chunks of a few milliseconds
+        if clock() - t < 0.005:  # chunks of a few milliseconds
             chunk = min(2 * chunk, TABLE_CHUNK)
     return cost
 
@@ -361,9 +383,9 @@ def _cheap_bound(sim: HarvestSim, inst: Instance, dtt: np.ndarray) -> np.ndarray
 class StateBound:
     """Admissible lower bound on the final makespan of every row of a simulator (module doc).
 
-    Built once per instance (``deadline``: a ``perf_counter`` time after which building stops
-    with ``_Limit``, as does a bound call that would run past it; ``buffer``: a previous
-    table's array to reuse); calling it on a
+    Built once per instance (``deadline``: a time on ``clock``, default ``perf_counter``,
+    after which building stops with ``_Limit``, as does a bound call that would run past it;
+    ``buffer``: a previous table's array to reuse); calling it on a
     numpy-backend ``HarvestSim`` holding copies of that instance gives a (B,) array.
     ``geometric=False`` drops the rail's partition test (then the root value is the
     collision-free relaxation).
@@ -376,10 +398,12 @@ class StateBound:
         geometric: bool = True,
         deadline: float = math.inf,
         buffer: np.ndarray | None = None,
+        clock: Clock | None = None,
     ) -> None:
         self.inst = inst
         self.geometric = geometric
         self.deadline = deadline
+        self.clock = clock or time.perf_counter
         self._rate = STEPS_PER_S
         n = inst.n_targets
         tg = inst.targets
@@ -388,7 +412,7 @@ class StateBound:
         self._dtt = dtt
         self.exact_relaxation = n <= max_dp_n
         if self.exact_relaxation:
-            self._cost = _build_table(inst, deadline, buffer)
+            self._cost = _build_table(inst, deadline, buffer, self.clock)
             self._z = np.ascontiguousarray(tg[:, 2], dtype=np.float64)
             self._lo, self._hi = _height_range(self._z)
             self._order = np.argsort(-self._z, kind="stable").astype(np.int64)
@@ -413,7 +437,7 @@ class StateBound:
         current = sim.current[rows]
         point = np.where(current < n, current, n + np.arange(m))  # (B, m)
         free = (~sim.claimed[rows]).astype(np.int64) @ self._bits  # (B,) the unclaimed
-        t0 = time.perf_counter()
+        t0 = self.clock()
         left = self.deadline - t0
         budget = int(min(left * 0.5 * self._rate, 2**62)) if left < math.inf else 2**62
         if budget <= 0:
@@ -436,7 +460,7 @@ class StateBound:
         )
         if steps > budget:
             raise _Limit("time_limit")
-        dt = time.perf_counter() - t0
+        dt = self.clock() - t0
         if steps > 10_000 and dt > 0:  # the slowest rate seen caps calls near a deadline
             self._rate = min(self._rate, steps / dt) if self._rate != STEPS_PER_S else steps / dt
         return np.maximum(makespan, relaxed)
@@ -461,8 +485,13 @@ _WARM = False
 
 
 def _warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel once, on a tiny instance, so that
-    no instance's time limit pays for it."""
+    """Compile (or load from numba's cache) every kernel once, on a tiny instance, and warm up
+    the local search, so that no instance's time limit pays for either."""
+    _compile()
+    warm_up()  # the local search (the anytime planner), then settle()
+
+
+def _compile() -> None:
     global _WARM
     if not _WARM:
         from marl_harvest.problem import default_homes
@@ -479,17 +508,31 @@ def _complete(inst: Instance, plan: Plan) -> bool:
 class ExactSolver:
     """Proven-optimal plans (under the collision rule), for instances up to about 20 targets.
 
-    ``time_limit`` (seconds per instance, everything included) and ``node_limit`` stop the
-    search; then ``on_limit="return"`` (default) returns the best plan found, marked not
-    proven, while ``on_limit="raise"`` raises :class:`SearchLimitExceeded` (carrying it).
+    ``time_limit`` (seconds per instance, everything included: the first plans, the tables,
+    the anytime planner and the search) and ``node_limit`` stop the search; then
+    ``on_limit="return"`` (default) returns the best plan found, marked not proven, while
+    ``on_limit="raise"`` raises :class:`SearchLimitExceeded` (carrying it).
     ``self.results`` holds one :class:`ExactResult` per solved instance and ``last_proven``
-    their flags. ``ls_time``: seconds of local search on the first incumbent (at most a tenth
-    of the time limit; off by default: the first passes search below any incumbent it finds,
-    and its result depends on the machine's speed). ``dedup`` skips repeated states;
-    ``bound_max_n`` is the largest n for the Held-Karp bound (beyond it, the cheaper bound of
-    the module doc); ``geometric`` enables the rail's partition test. These only change the
-    speed. ``progress`` (None: when stderr is a terminal, or once an instance runs a minute)
-    prints a line with nodes, bound and incumbent to stderr every few seconds.
+    their flags.
+
+    With a time limit the plan returned is at least the anytime planner's: where the search
+    has not proven the optimum after ``anytime_share`` of the limit, the anytime planner gets
+    the next ``anytime_share`` of it, starting from the best plan so far, and the search
+    resumes from its proven bound with that plan as incumbent. The anytime planner is
+    ``nearest_neighbour+ls`` (:func:`~marl_harvest.solvers.local_search.improve`), or with
+    ``policy`` (a policy file) ``policy:PATH+search``. Instances proven within the first
+    share (most below 20 targets) never pay for it; without a time limit it never runs (the
+    search is then deterministic and ends at the optimum anyway). ``anytime_share=0`` turns
+    it off. ``ls_time``: seconds of local search on the first incumbent before the search
+    (at most a tenth of the time limit; off by default).
+
+    ``dedup`` skips repeated states; ``bound_max_n`` is the largest n for the Held-Karp
+    bound (beyond it, the cheaper bound of the module doc); ``geometric`` enables the rail's
+    partition test. These only change the speed. ``progress`` (None: when stderr is a
+    terminal, or once an instance runs a minute) prints a line with nodes, bound and
+    incumbent to stderr every few seconds. The constructor compiles (or loads) the numba
+    kernels and warms up the anytime planner, so no instance's time limit pays for that.
+    ``clock``: what the time limit is read on (tests inject one).
     """
 
     name = "exact"
@@ -504,11 +547,15 @@ class ExactSolver:
         bound_max_n: int = 20,
         geometric: bool = True,
         progress: bool | None = None,
+        anytime_share: float = ANYTIME_SHARE,
+        policy: str | None = None,
+        clock: Clock | None = None,
     ) -> None:
         if on_limit not in ("raise", "return"):
             raise ValueError(f"on_limit must be 'raise' or 'return', got {on_limit!r}")
-        if time_limit is not None and not time_limit >= 0:
-            raise HarvestError(f"exact: time limit must be >= 0 seconds, got {time_limit}")
+        check_time_limit("exact", time_limit, allow_zero=True)
+        if not 0 <= anytime_share <= 0.5:
+            raise HarvestError(f"exact: anytime_share must be in [0, 0.5], got {anytime_share}")
         self.node_limit = node_limit
         self.time_limit = time_limit
         self.on_limit = on_limit
@@ -517,9 +564,17 @@ class ExactSolver:
         self.bound_max_n = bound_max_n
         self.geometric = geometric
         self.progress = progress
+        self.anytime_share = anytime_share
+        self.policy = policy
+        self.clock = clock or time.perf_counter
         self.results: list[ExactResult] = []
         self.last_proven: list[bool] = []
         self._buffer: np.ndarray | None = None
+        self._planner = None
+        if policy is not None:
+            from marl_harvest.solvers.policy_search import PolicySearchSolver
+
+            self._planner = PolicySearchSolver(policy, time_limit=1.0)  # warms itself up
         _warm_up()
 
     def solve(
@@ -528,18 +583,20 @@ class ExactSolver:
         seed: int = 0,
         initial_plans: Sequence[Plan | None] | None = None,
     ) -> list[Plan]:
-        """One plan per instance, optimal unless a limit stopped its search (``seed`` is
-        unused: the search is deterministic). ``initial_plans`` (valid plans, or None) are
-        extra incumbents, e.g. a learned planner's."""
+        """One plan per instance, optimal unless a limit stopped its search (``seed`` goes to
+        the anytime planner only: the search is deterministic). ``initial_plans`` (valid
+        plans, or None) are extra incumbents, e.g. a learned planner's."""
         if initial_plans is not None and len(initial_plans) != len(instances):
             raise HarvestError(
                 f"exact: {len(initial_plans)} initial plans for {len(instances)} instances"
             )
+        for i, inst in enumerate(instances):  # every instance, before any work
+            check_size(inst, f"exact: instance {i}")
         self.results, self.last_proven = [], []
         plans = []
         for i, inst in enumerate(instances):
             start = None if initial_plans is None else initial_plans[i]
-            res = self.solve_one(inst, where=f"instance {i}", incumbent=start)
+            res = self.solve_one(inst, where=f"instance {i}", incumbent=start, seed=seed + i)
             self.results.append(res)
             self.last_proven.append(res.optimal)
             if res.plan is None:
@@ -555,12 +612,34 @@ class ExactSolver:
         what is left of the time limit."""
         return max(0.0, min(self.ls_time, 0.1 * left))
 
+    def _anytime(self, inst: Instance, start: Plan, seconds: float, seed: int) -> Plan:
+        """The anytime planner's plan within ``seconds`` (class doc), from ``start``."""
+        if self._planner is not None:
+            from marl_harvest.solvers.policy_solver import check_arm_count
+
+            try:
+                check_arm_count(self._planner.policy, self.policy or "", inst.n_arms)
+            except HarvestError:  # a policy for another arm count: the local search instead
+                pass
+            else:
+                self._planner.time_limit = seconds
+                self._planner.clock = self.clock
+                return self._planner.solve([inst], seed=seed)[0]
+        deadline = Deadline(seconds, self.clock)
+        return improve(inst, start, rng=np.random.default_rng(seed), deadline=deadline)
+
     def solve_one(
-        self, inst: Instance, where: str = "instance", incumbent: Plan | None = None
+        self,
+        inst: Instance,
+        where: str = "instance",
+        incumbent: Plan | None = None,
+        seed: int = 0,
     ) -> ExactResult:
         """Search one instance; raise :class:`SearchLimitExceeded` per ``on_limit``."""
-        _warm_up()
-        t0 = time.perf_counter()
+        check_size(inst, where)
+        _compile()
+        clock = self.clock
+        t0 = clock()
         deadline = math.inf if self.time_limit is None else t0 + self.time_limit
         n = inst.n_targets
         best_ms, best_plan = math.inf, None
@@ -571,44 +650,70 @@ class ExactSolver:
                 raise HarvestError(f"{where}: the initial plan is invalid: {bad[0]}")
             starts.append(incumbent)
         starts = [p for p in starts if _complete(inst, p)]
-        budget = self._ls_budget(deadline - time.perf_counter())
+        budget = self._ls_budget(deadline - clock())
         if starts and budget > 0:
-            from marl_harvest.solvers.local_search import improve
-
             first = min(starts, key=lambda p: p.makespan)
-            starts.append(improve(inst, first, budget, rng=np.random.default_rng(0)))
+            ls_deadline = Deadline(budget, clock)
+            starts.append(improve(inst, first, rng=np.random.default_rng(0), deadline=ls_deadline))
         for p in starts:
             if _complete(inst, p) and p.makespan < best_ms:
                 best_ms, best_plan = p.makespan, p
         start_ms = best_ms
+        # The anytime planner's turn (class doc): after the first share, for the next one.
+        share = self.anytime_share * self.time_limit if self.time_limit is not None else 0.0
+        anytime_at = t0 + share
+        anytime_done = share <= 0
         root = HarvestSim.from_instances([inst], backend="numpy")
         nodes = 0
         limit_hit = None
         root_bound = lower = -math.inf
-        try:
-            bound = StateBound(
-                inst,
-                max_dp_n=self.bound_max_n,
-                geometric=self.geometric,
-                deadline=deadline,
-                buffer=self._buffer,
-            )
-            self._buffer = getattr(bound, "_cost", self._buffer)
-            root_bound = float(bound(root)[0])
-            if root_bound < _cut(best_ms):
-                found, nodes = self._search(root, bound, root_bound, best_ms, deadline, t0)
-                if found is not None:
-                    best_ms, best_plan = found.makespan, found
-        except _Limit as e:
-            limit_hit = e.args[0]
-            found, nodes, lower = e.args[1:4] if len(e.args) == 4 else (None, 0, root_bound)
-            if found is not None and found.makespan < best_ms:
-                best_ms, best_plan = found.makespan, found
+        bound = None
+        while True:
+            try:
+                if bound is None:
+                    bound = StateBound(
+                        inst,
+                        max_dp_n=self.bound_max_n,
+                        geometric=self.geometric,
+                        deadline=deadline,
+                        buffer=self._buffer,
+                        clock=clock,
+                    )
+                    self._buffer = getattr(bound, "_cost", self._buffer)
+                if root_bound == -math.inf:
+                    bound.deadline = deadline
+                    root_bound = lower = float(bound(root)[0])
+                if lower < _cut(best_ms):
+                    bound.deadline = deadline if anytime_done else min(deadline, anytime_at)
+                    found, nodes = self._search(
+                        root, bound, lower, best_ms, bound.deadline, t0, nodes
+                    )
+                    if found is not None:
+                        best_ms, best_plan = found.makespan, found
+                limit_hit = None
+                break
+            except _Limit as e:
+                limit_hit = e.args[0]
+                if len(e.args) == 4:
+                    found, nodes, proven = e.args[1:4]
+                    lower = max(lower, proven)
+                    if found is not None and found.makespan < best_ms:
+                        best_ms, best_plan = found.makespan, found
+                if anytime_done or limit_hit != "time_limit" or bound is None:
+                    break
+                if clock() >= deadline or best_plan is None:
+                    break
+                # The search's share ran out unproven: the anytime planner's turn (class
+                # doc), from the best plan so far; then the search resumes from ``lower``.
+                anytime_done = True
+                plan = self._anytime(inst, best_plan, min(share, deadline - clock()), seed)
+                if _complete(inst, plan) and plan.makespan < best_ms:
+                    best_ms, best_plan = plan.makespan, plan
         if root_bound == -math.inf:  # stopped while building the tables
             dtt = np.where(np.eye(n, dtype=bool), np.inf, _dist(inst))
             root_bound = float(np.maximum(0.0, _cheap_bound(root, inst, dtt))[0]) if n else 0.0
         lower = best_ms if limit_hit is None else min(best_ms, max(lower, root_bound))
-        dt = time.perf_counter() - t0
+        dt = clock() - t0
         plan = None
         if best_plan is not None:
             plan = ExactPlan(
@@ -647,9 +752,11 @@ class ExactSolver:
         best_ms: float,
         deadline: float,
         t0: float,
+        nodes: int = 0,
     ) -> tuple[Plan | None, int]:
         """Branch and bound below ``root``: (a plan better than ``best_ms`` or None, nodes
-        expanded). A limit raises ``_Limit(reason, plan, nodes, proven lower bound)``.
+        expanded, counting on from ``nodes``; ``lower`` is a proven lower bound). A limit
+        raises ``_Limit(reason, plan, nodes, proven lower bound)``.
 
         Depth-first passes under a rising threshold (iterative deepening on the bound): a pass
         prunes every node whose bound reaches ``min(threshold, incumbent)``. A pass that ends
@@ -662,7 +769,6 @@ class ExactSolver:
         searching the subtrees of a poor incumbent depth first.
         """
         best_plan: Plan | None = None
-        nodes = 0
         show = self.progress if self.progress is not None else sys.stderr.isatty()
         every = PROGRESS_EVERY if show else 12 * PROGRESS_EVERY
         report_at = t0 + every
@@ -676,7 +782,7 @@ class ExactSolver:
             nodes += 1
             if self.node_limit is not None and nodes > self.node_limit:
                 raise _Limit("node_limit", best_plan, nodes - 1)
-            now = time.perf_counter()
+            now = self.clock()
             if now > deadline:
                 raise _Limit("time_limit", best_plan, nodes - 1)
             if now > report_at:

@@ -14,6 +14,14 @@ Two methods share those routes:
 - ``ortools`` executes them through :func:`execute_routes`, so arms wait where the rule
   demands and stuck routes are repaired: always valid.
 
+Budget: ``time_limit`` (seconds per instance, at least :data:`MIN_TIME_LIMIT`) covers
+building the model, the search and executing the routes: OR-Tools is given what is left of it
+once the model is built. Where GLS has no routing when that runs out (a first routing takes
+about 7 ms at n = 20 and 15 ms at n = 50, more on a loaded machine), the first routing is
+made without a limit instead (PATH_CHEAPEST_ARC only), so a plan always comes back, within
+the slack of a budget (10 % + 50 ms) at those sizes. The constructor solves a tiny routing
+once per process, so the first instance pays none of OR-Tools' first-call costs.
+
 Determinism: GLS never stops by itself, so it runs until the limit. With a wall-clock
 ``time_limit`` the number of iterations, hence the routes, depend on machine load and are
 not reproducible run to run, even with the same seed. ``solution_limit`` (with
@@ -28,7 +36,6 @@ routing originally took.
 
 from __future__ import annotations
 
-import math
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -36,8 +43,9 @@ from collections.abc import Sequence
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
+from marl_harvest.inputs import MAX_SEED
 from marl_harvest.problem import HarvestError, Instance, Plan, back_to_back
-from marl_harvest.solvers.base import solve_by_shape
+from marl_harvest.solvers.base import check_time_limit, settle, solve_by_shape, tiny_instance
 from marl_harvest.solvers.routes import Routes, execute_routes
 
 #: Integer ticks per second of the routing costs (OR-Tools needs integer arc costs).
@@ -45,6 +53,25 @@ SCALE = 10_000
 #: Weight of the longest route (global span) against the sum of route times.
 SPAN_COEFFICIENT = 100
 _CACHE_SIZE = 4096
+#: The shortest time limit OR-Tools accepts (seconds): below it even the first routing of a
+#: small instance takes longer than the limit.
+MIN_TIME_LIMIT = 0.01
+#: The most targets OR-Tools is given: its travel-time matrix has (m + n + 1)^2 entries and
+#: takes about 63 bytes each here (numpy, the Python lists OR-Tools reads, its own copy), about
+#: 1 GB at 4,000 targets (20,000 targets would take 25 GB). Larger instances are refused
+#: before anything is built.
+MAX_TARGETS = 4_000
+
+
+def check_size(inst: Instance, where: str = "instance") -> None:
+    """HarvestError when ``inst`` has more targets than OR-Tools is given (:data:`MAX_TARGETS`)."""
+    if inst.n_targets > MAX_TARGETS:
+        raise HarvestError(
+            f"{where}: {inst.n_targets} targets, more than the {MAX_TARGETS} that ortools and "
+            f"ortools_relaxed accept (their travel-time matrix takes about 63 bytes per entry, "
+            f"(m + n + 1)^2 entries)"
+        )
+
 
 _Key = tuple[bytes, bytes, float, float, float | None, int | None, int]
 _CACHE: OrderedDict[_Key, tuple[Routes, float]] = OrderedDict()
@@ -74,11 +101,12 @@ def _transit_matrix(inst: Instance) -> list[list[int]]:
 def _solve_routing(
     inst: Instance, time_limit: float | None, solution_limit: int | None, seed: int
 ) -> Routes:
+    t0 = time.perf_counter()
     m, n = inst.n_arms, inst.n_targets
     end = m + n
     manager = pywrapcp.RoutingIndexManager(m + n + 1, m, list(range(m)), [end] * m)
     routing = pywrapcp.RoutingModel(manager)
-    routing.solver().ReSeed(seed)
+    routing.solver().ReSeed(seed % (MAX_SEED + 1))  # a 32-bit seed (derived ones grow past it)
     mat = _transit_matrix(inst)
     transit = routing.RegisterTransitMatrix(mat)
     routing.SetArcCostEvaluatorOfAllVehicles(transit)
@@ -91,13 +119,17 @@ def _solve_routing(
     params.local_search_metaheuristic = (
         routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
     )
-    if time_limit is not None:
-        seconds = int(time_limit)
+    if time_limit is not None:  # what is left of it once the model is built
+        left = max(time_limit - (time.perf_counter() - t0), 1e-6)
+        seconds = int(left)
         params.time_limit.seconds = seconds
-        params.time_limit.nanos = min(int((time_limit - seconds) * 1e9), 999_999_999)
+        params.time_limit.nanos = min(int((left - seconds) * 1e9), 999_999_999)
     if solution_limit is not None:
         params.solution_limit = solution_limit
     solution = routing.SolveWithParameters(params)
+    if solution is None and time_limit is not None and solution_limit is None:
+        # out of time before a first routing: make that one alone (module doc, "Budget")
+        return _solve_routing(inst, None, 1, seed)
     if solution is None:
         raise HarvestError(
             f"OR-Tools found no routing within the time limit of {time_limit} s ({n} targets, "
@@ -117,6 +149,7 @@ def ortools_routes(
     inst: Instance, time_limit: float | None = 1.0, solution_limit: int | None = None, seed: int = 0
 ) -> tuple[Routes, float]:
     """Per-arm target orders from OR-Tools and the seconds the routing took (cached)."""
+    check_size(inst)
     if time_limit is None and solution_limit is None:
         raise ValueError("guided local search needs a time_limit or a solution_limit")
     key: _Key = (
@@ -140,6 +173,19 @@ def ortools_routes(
     return out
 
 
+_WARM = False
+
+
+def _warm_up() -> None:
+    """Solve a tiny routing once per process (OR-Tools' first call is the slowest), then
+    :func:`~marl_harvest.solvers.base.settle`: no instance's time limit pays for either."""
+    global _WARM
+    if not _WARM:
+        _solve_routing(tiny_instance(2), None, 1, 0)
+        _WARM = True
+    settle()
+
+
 def relaxed_plan(inst: Instance, routes: Routes) -> Plan:
     """Each arm's route back to back from time 0, ignoring the collision rule."""
     return back_to_back(inst, routes)
@@ -149,12 +195,21 @@ class _OrtoolsBase:
     def __init__(self, time_limit: float | None = 1.0, solution_limit: int | None = None) -> None:
         if time_limit is None and solution_limit is None:
             raise ValueError("guided local search needs a time_limit or a solution_limit")
-        if time_limit is not None and not (math.isfinite(time_limit) and 0 < time_limit <= 1e9):
-            raise HarvestError(f"--time-limit: OR-Tools needs 0 < seconds <= 1e9, got {time_limit}")
+        check_time_limit(self.name, time_limit)
+        if time_limit is not None and time_limit < MIN_TIME_LIMIT:
+            raise HarvestError(
+                f"--time-limit: {self.name} needs at least {MIN_TIME_LIMIT:g} s, got "
+                f"{time_limit:g} (below that OR-Tools finds no routing within the time limit)"
+            )
         if solution_limit is not None and solution_limit < 1:
             raise HarvestError(f"solution_limit: must be >= 1, got {solution_limit}")
         self.time_limit = time_limit
         self.solution_limit = solution_limit
+        _warm_up()
+
+    def _check(self, instances: Sequence[Instance]) -> None:
+        for i, inst in enumerate(instances):  # every instance, before any is solved
+            check_size(inst, f"{self.name}: instance {i}")
 
     def _routes(self, instances: Sequence[Instance], seed: int) -> list[tuple[Routes, float]]:
         return [ortools_routes(i, self.time_limit, self.solution_limit, seed) for i in instances]
@@ -167,6 +222,7 @@ class OrtoolsRelaxedSolver(_OrtoolsBase):
     valid_plans = False
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
+        self._check(instances)
         plans = []
         for inst, (routes, dt) in zip(instances, self._routes(instances, seed), strict=True):
             t0 = time.perf_counter()
@@ -190,6 +246,7 @@ class OrtoolsSolver(_OrtoolsBase):
         self.stats = {"repaired": 0, "repairs": 0, "instances": 0}
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
+        self._check(instances)
         stats = {"repaired": 0, "repairs": 0, "instances": len(instances)}
 
         def batch(group: Sequence[Instance]) -> list[Plan]:

@@ -22,7 +22,16 @@ share to the next. An evaluation is one rollout of one row
 through the simulator: a policy rollout (steps 1 to 3) or one executed route set (step 4).
 With ``budget_evals`` the time is not looked at, batches are sized by evaluations only, and
 the plan depends only on the instance, the policy and the seed. With a time limit each batch
-is sized from the measured cost of the previous one, so the limit holds to a few milliseconds.
+is sized from the measured cost of the previous one, and the local search's batches from a
+fixed cost per batch plus one per row (:class:`~marl_harvest.solvers.local_search.Batches`);
+the deadline is also looked at while neighbours are generated and between kicks. A limit so
+short that the greedy plan uses it up returns that plan without replaying it.
+
+Warm-up: the limit counts everything done for an instance from step 1 on. What a fresh
+process pays once (torch's first calls, the first batched rollout and SGBS level, the first
+full garbage collection after the imports) is paid in the constructor, which runs the whole
+search once on a tiny instance (60 evaluations on three targets) before any clock
+starts.
 
 Every plan is made by the simulator: the policy's decisions are replayed on the original
 instance (the images have the same distances and heights), the local search's routes are
@@ -39,12 +48,19 @@ import numpy as np
 import torch
 
 from marl_harvest.policies import load_policy
-from marl_harvest.policies.decoding import GreedyOne, greedy_episode, rollout, transform
+from marl_harvest.policies.decoding import (
+    GreedyOne,
+    check_picks,
+    greedy_episode,
+    rollout,
+    transform,
+)
 from marl_harvest.policies.model import HarvestPolicy
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.sim import HarvestSim
-from marl_harvest.solvers.local_search import neighbours, plan_routes
-from marl_harvest.solvers.policy_solver import check_arm_count
+from marl_harvest.solvers.base import Clock, check_time_limit, settle, tiny_instance
+from marl_harvest.solvers.local_search import Batches, OutOfTime, neighbours, plan_routes
+from marl_harvest.solvers.policy_solver import check_arm_count, check_target_count
 from marl_harvest.solvers.routes import Routes, execute_routes
 
 Tensor = torch.Tensor
@@ -52,14 +68,21 @@ Decisions = list[tuple[int, int, float]]
 
 
 class Budget:
-    """The budget of one instance: a deadline, or a number of evaluations (deterministic)."""
+    """The budget of one instance: a deadline, or a number of evaluations (deterministic).
 
-    def __init__(self, time_limit: float | None, evals: int | None) -> None:
+    ``clock`` reads the time (``time.perf_counter``; tests inject their own)."""
+
+    def __init__(
+        self, time_limit: float | None, evals: int | None, clock: Clock | None = None
+    ) -> None:
         if evals is not None and evals < 1:
             raise HarvestError(f"budget_evals must be at least 1, got {evals}")
-        if evals is None and (time_limit is None or not time_limit > 0):
-            raise HarvestError(f"time_limit must be > 0 seconds, got {time_limit}")
-        self.t0 = time.perf_counter()
+        if evals is None and time_limit is None:
+            raise HarvestError("+search: give a time limit or an evaluation budget")
+        if evals is None:
+            check_time_limit("+search", time_limit)
+        self.clock = clock or time.perf_counter
+        self.t0 = self.clock()
         self.time_limit = time_limit
         self.evals = evals
         self.used = 0  # evaluations so far
@@ -68,13 +91,18 @@ class Budget:
         """The fraction of the budget used so far."""
         if self.evals is not None:
             return self.used / self.evals
-        return (time.perf_counter() - self.t0) / self.time_limit
+        return (self.clock() - self.t0) / self.time_limit
 
     def left(self, until: float = 1.0) -> float:
         """What is left before fraction ``until``: evaluations, or seconds."""
         if self.evals is not None:
             return until * self.evals - self.used
-        return self.t0 + until * self.time_limit - time.perf_counter()
+        return self.t0 + until * self.time_limit - self.clock()
+
+    def expired(self) -> bool:
+        """Whether the time is up (never, for an evaluation budget: evaluations are counted
+        where they are spent)."""
+        return self.evals is None and self.left() <= 0
 
     def rows(self, until: float, sec_per_row: float) -> int:
         """How many evaluations fit before fraction ``until`` (time: at ``sec_per_row``)."""
@@ -142,7 +170,11 @@ def _decide_logits(policy: HarvestPolicy, sim: HarvestSim) -> Tensor:
 
 
 def _apply(policy: HarvestPolicy, sim: HarvestSim, action: Tensor) -> None:
-    if policy.cfg.formulation == "single":
+    """Step every row of ``sim`` by its ``action``, each pick checked against its mask first."""
+    single = policy.cfg.formulation == "single"
+    mask = sim.pair_mask() if single else sim.action_mask()
+    check_picks(mask, action, sim.actor, int(sim.t), sim.n, sim.m if single else None)
+    if single:
         sim.step_pair(action)
     else:
         sim.step(action)
@@ -187,7 +219,11 @@ class SearchConfig:
 
 
 class PolicySearchSolver:
-    """``policy:PATH+search``: greedy, sampling, SGBS and local search within a budget."""
+    """``policy:PATH+search``: greedy, sampling, SGBS and local search within a budget.
+
+    ``time_limit`` (seconds per instance, from the greedy plan on; module doc) or
+    ``budget_evals``; ``clock`` reads the time (tests inject one). The constructor warms the
+    search up on a tiny instance (module doc, "Warm-up")."""
 
     valid_plans = True
 
@@ -197,8 +233,10 @@ class PolicySearchSolver:
         time_limit: float | None = 1.0,
         budget_evals: int | None = None,
         config: SearchConfig | None = None,
+        clock: Clock | None = None,
     ) -> None:
         self.path = path
+        self.clock = clock
         self.policy = load_policy(path)
         if self.policy.cfg.decoder != "pointer":  # SGBS branches mid-episode: no carry there
             raise HarvestError(
@@ -212,6 +250,26 @@ class PolicySearchSolver:
         Budget(self.time_limit, budget_evals)  # fail early on a bad budget
         self.name = f"policy:{path}+search"
         self.stats: dict[str, int] = {}
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Every phase once on a tiny instance (greedy, a batched rollout, sampling, an SGBS
+        level, the replay, the local search), then :func:`~marl_harvest.solvers.base.settle`:
+        what a fresh process pays once is paid here, before any instance's clock starts."""
+        inst = tiny_instance(int(self.policy.cfg.n_arms))
+        every = SearchConfig(0.4, 0.45, beam=1, expand=2, images=1, polish=1)  # every phase
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        self.stats = {"evals": 0}
+        try:
+            with torch.inference_mode():
+                self._solve_one(inst, 0, 0, Budget(None, 60), every)
+        except HarvestError:  # it cannot plan the tiny instance: no warm-up
+            pass
+        finally:
+            torch.set_num_threads(threads)
+            self.stats = {}
+        settle()
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
         """One plan per instance, each searched with its own budget (one at a time)."""
@@ -224,23 +282,33 @@ class PolicySearchSolver:
         finally:
             torch.set_num_threads(threads)
 
-    def _solve_one(self, inst: Instance, seed: int, index: int) -> Plan:
+    def _solve_one(
+        self,
+        inst: Instance,
+        seed: int,
+        index: int,
+        budget: Budget | None = None,
+        cfg: SearchConfig | None = None,
+    ) -> Plan:
         check_arm_count(self.policy, self.path, inst.n_arms, f"instance {index}")
-        budget = Budget(self.time_limit, self.budget_evals)
-        cfg = self.cfg
+        check_target_count(self.path, inst.n_targets, f"instance {index}")
+        budget = budget or Budget(self.time_limit, self.budget_evals, self.clock)
+        clock = budget.clock
+        cfg = cfg or self.cfg
         sample_frac, search_frac = cfg.fractions(inst.n_targets, inst.n_arms)
         gen = torch.Generator().manual_seed(seed * 1_000_003 + index)
         rng = np.random.default_rng([seed, index])
         pool = _Pool(max(cfg.polish, 1))
         # 1. greedy on the instance itself (the batch-of-one path: the same plan, faster)
-        t = time.perf_counter()
+        t = clock()
         sim = greedy_episode(self._greedy, inst)
+        first, first_dec = sim.plans()[0], sim.decisions(0)  # kept for a budget it uses up
         ms = torch.as_tensor(np.asarray(sim.makespan, dtype=np.float64))
         pool.add(sim, ms)
         budget.charge(1)
         # the batched rollout of the other seven costs up to six fast rows at n = 10 to 20:
         # budget for six, so the batch does not overrun
-        sec_row = 6 * (time.perf_counter() - t) / 7
+        sec_row = 6 * (clock() - t) / 7
         # 2. greedy on the other images, then samples of all eight
         images = [transform(inst, k) for k in range(8)]
         image_best = torch.cat([ms, torch.full((7,), float("inf"), dtype=torch.float64)])
@@ -256,11 +324,11 @@ class PolicySearchSolver:
                 if reps < 1:
                     break
                 batch = images * reps
-            t = time.perf_counter()
+            t = clock()
             sim = HarvestSim.from_instances(batch)
             ms = rollout(self.policy, sim, greedy=greedy, generator=gen).to(torch.float64)
             budget.charge(len(batch))
-            sec_row = (time.perf_counter() - t) / len(batch)
+            sec_row = (clock() - t) / len(batch)
             pool.add(sim, ms)
             if greedy:
                 image_best[1:] = torch.minimum(image_best[1:], ms)
@@ -270,11 +338,15 @@ class PolicySearchSolver:
         # 3. SGBS on the best images
         if budget.spent() < search_frac and cfg.beam > 0 and cfg.images > 0:
             order = torch.argsort(image_best, stable=True)[: cfg.images].tolist()
-            self._sgbs([images[k] for k in order], budget, pool, sec_row, search_frac)
-        # 4. local search from the best plans
-        starts = _replay(inst, pool.best(max(cfg.polish, 1)))
-        best = _polish(inst, starts, budget, rng, cfg) if cfg.polish > 0 else starts[0]
-        best.solve_time_s = time.perf_counter() - budget.t0
+            self._sgbs([images[k] for k in order], budget, pool, sec_row, search_frac, cfg)
+        # 4. local search from the best plans (none when the budget is used up: the best plan
+        # alone, and the greedy plan as it is when nothing beat it)
+        if budget.left() <= 0 and pool.best(1)[0] == first_dec:
+            best = first
+        else:
+            starts = _replay(inst, pool.best(max(cfg.polish, 1) if budget.left() > 0 else 1))
+            best = _polish(inst, starts, budget, rng, cfg) if cfg.polish > 0 else starts[0]
+        best.solve_time_s = clock() - budget.t0
         self.stats["evals"] += budget.used
         return best
 
@@ -285,9 +357,9 @@ class PolicySearchSolver:
         pool: _Pool,
         sec_row: float,
         search_frac: float,
+        cfg: SearchConfig,
     ) -> None:
         """Simulation-guided beam search, one beam per image, all in one batch."""
-        cfg = self.cfg
         beam = HarvestSim.from_instances(images)
         group = torch.arange(len(images))
         while beam.B > 0:
@@ -303,10 +375,10 @@ class PolicySearchSolver:
             _apply(self.policy, child, acts[rows, j])
             grp = group[rows]
             fin = child.take(torch.arange(child.B))
-            t = time.perf_counter()
+            t = budget.clock()
             ms = rollout(self.policy, fin).to(torch.float64)
             budget.charge(child.B)
-            sec_row = (time.perf_counter() - t) / child.B
+            sec_row = (budget.clock() - t) / child.B
             pool.add(fin, ms)
             # the next beam: per image, the children whose rollouts end earliest (not done)
             key = torch.where(child.done, torch.inf, ms)
@@ -323,29 +395,38 @@ def _polish(
 ) -> Plan:
     """Descend from each start, then iterated local search from the best, within the budget.
 
-    Never worse than the best start (a policy plan that waits on purpose is kept as it is)."""
+    Never worse than the best start (a policy plan that waits on purpose is kept as it is).
+    With a time limit, batches are sized by :class:`Batches` (a cost per batch and per row,
+    measured) and the deadline is looked at while neighbours are generated."""
     best = min(starts, key=lambda p: p.makespan)
-    cost = [1e-3]  # seconds per neighbour evaluated (generated and executed), measured
+    timer = Batches(inst, budget) if budget.evals is None else None
+    stop = budget.expired if timer is not None else None
+
+    def fit(want: int, cap: int) -> int:
+        """Rows of the next batch: at most half of what is left, so a slow batch cannot
+        overrun the budget much."""
+        if timer is not None:
+            return timer.fit(want, cap)
+        return min(want, cap, budget.rows(1.0, 0.0) // 2)
 
     def descend(plan: Plan) -> Plan:
         """First improvement over chunks of the shuffled neighbourhood: the best of the first
         chunk that holds an improving neighbour is taken; a local optimum once none does."""
         cur = plan
         while True:
-            t = time.perf_counter()
-            cands = neighbours(plan_routes(cur))
+            try:
+                cands = neighbours(plan_routes(cur), stop)
+            except OutOfTime:
+                return cur
             order = rng.permutation(len(cands))
             nxt, done = None, 0
             while done < len(cands):
-                # at most half of what is left, so a slow batch cannot overrun the budget much
-                k = min(len(cands) - done, cfg.chunk, budget.rows(1.0, cost[0]) // 2)
+                k = fit(len(cands) - done, cfg.chunk)
                 if k < min(len(cands) - done, 16):
                     return cur
                 chunk = [cands[i] for i in order[done : done + k]]
                 done += k
-                nxt = _best_of(inst, chunk, budget)
-                cost[0] = (time.perf_counter() - t) / k
-                t = time.perf_counter()
+                nxt = _best_of(inst, chunk, budget, timer)
                 if nxt is not None and nxt.makespan < cur.makespan - 1e-12:
                     break
             else:
@@ -353,24 +434,27 @@ def _polish(
             cur = nxt
 
     def run(routes: Routes) -> Plan | None:
-        return _best_of(inst, [routes], budget)
+        return _best_of(inst, [routes], budget, timer)
 
     local: list[Plan] = []  # one local optimum per start: the walks of the iterated search
     for p in starts:
-        if budget.left() <= 0:
+        if budget.left() <= 0 or fit(1, 1) < 1:
             break
         q = run(plan_routes(p))
         if q is not None:
             local.append(descend(q))
     local = local or [best]
     walk = 0
-    while budget.rows(1.0, cost[0]) >= 32:
+    while fit(32, 32) >= 32:
         i = walk % len(local) if cfg.walks else int(np.argmin([q.makespan for q in local]))
         walk += 1
         routes = plan_routes(local[i])
-        for _ in range(cfg.kicks):
-            cands = neighbours(routes)
-            routes = cands[int(rng.integers(len(cands)))] if cands else routes
+        try:
+            for _ in range(cfg.kicks):
+                cands = neighbours(routes, stop)
+                routes = cands[int(rng.integers(len(cands)))] if cands else routes
+        except OutOfTime:
+            break
         q = run(routes)
         if q is None:
             continue
@@ -380,9 +464,15 @@ def _polish(
     return min([best, *local], key=lambda q: q.makespan)
 
 
-def _best_of(inst: Instance, cands: list[Routes], budget: Budget) -> Plan | None:
-    """The best complete plan of the route sets (None if none completes)."""
-    plans, _, complete = execute_routes([inst] * len(cands), cands)
+def _best_of(
+    inst: Instance, cands: list[Routes], budget: Budget, timer: Batches | None = None
+) -> Plan | None:
+    """The best complete plan of the route sets (None if none completes), executed as one
+    batch (timed by ``timer`` where there is one)."""
+    if timer is not None:
+        plans, complete = timer.run(cands)
+    else:
+        plans, _, complete = execute_routes([inst] * len(cands), cands)
     budget.charge(len(cands))
     ms = [p.makespan if ok else np.inf for p, ok in zip(plans, complete, strict=True)]
     i = int(np.argmin(ms))

@@ -22,6 +22,18 @@ from marl_harvest.solvers.base import solve_by_shape
 
 #: The most sampled rollouts per instance (and symmetry): all of them run as one batch.
 MAX_SAMPLES = 10_000
+#: The most targets a policy plans for: its attention over the targets takes memory that grows
+#: with n^2 (about 0.3 GB at 3,000 targets, 350 GB at 100,000) and time faster still.
+MAX_TARGETS = 5_000
+
+
+def check_target_count(path: str, n: int, where: str = "the instances") -> None:
+    """HarvestError naming the policy when ``n`` targets are more than it plans for."""
+    if n > MAX_TARGETS:
+        raise HarvestError(
+            f"policy {path}: {where} has {n} targets, more than the {MAX_TARGETS} a policy "
+            "plans for (its attention takes memory that grows with n^2)"
+        )
 
 
 def check_arm_count(policy: HarvestPolicy, path: str, m: int, where: str = "the instances") -> None:
@@ -60,6 +72,7 @@ class PolicySolver:
         """Refuse, before any decoding, instances whose arm count the policy cannot serve."""
         for i, inst in enumerate(instances):
             check_arm_count(self.policy, self.path, inst.n_arms, f"instance {i}")
+            check_target_count(self.path, inst.n_targets, f"instance {i}")
 
     def solve(self, instances: Sequence[Instance], seed: int = 0) -> list[Plan]:
         self.check_arms(instances)
