@@ -84,6 +84,11 @@ def target_count(text: str) -> int:
     return _arg(text, integer=True, low=1, high=MAX_TARGETS)
 
 
+def target_counts(text: str) -> tuple[int, ...]:
+    """Comma-separated target counts ``N,N,...``, each in 1..MAX_TARGETS."""
+    return tuple(target_count(part) for part in text.split(","))
+
+
 def instance_count(text: str) -> int:
     """Instances of one call: 1..MAX_INSTANCES (the documented limit)."""
     return _arg(text, integer=True, low=1, high=MAX_INSTANCES)
@@ -100,5 +105,6 @@ __all__ = [
     "positive_int",
     "seed",
     "target_count",
+    "target_counts",
     "time_limit",
 ]

@@ -194,7 +194,8 @@ def load_toml(
     except RecursionError:
         raise error(f"{p}: TOML nested too deeply to be {what}") from None
     except ValueError as e:  # an integer beyond Python's int-string limit
-        raise error(f"{p}: not valid TOML for {what} ({_first_line(e)})") from None
+        why = _first_line(e).split(";")[0]
+        raise error(f"{p}: not valid TOML for {what} ({why})") from None
 
 
 def _first_line(e: BaseException) -> str:

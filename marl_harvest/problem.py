@@ -385,7 +385,13 @@ def _collisions(inst: Instance, lines: list[list[tuple[float, float, float, floa
 
 
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
-    """Every rule of docs/rules.md §6 the plan breaks (empty when valid)."""
+    """Every rule of docs/rules.md §6 the plan breaks (empty when valid).
+
+    The collision rule is checked for every pair of arms, not only neighbours, by a sweep
+    over the actions of all arms (:func:`_collisions`): O(P (m + log P)) for P picks; at most
+    :data:`MAX_COLLISIONS_LISTED` collisions are listed. A plan with more picks than targets
+    (or a target out of range) gets only the per-pick verdicts: its timeline is not built.
+    """
     out: list[Violation] = []
     m, n = inst.n_arms, inst.n_targets
     if len(plan.routes) != m:

@@ -40,7 +40,6 @@ from marl_harvest.inputs import (
     MAX_TEXT_BYTES,
     check_seed,
     load_toml,
-    number,
 )
 from marl_harvest.problem import HarvestError, Instance, default_homes
 
@@ -155,17 +154,28 @@ def _short(value: Any, limit: int = 60) -> str:
 
 
 def _get_int(path: str, d: dict[str, Any], key: str, default: int, low: int, high: int) -> int:
-    try:
-        return number(d.get(key, default), f"{path}: key '{key}'", integer=True, low=low, high=high)
-    except HarvestError as e:
-        raise ScenarioError(str(e)) from None
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _err(path, key, f"expected an integer >= {low}, got {_short(v)}")
+    if v < low:
+        raise _err(path, key, f"must be an integer >= {low}, got {v}")
+    if v > high:
+        raise _err(path, key, f"must be an integer <= {high} (the most a scenario draws), got {v}")
+    return v
 
 
 def _get_float(path: str, d: dict[str, Any], key: str, default: float, strict: bool) -> float:
+    v = d.get(key, default)
+    allowed = "a number > 0" if strict else "a number >= 0"
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise _err(path, key, f"expected {allowed}, got {_short(v)}")
     try:
-        return number(d.get(key, default), f"{path}: key '{key}'", low=0, low_open=strict)
-    except HarvestError as e:
-        raise ScenarioError(str(e)) from None
+        v = float(v)
+    except OverflowError:  # an integer beyond float range
+        v = math.inf
+    if not math.isfinite(v) or v < 0 or (strict and v == 0):
+        raise _err(path, key, f"must be {allowed}, got {v}")
+    return v
 
 
 def _get_point(path: str, key: str, v: Any) -> tuple[float, float, float]:

@@ -494,7 +494,6 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     pool = read_instances(cfg.instances) if cfg.instances else None
     if pool is not None:
         n, m = pool[0].n_targets, pool[0].n_arms
-    out = run_folder(cfg)  # its files checked against the run's inputs, before the work
 
     torch.manual_seed(cfg.seed)
     pcfg = PolicyConfig(n_arms=m, **{k: getattr(cfg, k) for k in ARCHITECTURE})
@@ -563,6 +562,9 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
                 "world_size": world,
                 "nothing_left": True,
             }
+    # The run's files checked against its inputs, before the work (and once --init's and
+    # --resume's files are checked, so a bad one leaves no folder behind).
+    out = run_folder(cfg)
     loss_mod = PolicyLoss(policy)
     model = loss_mod
     if world > 1:

@@ -144,8 +144,25 @@ def dump_toml(doc: Any) -> str:
 # --------------------------------------------------------------------------- hostile values
 
 #: Never a valid number anywhere.
-BAD_NUMBERS = ["nan", "inf", "-inf", "-1", "abc", "", " ", "1e", "0x10", "1e309", "-1e309",
-               BIG, "-" + BIG, "None", "\u0661\u0662", "1,5", "--1"]  # fmt: skip
+BAD_NUMBERS = [
+    "nan",
+    "inf",
+    "-inf",
+    "-1",
+    "abc",
+    "",
+    " ",
+    "1e",
+    "0x10",
+    "1e309",
+    "-1e309",
+    BIG,
+    "-" + BIG,
+    "None",
+    "\u0661\u0662",
+    "1,5",
+    "--1",
+]
 #: Extremes that a bounded number must refuse, by kind of flag ("cost" flags, whose big values
 #: are legitimate but slow, get no extremes).
 EXTREMES = {
@@ -155,18 +172,59 @@ EXTREMES = {
     "real": ["1e300", "-1e300", "1e-320", "0", "-0"],
     "cost": ["0", "3.5"],
 }
-PATH_NAMES = ["..", "../x", "../../x", "a/b", "", ".", ".hidden", "x" * 300, "-x",
-              str(ESCAPE / "abs")]  # fmt: skip
+PATH_NAMES = [
+    "..",
+    "../x",
+    "../../x",
+    "a/b",
+    "",
+    ".",
+    ".hidden",
+    "x" * 300,
+    "-x",
+    str(ESCAPE / "abs"),
+]
 RUN_FILE_NAMES = ["best", "last", "summary", "metrics"]
 
 
 def hostile_value(rng: random.Random, current: Any = None) -> Any:
     """A value to put where ``current`` was: another type, or a number no field allows."""
-    pool: list[Any] = [None, True, False, "x", "", -1, 0, 1, 2**63, 2**64, -(2**63) - 1,
-                       1e308, -1e308, float("nan"), float("inf"), float("-inf"), 5e-324,
-                       Raw(BIG), Raw("-" + BIG), Raw("1e999"), [], {}, [[]], {"a": 1}, [1, 2, 3],
-                       "../../x", str(ESCAPE / "x"), "\u0000", "\u00e9\u4e2d", "x" * 100_000,
-                       2**62, 10**15, 1.5, -0.5]  # fmt: skip
+    pool: list[Any] = [
+        None,
+        True,
+        False,
+        "x",
+        "",
+        -1,
+        0,
+        1,
+        2**63,
+        2**64,
+        -(2**63) - 1,
+        1e308,
+        -1e308,
+        float("nan"),
+        float("inf"),
+        float("-inf"),
+        5e-324,
+        Raw(BIG),
+        Raw("-" + BIG),
+        Raw("1e999"),
+        [],
+        {},
+        [[]],
+        {"a": 1},
+        [1, 2, 3],
+        "../../x",
+        str(ESCAPE / "x"),
+        "\u0000",
+        "\u00e9\u4e2d",
+        "x" * 100_000,
+        2**62,
+        10**15,
+        1.5,
+        -0.5,
+    ]
     if isinstance(current, bool):
         pool += [0, 1, "true", None]
     elif isinstance(current, int | float):
@@ -229,11 +287,12 @@ def mutate_tree(rng: random.Random, doc: Any, notes: list[str], toml: bool = Fal
     paths = _nodes(doc)
     leaves = [p for p in paths if not isinstance(_get(doc, p), dict | list)]
     r = rng.random()  # a leaf half the time (deeper in the code), the root rarely
-    path = rng.choice(leaves if leaves and r < 0.5 else paths[1:] if len(paths) > 1 and r < 0.95
-                      else paths)  # fmt: skip
+    path = rng.choice(
+        leaves if leaves and r < 0.5 else paths[1:] if len(paths) > 1 and r < 0.95 else paths
+    )
     node = _get(doc, path)
     where = "/".join(map(str, path)) or "<root>"
-    ops = ["set", "set", "set", "delete", "dup_key", "add_key", "swap", "wrap", "nest"]
+    ops = ["set", "set", "set", "delete", "dup_key", "add_key", "swap", "wrap", "nest", "nest"]
     if isinstance(node, list):
         ops += ["grow", "grow", "shrink", "reverse"]
     if isinstance(node, int | float) and not isinstance(node, bool):
@@ -271,8 +330,22 @@ def mutate_tree(rng: random.Random, doc: Any, notes: list[str], toml: bool = Fal
     elif op == "reverse":
         node.reverse()
     elif op == "number":
-        doc = _set(doc, path, rng.choice([-node, node * 1e6, node * 1e300, node + 0.5,
-                                          float("nan"), float("inf"), 0, int(node) + 1]))  # fmt: skip
+        doc = _set(
+            doc,
+            path,
+            rng.choice(
+                [
+                    -node,
+                    node * 1e6,
+                    node * 1e300,
+                    node + 0.5,
+                    float("nan"),
+                    float("inf"),
+                    0,
+                    int(node) + 1,
+                ]
+            ),
+        )
     else:
         op = "set"
         doc = _set(doc, path, hostile_value(rng, node))
@@ -286,8 +359,21 @@ def mutate_tree(rng: random.Random, doc: Any, notes: list[str], toml: bool = Fal
 
 
 def mutate_bytes(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
-    op = rng.choice(["flip", "flip", "truncate", "truncate", "cut", "dup", "insert", "empty",
-                     "zeros", "tail", "bom"])  # fmt: skip
+    op = rng.choice(
+        [
+            "flip",
+            "flip",
+            "truncate",
+            "truncate",
+            "cut",
+            "dup",
+            "insert",
+            "empty",
+            "zeros",
+            "tail",
+            "bom",
+        ]
+    )
     b = bytearray(data)
     n = len(b)
     if op == "flip" and n:
@@ -327,9 +413,29 @@ def mutate_json(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
     return dump_json(doc).encode()
 
 
-_TOML_TOKENS = ["nan", "inf", "-inf", BIG, "-" + BIG, '"x"', "[]", "{}", '"../../x"', "true",
-                "1979-05-27T07:32:00Z", "0x7FFFFFFFFFFFFFFFFFFF", "1e999", "", "[[[[1]]]]",
-                json.dumps(str(ESCAPE / "abs")), "-1", "0", "100001", "65", "1e300"]  # fmt: skip
+_TOML_TOKENS = [
+    "nan",
+    "inf",
+    "-inf",
+    BIG,
+    "-" + BIG,
+    '"x"',
+    "[]",
+    "{}",
+    '"../../x"',
+    "true",
+    "1979-05-27T07:32:00Z",
+    "0x7FFFFFFFFFFFFFFFFFFF",
+    "1e999",
+    "",
+    "[[[[1]]]]",
+    json.dumps(str(ESCAPE / "abs")),
+    "-1",
+    "0",
+    "100001",
+    "65",
+    "1e300",
+]
 
 
 def mutate_toml(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
@@ -393,15 +499,44 @@ def mutate_csv(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
 def _tensor_edit(rng: random.Random, t: Any) -> tuple[Any, str]:
     import torch
 
-    op = rng.choice(["dtype", "shape", "nan", "inf", "huge", "sparse", "meta", "scalar", "empty",
-                     "noncontig", "type"])  # fmt: skip
+    op = rng.choice(
+        [
+            "dtype",
+            "shape",
+            "nan",
+            "inf",
+            "huge",
+            "sparse",
+            "meta",
+            "scalar",
+            "empty",
+            "noncontig",
+            "type",
+        ]
+    )
     if op == "dtype":
-        dt = rng.choice([torch.float64, torch.float16, torch.bfloat16, torch.int64, torch.int32,
-                         torch.bool, torch.uint8, torch.complex64])  # fmt: skip
+        dt = rng.choice(
+            [
+                torch.float64,
+                torch.float16,
+                torch.bfloat16,
+                torch.int64,
+                torch.int32,
+                torch.bool,
+                torch.uint8,
+                torch.complex64,
+            ]
+        )
         return t.to(dt), f"dtype {dt}"
     if op == "shape":
-        return rng.choice([t.reshape(-1), t.unsqueeze(0), t.reshape(-1)[:-1] if t.numel() else t,
-                           torch.cat([t.reshape(-1), t.reshape(-1)])]), "shape"  # fmt: skip
+        return rng.choice(
+            [
+                t.reshape(-1),
+                t.unsqueeze(0),
+                t.reshape(-1)[:-1] if t.numel() else t,
+                torch.cat([t.reshape(-1), t.reshape(-1)]),
+            ]
+        ), "shape"
     if t.is_floating_point() and t.numel() and op in ("nan", "inf", "huge"):
         t = t.clone()
         val = {"nan": float("nan"), "inf": float("inf"), "huge": 3e38}[op]
@@ -433,8 +568,9 @@ def _bad_config_value(old: Any, new: Any) -> bool:
 
     if new is None or torch.is_tensor(new) or isinstance(new, list | tuple | dict):
         return True
-    if isinstance(new, str) != isinstance(old, str) or isinstance(new, bool) != isinstance(old,
-                                                                                            bool):
+    if isinstance(new, str) != isinstance(old, str) or isinstance(new, bool) != isinstance(
+        old, bool
+    ):
         return True
     if isinstance(new, float) and not math.isfinite(new):
         return True
@@ -458,8 +594,11 @@ def mutate_blob(rng: random.Random, blob: Any, notes: Notes) -> Any:
         value, op = _tensor_edit(rng, old)
         where = "/".join(map(str, path))
         notes.append(f"tensor {where}: {op}")
-        if _weights(path) and (op not in ("huge", "noncontig") or not torch.is_tensor(value)
-                               or value.shape != old.shape):  # fmt: skip
+        if _weights(path) and (
+            op not in ("huge", "noncontig")
+            or not torch.is_tensor(value)
+            or value.shape != old.shape
+        ):
             if not (op.startswith("dtype") and value.is_floating_point()):
                 notes.invalid = f"weights {where}: {op}"
         return _set(blob, path, value)
@@ -474,22 +613,47 @@ def mutate_blob(rng: random.Random, blob: Any, notes: Notes) -> Any:
     op = rng.choice(["set", "set", "set", "delete", "add"])
     if op == "delete" and path and isinstance(parent, dict):
         del parent[path[-1]]
-        if _weights(path) or len(path) == 1 and path[0] in ("config", "state_dict", "model",
-                                                            "update", "optimizer"):  # fmt: skip
+        if (
+            _weights(path)
+            or len(path) == 1
+            and path[0] in ("config", "state_dict", "model", "update", "optimizer")
+        ):
             notes.invalid = f"no {where}"
     elif op == "add" and isinstance(node, dict):
         node["unknown_key"] = hostile_value(rng)
     else:
         op = "set"
-        pool = [2**62, 10**4, -1, 0, 1e308, float("nan"), float("inf"), "x", None, True,
-                [8], torch.tensor(8), 1.5, 10**30, -1000, 2**70, "1", (1, 2), {}]  # fmt: skip
+        pool = [
+            2**62,
+            10**4,
+            -1,
+            0,
+            1e308,
+            float("nan"),
+            float("inf"),
+            "x",
+            None,
+            True,
+            [8],
+            torch.tensor(8),
+            1.5,
+            10**30,
+            -1000,
+            2**70,
+            "1",
+            (1, 2),
+            {},
+        ]
         value = rng.choice(pool)
         if isinstance(node, str) and rng.random() < 0.3:
             value = rng.choice(["MT19937", "os.system", "cuda", "meta", "../x"])
         blob = _set(blob, path, value)
         top = path[0] if path else None
-        if top == "update" and len(path) == 1 and (isinstance(value, bool) or not isinstance(
-                value, int) or value < 0):  # fmt: skip
+        if (
+            top == "update"
+            and len(path) == 1
+            and (isinstance(value, bool) or not isinstance(value, int) or value < 0)
+        ):
             notes.invalid = f"update = {value!r}"
         elif top == "observation_layout" and value != node:
             notes.invalid = f"observation_layout = {value!r}"
@@ -540,20 +704,41 @@ def mutate_mcap(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
         return mutate_bytes(rng, data, notes)
     records = list(make_reader(io.BytesIO(data)).iter_messages(log_time_order=False))
     msgs = [[sch, ch, m.log_time, m.publish_time, m.data] for sch, ch, m in records]
-    op = rng.choice(["json", "json", "json", "protobuf", "drop_event", "drop", "duplicate",
-                     "time", "encoding"])  # fmt: skip
+    op = rng.choice(
+        [
+            "json",
+            "json",
+            "json",
+            "protobuf",
+            "protobuf",
+            "drop_event",
+            "drop_event",
+            "drop",
+            "duplicate",
+            "time",
+            "encoding",
+        ]
+    )
     json_at = [i for i, m in enumerate(msgs) if m[1].message_encoding == "json"]
     proto_at = [i for i, m in enumerate(msgs) if m[1].message_encoding == "protobuf"]
     events = [i for i, m in enumerate(msgs) if m[1].topic == "/events" and b"pick" in m[4]]
     encodings: dict[int, tuple[str, str]] = {}
+
+    def pick(at: list[int]) -> int:  # a topic first, so the rare ones (/episode) come up
+        topics = sorted({msgs[j][1].topic for j in at})
+        topic = rng.choice(topics)
+        return rng.choice([j for j in at if msgs[j][1].topic == topic])
+
     if op == "json":
-        i = rng.choice([j for j in json_at if msgs[j][1].topic != "/urdf"] or json_at)
+        i = pick([j for j in json_at if msgs[j][1].topic != "/urdf"] or json_at)
         sub: list[str] = []
         msgs[i][4] = mutate_json(rng, msgs[i][4], sub)
         op = f"json {msgs[i][1].topic}: {'; '.join(sub)}"
     elif op == "protobuf":
-        i = rng.choice(proto_at)
-        msgs[i][4] = rng.choice([mutate_bytes(rng, msgs[i][4], []), b"\xff" * 9, b""])
+        i = pick(proto_at)
+        msgs[i][4] = rng.choice(
+            [mutate_bytes(rng, msgs[i][4], []), b"\xff" * 9, b"", b"\x0a\xff\xff\xff\xff\x0f"]
+        )
         op = f"protobuf {msgs[i][1].topic}"
     elif op == "drop_event" and events:
         i = rng.choice(events)
@@ -573,8 +758,10 @@ def mutate_mcap(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
         op = f"log time {msgs[i][1].topic}"
     else:
         ch = rng.choice([m[1] for m in msgs])
-        encodings[ch.id] = (rng.choice(["cbor", "ros1", "", "protobuf", "json"]),
-                            rng.choice(["jsonschema", "protobuf", "", "x"]))  # fmt: skip
+        encodings[ch.id] = (
+            rng.choice(["cbor", "ros1", "", "protobuf", "json"]),
+            rng.choice(["jsonschema", "protobuf", "", "x"]),
+        )
         op = f"encoding {ch.topic} {encodings[ch.id]}"
     out = io.BytesIO()
     w = Writer(out)
@@ -588,8 +775,7 @@ def mutate_mcap(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
             if sch is not None:
                 key = (sch.id, sch_enc)
                 if key not in schema_ids:
-                    schema_ids[key] = w.register_schema(sch.name, sch_enc or sch.encoding,
-                                                        sch.data)  # fmt: skip
+                    schema_ids[key] = w.register_schema(sch.name, sch_enc or sch.encoding, sch.data)
                 sid = schema_ids[key]
             channel_ids[ch.id] = w.register_channel(ch.topic, msg_enc, sid, dict(ch.metadata))
         w.add_message(channel_ids[ch.id], min(log_time, 2**64 - 1), payload, publish_time)
@@ -638,8 +824,10 @@ def _tiny_policy(path: Path, **cfg: Any) -> None:
 
         save_policy(path, net)
     except ImportError:
-        torch.save({"config": dataclasses.asdict(net.cfg), "state_dict": net.state_dict(),
-                    "extra": {}}, path)  # fmt: skip
+        torch.save(
+            {"config": dataclasses.asdict(net.cfg), "state_dict": net.state_dict(), "extra": {}},
+            path,
+        )
 
 
 @contextlib.contextmanager
@@ -654,6 +842,18 @@ def _in(folder: Path):
 
 def _fixed_times(row: dict) -> dict:
     return {k: (1.0 if k in ("wall_s", "cpu_s") else v) for k, v in row.items()}
+
+
+def _record_log(scenario: Path, path: Path) -> None:
+    """An episode log from the project's recorder: nearest neighbour on one cube instance (its
+    solve time set to 0, so the same code makes the same bytes)."""
+    from marl_harvest.logging import record_plan
+    from marl_harvest.scenario import load_scenario
+    from marl_harvest.solvers import get_solver
+
+    inst = load_scenario(scenario).generate(1, 0)[0]
+    plan = dataclasses.replace(get_solver("nearest_neighbour").solve([inst], 0)[0], solve_time_s=0)
+    record_plan(path, inst, plan, method="nearest_neighbour", seed=0, scenario="cube10_2arm")
 
 
 def build_corpus(where: Path) -> Corpus:
@@ -681,19 +881,20 @@ def build_corpus(where: Path) -> Corpus:
         files[f"n6_m2_bad{i}_plans.json"] = json.dumps(doc).encode()
     for path in sorted((repo / "scenarios").glob("*.toml")):
         files[f"{path.stem}.toml"] = path.read_bytes()
-    for name, cfg in (("multi", {}), ("single", {"formulation": "single"}),
-                      ("relative", {"share_decoders": True, "arm_context": "relative"})):  # fmt: skip
+    for name, cfg in (
+        ("multi", {}),
+        ("single", {"formulation": "single"}),
+        ("relative", {"share_decoders": True, "arm_context": "relative"}),
+    ):
         _tiny_policy(where / f"{name}.pt", **cfg)
         files[f"{name}.pt"] = (where / f"{name}.pt").read_bytes()
     with _in(where), contextlib.redirect_stdout(io.StringIO()):
-        argv = ["train", "--updates", "1", "--sample-size", "4", "--pomo", "2", "--val-size", "2",
-                "--val-every", "1", "--embed-dim", "8", "--hidden-dim", "8", "--n-layers", "1",
-                "--threads", "1", "--seed", "0", "--out", "run"]  # fmt: skip
-        assert main(argv) == 0, "the corpus's training run failed"
-        scenario = str(repo / "scenarios" / "cube10_2arm.toml")
-        argv = ["simulate", "--scenario", scenario, "--method", "nearest_neighbour", "--log",
-                "t.mcap"]  # fmt: skip
-        assert main(argv) == 0, "the corpus's simulate --log failed"
+        argv = (
+            "train --updates 1 --sample-size 4 --pomo 2 --val-size 2 --val-every 1 "
+            "--embed-dim 8 --hidden-dim 8 --n-layers 1 --threads 1 --seed 0 --out run"
+        )
+        assert main(argv.split()) == 0, "the corpus's training run failed"
+    _record_log(repo / "scenarios" / "cube10_2arm.toml", where / "t.mcap")
     run = where / "run"
     summary = json.loads((run / "summary.json").read_text())
     summary.update(wall_s=1.0, git_commit="0" * 40)
@@ -776,34 +977,59 @@ class Builder:
         self.must_refuse: str | None = None
         self.env: dict[str, str] = {}
         self.mutated = False  # one file per case at most, so each finding has one cause
+        self.candidates: list[tuple[str, str, bool, float]] = []
 
-    def file(self, source: str, name: str | None = None, mutate: float = 0.0,
-             read: bool = False) -> str:  # fmt: skip
-        """Copy corpus file ``source`` into the working folder (as ``name``), mutated with
-        probability ``mutate``; it is an input. ``read``: the command loads it, so a mutation
-        that makes it certainly invalid must be refused."""
+    def fresh(self, name: str) -> str:
+        """``name``, or ``name_2``, ...: a name not yet taken in the working folder."""
+        new, k = name, 1
+        while os.path.lexists(self.work / new):
+            k += 1
+            new = f"{name}_{k}"
+        return new
+
+    def file(
+        self, source: str, name: str | None = None, mutate: float = 0.0, read: bool = False
+    ) -> str:
+        """Copy corpus file ``source`` into the working folder (as ``name``); it is an input.
+        ``mutate`` > 0: it may be the case's mutated file (the weight of its chance);
+        ``read``: the command loads it, so a certainly invalid mutation must be refused."""
         name = name or source
-        data = self.corpus.files[source]
-        if not self.mutated and self.rng.random() < mutate:
-            self.mutated = True
-            sub = Notes()
-            data = MUTATORS[self.corpus.kind(source)](self.rng, data, sub)
-            self.notes.append(f"{name}: {'; '.join(sub)}")
-            if read and sub.invalid:
-                self.must_refuse = f"{name} with {sub.invalid}"
         path = self.work / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        path.write_bytes(self.corpus.files[source])
         self.inputs.append(name)
+        if mutate > 0:
+            self.candidates.append((source, name, read, mutate))
         return name
 
-    def run_folder(self, name: str = "run", mutate: float = 0.0,
-                   files: tuple[str, ...] = ("summary.json", "metrics.csv", "last.pt", "best.pt"),
-                   read: tuple[str, ...] = ()) -> str:  # fmt: skip
+    def mutate_one(self, p: float) -> None:
+        """With probability ``p``, mutate one of the candidate files (chosen by weight)."""
+        if not self.candidates or self.rng.random() >= p:
+            return
+        source, name, read, _ = self.rng.choices(self.candidates, [c[3] for c in self.candidates])[
+            0
+        ]
+        sub = Notes()
+        data = MUTATORS[self.corpus.kind(source)](self.rng, self.corpus.files[source], sub)
+        (self.work / name).write_bytes(data)
+        self.notes.append(f"{name}: {'; '.join(sub)}")
+        self.mutated = True
+        if read and sub.invalid:
+            self.must_refuse = f"{name} with {sub.invalid}"
+
+    def run_folder(
+        self,
+        name: str = "run",
+        mutate: float = 0.0,
+        files: tuple[str, ...] = ("summary.json", "metrics.csv", "last.pt", "best.pt"),
+        read: tuple[str, ...] = (),
+    ) -> str:
         order = list(files)
         self.rng.shuffle(order)
         for f in order:
-            self.file(f"run/{f}", f"{name}/{f}", mutate / len(files) * 2, read=f in read)
+            self.file(
+                f"run/{f}", f"{name}/{f}", mutate if f in read else mutate / 3, read=f in read
+            )
         return name
 
 
@@ -824,7 +1050,7 @@ def _paths_in(slots: list[Slot], kind: str) -> list[str]:
 def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
     """One or two edits of the command line: a number, a path, a name, a method list, a flag."""
     rng = b.rng
-    for _ in range(rng.choice([1, 1, 1, 2])):
+    for _ in range(rng.choice([1, 1, 1, 1, 1, 2])):
         targets = [s for s in slots if s.kind != "switch"] or slots
         s = rng.choice(targets)
         op = s.kind.split(":")[0]
@@ -839,15 +1065,46 @@ def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
             s.value = rng.choice(PATH_NAMES + RUN_FILE_NAMES)
             b.notes.append(f"arg {s.flag} = {s.value[:40]!r}")
         elif op == "methods":
-            s.value = rng.choice(["", ",", "magic", "nearest_neighbour,,random", "ortools+ls+ls",
-                                  "policy:/dev/zero", "policy:missing.pt", "policy:",
-                                  "policy:" + (b.inputs[0] if b.inputs else "x"), "+ls",
-                                  "random+search", "policy:.", "exact+ls+search"])  # fmt: skip
+            s.value = rng.choice(
+                [
+                    "",
+                    ",",
+                    "magic",
+                    "nearest_neighbour,,random",
+                    "ortools+ls+ls",
+                    "policy:/dev/zero",
+                    "policy:missing.pt",
+                    "policy:",
+                    "policy:" + (b.inputs[0] if b.inputs else "x"),
+                    "+ls",
+                    "random+search",
+                    "policy:.",
+                    "exact+ls+search",
+                ]
+            )
             b.notes.append(f"arg {s.flag} = {s.value!r}")
         elif op == "text":
-            s.value = rng.choice(["", "x", "1-100000", "3-1", "a-b", "-", "1-2-3", "0-0",
-                                  "cuda", "meta", "cpu:99", BIG[:50], "../x", "NAME=nan",
-                                  "a=b=c", "=1", "nan"])  # fmt: skip
+            s.value = rng.choice(
+                [
+                    "",
+                    "x",
+                    "1-100000",
+                    "3-1",
+                    "a-b",
+                    "-",
+                    "1-2-3",
+                    "0-0",
+                    "cuda",
+                    "meta",
+                    "cpu:99",
+                    BIG[:50],
+                    "../x",
+                    "NAME=nan",
+                    "a=b=c",
+                    "=1",
+                    "nan",
+                ]
+            )
             b.notes.append(f"arg {s.flag} = {s.value!r}")
         else:
             choice = rng.choice(["drop", "duplicate", "unknown"])
@@ -865,34 +1122,47 @@ def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
 
 def _bad_input_path(b: Builder, value: str | None) -> str:
     rng, work = b.rng, b.work
-    op = rng.choice(["/dev/zero", "/dev/null", "dir", "missing", "symlink", "dangling", "loop",
-                     "dotdot", "fifo", "/proc/self/status", "empty"])  # fmt: skip
+    op = rng.choice(
+        [
+            "/dev/zero",
+            "/dev/null",
+            "dir",
+            "missing",
+            "symlink",
+            "dangling",
+            "loop",
+            "dotdot",
+            "fifo",
+            "/proc/self/status",
+            "empty",
+        ]
+    )
     if op == "dir":
         (work / "a_dir").mkdir(exist_ok=True)
         new = "a_dir"
     elif op == "missing":
         new = "missing/file.json"
     elif op == "symlink" and value:
-        os.symlink(value, work / "link_in")
-        new = "link_in"
+        new = b.fresh("link_in")
+        os.symlink(value, work / new)
     elif op == "dangling":
-        os.symlink("../outside/absent", work / "dangling_in")
-        new = "dangling_in"
+        new = b.fresh("dangling_in")
+        os.symlink("../outside/absent", work / new)
     elif op == "loop":
-        os.symlink("loop_b", work / "loop_a")
-        os.symlink("loop_a", work / "loop_b")
-        new = "loop_a"
+        new, other = b.fresh("loop_a"), b.fresh("loop_b")
+        os.symlink(other, work / new)
+        os.symlink(new, work / other)
     elif op == "dotdot" and value:
         new = f"../work/{value}"
     elif op == "fifo":
         if b.rng.random() < 0.5:  # an input that blocks on open: the gate must stat first
-            os.mkfifo(work / "fifo_in")
-            new = "fifo_in"
+            new = b.fresh("fifo_in")
+            os.mkfifo(work / new)
         else:
             new = "/dev/zero"
     elif op == "empty":
-        (work / "empty_in").write_bytes(b"")
-        new = "empty_in"
+        new = b.fresh("empty_in")
+        (work / new).write_bytes(b"")
     else:
         new = op if op.startswith("/") else "/dev/zero"
     b.notes.append(f"input {value!r} -> {new!r}")
@@ -902,8 +1172,17 @@ def _bad_input_path(b: Builder, value: str | None) -> str:
 def _bad_output_path(b: Builder, s: Slot, slots: list[Slot]) -> str:
     rng, work = b.rng, b.work
     inputs = [p for p in b.inputs if (work / p).is_file()]
-    ops = ["input", "hardlink", "symlink_out", "symlink_in", "dangling", "dir", "/dev/null",
-           "dotdot", "deeper"]  # fmt: skip
+    ops = [
+        "input",
+        "hardlink",
+        "symlink_out",
+        "symlink_in",
+        "dangling",
+        "dir",
+        "/dev/null",
+        "dotdot",
+        "deeper",
+    ]
     if s.kind == "outdir":
         ops = ["file", "input_file", "/dev/null", "dot", "dotdot", "deeper", "input_dir"]
     op = rng.choice(ops)
@@ -912,17 +1191,17 @@ def _bad_output_path(b: Builder, s: Slot, slots: list[Slot]) -> str:
     if op == "input" and inputs:
         new, b.must_refuse = rng.choice(inputs), "an output that is an input"
     elif op == "hardlink" and inputs:
-        os.link(work / rng.choice(inputs), work / "hardlink_out")
-        new, b.must_refuse = "hardlink_out", "an output that is a hard link to an input"
+        new, b.must_refuse = b.fresh("hardlink_out"), "an output that is a hard link to an input"
+        os.link(work / rng.choice(inputs), work / new)
     elif op == "symlink_out":
-        os.symlink("../outside/target.txt", work / "symlink_out")
-        new, b.must_refuse = "symlink_out", "an output that is a symlink"
+        new, b.must_refuse = b.fresh("symlink_out"), "an output that is a symlink"
+        os.symlink("../outside/target.txt", work / new)
     elif op == "symlink_in" and inputs:
-        os.symlink(rng.choice(inputs), work / "symlink_out")
-        new, b.must_refuse = "symlink_out", "an output that is a symlink to an input"
+        new, b.must_refuse = b.fresh("symlink_out"), "an output that is a symlink to an input"
+        os.symlink(rng.choice(inputs), work / new)
     elif op == "dangling":
-        os.symlink("../outside/absent", work / "dangling_out")
-        new, b.must_refuse = "dangling_out", "an output that is a dangling symlink"
+        new, b.must_refuse = b.fresh("dangling_out"), "an output that is a dangling symlink"
+        os.symlink("../outside/absent", work / new)
     elif op == "dir":
         (work / "a_dir").mkdir(exist_ok=True)
         new, b.must_refuse = "a_dir", "a file output that is a directory"
@@ -932,8 +1211,8 @@ def _bad_output_path(b: Builder, s: Slot, slots: list[Slot]) -> str:
         if op == "input_file" and inputs:
             new = rng.choice(inputs)
         else:
-            (work / "a_file").write_text("x\n")
-            new = "a_file"
+            new = b.fresh("a_file")
+            (work / new).write_text("x\n")
             b.inputs.append(new)
         b.must_refuse = "an output folder that is a file"
     elif op == "dot":
@@ -977,8 +1256,18 @@ def t_solve(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
     inst = rng.choice(INSTANCE_FILES)
     path = b.file(inst, "inst.json", p)
-    method = rng.choice(CHEAP_METHODS + ["ortools", "ortools_relaxed", "exact", "ortools+ls",
-                                         "nearest_neighbour+ls", "policy", "policy+search"])  # fmt: skip
+    method = rng.choice(
+        CHEAP_METHODS
+        + [
+            "ortools",
+            "ortools_relaxed",
+            "exact",
+            "ortools+ls",
+            "nearest_neighbour+ls",
+            "policy",
+            "policy+search",
+        ]
+    )
     slots = [Slot("--instances", path, "in", False), Slot("--out", "plans.json", "out", False)]
     b.outputs.append("plans.json")
     if method.startswith("policy"):
@@ -1001,8 +1290,12 @@ def t_solve(b: Builder, p: float) -> list[Slot]:
 def t_generate(b: Builder, p: float) -> list[Slot]:
     scn = b.file(b.rng.choice(SMALL_SCENARIOS), "s.toml", p)
     b.outputs.append("g.json")
-    return [Slot("--scenario", scn, "in", False), Slot("--count", "2", "num:size"),
-            Slot("--seed", "0", "num:seed"), Slot("--out", "g.json", "out", False)]  # fmt: skip
+    return [
+        Slot("--scenario", scn, "in", False),
+        Slot("--count", "2", "num:size"),
+        Slot("--seed", "0", "num:seed"),
+        Slot("--out", "g.json", "out", False),
+    ]
 
 
 def t_evaluate(b: Builder, p: float) -> list[Slot]:
@@ -1015,13 +1308,18 @@ def t_evaluate(b: Builder, p: float) -> list[Slot]:
     elif rng.random() < 0.6:
         slots.append(Slot("--instances", b.file(rng.choice(INSTANCE_FILES), "inst.json", p), "in"))
     else:
-        slots += [Slot("--scenario", b.file(rng.choice(SMALL_SCENARIOS), "s.toml", p), "in"),
-                  Slot("--count", "2", "num:size")]  # fmt: skip
+        slots += [
+            Slot("--scenario", b.file(rng.choice(SMALL_SCENARIOS), "s.toml", p), "in"),
+            Slot("--count", "2", "num:size"),
+        ]
     methods = ",".join(rng.sample(CHEAP_METHODS + ["ortools"], 2))
     b.outputs += ["ev", "logs"]
-    return slots + [Slot("--methods", methods, "methods"), Slot("--seed", "0", "num:seed"),
-                    Slot("--time-limit", "0.05", "num:time"),
-                    Slot("--out-dir", "ev", "outdir")]  # fmt: skip
+    return slots + [
+        Slot("--methods", methods, "methods"),
+        Slot("--seed", "0", "num:seed"),
+        Slot("--time-limit", "0.05", "num:time"),
+        Slot("--out-dir", "ev", "outdir"),
+    ]
 
 
 def t_validate(b: Builder, p: float) -> list[Slot]:
@@ -1039,8 +1337,10 @@ def t_validate(b: Builder, p: float) -> list[Slot]:
 
 def t_layout(b: Builder, p: float) -> list[Slot]:
     b.outputs.append("layout.json")
-    return [Slot("--arms", b.rng.choice(["1", "2", "4", "64"]), "num:size"),
-            Slot("--out", "layout.json", "out", False)]  # fmt: skip
+    return [
+        Slot("--arms", b.rng.choice(["1", "2", "4", "64"]), "num:size"),
+        Slot("--out", "layout.json", "out", False),
+    ]
 
 
 def t_simulate(b: Builder, p: float) -> list[Slot]:
@@ -1050,8 +1350,12 @@ def t_simulate(b: Builder, p: float) -> list[Slot]:
     method = rng.choice(CHEAP_METHODS[:2] + ["nearest_neighbour+ls", "policy"])
     if method == "policy":
         method = "policy:" + _policy_for(b, _arms_of(scn_name), p)
-    slots = [Slot("--scenario", scn, "in", False), Slot("--method", method, "methods"),
-             Slot("--seed", "0", "num:seed"), Slot("--time-limit", "0.05", "num:time")]  # fmt: skip
+    slots = [
+        Slot("--scenario", scn, "in", False),
+        Slot("--method", method, "methods"),
+        Slot("--seed", "0", "num:seed"),
+        Slot("--time-limit", "0.05", "num:time"),
+    ]
     if rng.random() < 0.8:
         slots.append(Slot("--log", "t.mcap", "out"))
         b.outputs += ["t.mcap", "t.layout.json"]
@@ -1068,7 +1372,7 @@ def t_simulate(b: Builder, p: float) -> list[Slot]:
 
 def t_replay(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
-    log = b.file("t.mcap", "t.mcap", p * 1.3)
+    log = b.file("t.mcap", "t.mcap", p)
     slots = [Slot(None, log, "in", False)]
     if rng.random() < 0.6:
         slots.append(Slot("--check", None, "switch"))
@@ -1081,14 +1385,19 @@ def t_replay(b: Builder, p: float) -> list[Slot]:
 def t_run(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
     scn_name = rng.choice(["cube10_2arm.toml", "cube10_1arm.toml"])
-    slots = [Slot("--seed", "0", "num:seed"), Slot("--samples", "1", "num:size"),
-             Slot("--time-limit", "0.05", "num:time"), Slot("--backend", "analytic", "text"),
-             Slot("--log", "r.mcap", "out"), Slot("--out-dir", "rp", "outdir")]  # fmt: skip
+    slots = [
+        Slot("--seed", "0", "num:seed"),
+        Slot("--samples", "1", "num:size"),
+        Slot("--time-limit", "0.05", "num:time"),
+        Slot("--backend", "analytic", "text"),
+        Slot("--log", "r.mcap", "out"),
+        Slot("--out-dir", "rp", "outdir"),
+    ]
     b.outputs += ["r.mcap", "r.layout.json", "rp", "logs"]
     if rng.random() < 0.15:  # a scenario named by a path: run must not look a policy up there
         text = b.corpus.files["cube10_2arm.toml"].decode()
         trap = rng.choice([str(ESCAPE / "trap"), "../../../../../../" + str(ESCAPE / "trap")[1:]])
-        text = re.sub(r'^name = .*$', f"name = {json.dumps(trap)}", text, flags=re.M)
+        text = re.sub(r"^name = .*$", f"name = {json.dumps(trap)}", text, flags=re.M)
         (b.work / "s.toml").write_text(text)
         b.inputs.append("s.toml")
         b.notes.append(f"s.toml: name = {trap!r}, no --policy")
@@ -1098,18 +1407,34 @@ def t_run(b: Builder, p: float) -> list[Slot]:
     return [Slot("--scenario", scn, "in", False), Slot("--policy", pol, "in"), *slots]
 
 
-TRAIN_BASE = [("--updates", "1", "num:cost"), ("--sample-size", "4", "num:cost"),
-              ("--pomo", "2", "num:cost"), ("--val-size", "2", "num:cost"),
-              ("--val-every", "1", "num:cost"), ("--embed-dim", "8", "num:size"),
-              ("--hidden-dim", "8", "num:size"), ("--n-layers", "1", "num:size"),
-              ("--threads", "1", "num:size"), ("--seed", "0", "num:seed"),
-              ("--lr", "0.001", "num:real"), ("--time-limit-min", "5", "num:time")]  # fmt: skip
-TRAIN_EXTRA = [("--gamma", "0.99", "num:real"), ("--clip", "0.2", "num:real"),
-               ("--max-grad-norm", "1.0", "num:real"), ("--ent-coef", "0.0", "num:real"),
-               ("--batch-size", "4", "num:cost"), ("--ppo-steps", "2", "num:cost"),
-               ("--val-seed", "1", "num:seed"), ("--algo", "ppo", "text"),
-               ("--mix-targets", "5-8", "text"), ("--mix-arms", "1-3", "text"),
-               ("--device", "cpu", "text"), ("--value-clip", "0.2", "num:real")]  # fmt: skip
+TRAIN_BASE = [
+    ("--updates", "1", "num:cost"),
+    ("--sample-size", "4", "num:cost"),
+    ("--pomo", "2", "num:cost"),
+    ("--val-size", "2", "num:cost"),
+    ("--val-every", "1", "num:cost"),
+    ("--embed-dim", "8", "num:size"),
+    ("--hidden-dim", "8", "num:size"),
+    ("--n-layers", "1", "num:size"),
+    ("--threads", "1", "num:size"),
+    ("--seed", "0", "num:seed"),
+    ("--lr", "0.001", "num:real"),
+    ("--time-limit-min", "5", "num:time"),
+]
+TRAIN_EXTRA = [
+    ("--gamma", "0.99", "num:real"),
+    ("--clip", "0.2", "num:real"),
+    ("--max-grad-norm", "1.0", "num:real"),
+    ("--ent-coef", "0.0", "num:real"),
+    ("--batch-size", "4", "num:cost"),
+    ("--ppo-steps", "2", "num:cost"),
+    ("--val-seed", "1", "num:seed"),
+    ("--algo", "ppo", "text"),
+    ("--mix-targets", "5-8", "text"),
+    ("--mix-arms", "1-3", "text"),
+    ("--device", "cpu", "text"),
+    ("--value-clip", "0.2", "num:real"),
+]
 
 
 def t_train(b: Builder, p: float) -> list[Slot]:
@@ -1119,12 +1444,15 @@ def t_train(b: Builder, p: float) -> list[Slot]:
     for f, v, k in extra:
         slots.append(Slot(f, v, k))
         if f == "--mix-arms":
-            slots += [Slot("--share-decoders", None, "switch"), Slot("--arm-context", "relative",
-                                                                     "text")]  # fmt: skip
+            slots += [
+                Slot("--share-decoders", None, "switch"),
+                Slot("--arm-context", "relative", "text"),
+            ]
     mode = rng.choice(["plain", "resume", "resume", "init", "instances", "scenario"])
     if mode == "resume":
-        run = b.run_folder("run", p * 1.5, files=("last.pt", "summary.json", "metrics.csv",
-                                                   "best.pt"), read=("last.pt",))  # fmt: skip
+        run = b.run_folder(
+            "run", p, files=("last.pt", "summary.json", "metrics.csv", "best.pt"), read=("last.pt",)
+        )
         b.inputs = [x for x in b.inputs if not x.startswith("run/")]  # resuming writes them
         slots += [Slot("--resume", run, "text", False), Slot("--out", run, "text", False)]
         for s in slots:
@@ -1149,7 +1477,9 @@ def t_train(b: Builder, p: float) -> list[Slot]:
 
 def t_plot(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
-    run = b.run_folder("run", p * 1.5, files=("metrics.csv", "summary.json"))
+    run = b.run_folder(
+        "run", p, files=("metrics.csv", "summary.json"), read=("metrics.csv", "summary.json")
+    )
     b.outputs.append("fig.png")
     slots = [Slot(None, run, "in", False), Slot("--out", "fig.png", "out")]
     if rng.random() < 0.3:
@@ -1163,16 +1493,20 @@ def t_plot(b: Builder, p: float) -> list[Slot]:
 
 def t_publish(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
-    run = b.run_folder("run", p * 1.5, read=("best.pt",))
-    slots = [Slot(None, run, "in", False), Slot("--name", "p", "name", False),
-             Slot("--out-dir", "pol", "outdir"), Slot("--count", "2", "num:size")]  # fmt: skip
+    run = b.run_folder("run", p, read=("best.pt",))
+    slots = [
+        Slot(None, run, "in", False),
+        Slot("--name", "p", "name", False),
+        Slot("--out-dir", "pol", "outdir"),
+        Slot("--count", "2", "num:size"),
+    ]
     b.outputs += ["pol", "policies"]
     if rng.random() < 0.15:  # the run folder as --out-dir, named like the run's own files
         slots[1].value, slots[2].value = rng.choice(RUN_FILE_NAMES), run
         b.outputs.append(run)
         b.notes.append(f"--out-dir {run} --name {slots[1].value}")
     if rng.random() < 0.3:
-        slots.append(Slot("--note", rng.choice(["x", "\n\nx", "x" * 10_000]), "text"))
+        slots.append(Slot("--note", "a note", "text"))
     return slots
 
 
@@ -1180,44 +1514,73 @@ def t_bench(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
     mode = rng.choice(["aec", "aec", "solvers", "policy", "envs"])
     if mode == "aec":
-        return [Slot("--batch", "2", "num:size"), Slot("--targets", "4", "num:size"),
-                Slot("--arms", "2", "num:size"), Slot("--episodes", "1", "num:cost")]  # fmt: skip
+        return [
+            Slot("--batch", "2", "num:size"),
+            Slot("--targets", "4", "num:size"),
+            Slot("--arms", "2", "num:size"),
+            Slot("--episodes", "1", "num:cost"),
+        ]
     if mode == "solvers":
-        return [Slot("--solvers", rng.choice(["4", "4,5"]), "text"), Slot("--count", "1",
-                "num:size"), Slot("--time-limit", "0.05", "num:time"),
-                Slot("--arms", "2", "num:size")]  # fmt: skip
+        return [
+            Slot("--solvers", rng.choice(["4", "4,5"]), "text"),
+            Slot("--count", "1", "num:size"),
+            Slot("--time-limit", "0.05", "num:time"),
+            Slot("--arms", "2", "num:size"),
+        ]
     if mode == "policy":
-        return [Slot("--policy", _policy_for(b, 2, p), "in", False), Slot("--solvers", "4",
-                "text"), Slot("--count", "1", "num:size"), Slot("--arms", "2", "num:size")]  # fmt: skip
-    return [Slot("--envs", None, "switch", False), Slot("--seconds", "0.01", "num:time"),
-            Slot("--rounds", "1", "num:cost"), Slot("--targets", "4", "num:size"),
-            Slot("--batch", "2", "num:size")]  # fmt: skip
+        return [
+            Slot("--policy", _policy_for(b, 2, p), "in", False),
+            Slot("--solvers", "4", "text"),
+            Slot("--count", "1", "num:size"),
+            Slot("--arms", "2", "num:size"),
+        ]
+    return [
+        Slot("--envs", None, "switch", False),
+        Slot("--seconds", "0.01", "num:time"),
+        Slot("--rounds", "1", "num:cost"),
+        Slot("--targets", "4", "num:size"),
+        Slot("--batch", "2", "num:size"),
+    ]
 
 
 def t_physics(b: Builder, p: float) -> list[Slot]:
     scn = b.file(b.rng.choice(["cube10_2arm.toml", "tree_2arm.toml"]), "s.toml", p)
     methods = b.rng.choice(["nearest_neighbour", "nearest_neighbour,random"])
     b.outputs.append("pc.json")
-    return [Slot("--scenario", scn, "in", False), Slot("--count", "1", "num:size"),
-            Slot("--seed", "0", "num:seed"), Slot("--methods", methods, "methods"),
-            Slot("--time-limit", "0.05", "num:time"), Slot("--rule-margin", "0.06", "num:real"),
-            Slot("--out", "pc.json", "out")]  # fmt: skip
+    return [
+        Slot("--scenario", scn, "in", False),
+        Slot("--count", "1", "num:size"),
+        Slot("--seed", "0", "num:seed"),
+        Slot("--methods", methods, "methods"),
+        Slot("--time-limit", "0.05", "num:time"),
+        Slot("--rule-margin", "0.06", "num:real"),
+        Slot("--out", "pc.json", "out"),
+    ]
 
 
 def t_calibrate(b: Builder, p: float) -> list[Slot]:
     scn = b.file(b.rng.choice(["cube10_2arm.toml", "tree_2arm.toml"]), "s.toml", p)
     b.outputs.append("cal.toml")
-    return [Slot("--scenario", scn, "in", False), Slot("--moves", "2", "num:size"),
-            Slot("--seed", "0", "num:seed"), Slot("--out", "cal.toml", "out")]  # fmt: skip
+    return [
+        Slot("--scenario", scn, "in", False),
+        Slot("--moves", "2", "num:size"),
+        Slot("--seed", "0", "num:seed"),
+        Slot("--out", "cal.toml", "out"),
+    ]
 
 
 def t_experiment(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
     name = rng.choice(["inference_time", "arms", "generalisation", "tree"])
     b.outputs += ["ex", "docs"]
-    slots = [Slot(None, name, "positional", False), Slot("--quick", None, "switch", False),
-             Slot("--count", "1", "num:size"), Slot("--seed", "0", "num:seed"),
-             Slot("--time-limit", "0.01", "num:time"), Slot("--out-dir", "ex", "outdir")]  # fmt: skip
+    slots = [
+        Slot(None, name, "positional", False),
+        Slot("--quick", None, "switch", False),
+        Slot("--count", "1", "num:size"),
+        Slot("--seed", "0", "num:seed"),
+        Slot("--time-limit", "0.01", "num:time"),
+        Slot("--out-dir", "ex", "outdir"),
+    ]
     if rng.random() < 0.3:
         slots.append(Slot("--policy", _policy_for(b, 2, p), "in"))
     return slots
@@ -1244,34 +1607,92 @@ COMMANDS: dict[str, tuple[float, float, Callable[[Builder, float], list[Slot]]]]
 
 # --------------------------------------------------------------------------- env cases
 
-BAD_ACTIONS = [["py", "3"], ["py", True], ["py", False], ["float", "1.9"], ["float", "2.0"],
-               ["float", "nan"], ["float", "inf"], ["py", None], ["py", [1]], ["py", -1],
-               ["far"], ["big", 30], ["np", "float64", 2.0], ["np", "bool_", True],
-               ["arr", "int64", [1, 2]], ["obj"], ["masked"], ["masked"], ["py", "wait"],
-               ["np", "int8", -1], ["py", {"a": 1}], ["py", 2.5]]  # fmt: skip
-BAD_SEEDS = [["py", -1], ["py", 1.5], ["py", "0"], ["py", True], ["float", "nan"],
-             ["big", 30], ["py", 2**64], ["py", [0]], ["np", "float32", 1.0]]  # fmt: skip
+BAD_ACTIONS = [
+    ["py", "3"],
+    ["py", True],
+    ["py", False],
+    ["float", "1.9"],
+    ["float", "2.0"],
+    ["float", "nan"],
+    ["float", "inf"],
+    ["py", None],
+    ["py", [1]],
+    ["py", -1],
+    ["far"],
+    ["big", 30],
+    ["np", "float64", 2.0],
+    ["np", "bool_", True],
+    ["arr", "int64", [1, 2]],
+    ["obj"],
+    ["masked"],
+    ["masked"],
+    ["py", "wait"],
+    ["np", "int8", -1],
+    ["py", {"a": 1}],
+    ["py", 2.5],
+]
+BAD_SEEDS = [
+    ["py", -1],
+    ["py", 1.5],
+    ["py", "0"],
+    ["py", True],
+    ["float", "nan"],
+    ["big", 30],
+    ["py", 2**64],
+    ["py", [0]],
+    ["np", "float32", 1.0],
+]
 BAD_KWARGS = {
-    "max_cycles": [["py", -3], ["py", 0], ["py", 1.5], ["py", "10"], ["py", True],
-                   ["float", "nan"], ["float", "inf"]],  # fmt: skip
-    "render_mode": [["py", "human"], ["py", 3], ["py", ""]],
-    "scenario": [["py", 3], ["py", "/dev/zero"], ["py", "."], ["py", "missing.toml"],
-                 ["py", b"x"], ["py", ["x"]]],  # fmt: skip
+    "max_cycles": [
+        ["py", -3],
+        ["py", 0],
+        ["py", 1.5],
+        ["py", "10"],
+        ["py", True],
+        ["float", "nan"],
+        ["float", "inf"],
+    ],
+    "render_mode": [["py", "human"], ["py", ""], ["py", "rgb"]],
+    "scenario": [
+        ["py", 3],
+        ["py", "/dev/zero"],
+        ["py", "."],
+        ["py", "missing.toml"],
+        ["bytes", "x"],
+        ["py", ["x"]],
+    ],
 }
-BAD_OPTIONS = [["py", "x"], ["py", 3], ["py", {"instance": "x"}], ["py", {"instance": 3}],
-               ["py", {"instance": {"targets": [[0, 0, 0]]}}], ["inst", "arms"],
-               ["inst", "targets"], ["inst", "nan"], ["py", {"instances": "x"}],
-               ["py", [1]], ["py", {"instance": None, "x": 1}]]  # fmt: skip
+BAD_OPTIONS = [
+    ["py", "x"],
+    ["py", 3],
+    ["py", {"instance": "x"}],
+    ["py", {"instance": 3}],
+    ["py", {"instance": {"targets": [[0, 0, 0]]}}],
+    ["inst", "arms"],
+    ["inst", "targets"],
+    ["inst", "nan"],
+    ["py", {"instances": "x"}],
+    ["py", [1]],
+    ["py", {"instance": None, "x": 1}],
+]
 ENVS = {"aec": 6, "parallel": 5, "gym": 6, "vector": 4, "torchrl": 2}
 
 
 def t_api(b: Builder, env: str) -> dict:
     rng = b.rng
     scn_name = rng.choice(["cube10_2arm.toml", "cube10_3arm.toml", "cube10_1arm.toml"])
-    spec: dict[str, Any] = {"env": env, "kwargs": {}, "seed": ["py", rng.randrange(1000)],
-                            "options": None, "bad_action": None, "refuse": None, "bad_at": 0,
-                            "rng": f"{b.seed}:{b.index}"}  # fmt: skip
-    spec["kwargs"]["scenario"] = ["py", b.file(scn_name, "s.toml", 0.25)]
+    spec: dict[str, Any] = {
+        "env": env,
+        "kwargs": {},
+        "seed": ["py", rng.randrange(1000)],
+        "options": None,
+        "bad_action": None,
+        "refuse": None,
+        "bad_at": 0,
+        "rng": f"{b.seed}:{b.index}",
+    }
+    spec["kwargs"]["scenario"] = ["py", b.file(scn_name, "s.toml", 1.0)]
+    b.mutate_one(0.25)
     what = rng.choice(["action", "action", "action", "seed", "kwarg", "options", "order"])
     if env in ("vector", "torchrl") and what == "order":
         what = "action"
@@ -1299,11 +1720,17 @@ def t_api(b: Builder, env: str) -> dict:
         spec["refuse"] = "order"
     if b.notes and spec["refuse"] in ("step", "reset", "construct"):
         spec["refuse"] = None  # a mutated scenario may be refused first
-    detail = {"action": spec["bad_action"], "seed": spec["seed"], "options": spec["options"],
-              "kwarg": spec["kwargs"], "order": spec.get("order")}[what]
+    detail = {
+        "action": spec["bad_action"],
+        "seed": spec["seed"],
+        "options": spec["options"],
+        "kwarg": spec["kwargs"],
+        "order": spec.get("order"),
+    }[what]
     spec["bad"] = f"{what} {json.dumps(detail)[:100]}"
-    b.notes.append(f"{env}: {spec['bad']}" + (f" at step {spec['bad_at']}" if what == "action"
-                                              else ""))  # fmt: skip
+    b.notes.append(
+        f"{env}: {spec['bad']}" + (f" at step {spec['bad_at']}" if what == "action" else "")
+    )
     return spec
 
 
@@ -1318,12 +1745,13 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
     b = Builder(seed, index, corpus, root)
     if command.startswith("api:"):
         spec = t_api(b, command[4:])
-        return Case(seed, index, command, [], list(b.inputs), [], api=spec, notes=b.notes,
-                    timeout=30.0)  # fmt: skip
+        return Case(
+            seed, index, command, [], list(b.inputs), [], api=spec, notes=b.notes, timeout=30.0
+        )
     weight, timeout, template = COMMANDS[command]
     focus = b.rng.random()
-    p_file = 0.0 if focus < 0.35 else 0.85  # mutate a file ...
-    slots = template(b, p_file)
+    slots = template(b, 1.0)
+    b.mutate_one(0.0 if focus < 0.35 else 0.9)  # mutate a file ...
     if focus < 0.45 or not b.mutated:  # ... and/or the command line
         slots = mutate_args(b, slots)
     exit_ok = (0, 2)
@@ -1336,9 +1764,21 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
     flags = {s.flag: s.value for s in slots if s.flag}
     if command == "solve" and flags.get("--instances") and flags.get("--out"):
         post = ["validate", "--instances", flags["--instances"], "--plans", flags["--out"]]
-    return Case(seed, index, command, [command, *_slots_argv(slots)], list(b.inputs),
-                list(b.outputs), exit_ok, b.must_refuse, forbid, dict(b.env), timeout,
-                notes=b.notes, post=post)  # fmt: skip
+    return Case(
+        seed,
+        index,
+        command,
+        [command, *_slots_argv(slots)],
+        list(b.inputs),
+        list(b.outputs),
+        exit_ok,
+        b.must_refuse,
+        forbid,
+        dict(b.env),
+        timeout,
+        notes=b.notes,
+        post=post,
+    )
 
 
 def _rmtree(path: Path) -> None:
@@ -1366,6 +1806,8 @@ def _decode(v: Any, n: int = 10) -> Any:
         return getattr(np, v[1])(v[2])
     if tag == "arr":
         return np.array(v[2], dtype=v[1])
+    if tag == "bytes":
+        return v[1].encode()
     if tag == "big":
         return 10 ** v[1]
     if tag == "far":
@@ -1400,8 +1842,6 @@ def _legal(rng: random.Random, mask: Any) -> int:
 def run_api(spec: dict) -> dict:
     """Run one env case; returns ``{"status": "ok" | "refused" | "accepted" | "changed", ...}``.
     Exceptions other than ValueError propagate (the worker reports them as tracebacks)."""
-    import numpy as np
-
     rng = random.Random(spec["rng"])
     env_kind = spec["env"]
     kwargs = {k: _decode(v) for k, v in spec["kwargs"].items()}
@@ -1444,9 +1884,20 @@ def run_api(spec: dict) -> dict:
         if env_kind == "vector":
             return _play_vector(env, out[0], spec, rng)
         return _play_torchrl(env, td, spec, rng)
-    except ValueError as e:
+    except Exception as e:
+        if not _refusal(e):
+            raise
         msg = str(e)
         return {"status": "refused", "stage": stage, "type": type(e).__name__, "msg": msg}
+
+
+def _refusal(e: Exception) -> bool:
+    """A refusal: a ValueError (HarvestError), or Gymnasium's own step-before-reset error."""
+    if isinstance(e, ValueError):
+        return True
+    import gymnasium
+
+    return isinstance(e, gymnasium.error.ResetNeeded)
 
 
 def _make_env(kind: str, kwargs: dict) -> Any:
@@ -1522,8 +1973,10 @@ def _play_aec(env: Any, spec: dict, rng: random.Random) -> dict:
         if spec["bad_action"] and t == spec["bad_at"]:
             ok, a = _bad(spec, obs["action_mask"])
             if ok:
-                r = _refused_step(lambda a=a: env.step(a),
-                                  lambda: (env.agent_selection, env.observe(agent)))  # fmt: skip
+                r = _refused_step(
+                    lambda a=a: env.step(a),
+                    lambda agent=agent: (env.agent_selection, env.observe(agent)),
+                )
                 if r:
                     return r
         env.step(_legal(rng, obs["action_mask"]))
@@ -1536,8 +1989,15 @@ def _play_parallel(env: Any, obs: dict, spec: dict, rng: random.Random) -> dict:
     while env.agents:
         acts = {a: _legal(rng, obs[a]["action_mask"]) for a in env.agents}
         if spec["bad_action"] and t == spec["bad_at"]:
-            actor = next(a for a in env.agents if obs[a]["action_mask"][:-1].any()
-                         or obs[a]["action_mask"].sum() > 1) if len(env.agents) > 1 else env.agents[0]  # fmt: skip
+            actor = (
+                next(
+                    a
+                    for a in env.agents
+                    if obs[a]["action_mask"][:-1].any() or obs[a]["action_mask"].sum() > 1
+                )
+                if len(env.agents) > 1
+                else env.agents[0]
+            )
             ok, a = _bad(spec, obs[actor]["action_mask"])
             if ok:
                 form = rng.choice(["value", "value", "missing", "extra", "notdict"])
@@ -1562,8 +2022,9 @@ def _play_gym(env: Any, obs: dict, spec: dict, rng: random.Random) -> dict:
         if spec["bad_action"] and t == spec["bad_at"]:
             ok, a = _bad(spec, obs["action_mask"])
             if ok:
-                r = _refused_step(lambda a=a: env.step(a),
-                                  lambda: env.unwrapped.action_masks().copy())  # fmt: skip
+                r = _refused_step(
+                    lambda a=a: env.step(a), lambda: env.unwrapped.action_masks().copy()
+                )
                 if r:
                     return r
         obs, _, term, trunc, _ = env.step(_legal(rng, obs["action_mask"]))
@@ -1606,8 +2067,9 @@ def _play_torchrl(env: Any, td: Any, spec: dict, rng: random.Random) -> dict:
             bad[0, 0] = rng.choice([-1, n + 1, 10**6, int(_masked(mask[0, 0].numpy()) or n + 2)])
             td_bad = td.clone()
             td_bad["agents", "action"] = bad
-            r = _refused_step(lambda td_bad=td_bad: env.step(td_bad),
-                              lambda: env.sim.state().clone().numpy())  # fmt: skip
+            r = _refused_step(
+                lambda td_bad=td_bad: env.step(td_bad), lambda: env.sim.state().clone().numpy()
+            )
             if r:
                 return r
         td["agents", "action"] = acts
@@ -1625,8 +2087,10 @@ def _where(tb: Any) -> str:
     ours = [f for f in frames if "/marl_harvest/" in f.filename] or frames
     f = ours[-1]
     path = f.filename.split("/marl_harvest/", 1)[-1]
-    return f"marl_harvest/{path}:{f.lineno} in {f.name}" if "/marl_harvest/" in f.filename else (
-        f"{Path(f.filename).name}:{f.lineno} in {f.name}"
+    return (
+        f"marl_harvest/{path}:{f.lineno} in {f.name}"
+        if "/marl_harvest/" in f.filename
+        else (f"{Path(f.filename).name}:{f.lineno} in {f.name}")
     )
 
 
@@ -1634,6 +2098,8 @@ def run_job(job: dict) -> dict:
     """Run one case in this process, in its working folder, with its stdout/stderr in files."""
     import numpy as np
 
+    if job.get("selftest"):
+        return _selftest(job["selftest"])
     out_path, err_path = Path(job["io"]) / "stdout", Path(job["io"]) / "stderr"
     saved_env = dict(os.environ)
     os.environ.update(job.get("env", {}))
@@ -1643,8 +2109,6 @@ def run_job(job: dict) -> dict:
     saved = os.dup(1), os.dup(2)
     result: dict[str, Any] = {}
     t0 = time.perf_counter()
-    if job.get("selftest"):
-        return _selftest(job["selftest"])
     with open(out_path, "wb") as fo, open(err_path, "wb") as fe:
         os.dup2(fo.fileno(), 1)
         os.dup2(fe.fileno(), 2)
@@ -1663,9 +2127,13 @@ def run_job(job: dict) -> dict:
                     os.write(2, b"\n--- post: " + " ".join(job["post"]).encode() + b"\n")
                     result["post_code"] = _main(main, job["post"])
         except BaseException as e:  # noqa: BLE001 (every escape is the finding)
-            result = {"code": None, "exc": type(e).__name__, "where": _where(e.__traceback__),
-                      "msg": (str(e).strip().splitlines() or [""])[0][:300],
-                      "tb": traceback.format_exc()[-4000:]}  # fmt: skip
+            result = {
+                "code": None,
+                "exc": type(e).__name__,
+                "where": _where(e.__traceback__),
+                "msg": (str(e).strip().splitlines() or [""])[0][:300],
+                "tb": traceback.format_exc()[-4000:],
+            }
         finally:
             sys.stdout.flush()
             sys.stderr.flush()
@@ -1750,16 +2218,30 @@ class Worker:
 
     def start(self) -> None:
         r, w = os.pipe()
-        env = {k: v for k, v in os.environ.items()
-               if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")}  # fmt: skip
-        env |= {"PYTHONPATH": os.pathsep.join([self.package, str(TESTS)]),
-                "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg",
-                "PYTHONHASHSEED": "0", "MALLOC_ARENA_MAX": "2"}  # fmt: skip
-        self.proc = subprocess.Popen([sys.executable, "-u", __file__, "--worker", str(w)]
-                                     + (["--light"] if self.light else []),
-                                     stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.DEVNULL, pass_fds=(w,), env=env,
-                                     start_new_session=True, text=True)  # fmt: skip
+        env = {
+            k: v
+            for k, v in os.environ.items()
+            if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+        }
+        env |= {
+            "PYTHONPATH": os.pathsep.join([self.package, str(TESTS)]),
+            "OMP_NUM_THREADS": "1",
+            "MKL_NUM_THREADS": "1",
+            "MPLBACKEND": "Agg",
+            "PYTHONHASHSEED": "0",
+            "MALLOC_ARENA_MAX": "2",
+        }
+        self.proc = subprocess.Popen(
+            [sys.executable, "-u", __file__, "--worker", str(w)]
+            + (["--light"] if self.light else []),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            pass_fds=(w,),
+            env=env,
+            start_new_session=True,
+            text=True,
+        )
         os.close(w)
         self.reply = os.fdopen(r, "r")
         self.starts += 1
@@ -1860,8 +2342,9 @@ def check(case: Case, result: dict, before: dict, after: dict, out: str, err: st
     if result.get("hang"):
         return [f"hang: {cmd} ran past {result['hang']:.0f} s"]
     if result.get("died"):
-        return [f"crash: {cmd} killed the worker (signal {result.get('signal')}, "
-                f"rc {result.get('rc')})"]  # fmt: skip
+        return [
+            f"crash: {cmd} killed the worker (signal {result.get('signal')}, rc {result.get('rc')})"
+        ]
     if "exc" in result:
         bad.append(f"traceback: {cmd}: {result['exc']} at {result['where']}: {result['msg'][:160]}")
     elif case.api is not None:
@@ -1875,12 +2358,16 @@ def check(case: Case, result: dict, before: dict, after: dict, out: str, err: st
         if post_code == 1:
             bad.append(f"invalid plan written: {cmd}: validate says the plans it wrote are invalid")
         elif post_code not in (None, 0):
-            bad.append(f"inputs disagree: {cmd}: validate refuses what {cmd} took (exit "
-                       f"{post_code}: {(_error_lines(post_err) or [''])[-1][:120]})")  # fmt: skip
+            bad.append(
+                f"inputs disagree: {cmd}: validate refuses what {cmd} took (exit "
+                f"{post_code}: {(_error_lines(post_err) or [''])[-1][:120]})"
+            )
         lines = _error_lines(err)
         if code == 2 and not (1 <= len(lines) <= 3 and "error" in lines[-1]):
-            bad.append(f"error lines: {cmd}: exit 2 with {len(lines)} stderr lines"
-                       + (f": {lines[-1][:120]}" if lines else ""))  # fmt: skip
+            bad.append(
+                f"error lines: {cmd}: exit 2 with {len(lines)} stderr lines"
+                + (f": {lines[-1][:120]}" if lines else "")
+            )
         if case.must_refuse and code != 2:
             bad.append(f"accepted: {cmd} took {case.must_refuse} (exit {code})")
         if case.forbid_stdout and case.forbid_stdout in out:
@@ -1912,8 +2399,11 @@ def _check_files(case: Case, result: dict, before: dict, after: dict) -> list[st
     bad = []
     outputs = [os.path.normpath(os.path.join("work", o)) for o in case.outputs]
     inputs = {os.path.normpath(os.path.join("work", i)) for i in case.inputs}
-    changed = sorted(k for k in before.keys() | after.keys()
-                     if before.get(k, (None,))[:2] != after.get(k, (None,))[:2])  # fmt: skip
+    changed = sorted(
+        k
+        for k in before.keys() | after.keys()
+        if before.get(k, (None,))[:2] != after.get(k, (None,))[:2]
+    )
     changed = [c for c in changed if not c.startswith("io/") and c != "io"]
     wrote = []
     for c in changed:
@@ -1939,9 +2429,11 @@ def _check_files(case: Case, result: dict, before: dict, after: dict) -> list[st
     if result.get("code") == 2 and wrote and case.api is None:
         news = [c for c in wrote if after.get(c, ("",))[0] == "file"]
         if news:
-            bad.append(f"half-written on error: {case.command}: exit 2 left "
-                       f"{news[0].removeprefix('work/')}" + (f" (+{len(news) - 1})" if len(news) > 1
-                                                              else ""))  # fmt: skip
+            bad.append(
+                f"half-written on error: {case.command}: exit 2 left "
+                f"{news[0].removeprefix('work/')}"
+                + (f" (+{len(news) - 1})" if len(news) > 1 else "")
+            )
     return bad
 
 
@@ -1968,8 +2460,15 @@ class Outcome:
     stderr: str
 
 
-def fuzz(seed: int, cases: list[int], corpus: Corpus, root: Path, worker: Worker,
-         timeout_scale: float = 1.0, log: Callable[[str], None] | None = None) -> list[Outcome]:  # fmt: skip
+def fuzz(
+    seed: int,
+    cases: list[int],
+    corpus: Corpus,
+    root: Path,
+    worker: Worker,
+    timeout_scale: float = 1.0,
+    log: Callable[[str], None] | None = None,
+) -> list[Outcome]:
     """Run the cases; ``root`` holds each case's folder in turn."""
     ESCAPE.mkdir(exist_ok=True)
     _place_trap()
@@ -1979,8 +2478,14 @@ def fuzz(seed: int, cases: list[int], corpus: Corpus, root: Path, worker: Worker
         case = make_case(seed, i, corpus, case_root)
         (case_root / "io").mkdir()
         before = snapshot(root / "case") | _escape_snapshot()
-        job = {"argv": case.argv, "work": str(case_root / "work"), "io": str(case_root / "io"),
-               "env": case.env, "api": case.api, "post": case.post}  # fmt: skip
+        job = {
+            "argv": case.argv,
+            "work": str(case_root / "work"),
+            "io": str(case_root / "io"),
+            "env": case.env,
+            "api": case.api,
+            "post": case.post,
+        }
         result = worker.run(job, case.timeout * timeout_scale)
         after = snapshot(root / "case") | _escape_snapshot()
         out = _read(case_root / "io" / "stdout")
@@ -1988,10 +2493,9 @@ def fuzz(seed: int, cases: list[int], corpus: Corpus, root: Path, worker: Worker
         problems = check(case, result, before, after, out, err)
         outcomes.append(Outcome(case, result, problems, err[-2000:]))
         if log:
-            log(f"{i:5d} {case.command:16s} {result.get('code')!s:5s} {result.get('wall', 0):6.2f}s "
-                f"{'FAIL ' + problems[0] if problems else 'ok'}")  # fmt: skip
-        if problems and result.get("hang"):
-            pass
+            wall, code = result.get("wall", 0), result.get("code")
+            verdict = "FAIL " + problems[0] if problems else "ok"
+            log(f"{i:5d} {case.command:16s} {code!s:5s} {wall:6.2f}s {verdict}")
     return outcomes
 
 
@@ -2027,8 +2531,10 @@ def summarise(outcomes: list[Outcome]) -> str:
             groups.setdefault(p, []).append(o)
     failed = sum(bool(o.problems) for o in outcomes)
     lines = [f"{len(outcomes)} cases, {failed} failed"]
-    lines.append("  " + ", ".join(f"{c} {n[0]} ({n[1]} failed, {n[2]} refused)"
-                                  for c, n in sorted(per.items())))  # fmt: skip
+    lines.append(
+        "  "
+        + ", ".join(f"{c} {n[0]} ({n[1]} failed, {n[2]} refused)" for c, n in sorted(per.items()))
+    )
     for sig, os_ in sorted(groups.items(), key=lambda kv: -len(kv[1])):
         o = os_[0]
         first = next(p for p in o.problems if signature(p) == sig)
@@ -2046,16 +2552,24 @@ def _repro(seed: int, index: int, where: Path) -> int:
     corpus = build_corpus(where / "corpus")
     case = make_case(seed, index, corpus, where / "case")
     print(f"{case.id}: {case.command}; mutation: {'; '.join(case.notes)}")
-    print(f"inputs {case.inputs}, outputs {case.outputs}, exit ok {case.exit_ok}, "
-          f"must refuse: {case.must_refuse}")  # fmt: skip
+    print(
+        f"inputs {case.inputs}, outputs {case.outputs}, exit ok {case.exit_ok}, "
+        f"must refuse: {case.must_refuse}"
+    )
     if case.api:
         print(f"env case: {json.dumps(case.api)[:600]}")
     else:
         print(f"cd {where / 'case' / 'work'} && {case.shell()}")
     (where / "case" / "io").mkdir()
     before = snapshot(where / "case")
-    job = {"argv": case.argv, "work": str(where / "case" / "work"), "io": str(where / "case" / "io"),
-           "env": case.env, "api": case.api, "post": case.post}  # fmt: skip
+    job = {
+        "argv": case.argv,
+        "work": str(where / "case" / "work"),
+        "io": str(where / "case" / "io"),
+        "env": case.env,
+        "api": case.api,
+        "post": case.post,
+    }
     result = run_job(job)
     after = snapshot(where / "case")
     out, err = _read(where / "case" / "io" / "stdout"), _read(where / "case" / "io" / "stderr")

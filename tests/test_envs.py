@@ -313,9 +313,9 @@ def test_aec_names_the_arm_for_none_and_illegal_actions_too():
     env.reset(seed=0)
     with pytest.raises(HarvestError, match=r"^arm 0 \(arm_0\): action None is not an integer"):
         env.step(None)
-    with pytest.raises(HarvestError, match=r"arm 0: action -1 is out of range"):
+    with pytest.raises(HarvestError, match=r"arm 0 \(arm_0\): action -1 is out of range"):
         env.step(-1)
-    with pytest.raises(HarvestError, match=r"arm 0: action 11 is out of range"):
+    with pytest.raises(HarvestError, match=r"arm 0 \(arm_0\): action 11 is out of range"):
         env.step(np.int64(11))
 
 

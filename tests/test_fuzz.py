@@ -67,13 +67,32 @@ def test_fuzz_every_command_and_env(request, corpus, worker, tmp_path):
     )
     report = cfg.getoption("--fuzz-report")
     if report:
-        rows = [{"case": o.case.index, "command": o.case.command, "argv": o.case.argv,
-                 "notes": o.case.notes, "result": o.result, "problems": o.problems,
-                 "stderr": o.stderr[-600:], "shell": o.case.shell(), "repro": o.case.repro()}
-                for o in outcomes]  # fmt: skip
-        Path(report).write_text(json.dumps({"seed": seed, "package": worker.imported,
-                                            "summary": summarise(outcomes), "cases": rows},
-                                           indent=1, default=str))  # fmt: skip
+        rows = [
+            {
+                "case": o.case.index,
+                "command": o.case.command,
+                "argv": o.case.argv,
+                "notes": o.case.notes,
+                "result": o.result,
+                "problems": o.problems,
+                "stderr": o.stderr[-600:],
+                "shell": o.case.shell(),
+                "repro": o.case.repro(),
+            }
+            for o in outcomes
+        ]
+        Path(report).write_text(
+            json.dumps(
+                {
+                    "seed": seed,
+                    "package": worker.imported,
+                    "summary": summarise(outcomes),
+                    "cases": rows,
+                },
+                indent=1,
+                default=str,
+            )
+        )
     assert len(outcomes) == len(cases)
     commands = {o.case.command for o in outcomes}
     if not only and count >= DEFAULT_CASES:  # the default run reaches every entry point
@@ -91,8 +110,13 @@ def test_a_case_is_the_same_under_its_seed(corpus, tmp_path):
     for i in range(40):
         a = make_case(3, i, corpus, tmp_path / "a")
         b = make_case(3, i, corpus, tmp_path / "b")
-        assert (a.argv, a.notes, a.inputs, a.outputs, a.api) == (b.argv, b.notes, b.inputs,
-                                                                 b.outputs, b.api)  # fmt: skip
+        assert (a.argv, a.notes, a.inputs, a.outputs, a.api) == (
+            b.argv,
+            b.notes,
+            b.inputs,
+            b.outputs,
+            b.api,
+        )
         assert _files(tmp_path / "a") == _files(tmp_path / "b")
     other = [make_case(4, i, corpus, tmp_path / "c").argv for i in range(40)]
     assert other != [make_case(3, i, corpus, tmp_path / "c").argv for i in range(40)]
@@ -106,36 +130,81 @@ def test_the_corpus_is_the_same_each_session(corpus, tmp_path):
 
 
 def _case(**kw) -> Case:
-    base = {"seed": 0, "index": 0, "command": "solve", "argv": [], "inputs": ["in.json"],
-            "outputs": ["out.json"]}  # fmt: skip
+    base = {
+        "seed": 0,
+        "index": 0,
+        "command": "solve",
+        "argv": [],
+        "inputs": ["in.json"],
+        "outputs": ["out.json"],
+    }
     return Case(**(base | kw))
 
 
-IN = {"work": ("dir", "", 1), "work/in.json": ("file", "h1", 2), "outside": ("dir", "", 3),
-      "outside/target.txt": ("file", "t", 4)}  # fmt: skip
+IN = {
+    "work": ("dir", "", 1),
+    "work/in.json": ("file", "h1", 2),
+    "outside": ("dir", "", 3),
+    "outside/target.txt": ("file", "t", 4),
+}
 
 CHECKS = [
     # (what the case did, its result, the files after, stderr, the problem it must show)
     ("a clean exit", {"code": 0}, IN | {"work/out.json": ("file", "o", 9)}, "", None),
     ("a clean refusal", {"code": 2}, IN, "usage: x\nmarl-harvest solve: error: bad", None),
-    ("a traceback", {"code": None, "exc": "KeyError", "where": "x.py:1 in f", "msg": "k"}, IN,
-     "", "traceback: solve: KeyError"),
+    (
+        "a traceback",
+        {"code": None, "exc": "KeyError", "where": "x.py:1 in f", "msg": "k"},
+        IN,
+        "",
+        "traceback: solve: KeyError",
+    ),
     ("an exit code 3", {"code": 3}, IN, "", "exit code: solve exited 3"),
     ("exit 1 outside validate", {"code": 1}, IN, "", "exit code"),
     ("a long error", {"code": 2}, IN, "a\nb\nc\nmarl-harvest: error: x", "error lines"),
     ("a silent error", {"code": 2}, IN, "", "error lines"),
-    ("a printed traceback", {"code": 0}, IN, "Traceback (most recent call last):\n x",
-     "traceback in stderr"),
-    ("an input rewritten", {"code": 0}, IN | {"work/in.json": ("file", "h2", 2)}, "",
-     "input modified: solve: in.json"),
-    ("a stray file", {"code": 0}, IN | {"work/other.tmp": ("file", "x", 8)}, "",
-     "wrote outside its outputs: solve: other.tmp"),
-    ("a symlink target written", {"code": 0}, IN | {"outside/target.txt": ("file", "u", 4)},
-     "", "wrote through a symlink or outside"),
-    ("an output that is the input", {"code": 0}, IN | {"work/out.json": ("file", "h1", 2)}, "",
-     "output is an input"),
-    ("an error that left a file", {"code": 2}, IN | {"work/out.json": ("file", "o", 9)},
-     "marl-harvest solve: error: x", "half-written on error"),
+    (
+        "a printed traceback",
+        {"code": 0},
+        IN,
+        "Traceback (most recent call last):\n x",
+        "traceback in stderr",
+    ),
+    (
+        "an input rewritten",
+        {"code": 0},
+        IN | {"work/in.json": ("file", "h2", 2)},
+        "",
+        "input modified: solve: in.json",
+    ),
+    (
+        "a stray file",
+        {"code": 0},
+        IN | {"work/other.tmp": ("file", "x", 8)},
+        "",
+        "wrote outside its outputs: solve: other.tmp",
+    ),
+    (
+        "a symlink target written",
+        {"code": 0},
+        IN | {"outside/target.txt": ("file", "u", 4)},
+        "",
+        "wrote through a symlink or outside",
+    ),
+    (
+        "an output that is the input",
+        {"code": 0},
+        IN | {"work/out.json": ("file", "h1", 2)},
+        "",
+        "output is an input",
+    ),
+    (
+        "an error that left a file",
+        {"code": 2},
+        IN | {"work/out.json": ("file", "o", 9)},
+        "marl-harvest solve: error: x",
+        "half-written on error",
+    ),
     ("a hang", {"code": None, "hang": 20}, IN, "", "hang: solve"),
     ("a crash", {"code": None, "died": True, "signal": 9}, IN, "", "crash: solve"),
 ]

@@ -435,7 +435,7 @@ CASES = [
     Case(
         "ortools limit too long",
         lambda t: solve(instances(t), "ortools", "--time-limit", "1e300"),
-        "1e9",
+        "<= 86400",
     ),
     Case(
         "relaxed_bound beyond its size",

@@ -554,6 +554,78 @@ def test_fuzzed_bytes_never_give_a_traceback(which, logs, tmp_path, monkeypatch,
     assert set(codes) & {1, 2}, codes  # the mutations did reach the reader
 
 
+def _shuffled(msgs: list[Msg], rng: random.Random) -> None:
+    """One seeded message-level mutation: drop, duplicate, swap, retime, move to another
+    topic, cut or flip a byte of a message."""
+    i, j = rng.randrange(len(msgs)), rng.randrange(len(msgs))
+    kind = rng.randrange(7)
+    if kind == 0:
+        del msgs[i]
+    elif kind == 1:
+        msgs.insert(j, dataclasses.replace(msgs[i]))
+    elif kind == 2:
+        msgs[i], msgs[j] = msgs[j], msgs[i]
+    elif kind == 3:
+        msgs[i].log_time = rng.choice([0, 2**63 - 1, 2**64 - 1, msgs[j].log_time + 1])
+    elif kind == 4:  # another topic's channel, this message's bytes
+        o = msgs[j]
+        msgs[i].topic, msgs[i].encoding, msgs[i].schema = o.topic, o.encoding, o.schema
+        msgs[i].schema_encoding, msgs[i].schema_data = o.schema_encoding, o.schema_data
+    elif kind == 5:
+        msgs[i].data = msgs[i].data[: rng.randrange(len(msgs[i].data) + 1)]
+    elif msgs[i].data:
+        b = bytearray(msgs[i].data)
+        b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+        msgs[i].data = bytes(b)
+
+
+@pytest.mark.parametrize("which", ["analytic", "physics"])
+def test_fuzzed_messages_never_give_a_traceback(which, logs, tmp_path, monkeypatch, capsys):
+    """Seeded message-level mutations (1 to 3 per log), rewritten with the mcap writer: every
+    command ends with exit 0, 1 or 2 (one line), never a traceback, and writes only its PNG."""
+    monkeypatch.chdir(tmp_path)
+    rng = random.Random(1)
+    base = messages(logs[which], tmp_path / "orig.mcap")
+    (tmp_path / "orig.mcap").unlink()
+    codes = []
+    for i in range(40):
+        msgs = [dataclasses.replace(m) for m in base]
+        for _ in range(rng.randint(1, 3)):
+            _shuffled(msgs, rng)
+        write(tmp_path / "f.mcap", msgs)
+        mode = ["--check"] if i % 8 else ["--check", "--png", "out.png"]
+        code, err = _cli(["replay", "f.mcap", *mode], capsys)
+        assert code in (0, 1, 2), (i, code, err)
+        assert "Traceback" not in err and len(err.strip().splitlines()) <= 1, (i, err)
+        assert {p.name for p in tmp_path.iterdir()} <= {"f.mcap", "out.png"}
+        codes.append(code)
+    assert {1, 2} <= set(codes), codes
+
+
+def test_png_of_a_damaged_log_draws_what_it_has(logs, tmp_path, monkeypatch, capsys):
+    """Frames that never reach ``world`` (the first /tf keyframe lost), a LINE_LIST of an odd
+    number of points, a line of none, and ``--at`` far past the end: a drawing, no traceback."""
+    pytest.importorskip("matplotlib")
+    monkeypatch.chdir(tmp_path)
+    msgs = messages(logs["analytic"], tmp_path / "orig.mcap")
+    del msgs[next(i for i, m in enumerate(msgs) if m.topic == "/tf")]
+
+    def lines(o: object) -> None:
+        for e in o.entities:
+            for ln in e.lines:
+                if ln.type == ln.LINE_LIST:
+                    del ln.points[-1:]
+        o.entities[0].lines.add()
+
+    for i in range(sum(m.topic == "/scene" for m in msgs)):
+        proto("/scene", lines, i)(msgs)
+    write(tmp_path / "d.mcap", msgs)
+    for at in ("1e300", "0"):
+        code, err = _cli(["replay", "d.mcap", "--png", f"d{at}.png", "--at", at], capsys)
+        assert code == 0 and "Traceback" not in err, err
+        assert (tmp_path / f"d{at}.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_valid_logs_read_the_same_through_the_decoding_layer(logs, tmp_path):
     """Every message of a real log decodes once, at read time, and the episode is unchanged."""
     (tmp_path / "a.mcap").write_bytes(logs["analytic"])

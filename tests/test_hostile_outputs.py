@@ -426,6 +426,20 @@ CASES = [
         LINK,
     ),  # fmt: skip
     Case(
+        "evaluate two methods into one plans file",
+        lambda t: evaluate(
+            t,
+            "--scenario",
+            scenario(t),
+            "--methods",  # policy:p/x.pt and policy:p_x.pt: both plans_policy_p_x.pt.json
+            f"policy:{policy(t, 'p/x.pt')},policy:{policy(t, 'p_x.pt')}",
+            "--out-dir",
+            "ev",
+        ),
+        "plans_policy_p_x.pt.json",
+        "two methods",
+    ),
+    Case(
         "evaluate --out-dir a policy it runs",
         lambda t: [
             "evaluate",
@@ -544,18 +558,11 @@ CASES = [
         "is not a directory",
     ),
     Case(
-        "train --out over another run's checkpoint it resumes",
-        lambda t: train(
-            t,
-            "--resume",
-            run_folder(t, "a"),
-            "--out",
-            "b",
-            made(folder(t, "b"), hard_link(t, "b/last.pt", "a/last.pt")),
-        ),
+        "train --out over its --instances",
+        lambda t: train(t, "--instances", instances(t, "r/last.pt"), "--out", "r"),
         "last.pt",
         INPUT,
-    ),  # fmt: skip
+    ),
     # plot-training, experiment.
     Case(
         "plot-training --out a run's metrics",

@@ -310,3 +310,14 @@ def test_plus_ls_gives_a_timed_method_its_share(method):
 def test_time_limits_outside_the_bounds_are_refused_up_front(method, limit, says):
     with pytest.raises(HarvestError, match=says):
         get_solver(method, time_limit=limit)
+
+
+def test_ortools_out_of_time_before_a_routing_makes_its_first_one():
+    """A limit that runs out before GLS has any routing gives the first routing (made without
+    a limit) instead of an error; the minimum limit of the method is what is refused."""
+    from marl_harvest.solvers.ortools_solver import _solve_routing
+
+    inst = n20()[0]
+    routes = _solve_routing(inst, 1e-9, None, 0)
+    assert sorted(sum(routes, [])) == list(range(inst.n_targets))
+    assert routes == _solve_routing(inst, None, 1, 0)

@@ -24,6 +24,7 @@ from marl_harvest.argtypes import (
     instance_count,
     positive_int,
     target_count,
+    target_counts,
     time_limit,
 )
 from marl_harvest.scenario import Scenario
@@ -507,7 +508,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         check_arm_count(PolicySolver(args.policy).policy, args.policy, args.arms, "--arms")
         print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
-        ns = tuple(int(x) for x in (args.solvers or "10,20,50,100").split(","))
+        ns = args.solvers or (10, 20, 50, 100)
         print(bench_policy(args.policy, ns, m=args.arms, count=args.count))
         return 0
     if args.training:
@@ -518,7 +519,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                              rounds=args.rounds, threads=args.threads, **kw))  # fmt: skip
         return 0
     if args.solvers:
-        ns = tuple(int(x) for x in args.solvers.split(","))
+        ns = args.solvers
         print(f"solve time per instance, m = {args.arms}, {args.count} instances per n, 1 thread")
         print(bench_solvers(ns, m=args.arms, count=args.count, time_limit=args.time_limit))
         return 0
@@ -532,7 +533,9 @@ def add_commands(sub: Any) -> None:
     b.add_argument("--targets", type=target_count, default=20)
     b.add_argument("--arms", type=arm_count, default=2)
     b.add_argument("--episodes", type=positive_int, default=30, help="AEC episodes per repeat")
-    b.add_argument("--solvers", metavar="N,N,...", help="instead: solve times at these n")
+    b.add_argument(
+        "--solvers", type=target_counts, metavar="N,N,...", help="instead: solve times at these n"
+    )
     b.add_argument("--count", type=instance_count, default=10, help="instances per n for --solvers")
     b.add_argument("--time-limit", type=time_limit, help="for --solvers: ortools/exact limit")
     b.add_argument("--policy", help="instead: greedy inference time of this policy file")

@@ -5,7 +5,10 @@
   marl-harvest layout --arms M --out FILE.json
 
 ``replay --check`` exits 0 when the log is a complete, valid episode, 1 when a check fails
-(including a run cut short), 2 on bad input (a missing file, not an MCAP file).
+(including a run cut short or a chunk lost to corruption), 2 on bad input (a missing file,
+not an MCAP file, a file over the reader's limits, a message that does not decode or breaks
+its schema: one line naming the file, the message's index and its topic). Every command reads
+the log through :func:`marl_harvest.logging.replay.read_log`, which decodes each message once.
 """
 
 from __future__ import annotations

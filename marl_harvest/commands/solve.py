@@ -120,8 +120,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     gate.add_inputs(*(method_file(k) for k in methods))
     out = Path(args.out_dir) / name  # its files, before the work, against every input
     gate.folder(out, "--out-dir", derived=True)
-    for file in results_files(methods):
+    files = results_files(methods)
+    for file in files:
         gate.check(out / file, "--out-dir")
+    twice = next((f for f in files if files.count(f) > 1), None)
+    if twice is not None:  # two methods whose labels make one file name
+        raise HarvestError(f"--methods: two methods would write {out / twice}; name each once")
     t0 = time.perf_counter()
     rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
     meta = {"test_set": name, "instances": len(instances), "arms": m, "targets": n,
@@ -162,7 +166,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def add_commands(sub: Any) -> None:
     g = sub.add_parser("generate", help="write an instances file from a scenario")
     g.add_argument("--scenario", required=True, help="scenario TOML file")
-    g.add_argument("--count", type=instance_count, required=True)
+    g.add_argument("--count", type=int, required=True)
     g.add_argument("--seed", type=seed, default=0)
     g.add_argument("--out", required=True, help="instances JSON to write")
     g.set_defaults(func=cmd_generate)

@@ -31,10 +31,12 @@ step's ``infos``.
 
 An illegal action raises :class:`marl_harvest.problem.HarvestError` (a ValueError) naming
 the arm, the action and why, and leaves the episode unchanged. Actions are Python or numpy
-integers; anything else (``1.7``, ``"2"``, ``True``, NaN) is refused the same way, as are a
-``max_cycles`` below 1 and a seed that is not a non-negative integer. ``env()`` enforces
-PettingZoo's call order itself (``reset`` first, ``step`` between ``agent_iter``
-iterations), so it needs no wrapper around it.
+integers (or 0-d integer arrays); anything else (``1.7``, ``"2"``, ``True``, NaN) is refused
+the same way, by the check every env shares (:mod:`marl_harvest.envs.base`), as are bad
+constructor arguments (a ``max_cycles`` below 1, a ``render_mode`` or ``backend`` not listed),
+a seed outside ``0..2**31 - 1`` and ``reset(options=...)`` other than a dict of the keys below.
+``env()`` enforces PettingZoo's call order itself (``reset`` first, ``step`` between
+``agent_iter`` iterations), so it needs no wrapper around it.
 
 Arguments: ``scenario`` (a Scenario, a TOML path, or None for the default scenario with
 10 targets and 2 arms), ``render_mode`` (``"ansi"``: a status line; ``"rgb_array"``: an
@@ -43,7 +45,9 @@ plan in the last ``infos``), ``backend`` (``"analytic"``: the duration model ``d
 ``"pybullet"``: SCARA arms in PyBullet keep the time, see
 :mod:`marl_harvest.backends.pybullet`), ``physics`` (a ``marl_harvest.physics.PhysicsConfig``)
 and ``safety_mask`` (pybullet only: keep the analytic rule's mask on).
-``reset(seed, options={"instance": Instance})`` plays a given instance instead of drawing one.
+``reset(seed, options={"instance": Instance})`` plays a given instance instead of drawing one
+(``options`` may also hold the key ``options``, ignored: PettingZoo's ``api_test`` sends it);
+any other key is refused.
 """
 
 from __future__ import annotations
@@ -127,10 +131,14 @@ class raw_env(HarvestEnvBase, AECEnv):  # noqa: N801 (PettingZoo's naming conven
             EnvLogger.warn_step_after_terminated_truncated()
             return
         agent = self.agent_selection
+        k = self._index[agent]
         if self.terminations[agent] or self.truncations[agent]:
+            if action is not None:
+                raise HarvestError(
+                    f"arm {k} ({agent}): action {action!r:.60} after the episode ended: send None"
+                )
             self._was_dead_step(action)
             return
-        k = self._index[agent]
         r = self._apply(k, self._action(k, action))
         ep = self._episode
         self.num_steps += 1

@@ -24,16 +24,22 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_harvest.envs.base import check_env_args, check_seed, is_integer
 from marl_harvest.generators.uniform import UniformBoxGenerator
+from marl_harvest.inputs import MAX_INSTANCES, MAX_POINTS
 from marl_harvest.problem import HarvestError, Instance
-from marl_harvest.scenario import Scenario, resolve_scenario
+from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
+from marl_harvest.sim.backend import get_ops
 
 
 def check_batch(batch: Any) -> int:
-    """``batch`` as a positive int; anything else is refused."""
-    if isinstance(batch, bool) or not isinstance(batch, int | np.integer) or batch < 1:
-        raise HarvestError(f"batch size must be a positive integer, got {batch!r}")
+    """``batch`` as an int in ``1..MAX_INSTANCES`` (instances of one call); anything else
+    (a bool, a float, a string) is refused."""
+    if not is_integer(batch) or not 1 <= int(batch) <= MAX_INSTANCES:
+        raise HarvestError(
+            f"batch size must be an integer in 1..{MAX_INSTANCES}, got {batch!r:.60}"
+        )
     return int(batch)
 
 
@@ -50,9 +56,18 @@ class BatchedEpisodes:
         dtype: Any = None,
         device: str | torch.device = "cpu",
     ) -> None:
-        self.scenario = resolve_scenario(scenario)
+        self.scenario, _ = check_env_args(scenario, backend=None)
         self.B = check_batch(batch)
         self.n, self.m = self.scenario.targets, self.scenario.arms
+        if self.B * self.n > MAX_POINTS:
+            raise HarvestError(
+                f"{self.B} sub-environments of {self.n} targets: more than {MAX_POINTS} targets "
+                "in all, the limit of one call"
+            )
+        try:  # the simulator's own check of its backend, before anything is built
+            get_ops(backend, dtype, device)
+        except (ValueError, TypeError, RuntimeError) as e:
+            raise HarvestError(f"backend {backend!r:.40}: {e}") from None
         self._kw = {"backend": backend, "dtype": dtype, "device": device}
         self.fixed = None if instances is None else self.check_instances(instances)
         self.seed(seed)
@@ -61,15 +76,15 @@ class BatchedEpisodes:
 
     def seed(self, seed: int | None) -> None:
         """Restart the instance stream (None: from fresh OS entropy)."""
-        if seed is not None and (
-            isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0
-        ):
-            raise HarvestError(f"seed must be a non-negative integer or None, got {seed!r}")
-        self._rng = np.random.default_rng(None if seed is None else int(seed))
+        self._rng = np.random.default_rng(check_seed(seed))
 
     def check_instances(self, instances: Sequence[Instance], count: int | None = None) -> list:
         """``instances`` as a list of ``count`` (default B) instances of this env's shape."""
         count = self.B if count is None else count
+        if not isinstance(instances, Sequence) or isinstance(instances, str | bytes):
+            raise HarvestError(
+                f"instances must be a list of Instance, got {type(instances).__name__}"
+            )
         instances = list(instances)
         if len(instances) != count:
             raise HarvestError(f"{len(instances)} instances given, expected {count}")

@@ -13,6 +13,7 @@ agent that is not live is refused too.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,10 @@ class HarvestParallelEnv(HarvestEnvBase, ParallelEnv):
         if not agents:
             self._need_reset("step()")
             raise HarvestError("the episode is over: call reset() before step()")
+        if not isinstance(actions, Mapping):
+            raise HarvestError(
+                f"actions must be a dict of agent -> action, got {type(actions).__name__}"
+            )
         ep = self._episode
         actor, n = ep.actor, self._n
         for k, a in enumerate(agents):  # every arm is live until the episode ends

@@ -13,10 +13,14 @@ Observation: dict with ``observation`` = the state vector of
 ``action_masks()`` for libraries that ask for it. Reward: minus the growth of the
 makespan, so the return is ``-makespan``; ``info["plan"]`` holds the plan at
 the end. Arguments as for harvest_v0 (``scenario``, ``render_mode="ansi"``,
-``max_cycles``), plus ``illegal_action``: ``"raise"`` (default) raises ValueError
-saying why; ``"noop"`` leaves the state as it is instead (reward 0, the step counts
-towards ``max_cycles``, ``info["illegal_action"]`` says why), for learners that do not
-use the mask and for Gymnasium's ``check_env``, which steps unmasked random actions.
+``max_cycles``, ``backend``, ``physics``), plus ``illegal_action``: ``"raise"`` (default)
+raises :class:`~marl_harvest.problem.HarvestError` (a ValueError) saying why; ``"noop"``
+leaves the state as it is instead (reward 0, the step counts towards ``max_cycles``,
+``info["illegal_action"]`` says why), for learners that do not use the mask and for
+Gymnasium's ``check_env``, which steps unmasked random actions. An action that is not an
+integer (``"3"``, ``True``, ``1.9``, NaN) is refused in both modes, as in every env
+(:func:`marl_harvest.envs.base.check_action`); so are bad arguments, seeds and
+``reset(options=...)`` (``{"instance": Instance}``), as in harvest_v0.
 """
 
 from __future__ import annotations
@@ -29,8 +33,17 @@ import numpy as np
 from gymnasium import spaces
 
 from marl_harvest.backends import make_episode
+from marl_harvest.envs.base import (
+    check_action,
+    check_env_args,
+    check_options,
+    check_seed,
+    episode_options,
+    is_integer,
+)
 from marl_harvest.envs.views import EpisodeViews
-from marl_harvest.scenario import Scenario, resolve_scenario
+from marl_harvest.problem import HarvestError
+from marl_harvest.scenario import Scenario
 from marl_harvest.sim import state_dim
 
 
@@ -46,16 +59,23 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
         backend: str = "analytic",
         physics: Any = None,
     ) -> None:
-        if illegal_action not in ("raise", "noop"):
-            raise ValueError(f"illegal_action must be 'raise' or 'noop', got {illegal_action!r}")
+        self.scenario, self.max_cycles = check_env_args(
+            scenario,
+            max_cycles=max_cycles,
+            render_mode=render_mode,
+            render_modes=self.metadata["render_modes"],
+            backend=backend,
+            physics=physics,
+            choices={"illegal_action": (illegal_action, ("raise", "noop"))},
+        )
         self.illegal_action = illegal_action
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.scenario = resolve_scenario(scenario)
         self.render_mode = render_mode
-        self.max_cycles = max_cycles
         self.n, self.m = self.scenario.targets, self.scenario.arms
         self.wait_action = self.n * self.m
+        self._options = episode_options(self.n, self.m)
+        self._hint = (
+            f"send k * {self.n} + j to start arm k on target j, or WAIT = {self.wait_action}"
+        )
         self.action_space = spaces.Discrete(self.n * self.m + 1)
         self.observation_space = spaces.Dict(
             {
@@ -81,14 +101,20 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict, dict]:
+        seed, opts = check_seed(seed), check_options(options, self._options)
         super().reset(seed=seed)
-        self._episode.reset(seed, (options or {}).get("instance"))
+        self._episode.reset(seed, opts.get("instance"))
         self.num_steps = 0
         return self._obs(), {"makespan": 0.0}
 
     def step(self, action: int) -> tuple[dict, float, bool, bool, dict]:
         ep = self._episode
-        a = int(action)
+        try:
+            a = check_action(action, self.wait_action + 1, "single policy", self._hint)
+        except HarvestError:
+            if self.illegal_action == "raise" or not is_integer(action):
+                raise
+            a = int(action)  # an integer out of range: a no-op, as an illegal one
         mask = self.action_masks()
         if not (0 <= a <= self.wait_action) or not mask[a]:
             if 0 <= a < self.wait_action:
@@ -99,7 +125,7 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
                 why = f"action {a} is out of range 0..{self.wait_action}"
             msg = f"single policy: action {a}: {why}"
             if self.illegal_action == "raise":
-                raise ValueError(msg)
+                raise HarvestError(msg)
             self.num_steps += 1
             truncated = self.max_cycles is not None and self.num_steps >= self.max_cycles
             return self._obs(), 0.0, False, truncated, {"illegal_action": msg}

@@ -17,9 +17,13 @@ WAIT and its mask allows only WAIT. Finished sub-environments keep a WAIT-only m
 arm and ignore their actions until they are reset (``tensordict["_reset"]`` restarts only the
 rows it marks). The action spec's mask follows the current masks, so ``rand_action`` is legal.
 
-Actions are not checked by default (checking costs a host sync per step): with legal actions
-(from the mask) the plans are those of harvest_v0; an illegal action gives undefined results.
-``check_actions=True`` refuses them with :class:`HarvestError` naming sub-env, arm and why.
+Action values are not checked by default (checking costs a host sync per step): with legal
+actions (from the mask) the plans are those of harvest_v0; an illegal action gives undefined
+results. ``check_actions=True`` refuses them with :class:`HarvestError` naming sub-env, arm and
+why, as every env does (:func:`marl_harvest.envs.base.check_action`). The action tensor's
+dtype (integers: no bool, no float) and shape are always checked (no sync), as are the
+constructor's arguments (:func:`marl_harvest.envs.base.check_env_args`), the seed and
+``_reset``.
 Instances are drawn from the scenario by a seeded numpy Generator (see
 :mod:`marl_harvest.envs.batched`), or are the fixed ``instances`` (sub-env i always replays
 ``instances[i]``, e.g. a test set). The simulator runs in float64 so plans validate.
@@ -37,12 +41,24 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from marl_harvest.envs.base import check_action_array, check_env_args, integer_dtype
 from marl_harvest.envs.batched import BatchedEpisodes, check_batch
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim, observation_dim, state_dim
 
 GROUP = "agents"
+
+
+def _check_device(device: Any) -> torch.device:
+    """``device`` as a torch device this machine has."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise HarvestError(f"device {device!r:.40} is not a torch device") from None
+    if dev.type == "cuda" and not (dev.index or 0) < torch.cuda.device_count():
+        raise HarvestError(f"device {device!r}: this machine has no such CUDA device")
+    return dev
 
 
 class HarvestTorchRLEnv(EnvBase):
@@ -58,7 +74,8 @@ class HarvestTorchRLEnv(EnvBase):
         check_actions: bool = False,
     ) -> None:
         B = check_batch(batch_size)
-        super().__init__(device=device, batch_size=torch.Size([B]))
+        scenario, _ = check_env_args(scenario, backend=None, flags={"check_actions": check_actions})
+        super().__init__(device=_check_device(device), batch_size=torch.Size([B]))
         self._episodes = BatchedEpisodes(
             scenario, B, seed, instances, backend="torch", device=self.device
         )
@@ -149,6 +166,11 @@ class HarvestTorchRLEnv(EnvBase):
         if rows is None:
             restart = np.ones(B, dtype=bool)
         else:
+            if rows.numel() != B or rows.dtype != torch.bool:
+                raise HarvestError(
+                    f"_reset must be {B} bools (one per sub-env), got shape "
+                    f"{tuple(rows.shape)} dtype {rows.dtype}"
+                )
             restart = rows.reshape(B).cpu().numpy()
         fresh = self._episodes.reset_rows(restart)
         if (
@@ -186,7 +208,14 @@ class HarvestTorchRLEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         sim = self.sim
         self._episodes.compact_log()
-        action = tensordict.get((GROUP, "action")).to(torch.long)
+        action = tensordict.get((GROUP, "action"))
+        shape = (self.batch_size[0], self.n_agents)
+        if tuple(action.shape) != shape or not integer_dtype(action.dtype):
+            raise HarvestError(
+                f"actions must be integers of shape {shape}, got shape {tuple(action.shape)} "
+                f"dtype {action.dtype}"
+            )
+        action = action.to(torch.long)
         chosen = action.gather(1, sim.actor[:, None]).squeeze(1)
         if self.check_actions:
             self._check(action, chosen)
@@ -196,10 +225,13 @@ class HarvestTorchRLEnv(EnvBase):
     def _check(self, action: torch.Tensor, chosen: torch.Tensor) -> None:
         """Refuse illegal actions (a host sync): out of range, out of turn, or against the mask."""
         sim, n = self.sim, self.n_targets
-        bad = ((action < 0) | (action > n)).any(1) & ~sim.done
-        if bool(bad.any()):
-            b = int(bad.nonzero()[0, 0])
-            raise HarvestError(f"sub-env {b}: actions {action[b].tolist()} out of range 0..{n}")
+        live = ~sim.done[:, None]  # a finished sub-env ignores its actions until reset
+        check_action_array(
+            torch.where(live, action, n).cpu().numpy(),
+            n + 1,
+            tuple(action.shape),
+            lambda at: f"sub-env {at[0]}: arm {at[1]}",
+        )
         off_turn = (action != n) & (self._arm_ids != sim.actor[:, None]) & ~sim.done[:, None]
         if bool(off_turn.any()):
             b, k = (int(x) for x in off_turn.nonzero()[0])

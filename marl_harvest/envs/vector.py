@@ -26,7 +26,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from marl_harvest.envs.base import check_seed
+from marl_harvest.envs.base import check_action_array, check_env_args, check_options, check_seed
 from marl_harvest.envs.batched import BatchedEpisodes, check_batch
 from marl_harvest.problem import HarvestError, Plan
 from marl_harvest.scenario import Scenario
@@ -46,11 +46,7 @@ class HarvestVectorEnv(VectorEnv):
         backend: str = "torch",
     ) -> None:
         self.num_envs = check_batch(num_envs)
-        if max_cycles is not None and (
-            isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1
-        ):
-            raise HarvestError(f"max_cycles must be a positive integer or None, got {max_cycles!r}")
-        self.max_cycles = max_cycles
+        scenario, self.max_cycles = check_env_args(scenario, max_cycles=max_cycles, backend=None)
         self._episodes = BatchedEpisodes(scenario, self.num_envs, backend=backend)
         self.scenario = self._episodes.scenario
         self.n, self.m = self.scenario.targets, self.scenario.arms
@@ -96,32 +92,32 @@ class HarvestVectorEnv(VectorEnv):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """Start every sub-env; ``seed`` restarts the instance stream."""
-        if options is not None and not isinstance(options, dict):
-            raise HarvestError(f"options must be a dict or None, got {type(options).__name__}")
+        """Start every sub-env; ``seed`` restarts the instance stream; ``options`` may hold
+        ``instances`` (one Instance per sub-env, played instead of drawn ones)."""
         seed = check_seed(seed)
+        opts = check_options(options, {"instances": self._instances_option})
         if seed is not None:
             self._episodes.seed(seed)
         rows = np.ones(self.num_envs, dtype=bool)
-        self._episodes.reset_rows(rows, (options or {}).get("instances"))
+        self._episodes.reset_rows(rows, opts.get("instances"))
         self._autoreset[:] = False
         self._steps[:] = 0
         return self._obs(), self._info()
 
+    def _instances_option(self, value: Any) -> list | None:
+        """``options["instances"]``: one Instance per sub-env (None: drawn ones)."""
+        return None if value is None else self._episodes.check_instances(value)
+
     def step(
         self, actions: Any
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs,) or a.dtype.kind not in "iu":
-            raise HarvestError(
-                f"actions must be {self.num_envs} integers (shape ({self.num_envs},)), "
-                f"got shape {a.shape} dtype {a.dtype}"
-            )
-        a = a.astype(np.int64)
         live = ~self._autoreset
+        # Integers in range (ignored rows too: a NEXT_STEP autoreset row still sends one).
+        a = check_action_array(
+            actions, self.wait_action + 1, (self.num_envs,), lambda at: f"sub-env {at[0]}"
+        )
         mask = self.action_masks()
-        in_range = (a >= 0) & (a <= self.wait_action)
-        ok = in_range & mask[np.arange(self.num_envs), np.clip(a, 0, self.wait_action)]
+        ok = mask[np.arange(self.num_envs), a]
         bad = np.flatnonzero(live & ~ok)
         if len(bad):
             b = int(bad[0])
@@ -145,8 +141,7 @@ class HarvestVectorEnv(VectorEnv):
         return self._obs(), reward, terminated, truncated, self._info()
 
     def _why(self, b: int, a: int) -> str:
-        if not 0 <= a <= self.wait_action:
-            return f"action {a} is out of range 0..{self.wait_action}"
+        """Why the in-range action ``a`` of sub-env ``b`` is illegal."""
         if a == self.wait_action:
             return f"action {a}: WAIT is illegal: no arm is busy, some idle arm has a legal target"
         why = self.sim.explain(b, a // self.n, a % self.n).removeprefix(f"instance {b}: ")

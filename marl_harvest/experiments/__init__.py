@@ -231,7 +231,7 @@ def add_experiment_command(subparsers: Any) -> None:
     )
     x.add_argument(
         "--exact-limit",
-        type=time_limit,
+        type=float,
         help=f"pareto: seconds per instance for exact (default {pareto.EXACT_LIMIT:g})",
     )
     x.add_argument(

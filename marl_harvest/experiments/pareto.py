@@ -32,6 +32,7 @@ from marl_harvest.experiments.common import (
     resolve_policies,
 )
 from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.inputs import MAX_TIME_LIMIT
 from marl_harvest.problem import HarvestError, Instance, validate
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import Solver
@@ -131,8 +132,11 @@ def scenario_names(opts: Options) -> list[str]:
 
 def exact_limit(opts: Options) -> float:
     if opts.exact_limit is not None:
-        if not (math.isfinite(opts.exact_limit) and opts.exact_limit > 0):
-            raise HarvestError(f"--exact-limit must be > 0 seconds, got {opts.exact_limit}")
+        if not (math.isfinite(opts.exact_limit) and 0 < opts.exact_limit <= MAX_TIME_LIMIT):
+            raise HarvestError(
+                f"--exact-limit must be > 0 seconds and at most {MAX_TIME_LIMIT:g}, got "
+                f"{opts.exact_limit}"
+            )
         return opts.exact_limit
     return QUICK_EXACT_LIMIT if opts.quick else EXACT_LIMIT
 

@@ -8,7 +8,8 @@ registry with what each is for is :data:`marl_harvest.logging.topics.TOPICS` (li
 README). One job per module: ``topics`` (the contract), ``wire`` (encoding), ``motion`` (where
 each arm is, and its transforms), ``scene`` (what /scene draws), ``timeline`` (what happens
 when), ``channels`` (the file and its channels), ``recorder`` (an episode's messages),
-``episodes`` (the drivers), ``replay`` (reader and checker), ``layout``, ``render``.
+``episodes`` (the drivers), ``decoding`` (every message read is decoded and checked against
+its schema there, once), ``replay`` (reader and checker), ``layout``, ``render``.
 A PyBullet episode (:func:`record_physics_episode`) is logged with the times the physics
 measured and the motion it recorded, failed moves included. ``marl-harvest replay LOG
 --check`` reads a file back and checks it.

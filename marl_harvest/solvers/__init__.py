@@ -99,7 +99,11 @@ def get_solver(
     limit = 1.0 if time_limit is None else time_limit
     check_time_limit(name, limit, allow_zero=True)
     # +ls: the limit covers the method's plan; a timed one plans within its share of it
-    return ImprovedSolver(SOLVERS[base](BASE_SHARE * limit), time_limit=limit)
+    try:
+        planner = SOLVERS[base](BASE_SHARE * limit)
+    except HarvestError as e:
+        raise HarvestError(f"{name}: {base} gets {BASE_SHARE:.0%} of the time limit; {e}") from None
+    return ImprovedSolver(planner, time_limit=limit)
 
 
 def _policy_spec(base: str) -> list[str]:

@@ -106,7 +106,6 @@ class Batches:
         self.fixed: float | None = None
         self.per_row = 0.0
         self.size = FIRST_CHUNK
-        self.rows = 0  # rows executed so far
 
     def fit(self, want: int, cap: int | None = None) -> int:
         """How many of ``want`` rows the next batch may hold: at most ``cap`` (default: the
@@ -115,8 +114,8 @@ class Batches:
         if left <= 0:
             return 0
         k = min(want, self.size if cap is None else cap)
-        if self.fixed is not None:  # until a larger batch is measured, a row at fixed / 8
-            per = self.per_row if self.per_row > 0 else self.fixed / 8
+        if self.fixed is not None:  # until a larger batch is measured, a row at fixed / 4
+            per = self.per_row if self.per_row > 0 else self.fixed / 4
             k = min(k, int((0.5 * left - self.fixed) / max(per, 1e-9)))
         return max(k, 0)
 
@@ -127,7 +126,6 @@ class Batches:
         plans, _, complete = execute_routes([self.inst] * len(routes), list(routes))
         dt = clock() - t
         k = len(routes)
-        self.rows += k
         if self.fixed is None or k == 1:
             self.fixed = dt if self.fixed is None else min(self.fixed, dt)
         else:
