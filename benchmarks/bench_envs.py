@@ -10,7 +10,7 @@ from the action mask, in one process, one thread. An AEC agent-step is one ``ste
 act chooses, the others send WAIT). The envs run in turns, ``--rounds`` times
 ``--seconds`` each, and each keeps its best round, so a noisy machine hurts all alike.
 
-``marl-harvest bench --envs`` prints the same kind of table for every env API (the TorchRL
+``marl-harvest bench envs`` prints the same kind of table for every env API (the TorchRL
 and Gymnasium batched envs too), with the same runners.
 
 Table 2: planning one instance greedily with ``policy:policies/cube20_2arm_multi.pt``

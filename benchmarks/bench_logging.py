@@ -1,6 +1,6 @@
 """Cost of an MCAP episode log (issue #6): file size and write time against the episode's compute.
 
-    python benchmarks/bench_logging.py [--repeats 7] [--compare]
+    python benchmarks/bench_logging.py [--repeats 7] [--compare] [--wire [--wire-ref REF]]
 
 Three episodes of ``scenarios/tree_2arm.toml`` (30 apples, 2 arms), seed 0:
 
@@ -23,6 +23,19 @@ candidate libraries, each building its own message objects: ``foxglove-sdk`` and
 ``mcap-protobuf-support`` + ``foxglove-schemas-protobuf`` (skipped if not installed), and the
 recorder itself: flushing each simulated second (the default, for a live recording) against
 chunks cut by size only (how a finished PyBullet episode is written), at two chunk sizes.
+
+``--wire`` (issue 26: is a hand-written protobuf encoder worth keeping?) times the recorder of
+this tree, which builds every message from the Foxglove SDK's classes and encodes it with their
+``encode()``, against the recorder of ``--wire-ref`` (default ``463b462``, the last commit with
+``logging/wire.py``, which encoded the hot messages by hand), exported with ``git archive`` into
+a temporary folder. Each side runs in its own process (``--wire-worker``: the same episodes,
+each written ``--repeats`` times after a warm-up), the two alternating for ``--rounds`` rounds;
+the figures are medians over the rounds, and the difference is the median of the rounds' paired
+differences. The episodes: tree_2arm seed 0 with nearest neighbour (analytic, and in PyBullet)
+and the main job's (the shipped policy's plan, best of 32 samples x 8 images, followed in
+PyBullet). The last two lines time the user's commands end to end (``marl-harvest run`` and
+``marl-harvest simulate --log``, this tree, in a temporary folder), to put the difference in
+proportion, and every pair of files is compared message by message (topic, times, bytes).
 """
 
 from __future__ import annotations
@@ -32,11 +45,14 @@ import json
 import math
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -50,7 +66,7 @@ from marl_harvest.solvers import get_solver
 
 ROOT = Path(__file__).resolve().parents[1]
 TREE = ROOT / "scenarios" / "tree_2arm.toml"
-POLICY = "policy:policies/cube20_2arm_multi.pt+s32+aug"
+POLICY = f"policy:{ROOT / 'policies' / 'cube20_2arm_multi.pt'}+s32+aug"  # from any folder
 
 
 def _status(t: float, i: int) -> bytes:
@@ -118,7 +134,7 @@ def bench_analytic(method: str, repeats: int, folder: Path) -> Row:
         if i:  # the first run warms caches (torch kernels, imports)
             runs.append((*compute, *write))
     return _median_row(
-        f"{method.removeprefix('policy:policies/')}, analytic", runs, plan.makespan, path
+        f"{method.rpartition('/')[2]}, analytic", runs, plan.makespan, path
     )
 
 
@@ -349,14 +365,147 @@ def compare(repeats: int, folder: Path) -> list[tuple[str, float, float]]:
     return rows
 
 
+# --------------------------------------------------------------------------- --wire
+
+MAIN_JOB = f"policy:{ROOT / 'policies' / 'tree_2arm_multi.pt'}+s32+aug"  # ``marl-harvest run``'s
+
+
+def wire_worker(repeats: int, out: Path) -> None:
+    """Write the ``--wire`` episodes ``repeats`` times each with whichever ``marl_harvest`` is
+    imported; print the median write times (wall, CPU; s) as one JSON line."""
+    import marl_harvest
+    from marl_harvest.backends.control import play_in_physics
+
+    scenario = load_scenario(TREE)
+    inst = scenario.generate(1, 0)[0]
+    nn = get_solver("nearest_neighbour").solve([inst], seed=0)[0]
+    sim = HarvestSim.from_instances([inst], backend="numpy")
+    follow_plans(sim, [nn])
+    decisions = sim.decisions(0)
+    main_plan = get_solver(MAIN_JOB).solve([inst], seed=0)[0]
+    episodes = {
+        "nearest_neighbour, analytic": None,
+        "nearest_neighbour, PyBullet": play_in_physics(scenario, inst, "nearest_neighbour", 0,
+                                                       plan=nn),
+        "main job (policy plan), PyBullet": play_in_physics(scenario, inst, MAIN_JOB, 0,
+                                                            plan=main_plan),
+    }  # fmt: skip
+    result: dict[str, Any] = {"package": marl_harvest.__file__}
+    for i, (name, ep) in enumerate(episodes.items()):
+        path = out / f"episode{i}.mcap"
+        runs = []
+        for r in range(repeats + 1):
+            clock = _Clock()
+            if ep is None:
+                record_episode(path, inst, decisions, method="nearest_neighbour", seed=0,
+                               scenario="tree_2arm", plan=nn, makespan=nn.makespan)  # fmt: skip
+            else:
+                record_physics_episode(path, ep, method="m", seed=0)
+            if r:  # the first run warms up
+                runs.append(clock.lap())
+        result[name] = [statistics.median(c) for c in zip(*runs, strict=True)]
+        if ep is not None:
+            ep.close()
+    print(json.dumps(result))
+
+
+def _messages(path: Path) -> list[tuple[str, int, int, bytes]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [
+            (c.topic, m.log_time, m.publish_time, m.data)
+            for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+
+
+def _time_command(argv: list[str], cwd: Path) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(argv, cwd=cwd, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def wire(repeats: int, rounds: int, ref: str, folder: Path) -> None:
+    old = folder / "ref"
+    old.mkdir()
+    archive = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", ref, "marl_harvest"], check=True, capture_output=True
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(old)], input=archive, check=True)
+    if not (old / "marl_harvest" / "logging" / "wire.py").is_file():
+        raise SystemExit(f"--wire-ref {ref}: that commit has no marl_harvest/logging/wire.py")
+    sides = {"wire.py": str(old), "SDK": ""}  # PYTHONPATH: the exported tree, or this one
+    times: dict[str, list[dict[str, Any]]] = {side: [] for side in sides}
+    for r in range(rounds):
+        for side in sides if r % 2 == 0 else reversed(sides):  # alternate who goes first
+            out = folder / side
+            out.mkdir(exist_ok=True)
+            env = {**os.environ, "PYTHONPATH": sides[side], "OMP_NUM_THREADS": "1"}
+            cmd = [sys.executable, __file__, "--wire-worker", str(out), "--repeats", str(repeats)]
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            if done.returncode:
+                raise SystemExit(f"the {side} worker failed:\n{done.stderr[-3000:]}")
+            got = json.loads(done.stdout.strip().splitlines()[-1])
+            want = str(old) if sides[side] else str(ROOT)
+            if not got.pop("package").startswith(want):
+                raise SystemExit(f"the {side} worker imported the wrong marl_harvest")
+            times[side].append(got)
+    print(
+        f"--wire: the recorder's write, hand encoder ({ref}) against the SDK's encode() (this "
+        f"tree); medians of {rounds} alternating rounds of {repeats} writes; wall / CPU ms:"
+    )
+    print(f"  {'episode':<34} {'wire.py':>15} {'SDK':>15} {'SDK - wire.py':>15}  messages")
+    diffs = {}
+    for i, name in enumerate(times["SDK"][0]):
+        med = {s: [statistics.median(t[name][j] for t in times[s]) for j in (0, 1)] for s in sides}
+        d = [
+            statistics.median(b[name][j] - a[name][j]
+                              for a, b in zip(times["wire.py"], times["SDK"], strict=True))
+            for j in (0, 1)
+        ]  # fmt: skip
+        diffs[name] = d[0]
+        same = _messages(folder / "wire.py" / f"episode{i}.mcap") == _messages(
+            folder / "SDK" / f"episode{i}.mcap"
+        )
+        cells = [f"{1e3 * v[0]:6.1f} /{1e3 * v[1]:6.1f}" for v in (*med.values(), d)]
+        print(f"  {name:<34} {cells[0]:>15} {cells[1]:>15} {cells[2]:>15}  "
+              f"{'byte-identical' if same else 'DIFFERENT'}")  # fmt: skip
+    # The user's commands, end to end (this tree; one run each, wall).
+    cli = [sys.executable, "-c", "import sys; from marl_harvest.cli import main; sys.exit(main())"]
+    work = folder / "commands"
+    work.mkdir()
+    run_s = _time_command([*cli, "run"], work)
+    sim_s = _time_command(
+        [*cli, "simulate", "--scenario", str(TREE), "--method", "nearest_neighbour", "--log",
+         "sim.mcap"], work,
+    )  # fmt: skip
+    main_d, nn_d = diffs["main job (policy plan), PyBullet"], diffs["nearest_neighbour, analytic"]
+    print(f"  marl-harvest run (the main job): {run_s:.1f} s wall; the SDK's encode() adds "
+          f"{1e3 * main_d:.1f} ms = {100 * main_d / run_s:.2f} %")  # fmt: skip
+    print(f"  marl-harvest simulate --method nearest_neighbour --log: {sim_s:.1f} s wall; the "
+          f"SDK's encode() adds {1e3 * nn_d:.1f} ms = {100 * nn_d / sim_s:.2f} %")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--compare", action="store_true", help="also compare the two libraries")
+    ap.add_argument(
+        "--wire", action="store_true", help="only the recorder: SDK encoding against wire.py"
+    )
+    ap.add_argument("--wire-ref", default="463b462", help="a commit that has logging/wire.py")
+    ap.add_argument("--rounds", type=int, default=5, help="--wire: alternating rounds")
+    ap.add_argument("--wire-worker", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.wire_worker is not None:
+        wire_worker(args.repeats, args.wire_worker)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        if args.wire:
+            wire(args.repeats, args.rounds, args.wire_ref, folder)
+            return
         rows = [
             bench_analytic("nearest_neighbour", args.repeats, folder),
             bench_analytic(POLICY, args.repeats, folder),

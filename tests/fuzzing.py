@@ -1054,6 +1054,8 @@ def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
         targets = [s for s in slots if s.kind != "switch"] or slots
         s = rng.choice(targets)
         op = s.kind.split(":")[0]
+        if rng.random() < 0.12:  # the command line's shape instead of a value
+            s, op = rng.choice(slots), "shape"
         if op == "num":
             s.value = rng.choice(BAD_NUMBERS + EXTREMES[s.kind.split(":")[1]])
             b.notes.append(f"arg {s.flag} = {s.value[:30]!r}")
@@ -1439,7 +1441,8 @@ TRAIN_EXTRA = [
 
 def t_train(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
-    slots = [Slot(f, v, k) for f, v, k in TRAIN_BASE]
+    keep = ("--seed", "--lr", "--threads")  # dropping the others makes a long run, not a bad one
+    slots = [Slot(f, v, k, f in keep) for f, v, k in TRAIN_BASE]
     extra = rng.sample(TRAIN_EXTRA, rng.choice([0, 1, 2]))
     for f, v, k in extra:
         slots.append(Slot(f, v, k))
@@ -1515,31 +1518,31 @@ def t_bench(b: Builder, p: float) -> list[Slot]:
     mode = rng.choice(["aec", "aec", "solvers", "policy", "envs"])
     if mode == "aec":
         return [
-            Slot("--batch", "2", "num:size"),
-            Slot("--targets", "4", "num:size"),
+            Slot("--batch", "2", "num:size", False),
+            Slot("--targets", "4", "num:size", False),
             Slot("--arms", "2", "num:size"),
-            Slot("--episodes", "1", "num:cost"),
+            Slot("--episodes", "1", "num:cost", False),
         ]
     if mode == "solvers":
         return [
-            Slot("--solvers", rng.choice(["4", "4,5"]), "text"),
-            Slot("--count", "1", "num:size"),
+            Slot("--solvers", rng.choice(["4", "4,5"]), "text", False),
+            Slot("--count", "1", "num:size", False),
             Slot("--time-limit", "0.05", "num:time"),
             Slot("--arms", "2", "num:size"),
         ]
     if mode == "policy":
         return [
             Slot("--policy", _policy_for(b, 2, p), "in", False),
-            Slot("--solvers", "4", "text"),
-            Slot("--count", "1", "num:size"),
+            Slot("--solvers", "4", "text", False),
+            Slot("--count", "1", "num:size", False),
             Slot("--arms", "2", "num:size"),
         ]
     return [
         Slot("--envs", None, "switch", False),
-        Slot("--seconds", "0.01", "num:time"),
-        Slot("--rounds", "1", "num:cost"),
-        Slot("--targets", "4", "num:size"),
-        Slot("--batch", "2", "num:size"),
+        Slot("--seconds", "0.01", "num:time", False),
+        Slot("--rounds", "1", "num:cost", False),
+        Slot("--targets", "4", "num:size", False),
+        Slot("--batch", "2", "num:size", False),
     ]
 
 
@@ -1549,7 +1552,7 @@ def t_physics(b: Builder, p: float) -> list[Slot]:
     b.outputs.append("pc.json")
     return [
         Slot("--scenario", scn, "in", False),
-        Slot("--count", "1", "num:size"),
+        Slot("--count", "1", "num:size", False),
         Slot("--seed", "0", "num:seed"),
         Slot("--methods", methods, "methods"),
         Slot("--time-limit", "0.05", "num:time"),
@@ -1563,7 +1566,7 @@ def t_calibrate(b: Builder, p: float) -> list[Slot]:
     b.outputs.append("cal.toml")
     return [
         Slot("--scenario", scn, "in", False),
-        Slot("--moves", "2", "num:size"),
+        Slot("--moves", "2", "num:size", False),
         Slot("--seed", "0", "num:seed"),
         Slot("--out", "cal.toml", "out"),
     ]
@@ -1734,14 +1737,21 @@ def t_api(b: Builder, env: str) -> dict:
     return spec
 
 
+def pick_command(seed: int, index: int) -> str:
+    """The command (or env) of case ``index``: the first cases go through all of them once, so
+    any run of that many cases reaches every entry point; then by weight."""
+    names = list(COMMANDS) + [f"api:{e}" for e in ENVS]
+    if index < len(names):
+        return names[index]
+    weights = [COMMANDS[c][0] for c in COMMANDS] + list(ENVS.values())
+    return random.Random(f"marl-harvest-fuzz-pick:{seed}:{index}").choices(names, weights)[0]
+
+
 def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
     """Case ``index`` of ``seed``: its files under ``root`` (emptied first) and what to run."""
     if root.exists():
         _rmtree(root)
-    probe = random.Random(f"marl-harvest-fuzz-pick:{seed}:{index}")
-    names = list(COMMANDS) + [f"api:{e}" for e in ENVS]
-    weights = [COMMANDS[c][0] for c in COMMANDS] + list(ENVS.values())
-    command = probe.choices(names, weights)[0]
+    command = pick_command(seed, index)
     b = Builder(seed, index, corpus, root)
     if command.startswith("api:"):
         spec = t_api(b, command[4:])
@@ -1989,15 +1999,9 @@ def _play_parallel(env: Any, obs: dict, spec: dict, rng: random.Random) -> dict:
     while env.agents:
         acts = {a: _legal(rng, obs[a]["action_mask"]) for a in env.agents}
         if spec["bad_action"] and t == spec["bad_at"]:
-            actor = (
-                next(
-                    a
-                    for a in env.agents
-                    if obs[a]["action_mask"][:-1].any() or obs[a]["action_mask"].sum() > 1
-                )
-                if len(env.agents) > 1
-                else env.agents[0]
-            )
+            # the arm to act has a target or WAIT to choose; the others only WAIT
+            movers = [a for a in env.agents if obs[a]["action_mask"][:-1].any()]
+            actor = movers[0] if movers else env.agents[0]
             ok, a = _bad(spec, obs[actor]["action_mask"])
             if ok:
                 form = rng.choice(["value", "value", "missing", "extra", "notdict"])
@@ -2378,12 +2382,37 @@ def check(case: Case, result: dict, before: dict, after: dict, out: str, err: st
     return bad
 
 
+def _api_what(spec: dict) -> str:
+    """What kind of bad input an env case gave: "an action 1.9", "kwarg max_cycles", ..."""
+    if spec.get("order"):
+        return f"{spec['order']}() before reset()"
+    if spec.get("bad_action"):
+        v = spec["bad_action"]
+        kind = {
+            "py": lambda: type(v[1]).__name__,
+            "np": lambda: f"numpy {v[1]}",
+            "arr": lambda: "an array",
+            "big": lambda: "a huge int",
+            "far": lambda: "an int out of range",
+            "masked": lambda: "a masked-out target",
+            "obj": lambda: "an object",
+            "float": lambda: "a float",
+        }[v[0]]()
+        return f"a bad action: {kind}"
+    if spec["refuse"] == "reset":
+        return "a bad seed"
+    if spec["refuse"] == "construct":
+        keys = [k for k in spec["kwargs"] if k != "scenario" or len(spec["kwargs"]) == 1]
+        return f"a bad argument {keys[0] if keys else '?'}"
+    return "a bad input"
+
+
 def _check_api(case: Case, result: dict) -> list[str]:
     spec = case.api or {}
     env = case.command
     status = result.get("status")
     if status == "accepted":
-        return [f"accepted: {env} took a bad {spec.get('bad', '?')}"]
+        return [f"accepted: {env}: {_api_what(spec)} ({spec.get('bad', '?')})"]
     if status == "changed":
         return [f"state changed: {env}: a refused step changed the episode"]
     if status == "bad_message":
@@ -2444,8 +2473,16 @@ def signature(problem: str) -> str:
     if kind in ("traceback",):
         exc_where = re.sub(r":\d+ in ", " in ", detail.split(": ")[0])
         return f"{kind}: {cmd}: {exc_where}"
-    if kind in ("accepted", "wrote outside its outputs", "input modified"):
-        return f"{kind}: {cmd.split(' took ')[0]}: {re.sub(r'[0-9]+', 'N', detail)[:80]}"
+    if kind == "accepted" and cmd.startswith("api:"):
+        return f"{kind}: {cmd}: {detail.split(' (')[0]}"
+    if kind == "accepted":
+        cmd, _, took = rest.partition(" took ")
+        took = re.sub(r" [(]exit .*", "", took)
+        took = re.sub(r"with weights [^:]*: (\w+).*", r"with weights: \1", took)
+        took = re.sub(r"with (config \w+|update|observation_layout|no) .*", r"with \1 ...", took)
+        return f"{kind}: {cmd}: {took}"
+    if kind in ("wrote outside its outputs", "input modified"):
+        return f"{kind}: {cmd}: {re.sub(r'[0-9]+', 'N', detail)[:80]}"
     return f"{kind}: {cmd}"
 
 
@@ -2541,7 +2578,10 @@ def summarise(outcomes: list[Outcome]) -> str:
         lines.append(f"- [{len(os_)}] {sig}")
         lines.append(f"    e.g. {o.case.id}: {first[:200]}")
         lines.append(f"    mutation: {'; '.join(o.case.notes)[:240]}")
-        lines.append(f"    repro: {o.case.repro()}  |  in its folder: {o.case.shell()[:300]}")
+        where = "" if o.case.api else f"  |  in its folder: {o.case.shell()[:300]}"
+        lines.append(f"    repro: {o.case.repro()}{where}")
+        if len(os_) > 1:
+            lines.append(f"    cases: {', '.join(str(x.case.index) for x in os_[:20])}")
     return "\n".join(lines)
 
 

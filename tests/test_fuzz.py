@@ -94,11 +94,13 @@ def test_fuzz_every_command_and_env(request, corpus, worker, tmp_path):
             )
         )
     assert len(outcomes) == len(cases)
-    commands = {o.case.command for o in outcomes}
-    if not only and count >= DEFAULT_CASES:  # the default run reaches every entry point
-        assert commands >= set(fuzzing.COMMANDS) | {f"api:{e}" for e in fuzzing.ENVS}
-    failed = [o for o in outcomes if o.problems]
-    assert not failed, summarise(outcomes)
+    every = set(fuzzing.COMMANDS) | {f"api:{e}" for e in fuzzing.ENVS}
+    if not only and count >= len(every):  # the first cases go through every entry point
+        assert {o.case.command for o in outcomes} == every
+    summary = summarise(outcomes)
+    print(summary)  # shown with -s or -rP: the cases per command and what failed
+    if any(o.problems for o in outcomes):
+        pytest.fail(summary, pytrace=False)
 
 
 def _files(root: Path) -> dict:

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from marl_harvest.cli import main
-from marl_harvest.commands.bench import _code_at, bench_training
+from marl_harvest.commands.bench import bench_training
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.decoding import solve
 from marl_harvest.policies.model import ARM_IN, RAIL_IN, widen_to_relative
@@ -107,11 +107,8 @@ def test_the_general_policy_card_lists_its_grid():
     assert (ROOT / "policies" / "general_multi_stage1.pt").is_file()
 
 
-def test_the_training_benchmark_runs_and_extracts_a_revision(tmp_path, capsys):
+def test_the_training_benchmark_runs():
+    """The comparison with a git revision is benchmarks/bench_training.py (tests/test_bench.py)."""
     table = bench_training(("scenarios/cube10_1arm.toml",), updates=1, sample_size=64)
     assert table.splitlines()[0] == "| scenario | episodes / s | s / update |"
     assert table.splitlines()[2].startswith("| cube10_1arm | ")
-    code = _code_at("HEAD", tmp_path)
-    assert (code / "marl_harvest" / "train.py").is_file()
-    assert main(["bench", "--training", "multi", "--against", "no-such-rev"]) == 2
-    assert "--against no-such-rev: not a git revision" in capsys.readouterr().err

@@ -40,7 +40,6 @@ from marl_harvest.logging import (
     record_physics_episode,
     record_plan,
     replay,
-    wire,
 )
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.layout import foxglove_layout
@@ -204,65 +203,22 @@ def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     assert check_log(read_log(path)) == []
 
 
-def test_wire_encoding_is_the_sdks(tree_log):
-    """The hand-encoded /tf, /scene and /events messages are byte for byte the SDK's."""
-    rng = np.random.default_rng(1)
-    for ns in (0, 7, 10**9, 123_456_789_012):
-        ts = wire.timestamp_field(ns)
-        stamp = fm.Timestamp(sec=ns // 10**9, nsec=ns % 10**9)
-        values = [tuple(rng.choice([0.0, -0.0, 1.5, rng.normal()], 4)) for _ in range(3)]
-        bodies = [
-            wire.frame_transform(ts, wire.frame_prefix("world", f"f{i}"), v[:3], v)
-            for i, v in enumerate(values)
-        ]
-        sdk = fm.FrameTransforms(
-            transforms=[
-                fm.FrameTransform(
-                    timestamp=stamp,
-                    parent_frame_id="world",
-                    child_frame_id=f"f{i}",
-                    translation=fm.Vector3(x=v[0], y=v[1], z=v[2]),
-                    rotation=fm.Quaternion(x=v[0], y=v[1], z=v[2], w=v[3]),
-                )
-                for i, v in enumerate(values)
-            ]
-        )
-        assert wire.frame_transforms(bodies) == sdk.encode()
-        for level in (fm.LogLevel.Debug, fm.LogLevel.Warning):
-            want = fm.Log(timestamp=stamp, level=level, message="pick_start t=1.5", name="arm_0")
-            assert wire.log(ts, int(level), "pick_start t=1.5", "arm_0") == want.encode()
-        sphere = fm.SpherePrimitive(size=fm.Vector3(x=0.1, y=0.1, z=0.1))
-        entity = {"frame_id": "world", "id": "apple_3", "frame_locked": True, "spheres": [sphere]}
-        body = fm.SceneEntity(**entity).encode()
-        want = fm.SceneUpdate(entities=[fm.SceneEntity(timestamp=stamp, **entity)] * 2).encode()
-        assert wire.scene_update(ts, [body, body]) == want
-        six = ("rail", "shoulder", "elbow", "wrist", "finger_left", "finger_right")
-        for names in (("rail", "shoulder"), six):  # any names, and an arm's six (spelled out)
-            q = (0.0, float(values[0][0]), *rng.normal(size=len(names) - 2))
-            sdk_joints = fm.JointStates(
-                timestamp=stamp,
-                joints=[fm.JointState(name=a, position=b) for a, b in zip(names, q, strict=True)],
-            )
-            assert wire.JointStatesEncoder(names).encode(ts, q) == sdk_joints.encode()
-    assert [wire.varint(v) for v in (0, 127, 128, 300, 2**35)] == [
-        b"\x00",
-        b"\x7f",
-        b"\x80\x01",
-        b"\xac\x02",
-        b"\x80\x80\x80\x80\x80\x01",
-    ]
-    # Every /tf message of a real log decodes to what the recorder meant (checked above) and
-    # re-encodes, with the Foxglove classes, to the same bytes.
+def test_log_messages_are_canonical_protobuf(tree_log):
+    """Every /tf, /scene, /events and /arm_k/joints message of a real log decodes with the
+    foxglove-schemas-protobuf classes and re-encodes to the same bytes (proto3 canonical form)."""
+    seen = Counter()
     with open(tree_log[0], "rb") as f:
         for schema, channel, msg in make_reader(f).iter_messages():
-            if channel.topic in (tp.TF, tp.SCENE, tp.EVENTS):
+            if schema.name in PROTOBUF:
                 decoded = PROTOBUF[schema.name].FromString(msg.data)
-                assert decoded.SerializeToString(deterministic=True) == msg.data
+                assert decoded.SerializeToString(deterministic=True) == msg.data, channel.topic
+                seen[schema.name] += 1
+    assert set(seen) == set(PROTOBUF)
 
 
 def test_arm_transforms_are_the_sdks_encoding():
-    """An arm's /tf entries (one pack when every joint moved, else frame by frame; zeros left
-    out as protobuf does) are byte for byte the SDK's FrameTransforms of the URDF's frames."""
+    """An arm's transforms: every frame of the URDF (``full``), else the changed ones, each
+    with the translation and rotation its joint gives, as the SDK encodes them."""
     from marl_harvest.logging.motion import ArmMotion
 
     l1, l2, rail = 0.41, 0.37, (0.6, -0.25)
@@ -302,10 +258,9 @@ def test_arm_transforms_are_the_sdks_encoding():
     prev = None
     for i in range(200):
         ns = int(rng.integers(0, 10**11)) if i % 7 else 10**9 * i
-        ts = wire.timestamp_field(ns)
         stamp = fm.Timestamp(sec=ns // 10**9, nsec=ns % 10**9)
         q = rng.uniform(-3, 3, 6)
-        q[rng.random(6) < 0.1] = 0.0  # a zero leaves its field out: the slow path
+        q[rng.random(6) < 0.1] = 0.0  # a zero leaves its field out
         if prev is not None and i % 5 == 0:
             q[:3] = prev[:3]  # some joints unchanged: only the changed frames
         q = tuple(float(v) for v in q)
@@ -315,15 +270,12 @@ def test_arm_transforms_are_the_sdks_encoding():
         else:
             changed = [prev is None or q[j] != prev[j] for j in range(6)]
             frames = tuple(f for f, c in zip(moving, changed, strict=True) if c)
-        got = arm.frames(ts, q, full)
+        got = fm.FrameTransforms(transforms=arm.frames(stamp, q, full)).encode()
         assert got == sdk(stamp, q, frames), (i, q, full)
         assert arm.sent == q
         prev = q
-    # Entries of two arms joined are one FrameTransforms message holding both.
-    other = ArmMotion(0, (0.0, 0.1, 0.9), (0.0, 0.0), (l1, l2))
-    ts = wire.timestamp_field(5)
-    both = FrameTransforms.FromString(other.frames(ts, prev, True) + arm.frames(ts, prev, True))
-    assert len(both.transforms) == 2 * len(tp.FRAMES)
+    # Nothing changed: nothing to send.
+    assert arm.frames(stamp, prev, False) == []
 
 
 def test_status_draws_steps_in_plot(tree_log):

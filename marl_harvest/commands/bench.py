@@ -1,9 +1,21 @@
-"""``marl-harvest bench``: throughput of the batched simulator and of the AEC environment.
+"""``marl-harvest bench``: throughput figures, one subcommand each.
+
+  marl-harvest bench sim           the batched simulator and the AEC env (also plain ``bench``)
+  marl-harvest bench solvers       solve time per instance of each method
+  marl-harvest bench policy PATH   greedy inference time of a policy file against OR-Tools
+  marl-harvest bench envs          every environment API's agent-steps per second
+  marl-harvest bench training      training throughput of this code
 
 Figures, not tests: the machine is shared and noisy, so each figure is the best of a
 few repeats, and the batched figure is printed beside the AEC one from the same run.
 An agent-step is one decision of one arm in one instance (a target or WAIT), with the
 legal-action mask computed for the next decision.
+
+The sizes are bounded (:data:`MAX_BENCH_TARGETS` and the products below it) so that a run
+finishes: an episode is about ``targets`` steps and each step works over every target.
+The old spellings, ``bench --solvers N,...``, ``bench --policy PATH``, ``bench --envs`` and
+``bench --training F``, run the same subcommands. Training speed against another git revision
+is a developer tool of the repository: ``python benchmarks/bench_training.py --against REV``.
 """
 
 from __future__ import annotations
@@ -12,6 +24,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +40,25 @@ from marl_harvest.argtypes import (
     target_counts,
     time_limit,
 )
+from marl_harvest.errors import HarvestError
+from marl_harvest.experiments.common import format_time
 from marl_harvest.scenario import Scenario
+
+#: The most targets per instance any bench subcommand runs at.
+MAX_BENCH_TARGETS = 1000
+#: bench sim: batch x targets^2 at most this (a repeat is ~targets steps over batch x targets
+#: entries each): 1,024 instances up to 128 targets, 16 at 1,000.
+MAX_SIM_WORK = 1 << 24
+#: bench sim: AEC episodes x targets at most this (the AEC figure's steps per repeat).
+MAX_AEC_STEPS = 10_000
+#: bench envs: batch x targets of the batched envs at most this (1,024 up to 128 targets).
+MAX_ENV_ENTRIES = 1 << 17
+#: bench solvers / bench policy: instances per target count at most this.
+MAX_BENCH_COUNT = 100
+#: The target counts bench solvers and bench policy measure by default.
+DEFAULT_SIZES = (10, 20, 50, 100)
+#: The scenarios bench training measures by default (shipped scenario names).
+TRAINING_SCENARIOS = ("cube10_2arm", "cube20_2arm")
 
 
 @dataclass
@@ -119,7 +150,7 @@ def bench_aec(n: int = 20, m: int = 2, episodes: int = 30, repeats: int = 3) -> 
     return best
 
 
-def main(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list[BenchResult]:
+def bench_sim(batch: int = 1024, n: int = 20, m: int = 2, episodes: int = 30) -> list[BenchResult]:
     """Print the figures; the first line is the headline (simulator, float64, one thread)."""
     results = []
     with torch.inference_mode():
@@ -323,7 +354,7 @@ def bench_solvers(
     head = "| method | " + " | ".join(f"n = {n}" for n in ns) + " |"
     lines = [head, "|---|" + "---|" * len(ns)]
     for k in methods:
-        cells = [_ms(rows[k][n]) if n in rows[k] else "–" for n in ns]
+        cells = [format_time(rows[k][n]) if n in rows[k] else "–" for n in ns]
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -362,13 +393,16 @@ def bench_policy(
             aug = (time.perf_counter() - t0) / max(1, count // 2)
         ort = get_solver("ortools", ortools_limit).solve(insts[:2])
         ort_t = float(np.mean([p.solve_time_s for p in ort]))
-        lines.append(f"| {n} | {_ms(single)} | {_ms(batched)} | {_ms(aug)} | {_ms(ort_t)} |")
+        cells = [format_time(t) for t in (single, batched, aug, ort_t)]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-#: Run by a fresh interpreter for each training measurement, so that the code under test (this
-#: checkout, or an older revision's files on PYTHONPATH) is the only thing that differs.
-_TRAIN_PROBE = """
+#: The training measurement, run by a fresh interpreter each time: ``scenario formulation
+#: updates threads [sample_size]`` on the command line; prints ``[clock, [seconds, ...]]``, the
+#: clock column of metrics.csv after each update. It uses only ``TrainConfig`` and ``train``,
+#: so benchmarks/bench_training.py runs it on an older revision's package too.
+TRAIN_PROBE = """
 import csv, json, sys, tempfile
 from marl_harvest.train import TrainConfig, train
 scenario, formulation = sys.argv[1], sys.argv[2]
@@ -383,112 +417,60 @@ print(json.dumps([clock, [float(r[clock]) for r in rows]]))
 """
 
 
-def _code_at(revision: str, into: Path) -> Path:
-    """The package as it was at git ``revision``, extracted under ``into`` (for --against)."""
-    import io
-    import subprocess
-    import tarfile
-
-    from marl_harvest.problem import HarvestError
-
-    root = Path(__file__).resolve().parents[2]
-    try:
-        top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"],
-                             capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-        archive = subprocess.run(["git", "-C", top, "archive", revision, "marl_harvest"],
-                                 capture_output=True, check=True).stdout  # fmt: skip
-    except (OSError, subprocess.CalledProcessError) as e:
-        err = getattr(e, "stderr", b"") or b""
-        why = (err.decode(errors="replace") if isinstance(err, bytes) else err).strip()
-        raise HarvestError(
-            f"--against {revision}: not a git revision of this checkout "
-            f"({(why.splitlines() or [str(e)])[0]})"
-        ) from None
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(into, filter="data")
-    return into
-
-
-def _train_probe(code: Path | None, scenario: str, formulation: str, updates: int,
-                 threads: int, sample_size: int | None = None) -> tuple[str, float]:  # fmt: skip
-    """Seconds per update (the first, warm-up update left out) of a fresh training process."""
+def train_probe(code: Path | None, scenario: str, formulation: str, updates: int,
+                threads: int, sample_size: int | None = None) -> tuple[str, float]:  # fmt: skip
+    """Seconds per update (the first, warm-up update left out) of a fresh training process
+    running the package found under ``code`` (None: this package), and the clock's name."""
     import json
     import os
     import subprocess
 
     env = dict(os.environ)
-    if code is not None:
-        env["PYTHONPATH"] = str(code)
-    else:  # this checkout's package, whatever the working directory
-        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2])
     # -P: the working directory is not put first on sys.path, so PYTHONPATH decides the code.
-    args = [
-        sys.executable,
-        "-P",
-        "-c",
-        _TRAIN_PROBE,
-        scenario,
-        formulation,
-        str(updates),
-        str(threads),
-    ]
-    args += [str(sample_size)] if sample_size else []
-    out = subprocess.run(args, env=env, capture_output=True, text=True, check=True).stdout
+    env["PYTHONPATH"] = str(code if code is not None else Path(__file__).resolve().parents[2])
+    args = [sys.executable, "-P", "-c", TRAIN_PROBE, scenario, formulation, str(updates),
+            str(threads), *([str(sample_size)] if sample_size else [])]  # fmt: skip
+    try:
+        out = subprocess.run(args, env=env, capture_output=True, text=True, check=True).stdout
+    except subprocess.CalledProcessError as e:
+        last = (e.stderr.strip().splitlines() or [f"exit status {e.returncode}"])[-1]
+        raise HarvestError(f"training on {scenario} failed: {last}") from None
     clock, times = json.loads(out.strip().splitlines()[-1])
     return clock, (times[-1] - times[0]) / updates
 
 
 def bench_training(
-    scenarios: tuple[str, ...] = ("scenarios/cube10_2arm.toml", "scenarios/cube20_2arm.toml"),
+    scenarios: Sequence[str] | None = None,
     updates: int = 3,
     formulation: str = "multi",
-    against: str | None = None,
     rounds: int = 1,
     threads: int = 1,
     sample_size: int | None = None,
 ) -> str:
-    """Training throughput (episodes per second) of the default config, each measurement in a
-    fresh process. ``against``: also the code of that git revision, in alternating turns in the
-    same run (best of ``rounds`` each), and the ratio. ``sample_size``: episodes per update
-    (default: the config's)."""
-    import tempfile
-
+    """Training throughput (episodes per second) of this code's default config, each
+    measurement in a fresh process, best of ``rounds``. ``scenarios``: TOML paths (default
+    :data:`TRAINING_SCENARIOS`); ``sample_size``: episodes per update (default: the config's).
+    """
+    from marl_harvest.data import scenario_path
+    from marl_harvest.scenario import load_scenario
     from marl_harvest.train import TrainConfig
 
+    paths = [str(p) for p in scenarios or [scenario_path(s) for s in TRAINING_SCENARIOS]]
+    for p in paths:  # a bad file is one line here, not a traceback from the child
+        load_scenario(p)
     episodes = sample_size or TrainConfig().sample_size
-    with tempfile.TemporaryDirectory() as tmp:
-        old = _code_at(against, Path(tmp)) if against else None
-        head = "| scenario | episodes / s | s / update |"
-        if against:
-            head = f"| scenario | {against}: episodes / s | this code: episodes / s | ratio |"
-        lines = [head, "|" + "---|" * (head.count("|") - 1)]
-        for sc in scenarios:
-            best_new = best_old = math.inf
-            clock = ""
-            for r in range(rounds):  # alternating turns (and order), so load hits both alike
-                for code in (None, old) if r % 2 == 0 else (old, None):
-                    if code is None:
-                        clock, t = _train_probe(
-                            None, sc, formulation, updates, threads, sample_size
-                        )
-                        best_new = min(best_new, t)
-                    elif old is not None:
-                        t = _train_probe(old, sc, formulation, updates, threads, sample_size)[1]
-                        best_old = min(best_old, t)
-            name = Path(sc).stem
-            if old is None:
-                lines.append(f"| {name} | {episodes / best_new:,.0f} | {best_new:.2f} |")
-            else:
-                lines.append(f"| {name} | {episodes / best_old:,.0f} | {episodes / best_new:,.0f} "
-                             f"| {best_old / best_new:.2f}x |")  # fmt: skip
+    lines = ["| scenario | episodes / s | s / update |", "|---|---|---|"]
+    clock = ""
+    for sc in paths:
+        best = float("inf")
+        for _ in range(rounds):
+            clock, t = train_probe(None, sc, formulation, updates, threads, sample_size)
+            best = min(best, t)
+        lines.append(f"| {Path(sc).stem} | {episodes / best:,.0f} | {best:.2f} |")
     unit = "CPU" if clock == "cpu_s" else "wall"
     return (
         "\n".join(lines) + f"\n({unit} seconds per update, {threads} thread(s), best of {rounds})"
     )
-
-
-def _ms(t: float) -> str:
-    return f"{t * 1e3:.3g} ms" if t < 1 else f"{t:.2f} s"
 
 
 def _print(r: BenchResult) -> None:
@@ -498,53 +480,337 @@ def _print(r: BenchResult) -> None:
     )
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    if args.envs:
-        print(f"agent-steps/s, random legal actions, n = {args.targets}, m = {args.arms}, 1 thread")
-        print(bench_envs(args.targets, args.arms, args.batch, args.seconds, args.rounds))
-        return 0
-    if args.policy:
-        from marl_harvest.solvers.policy_solver import PolicySolver, check_arm_count
+# ----------------------------------------------------------------------------- the command
 
-        check_arm_count(PolicySolver(args.policy).policy, args.policy, args.arms, "--arms")
-        print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
-        ns = args.solvers or (10, 20, 50, 100)
-        print(bench_policy(args.policy, ns, m=args.arms, count=args.count))
-        return 0
-    if args.training:
-        print(f"training throughput, default config, {args.threads} thread(s)")
-        scenarios = tuple(args.scenarios.split(",")) if args.scenarios else None
-        kw = {"scenarios": scenarios} if scenarios else {}
-        print(bench_training(formulation=args.training, against=args.against,
-                             rounds=args.rounds, threads=args.threads, **kw))  # fmt: skip
-        return 0
-    if args.solvers:
-        ns = args.solvers
-        print(f"solve time per instance, m = {args.arms}, {args.count} instances per n, 1 thread")
-        print(bench_solvers(ns, m=args.arms, count=args.count, time_limit=args.time_limit))
-        return 0
-    main(batch=args.batch, n=args.targets, m=args.arms, episodes=args.episodes)
+
+def _check_sizes(mode: str, flag: str, sizes: Sequence[int]) -> None:
+    for n in sizes:
+        if n > MAX_BENCH_TARGETS:
+            raise HarvestError(
+                f"{flag} {n}: bench {mode} runs at most {MAX_BENCH_TARGETS:,} targets"
+            )
+
+
+def _check_product(
+    mode: str, flag: str, value: int, n: int, per_target: int, limit: int, what: str
+) -> None:
+    """``value`` x ``n`` ** ``per_target`` at most ``limit``; the error names the most that fits."""
+    if value * n**per_target > limit:
+        raise HarvestError(
+            f"{flag} {value} at --targets {n}: bench {mode} runs at most {what} = {limit:,}; "
+            f"at {n} targets use {flag} {limit // n**per_target} or less"
+        )
+
+
+def _check_count(mode: str, count: int) -> None:
+    if count > MAX_BENCH_COUNT:
+        raise HarvestError(
+            f"--count {count}: bench {mode} runs at most {MAX_BENCH_COUNT} instances per size"
+        )
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    _check_sizes("sim", "--targets", [args.targets])
+    _check_product("sim", "--batch", args.batch, args.targets, 2, MAX_SIM_WORK, "batch x targets^2")
+    _check_product(
+        "sim", "--episodes", args.episodes, args.targets, 1, MAX_AEC_STEPS, "episodes x targets"
+    )
+    bench_sim(batch=args.batch, n=args.targets, m=args.arms, episodes=args.episodes)
     return 0
 
 
-def add_commands(sub: Any) -> None:
-    b = sub.add_parser("bench", help="print simulator and AEC environment throughput")
-    b.add_argument("--batch", type=instance_count, default=1024)
-    b.add_argument("--targets", type=target_count, default=20)
-    b.add_argument("--arms", type=arm_count, default=2)
-    b.add_argument("--episodes", type=positive_int, default=30, help="AEC episodes per repeat")
-    b.add_argument(
-        "--solvers", type=target_counts, metavar="N,N,...", help="instead: solve times at these n"
+def cmd_solvers(args: argparse.Namespace) -> int:
+    _check_sizes("solvers", args.sizes_flag, args.sizes)
+    _check_count("solvers", args.count)
+    print(f"solve time per instance, m = {args.arms}, {args.count} instances per n, 1 thread")
+    print(bench_solvers(args.sizes, m=args.arms, count=args.count, time_limit=args.time_limit))
+    return 0
+
+
+def cmd_policy(args: argparse.Namespace) -> int:
+    from marl_harvest.solvers.policy_solver import PolicySolver, check_arm_count
+
+    _check_sizes("policy", args.sizes_flag, args.sizes)
+    _check_count("policy", args.count)
+    check_arm_count(PolicySolver(args.path).policy, args.path, args.arms, "--arms")
+    print(f"greedy inference per instance, m = {args.arms}, {args.count} instances, 1 thread")
+    limit = args.time_limit if args.time_limit is not None else 1.0
+    print(bench_policy(args.path, args.sizes, m=args.arms, count=args.count, ortools_limit=limit))
+    return 0
+
+
+def cmd_envs(args: argparse.Namespace) -> int:
+    _check_sizes("envs", "--targets", [args.targets])
+    _check_product(
+        "envs", "--batch", args.batch, args.targets, 1, MAX_ENV_ENTRIES, "batch x targets"
     )
-    b.add_argument("--count", type=instance_count, default=10, help="instances per n for --solvers")
-    b.add_argument("--time-limit", type=time_limit, help="for --solvers: ortools/exact limit")
-    b.add_argument("--policy", help="instead: greedy inference time of this policy file")
-    b.add_argument("--training", choices=["multi", "single"], help="instead: training speed")
-    b.add_argument("--against", metavar="REV", help="for --training: also this git revision")
-    b.add_argument("--scenarios", metavar="TOML,...", help="for --training: these scenarios")
-    b.add_argument("--threads", type=positive_int, default=1, help="for --training: torch threads")
-    b.add_argument("--envs", action="store_true", help="instead: every env API's steps/s")
-    b.add_argument("--seconds", type=time_limit, default=1.0, help="for --envs: per env and round")
-    b.add_argument("--rounds", type=positive_int, default=3,
-                   help="for --envs and --training: rounds (best kept)")  # fmt: skip
-    b.set_defaults(func=cmd_bench)
+    print(f"agent-steps/s, random legal actions, n = {args.targets}, m = {args.arms}, 1 thread")
+    print(bench_envs(args.targets, args.arms, args.batch, args.seconds, args.rounds))
+    return 0
+
+
+def _against(rev: str) -> None:
+    """``--against REV`` (training against a git revision) is repository tooling now."""
+    raise HarvestError(
+        f"--against {rev}: bench training measures this code only; to compare with a git "
+        f"revision run python benchmarks/bench_training.py --against {rev} in a checkout"
+    )
+
+
+def cmd_training(args: argparse.Namespace) -> int:
+    if args.against is not None:
+        _against(args.against)
+    print(f"training throughput, default config, {args.threads} thread(s)")
+    scenarios = [s for s in args.scenarios.split(",") if s] if args.scenarios else None
+    print(
+        bench_training(
+            scenarios, formulation=args.formulation, rounds=args.rounds, threads=args.threads
+        )
+    )
+    return 0
+
+
+def _sim_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "sim",
+        help="the batched simulator and the AEC env (the default)",
+        description="Agent-steps per second of the batched simulator (float64 and float32, 1 "
+        "and 2 threads; alone and with a cheap rule) and of the AEC env, whole episodes. "
+        f"Sizes: at most {MAX_BENCH_TARGETS:,} targets, batch x targets^2 at most "
+        f"{MAX_SIM_WORK:,} (1,024 instances up to {math.isqrt(MAX_SIM_WORK // 1024)} targets), "
+        "episodes x targets at most "
+        f"{MAX_AEC_STEPS:,}.",
+    )
+    p.add_argument(
+        "--batch",
+        type=instance_count,
+        default=1024,
+        metavar="B",
+        help="instances simulated at once (default 1024)",
+    )
+    p.add_argument(
+        "--targets",
+        type=target_count,
+        default=20,
+        metavar="N",
+        help=f"targets per instance, 1..{MAX_BENCH_TARGETS} (default 20)",
+    )
+    p.add_argument("--arms", type=arm_count, default=2, metavar="M", help="arms (default 2)")
+    p.add_argument(
+        "--episodes", type=positive_int, default=30, help="AEC episodes per repeat (default 30)"
+    )
+    p.set_defaults(bench_run=cmd_sim)
+    return p
+
+
+def _sizes_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--sizes",
+        type=target_counts,
+        default=DEFAULT_SIZES,
+        metavar="N,N,...",
+        help=f"target counts, each 1..{MAX_BENCH_TARGETS} (default 10,20,50,100)",
+    )
+    p.add_argument(
+        "--count",
+        type=instance_count,
+        default=10,
+        help=f"instances per size, 1..{MAX_BENCH_COUNT} (default 10)",
+    )
+    p.add_argument("--arms", type=arm_count, default=2, metavar="M", help="arms (default 2)")
+    p.set_defaults(sizes_flag="--sizes")
+
+
+def _solvers_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "solvers",
+        help="solve time per instance of each method",
+        description="Mean solve time per instance of each method at each size, one thread, "
+        "as a Markdown table (batched methods solve the instances in one batch).",
+    )
+    _sizes_flags(p)
+    p.add_argument(
+        "--time-limit",
+        type=time_limit,
+        metavar="S",
+        help="seconds per instance for ortools and exact (default: theirs)",
+    )
+    p.set_defaults(bench_run=cmd_solvers)
+    return p
+
+
+def _policy_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "policy",
+        help="greedy inference time of a policy file against OR-Tools",
+        description="Greedy inference time per instance of a policy file (one by one, "
+        "batched, best of 8 symmetries) against OR-Tools, one thread, as a Markdown table.",
+    )
+    p.add_argument("path", metavar="PATH", help="a policy file (.pt)")
+    _sizes_flags(p)
+    p.add_argument(
+        "--time-limit",
+        type=time_limit,
+        metavar="S",
+        help="OR-Tools' seconds per instance (default 1)",
+    )
+    p.set_defaults(bench_run=cmd_policy)
+    return p
+
+
+def _envs_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "envs",
+        help="every environment API's agent-steps per second",
+        description="Agent-steps per second of every environment API (AEC, parallel, the "
+        "TorchRL and Gymnasium batched envs, connect_four_v3 where it imports) with random "
+        "legal actions, in turns, best round kept, as a Markdown table. Sizes: at most "
+        f"{MAX_BENCH_TARGETS:,} targets, batch x targets at most {MAX_ENV_ENTRIES:,}.",
+    )
+    p.add_argument(
+        "--targets",
+        type=target_count,
+        default=20,
+        metavar="N",
+        help=f"targets per instance, 1..{MAX_BENCH_TARGETS} (default 20)",
+    )
+    p.add_argument("--arms", type=arm_count, default=2, metavar="M", help="arms (default 2)")
+    p.add_argument(
+        "--batch",
+        type=instance_count,
+        default=1024,
+        metavar="B",
+        help="batch size of the batched envs (default 1024)",
+    )
+    p.add_argument(
+        "--seconds",
+        type=time_limit,
+        default=1.0,
+        metavar="S",
+        help="seconds per env and round (default 1)",
+    )
+    p.add_argument("--rounds", type=positive_int, default=3, help="rounds, best kept (default 3)")
+    p.set_defaults(bench_run=cmd_envs)
+    return p
+
+
+def _training_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "training",
+        help="training throughput of this code",
+        description="Training throughput (episodes per second) of the default config, each "
+        "measurement a fresh process. Against another git revision: python "
+        "benchmarks/bench_training.py --against REV (in a checkout).",
+    )
+    p.add_argument(
+        "formulation",
+        nargs="?",
+        choices=["multi", "single"],
+        default="multi",
+        help="the policy formulation (default multi)",
+    )
+    p.add_argument(
+        "--scenarios",
+        metavar="TOML,...",
+        help="scenario files (default: the shipped cube10_2arm, cube20_2arm)",
+    )
+    p.add_argument("--rounds", type=positive_int, default=3, help="rounds, best kept (default 3)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--against", help=argparse.SUPPRESS)  # refused: see benchmarks/
+    p.set_defaults(bench_run=cmd_training)
+    return p
+
+
+SUBCOMMANDS: dict[str, Callable[[Any], argparse.ArgumentParser]] = {
+    "sim": _sim_parser,
+    "solvers": _solvers_parser,
+    "policy": _policy_parser,
+    "envs": _envs_parser,
+    "training": _training_parser,
+}
+
+#: The old spellings: each flag of the old single ``bench`` parser, its type and action. A
+#: run without a subcommand maps them onto one (see :func:`_old_spelling`).
+OLD_FLAGS: dict[str, dict[str, Any]] = {
+    "--batch": {"type": instance_count},
+    "--targets": {"type": target_count},
+    "--arms": {"type": arm_count},
+    "--episodes": {"type": positive_int},
+    "--solvers": {"type": target_counts},
+    "--count": {"type": instance_count},
+    "--time-limit": {"type": time_limit},
+    "--policy": {},
+    "--training": {"choices": ["multi", "single"]},
+    "--against": {},
+    "--scenarios": {},
+    "--threads": {"type": positive_int},
+    "--envs": {"action": "store_true"},
+    "--seconds": {"type": time_limit},
+    "--rounds": {"type": positive_int},
+}
+#: Which old flag chose the subcommand, in the old order of precedence (none: sim).
+OLD_MODES = (
+    ("envs", "envs"),
+    ("policy", "policy"),
+    ("training", "training"),
+    ("solvers", "solvers"),
+)
+
+
+def _old_spelling(old: dict[str, Any], parsers: dict[str, Any]) -> argparse.Namespace:
+    """The subcommand an old spelling means, with its flags: ``--solvers N,..`` is
+    ``solvers --sizes N,..`` (with ``--policy``, ``policy PATH --sizes N,..``)."""
+    if "against" in old:
+        _against(old["against"])
+    mode = next((m for flag, m in OLD_MODES if flag in old), "sim")
+    old.pop("envs", None)
+    positional = [old.pop(mode)] if mode in ("policy", "training") else []
+    args = parsers[mode].parse_args(["--", *positional] if positional else [])
+    if "solvers" in old:
+        args.sizes, args.sizes_flag = old.pop("solvers"), "--solvers"
+    for key, value in old.items():
+        if not hasattr(args, key):
+            flag = "--" + key.replace("_", "-")
+            raise HarvestError(
+                f"{flag} does not apply to bench {mode} "
+                f"(marl-harvest bench {mode} --help lists its flags)"
+            )
+        setattr(args, key, value)
+    return args
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    old = {k.removeprefix("old_"): v for k, v in vars(args).items() if k.startswith("old_")}
+    if args.bench_command is None:
+        mapped = _old_spelling(old, args.bench_parsers)
+        return mapped.bench_run(mapped)
+    if old:
+        flag = "--" + next(iter(old)).replace("_", "-")
+        raise HarvestError(
+            f"{flag} comes after the subcommand: marl-harvest bench {args.bench_command} {flag} ..."
+        )
+    return args.bench_run(args)
+
+
+def add_commands(sub: Any) -> None:
+    b = sub.add_parser(
+        "bench",
+        help="throughput figures: bench sim | solvers | policy | envs | training",
+        description="Throughput figures, one subcommand each (plain bench: bench sim). "
+        "marl-harvest bench SUBCOMMAND --help lists its flags and the sizes it accepts.",
+        epilog="The old spellings still work: bench [--batch B --targets N --arms M "
+        "--episodes E] (sim), bench --solvers N,... [--count C --time-limit S] (solvers), "
+        "bench --policy PATH [--solvers N,...] (policy), bench --envs (envs), "
+        "bench --training multi|single (training).",
+    )
+    modes = b.add_subparsers(dest="bench_command", title="subcommands", metavar="SUBCOMMAND")
+    parsers = {name: make(modes) for name, make in SUBCOMMANDS.items()}
+    for flag, spec in OLD_FLAGS.items():
+        b.add_argument(
+            flag,
+            dest="old_" + flag[2:].replace("-", "_"),
+            default=argparse.SUPPRESS,
+            help=argparse.SUPPRESS,
+            **spec,
+        )
+    b.set_defaults(func=cmd_bench, bench_parsers=parsers)

@@ -43,3 +43,10 @@ class EpisodeViews:
     def simulator(self) -> HarvestSim | None:
         """The underlying batch-of-one HarvestSim (read it, do not step it)."""
         return self._episode.sim
+
+    @property
+    def episode(self) -> Episode:
+        """The backend's episode being played: an analytic :class:`Episode` or, with
+        ``backend="pybullet"``, a :class:`~marl_harvest.backends.pybullet.PhysicsEpisode` (its
+        moves as the physics measured them). Read it, do not step it."""
+        return self._episode

@@ -19,14 +19,14 @@ from marl_harvest.experiments.common import (
     Options,
     PolicyRef,
     Runner,
-    _bar,
-    _bullets,
-    _notes_section,
     _pct,
     _policy_method,
+    bullets,
+    notes_section,
+    progress_bar,
     resolve_policies,
 )
-from marl_harvest.experiments.plotting import _heatmaps, _png, _save_figure
+from marl_harvest.experiments.plotting import heatmaps, png_path, save_figure
 from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario
 
@@ -115,7 +115,7 @@ def compute(opts: Options) -> ArmImprovement:
         for k in methods
     }
     invalid = {k: 0 for k in methods}
-    with _bar(len(vs) * 2 * len(methods), "arm_improvement") as bar:
+    with progress_bar(len(vs) * 2 * len(methods), "arm_improvement") as bar:
         for i, v in enumerate(vs):
             insts = {
                 m: [dataclasses.replace(x, velocity=v, grasp_time=g) for g in gs for x in base[m]]
@@ -150,7 +150,7 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
         f"{100 * np.nanmax(v['ratio_mean'] - v['improvement']):+.1f} pp over the grid"
         for k, v in res.items()
     )
-    notes = _bullets(f"""
+    notes = bullets(f"""
         - Improvement = mean(makespan, 1 arm) / mean(makespan, 2 arms) - 1 over the test set
           (the same targets for both arm counts): the thesis's 'relative improvement of using
           two arms instead of one', computed from the test-set performance (its Table 5 means:
@@ -174,7 +174,7 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
           points). Second figure (thesis Fig 15-16): 2-arm makespans and policy / NN - 1.
     """)
     if "thesis" in res:
-        notes += _bullets("""
+        notes += bullets("""
         - thesis: the thesis's own network (Nazari et al.'s pointer network with a GRU decoder,
           marl_harvest/policies/thesis.py), trained with its A2C settings for 1 and for 2 arms
           (policies/cube10_1arm_thesis.pt, cube10_2arm_thesis.pt): our reproduction of the
@@ -243,7 +243,7 @@ def report(data: ArmImprovement, opts: Options) -> tuple[str, dict[str, Any]]:
                 c = f"{100 * grid[i, j]:+.1f}" if signed else f"{100 * grid[i, j]:.1f}"
                 cells.append(f"**{c}**" if (i, j) == at else c)
             md.append(f"| {v:g} | " + " | ".join(cells) + " |")
-    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+    return "\n".join(md) + notes_section(notes, data.skipped), obj
 
 
 #: The figures' file names after the experiment's name (``NAME.png``, ``NAME_makespan.png``).
@@ -254,7 +254,7 @@ def figures(data: ArmImprovement, path_prefix: Path) -> list[Path]:
     """Fig 14 (improvement heat maps and their difference) and Fig 15-16 (2-arm makespans)."""
     res, vs, gs, at = data.results, data.velocities, data.grasp_times, data.at
     keys = [k for k in ("policy", "thesis", "nearest_neighbour") if k in res]
-    improvement = _heatmaps(
+    improvement = heatmaps(
         vs,
         gs,
         [(f"{k}: 2 arms vs 1 (%)", 100 * res[k]["improvement"], "viridis") for k in keys]
@@ -262,9 +262,9 @@ def figures(data: ArmImprovement, path_prefix: Path) -> list[Path]:
         at,
         "Improvement of two arms over one, 10 targets (thesis Fig 14)",
     )
-    paths = [_png(path_prefix, suffix) for suffix in FIGURES]
-    _save_figure(improvement, paths[0])
-    makespan = _heatmaps(
+    paths = [png_path(path_prefix, suffix) for suffix in FIGURES]
+    save_figure(improvement, paths[0])
+    makespan = heatmaps(
         vs,
         gs,
         [(f"{k}: 2-arm makespan (s)", res[k]["ms2"], "magma_r") for k in keys]
@@ -272,5 +272,5 @@ def figures(data: ArmImprovement, path_prefix: Path) -> list[Path]:
         at,
         "Two-arm makespan (thesis Fig 15) and policy vs NN (Fig 16)",
     )
-    _save_figure(makespan, paths[1])
+    save_figure(makespan, paths[1])
     return paths

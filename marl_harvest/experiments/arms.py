@@ -22,17 +22,17 @@ from marl_harvest.experiments.common import (
     PolicyRef,
     Run,
     Runner,
-    _bar,
-    _bullets,
-    _notes_section,
     _pct,
     _policy_method,
     _policy_ref,
     _repaired,
     _trained_tag,
+    bullets,
+    notes_section,
+    progress_bar,
     resolve_policies,
 )
-from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.scenario import Scenario
 
 ARM_COUNTS = [1, 2, 3, 4, 5, 6]
@@ -86,7 +86,7 @@ def compute(opts: Options) -> Arms:
     methods = BASELINES + [r.label for r in refs]
     res: dict[str, dict[int, Run]] = {k: {} for k in methods}
     tasks = len(ms) * len(BASELINES) + sum(r.serves(m) for r in refs for m in ms)
-    with _bar(tasks, "arms") as bar:
+    with progress_bar(tasks, "arms") as bar:
         for m in ms:
             insts = Scenario(name=f"cube20_{m}arm", arms=m, targets=20).generate(count, opts.seed)
             for k in BASELINES:
@@ -151,7 +151,7 @@ def general_goals(gen: PolicyRef, opts: Options, count: int, skipped: list[str])
         return _policy_ref(path)
 
     tasks = len(SPECIALISTS) * 2 + len(UNSEEN) * 4 + 2
-    with _bar(tasks, "general") as bar:
+    with progress_bar(tasks, "general") as bar:
         for name, m, n in SPECIALISTS:
             ref = spec_ref(name)
             if ref is None:
@@ -191,7 +191,7 @@ def general_goals(gen: PolicyRef, opts: Options, count: int, skipped: list[str])
 
 def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
     """Three tables over m (mean, improvement vs own and vs best 1-arm), then the notes."""
-    notes = _bullets(f"""
+    notes = bullets(f"""
         - Improvement over one arm = mean(T, 1 arm) / mean(T, m arms) - 1 on the same targets
           (the thesis's definition, generalised to m arms; the ideal is m - 1). 'vs own': the
           same method's 1-arm result (for a policy that cannot act with 1 arm, the dedicated
@@ -241,7 +241,7 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
         md.append("")
     if data.general is not None:
         md += _general_tables(data.general, data.count, opts.seed)
-    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+    return "\n".join(md) + notes_section(notes, data.skipped), obj
 
 
 def _general_tables(g: dict[str, Any], count: int, seed: int) -> list[str]:
@@ -274,7 +274,7 @@ def _general_tables(g: dict[str, Any], count: int, seed: int) -> list[str]:
 
 def figures(data: Arms, path_prefix: Path) -> list[Path]:
     """Mean makespan and improvement over one arm against m, with the ideal m - 1."""
-    plt = _plt()
+    plt = pyplot()
     ms, rows = data.arm_counts, data.rows
     f, axes = plt.subplots(1, 2, figsize=(12, 4.3), dpi=120)
     for i, k in enumerate(data.methods):
@@ -293,6 +293,6 @@ def figures(data: Arms, path_prefix: Path) -> list[Path]:
         ax.legend(fontsize=7)
     f.suptitle(f"cube, 20 targets, {data.count} instances: more arms", fontsize=11)
     f.tight_layout()
-    path = _png(path_prefix)
-    _save_figure(f, path)
+    path = png_path(path_prefix)
+    save_figure(f, path)
     return [path]

@@ -230,7 +230,8 @@ class Runner:
         )
 
 
-def _bar(total: int, desc: str) -> tqdm:
+def progress_bar(total: int, desc: str) -> tqdm:
+    """A progress bar on stderr, shown only where stderr is a terminal."""
     return tqdm(
         total=total, desc=desc, unit="run", file=sys.stderr, disable=not sys.stderr.isatty()
     )
@@ -306,7 +307,8 @@ def _machine() -> dict[str, Any]:
     }
 
 
-def _ms(t: float) -> str:
+def format_time(t: float) -> str:
+    """Seconds as a table cell: ``12.3 ms`` below a second, ``1.23 s`` from there."""
     return f"{t * 1e3:.3g} ms" if t < 1 else f"{t:.3g} s"
 
 
@@ -361,7 +363,7 @@ def _trained_tag(refs: Sequence[PolicyRef], label: str) -> str:
     return ""
 
 
-def _bullets(template: str) -> list[str]:
+def bullets(template: str) -> list[str]:
     """The items of a Markdown bullet list, each on one line: the notes are written as a
     wrapped Markdown list in each report, and stored in the JSON one string per note."""
     items: list[str] = []
@@ -373,7 +375,7 @@ def _bullets(template: str) -> list[str]:
     return items
 
 
-def _notes_section(notes: Sequence[str], skipped: Sequence[str]) -> str:
+def notes_section(notes: Sequence[str], skipped: Sequence[str]) -> str:
     """The Markdown after a report's tables: its notes, then the policies it skipped."""
     lines = [""]
     if notes:

@@ -16,15 +16,15 @@ from marl_harvest.experiments.common import (
     PolicyRef,
     Run,
     Runner,
-    _bar,
-    _bullets,
-    _notes_section,
     _policy_method,
     _repaired,
     _trained_tag,
+    bullets,
+    notes_section,
+    progress_bar,
     resolve_policies,
 )
-from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario
 
@@ -77,7 +77,7 @@ def compute(opts: Options) -> Generalisation:
     methods = BASELINES + [r.label for r in refs]
     rows: dict[str, dict[int, dict[str, float]]] = {k: {} for k in methods}
     invalid = 0
-    with _bar(len(ns) * len(methods), "generalisation") as bar:
+    with progress_bar(len(ns) * len(methods), "generalisation") as bar:
         for n in ns:
             insts = Scenario(name=f"cube{n}_2arm", arms=2, targets=n).generate(count, opts.seed)
             runs: dict[str, Run] = {}
@@ -104,7 +104,7 @@ def compute(opts: Options) -> Generalisation:
 
 def report(data: Generalisation, opts: Options) -> tuple[str, dict[str, Any]]:
     """One table per panel of the figure (rows: methods, columns: n), then the notes."""
-    notes = _bullets(f"""
+    notes = bullets(f"""
         - Relative makespan = mean(makespan of the method) / mean(makespan of the reference)
           on the same instances; below 1 is better than the reference.
         - ortools: guided local search for {opts.limit():g} s per instance, routes executed
@@ -118,7 +118,7 @@ def report(data: Generalisation, opts: Options) -> tuple[str, dict[str, Any]]:
           decoder), so any n runs unchanged.
     """)
     if any(r.decoder == "gru" for r in data.policies):
-        notes += _bullets("""
+        notes += bullets("""
         - *_thesis: the thesis's own network (Nazari et al.'s pointer network with its GRU
           decoder, marl_harvest/policies/thesis.py) trained with the thesis's A2C + GAE
           settings (benchmarks/train_thesis.sh): the thesis's Fig 19 model, reproduced on this
@@ -152,12 +152,12 @@ def report(data: Generalisation, opts: Options) -> tuple[str, dict[str, Any]]:
             tag = _trained_tag(data.policies, k)
             md.append(f"| {k}{tag} | " + " | ".join(f"{rows[k][n][key]:.3f}" for n in ns) + " |")
         md.append("")
-    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+    return "\n".join(md) + notes_section(notes, data.skipped), obj
 
 
 def figures(data: Generalisation, path_prefix: Path) -> list[Path]:
     """Four panels over n: the mean makespan and the makespan relative to each baseline."""
-    plt = _plt()
+    plt = pyplot()
     ns, rows = data.ns, data.rows
     f, grid = plt.subplots(2, 2, figsize=(12, 8.4), dpi=120)
     axes = grid.ravel()
@@ -187,6 +187,6 @@ def figures(data: Generalisation, path_prefix: Path) -> list[Path]:
         fontsize=11,
     )
     f.tight_layout()
-    path = _png(path_prefix)
-    _save_figure(f, path)
+    path = png_path(path_prefix)
+    save_figure(f, path)
     return [path]

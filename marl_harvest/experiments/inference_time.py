@@ -17,14 +17,14 @@ import numpy as np
 from marl_harvest.experiments.common import (
     Options,
     PolicyRef,
-    _bar,
-    _bullets,
-    _ms,
-    _notes_section,
     _policy_method,
+    bullets,
+    format_time,
+    notes_section,
+    progress_bar,
     resolve_policies,
 )
-from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.problem import HarvestError, Instance
 from marl_harvest.scenario import Scenario
 from marl_harvest.solvers import Solver, get_solver
@@ -95,7 +95,7 @@ def compute(opts: Options) -> InferenceTime:
         th_greedy = get_solver(_policy_method(thesis)) if thesis else None
         gls = OrtoolsSolver(time_limit=limit)
         first = OrtoolsSolver(time_limit=None, solution_limit=1)
-        with _bar(len(ns) * len(labels), "inference_time") as bar:
+        with progress_bar(len(ns) * len(labels), "inference_time") as bar:
             for n in ns:
                 insts = Scenario(name=f"cube{n}_2arm", arms=2, targets=n).generate(
                     max(batch, count), opts.seed
@@ -136,7 +136,7 @@ def report(data: InferenceTime, opts: Options) -> tuple[str, dict[str, Any]]:
     """One row of mean seconds per instance per method, then the notes."""
     limit, ns = data.time_limit, data.ns
     counts = ", ".join(f"{k}: {v}" for k, v in data.labels.items())
-    notes = _bullets(f"""
+    notes = bullets(f"""
         - Seconds per instance on one CPU thread (torch.set_num_threads(1); OR-Tools is
           single-threaded). One at a time = latency of planning one instance; batched = the
           batch's wall time / its size. Each method is warmed up on one instance first.
@@ -151,7 +151,7 @@ def report(data: InferenceTime, opts: Options) -> tuple[str, dict[str, Any]]:
         - Instance counts per n: {counts}.
     """)
     if data.thesis is not None:
-        notes += _bullets(f"""
+        notes += bullets(f"""
         - thesis network: {data.thesis.path}, the thesis's own network (Nazari et al.'s
           pointer network with a GRU decoder, marl_harvest/policies/thesis.py) trained with
           its A2C settings; the thesis's Fig 20 timed this model (149 ms at n = 50 there).
@@ -176,13 +176,13 @@ def report(data: InferenceTime, opts: Options) -> tuple[str, dict[str, Any]]:
         "|---|" + "---|" * len(ns),
     ]
     for k, per in data.rows.items():
-        md.append(f"| {k} | " + " | ".join(_ms(per[n]["mean_s"]) for n in ns) + " |")
-    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+        md.append(f"| {k} | " + " | ".join(format_time(per[n]["mean_s"]) for n in ns) + " |")
+    return "\n".join(md) + notes_section(notes, data.skipped), obj
 
 
 def figures(data: InferenceTime, path_prefix: Path) -> list[Path]:
     """Seconds per instance against n, log scale; OR-Tools dashed."""
-    plt = _plt()
+    plt = pyplot()
     ns = data.ns
     f, ax = plt.subplots(figsize=(7, 4.3), dpi=120)
     for i, (k, per) in enumerate(data.rows.items()):
@@ -201,6 +201,6 @@ def figures(data: InferenceTime, path_prefix: Path) -> list[Path]:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     f.tight_layout()
-    path = _png(path_prefix)
-    _save_figure(f, path)
+    path = png_path(path_prefix)
+    save_figure(f, path)
     return [path]

@@ -24,14 +24,14 @@ from marl_harvest.experiments.common import (
     REPO,
     Options,
     PolicyRef,
-    _bar,
-    _bullets,
-    _ms,
-    _notes_section,
+    bullets,
+    format_time,
+    notes_section,
+    progress_bar,
     repository_file,
     resolve_policies,
 )
-from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.inputs import MAX_TIME_LIMIT
 from marl_harvest.problem import HarvestError, Instance, validate
 from marl_harvest.scenario import Scenario, load_scenario
@@ -86,6 +86,54 @@ EXACT_LIMIT = 10.0
 QUICK_EXACT_LIMIT = 1.0
 #: Relative slack below a proven optimum before a plan counts as beating it (a bug).
 OPT_RTOL = 1e-9
+
+
+# ----------------------------------------------------------------------------- the goals
+# The issue's goals, as data: :func:`goals` checks each row of GOALS on a run, in order, and
+# the report lists what it finds. A goal naming its scenarios is listed as "not in this run"
+# where its figures are missing; one for every scenario is checked on each scenario run.
+
+
+@dataclass(frozen=True)
+class GapGoal:
+    """``method`` at ``budget`` within ``limit`` (the mean gap) of the reference."""
+
+    method: str
+    budget: str  # a budget label: "greedy" or seconds
+    limit: float  # the largest mean gap that meets it (0.003: 0.3 %)
+    scenarios: tuple[str, ...] = ()  # (): every scenario of the run
+    reference: str = "the best known"  # how the goal's title names the reference
+
+
+@dataclass(frozen=True)
+class BeatsGoal:
+    """``method``'s mean makespan at least ``margin`` (relative) below each of ``others``' at
+    every timed budget of at least ``min_budget`` seconds, on every scenario of the run."""
+
+    method: str
+    others: tuple[str, ...]
+    min_budget: float
+    margin: float = 0.0
+    margins: tuple[tuple[str, float], ...] = ()  # (scenario, margin) where it is not ``margin``
+
+
+@dataclass(frozen=True)
+class ProofGoal:
+    """exact proves every instance of ``scenario`` in at most ``mean_s`` seconds on average."""
+
+    scenario: str
+    mean_s: float
+
+
+GOALS: tuple[GapGoal | BeatsGoal | ProofGoal, ...] = (
+    GapGoal("policy+search", "1", 0.003, ("cube10_2arm", "cube10_3arm", "cube10_4arm"),
+            reference="the optimum"),
+    GapGoal("policy+search", "1", 0.005, ("cube20_2arm",), reference="the optimum"),
+    BeatsGoal("policy+search", ("nearest_neighbour+ls", "ortools"), min_budget=0.1,
+              margins=(("cube20_4arm", 0.01), ("cube50_2arm", 0.01))),
+    GapGoal("policy greedy", "greedy", 0.03),
+    ProofGoal("cube20_2arm", mean_s=10.0),
+)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- options
@@ -460,7 +508,7 @@ def compute(opts: Options) -> Pareto:
         plan.append((name, scen, source, ref, _jobs(budget_list, ref), run_exact))
     total = count * sum(len(jobs) + run_exact for *_, jobs, run_exact in plan)
     workers = _workers(opts, len(plan))
-    with _bar(total, "pareto") as bar:
+    with progress_bar(total, "pareto") as bar:
         if workers == 1:
 
             def tick(k: int, where: str = "") -> None:
@@ -480,7 +528,7 @@ def compute(opts: Options) -> Pareto:
 
 
 def _budget_title(b: str) -> str:
-    return "greedy / first" if b == "greedy" else _ms(float(b))
+    return "greedy / first" if b == "greedy" else format_time(float(b))
 
 
 def _gap(x: float | None) -> str:
@@ -494,7 +542,7 @@ def _cell(p: Point | None, bold: bool = False) -> str:
         return "no plan"
     g = _gap(float(p.gaps.mean()) if p.gaps is not None else None)
     bad = f", {p.invalid} invalid" if p.invalid else ""
-    return f"{'**' + g + '**' if bold else g} ({_ms(float(p.times.mean()))}{bad})"
+    return f"{'**' + g + '**' if bold else g} ({format_time(float(p.times.mean()))}{bad})"
 
 
 def _ref_text(c: Case, count: int) -> str:
@@ -513,67 +561,90 @@ def _policy_text(c: Case) -> str:
     return f"`{r.label}` (trained {n}m = {r.n_arms})"
 
 
+def _start_point(c: Case, method: str, b: str) -> Point | None:
+    """``method`` at budget ``b``; at "greedy", the plan an anytime method starts from."""
+    return c.point(STARTS.get(method, method) if b == "greedy" else method, b)
+
+
 def _mean_gap(c: Case, method: str, b: str) -> float | None:
-    p = c.point(STARTS.get(method, method) if b == "greedy" else method, b)
+    p = _start_point(c, method, b)
     if p is None or p.error is not None or p.gaps is None:
         return None
     return float(p.gaps.mean())
 
 
-def goals(data: Pareto) -> list[dict[str, Any]]:
-    """The issue's goals, each with the figures that decide it (None: not in this run)."""
-    out: list[dict[str, Any]] = []
+def _goal(goal: str, met: bool | None, detail: str) -> dict[str, Any]:
+    return {"goal": goal, "met": met, "detail": detail}
+
+
+def _check_gap(g: GapGoal, data: Pareto) -> list[dict[str, Any]]:
     by = {c.name: c for c in data.cases}
-    timed = [b for b in data.budgets if b != "greedy"]
-
-    def add(goal: str, met: bool | None, detail: str) -> None:
-        out.append({"goal": goal, "met": met, "detail": detail})
-
-    for name, limit in (("cube10_2arm", 0.003), ("cube10_3arm", 0.003), ("cube10_4arm", 0.003),
-                        ("cube20_2arm", 0.005)):  # fmt: skip
+    at = "" if g.budget == "greedy" else f" at {format_time(float(g.budget))}"
+    out = []
+    for name in g.scenarios or [c.name for c in data.cases]:
+        title = f"{g.method}{at} within {100 * g.limit:g} % of {g.reference} on {name}"
         c = by.get(name)
-        g = _mean_gap(c, "policy+search", "1") if c else None
-        goal = f"policy+search at 1 s within {100 * limit:.1f} % of the optimum on {name}"
-        if g is None:
-            add(goal, None, "not in this run")
+        gap = _mean_gap(c, g.method, g.budget) if c else None
+        if gap is None:
+            if g.scenarios:
+                out.append(_goal(title, None, "not in this run"))
             continue
-        ref = "proven optimum" if c.proven == data.count else _ref_text(c, data.count)
-        add(goal, g <= limit, f"{_gap(g)} (against {ref})")
+        t = format_time(float(_start_point(c, g.method, g.budget).times.mean()))
+        out.append(_goal(title, gap <= g.limit,
+                         f"{_gap(gap)} in {t} (against {_ref_text(c, data.count)})"))  # fmt: skip
+    return out
+
+
+def _check_beats(g: BeatsGoal, data: Pareto) -> list[dict[str, Any]]:
+    margins = dict(g.margins)
+    out = []
     for c in data.cases:
-        for b in (b for b in timed if float(b) >= 0.1):
-            s = c.point("policy+search", b)
+        margin = margins.get(c.name, g.margin)
+        want = f"at least {100 * margin:g} % better than" if margin else "at least as good as"
+        for b in (b for b in data.budgets if b != "greedy" and float(b) >= g.min_budget):
+            s = c.point(g.method, b)
             if s is None or s.error is not None:
                 continue
-            margin = 0.01 if c.name in ("cube20_4arm", "cube50_2arm") else 0.0
-            for other in ("nearest_neighbour+ls", "ortools"):
+            for other in g.others:
                 o = c.point(other, b)
                 if o is None or o.error is not None:
                     continue
                 ratio = float(o.makespans.mean() / s.makespans.mean() - 1)
-                want = "at least 1 % better than" if margin else "at least as good as"
-                add(
-                    f"policy+search {want} {other} at {_ms(float(b))} on {c.name}",
+                out.append(_goal(
+                    f"{g.method} {want} {other} at {format_time(float(b))} on {c.name}",
                     ratio >= margin - 1e-12,
-                    f"{other} mean makespan {100 * ratio:+.2f} % relative to policy+search "
-                    f"(gaps {_gap(float(o.gaps.mean()))} in {_ms(float(o.times.mean()))} vs "
-                    f"{_gap(float(s.gaps.mean()))} in {_ms(float(s.times.mean()))})",
-                )
-    for c in data.cases:
-        g = _mean_gap(c, "policy greedy", "greedy")
-        if g is not None:
-            p = c.point("policy greedy", "greedy")
-            t = _ms(float(p.times.mean())) if p else "?"
-            add(f"policy greedy within 3 % of the best known on {c.name}", g <= 0.03,
-                f"{_gap(g)} in {t}")  # fmt: skip
-    c = by.get("cube20_2arm")
-    e = c.point("exact", "exact") if c else None
-    if e is not None:
-        t, k = float(e.times.mean()), int(e.proven.sum())
-        add("exact proves n = 20, m = 2 in at most 10 s per instance on average",
-            k == data.count and t <= 10.0,
-            f"{k}/{data.count} proven within {data.exact_limit:g} s, mean {t:.2f} s, "
-            f"max {float(e.times.max()):.2f} s")  # fmt: skip
+                    f"{other} mean makespan {100 * ratio:+.2f} % relative to {g.method} (gaps "
+                    f"{_gap(float(o.gaps.mean()))} in {format_time(float(o.times.mean()))} vs "
+                    f"{_gap(float(s.gaps.mean()))} in {format_time(float(s.times.mean()))})",
+                ))  # fmt: skip
     return out
+
+
+def _check_proof(g: ProofGoal, data: Pareto) -> list[dict[str, Any]]:
+    _, arms, targets, _ = next(s for s in SCENARIOS if s[0] == g.scenario)
+    title = (f"exact proves n = {targets}, m = {arms} in at most {g.mean_s:g} s per instance "
+             "on average")  # fmt: skip
+    c = next((c for c in data.cases if c.name == g.scenario), None)
+    e = c.point("exact", "exact") if c else None
+    if e is None:
+        return [_goal(title, None, "not in this run")]
+    t, k = float(e.times.mean()), int(e.proven.sum())
+    return [_goal(title, k == data.count and t <= g.mean_s,
+                  f"{k}/{data.count} proven within {data.exact_limit:g} s, mean {t:.2f} s, "
+                  f"max {float(e.times.max()):.2f} s")]  # fmt: skip
+
+
+_CHECKS: dict[type, Callable[[Any, Pareto], list[dict[str, Any]]]] = {
+    GapGoal: _check_gap,
+    BeatsGoal: _check_beats,
+    ProofGoal: _check_proof,
+}
+
+
+def goals(data: Pareto) -> list[dict[str, Any]]:
+    """The rows of :data:`GOALS` checked on this run, each with the figures that decide it
+    (met None: not in this run)."""
+    return [row for goal in GOALS for row in _CHECKS[type(goal)](goal, data)]
 
 
 def _share_text(c: Case) -> str:
@@ -590,7 +661,7 @@ def _share_text(c: Case) -> str:
 def headline(data: Pareto) -> list[str]:
     """One row per scenario: the greedy plans, and each anytime method at the timed budgets."""
     timed = [b for b in data.budgets if b != "greedy"]
-    bud = " / ".join(_ms(float(b)) for b in timed)
+    bud = " / ".join(format_time(float(b)) for b in timed)
     cols = []
     if "greedy" in data.budgets:
         cols += [("nearest_neighbour", "greedy"), ("policy greedy", "greedy"),
@@ -611,7 +682,7 @@ def headline(data: Pareto) -> list[str]:
                 p = c.point("ortools" if m == "ortools first" else m, "greedy")
                 cells.append(
                     "–" if p is None or p.gaps is None
-                    else f"{_gap(float(p.gaps.mean()))} ({_ms(float(p.times.mean()))})"
+                    else f"{_gap(float(p.gaps.mean()))} ({format_time(float(p.times.mean()))})"
                 )  # fmt: skip
             else:
                 gs = [_mean_gap(c, m, b) if c.point(m, b) else None for b in timed]
@@ -628,7 +699,7 @@ def headline(data: Pareto) -> list[str]:
 
 def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
     """The headline table, one table per scenario (gap and time per budget), the goals."""
-    notes = _bullets(f"""
+    notes = bullets(f"""
         - Gap = makespan / reference - 1 per instance, averaged; the reference of an instance is
           the proven optimum where exact proved it within its limit ({data.exact_limit:g} s),
           otherwise the best valid plan any method (any budget) of this run found for it.
@@ -721,8 +792,8 @@ def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
             md += [
                 "",
                 f"exact: {int(e.proven.sum())}/{data.count} proven within "
-                f"{data.exact_limit:g} s, mean {_ms(float(e.times.mean()))}, max "
-                f"{_ms(float(e.times.max()))}; mean gap {_gap(float(e.gaps.mean()))}.",
+                f"{data.exact_limit:g} s, mean {format_time(float(e.times.mean()))}, max "
+                f"{format_time(float(e.times.max()))}; mean gap {_gap(float(e.gaps.mean()))}.",
             ]
         md += ["", f"CPU share of the timed solves (CPU time / wall time): {_share_text(c)}."]
         if c.below_optimum:
@@ -735,7 +806,7 @@ def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
         met = "–" if g["met"] is None else ("yes" if g["met"] else "**no**")
         md.append(f"| {g['goal']} | {met} | {g['detail']} |")
     md.append("")
-    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+    return "\n".join(md) + notes_section(notes, data.skipped), obj
 
 
 # ----------------------------------------------------------------------------- figure
@@ -743,7 +814,7 @@ def report(data: Pareto, opts: Options) -> tuple[str, dict[str, Any]]:
 
 def figures(data: Pareto, path_prefix: Path) -> list[Path]:
     """Gap against time per instance (log), one panel per scenario, a curve per method."""
-    plt = _plt()
+    plt = pyplot()
     cols = min(4, max(1, len(data.cases)))
     rows = math.ceil(len(data.cases) / cols) or 1
     f, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), dpi=120, squeeze=False)
@@ -783,9 +854,19 @@ def figures(data: Pareto, path_prefix: Path) -> list[Path]:
     f.suptitle(f"the quality–time front, {data.count} instances per scenario, one thread",
                fontsize=11)  # fmt: skip
     f.tight_layout()
-    path = _png(path_prefix)
-    _save_figure(f, path)
+    path = png_path(path_prefix)
+    save_figure(f, path)
     return [path]
 
 
-__all__ = ["compute", "figures", "goals", "pick_policy", "report"]
+__all__ = [
+    "GOALS",
+    "BeatsGoal",
+    "GapGoal",
+    "ProofGoal",
+    "compute",
+    "figures",
+    "goals",
+    "pick_policy",
+    "report",
+]

@@ -16,19 +16,21 @@ import numpy as np
 from marl_harvest.atomic import atomic_write
 
 
-def _png(path_prefix: Path, suffix: str = "") -> Path:
+def png_path(path_prefix: Path, suffix: str = "") -> Path:
     """``PREFIX{suffix}.png``: an experiment's figure files share its name as their prefix."""
     return path_prefix.with_name(f"{path_prefix.name}{suffix}.png")
 
 
-def _save_figure(fig: Any, path: Path) -> None:
+def save_figure(fig: Any, path: Path) -> None:
+    """Write ``fig`` to ``path`` as a PNG (temp file, then rename) and close it."""
     import matplotlib.pyplot as plt
 
     atomic_write(path, lambda f: fig.savefig(f, format="png"), binary=True)
     plt.close(fig)
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the headless Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -37,14 +39,14 @@ def _plt() -> Any:
     return plt
 
 
-def _heatmaps(
+def heatmaps(
     vs: Sequence[float],
     gs: Sequence[float],
     panels: list[tuple[str, np.ndarray, str]],
     at: tuple[int, int],
     title: str,
 ) -> Any:
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.patches import Rectangle
 
     fig, axes = plt.subplots(

@@ -20,15 +20,15 @@ from marl_harvest.experiments.common import (
     Run,
     Runner,
     ScaledPolicySolver,
-    _bar,
-    _bullets,
-    _ms,
-    _notes_section,
     _policy_method,
     _repaired,
+    bullets,
+    format_time,
+    notes_section,
+    progress_bar,
     resolve_policies,
 )
-from marl_harvest.experiments.plotting import _plt, _png, _save_figure
+from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import Solver
 
@@ -88,7 +88,7 @@ def compute(opts: Options) -> Tree:
                 )
             )
     runs: dict[str, Run] = {}
-    with _bar(len(plan), "tree") as bar:
+    with progress_bar(len(plan), "tree") as bar:
         for label, _, method in plan:
             runs[label] = runner.run(method, insts)
             bar.update()
@@ -121,7 +121,7 @@ def _skip(skipped: list[str], r: PolicyRef, m: int) -> bool:
 def report(data: Tree, opts: Options) -> tuple[str, dict[str, Any]]:
     """One row per method: makespan, relative makespans, time and validity; then the notes."""
     sc, lo, hi = data.scenario, data.low, data.high
-    notes = _bullets(f"""
+    notes = bullets(f"""
         - Tree test set: {data.count} instances of {sc.name} (seed {opts.seed}), {sc.targets}
           apples; targets span x {lo[0]:.2f}..{hi[0]:.2f}, y {lo[1]:.2f}..{hi[1]:.2f}, z
           {lo[2]:.2f}..{hi[2]:.2f} m; homes {sc.homes.round(3).tolist()}. The cube policies
@@ -170,14 +170,14 @@ def report(data: Tree, opts: Options) -> tuple[str, dict[str, Any]]:
         rel = " | ".join(f"{r[k]:.3f}" for k in keys)
         md.append(
             f"| {label} | {r['kind']} | {r['mean']:.3f} ± {r['std']:.3f} | {rel} | "
-            f"{_ms(r['time_s'])} | {r['valid']} |"
+            f"{format_time(r['time_s'])} | {r['valid']} |"
         )
-    return "\n".join(md) + _notes_section(notes, data.skipped), obj
+    return "\n".join(md) + notes_section(notes, data.skipped), obj
 
 
 def figures(data: Tree, path_prefix: Path) -> list[Path]:
     """Mean makespan ± std per method, coloured by kind, nearest neighbour as a line."""
-    plt = _plt()
+    plt = pyplot()
     rows = data.rows
     colours = {
         "baseline": "C7",
@@ -209,6 +209,6 @@ def figures(data: Tree, path_prefix: Path) -> list[Path]:
     )
     ax.grid(alpha=0.3, axis="y")
     f.tight_layout()
-    path = _png(path_prefix)
-    _save_figure(f, path)
+    path = png_path(path_prefix)
+    save_figure(f, path)
     return [path]

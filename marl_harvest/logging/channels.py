@@ -46,7 +46,7 @@ Log = Callable[[bytes, int], None]
 
 def _channel(name: str, topic: tp.Topic, ctx: foxglove.Context) -> foxglove.Channel:
     """A channel of registry entry ``topic``: protobuf with the SDK's own schema (it takes the
-    bytes :mod:`~marl_harvest.logging.wire` encodes), or JSON with the registry's schema."""
+    bytes of the SDK message's ``encode()``), or JSON with the registry's schema."""
     if topic.encoding == "protobuf":
         schema = _SDK_MESSAGES[topic.schema].get_schema()
         return foxglove.Channel(name, schema=schema, message_encoding="protobuf", context=ctx)

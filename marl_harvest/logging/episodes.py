@@ -1,14 +1,19 @@
-"""Episode drivers: what turns a plan, a decision log, a PettingZoo episode or a PyBullet
+"""Recording episodes: what turns a plan, a decision log, a PettingZoo episode or a PyBullet
 episode into :class:`~marl_harvest.logging.recorder.Recorder` calls.
 
 * :func:`record_episode` (a decision log, e.g. ``HarvestSim.decisions(b)``);
-* :func:`record_plan` (a plan: re-simulated to recover its waits);
+* :func:`record_plan` (a plan: re-simulated to recover its waits,
+  :func:`~marl_harvest.backends.play.decisions_from_plan`);
 * :func:`record_env_episode` (a finished PettingZoo episode);
 * :func:`record_physics_episode` (a finished
   :class:`~marl_harvest.backends.pybullet.PhysicsEpisode`);
 * :class:`RecordEpisode` (a PettingZoo AEC wrapper that records every step);
-* :func:`play_and_record` (play a planned instance on a backend, then record it: the one tail
-  of ``marl-harvest run`` and ``simulate``).
+* :func:`play_and_record` (record what :func:`~marl_harvest.backends.play.play_plan` played:
+  the one tail of ``marl-harvest run`` and ``simulate``).
+
+Nothing here plays an episode: the backends do (:mod:`marl_harvest.backends.play`,
+:mod:`marl_harvest.backends.control`), and an environment's episode is read through its public
+``episode`` and ``simulator``.
 """
 
 from __future__ import annotations
@@ -25,13 +30,13 @@ from pettingzoo.utils.wrappers import BaseWrapper
 
 from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.backends import check_backend
+from marl_harvest.backends.play import decisions_from_plan, play_plan
 from marl_harvest.logging.layout import layout_beside, write_layout
 from marl_harvest.logging.motion import MeasuredMove
 from marl_harvest.logging.recorder import CHUNK_SIZE, Recorder, event_token
 from marl_harvest.physics.robot import scara_urdf
 from marl_harvest.problem import HarvestError, Instance, Plan
 from marl_harvest.scenario import Scenario
-from marl_harvest.sim import HarvestSim, follow_plans
 
 
 def record_episode(
@@ -56,27 +61,6 @@ def record_episode(
         return rec.finish(makespan, truncated=truncated)
 
 
-def decisions_from_plan(instance: Instance, plan: Plan) -> list[tuple[int, int, float]]:
-    """The decision log of a plan: re-simulated (so its waits appear) when that reproduces it.
-
-    A plan whose starts are not decision instants of the decision process (hand-made, say) gives its
-    picks alone, in start order.
-    """
-    sim = HarvestSim.from_instances([instance], backend="numpy")
-    try:
-        follow_plans(sim, [plan])
-        again = sim.plans()[0]
-        same = [[(p.target, p.start) for p in r] for r in again.routes] == [
-            [(p.target, p.start) for p in r] for r in plan.routes
-        ]
-    except RuntimeError:
-        same = False
-    if same:
-        return sim.decisions(0)
-    picks = [(p.start, k, p.target) for k, r in enumerate(plan.routes) for p in r]
-    return [(k, j, s) for s, k, j in sorted(picks)]
-
-
 def record_plan(path: str | os.PathLike, instance: Instance, plan: Plan, **kwargs: Any) -> Path:
     """Write the episode of a plan (keyword arguments as :func:`record_episode`)."""
     kwargs.setdefault("makespan", plan.makespan)
@@ -96,7 +80,7 @@ def record_env_episode(
     scenario = getattr(getattr(raw, "scenario", None), "name", "")
     if getattr(raw, "backend", "analytic") == "pybullet":
         return record_physics_episode(
-            path, raw._episode, method=method, seed=seed, scenario=scenario
+            path, raw.episode, method=method, seed=seed, scenario=scenario
         )
     with Recorder(path, raw.instance, method=method, seed=seed, scenario=scenario) as rec:
         for arm, action, t in sim.decisions(0):
@@ -295,7 +279,7 @@ class RecordEpisode(BaseWrapper):
                 path, seed, scenario = self._physics
                 self._physics = None
                 record_physics_episode(
-                    path, raw._episode, method=self.method, seed=seed, scenario=scenario
+                    path, raw.episode, method=self.method, seed=seed, scenario=scenario
                 )
                 self.paths.append(path)
             return
@@ -330,40 +314,34 @@ def play_and_record(
 ) -> tuple[Path | None, float]:
     """Play ``plan`` (made by ``method``) on ``backend`` and write the episode to ``log``.
 
-    Analytic: the plan *is* the episode. PyBullet: the method's controller plays the instance
-    (:func:`~marl_harvest.backends.control.play_in_physics`); ``report(episode, wall_s)`` sees
-    the finished episode before its world closes. The Foxglove layout for the instance's arm
-    count goes beside the log (:func:`~marl_harvest.logging.layout.layout_beside`). Returns
-    the log's path (None without a log) and the seconds spent writing it.
+    The playing is :func:`~marl_harvest.backends.play.play_plan`'s (analytic: the plan *is*
+    the episode; PyBullet: the method's controller plays the instance); ``report(episode,
+    wall_s)`` sees a finished PyBullet episode before its world closes. The Foxglove layout for
+    the instance's arm count goes beside the log
+    (:func:`~marl_harvest.logging.layout.layout_beside`). Returns the log's path (None without
+    a log) and the seconds spent writing it.
     """
     if log is not None:  # both outputs checked before the work
         check_output(log)
         check_output(layout_beside(log))
     check_backend(backend)
+    if backend == "analytic" and log is None:
+        return None, 0.0  # nothing to play, nothing to write
     meta = {"method": method, "seed": seed, "scenario": scenario.name, "plan_path": plan_path}
-    if backend == "analytic":
+    with play_plan(
+        scenario, inst, method, plan, backend=backend, seed=seed, time_limit=time_limit,
+        safety_mask=safety_mask, frames=frames,
+    ) as played:  # fmt: skip
+        if report is not None and played.episode is not None:
+            report(played.episode, played.wall_s)
         if log is None:
             return None, 0.0
         t0 = time.perf_counter()
-        decisions = decisions_from_plan(inst, plan)
-        out = record_episode(log, inst, decisions, plan=plan, makespan=plan.makespan, **meta)
+        if played.decisions is not None:  # analytic
+            out = record_episode(
+                log, inst, played.decisions, plan=plan, makespan=plan.makespan, **meta
+            )
+        else:
+            out = record_physics_episode(log, played.episode, **meta)
         write_layout(layout_beside(out), inst.n_arms)
         return out, time.perf_counter() - t0
-    from marl_harvest.backends.control import play_in_physics
-
-    t0 = time.perf_counter()
-    ep = play_in_physics(
-        scenario, inst, method, seed, time_limit, safety_mask=safety_mask, plan=plan, frames=frames
-    )
-    wall = time.perf_counter() - t0
-    try:
-        if report is not None:
-            report(ep, wall)
-        if log is None:
-            return None, 0.0
-        t1 = time.perf_counter()
-        out = record_physics_episode(log, ep, **meta)
-        write_layout(layout_beside(out), inst.n_arms)
-        return out, time.perf_counter() - t1
-    finally:
-        ep.close()

@@ -1,5 +1,5 @@
 """Where each arm's frames are at any time of a logged episode: its actions, its zone, its
-joints, and the protobuf fields of its transforms.
+joints, and its transforms (the Foxglove SDK's message classes).
 
 Two kinds of motion. *Modelled* (analytic episodes, or a measured move given without a path):
 the gripper goes in a straight line at the instance's velocity and the joints follow from the
@@ -10,14 +10,14 @@ closed-form IK. *Recorded* (PyBullet): the joints are the world's own samples
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from foxglove import messages as fm
+
 from marl_harvest import kinematics as kin
 from marl_harvest.logging import topics as tp
-from marl_harvest.logging import wire
 from marl_harvest.physics.robot import ScaraParams
 
 #: (rail, shoulder, elbow, wrist, finger_left, finger_right): one arm's joints.
@@ -111,119 +111,44 @@ class ArmMotion:
         self.status_t = -math.inf
         names = {f: tp.frame(k, f) for f in tp.FRAMES}
         parent = {f: names.get(p, p) for f, p in tp.FRAME_PARENTS.items()}
-        self.prefix = {f: wire.frame_prefix(parent[f], names[f]) for f in tp.FRAMES}
+        #: (parent_frame_id, child_frame_id) of each of the arm's frames.
+        self.ids = {f: (parent[f], names[f]) for f in tp.FRAMES}
         l1, l2 = links
-        self.base_tail = self.prefix["base"] + translation((rail[0], rail[1], 0.0)) + IDENTITY
-        self.tip_tail = self.prefix[tp.GRIPPER] + NO_TRANSLATION + IDENTITY
-        self.forearm_translation = translation((l1, 0.0, 0.0))
-        self.hand_translation = translation((l2, 0.0, 0.0))
-        self._moving: dict[int, tuple[struct.Struct, tuple[bytes, ...]]] = {}  # by len(ts)
+        self.base_translation = fm.Vector3(x=rail[0], y=rail[1])
+        self.forearm_translation = fm.Vector3(x=l1)
+        self.hand_translation = fm.Vector3(x=l2)
 
-    def frames(self, ts: bytes, q: Joints, full: bool) -> bytes:
-        """The arm's transforms at joints ``q`` as FrameTransforms entries (field ``transforms``,
-        so the entries of several arms joined are one message): every frame (``full``), or those
-        that changed since the arm's previous ``frames``; ``ts`` from
-        :func:`~marl_harvest.logging.wire.timestamp_field`.
-
-        Recorded motion moves every joint at every sample, so that case is one ``struct`` pack
-        (:meth:`_moving_frames`); the bytes are those of :meth:`_frames_by_part` either way.
-        """
+    def frames(self, stamp: fm.Timestamp, q: Joints, full: bool) -> list[fm.FrameTransform]:
+        """The arm's transforms at joints ``q``, stamped ``stamp``: every frame (``full``), or
+        those that changed since the arm's previous ``frames`` (the transforms of several arms
+        at one instant go out as one FrameTransforms message)."""
         prev = self.sent
         self.sent = q
         z, sh, el, wr, fl, fr = q
-        if (
-            (
-                full
-                or prev is None
-                or (
-                    z != prev[0] and sh != prev[1] and el != prev[2] and wr != prev[3]
-                    and fl != prev[4] and fr != prev[5]
-                )
-            )
-            and z != 0.0 and fl != 0.0 and fr != 0.0
-        ):  # fmt: skip
-            s1, c1 = math.sin(sh / 2.0), math.cos(sh / 2.0)
-            s2, c2 = math.sin(el / 2.0), math.cos(el / 2.0)
-            s3, c3 = math.sin(wr / 2.0), math.cos(wr / 2.0)
-            if s1 != 0.0 and c1 != 0.0 and s2 != 0.0 and c2 != 0.0 and s3 != 0.0 and c3 != 0.0:
-                packed = self._moving_frames(ts, z, s1, c1, s2, c2, s3, c3, fl, -fr)
-                if full:
-                    return self._entry(ts, self.base_tail) + packed + self._entry(ts, self.tip_tail)
-                return packed
-        return b"".join([self._entry(ts, tail) for tail in self._frames_by_part(prev, q, full)])
+        ids, out = self.ids, []
 
-    @staticmethod
-    def _entry(ts: bytes, tail: bytes) -> bytes:
-        """One FrameTransforms ``transforms`` entry: a FrameTransform of ``ts`` + ``tail``."""
-        return _FTS_TAG + wire.varint(len(ts) + len(tail)) + ts + tail
+        def tf(frame: str, translation: fm.Vector3, rotation: fm.Quaternion) -> None:
+            parent, child = ids[frame]
+            out.append(_FT(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
+                           translation=translation, rotation=rotation))  # fmt: skip
 
-    def _frames_by_part(self, prev: Joints | None, q: Joints, full: bool) -> list[bytes]:
-        """The changed frames' FrameTransform bodies after their timestamp (any joint values)."""
-        z, sh, el, wr, fl, fr = q
-        pre = self.prefix
-        out = []
         if full:
-            out.append(self.base_tail)
+            tf("base", self.base_translation, IDENTITY)
         if full or prev is None or z != prev[0]:
-            out.append(pre["carriage"] + carriage_translation(z) + IDENTITY)
+            tf("carriage", _V3(z=z), IDENTITY)
         if full or prev is None or sh != prev[1]:
-            out.append(pre["upper_arm"] + NO_TRANSLATION + yaw_rotation(sh))
+            tf("upper_arm", NO_TRANSLATION, yaw_rotation(sh))
         if full or prev is None or el != prev[2]:
-            out.append(pre["forearm"] + self.forearm_translation + yaw_rotation(el))
+            tf("forearm", self.forearm_translation, yaw_rotation(el))
         if full or prev is None or wr != prev[3]:
-            out.append(pre["hand"] + self.hand_translation + yaw_rotation(wr))
+            tf("hand", self.hand_translation, yaw_rotation(wr))
         if full or prev is None or fl != prev[4]:
-            out.append(pre["finger_left_link"] + finger_translation(fl) + IDENTITY)
+            tf("finger_left_link", _V3(y=fl), IDENTITY)
         if full or prev is None or fr != prev[5]:
-            out.append(pre["finger_right_link"] + finger_translation(-fr) + IDENTITY)
+            tf("finger_right_link", _V3(y=-fr), IDENTITY)
         if full:
-            out.append(self.tip_tail)
+            tf(tp.GRIPPER, NO_TRANSLATION, IDENTITY)
         return out
-
-    def _moving_frames(self, ts: bytes, *v: float) -> bytes:
-        """The six moving frames, every value non-zero (no field left out), in one pack: per
-        timestamp length, everything but the timestamp and the ten doubles is constant."""
-        n = len(ts)
-        plan = self._moving.get(n)
-        if plan is None:
-            plan = self._moving[n] = self._moving_plan(n)
-        st, k = plan
-        z, s1, c1, s2, c2, s3, c3, fl, fr = v
-        return st.pack(
-            k[0], ts, k[1], z, k[2], ts, k[3], s1, k[4], c1, k[5], ts, k[6], s2, k[4], c2,
-            k[7], ts, k[8], s3, k[4], c3, k[9], ts, k[10], fl, k[11], ts, k[12], fr, k[13],
-        )  # fmt: skip
-
-    def _moving_plan(self, n: int) -> tuple[struct.Struct, tuple[bytes, ...]]:
-        pre = self.prefix
-        yaw = b"\x2a\x12\x19"  # rotation: 18 bytes, then field 3 (z), a double
-        c = pre["carriage"] + b"\x22\x09\x19"
-        u = pre["upper_arm"] + NO_TRANSLATION + yaw
-        f = pre["forearm"] + self.forearm_translation + yaw
-        h = pre["hand"] + self.hand_translation + yaw
-        fl = pre["finger_left_link"] + b"\x22\x09\x11"
-        fr = pre["finger_right_link"] + b"\x22\x09\x11"
-
-        def head(mid: bytes, tail: int) -> bytes:  # the entry's tag and length
-            return _FTS_TAG + wire.varint(n + len(mid) + tail)
-
-        yaw_tail = 8 + 1 + 8  # s, the w tag, c
-        fixed_tail = 8 + len(IDENTITY)
-        k = (
-            head(c, fixed_tail), c, IDENTITY + head(u, yaw_tail), u, b"\x21",
-            head(f, yaw_tail), f, head(h, yaw_tail), h, head(fl, fixed_tail), fl,
-            IDENTITY + head(fr, fixed_tail), fr, IDENTITY,
-        )  # fmt: skip
-        s = lambda b: f"{len(b)}s"  # noqa: E731
-        t = f"{n}s"
-        fmt = "<" + "".join(
-            [
-                s(k[0]), t, s(k[1]), "d", s(k[2]), t, s(k[3]), "d", s(k[4]), "d",
-                s(k[5]), t, s(k[6]), "d", s(k[4]), "d", s(k[7]), t, s(k[8]), "d", s(k[4]), "d",
-                s(k[9]), t, s(k[10]), "d", s(k[11]), t, s(k[12]), "d", s(k[13]),
-            ]
-        )  # fmt: skip
-        return struct.Struct(fmt), k
 
     def pose(self, t: float) -> Joints:
         """The joints at ``t``: the latest recorded ones, or those of the modelled gripper."""
@@ -252,31 +177,12 @@ def model_joints(g: Point, rail: tuple[float, float], links: tuple[float, float]
     return (g[2], sh, el, -(sh + el), MODEL_FINGER, MODEL_FINGER)
 
 
-_pack = struct.Struct("<d").pack
-_FTS_TAG = wire.frame_transforms_tag()
-IDENTITY = wire.length_delimited(5, wire.doubles((0.0, 0.0, 0.0, 1.0)))
-NO_TRANSLATION = wire.length_delimited(4, b"")
+_FT, _V3, _Q = fm.FrameTransform, fm.Vector3, fm.Quaternion
+IDENTITY = fm.Quaternion(w=1.0)
+#: A frame at its parent's origin (the translation field present, all zeros).
+NO_TRANSLATION = fm.Vector3()
 
 
-def translation(v: tuple[float, float, float]) -> bytes:
-    return wire.length_delimited(4, wire.doubles(v))
-
-
-def carriage_translation(z: float) -> bytes:
-    return b"\x22\x09\x19" + _pack(z) if z != 0.0 else NO_TRANSLATION
-
-
-def finger_translation(y: float) -> bytes:
-    """(0, y, 0): a finger slides along the hand's y axis."""
-    return b"\x22\x09\x11" + _pack(y) if y != 0.0 else NO_TRANSLATION
-
-
-_YAW = struct.Struct("<BBBdBd").pack  # rotation field: quaternion (0, 0, sin, cos) of a yaw
-
-
-def yaw_rotation(angle: float) -> bytes:
-    """The rotation field of a turn by ``angle`` about z: quaternion (0, 0, sin, cos)."""
-    s, c = math.sin(angle / 2.0), math.cos(angle / 2.0)
-    if s != 0.0 and c != 0.0:
-        return _YAW(0x2A, 18, 0x19, s, 0x21, c)
-    return wire.length_delimited(5, wire.doubles((0.0, 0.0, s, c)))  # zeros left out
+def yaw_rotation(angle: float) -> fm.Quaternion:
+    """A turn by ``angle`` about z: the quaternion (0, 0, sin, cos) of half the angle."""
+    return _Q(z=math.sin(angle / 2.0), w=math.cos(angle / 2.0))

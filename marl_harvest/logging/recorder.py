@@ -23,9 +23,9 @@ What goes out when (issue #6: writing must stay cheap next to the episode's comp
 each arm's frames at the instants its motion starts, stops or snaps back (Foxglove interpolates
 between transforms), and every frame of every arm each ``topics.KEYFRAME_S`` and at the end;
 one /tf message per instant holds every arm's transforms of that instant. /arm_k/status goes
-out at every event and with the keyframes. The hot protobuf messages are encoded by
-:mod:`marl_harvest.logging.wire` and :meth:`ArmMotion.frames` (what never changes is encoded
-once).
+out at every event and with the keyframes. Every protobuf message is built from the Foxglove
+SDK's message classes and encoded by them (``encode()``); what never changes (a frame's fixed
+translation, the scene's primitives) is built once.
 
 This module decides what each event writes; the order of the events and ticks is
 :mod:`marl_harvest.logging.timeline`'s, the file and its channels
@@ -49,7 +49,6 @@ from foxglove import messages as fm
 
 from marl_harvest import kinematics as kin
 from marl_harvest.logging import topics as tp
-from marl_harvest.logging import wire
 from marl_harvest.logging.channels import CHUNK_SIZE, LogFile
 from marl_harvest.logging.motion import (
     Action,
@@ -58,7 +57,7 @@ from marl_harvest.logging.motion import (
     MeasuredMove,
     model_joints,
 )
-from marl_harvest.logging.scene import PICKED, WAITING, SceneDrawing
+from marl_harvest.logging.scene import PICKED, WAITING, SceneDrawing, scene_update
 from marl_harvest.logging.timeline import TICK, TOL, Timeline
 from marl_harvest.physics.robot import JOINTS, ScaraParams, scara_urdf
 from marl_harvest.problem import PLANS_FORMAT, HarvestError, Instance, Plan, travel_time
@@ -79,8 +78,18 @@ MOTIONS = {
 _TOL = TOL
 
 _DEBUG, _INFO, _WARNING, _ERROR = (
-    int(fm.LogLevel.Debug), int(fm.LogLevel.Info), int(fm.LogLevel.Warning), int(fm.LogLevel.Error)
+    fm.LogLevel.Debug, fm.LogLevel.Info, fm.LogLevel.Warning, fm.LogLevel.Error
 )  # fmt: skip
+_JOINT_NAMES = JOINTS[:6]
+_JS, _JSS, _LOG = fm.JointState, fm.JointStates, fm.Log
+
+
+def _joint_states(stamp: fm.Timestamp, q: Joints) -> bytes:
+    """An arm's encoded JointStates at ``stamp``: its six joints at ``q``."""
+    return _JSS(
+        timestamp=stamp,
+        joints=[_JS(name=n, position=p) for n, p in zip(_JOINT_NAMES, q, strict=True)],
+    ).encode()
 
 
 def _ns(t: float) -> int:
@@ -185,8 +194,9 @@ class Recorder:
         self._now = 0.0  # time of the latest decision
         self._written_t = 0.0  # time of the latest message written
         self._scene_dirty_t: float | None = None
-        self._ts_ns, self._ts = -1, b""
-        self._tf_ns, self._tf_parts = -1, []  # /tf of the latest instant, not written yet
+        self._ts_ns, self._ts = -1, fm.Timestamp(sec=0)
+        self._tf_ns = -1  # the instant of the /tf transforms not written yet:
+        self._tf_parts: list[fm.FrameTransform] = []
 
         self._out = LogFile(self.path, m, chunk_size)
         self.partial_path = self._out.partial_path
@@ -196,7 +206,6 @@ class Recorder:
             self._episode, self._instance = out[tp.EPISODE][0], out[tp.INSTANCE][0]
             self._urdf = out[tp.URDF][0]
             self._status, self._joints = out["/arm_{k}/status"], out["/arm_{k}/joints"]
-            self._joint_msg = wire.JointStatesEncoder(JOINTS[:6]).encode
             self._drawing = SceneDrawing(instance, self.rails, self.links, self._planned)
             self._apple_now = [self._drawing.apple(j, WAITING) for j in range(self._n)]
             self._out.metadata("marl-harvest", self._provenance())
@@ -479,9 +488,10 @@ class Recorder:
 
     # ------------------------------------------------------------------ messages
 
-    def _stamp(self, ns: int) -> bytes:
+    def _stamp(self, ns: int) -> fm.Timestamp:
         if ns != self._ts_ns:
-            self._ts_ns, self._ts = ns, wire.timestamp_field(ns)
+            sec, nsec = divmod(ns, 1_000_000_000)
+            self._ts_ns, self._ts = ns, fm.Timestamp(sec=sec, nsec=nsec)
         return self._ts
 
     def _write_time(self, t: float, ns: int) -> None:
@@ -496,10 +506,12 @@ class Recorder:
                 self._flushed_t = t
                 self._out.flush()
 
-    def _log(self, t: float, name: str, text: str, level: int = _INFO) -> None:
+    def _log(self, t: float, name: str, text: str, level: fm.LogLevel = _INFO) -> None:
         ns = _ns(t)
         self._write_time(t, ns)
-        self._events(wire.log(self._stamp(ns), level, text, name), ns)
+        self._events(
+            _LOG(timestamp=self._stamp(ns), level=level, message=text, name=name).encode(), ns
+        )
 
     def _send_status(self, a: ArmMotion, t: float) -> None:
         """A's status at ``t``; when a number in it changes, first the previous status again."""
@@ -596,37 +608,37 @@ class Recorder:
             a.sent = None
             parts = a.frames(ts, q, full=False)
         self._queue_tf(ns, parts)
-        self._joints[a.k](self._joint_msg(ts, q), ns)
+        self._joints[a.k](_joint_states(ts, q), ns)
 
-    def _queue_tf(self, ns: int, entries: bytes) -> None:
-        """/tf at ``ns`` gets ``entries``: one message per instant holds every arm's transforms
-        (the arms' samples share instants), written once a later instant is written."""
+    def _queue_tf(self, ns: int, transforms: list[fm.FrameTransform]) -> None:
+        """/tf at ``ns`` gets ``transforms``: one message per instant holds every arm's
+        transforms (the arms' samples share instants), written once a later instant is."""
         if ns != self._tf_ns:
             self._flush_tf()
             self._tf_ns = ns
-        self._tf_parts.append(entries)
+        self._tf_parts += transforms
 
     def _flush_tf(self) -> None:
         if self._tf_parts:
-            self._tf(b"".join(self._tf_parts), self._tf_ns)
-            self._tf_parts.clear()
+            self._tf(fm.FrameTransforms(transforms=self._tf_parts).encode(), self._tf_ns)
+            self._tf_parts = []
 
     def _emit_tick(self, t: float, keyframe: bool) -> None:
         """/tf at ``t``: the frames of the arms in motion, or everything (and status) in a
         keyframe."""
         ns = _ns(t)
-        ts = b""
+        ts = None
         sent = []
         for a in self._arms:
             if keyframe or a.moving[0] < t < a.moving[1]:
-                if not ts:
+                if ts is None:
                     self._write_time(t, ns)
                     ts = self._stamp(ns)
                 q = a.pose(t)
                 self._queue_tf(ns, a.frames(ts, q, keyframe))
                 sent.append((a.k, q))
         for k, q in sent:  # each arm's joints go out with its transforms
-            self._joints[k](self._joint_msg(ts, q), ns)
+            self._joints[k](_joint_states(ts, q), ns)
         if keyframe:
             for a in self._arms:
                 self._send_status(a, t)
@@ -654,7 +666,7 @@ class Recorder:
             self._flush_tf()
         d = self._drawing
         bodies = d.static + self._apple_now + [d.route(a.k, a.home, a.route) for a in self._arms]
-        self._scene(wire.scene_update(self._stamp(ns), bodies), ns)
+        self._scene(scene_update(self._stamp(ns), bodies), ns)
 
 
 # --------------------------------------------------------------------------- drivers

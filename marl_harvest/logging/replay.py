@@ -442,14 +442,19 @@ def _check_log(log: EpisodeLog, ep: LoggedEpisode | None) -> list[str]:
         entry = registry.get(topic)
         want = "jsonschema" if enc == "json" else enc
         known = name in (PROTOBUF_CLASSES if enc == "protobuf" else tp.JSON_SCHEMAS)
+        shown = plain_name(topic)  # (names from the file: one line each)
         if entry is None and registry:
-            out.append(f"{topic}: not a topic of the registry (logging/topics.py)")
+            out.append(f"{shown}: not a topic of the registry (logging/topics.py)")
         elif entry is not None and (entry.encoding, entry.schema) != (enc, name):
             out.append(
-                f"{topic}: {enc} {name!r}, the registry says {entry.encoding} {entry.schema!r}"
+                f"{shown}: {enc!r:.40} {name!r:.60}, the registry says {entry.encoding} "
+                f"{entry.schema!r}"
             )
         elif not known or senc != want:
-            out.append(f"{topic}: unknown schema {name!r} ({senc or 'none'}, messages {enc})")
+            out.append(
+                f"{shown}: unknown schema {name!r:.60} ({senc or 'none'!r:.40}, messages "
+                f"{enc!r:.40})"
+            )
     last, bad_order, bad_stamp, bad_decode = -1, 0, 0, 0
     first_problem: dict[str, str] = {}
     for msg in log.messages:

@@ -1,7 +1,7 @@
 """What /scene draws: rails, arm links (locked to their /tf frames), the tree, apples coloured
-by state and the planned routes, each as an encoded SceneEntity (without its timestamp, see
-:func:`marl_harvest.logging.wire.scene_update`), cached, since the same bodies go out again and
-again (every /scene message holds the whole scene, so any single one shows it all)."""
+by state and the planned routes, each as a SceneEntity's fields but its timestamp (a
+:data:`Body`), cached, since the same bodies go out again and again (every /scene message holds
+the whole scene, so any single one shows it all): :func:`scene_update` stamps them."""
 
 from __future__ import annotations
 
@@ -26,6 +26,8 @@ RAIL_DIAMETER = 0.03  # m
 PICKED, WAITING = -2, -1
 
 Point = tuple[float, float, float]
+#: A SceneEntity's fields but its timestamp (the SDK's primitives, built once).
+Body = dict[str, Any]
 
 
 def arm_colour(arm: int, alpha: float = 1.0) -> tuple[float, float, float, float]:
@@ -44,9 +46,14 @@ def _point(p: Sequence[float]) -> fm.Point3:
     return fm.Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
-def _body(frame: str, eid: str, **fields: Any) -> bytes:
-    """A SceneEntity without its timestamp, encoded by the SDK."""
-    return fm.SceneEntity(frame_id=frame, id=eid, **fields).encode()
+def _body(frame: str, eid: str, **fields: Any) -> Body:
+    return {"frame_id": frame, "id": eid, **fields}
+
+
+def scene_update(stamp: fm.Timestamp, bodies: list[Body]) -> bytes:
+    """The encoded SceneUpdate of ``bodies``, every entity stamped ``stamp``."""
+    entity = fm.SceneEntity
+    return fm.SceneUpdate(entities=[entity(timestamp=stamp, **b) for b in bodies]).encode()
 
 
 class SceneDrawing:
@@ -63,14 +70,14 @@ class SceneDrawing:
         self.instance = instance
         self.targets = [tuple(map(float, q)) for q in instance.targets]
         self.planned = planned
-        self._apples: dict[tuple[int, int], bytes] = {}
-        self._routes: dict[tuple[int, int], bytes] = {}
+        self._apples: dict[tuple[int, int], Body] = {}
+        self._routes: dict[tuple[int, int], Body] = {}
         self.static = self._static_bodies(rails, links)
 
-    def _static_bodies(self, rails: np.ndarray, links: tuple[float, float]) -> list[bytes]:
+    def _static_bodies(self, rails: np.ndarray, links: tuple[float, float]) -> list[Body]:
         """Rails, tree, arm links, gripper."""
         inst = self.instance
-        out: list[bytes] = []
+        out: list[Body] = []
         top = float(max(inst.targets[:, 2].max(), inst.homes[:, 2].max())) + 0.2
         l1, l2 = links
         grey = _colour((0.4, 0.4, 0.45, 1.0))
@@ -116,7 +123,7 @@ class SceneDrawing:
             out.append(_body(tp.WORLD, "tree", lines=[tree]))
         return out
 
-    def apple(self, j: int, state: int) -> bytes:
+    def apple(self, j: int, state: int) -> Body:
         """Apple ``j`` as WAITING, PICKED or claimed by arm ``state``."""
         key = (j, state)
         body = self._apples.get(key)
@@ -137,7 +144,7 @@ class SceneDrawing:
             )
         return body
 
-    def route(self, k: int, home: Point, started: list[int]) -> bytes:
+    def route(self, k: int, home: Point, started: list[int]) -> Body:
         """Arm ``k``'s planned route (or, without a plan, the targets it ``started`` so far)."""
         route = self.planned[k] if self.planned is not None else started
         key = (k, len(route))  # a route only grows
