@@ -133,9 +133,7 @@ def bench_analytic(method: str, repeats: int, folder: Path) -> Row:
         write = clock.lap()
         if i:  # the first run warms caches (torch kernels, imports)
             runs.append((*compute, *write))
-    return _median_row(
-        f"{method.rpartition('/')[2]}, analytic", runs, plan.makespan, path
-    )
+    return _median_row(f"{method.rpartition('/')[2]}, analytic", runs, plan.makespan, path)
 
 
 def bench_physics(repeats: int, folder: Path) -> Row:

@@ -945,6 +945,7 @@ class Case:
     api: dict | None = None
     notes: list[str] = dataclasses.field(default_factory=list)
     post: list[str] | None = None  # run after an exit 0; must exit 0 (plans validate)
+    baseline: bool = False  # unmutated: must exit 0 (the template still fits the commands)
 
     @property
     def id(self) -> str:
@@ -978,6 +979,7 @@ class Builder:
         self.env: dict[str, str] = {}
         self.mutated = False  # one file per case at most, so each finding has one cause
         self.candidates: list[tuple[str, str, bool, float]] = []
+        self.baseline = False  # the unmutated case: it must succeed
 
     def fresh(self, name: str) -> str:
         """``name``, or ``name_2``, ...: a name not yet taken in the working folder."""
@@ -1303,7 +1305,7 @@ def t_generate(b: Builder, p: float) -> list[Slot]:
 def t_evaluate(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
     slots = []
-    if rng.random() < 0.1:  # the input where the results go: ev/<its stem>/instances.json
+    if not b.baseline and rng.random() < 0.1:  # the input where its results go: ev/<stem>/...
         inst = b.file(rng.choice(INSTANCE_FILES), "ev/instances/instances.json", p)
         b.notes.append("the input inside --out-dir, where its results go")
         slots.append(Slot("--instances", inst, "in"))
@@ -1326,7 +1328,7 @@ def t_evaluate(b: Builder, p: float) -> list[Slot]:
 
 def t_validate(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
-    name = rng.choice(["n6_m2", "n6_m3", "n7_m1", "n8_m2", "bad"])
+    name = rng.choice(["n6_m2", "n6_m3", "n7_m1", "n8_m2"] + ([] if b.baseline else ["bad"]))
     if name == "bad":
         inst = b.file("n6_m2.json", "inst.json", p / 2)
         bad = [f for f in b.corpus.files if f.startswith("n6_m2_bad")]
@@ -1396,7 +1398,7 @@ def t_run(b: Builder, p: float) -> list[Slot]:
         Slot("--out-dir", "rp", "outdir"),
     ]
     b.outputs += ["r.mcap", "r.layout.json", "rp", "logs"]
-    if rng.random() < 0.15:  # a scenario named by a path: run must not look a policy up there
+    if not b.baseline and rng.random() < 0.15:  # a scenario named by a path: no lookup there
         text = b.corpus.files["cube10_2arm.toml"].decode()
         trap = rng.choice([str(ESCAPE / "trap"), "../../../../../../" + str(ESCAPE / "trap")[1:]])
         text = re.sub(r"^name = .*$", f"name = {json.dumps(trap)}", text, flags=re.M)
@@ -1471,7 +1473,7 @@ def t_train(b: Builder, p: float) -> list[Slot]:
         slots.append(Slot("--instances", b.file("n6_m2.json", "inst.json", p), "in"))
     elif mode == "scenario":
         slots.append(Slot("--scenario", b.file("cube10_2arm.toml", "s.toml", p), "in"))
-    if rng.random() < 0.1:
+    if not b.baseline and rng.random() < 0.1:
         var = rng.choice(["WORLD_SIZE", "RANK", "LOCAL_RANK"])
         b.env[var] = rng.choice(["abc", "-1", "", "1.5", BIG[:40], "2"])
         b.notes.append(f"env {var}={b.env[var]!r}")
@@ -1504,7 +1506,7 @@ def t_publish(b: Builder, p: float) -> list[Slot]:
         Slot("--count", "2", "num:size"),
     ]
     b.outputs += ["pol", "policies"]
-    if rng.random() < 0.15:  # the run folder as --out-dir, named like the run's own files
+    if not b.baseline and rng.random() < 0.15:  # the run folder as --out-dir, named like its files
         slots[1].value, slots[2].value = rng.choice(RUN_FILE_NAMES), run
         b.outputs.append(run)
         b.notes.append(f"--out-dir {run} --name {slots[1].value}")
@@ -1695,6 +1697,9 @@ def t_api(b: Builder, env: str) -> dict:
         "rng": f"{b.seed}:{b.index}",
     }
     spec["kwargs"]["scenario"] = ["py", b.file(scn_name, "s.toml", 1.0)]
+    if b.baseline:
+        b.notes.append(f"{env}: no mutation (the baseline)")
+        return spec
     b.mutate_one(0.25)
     what = rng.choice(["action", "action", "action", "seed", "kwarg", "options", "order"])
     if env in ("vector", "torchrl") and what == "order":
@@ -1738,8 +1743,9 @@ def t_api(b: Builder, env: str) -> dict:
 
 
 def pick_command(seed: int, index: int) -> str:
-    """The command (or env) of case ``index``: the first cases go through all of them once, so
-    any run of that many cases reaches every entry point; then by weight."""
+    """The command (or env) of case ``index``: the first cases go through all of them once,
+    unmutated (the baselines, which must succeed), so any run of that many cases reaches every
+    entry point and shows its template still fits; then by weight."""
     names = list(COMMANDS) + [f"api:{e}" for e in ENVS]
     if index < len(names):
         return names[index]
@@ -1753,17 +1759,30 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
         _rmtree(root)
     command = pick_command(seed, index)
     b = Builder(seed, index, corpus, root)
+    b.baseline = index < len(COMMANDS) + len(ENVS)
     if command.startswith("api:"):
         spec = t_api(b, command[4:])
         return Case(
-            seed, index, command, [], list(b.inputs), [], api=spec, notes=b.notes, timeout=30.0
+            seed,
+            index,
+            command,
+            [],
+            list(b.inputs),
+            [],
+            api=spec,
+            notes=b.notes,
+            timeout=30.0,
+            baseline=b.baseline,
         )
     weight, timeout, template = COMMANDS[command]
     focus = b.rng.random()
     slots = template(b, 1.0)
-    b.mutate_one(0.0 if focus < 0.35 else 0.9)  # mutate a file ...
-    if focus < 0.45 or not b.mutated:  # ... and/or the command line
-        slots = mutate_args(b, slots)
+    if b.baseline:
+        b.notes.append("no mutation (the baseline)")
+    else:
+        b.mutate_one(0.0 if focus < 0.35 else 0.9)  # mutate a file ...
+        if focus < 0.45 or not b.mutated:  # ... and/or the command line
+            slots = mutate_args(b, slots)
     exit_ok = (0, 2)
     if command == "validate" or (command == "replay" and "--check" in _slots_argv(slots)):
         exit_ok = (0, 1, 2)
@@ -1788,6 +1807,7 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
         timeout,
         notes=b.notes,
         post=post,
+        baseline=b.baseline,
     )
 
 
@@ -2376,6 +2396,16 @@ def check(case: Case, result: dict, before: dict, after: dict, out: str, err: st
             bad.append(f"accepted: {cmd} took {case.must_refuse} (exit {code})")
         if case.forbid_stdout and case.forbid_stdout in out:
             bad.append(f"lookup escaped: {cmd} used {case.forbid_stdout} outside its folder")
+    if (
+        case.baseline
+        and not bad
+        and (result.get("code") != 0 or result.get("status", "ok") != "ok")
+    ):
+        last = (_error_lines(err) or [""])[-1][:160]
+        bad.append(
+            f"baseline failed: {cmd}: the unmutated case exited {result.get('code')} "
+            f"({result.get('status') or last})"
+        )
     if "Traceback" in err:
         bad.append(f"traceback in stderr: {cmd}: {_error_lines(err)[-1][:160]}")
     bad += _check_files(case, result, before, after)

@@ -227,6 +227,13 @@ def test_a_refusal_is_required_where_the_output_is_illegal():
     assert check(case, {"code": 2}, IN, IN, "", "marl-harvest solve: error: x") == []
 
 
+def test_an_unmutated_case_must_succeed():
+    """The first cases run each command and env as the template made it: they must exit 0."""
+    case = _case(baseline=True)
+    assert any("baseline failed" in p for p in check(case, {"code": 2}, IN, IN, "", "x: error: y"))
+    assert check(case, {"code": 0}, IN, IN, "", "") == []
+
+
 def test_the_worker_survives_a_hang_a_crash_and_a_memory_blow_up():
     w = Worker(light=True)
     try:

@@ -748,13 +748,9 @@ OLD_FLAGS: dict[str, dict[str, Any]] = {
     "--seconds": {"type": time_limit},
     "--rounds": {"type": positive_int},
 }
-#: Which old flag chose the subcommand, in the old order of precedence (none: sim).
-OLD_MODES = (
-    ("envs", "envs"),
-    ("policy", "policy"),
-    ("training", "training"),
-    ("solvers", "solvers"),
-)
+#: The old flags that chose a subcommand (of the same name), in the old order of precedence;
+#: none of them: sim.
+OLD_MODES = ("envs", "policy", "training", "solvers")
 
 
 def _old_spelling(old: dict[str, Any], parsers: dict[str, Any]) -> argparse.Namespace:
@@ -762,7 +758,7 @@ def _old_spelling(old: dict[str, Any], parsers: dict[str, Any]) -> argparse.Name
     ``solvers --sizes N,..`` (with ``--policy``, ``policy PATH --sizes N,..``)."""
     if "against" in old:
         _against(old["against"])
-    mode = next((m for flag, m in OLD_MODES if flag in old), "sim")
+    mode = next((m for m in OLD_MODES if m in old), "sim")
     old.pop("envs", None)
     positional = [old.pop(mode)] if mode in ("policy", "training") else []
     args = parsers[mode].parse_args(["--", *positional] if positional else [])
