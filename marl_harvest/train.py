@@ -42,7 +42,11 @@ product (``policies.model.RowGroups``) rather than gathering a copy per state.
 
 Checkpoints (``last.pt``, ``best.pt``) hold the model, optimizer and every random
 generator's state, written atomically, so ``--resume DIR`` continues exactly (with the same
-``--threads``: torch's multi-threaded CPU kernels are not bit-reproducible). Data
+``--threads``: torch's multi-threaded CPU kernels are not bit-reproducible); a resumed
+checkpoint is checked by content first (:func:`load_checkpoint`). SIGTERM or SIGINT (Ctrl-C,
+or ``kill -INT`` of a background job) stops a run after the update in progress, validated,
+checkpointed and with its summary, so it can be resumed and published; the exit status is then
+143 or 130 (:class:`StopRequest`; a second signal stops at once). Data
 parallel: ``torchrun --nproc_per_node=N -m marl_harvest.train ...`` (gloo on CPU, NCCL
 on GPU); every rank draws its own instances, gradients are averaged, rank 0 writes.
 """

@@ -254,7 +254,10 @@ class GreedyOne:
         is, among ``mask`` (n + 1,) bool; HarvestError if the pick is illegal (``decision``:
         its index, for the message)."""
         logits, k = self._logits(obs, mask)
-        a = int(masked_logits(logits, torch.from_numpy(mask)[None]).argmax())
+        masked = np.where(mask, logits.numpy()[0], -np.inf)
+        a = int(masked.argmax())
+        if not np.isfinite(masked[a]):  # NaN or inf logits: the decoders' one rule for them
+            a = int(masked_logits(logits, torch.from_numpy(mask)[None]).argmax())
         return _check_one(a, mask, decision, k, len(mask) - 1)
 
     def logits(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
