@@ -17,8 +17,10 @@ is one failed case, not a dead test run.
 What each case must show (:func:`check`): exit code 0, 2, or 1 where the command has that
 meaning (``validate``, ``replay --check``); no traceback; an error of at most three lines
 whose last says ``error:``; nothing changed outside the declared outputs; no input and no
-symlink target changed; no output that is an input; and where the mutation made an output
-illegal (an input, a symlink, a device, a directory), exit 2. Env cases must refuse bad
+symlink target changed; no output that is an input; where the mutation made an output
+illegal (an input, a symlink, a device, a directory) or a policy or checkpoint certainly
+invalid (NaN, sparse, meta or integer weights, a negative ``update``), exit 2; plans that
+``solve`` wrote pass ``validate``. Env cases must refuse bad
 arguments, seeds and actions with a one-line ``ValueError`` (``HarvestError``) and leave the
 episode as it was.
 
@@ -282,7 +284,7 @@ def _grow(value: list, size: int) -> list:
     return [copy.deepcopy(value[i % len(value)]) for i in range(size)]
 
 
-def mutate_tree(rng: random.Random, doc: Any, notes: list[str], toml: bool = False) -> Any:
+def mutate_tree(rng: random.Random, doc: Any, notes: list[str]) -> Any:
     """One edit of a JSON-like document (returned; edited in place where it can be)."""
     paths = _nodes(doc)
     leaves = [p for p in paths if not isinstance(_get(doc, p), dict | list)]
@@ -349,8 +351,6 @@ def mutate_tree(rng: random.Random, doc: Any, notes: list[str], toml: bool = Fal
     else:
         op = "set"
         doc = _set(doc, path, hostile_value(rng, node))
-    if toml and op == "nest":
-        doc = _set(doc, path, [[[1]]])
     notes.append(f"{op} {where}")
     return doc
 
@@ -464,7 +464,7 @@ def mutate_toml(rng: random.Random, data: bytes, notes: list[str]) -> bytes:
         return ("\n".join(lines) + "\n").encode()
     doc = tomllib.loads(text)
     for _ in range(rng.choice([1, 1, 2])):
-        doc = mutate_tree(rng, doc, notes, toml=True)
+        doc = mutate_tree(rng, doc, notes)
     if not isinstance(doc, dict | Pairs):
         doc = {"value": doc}
     return dump_toml(doc).encode()
@@ -1045,10 +1045,6 @@ def _slots_argv(slots: list[Slot]) -> list[str]:
     return argv
 
 
-def _paths_in(slots: list[Slot], kind: str) -> list[str]:
-    return [s.value for s in slots if s.kind == kind and s.value]
-
-
 def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
     """One or two edits of the command line: a number, a path, a name, a method list, a flag."""
     rng = b.rng
@@ -1116,8 +1112,11 @@ def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
                 slots = [x for x in slots if x is not s]
                 b.notes.append(f"drop {s.flag or s.value}")
             elif choice == "duplicate" and s.flag:
-                slots = [*slots, Slot(s.flag, rng.choice(BAD_NUMBERS), "num:real")]
-                b.notes.append(f"duplicate {s.flag}")
+                value = rng.choice(BAD_NUMBERS)
+                slots = [*slots, Slot(s.flag, value, "num:real")]
+                b.notes.append(f"duplicate {s.flag} {value[:20]!r}")
+                if s.kind in ("out", "outdir"):  # argparse keeps the last: that is the output
+                    b.outputs += [value, *_siblings(value)]
             else:
                 slots = [*slots, Slot("--bogus-flag", None, "switch")]
                 b.notes.append("unknown flag")
@@ -1485,7 +1484,7 @@ def t_plot(b: Builder, p: float) -> list[Slot]:
     run = b.run_folder(
         "run", p, files=("metrics.csv", "summary.json"), read=("metrics.csv", "summary.json")
     )
-    b.outputs.append("fig.png")
+    b.outputs += ["fig.png", "docs"]  # docs/training.png without --out
     slots = [Slot(None, run, "in", False), Slot("--out", "fig.png", "out")]
     if rng.random() < 0.3:
         slots.append(Slot("--labels", rng.choice(["a", "a,b", ""]), "text"))
@@ -1791,7 +1790,8 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
         forbid = "trap_multi"
     post = None
     flags = {s.flag: s.value for s in slots if s.flag}
-    if command == "solve" and flags.get("--instances") and flags.get("--out"):
+    relaxed = "relaxed" in (flags.get("--method") or "")  # a bound: it ignores the rules
+    if command == "solve" and flags.get("--instances") and flags.get("--out") and not relaxed:
         post = ["validate", "--instances", flags["--instances"], "--plans", flags["--out"]]
     return Case(
         seed,
@@ -1822,7 +1822,7 @@ def _rmtree(path: Path) -> None:
 # --------------------------------------------------------------------------- env runner
 
 
-def _decode(v: Any, n: int = 10) -> Any:
+def _decode(v: Any) -> Any:
     import numpy as np
 
     if v is None:
@@ -2066,7 +2066,10 @@ def _play_vector(env: Any, obs: dict, spec: dict, rng: random.Random) -> dict:
         if spec["bad_action"] and t == spec["bad_at"]:
             ok, a = _bad(spec, masks[0])
             if ok:
-                bad = rng.choice([[a, acts[1]], np.array([a, acts[1]], dtype=object), a])
+                forms = [np.array([a, acts[1]], dtype=object), a]
+                if not isinstance(a, bool | np.bool_):  # numpy would make [True, 3] ints
+                    forms.append([a, acts[1]])
+                bad = rng.choice(forms)
                 if isinstance(bad, list):
                     try:
                         bad = np.array(bad)
@@ -2219,6 +2222,9 @@ def worker_main(fd: int, light: bool = False) -> None:
 
     if not light:  # imported once, before the clock of any case starts
         import marl_harvest.cli  # noqa: F401
+
+        with contextlib.suppress(ImportError):  # the slowest import (seconds), for api:torchrl
+            import marl_harvest.envs.torchrl_env  # noqa: F401
 
     reply = os.fdopen(fd, "w")
     reply.write(json.dumps({"ready": marl_harvest.__file__}) + "\n")

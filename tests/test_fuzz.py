@@ -9,10 +9,13 @@ actions, and runs it in a worker process under memory, file-size and wall-clock 
 case must exit 0, 2, or 1 where that means "invalid" (``validate``, ``replay --check``), with
 no traceback and an error of at most three lines; write nothing but its declared outputs;
 change no input and no symlink's target; and refuse an output that is an input, a symlink, a
-device or a folder. Env cases must refuse bad input with a one-line ``ValueError`` and leave
-the episode unchanged.
+device or a folder; plans that ``solve`` wrote must pass ``validate``. Env cases must refuse
+bad input with a one-line ``ValueError`` and leave the episode unchanged. The first 20 cases
+are each command and env unmutated: they must succeed, so a template that no longer fits its
+command fails loudly instead of making every later case a trivial refusal.
 
-The default is the CI run: seed 0, 300 cases, about a minute on two cores. A longer run::
+The default is the CI run: seed 0, 300 cases, about a minute on two cores (the module, with its
+corpus built twice, about 75 s on this 2-core machine under load). A longer run::
 
     python -m pytest tests/test_fuzz.py --fuzz-cases 5000 --fuzz-seed 7 [--fuzz-report r.json]
 

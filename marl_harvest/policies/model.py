@@ -738,8 +738,11 @@ def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
         raise HarvestError(f"{path}: not a policy file (needs 'config' and 'state_dict')")
     layout = blob.get("observation_layout", 1)  # files from before the version was saved: 1
     if isinstance(layout, bool) or not isinstance(layout, int):
-        raise HarvestError(f"{path}: key 'observation_layout': expected an int, got "
-                           f"{type(layout).__name__}")  # fmt: skip
+        raise HarvestError(
+            f"{path}: key 'observation_layout': expected an int, got observation layout "
+            f"{layout!r:.60} ({type(layout).__name__}); this code has layout "
+            f"{feat.OBSERVATION_LAYOUT_VERSION}"
+        )
     if layout != feat.OBSERVATION_LAYOUT_VERSION:
         raise HarvestError(
             f"{path}: trained on observation layout {layout!r}, this code has layout "
