@@ -17,11 +17,14 @@ VECTOR_SETS = ["n6_m2", "n8_m2", "n6_m3", "n7_m1"]
 
 
 @st.composite
-def instances(draw, max_n: int = 7, max_m: int = 3, allow_margin: bool = True) -> Instance:
+def instances(
+    draw, max_n: int = 7, max_m: int = 3, allow_margin: bool = True, shape: tuple | None = None
+) -> Instance:
     """Small instances whose heights lie on a coarse grid, so exact ties (a target at another
-    arm's height, two targets at one height) happen often and the boundaries get tested."""
-    m = draw(st.integers(1, max_m))
-    n = draw(st.integers(1, max_n))
+    arm's height, two targets at one height) happen often and the boundaries get tested.
+    ``shape``: (m, n), fixed (for batches of instances)."""
+    m = draw(st.integers(1, max_m)) if shape is None else shape[0]
+    n = draw(st.integers(1, max_n)) if shape is None else shape[1]
     seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
     grid = draw(st.sampled_from([4, 8, 1000]))

@@ -481,46 +481,58 @@ def test_a_refused_target_is_blocked_for_its_arm_until_a_move_succeeds(backend):
     assert bool(sim.blocked[0, 0, 0]) and not bool(sim.done[0])
 
 
-# ---------------------------------------------------------------- the one-instance path
-def _assert_same_sim(fast: HarvestSim, slow: HarvestSim) -> None:
-    """Every array of the episode, the masks, zones, observations and state: equal exactly."""
-    assert fast.t == slow.t
+# ---------------------------------------------------------------- batch independence
+def _assert_row_is_alone(big: HarvestSim, b: int, alone: HarvestSim) -> None:
+    """Row b of ``big`` and the one row of ``alone``: every array of the episode, the masks,
+    zones, observations and state, equal exactly; the same decisions and plan."""
+    np_ = big.ops.numpy
     for k in HarvestSim._DYNAMIC:
-        a, b = getattr(fast, k), getattr(slow, k)
-        assert a.dtype == b.dtype and a.shape == b.shape, k
-        assert np.array_equal(a, b), (k, a, b)
+        if k.startswith("log_"):  # skipped rows use log columns too: compared as decisions
+            continue
+        x, y = np_(getattr(big, k))[b], np_(getattr(alone, k))[0]
+        assert x.dtype == y.dtype and x.shape == y.shape, k
+        assert np.array_equal(x, y), (k, x, y)
     for views in ("masks", "zones", "observations", "state"):
-        got, want = getattr(fast, views)(), getattr(slow, views)()
+        got, want = getattr(big, views)(), getattr(alone, views)()
         got, want = (x if isinstance(x, tuple) else (x,) for x in (got, want))
-        for a, b in zip(got, want, strict=True):
-            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), views
+        for x, y in zip(got, want, strict=True):
+            x, y = np_(x)[b], np_(y)[0]
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), views
+    assert big.decisions(b) == alone.decisions(0)
+    assert big.plans()[b] == alone.plans()[0]
 
 
-@settings(max_examples=150, deadline=None)
-@given(inst=instances(max_n=8, max_m=4), seed=st.integers(0, 2**32 - 1), pairs=st.booleans())
-def test_the_one_instance_path_matches_the_batched_code_bit_for_bit(inst, seed, pairs):
-    """One numpy instance runs on Python floats (_step_one, _masks_one, ...); the batched code
-    (``_fast = False``) must give the same arrays after every decision, margins, zero-length
-    moves, the single policy's pairs and steps after the end included."""
-    fast = HarvestSim.from_instances([inst], backend="numpy")
-    slow = HarvestSim.from_instances([inst], backend="numpy")
-    slow._fast = False
-    assert fast._one_ready() and not slow._one_ready()
+@settings(max_examples=100, deadline=None)
+@given(
+    data=st.data(),
+    seed=st.integers(0, 2**32 - 1),
+    pairs=st.booleans(),
+    backend=st.sampled_from(BACKENDS),
+)
+def test_each_row_of_a_batch_is_its_instance_run_alone_bit_for_bit(data, seed, pairs, backend):
+    """One implementation serves one instance and a batch: row b of a batch (instances of one
+    shape, different heights, velocities, grasp times and margins) equals that instance run
+    alone after every decision, to the bit; margins, zero-length moves, the single policy's
+    pairs (its WAIT steps skip rows) and steps after the end included."""
+    first = data.draw(instances(max_n=8, max_m=4), label="first")
+    shape = (first.n_arms, first.n_targets)
+    more = data.draw(st.lists(instances(shape=shape), min_size=1, max_size=3), label="more")
+    batch = [first, *more]
+    big = HarvestSim.from_instances(batch, backend=backend)
+    alone = [HarvestSim.from_instances([inst], backend=backend) for inst in batch]
     rng = np.random.default_rng(seed)
-    _assert_same_sim(fast, slow)
-    extra = 2  # decisions sent after the episode is over
+    np_, B = big.ops.numpy, len(batch)
+    extra = 2  # decisions sent after the whole batch is over
     while extra:
-        extra -= bool(slow.done[0])
-        if pairs:
-            a = np.array([random_legal(slow.pair_mask()[0], rng)]) if not slow.done[0] else None
-            if a is None:
-                a = np.array([slow.m * slow.n])
-            got, want = fast.step_pair(a), slow.step_pair(a)
-        else:
-            a = np.array([random_legal(slow.action_mask()[0], rng)]) if not slow.done[0] else None
-            if a is None:
-                a = np.array([slow.n])
-            got, want = fast.step(a), slow.step(a)
-        assert got.dtype == want.dtype and np.array_equal(got, want)
-        _assert_same_sim(fast, slow)
-    assert_same_plan(fast.plans()[0], slow.plans()[0])
+        extra -= bool(big.done.all())
+        mask = np_(big.pair_mask() if pairs else big.action_mask())
+        done = np_(big.done)
+        wait = big.m * big.n if pairs else big.n
+        a = np.array([wait if done[b] else random_legal(mask[b], rng) for b in range(B)])
+        act = big.ops.asarray(a, big.ops.long)
+        got = np_(big.step_pair(act) if pairs else big.step(act))
+        for b, one in enumerate(alone):
+            a1 = one.ops.asarray(a[b : b + 1], one.ops.long)
+            want = np_(one.step_pair(a1) if pairs else one.step(a1))
+            assert got[b : b + 1].dtype == want.dtype and np.array_equal(got[b : b + 1], want)
+            _assert_row_is_alone(big, b, one)

@@ -1,7 +1,10 @@
 """The few array operations the simulator needs, for torch tensors and for numpy arrays.
 
-The rules are written once against this interface. Torch runs the large batches
-(training, baselines); numpy runs the batch-of-one environments, where torch's
+The rules themselves are the per-row loops of :mod:`marl_harvest.sim.kernel`, which work on
+numpy arrays: ``host`` gives one without a copy (a numpy array itself, or a CPU tensor's
+memory through ``.numpy()``), so the kernels update the simulator's own arrays in place. A
+tensor on another device is copied to the host and back (``write_back``): it works, slowly.
+Torch holds the large batches of training; numpy the batch-of-one environments, where torch's
 per-call overhead (a few microseconds per operation) would dominate.
 """
 
@@ -21,6 +24,30 @@ class TorchOps:
     def __init__(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"):
         self.float, self.long, self.bool = dtype, torch.long, torch.bool
         self.device = torch.device(device)
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.np_float = np.dtype(np.float32 if dtype == torch.float32 else np.float64)
+        #: Whether ``host`` shares the tensors' memory (CPU), or copies (another device).
+        self.on_host = self.device.type == "cpu"
+
+    def host(self, x: torch.Tensor) -> np.ndarray:
+        """The tensor as a numpy array: its own memory on the CPU, else a copy."""
+        return x.numpy() if self.on_host else x.cpu().numpy()
+
+    def host_arg(self, x: Any, dtype: Any) -> np.ndarray:
+        """An argument (tensor, array or list) as a contiguous numpy array of ``dtype``."""
+        if isinstance(x, torch.Tensor):
+            x = x.detach().cpu().numpy()
+        return np.ascontiguousarray(x, dtype=dtype)
+
+    def from_host(self, x: np.ndarray) -> torch.Tensor:
+        """A kernel's output as a tensor (the same memory on the CPU)."""
+        t = torch.from_numpy(x)
+        return t if self.on_host else t.to(self.device)
+
+    @staticmethod
+    def write_back(dst: torch.Tensor, src: np.ndarray) -> None:
+        dst.copy_(torch.from_numpy(src))
 
     def asarray(self, x: Any, dtype: Any = None) -> torch.Tensor:
         return torch.as_tensor(x, dtype=self.float if dtype is None else dtype, device=self.device)
@@ -78,8 +105,31 @@ class TorchOps:
 class NumpyOps:
     name = "numpy"
 
+    on_host = True
+
     def __init__(self, dtype: Any = np.float64):
         self.float, self.long, self.bool = np.dtype(dtype), np.dtype(np.int64), np.dtype(bool)
+        if self.float not in (np.float32, np.float64):
+            raise ValueError(f"dtype must be float32 or float64, got {self.float}")
+        self.np_float = self.float
+
+    @staticmethod
+    def host(x: np.ndarray) -> np.ndarray:
+        return x
+
+    @staticmethod
+    def host_arg(x: Any, dtype: Any) -> np.ndarray:
+        if isinstance(x, torch.Tensor):
+            x = x.detach().cpu().numpy()
+        return np.ascontiguousarray(x, dtype=dtype)
+
+    @staticmethod
+    def from_host(x: np.ndarray) -> np.ndarray:
+        return x
+
+    @staticmethod
+    def write_back(dst: np.ndarray, src: np.ndarray) -> None:  # pragma: no cover - never a copy
+        dst[...] = src
 
     def asarray(self, x: Any, dtype: Any = None) -> np.ndarray:
         if isinstance(x, torch.Tensor):

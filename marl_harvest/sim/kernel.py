@@ -1,0 +1,323 @@
+"""The rules of docs/rules.md §3–5, once: per-row loops over plain arrays.
+
+Every function here works on numpy arrays of a batch of ``B`` instances and loops over the
+rows; row ``b``'s result depends on row ``b`` alone. :class:`marl_harvest.sim.HarvestSim`
+owns the arrays (numpy arrays, or torch tensors viewed through ``.numpy()`` without a copy)
+and calls these functions for one instance (the environments, the exact solver, replays)
+and for batches of thousands (training) alike.
+
+The kernels are compiled by numba when it is installed (``cache=True``: compiled once per
+machine, then loaded from numba's on-disk cache) and run as plain Python otherwise, which
+gives the same results far more slowly. The arithmetic is written in the order of the
+array code it replaced (``(now + d / v) + g``, ``sqrt((x*x + y*y) + z*z)``), so float64 results
+are the same to the bit. Floating constants come in as arguments of the arrays' dtype, so a
+float32 simulator computes in float32 throughout.
+
+Actions are not checked for legality here (:meth:`HarvestSim.check` does that); indices are
+checked for range before anything is written (``step`` returns the first bad row), because
+a compiled loop does not check bounds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # the kernels below are plain Python too; numba only makes them fast
+    from numba import njit
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        return (lambda f: f) if not args or not callable(args[0]) else args[0]
+
+
+@njit(cache=True)
+def _zone(arms, now, pending, open_ended, b, a):  # pragma: no cover - compiled
+    """(busy, lo, hi) of arm a in row b: a busy arm occupies its action's interval of heights,
+    an idle one the point where it stands (docs/rules.md §4). Open-ended moves stay busy until
+    the backend ends them."""
+    busy = arms[b, a, 5] > now[b] or (open_ended and pending[b, a])
+    if busy:
+        return True, arms[b, a, 3], arms[b, a, 4]
+    return False, arms[b, a, 2], arms[b, a, 2]
+
+
+@njit(cache=True)
+def decision(
+    arms, now, waiting, done, claimed, blocked, pending, tz, margin, open_ended,
+    busy, lo, hi, legal, wait_ok,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Fill the zones ``busy, lo, hi`` (B, m) and the masks ``legal`` (B, m, n) and ``wait_ok``
+    (B, m) of the current decision (see :meth:`HarvestSim.masks`).
+
+    ``legal[b, a, j]``: arm a is idle and undecided, target j is unclaimed, and j's height is
+    more than margin above the zone of arm a-1 and more than margin below that of arm a+1
+    (zones are disjoint and ordered by arm, so only the neighbours can block), compared in the
+    validator's form ``z - hi > margin``. With ``open_ended``, targets the backend refused to an
+    arm (``blocked``) stay shut unless nothing else could move. ``wait_ok[b, a]``: arm a is idle
+    and undecided, and has no legal target or some other arm is busy or has one.
+    """
+    B, m, n = legal.shape
+    inf = np.inf
+    for b in range(B):
+        for a in range(m):
+            busy[b, a], lo[b, a], hi[b, a] = _zone(arms, now, pending, open_ended, b, a)
+        any_busy = False
+        any_open = False
+        for a in range(m):
+            any_busy = any_busy or busy[b, a]
+            idle = not (busy[b, a] or waiting[b, a] or done[b])
+            below = hi[b, a - 1] if a > 0 else -inf
+            above = lo[b, a + 1] if a < m - 1 else inf
+            mg = margin[b]
+            for j in range(n):
+                z = tz[b, j]
+                ok = idle and not claimed[b, j] and z - below > mg and above - z > mg
+                legal[b, a, j] = ok
+                if ok and open_ended and not blocked[b, a, j]:
+                    any_open = True
+        if open_ended and (any_open or any_busy):  # refused targets stay shut
+            for a in range(m):
+                for j in range(n):
+                    legal[b, a, j] = legal[b, a, j] and not blocked[b, a, j]
+        count = 0
+        for a in range(m):
+            ready = False
+            for j in range(n):
+                ready = ready or legal[b, a, j]
+            wait_ok[b, a] = ready  # kept for the second pass
+            count += busy[b, a] or ready
+        for a in range(m):
+            ready = wait_ok[b, a]
+            idle = not (busy[b, a] or waiting[b, a] or done[b])
+            others = count - (busy[b, a] or ready) > 0
+            wait_ok[b, a] = idle and (not ready or others)
+
+
+@njit(cache=True)
+def _advance(
+    arms, waiting, pending, now, actor, done, truncated, n_left, open_ended, b, active,
+    rtol, one,
+):  # fmt: skip  # pragma: no cover - compiled
+    """End row b's instant once no idle arm is undecided; the arms that waited wake up.
+
+    Actions ending within ``rtol`` of the next instant end *at* it, so float rounding does
+    not decide who is idle at the same instant. Pending moves (open-ended) end only through
+    :func:`finish`, so they hold time still. A row where nothing can ever happen again (no arm
+    busy, every idle arm waited) is truncated: a deadlock, margin > 0 only.
+    """
+    m = arms.shape[1]
+    inf = np.inf
+    finished = n_left[b] == 0
+    tmin = inf
+    any_pending = False
+    for a in range(m):
+        asleep = waiting[b, a] or (open_ended and pending[b, a])
+        any_pending = any_pending or pending[b, a]
+        c = inf if asleep else arms[b, a, 5]
+        if c < tmin:
+            tmin = c
+    advance = tmin > now[b] and active and not finished
+    never = tmin == inf
+    stuck = advance and never and not (open_ended and any_pending)
+    go = advance and not never
+    if go:
+        now[b] = tmin
+    t = now[b]
+    near = t + rtol * (abs(t) + one)
+    best = inf
+    k = 0
+    for a in range(m):
+        asleep = waiting[b, a] or (open_ended and pending[b, a])
+        woke = waiting[b, a] and go
+        arrive = go and (woke or arms[b, a, 5] <= near)
+        if arrive and not (open_ended and pending[b, a]):
+            arms[b, a, 5] = t
+        if woke:
+            waiting[b, a] = False
+        c = inf if asleep and not woke else arms[b, a, 5]
+        if c < best:  # argmin: the first of the earliest
+            best = c
+            k = a
+    actor[b] = k
+    if stuck:
+        truncated[b] = True
+    if finished or stuck:
+        done[b] = True
+
+
+@njit(cache=True)
+def step(
+    targets, velocity, grasp_time, action, arm, rows, duration, failed,
+    has_rows, has_duration, has_failed, open_ended, t, rtol, one_rtol, one, reward,
+    arms, current, waiting, claimed, done, truncated, n_left, now, makespan, actor,
+    pending, origin, pending_col, log_arm, log_action, log_time,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Apply one decision per row (see :meth:`HarvestSim.step`): ``action[b]`` (a target, or
+    WAIT = n) of arm ``arm[b]``; rows that are done, or where ``has_rows`` and not ``rows[b]``,
+    are left as they are. Writes the reward (minus the growth of the makespan) into ``reward``
+    and the decision into column ``t`` of the log.
+
+    Returns -1, or the first active row whose action or arm is out of range (nothing is written
+    then).
+    """
+    B, m, _ = arms.shape
+    n = claimed.shape[1]
+    for b in range(B):
+        if not done[b] and (not has_rows or rows[b]):
+            if not (0 <= action[b] <= n and 0 <= arm[b] < m):
+                return b
+    for b in range(B):
+        active = not done[b] and (not has_rows or rows[b])
+        a = action[b]
+        k = arm[b]
+        t0 = now[b]
+        log_time[b, t] = t0
+        reward[b] = makespan[b] - makespan[b]
+        if not active:
+            log_arm[b, t] = -1
+            log_action[b, t] = -1
+        elif a == n:  # WAIT
+            waiting[b, k] = True
+            log_arm[b, t] = k
+            log_action[b, t] = a
+        else:
+            px, py, pz = arms[b, k, 0], arms[b, k, 1], arms[b, k, 2]
+            qx, qy, qz = targets[b, a, 0], targets[b, a, 1], targets[b, a, 2]
+            if has_duration:
+                end = t0 + duration[b]
+            else:
+                dx, dy, dz = qx - px, qy - py, qz - pz
+                end = t0 + np.sqrt(dx * dx + dy * dy + dz * dz) / velocity[b] + grasp_time[b]
+            bad = has_failed and failed[b]
+            if bad:  # a rejected move ends where it began
+                qx, qy = px, py
+            arms[b, k, 0], arms[b, k, 1] = qx, qy
+            arms[b, k, 2] = pz if bad else qz
+            arms[b, k, 3] = min(pz, qz)
+            arms[b, k, 4] = max(pz, qz)
+            arms[b, k, 5] = end
+            current[b, k] = a
+            log_arm[b, t] = k
+            log_action[b, t] = a + n + 1 if bad else a
+            if open_ended:
+                # The move's outcome is the physics' to tell (finish()); ``end`` is only the
+                # analytic estimate that observations show as "busy until".
+                pending[b, k] = True
+                origin[b, k, 0], origin[b, k, 1], origin[b, k, 2] = px, py, pz
+                pending_col[b, k] = t
+                claimed[b, a] = True
+            else:
+                # A zero-duration action is "the next moment some arm finishes an action" for
+                # the arms already waiting at this instant: they wake and decide again.
+                if end <= t0 * one_rtol + rtol:
+                    for j in range(m):
+                        waiting[b, j] = False
+                if not bad:
+                    claimed[b, a] = True
+                    n_left[b] -= 1
+                ms = makespan[b]
+                new_ms = ms if ms >= end else end
+                reward[b] = ms - new_ms
+                makespan[b] = new_ms
+        _advance(arms, waiting, pending, now, actor, done, truncated, n_left, open_ended, b,
+                 active, rtol, one)  # fmt: skip
+    return -1
+
+
+@njit(cache=True)
+def finish(
+    end, failed, rtol, one_rtol, one, reward,
+    arms, current, waiting, claimed, blocked, done, truncated, n_left, now, makespan, actor,
+    pending, origin, pending_col, log_action,
+):  # fmt: skip  # pragma: no cover - compiled
+    """End open-ended moves (see :meth:`HarvestSim.finish`): ``end[b, a]`` is when arm a's
+    pending move ended (inf: still going), ``failed[b, a]`` whether the physics rejected it (the
+    arm is back where it began, its target free again and blocked for that arm until some move
+    of the row succeeds, and the log marks it ``n + 1 + target``). Then time advances."""
+    B, m, _ = arms.shape
+    n = claimed.shape[1]
+    for b in range(B):
+        ms = makespan[b]
+        new_ms = ms
+        success = False
+        instant = False
+        t0 = now[b]
+        for a in range(m):
+            if not (pending[b, a] and np.isfinite(end[b, a])):
+                continue
+            e = end[b, a]
+            arms[b, a, 5] = e
+            pending[b, a] = False
+            if e > new_ms:
+                new_ms = e
+            if e <= t0 * one_rtol + rtol:
+                instant = True
+            if failed[b, a]:
+                arms[b, a, 0], arms[b, a, 1], arms[b, a, 2] = (
+                    origin[b, a, 0],
+                    origin[b, a, 1],
+                    origin[b, a, 2],
+                )
+                j = current[b, a]
+                if j < n:
+                    claimed[b, j] = False
+                    blocked[b, a, j] = True
+                log_action[b, pending_col[b, a]] += n + 1
+            else:
+                success = True
+                n_left[b] -= 1
+        if success:  # the world has changed: refused targets may be tried again
+            for a in range(m):
+                for j in range(n):
+                    blocked[b, a, j] = False
+            for a in range(m):  # ...except those refused just now
+                if failed[b, a] and np.isfinite(end[b, a]) and current[b, a] < n:
+                    blocked[b, a, current[b, a]] = True
+        reward[b] = ms - new_ms
+        makespan[b] = new_ms
+        if instant:  # a move ended at this very instant: the arms that waited decide again
+            for a in range(m):
+                waiting[b, a] = False
+        _advance(arms, waiting, pending, now, actor, done, truncated, n_left, True, b,
+                 not done[b], rtol, one)  # fmt: skip
+
+
+@njit(cache=True)
+def features(
+    arms, now, pending, open_ended, claimed, current, obs,
+    at_targets, target_width, free_at, picking_at, picked_at,
+    at_arms, arm_width, xyz_at, zone_low_at, zone_high_at, busy_until_at, at_now,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Write the dynamic columns of the observations ``obs`` (B, m, obs_dim): each target's
+    free / being picked / picked flags, each arm's position, zone and busy-until, and the time,
+    the same values in every arm's row (the layout's offsets come from
+    :mod:`marl_harvest.sim.features`; the static columns are written once by the caller)."""
+    B, m, _ = obs.shape
+    n = claimed.shape[1]
+    picking = np.zeros(n, dtype=np.bool_)
+    for b in range(B):
+        t = now[b]
+        picking[:] = False
+        for a in range(m):
+            busy, lo, hi = _zone(arms, now, pending, open_ended, b, a)
+            if busy and current[b, a] < n:
+                picking[current[b, a]] = True
+            c = arms[b, a, 5]
+            for r in range(m):
+                at = at_arms + a * arm_width
+                obs[b, r, at + xyz_at] = arms[b, a, 0]
+                obs[b, r, at + xyz_at + 1] = arms[b, a, 1]
+                obs[b, r, at + xyz_at + 2] = arms[b, a, 2]
+                obs[b, r, at + zone_low_at] = lo
+                obs[b, r, at + zone_high_at] = hi
+                obs[b, r, at + busy_until_at] = c if c > t else t
+        for j in range(n):
+            at = at_targets + j * target_width
+            cl = claimed[b, j]
+            pk = picking[j]
+            for r in range(m):
+                obs[b, r, at + free_at] = 0.0 if cl else 1.0
+                obs[b, r, at + picking_at] = 1.0 if pk else 0.0
+                obs[b, r, at + picked_at] = 1.0 if cl and not pk else 0.0
+        for r in range(m):
+            obs[b, r, at_now] = t
