@@ -11,7 +11,15 @@ from helpers import VECTOR_SETS, VECTORS, assert_same_plan, instances, random_le
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from marl_harvest.problem import Instance, Pick, Plan, default_homes, read_instances, read_plans
+from marl_harvest.problem import (
+    HarvestError,
+    Instance,
+    Pick,
+    Plan,
+    default_homes,
+    read_instances,
+    read_plans,
+)
 from marl_harvest.problem import validate as validate_plan
 from marl_harvest.sim import HarvestSim, follow_plans
 
@@ -536,3 +544,104 @@ def test_each_row_of_a_batch_is_its_instance_run_alone_bit_for_bit(data, seed, p
             want = np_(one.step_pair(a1) if pairs else one.step(a1))
             assert got[b : b + 1].dtype == want.dtype and np.array_equal(got[b : b + 1], want)
             _assert_row_is_alone(big, b, one)
+
+
+# ---------------------------------------------------------------- the kernel's arrays
+def _play(sim: HarvestSim, seed: int, open_ended: bool) -> list[np.ndarray]:
+    """Random legal play to the end; every array of the episode after every decision."""
+    rng, seen = np.random.default_rng(seed), []
+    np_ = sim.ops.numpy
+
+    def record() -> None:
+        seen.extend(np_(getattr(sim, k)).copy() for k in HarvestSim._DYNAMIC)
+        seen.extend(np_(x).copy() for x in (*sim.masks(), *sim.zones(), sim.observations()))
+
+    record()
+    if open_ended:
+        seen.append(drive_open_ended(sim, rng, fail_every=3))
+    else:
+        while not bool(sim.done.all()):
+            m = np_(sim.action_mask())
+            a = [
+                sim.n if d else random_legal(r, rng) for r, d in zip(m, np_(sim.done), strict=True)
+            ]
+            seen.append(np_(sim.step(sim.ops.asarray(a, sim.ops.long))).copy())
+            record()
+    record()
+    return seen
+
+
+@pytest.mark.parametrize("open_ended", [False, True])
+def test_tensors_off_the_cpu_are_copied_to_the_host_and_back(open_ended):
+    """Tensors on another device go to the host for each kernel call and back (slowly); forced
+    here on the CPU, the episode is the same to the bit as with the kernel on the tensors."""
+    rng = np.random.default_rng(5)
+    batch = [Instance(default_homes(3), rng.uniform(0, 1, (7, 3)), margin=0.05) for _ in range(4)]
+    direct = HarvestSim.from_instances(batch, backend="torch", open_ended=open_ended)
+    copied = HarvestSim.from_instances(batch, backend="torch", open_ended=open_ended)
+    copied.ops.on_host = False
+    got, want = _play(copied, 0, open_ended), _play(direct, 0, open_ended)
+    assert all(np.array_equal(x, y) for x, y in zip(got, want, strict=True))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_a_simulator_on_a_cuda_device_gives_the_cpu_results():  # pragma: no cover
+    rng = np.random.default_rng(6)
+    batch = [Instance(default_homes(2), rng.uniform(0, 1, (6, 3))) for _ in range(3)]
+    on_gpu = HarvestSim.from_instances(batch, backend="torch", device="cuda")
+    assert on_gpu.masks()[0].device.type == "cuda" and on_gpu.observations().is_cuda
+    got, want = _play(on_gpu, 1, False), _play(HarvestSim.from_instances(batch), 1, False)
+    assert all(np.array_equal(x, y) for x, y in zip(got, want, strict=True))
+
+
+def test_no_autograd_flows_through_the_simulator():
+    """The simulator's arrays are data: tensors that require grad come in detached, and
+    nothing that comes out has a gradient (training re-evaluates the policy instead)."""
+    inst = Instance(default_homes(2), np.array([[0.5, 0.0, 0.1], [0.5, 0.0, 0.9]]))
+    targets = torch.tensor(inst.targets[None], requires_grad=True)
+    sim = HarvestSim(targets, torch.tensor(inst.homes[None]), torch.ones(1), torch.ones(1),
+                     torch.zeros(1))  # fmt: skip
+    reward = sim.step(torch.tensor([0]))
+    outs = (reward, sim.makespan, sim.observations(), sim.state(), sim.targets)
+    assert not any(x.requires_grad for x in outs) and targets.grad is None
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize(
+    "action,arm,match",
+    [(-1, None, "out of range"), (3, None, "out of range"), (0, 2, "does not exist"),
+     (0, -1, "does not exist")],
+)  # fmt: skip
+def test_actions_and_arms_out_of_range_raise_and_change_nothing(backend, action, arm, match):
+    sim = sim_of([0.1, 0.9], backend=backend)
+    before = sim.snapshot()
+    k = None if arm is None else sim.ops.asarray([arm], sim.ops.long)
+    with pytest.raises(HarvestError, match=match):
+        sim.step(sim.ops.asarray([action], sim.ops.long), k)
+    after = sim.snapshot()
+    assert all(np.array_equal(np.asarray(before[k]), np.asarray(after[k])) for k in before)
+
+
+def test_the_kernels_run_as_plain_python_without_numba(monkeypatch):
+    """Where numba is missing the kernels are plain Python: the same results, to the bit."""
+    import importlib.util
+    import sys
+
+    from marl_harvest.sim import kernel
+
+    spec = importlib.util.spec_from_file_location("plain_kernel", kernel.__file__)
+    plain = importlib.util.module_from_spec(spec)
+    with monkeypatch.context() as patch:
+        patch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
+        spec.loader.exec_module(plain)
+    assert not hasattr(plain.step, "py_func") and hasattr(kernel.step, "py_func")
+    rng = np.random.default_rng(2)
+    for open_ended in (False, True):
+        batch = [
+            Instance(default_homes(2), rng.uniform(0, 1, (5, 3)), margin=0.05) for _ in range(3)
+        ]
+        slow = HarvestSim.from_instances(batch, backend="numpy", open_ended=open_ended)
+        slow._k = plain
+        fast = HarvestSim.from_instances(batch, backend="numpy", open_ended=open_ended)
+        got, want = _play(slow, 4, open_ended), _play(fast, 4, open_ended)
+        assert all(np.array_equal(x, y) for x, y in zip(got, want, strict=True))

@@ -32,7 +32,7 @@ class TorchOps:
 
     def host(self, x: torch.Tensor) -> np.ndarray:
         """The tensor as a numpy array: its own memory on the CPU, else a copy."""
-        return x.numpy() if self.on_host else x.cpu().numpy()
+        return x.numpy() if self.on_host else x.to("cpu", copy=True).numpy()
 
     def host_arg(self, x: Any, dtype: Any) -> np.ndarray:
         """An argument (tensor, array or list) as a contiguous numpy array of ``dtype``."""
@@ -50,6 +50,8 @@ class TorchOps:
         dst.copy_(torch.from_numpy(src))
 
     def asarray(self, x: Any, dtype: Any = None) -> torch.Tensor:
+        if isinstance(x, torch.Tensor):  # the simulator's arrays are data: no autograd
+            x = x.detach()
         return torch.as_tensor(x, dtype=self.float if dtype is None else dtype, device=self.device)
 
     def zeros(self, shape: tuple[int, ...], dtype: Any = None) -> torch.Tensor:

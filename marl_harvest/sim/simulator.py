@@ -46,6 +46,7 @@ state arrays are updated in place by every decision: copy what you keep (``snaps
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -53,7 +54,6 @@ import torch
 
 from marl_harvest.problem import HarvestError, Instance, Pick, Plan
 from marl_harvest.sim import features as feat
-from marl_harvest.sim import kernel
 from marl_harvest.sim.backend import Array, get_ops
 from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)
     ARM_FEATURES,
@@ -69,6 +69,15 @@ Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
 #: Relative tolerance under which two action ends count as the same instant (far below the
 #: validator's 1e-9, so plans stay valid).
 TIE_RTOL = 1e-12
+
+
+@cache
+def _kernel() -> Any:
+    """:mod:`marl_harvest.sim.kernel`, imported with the first simulator: numba's import costs
+    a noticeable part of a second, which commands that simulate nothing do not pay."""
+    from marl_harvest.sim import kernel
+
+    return kernel
 
 
 class HarvestSim:
@@ -87,6 +96,7 @@ class HarvestSim:
         open_ended: bool = False,
     ) -> None:
         self.ops = ops = get_ops(backend, dtype, device)
+        self._k = _kernel()
         self.open_ended = open_ended
         self.backend = backend
         self.xp = torch if backend == "torch" else np  # where/minimum/maximum/amin/argmin/isinf
@@ -275,7 +285,7 @@ class HarvestSim:
             B, m, n, h, f = self.B, self.m, self.n, self.ops.host, self._host_float
             busy, lo, hi = np.empty((B, m), bool), np.empty((B, m), f), np.empty((B, m), f)
             legal, wait_ok = np.empty((B, m, n), bool), np.empty((B, m), bool)
-            kernel.decision(
+            self._k.decision(
                 h(self.arms), h(self.now), h(self.waiting), h(self.done), h(self.claimed),
                 h(self.blocked), h(self.pending), h(self._tz), h(self.margin), self.open_ended,
                 busy, lo, hi, legal, wait_ok,
@@ -343,7 +353,7 @@ class HarvestSim:
         bad = self._no_rows if failed is None else self._rows_arg(failed, bool)
         reward = np.empty(B, f)
         row = self._run(
-            kernel.step, self._STEP,
+            self._k.step, self._STEP,
             h(self.targets), h(self.velocity), h(self.grasp_time), a, k, r, dur, bad,
             rows is not None, duration is not None, failed is not None, self.open_ended,
             self.t, *self._consts, reward,
@@ -389,7 +399,7 @@ class HarvestSim:
         e = np.broadcast_to(self.ops.host_arg(end, self._host_float), shape)
         bad = np.broadcast_to(self.ops.host_arg(failed, bool), shape)
         reward = np.empty(self.B, self._host_float)
-        self._run(kernel.finish, self._FINISH, np.ascontiguousarray(e),
+        self._run(self._k.finish, self._FINISH, np.ascontiguousarray(e),
                   np.ascontiguousarray(bad), *self._consts, reward)  # fmt: skip
         self._changed()
         return self.ops.from_host(reward)
@@ -553,7 +563,7 @@ class HarvestSim:
             self._obs = self.ops.from_host(buf)
         if not self._obs_fresh:
             h = self.ops.host
-            kernel.features(
+            self._k.features(
                 h(self.arms), h(self.now), h(self.pending), self.open_ended, h(self.claimed),
                 h(self.current), buf,
                 at["targets"].start, feat.TARGET_FEATURES, feat.TARGET_FREE,
