@@ -9,9 +9,9 @@ and for batches of thousands (training) alike.
 The kernels are compiled by numba when it is installed (``cache=True``: compiled once per
 machine, then loaded from numba's on-disk cache) and run as plain Python otherwise, which
 gives the same results far more slowly. The arithmetic is written in the order of the
-array code it replaced (``(now + d / v) + g``, ``sqrt((x*x + y*y) + z*z)``), so float64 results
-are the same to the bit. Floating constants come in as arguments of the arrays' dtype, so a
-float32 simulator computes in float32 throughout.
+array code it replaced (``sqrt((x*x + y*y) + z*z)``, then :func:`marl_harvest.problem.action_end`
+itself), so float64 results are the same to the bit. Floating constants come in as arguments
+of the arrays' dtype, so a float32 simulator computes in float32 throughout.
 
 Actions are not checked for legality here (:meth:`HarvestSim.check` does that); indices are
 checked for range before anything is written (``step`` returns the first bad row), because
@@ -22,12 +22,26 @@ from __future__ import annotations
 
 import numpy as np
 
+from marl_harvest.problem import action_end, travel_time
+
 try:  # the kernels below are plain Python too; numba only makes them fast
     from numba import njit
+    from numba.extending import register_jitable
 except ImportError:  # pragma: no cover - exercised only where numba is missing
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
         return (lambda f: f) if not args or not callable(args[0]) else args[0]
+
+    def register_jitable(f):  # type: ignore[no-redef]
+        return f
+
+
+# The duration model stays in marl_harvest.problem (docs/rules.md §3), callable from the
+# kernels as it is. numba's cache is keyed on this file: after changing the model there,
+# touch this file (tests/test_simulator.py replays plans against the validator, which catches
+# a stale cache).
+register_jitable(travel_time)
+register_jitable(action_end)
 
 
 @njit(cache=True)
@@ -187,7 +201,8 @@ def step(
                 end = t0 + duration[b]
             else:
                 dx, dy, dz = qx - px, qy - py, qz - pz
-                end = t0 + np.sqrt(dx * dx + dy * dy + dz * dz) / velocity[b] + grasp_time[b]
+                end = action_end(t0, np.sqrt(dx * dx + dy * dy + dz * dz), velocity[b],
+                                 grasp_time[b])  # fmt: skip
             bad = has_failed and failed[b]
             if bad:  # a rejected move ends where it began
                 qx, qy = px, py
