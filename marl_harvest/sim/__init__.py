@@ -1,4 +1,5 @@
-"""The one implementation of the rules (docs/rules.md §3–5): a batched torch simulator."""
+"""The one implementation of the rules (docs/rules.md §3–5): per-row kernels
+(:mod:`marl_harvest.sim.kernel`) behind one simulator for one instance or a batch."""
 
 from marl_harvest.sim.features import (
     OBSERVATION_LAYOUT_VERSION,

@@ -277,7 +277,9 @@ def finish(
                 if j < n:
                     claimed[b, j] = False
                     blocked[b, a, j] = True
-                log_action[b, pending_col[b, a]] += n + 1
+                col = pending_col[b, a]
+                if 0 <= col < log_action.shape[1]:  # (a log compacted since: not there)
+                    log_action[b, col] += n + 1
             else:
                 success = True
                 n_left[b] -= 1

@@ -1,11 +1,10 @@
-"""The rules of docs/rules.md §3–5, once, as a batched torch state machine.
+"""The rules of docs/rules.md §3–5, once: a state machine over a batch of instances.
 
 Every environment, baseline, policy and backend drives this class; none keeps a
 copy of the rules. One ``HarvestSim`` holds ``B`` instances with the same number
 of arms ``m`` and targets ``n`` (velocity, grasp time, margin and homes may differ
-per instance) and advances all of them with the same tensor operations: no
-Python loop over the batch, no ``.item()`` and no Python ``if`` on a tensor in
-``step``.
+per instance) and advances all of them with one call of a per-row kernel
+(:mod:`marl_harvest.sim.kernel`) per decision.
 
 Decision process (docs/rules.md §5). At each decision one idle arm that has not yet
 decided at the current instant (by default the lowest index, which is also the arm
@@ -99,7 +98,7 @@ class HarvestSim:
         self._k = _kernel()
         self.open_ended = open_ended
         self.backend = backend
-        self.xp = torch if backend == "torch" else np  # where/minimum/maximum/amin/argmin/isinf
+        self.xp = torch if backend == "torch" else np  # where, clip (outside the kernels)
         self.dtype = ops.float
         self.B, self.n, _ = targets.shape
         self.m = homes.shape[1]
@@ -110,7 +109,6 @@ class HarvestSim:
         self.margin = ops.asarray(margin)
         self._tz = ops.copy(self.targets[..., 2])  # (B, n) targets' heights, contiguous
         self._eye = ops.asarray(np.eye(self.m))
-        self._target_ids = ops.arange(self.n)[None, None, :]
         self._arm_ids = ops.arange(self.m)[None, :]
         # The kernels' floating constants in the simulator's dtype (a float32 simulator
         # computes in float32): TIE_RTOL, 1 + TIE_RTOL and 1.
