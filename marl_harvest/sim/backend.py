@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_harvest.errors import HarvestError
+
 Array = Any  # torch.Tensor or np.ndarray, by backend
 
 
@@ -25,7 +27,7 @@ class TorchOps:
         self.float, self.long, self.bool = dtype, torch.long, torch.bool
         self.device = torch.device(device)
         if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+            raise HarvestError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         self.np_float = np.dtype(np.float32 if dtype == torch.float32 else np.float64)
         #: Whether ``host`` shares the tensors' memory (CPU), or copies (another device).
         self.on_host = self.device.type == "cpu"
@@ -112,7 +114,7 @@ class NumpyOps:
     def __init__(self, dtype: Any = np.float64):
         self.float, self.long, self.bool = np.dtype(dtype), np.dtype(np.int64), np.dtype(bool)
         if self.float not in (np.float32, np.float64):
-            raise ValueError(f"dtype must be float32 or float64, got {self.float}")
+            raise HarvestError(f"dtype must be float32 or float64, got {self.float}")
         self.np_float = self.float
 
     @staticmethod
@@ -196,4 +198,4 @@ def get_ops(backend: str, dtype: Any = None, device: str | torch.device = "cpu")
         return TorchOps(torch.float64 if dtype is None else dtype, device)
     if backend == "numpy":
         return NumpyOps(np.float64 if dtype is None else dtype)
-    raise ValueError(f"backend must be 'torch' or 'numpy', got {backend!r}")
+    raise HarvestError(f"backend must be 'torch' or 'numpy', got {backend!r}")
