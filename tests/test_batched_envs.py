@@ -38,6 +38,7 @@ def random_legal(td, gen: torch.Generator) -> torch.Tensor:
     return torch.where(mask, noise, -1.0).argmax(-1)
 
 
+@pytest.mark.slow
 def test_check_env_specs() -> None:
     check_env_specs(HarvestTorchRLEnv(SC, batch_size=4, seed=0), seed=0)
 
@@ -78,6 +79,7 @@ def test_same_plans_as_aec_env_and_simulator() -> None:
         assert validate(inst, plans[b]) == []
 
 
+@pytest.mark.slow
 def test_masks_over_10000_random_steps_and_illegal_actions_refused() -> None:
     env = HarvestTorchRLEnv(SC, batch_size=100, seed=0, check_actions=True)
     gen = torch.Generator().manual_seed(1)
@@ -106,6 +108,7 @@ def test_masks_over_10000_random_steps_and_illegal_actions_refused() -> None:
         env.step(td)
 
 
+@pytest.mark.slow
 def test_reset_restarts_only_the_marked_sub_envs() -> None:
     insts = SC.generate(4, seed=2)
     env = HarvestTorchRLEnv(SC, batch_size=4, instances=insts)
@@ -131,6 +134,7 @@ def test_reset_restarts_only_the_marked_sub_envs() -> None:
     assert validate(insts[0], env.plans()[0]) == [] and finished == ref.plans()[0]
 
 
+@pytest.mark.slow
 def test_long_runs_keep_valid_plans_and_seeds_are_deterministic() -> None:
     insts = SC.generate(8, seed=4)
     env = HarvestTorchRLEnv(SC, batch_size=8, instances=insts)
@@ -188,6 +192,7 @@ def test_vector_env_matches_sync_vector_env_of_the_single_env() -> None:
         vec.step(bad)
 
 
+@pytest.mark.slow
 def test_tiny_batched_mappo_runs() -> None:
     spec = importlib.util.spec_from_file_location(
         "torchrl_batched_mappo", ROOT / "examples" / "torchrl_batched_mappo.py"

@@ -86,6 +86,7 @@ CASES = [
 ]  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_bench_input_is_one_line_exit_2_and_writes_nothing(case, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
@@ -144,6 +145,7 @@ SPELLINGS = [
 @pytest.mark.parametrize(
     "old,new", SPELLINGS, ids=[" ".join(o[1:]) or "bench" for o, _ in SPELLINGS]
 )
+@pytest.mark.slow
 def test_an_old_spelling_runs_its_subcommand_and_prints_nothing_else(old, new, calls, capsys):
     assert main(old) == 0
     old_out = capsys.readouterr()
@@ -180,6 +182,7 @@ def test_the_limits_themselves_are_accepted(calls):
     assert [c[0] for c in calls] == ["sim", "sim", "envs", "solvers", "policy"]
 
 
+@pytest.mark.slow
 def test_bench_solvers_prints_a_table(capsys):
     argv = ["bench", "solvers", "--sizes", "4", "--count", "1", "--time-limit", "0.05"]
     assert main(argv) == 0

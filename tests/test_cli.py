@@ -79,6 +79,7 @@ def test_bad_instance_file_exits_2_naming_instance_and_key(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_run_is_the_main_job(tmp_path, capsys):
     log = tmp_path / "run.mcap"
     argv = ["run", "--samples", "2", "--time-limit", "0.2", "--out-dir", str(tmp_path)]
@@ -94,6 +95,7 @@ def test_run_is_the_main_job(tmp_path, capsys):
     assert len(plans) == 1 and sum(len(r) for r in plans[0].routes) == 30
 
 
+@pytest.mark.slow
 def test_run_picks_the_shipped_policy_of_its_scenario(tmp_path, capsys):
     argv = ["run", "--samples", "1", "--time-limit", "0.1", "--out-dir", str(tmp_path)]
     argv += ["--backend", "analytic", "--log", str(tmp_path / "r.mcap")]
@@ -115,6 +117,7 @@ def test_bench_prints_figures(capsys):
     assert "simulator  B=16" in out and "with rule" in out and "AEC env" in out
 
 
+@pytest.mark.slow
 def test_console_script_and_module_run(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "marl_harvest.cli", "validate", "--instances", "x", "--plans", "y"],

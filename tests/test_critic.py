@@ -32,6 +32,7 @@ def _states(n: int, m: int, seed: int = 0) -> tuple[torch.Tensor, HarvestSim]:
     return traj.state[traj.valid], sim
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("critic", ["pointer", "pointer_shared"])
 @pytest.mark.parametrize(("n", "m"), [(1, 1), (5, 2), (12, 3), (30, 4), (7, 6)])
 def test_the_critic_runs_on_any_n_and_m(critic, n, m):
@@ -114,6 +115,7 @@ def _start_makespan(cfg: TrainConfig) -> float:
      {"algo": "ppo", "baseline": "critic", "batch_size": 64, "ppo_steps": 2}],
     ids=["a2c", "ppo"],
 )  # fmt: skip
+@pytest.mark.slow
 def test_a_short_centralised_run_improves_on_its_start(tmp_path, kw):
     cfg = _cfg(tmp_path, kw["algo"], **kw)
     start = _start_makespan(cfg)
@@ -125,6 +127,7 @@ def test_a_short_centralised_run_improves_on_its_start(tmp_path, kw):
     assert last["value_loss"] != "" and math.isfinite(float(last["critic_ev"]))
 
 
+@pytest.mark.slow
 def test_resume_is_exact_with_the_critic_and_its_normaliser(tmp_path):
     kw = {"algo": "a2c", "baseline": "shared+critic", "updates": 4, "val_every": 2,
           "sample_size": 32, "pomo": 4, "batch_size": 16, "schedule": "constant"}  # fmt: skip

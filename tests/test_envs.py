@@ -69,6 +69,7 @@ def test_parallel_env_is_deterministic_under_a_seed():
         assert all(np.array_equal(o1[k], o2[k]) for k in o1)
 
 
+@pytest.mark.slow
 def test_gymnasium_check_env():
     check_env(gym.make("marl_harvest/Harvest-v0", illegal_action="noop").unwrapped)
     check_env(HarvestSingleEnv(scenario=SCENARIOS_DIR / "cube10_3arm.toml", illegal_action="noop"))
@@ -121,6 +122,7 @@ def play_aec(env, rng):
     return decisions, returns, info
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(inst=instances(max_n=7, max_m=3), seed=st.integers(0, 2**32 - 1))
 def test_aec_parallel_gym_and_simulator_agree(inst, seed):

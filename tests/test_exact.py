@@ -56,6 +56,7 @@ def solved() -> dict[str, tuple[list[Instance], dict, ExactSolver, list]]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", VECTOR_SETS)
 def test_reproduces_every_vector_optimum(solved, name):
     insts, ref, solver, plans = solved[name]
@@ -100,6 +101,7 @@ def test_no_method_beats_exact(solved, name):
             assert o.makespan >= e.makespan - TOL, f"instance {i}: {o.makespan} < {e.makespan}"
 
 
+@pytest.mark.slow
 def test_brute_force_reproduces_vectors():
     for name, count in (("n6_m2", 4), ("n6_m3", 1)):
         insts, ref = load(name)
@@ -133,12 +135,14 @@ def check_against_brute_force(inst: Instance) -> None:
     assert validate(inst, plan) == []
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None)
 @given(instances(max_n=5, max_m=3))
 def test_exact_equals_brute_force(inst):
     check_against_brute_force(inst)
 
 
+@pytest.mark.slow
 @settings(max_examples=10, deadline=None)
 @given(st.integers(1, 2), st.integers(0, 2**32 - 1))
 def test_exact_equals_brute_force_n6_tied_heights(m, seed):
@@ -155,6 +159,7 @@ def test_exact_equals_brute_force_n6_m3():
     st.integers(0, 2**32 - 1),
     st.sampled_from(["rail", "plain", "cheap"]),
 )
+@pytest.mark.slow
 def test_bound_is_admissible_midway(inst, seed, kind):
     """At a state reached by random legal decisions, the bound <= the best completion (and a
     ceiling only ever lowers it)."""
@@ -176,6 +181,7 @@ def test_bound_is_admissible_midway(inst, seed, kind):
         assert max(float(sim.makespan[0]), value - 0.5) - TOL <= capped <= value + TOL
 
 
+@pytest.mark.slow
 def test_cheap_bound_no_dedup_no_rail_test_give_the_same_optimum():
     insts, ref = load("n6_m2")
     for options in ({"bound_max_n": -1}, {"dedup": False}, {"geometric": False}):
@@ -222,6 +228,7 @@ def hard_n20() -> Instance:
     return load_scenario(SCENARIOS_DIR / "cube20_2arm.toml").generate(2, seed=0)[1]
 
 
+@pytest.mark.slow
 def test_time_limit_on_n20_returns_a_valid_unproven_plan_in_time(tmp_path):
     """On a clock that advances a millisecond per reading (no wall time), the search stops at
     its limit with a valid plan, flagged as not proven."""
@@ -243,6 +250,7 @@ def test_time_limit_on_n20_returns_a_valid_unproven_plan_in_time(tmp_path):
     assert read_plans(tmp_path / "p.json")[1][0].makespan == plan.makespan
 
 
+@pytest.mark.slow
 def test_cli_time_limit_flows_to_exact(tmp_path, monkeypatch):
     seen = []
     real = ExactSolver.__init__
@@ -278,6 +286,7 @@ def _record_anytime(monkeypatch) -> list[tuple[float, float]]:
     return runs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", [None, "cube20_2arm_multi"])
 def test_exact_returns_at_least_the_anytime_planner_s_plan(monkeypatch, policy):
     """Unproven after its first share of the limit, the search hands the next share to the
@@ -306,6 +315,7 @@ def test_an_instance_proven_early_never_runs_the_anytime_planner(monkeypatch, so
         assert abs(p.makespan - opt) <= TOL
 
 
+@pytest.mark.slow
 def test_anytime_share_zero_turns_it_off(monkeypatch):
     runs = _record_anytime(monkeypatch)
     solver = ExactSolver(time_limit=0.5, anytime_share=0.0, clock=WorkClock(tick=1e-3))

@@ -37,6 +37,7 @@ def _finite_positive(x) -> bool:
     return x is not None and math.isfinite(x) and x > 0
 
 
+@pytest.mark.slow
 def test_arm_improvement(tmp_path, capsys):
     data = _run("arm_improvement", tmp_path, "--count", "3")
     assert (tmp_path / "arm_improvement_makespan.png").stat().st_size > 1000
@@ -60,6 +61,7 @@ def test_arm_improvement(tmp_path, capsys):
         assert np.allclose(travel, travel[0, 0], rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_generalisation(tmp_path):
     data = _run("generalisation", tmp_path, "--count", "2")
     rows = data["results"]
@@ -75,6 +77,7 @@ def test_generalisation(tmp_path):
         assert rows["cube10_2arm_multi"]["10"]["vs_nearest_neighbour"] < 1.3
 
 
+@pytest.mark.slow
 def test_inference_time(tmp_path):
     data = _run("inference_time", tmp_path)
     assert data["torch_threads"] == 1
@@ -87,6 +90,7 @@ def test_inference_time(tmp_path):
         assert greedy["5"]["mean_s"] < 5
 
 
+@pytest.mark.slow
 def test_tree(tmp_path):
     data = _run("tree", tmp_path, "--count", "2")
     rows = data["results"]
@@ -100,6 +104,7 @@ def test_tree(tmp_path):
         assert "cube10_2arm_multi (scaled)" in rows
 
 
+@pytest.mark.slow
 def test_arms(tmp_path):
     data = _run("arms", tmp_path, "--count", "2")
     nn = data["results"]["nearest_neighbour"]["by_arms"]
@@ -111,6 +116,7 @@ def test_arms(tmp_path):
         assert _finite_positive(data["results"]["cube20_2arm_multi"]["by_arms"]["2"]["mean"])
 
 
+@pytest.mark.slow
 def test_default_policies_that_are_missing_are_skipped_with_a_note(tmp_path):
     data = _run("generalisation", tmp_path, "--count", "1", "--policies-dir", str(tmp_path))
     assert set(data["results"]) == {"nearest_neighbour", "ortools", "ortools_relaxed"}
@@ -144,6 +150,7 @@ def test_scaling_changes_the_length_unit_only():
 PARETO_SCENARIOS = ["cube10_2arm", "cube20_2arm"]
 
 
+@pytest.mark.slow
 def test_pareto(tmp_path):
     """A tiny front: 2 instances, greedy and 10 ms, two scenarios; gaps against the best known."""
     scen = ",".join(PARETO_SCENARIOS)
@@ -183,6 +190,7 @@ def test_pareto(tmp_path):
     assert any(g["goal"].startswith("exact proves n = 20") for g in data["goals"])
 
 
+@pytest.mark.slow
 def test_pareto_jobs_run_the_scenarios_in_processes(tmp_path):
     """--jobs 2: the scenarios in two processes; the deterministic points equal --jobs 1's."""
     args = ["--instances", "2", "--budgets", "greedy", "--scenarios", ",".join(PARETO_SCENARIOS)]

@@ -43,6 +43,7 @@ def test_the_validation_grid_covers_every_arm_count_at_three_sizes():
     assert grid[-1].homes.tolist() == Scenario(arms=4).homes.tolist()
 
 
+@pytest.mark.slow
 def test_a_mixed_run_validates_on_the_grid_as_a_ratio_and_resumes_exactly(tmp_path):
     summary = train(_mixed(tmp_path, "a"))
     rows = list(csv.DictReader(open(tmp_path / "a" / "metrics.csv")))
@@ -60,6 +61,7 @@ def test_a_mixed_run_validates_on_the_grid_as_a_ratio_and_resumes_exactly(tmp_pa
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_different_sizes_are_drawn_per_update(tmp_path):
     # The train makespans of a 1-arm, 4-target update and a 3-arm, 8-target one differ a lot;
     # over 8 updates the spread of the per-update means shows the sizes change.
@@ -86,6 +88,7 @@ def test_init_from_an_arm_id_decoder_warm_starts_a_relative_one(tmp_path):
         assert torch.equal(got[k], v), k  # lr 0: exactly the widened weights
 
 
+@pytest.mark.slow
 def test_the_shipped_general_policy_plans_valid_routes_for_one_to_six_arms():
     policy = load_policy(GENERAL)
     assert policy.cfg.arm_context == "relative" and policy.cfg.share_decoders
@@ -107,6 +110,7 @@ def test_the_general_policy_card_lists_its_grid():
     assert (ROOT / "policies" / "general_multi_stage1.pt").is_file()
 
 
+@pytest.mark.slow
 def test_the_training_benchmark_runs():
     """The comparison with a git revision is benchmarks/bench_training.py (tests/test_bench.py)."""
     table = bench_training(("scenarios/cube10_1arm.toml",), updates=1, sample_size=64)

@@ -693,6 +693,7 @@ def run_cli(argv: list[str], cwd: Path, capsys, via_subprocess: bool) -> tuple[i
     return code, capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(case, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # default outputs (logs/...) would land here
@@ -785,6 +786,7 @@ def test_replay_check_reads_on_past_a_corrupt_chunk(tmp_path, monkeypatch, capsy
     assert b'"status":"complete"' in last.data
 
 
+@pytest.mark.slow
 def test_the_training_module_s_own_parser_errors_in_two_lines(tmp_path):
     """``python -m marl_harvest.train`` (for torchrun) errs like the CLI: usage on one line, then
     one error line, exit code 2."""

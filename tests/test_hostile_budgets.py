@@ -71,6 +71,7 @@ def test_a_limit_the_method_cannot_keep_is_refused(case, tmp_path, monkeypatch, 
     assert snapshot(tmp_path) == before
 
 
+@pytest.mark.slow
 def test_the_same_methods_run_at_a_limit_they_can_keep(tmp_path, monkeypatch, capsys):
     """The rows above test the limit, not the method: 10 ms (20 ms for +ls) runs."""
     monkeypatch.chdir(tmp_path)

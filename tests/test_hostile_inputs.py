@@ -301,6 +301,7 @@ CASES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(case, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # default outputs (logs/...) would land here
@@ -323,6 +324,7 @@ def test_cases_are_distinct():
 # --------------------------------------------------------------------------- correct results
 
 
+@pytest.mark.slow
 def test_the_limits_themselves_are_accepted(tmp_path, monkeypatch, capsys):
     """At the limits (64 arms; the largest seed; a day's time limit on a fast method) the
     commands work, so the rows above test the limits and not something else."""
@@ -367,6 +369,7 @@ def test_a_plan_with_more_picks_than_targets_is_invalid_at_once(tmp_path, monkey
     assert {line.split(": ")[1] for line in out[:-1]} == {"duplicate"}
 
 
+@pytest.mark.slow
 def test_validate_of_a_plan_whose_actions_all_overlap_is_fast_and_right(
     tmp_path, monkeypatch, capsys
 ):
@@ -450,6 +453,7 @@ def brute_force_collisions(inst: Instance, plan: Plan) -> list[str]:
     seed=st.integers(0, 2**32 - 1),
     starts=st.sampled_from(["zero", "random", "increasing", "decreasing", "jitter"]),
 )
+@pytest.mark.slow
 def test_the_sweep_finds_every_collision_of_every_pair_of_arms(inst, seed, starts):
     """Random assignments and start times (plans that start early, all at once, or in any
     order): the validator lists exactly the collisions that comparing every piece of every

@@ -427,6 +427,7 @@ def _assert_one_line_exit_2(argv: list[str], capsys, *words: str) -> str:
 MODES = {"summary": [], "check": ["--check"], "png": ["--png", "out.png"]}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", list(MODES))
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_a_bad_message_is_one_line_exit_2(case, mode, logs, tmp_path, monkeypatch, capsys):
@@ -443,6 +444,7 @@ def test_a_bad_message_is_one_line_exit_2(case, mode, logs, tmp_path, monkeypatc
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # no PNG, nothing else
 
 
+@pytest.mark.slow
 def test_the_rewriter_itself_keeps_a_log_valid(logs, tmp_path, monkeypatch, capsys):
     """The rows above test the edit, not the rewriting: an unedited rewrite checks clean."""
     monkeypatch.chdir(tmp_path)
@@ -520,6 +522,7 @@ def _fuzzed(data: bytes, rng: random.Random) -> bytes:
     return bytes(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["analytic", "physics"])
 def test_fuzzed_bytes_never_give_a_traceback(which, logs, tmp_path, monkeypatch, capsys):
     """Seeded byte-level mutations (flips, cuts, garbage, absurd lengths) of a real log, written
@@ -579,6 +582,7 @@ def _shuffled(msgs: list[Msg], rng: random.Random) -> None:
         msgs[i].data = bytes(b)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["analytic", "physics"])
 def test_fuzzed_messages_never_give_a_traceback(which, logs, tmp_path, monkeypatch, capsys):
     """Seeded message-level mutations (1 to 3 per log), rewritten with the mcap writer: every
@@ -602,6 +606,7 @@ def test_fuzzed_messages_never_give_a_traceback(which, logs, tmp_path, monkeypat
     assert {1, 2} <= set(codes), codes
 
 
+@pytest.mark.slow
 def test_png_of_a_damaged_log_draws_what_it_has(logs, tmp_path, monkeypatch, capsys):
     """Frames that never reach ``world`` (the first /tf keyframe lost), a LINE_LIST of an odd
     number of points, a line of none, and ``--at`` far past the end: a drawing, no traceback."""

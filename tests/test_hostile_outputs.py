@@ -638,6 +638,7 @@ def snapshot(root: Path) -> dict[str, str]:
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_a_bad_output_is_one_line_exit_2_and_clobbers_nothing(case, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # relative paths, and default outputs (logs/...), land here
@@ -661,6 +662,7 @@ def test_cases_are_distinct():
     assert len(ids) == len(set(ids))
 
 
+@pytest.mark.slow
 def test_the_same_commands_with_good_outputs_pass(tmp_path, monkeypatch, capsys):
     """The rows' commands succeed once the output is fine, so the rows test the gate."""
     monkeypatch.chdir(tmp_path)

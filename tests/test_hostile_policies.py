@@ -488,6 +488,7 @@ def tiny_run(tmp_path_factory) -> Path:
     return run
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("row", ROWS, ids=[r.id for r in ROWS])
 def test_bad_file_or_variable_is_one_line_exit_2_and_writes_nothing(
     row, tiny_run, tmp_path, monkeypatch, capsys
@@ -519,6 +520,7 @@ def test_rows_are_distinct():
     assert len({r.id for r in ROWS}) == len(ROWS)
 
 
+@pytest.mark.slow
 def test_the_untouched_files_still_load_and_resume(tiny_run, tmp_path, monkeypatch, capsys):
     """The same files without the edits work, so the rows above test the change."""
     monkeypatch.chdir(tmp_path)
@@ -564,6 +566,7 @@ def overflowing(tmp: Path, **cfg) -> str:
      {"formulation": "single", "decoder": "gru", "encoder": "nazari"}],
     ids=["multi", "single", "thesis"],
 )  # fmt: skip
+@pytest.mark.slow
 def test_overflowing_logits_still_give_legal_picks_on_every_path(cfg, tmp_path):
     path = overflowing(tmp_path, **cfg)
     insts = read_instances(INST)[:6]

@@ -213,6 +213,7 @@ def test_state_is_valid_at_any_time_for_a_centralised_critic(scenario):
 # ------------------------------------------------------------------ the libraries
 
 
+@pytest.mark.slow
 def test_torchrl_collector_respects_masks_and_a_ppo_update_runs():
     need("torchrl", "torchrl")
     import torch
@@ -238,6 +239,7 @@ def test_torchrl_collector_respects_masks_and_a_ppo_update_runs():
     assert any(not torch.equal(a, b) for a, b in zip(before, loss.parameters(), strict=True))
 
 
+@pytest.mark.slow
 def test_torchrl_wraps_the_aec_env_with_masks():
     need("torchrl", "torchrl")
     from pettingzoo.utils.wrappers import BaseWrapper
@@ -258,12 +260,14 @@ def test_torchrl_wraps_the_aec_env_with_masks():
     assert td["next", "truncated"].any()  # max_cycles reaches TorchRL as truncation
 
 
+@pytest.mark.slow
 def test_tianshou_collector_runs_an_epoch():
     need("tianshou", "tianshou")
     before, after = example("tianshou_dqn").main(epoch_steps=300, n_envs=2, eval_episodes=4)
     assert 0 < before < 100 and 0 < after < 100
 
 
+@pytest.mark.slow
 def test_random_agents_under_supersuit_wrappers():
     need("supersuit", "supersuit")
     ex = example("supersuit_random")

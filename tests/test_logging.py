@@ -116,6 +116,7 @@ def _expected_gripper(inst: Instance, plan: Plan, k: int, t: float) -> np.ndarra
     return p
 
 
+@pytest.mark.slow
 def test_round_trip_decodes_every_message_and_rebuilds_the_plan(tree_log):
     path, inst, plan, decisions = tree_log
     msgs = _read_all(path)
@@ -320,6 +321,7 @@ def test_waits_are_logged_and_counted(tmp_path):
 @settings(
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
+@pytest.mark.slow
 @given(inst=instances())
 def test_any_random_legal_episode_logs_and_checks(tmp_path, inst):
     """Ties, zero-length moves (g = 0), margins and deadlocks: the check agrees with the sim."""
@@ -453,6 +455,7 @@ def test_aec_wrapper_records_each_episode(tmp_path):
     assert episode_of(read_log(again)).plan().routes == infos[1]["plan"].routes
 
 
+@pytest.mark.slow
 def test_wrapper_closes_the_file_when_the_program_dies(tmp_path):
     path = tmp_path / "dead.mcap"
     script = textwrap.dedent(f"""
@@ -496,6 +499,7 @@ def test_shipped_layout_is_current():
     }
 
 
+@pytest.mark.slow
 def test_render_draws_from_the_log(tree_log, tmp_path):
     pytest.importorskip("matplotlib")
     from marl_harvest.logging.render import draw_scene
@@ -629,6 +633,7 @@ def _recorded_motion_matches(path: Path, moves) -> tuple[float, float, float]:
     return worst, gap, bend
 
 
+@pytest.mark.slow
 def test_a_pybullet_log_draws_the_motion_the_world_recorded(cube_physics_log, collision_log):
     """/tf of a PyBullet log is the world's own motion, not a straight line: at every sample
     the log's gripper is the physics' gripper_tip link to 1e-9 m (both compose the same joint
@@ -759,6 +764,7 @@ def test_physics_checks_catch_a_broken_log(tmp_path):
             rec.decide(0, 0, 0.0, bad)
 
 
+@pytest.mark.slow
 def test_simulate_pybullet_writes_the_physics_log(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     args = ["simulate", "--scenario", str(TREE), "--method", "nearest_neighbour"]
@@ -789,6 +795,7 @@ def test_aec_wrapper_records_a_pybullet_episode_when_it_ends(tmp_path):
     env.close()
 
 
+@pytest.mark.slow
 def test_render_draws_a_physics_log(collision_log, tmp_path):
     pytest.importorskip("matplotlib")
     from marl_harvest.logging.render import draw_scene
@@ -861,6 +868,7 @@ def test_layout_keys_are_foxglove_s():
             assert config["foxglovePanelTitle"]
 
 
+@pytest.mark.slow
 def test_layout_has_a_urdf_layer_per_arm_on_the_logs_urdf_topic(tree_log, collision_log):
     """One URDF layer per arm, each as foxglove-sdk's layout model writes it (source: the /urdf
     topic, frame prefix arm_k/, posed by /tf); /urdf has the schema name the 3D panel's URDF
@@ -941,6 +949,7 @@ def _partial_log_times(path) -> list[float]:
     return times
 
 
+@pytest.mark.slow
 def test_a_killed_recording_keeps_all_but_the_last_simulated_second(tmp_path):
     path = tmp_path / "killed.mcap"
     script = textwrap.dedent(f"""

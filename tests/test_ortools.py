@@ -96,6 +96,7 @@ def test_routes_are_shared_between_the_two_methods(monkeypatch: pytest.MonkeyPat
     assert len(calls) == 1
 
 
+@pytest.mark.slow
 def test_at_least_as_good_as_nearest_neighbour_one_arm() -> None:
     insts = Scenario(arms=1, targets=10).generate(10, 71)
     ort = OrtoolsSolver(time_limit=0.1).solve(insts)

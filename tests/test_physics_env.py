@@ -75,6 +75,7 @@ def test_nearest_neighbour_picks_every_apple_of_a_tree_in_physics():
     assert 0.9 < float(ep.sim.makespan[0]) / analytic < 1.3
 
 
+@pytest.mark.slow
 def test_seeded_physics_episodes_repeat_exactly():
     inst = TREE.generate(1, 2)[0]
     a, b = _episode(inst, "nearest_neighbour"), _episode(inst, "nearest_neighbour")

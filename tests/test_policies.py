@@ -84,6 +84,7 @@ def test_save_and_load_round_trip(tmp_path):
     assert torch.equal(a, b)
 
 
+@pytest.mark.slow
 def test_overfits_one_fixed_instance_to_the_exact_optimum(tmp_path):
     from marl_harvest.solvers.exact import ExactSolver
 
@@ -119,6 +120,7 @@ def _small(tmp_path, name, **kw) -> TrainConfig:
      {"algo": "a2c", "baseline": "critic", "formulation": "single"}],
     ids=["reinforce-shared", "ppo-critic", "a2c-single"],
 )  # fmt: skip
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path, kw):
     straight = train(_small(tmp_path, "a", **kw))
     half = _small(tmp_path, "b", **kw)
@@ -138,6 +140,7 @@ def test_resume_continues_exactly(tmp_path, kw):
     assert header.startswith("update,episodes,wall_s,train_makespan,val_makespan")
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_keep_replicas_identical(tmp_path):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--standalone",
@@ -182,6 +185,7 @@ def test_solve_with_a_policy_file(tmp_path, capsys):
                  "--out", str(out)]) == 2  # fmt: skip
 
 
+@pytest.mark.slow
 def test_train_command_and_training_plot(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["train", "--updates", "2", "--sample-size", "16", "--pomo", "4", "--val-every", "1",
@@ -212,6 +216,7 @@ def test_train_command_and_training_plot(tmp_path, capsys):
     assert main(["train", "--algo", "magic", "--out", str(out)]) == 2
 
 
+@pytest.mark.slow
 def test_publish_writes_policy_and_model_card(tmp_path):
     run = tmp_path / "run"
     train(_small(tmp_path, "run"))
@@ -230,6 +235,7 @@ def test_publish_writes_policy_and_model_card(tmp_path):
     assert main(["publish", str(run), "--name", "y", "--note", "two\nlines"]) == 2
 
 
+@pytest.mark.slow
 def test_init_fine_tunes_from_a_policy_file_and_refuses_another_architecture(tmp_path):
     first = _small(tmp_path, "a", updates=2)
     train(first)

@@ -26,6 +26,7 @@ def cube10() -> list:
     return load_scenario(SCENARIOS_DIR / "cube10_2arm.toml").generate(4, 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("budget", [0.05, 0.3])
 def test_valid_plans(cube10: list, budget: float) -> None:
     solver = get_solver(METHOD, time_limit=budget)
@@ -54,6 +55,7 @@ def model_machine(monkeypatch, n: int) -> WorkClock:
     return clock
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("budget", [0.01, 0.1, 0.3, 1.0])
 def test_stays_within_the_time_limit_on_a_model_machine(cube10, monkeypatch, budget) -> None:
     """Every batch is sized to the time left and the deadline is looked at inside the loops:
@@ -116,6 +118,7 @@ def test_warm_up_is_paid_before_the_clock_starts(monkeypatch) -> None:
     assert clock.reads == 0  # the warm-up runs on an evaluation budget, not on the clock
 
 
+@pytest.mark.slow
 def test_improves_on_greedy(cube10: list) -> None:
     greedy = get_solver(f"policy:{POLICY}").solve(cube10, seed=0)
     searched = get_solver(METHOD, time_limit=0.3).solve(cube10, seed=0)
@@ -126,6 +129,7 @@ def test_improves_on_greedy(cube10: list) -> None:
     assert (s < g - 1e-9).any()
 
 
+@pytest.mark.slow
 def test_budget_evals_is_deterministic(cube10: list) -> None:
     a = get_solver(METHOD, budget_evals=800)
     b = get_solver(METHOD, budget_evals=800)
@@ -137,6 +141,7 @@ def test_budget_evals_is_deterministic(cube10: list) -> None:
         assert validate(inst, plan) == []
 
 
+@pytest.mark.slow
 def test_reaches_proven_optima_and_never_passes_them() -> None:
     insts = read_instances(VECTORS / "n6_m2_instances.json")[:8]
     opt = json.loads((VECTORS / "n6_m2_optimum.json").read_text())["optimum"][:8]
@@ -168,6 +173,7 @@ def test_bad_methods_and_budgets(name: str, kw: dict) -> None:
         get_solver(name, **kw)
 
 
+@pytest.mark.slow
 def test_sampling_alone_keeps_the_best_rollout(cube10: list) -> None:
     """polish=0, beam=0: sampling on the images only (the pareto experiment's 'sampled')."""
     from marl_harvest.solvers.policy_search import SearchConfig

@@ -178,6 +178,7 @@ def _no_temp_files(folder) -> bool:
     return not [p for p in folder.iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_sigterm_during_solve_keeps_the_previous_plans_file(tmp_path):
     inst, out = tmp_path / "i.json", tmp_path / "p.json"
     main(["generate", "--scenario", CUBE, "--count", "40", "--out", str(inst)])
@@ -229,6 +230,7 @@ def test_a_failed_or_interrupted_rewrite_keeps_the_old_log(tmp_path):
     assert rec.path == path and path.read_bytes() != b"" and _no_temp_files(tmp_path)
 
 
+@pytest.mark.slow
 def test_sigterm_during_a_recording_keeps_the_old_log(tmp_path):
     inst, plan = _plan_and_instance()
     path = tmp_path / "log.mcap"
@@ -257,6 +259,7 @@ def test_sigterm_during_a_recording_keeps_the_old_log(tmp_path):
     assert path.read_bytes() == old and _no_temp_files(tmp_path)
 
 
+@pytest.mark.slow
 def test_names_never_become_paths(tmp_path, capsys):
     for bad in ["../../x", "/etc/passwd", "..", ".hidden", "a/b\\c", ""]:
         name = safe_file_name(bad)

@@ -24,6 +24,7 @@ def test_policies_are_shipped():
     assert {"cube10_2arm_multi", "cube10_2arm_single", "cube10_1arm_multi"} <= names
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
 def test_shipped_policy_loads_plans_validly_and_matches_its_card(path):
     blob = torch.load(path, map_location="cpu", weights_only=True)  # plain weights and config

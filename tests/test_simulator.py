@@ -201,6 +201,7 @@ def replay(sim: HarvestSim, actions: list[np.ndarray]) -> np.ndarray:
     return total
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(batch=batches(), seed=st.integers(0, 2**32 - 1))
 def test_random_legal_play_gives_valid_plans_on_both_backends_and_alone(batch, seed):

@@ -32,6 +32,7 @@ def test_every_method_gives_valid_plans_for_any_arm_count(method, m):
     assert all(p.solve_time_s > 0 for p in plans)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(inst=instances(max_n=7, max_m=4, allow_margin=False), seed=st.integers(0, 1000))
 def test_methods_on_random_instances(inst, seed):
@@ -84,6 +85,7 @@ def test_neighbourhood():
     assert all(sorted(sum(x, [])) == [0, 1, 2, 3] for x in nb)
 
 
+@pytest.mark.slow
 def test_local_search_never_worsens_and_stays_valid():
     insts = Scenario(arms=2, targets=10).generate(5, seed=3)
     for inst, plan in zip(insts, get_solver("nearest_neighbour").solve(insts), strict=True):

@@ -159,6 +159,7 @@ def test_epoch_draws_go_through_the_pool_once_per_epoch():
     assert _epoch_draw(10, 0, 0, 7, 6) == draws[7:13]  # stateless: a resume continues exactly
 
 
+@pytest.mark.slow
 def test_a_short_a2c_run_with_the_thesis_settings_improves_on_its_start(tmp_path):
     scen = Scenario(arms=2, targets=6)
     write_instances(tmp_path / "pool.json", scen.generate(64, seed=19))
@@ -202,6 +203,7 @@ def _experiment(name: str, out, policies, *extra: str) -> tuple[dict, str]:
     return json.loads((out / f"{name}.json").read_text()), (out / f"{name}.md").read_text()
 
 
+@pytest.mark.slow
 def test_generalisation_has_thesis_rows_where_the_files_are(thesis_policies, tmp_path):
     data, md = _experiment("generalisation", tmp_path, thesis_policies, "--count", "1")
     for k in ("cube10_2arm_thesis", "cube20_2arm_thesis"):
@@ -214,6 +216,7 @@ def test_generalisation_has_thesis_rows_where_the_files_are(thesis_policies, tmp
     assert not any("thesis" in k for k in data["results"]) and "GRU decoder" not in md
 
 
+@pytest.mark.slow
 def test_inference_time_times_the_thesis_network(thesis_policies, tmp_path):
     data, md = _experiment("inference_time", tmp_path, thesis_policies, "--count", "2")
     assert data["thesis_policy"]["decoder"] == "gru"
@@ -223,6 +226,7 @@ def test_inference_time_times_the_thesis_network(thesis_policies, tmp_path):
     assert not any(k.startswith("policy ") for k in data["results"])  # no multi policy here
 
 
+@pytest.mark.slow
 def test_arm_improvement_has_a_thesis_row_with_both_files(thesis_policies, tmp_path):
     data, md = _experiment("arm_improvement", tmp_path, thesis_policies, "--count", "2")
     assert data["invalid_plans"]["thesis"] == 0
