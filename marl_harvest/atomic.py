@@ -172,7 +172,7 @@ class OutputGate:
         _check_folder_above(path, label)
         return path
 
-    def write(self, path: _PathLike, write: Callable[[IO[Any]], None], binary: bool = False):
+    def write(self, path: _PathLike, write: Callable[[IO[Any]], object], binary: bool = False):
         self.check(path)
         atomic_write(path, write, binary, inputs=self.inputs)
         return Path(path)
@@ -195,7 +195,7 @@ class OutputGate:
 
 def atomic_write(
     path: _PathLike,
-    write: Callable[[IO[Any]], None],
+    write: Callable[[IO[Any]], object],
     binary: bool = False,
     inputs: Iterable[_PathLike | None] = (),
 ) -> None:
@@ -206,9 +206,8 @@ def atomic_write(
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(
-            fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8", "newline": ""})
-        ) as f:
+        text_options: dict[str, Any] = {} if binary else {"encoding": "utf-8", "newline": ""}
+        with os.fdopen(fd, "wb" if binary else "w", **text_options) as f:
             write(f)
         give_plain_mode(tmp)
         check_output(path, inputs)  # again: something may have appeared there while we wrote

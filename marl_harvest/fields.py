@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import typing
 from typing import Any
 
 
@@ -15,14 +16,21 @@ def knob(default: Any, help: str) -> Any:
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
     """One ``--flag`` per field of ``cls`` (``--x/--no-x`` for booleans), typed and documented."""
+    hints = typing.get_type_hints(cls)  # the annotations are strings (PEP 563)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         text = f"{f.metadata.get('help', '')} (default: {f.default!r})".strip()
-        kind = {"bool": bool, "int": int, "float": float, "str": str}[str(f.type)]
+        kind = hints[f.name]
         if kind is bool:
             parser.add_argument(
                 flag, action=argparse.BooleanOptionalAction, default=f.default, help=text
             )
+        elif typing.get_origin(kind) is typing.Literal:
+            # The choices come from the Literal type. The config refuses any other value on one
+            # line (argparse's own choices check would print the usage line too).
+            choices = typing.get_args(kind)
+            metavar = "{" + ",".join(choices) + "}"
+            parser.add_argument(flag, type=str, default=f.default, metavar=metavar, help=text)
         else:
             parser.add_argument(flag, type=kind, default=f.default, help=text)
 

@@ -240,13 +240,13 @@ def number(
     :class:`HarvestError` that starts with ``what`` and says what is allowed."""
     allowed = _allowed(integer, low, high, low_open)
     if isinstance(value, str) and text:
-        text = value.strip()
-        if len(text) > MAX_NUMBER_LENGTH:
-            raise HarvestError(f"{what}: expected {allowed}, got {len(text)} characters")
+        stripped = value.strip()
+        if len(stripped) > MAX_NUMBER_LENGTH:
+            raise HarvestError(f"{what}: expected {allowed}, got {len(stripped)} characters")
         try:
-            value = int(text) if integer else float(text)
+            value = int(stripped) if integer else float(stripped)
         except ValueError:
-            raise HarvestError(f"{what}: expected {allowed}, got {_short(text)}") from None
+            raise HarvestError(f"{what}: expected {allowed}, got {_short(stripped)}") from None
     elif isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise HarvestError(f"{what}: expected {allowed}, got {_short(value)}")
     if integer:

@@ -12,9 +12,9 @@ import heapq
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -352,17 +352,18 @@ def _collisions(inst: Instance, lines: list[list[tuple[float, float, float, floa
         while ends and (ends[0][0] - s <= _tol(s) if s >= 0 else ends[0][0] <= s):
             _, b, j = heapq.heappop(ends)
             del active[b][j]
-            if index[b] is not None:
-                index[b].set(j, False)
+            if (ib := index[b]) is not None:
+                ib.set(j, False)
         if e - s > _tol(s):
             slack = 1e-9 * (1.0 + abs(lo) + abs(hi) + margin)  # a superset; exact test below
             for b, others in enumerate(active):
                 if b == a or not others:
                     continue
-                if index[b] is None:
+                near: Iterable[tuple]
+                if (ib := index[b]) is None:
                     near = others.values()
                 else:
-                    near = [others[j] for j in index[b].reaching(hi + margin + slack,
+                    near = [others[j] for j in ib.reaching(hi + margin + slack,
                                                                  lo - margin - slack)]  # fmt: skip
                 for s1, e1, lo1, hi1, _, j in near:
                     overlap = min(e, e1) - max(s, s1)
@@ -375,12 +376,13 @@ def _collisions(inst: Instance, lines: list[list[tuple[float, float, float, floa
         if s < 0 or e - s > _tol(s):
             active[a][i] = piece
             heapq.heappush(ends, (e, a, i))
-            if index[a] is None and len(active[a]) > _INDEX_FROM:
-                index[a] = _HeightIndex(lines[a])
+            ia = index[a]
+            if ia is None and len(active[a]) > _INDEX_FROM:
+                index[a] = ia = _HeightIndex(lines[a])
                 for j in active[a]:
-                    index[a].set(j, True)
-            elif index[a] is not None:
-                index[a].set(i, True)
+                    ia.set(j, True)
+            elif ia is not None:
+                ia.set(i, True)
     return sorted(found, key=_pair_order)
 
 
@@ -480,7 +482,12 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
 
 def _atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     """JSON to a temp file, then rename: never half-written."""
-    atomic_write(path, lambda f: (json.dump(obj, f), f.write("\n")))
+
+    def write(f: IO[Any]) -> None:
+        json.dump(obj, f)
+        f.write("\n")
+
+    atomic_write(path, write)
 
 
 def _load_json(path: str | os.PathLike, fmt: str) -> dict[str, Any]:
@@ -623,10 +630,10 @@ def plan_from_json(d: Any, where: str = "plan") -> Plan:
         raise FormatError(
             f"{where}: key 'routes': {len(routes)} routes, more than the limit of {MAX_ARMS} arms"
         )
-    picks = sum(len(r) for r in routes)
-    if picks > MAX_PICKS:
+    n_picks = sum(len(r) for r in routes)
+    if n_picks > MAX_PICKS:
         raise FormatError(
-            f"{where}: key 'routes': {picks} picks, more than the limit of {MAX_PICKS}"
+            f"{where}: key 'routes': {n_picks} picks, more than the limit of {MAX_PICKS}"
         )
     out: list[list[Pick]] = []
     for k, r in enumerate(routes):

@@ -26,7 +26,7 @@ import numbers
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -129,7 +129,7 @@ class Scenario:
             sample = self.generator.sample(np.random.default_rng(s), self.targets)
             try:
                 inst = Instance(
-                    homes=self.homes,
+                    homes=cast(np.ndarray, self.homes),  # set by __post_init__
                     targets=sample.targets,
                     velocity=self.velocity,
                     grasp_time=self.grasp_time,

@@ -66,6 +66,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -77,13 +78,14 @@ from marl_harvest.fields import add_dataclass_arguments, from_args, knob
 from marl_harvest.inputs import check_seed
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
-    ARM_CONTEXTS,
-    CRITICS,
     Architecture,
     Encoded,
     HarvestPolicy,
     PolicyConfig,
+    ValueNorm,
+    check_choices,
     check_weights,
+    formulation_of,
     load_policy,
     save_policy,
     size_problem,
@@ -98,8 +100,14 @@ from marl_harvest.version import git_commit
 METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
            "grad_norm", "kl", "lr", "value_loss", "critic_ev", "cpu_s"]  # fmt: skip
 
-#: The baselines (``--baseline``) and which of them train the critic.
-BASELINES = ("shared", "critic", "shared+critic")
+#: The choices of the training's own fields (the network's are in policies.model).
+Algo = Literal["reinforce", "a2c", "ppo"]
+#: The baselines (``--baseline``): all but ``shared`` train the critic.
+Baseline = Literal["shared", "critic", "shared+critic"]
+BASELINES = get_args(Baseline)
+CriticTarget = Literal["gae", "mc"]
+Schedule = Literal["constant", "linear"]
+Clock = Literal["wall", "cpu"]
 
 
 @dataclass
@@ -123,13 +131,15 @@ class TrainConfig(Architecture):
     val_on_pool: bool = knob(
         True, "--instances: validate on the pool's first instances (else the scenario's draws)"
     )
-    algo: str = knob("reinforce", "reinforce | a2c | ppo")
-    baseline: str = knob("shared", "shared (POMO group mean) | critic | shared+critic (both)")
-    critic_target: str = knob("gae", "what the critic regresses on: gae (lambda) returns | mc")
+    algo: Algo = knob("reinforce", "reinforce | a2c | ppo")
+    baseline: Baseline = knob("shared", "shared (POMO group mean) | critic | shared+critic (both)")
+    critic_target: CriticTarget = knob(
+        "gae", "what the critic regresses on: gae (lambda) returns | mc"
+    )
     value_clip: float = knob(0.2, "clip of the value loss around the old values (0: unclipped)")
     updates: int = knob(2000, "policy updates (the time limit may stop the run first)")
     time_limit_min: float = knob(30.0, "stop (and save) after this much time (see --clock)")
-    clock: str = knob(
+    clock: Clock = knob(
         "wall", "wall | cpu: the limit counts this process's CPU time (fair on a shared machine)"
     )
     sample_size: int = knob(1024, "episodes per update (thesis: 1024)")
@@ -145,7 +155,9 @@ class TrainConfig(Architecture):
     target_kl: float = knob(0.01, "PPO stops an update's epochs past this approximate KL")
     ppo_steps: int = knob(80, "PPO's gradient epochs per update (at most)")
     ent_coef: float = knob(0.0, "entropy bonus")
-    schedule: str = knob("constant", "constant | linear: lr and entropy bonus decay to the finals")
+    schedule: Schedule = knob(
+        "constant", "constant | linear: lr and entropy bonus decay to the finals"
+    )
     lr_final: float = knob(1e-4, "learning rate at the end of a linear schedule")
     ent_final: float = knob(0.0, "entropy bonus at the end of a linear schedule")
     vf_coef: float = knob(0.5, "weight of the critic's loss")
@@ -161,23 +173,7 @@ class TrainConfig(Architecture):
     init: str = knob("", "start from this policy file's weights (fine-tuning; same architecture)")
 
     def __post_init__(self) -> None:
-        allowed = {
-            "formulation": ("multi", "single"),
-            "algo": ("reinforce", "a2c", "ppo"),
-            "baseline": BASELINES,
-            "encoder": ("attention", "nazari"),
-            "critic": CRITICS,
-            "critic_target": ("gae", "mc"),
-            "schedule": ("constant", "linear"),
-            "clock": ("wall", "cpu"),
-            "decoder": ("pointer", "gru"),
-            "arm_context": ARM_CONTEXTS,
-        }
-        for k, ok in allowed.items():
-            if getattr(self, k) not in ok:
-                raise HarvestError(
-                    f"--{k.replace('_', '-')}: must be one of {ok}, got {getattr(self, k)!r}"
-                )
+        check_choices(self, HarvestError, flag=True)
         _check_numbers(self)
         if self.decoder == "gru" and self.formulation != "single":
             raise HarvestError("--decoder gru: the thesis's network is a single policy (add "
@@ -195,11 +191,7 @@ class TrainConfig(Architecture):
             )
         if self.sample_size % self.pomo:
             raise HarvestError("--sample-size must be a multiple of --pomo")
-        if (
-            self.arm_context == "relative"
-            and self.formulation == "multi"
-            and not self.share_decoders
-        ):
+        if self.arm_context == "relative" and not formulation_of(self).one_decoder(self):
             raise HarvestError("--arm-context relative: one decoder for every arm; it needs "
                                "--share-decoders")  # fmt: skip
         arms = _range("--mix-arms", self.mix_arms, 1, MAX_ARMS)
@@ -208,7 +200,7 @@ class TrainConfig(Architecture):
             raise HarvestError(
                 "--mix-arms/--mix-targets draw fresh instances: not with --instances"
             )
-        per_arm = self.formulation == "multi" and not self.share_decoders
+        per_arm = not formulation_of(self).one_decoder(self)
         if arms and arms[0] != arms[1] and per_arm:
             raise HarvestError(
                 "--mix-arms: per-arm decoders serve one arm count (add --share-decoders, and "
@@ -353,6 +345,7 @@ class PolicyLoss(nn.Module):
     def __init__(self, policy: HarvestPolicy) -> None:
         super().__init__()
         self.policy = policy
+        self.formulation = formulation_of(policy.cfg)
 
     def forward(self, xyz, row, inputs, state, mask, action, n: int, m: int, critic: bool,
                 hidden=None, prev=None, enc: Encoded | None = None):  # fmt: skip
@@ -370,10 +363,7 @@ class PolicyLoss(nn.Module):
         # A recurrent decoder: one GRU step from each decision's recorded hidden state (policies/
         # thesis.py: truncated BPTT of one step).
         carry = None if hidden is None else Carry(hidden.to(dev), prev.to(dev))
-        if self.policy.cfg.formulation == "single":
-            logits = self.policy.single_logits(enc, inputs, mask, row, carry=carry)
-        else:
-            logits = self.policy.actor_logits(enc, inputs, mask, row)
+        logits = self.formulation.logits(self.policy, enc, inputs, mask, row, carry=carry)
         logp_all = logits.log_softmax(1)
         logp = logp_all.gather(1, action[:, None]).squeeze(1)
         p = logp_all.exp()
@@ -476,8 +466,23 @@ def train(cfg: TrainConfig) -> dict:
         return _train(cfg, stop)
 
 
-def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
-    commit = git_commit()  # the code this run trains with, recorded before anything changes
+@dataclass
+class _Run:
+    """One run's process, network, optimiser, random streams and folder: what its steps share."""
+
+    cfg: TrainConfig
+    world: int
+    rank: int
+    device: torch.device
+    policy: HarvestPolicy
+    optimizer: torch.optim.Optimizer
+    data_rng: np.random.Generator  # instance draws, per rank
+    sample_gen: torch.Generator  # sampling and minibatch order, per rank
+    out: Path = Path()
+
+
+def _join(cfg: TrainConfig) -> tuple[int, int, torch.device]:
+    """(WORLD_SIZE, RANK, device) of this process; a data-parallel one joins its process group."""
     world, rank, local_rank = dist_env()
     device = torch.device(cfg.device)
     if world > 1:
@@ -491,6 +496,340 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
                 f"WORLD_SIZE={world}: cannot join the process group ({_first_line(e)}); start a "
                 "data-parallel run with torchrun"
             ) from None
+    return world, rank, device
+
+
+def warm_start(cfg: TrainConfig, policy: HarvestPolicy) -> None:
+    """``--init``: ``policy`` takes the file's weights, once its architecture matches the run's
+    (a shared decoder: any arm count; an arm-id shared decoder widens to a relative one; a
+    different critic starts fresh)."""
+    pcfg = policy.cfg
+    src = load_policy(cfg.init)
+    # A shared decoder serves any arm count up to its arm-id table: n_arms may differ.
+    # The critic may differ: the actors are what is fine-tuned, a new critic starts fresh.
+    ignore = ({"n_arms"} if pcfg.share_decoders else set()) | {"critic"}
+    # A shared arm-id decoder warm-starts a relative-context one (see widen_to_relative).
+    to_relative = src.cfg.arm_context == "id" and pcfg.arm_context == "relative"
+    shared_src = formulation_of(src.cfg).one_decoder(src.cfg)
+    ignore |= {"arm_context", "max_arms"} if to_relative and shared_src else set()
+    theirs, ours = asdict(src.cfg), asdict(pcfg)
+    diff = {k: (v, ours[k]) for k, v in theirs.items() if v != ours[k] and k not in ignore}
+    if diff:
+        raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
+    weights = src.state_dict()
+    if to_relative:
+        print(f"train: --init {cfg.init}: its shared decoder uses arm ids; the run's is "
+              "relative: its roles start as the arm ids that had them, the rail features at 0",
+              file=sys.stderr)  # fmt: skip
+        weights = widen_to_relative(weights, src.cfg.n_arms)
+    if src.cfg.critic != pcfg.critic:
+        print(f"train: --init {cfg.init}: its critic is {src.cfg.critic!r}, this run's "
+              f"{pcfg.critic!r}: the actors are loaded, the critic starts fresh",
+              file=sys.stderr)  # fmt: skip
+        fresh = {k: v for k, v in policy.state_dict().items() if k.startswith("critic.")}
+        weights = {k: v for k, v in weights.items() if not k.startswith("critic.")} | fresh
+    try:  # (load_policy checked the file's weights against its own config)
+        policy.load_state_dict(weights)
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        raise HarvestError(f"--init {cfg.init}: its weights do not fit this run "
+                           f"({_first_line(e)})") from None  # fmt: skip
+
+
+def resume(run: _Run) -> tuple[int, float, list, float]:
+    """``--resume``: the run's network, optimiser and random streams from its ``last.pt``
+    (checked first); returns (update, best validation makespan, metrics rows, wall seconds)."""
+    cfg, rank = run.cfg, run.rank
+    ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, run.world, run.policy, run.optimizer)
+    try:
+        run.policy.load_state_dict(ck["model"])
+        run.optimizer.load_state_dict(ck["optimizer"])
+        run.data_rng.bit_generator.state = ck["data_rng"][rank]
+        run.sample_gen.set_state(ck["sample_gen"][rank])
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        raise HarvestError(
+            f"--resume {cfg.resume}: last.pt does not fit this run ({_first_line(e)})"
+        ) from None
+    metrics = ck["metrics"]
+    return ck["update"], ck["best_val"], metrics, metrics[-1]["wall_s"] if metrics else 0.0
+
+
+def _nothing_left(run: _Run, update: int, best_val: float, metrics: list, wall: float,
+                  commit: str) -> dict:  # fmt: skip
+    """The summary of a resumed run that is already at its ``--updates``."""
+    print(
+        f"train: nothing left to do: --resume {run.cfg.resume} is at update {update} of "
+        f"--updates {run.cfg.updates} (raise --updates to continue)",
+        file=sys.stderr,
+    )
+    return {
+        "config": asdict(run.cfg),
+        "updates": update,
+        "wall_s": wall,
+        "best_val_makespan": best_val,
+        "git_commit": commit,
+        "episodes": metrics[-1]["episodes"] if metrics else 0,
+        "world_size": run.world,
+        "nothing_left": True,
+    }
+
+
+def _draw(run: _Run, scenario: Scenario, pool: list | None, update: int, n_inst: int,
+          n: int, m: int) -> tuple[list, int, int]:  # fmt: skip
+    """One update's ``n_inst`` instances, and their (targets, arms): fresh draws (a mixed run
+    draws this update's sizes first), or from the pool (at random, or in shuffled epochs)."""
+    cfg, rng = run.cfg, run.data_rng
+    if pool is not None and cfg.pool_epochs:
+        at = update * n_inst
+        return [pool[i] for i in _epoch_draw(len(pool), cfg.seed, run.rank, at, n_inst)], n, m
+    if pool is not None:
+        return [pool[int(i)] for i in rng.integers(0, len(pool), size=n_inst)], n, m
+    drawn = scenario
+    if cfg.mix_arms or cfg.mix_targets:  # drawn only in mixed runs: others stay as they were
+        (arms_lo, arms_hi), (targets_lo, targets_hi) = mix_sizes(cfg, scenario)
+        m = int(rng.integers(arms_lo, arms_hi + 1))
+        n = int(rng.integers(targets_lo, targets_hi + 1))
+        drawn = scenario.sized(m, n)
+    seeds = rng.integers(0, 2**63 - 1, size=n_inst)
+    return [drawn.draw(1, int(s))[0] for s in seeds], n, m
+
+
+def critic_values(run: _Run, tr: Trajectory, n: int, m: int) -> torch.Tensor:
+    """V (T, B) of every recorded state, in makespan units; embeddings once per instance.
+    One batched call per step: all T * B states at once would hold T * B * n * d floats."""
+    policy, device = run.policy, run.device
+    with torch.no_grad():
+        emb = policy.critic_embeddings(tr.xyz.to(device))
+        return torch.stack([policy.value(tr.state[t].to(device), n, m, emb).cpu()
+                            for t in range(tr.state.shape[0])])  # fmt: skip
+
+
+def advantages(
+    cfg: TrainConfig,
+    traj: Trajectory,
+    groups: int,
+    values: torch.Tensor | None = None,
+    value_norm: ValueNorm | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(advantages, critic targets, old values), each (T, B), of one update's rollouts (``B =
+    pomo * groups`` episodes, copy-major), by ``cfg.baseline``: ``shared``, each episode's
+    makespan against its instance's pomo group mean; ``critic``, GAE on the critic's
+    ``values``; ``shared+critic``, the normalised sum of both; then (``norm_adv``) normalised.
+    The targets are GAE's (or Monte-Carlo) returns, normalised by ``value_norm`` after it
+    takes them in (zeros without a critic)."""
+    T, B = traj.valid.shape
+    with torch.no_grad():
+        ret = old_v = torch.zeros(T, B)  # no critic to fit under the shared baseline
+        if cfg.baseline != "critic":
+            ms = traj.makespan.view(cfg.pomo, groups)
+            adv_ep = -(ms - ms.mean(0, keepdim=True)).reshape(-1)  # (B,)
+            adv = adv_ep[None, :].expand(T, B) * traj.valid
+            if cfg.baseline == "shared+critic":
+                adv = normalised(adv, traj.valid)
+        if values is not None:
+            gae_adv, ret = gae(traj, values, cfg.gamma, cfg.gae_lambda)
+            if cfg.critic_target == "mc":
+                ret = gae(traj, values, cfg.gamma, 1.0)[1]
+            if cfg.baseline == "critic":
+                adv = gae_adv
+            else:
+                adv = adv + normalised(gae_adv, traj.valid)
+            if value_norm is not None:
+                value_norm.update(ret[traj.valid])
+                ret, old_v = value_norm.normalize(ret), value_norm.normalize(values)
+            else:
+                old_v = values
+        if cfg.norm_adv:
+            adv = normalised(adv, traj.valid)
+    return adv, ret, old_v
+
+
+def _reinforce_loss(cfg: TrainConfig, logp, old, a, episodes: int):
+    """Sum of log-probs per episode times its advantage, averaged over episodes (no KL)."""
+    return -(a * logp).sum() / max(episodes, 1), None
+
+
+def _a2c_loss(cfg: TrainConfig, logp, old, a, episodes: int):
+    """Mean of log-prob times advantage; the approximate KL to the rollout's policy."""
+    ratio = (logp - old).exp()
+    return -(a * logp).mean(), float(((ratio - 1) - (logp - old)).mean().detach())
+
+
+def _ppo_loss(cfg: TrainConfig, logp, old, a, episodes: int):
+    """PPO's clipped surrogate; the approximate KL to the rollout's policy."""
+    ratio = (logp - old).exp()
+    pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
+    return pg, float(((ratio - 1) - (logp - old)).mean().detach())
+
+
+#: ``--algo``'s policy losses: (cfg, log-probs, the rollout's log-probs, advantages, episodes
+#: in the minibatch) -> (loss, approximate KL or None).
+LOSSES = {"reinforce": _reinforce_loss, "a2c": _a2c_loss, "ppo": _ppo_loss}
+
+
+def value_loss(cfg: TrainConfig, value, ret, old):
+    """The critic's squared error, clipped around the old values (PPO/MAPPO) when
+    ``value_clip`` > 0."""
+    vloss = (value - ret).pow(2)
+    if cfg.value_clip > 0:
+        v_clip = old + (value - old).clamp(-cfg.value_clip, cfg.value_clip)
+        vloss = torch.max(vloss, (v_clip - ret).pow(2))
+    return vloss.mean()
+
+
+def _gradient_steps(run: _Run, model: nn.Module, traj: Trajectory, targets: tuple, n: int,
+                    m: int, ent_coef: float, enc: Encoded | None) -> tuple[float, ...]:  # fmt: skip
+    """The update's gradient steps on its valid transitions: one (reinforce, a2c) or up to
+    ``ppo_steps`` epochs of minibatches (PPO stops past ``target_kl``). Returns the last
+    step's (loss, entropy, gradient norm), the last epoch's KL and the last value loss."""
+    cfg, policy, optimizer, sample_gen = run.cfg, run.policy, run.optimizer, run.sample_gen
+    adv, ret, old_v = targets
+    uses_critic = cfg.baseline != "shared"
+    T, B = traj.valid.shape
+    # Forced first actions (pomo_starts) stay in the loss although they were not sampled:
+    # the shared baseline then ranks the starts, which teaches the greedy first decision
+    # (POMO instead tries every start at inference). Left out, the overfit test stalls.
+    idx = traj.valid.nonzero()  # (N, 2): t, b
+    tt, bb = idx[:, 0], idx[:, 1]
+    flat = {"row": bb, "inputs": traj.inputs[tt, bb], "state": traj.state[tt, bb],
+            "mask": traj.mask[tt, bb], "action": traj.action[tt, bb],
+            "logp": traj.logp[tt, bb], "adv": adv[tt, bb], "ret": ret[tt, bb],
+            "old_v": old_v[tt, bb]}  # fmt: skip
+    if traj.hidden is not None:  # a recurrent decoder's carry (see PolicyLoss)
+        flat |= {"hidden": traj.hidden[tt, bb], "prev": traj.prev[tt, bb]}
+    steps = cfg.ppo_steps if cfg.algo == "ppo" else 1
+    ep_per_mb = B if cfg.algo == "reinforce" else min(cfg.batch_size, B)
+    loss_v = ent_v = gn_v = kl_v = vloss_v = 0.0
+    for _ in range(steps):
+        order = torch.randperm(B, generator=sample_gen)
+        kl_sum = 0.0
+        for lo in range(0, B, ep_per_mb):
+            eps = torch.zeros(B, dtype=torch.bool)
+            eps[order[lo : lo + ep_per_mb]] = True
+            sel = eps[flat["row"]]
+            logp, ent, value = model(traj.xyz, flat["row"][sel], flat["inputs"][sel],
+                                     flat["state"][sel], flat["mask"][sel],
+                                     flat["action"][sel], n, m,
+                                     uses_critic, enc=enc,
+                                     **_carry_rows(flat, sel))  # fmt: skip
+            a, old = (flat[k][sel].to(logp.device) for k in ("adv", "logp"))
+            pg, kl = LOSSES[cfg.algo](cfg, logp, old, a, int(eps.sum()))
+            if kl is not None:
+                kl_sum += kl
+            loss = pg - ent_coef * ent.mean()
+            if uses_critic:
+                ret_t, old_t = (flat[k][sel].to(value.device) for k in ("ret", "old_v"))
+                vloss = value_loss(cfg, value, ret_t, old_t)
+                loss = loss + cfg.vf_coef * vloss
+                vloss_v = float(vloss.detach())
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+            loss_v, ent_v, gn_v = float(loss.detach()), float(ent.detach().mean()), float(gn)
+        kl_v = kl_sum / max(1, math.ceil(B / ep_per_mb))
+        if cfg.algo == "ppo":
+            kl_t = torch.tensor(kl_v, device=run.device)
+            if run.world > 1:
+                torch.distributed.all_reduce(kl_t)
+                kl_t /= run.world
+            if float(kl_t) > cfg.target_kl:
+                break
+    return loss_v, ent_v, gn_v, kl_v, vloss_v
+
+
+def _validation_grid(cfg: TrainConfig, scenario: Scenario) -> list[tuple[list, float]]:
+    """A mixed run's validation sets, each with nearest neighbour's mean makespan on it."""
+    from marl_harvest.solvers import get_solver
+
+    grid = []
+    for sc in validation_grid(cfg, scenario):
+        vs = sc.generate(cfg.val_size, cfg.val_seed)
+        nn_ms = [p.makespan for p in get_solver("nearest_neighbour").solve(vs)]
+        grid.append((vs, float(np.mean(nn_ms))))
+    return grid
+
+
+def _validate(
+    run: _Run, val_set: list, val_grid: list, n: int, m: int
+) -> tuple[float, float | str]:
+    """Greedy mean makespan of the validation set, and (with a critic) the critic's explained
+    variance on the held-out states of those rollouts ('' without one). A mix of sizes: the
+    mean over the grid's sets of the greedy mean makespan over nearest neighbour's (scales
+    differ by 20x across the grid; the critic's EV is left out: its states differ in shape)."""
+    cfg, policy = run.cfg, run.policy
+    policy.eval()
+    if val_grid:
+        ratios = [float(rollout(policy, HarvestSim.from_instances(vs, dtype=torch.float32))
+                        .mean()) / nn_mean for vs, nn_mean in val_grid]  # fmt: skip
+        policy.train()
+        return float(np.mean(ratios)), ""
+    sim = HarvestSim.from_instances(val_set, dtype=torch.float32)
+    if cfg.baseline == "shared":
+        ms = rollout(policy, sim)
+        policy.train()
+        return float(ms.mean()), ""
+    vt = rollout(policy, sim, record=True)
+    with torch.no_grad():
+        values = critic_values(run, vt, n, m)
+    returns = gae(vt, torch.zeros_like(values), cfg.gamma, 1.0)[1]  # Monte-Carlo
+    policy.train()
+    return float(vt.makespan.mean()), round(explained_variance(values, returns, vt.valid), 6)
+
+
+def _checkpoint(run: _Run, update: int, best_val: float, metrics: list) -> None:
+    """``last.pt`` (every rank's random streams: each takes part) and ``metrics.csv``."""
+    rngs = _gather(run.data_rng.bit_generator.state, run.world)
+    gens = _gather(run.sample_gen.get_state(), run.world)
+    if run.rank:
+        return
+    state = {"model": run.policy.state_dict(), "optimizer": run.optimizer.state_dict(),
+             "data_rng": rngs, "sample_gen": gens, "update": update,
+             "best_val": best_val, "metrics": metrics, "config": asdict(run.cfg)}  # fmt: skip
+    atomic_torch_save(run.out / "last.pt", state)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRICS)
+    w.writeheader()
+    w.writerows(metrics)
+    atomic_text(run.out / "metrics.csv", buf.getvalue())
+
+
+def _tensorboard(out: Path):
+    """A TensorBoard writer in ``out/tensorboard`` when it is installed (the CSV always)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+def _finish(run: _Run, stop: StopRequest, update: int, best_val: float, metrics: list,
+            commit: str) -> dict:  # fmt: skip
+    """The run's summary (``summary.json``; a data-parallel run checks its replicas agree)."""
+    cfg, world, out = run.cfg, run.world, run.out
+    summary = {"config": asdict(cfg), "updates": update, "wall_s": metrics[-1]["wall_s"],
+               "best_val_makespan": best_val, "git_commit": commit,
+               "episodes": metrics[-1]["episodes"], "world_size": world}  # fmt: skip
+    if stop.signum is not None:
+        summary["stopped_by"] = stop.name
+    if world > 1:  # the replicas must hold the same parameters after every update
+        flat = torch.cat([p.detach().reshape(-1) for p in run.policy.parameters()])
+        every = [torch.zeros_like(flat) for _ in range(world)]
+        torch.distributed.all_gather(every, flat)
+        summary["replicas_identical"] = all(torch.equal(every[0], x) for x in every[1:])
+    if run.rank == 0:
+        atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+        if stop.signum is not None:
+            print(f"train: stopped by {stop.name} after update {update}: {out}/last.pt and "
+                  f"{out}/summary.json written (continue with --resume {out})",
+                  file=sys.stderr)  # fmt: skip
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return summary
+
+
+def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
+    commit = git_commit()  # the code this run trains with, recorded before anything changes
+    world, rank, device = _join(cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     scenario = load_scenario(cfg.scenario) if cfg.scenario else Scenario()
@@ -499,150 +838,34 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     if pool is not None:
         n, m = pool[0].n_targets, pool[0].n_arms
 
+    # 1. The network, its optimiser and the random streams: fresh, warm-started or resumed.
     torch.manual_seed(cfg.seed)
     pcfg = PolicyConfig(n_arms=m, **{k: getattr(cfg, k) for k in ARCHITECTURE})
     policy = HarvestPolicy(pcfg).to(device)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
-    data_rng = np.random.default_rng([cfg.seed, rank])  # instance draws, per rank
-    sample_gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
+    run = _Run(cfg, world, rank, device, policy, optimizer, np.random.default_rng([cfg.seed, rank]),
+               torch.Generator().manual_seed(cfg.seed * 1000 + rank))  # fmt: skip
     start_update, best_val, metrics, wall_before = 0, math.inf, [], 0.0
     if cfg.init and not cfg.resume:
-        src = load_policy(cfg.init)
-        # A shared decoder serves any arm count up to its arm-id table: n_arms may differ.
-        # The critic may differ: the actors are what is fine-tuned, a new critic starts fresh.
-        ignore = ({"n_arms"} if pcfg.share_decoders else set()) | {"critic"}
-        # A shared arm-id decoder warm-starts a relative-context one (see widen_to_relative).
-        to_relative = src.cfg.arm_context == "id" and pcfg.arm_context == "relative"
-        shared_src = src.cfg.share_decoders or src.cfg.formulation == "single"
-        ignore |= {"arm_context", "max_arms"} if to_relative and shared_src else set()
-        theirs, ours = asdict(src.cfg), asdict(pcfg)
-        diff = {k: (v, ours[k]) for k, v in theirs.items() if v != ours[k] and k not in ignore}
-        if diff:
-            raise HarvestError(f"--init {cfg.init}: its architecture differs (file, run): {diff}")
-        weights = src.state_dict()
-        if to_relative:
-            print(f"train: --init {cfg.init}: its shared decoder uses arm ids; the run's is "
-                  "relative: its roles start as the arm ids that had them, the rail features at 0",
-                  file=sys.stderr)  # fmt: skip
-            weights = widen_to_relative(weights, src.cfg.n_arms)
-        if src.cfg.critic != pcfg.critic:
-            print(f"train: --init {cfg.init}: its critic is {src.cfg.critic!r}, this run's "
-                  f"{pcfg.critic!r}: the actors are loaded, the critic starts fresh",
-                  file=sys.stderr)  # fmt: skip
-            fresh = {k: v for k, v in policy.state_dict().items() if k.startswith("critic.")}
-            weights = {k: v for k, v in weights.items() if not k.startswith("critic.")} | fresh
-        try:  # (load_policy checked the file's weights against its own config)
-            policy.load_state_dict(weights)
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:
-            raise HarvestError(f"--init {cfg.init}: its weights do not fit this run "
-                               f"({_first_line(e)})") from None  # fmt: skip
+        warm_start(cfg, policy)
     if cfg.resume:
-        ck = load_checkpoint(Path(cfg.resume) / "last.pt", cfg, world, policy, optimizer)
-        where = f"--resume {cfg.resume}"
-        try:
-            policy.load_state_dict(ck["model"])
-            optimizer.load_state_dict(ck["optimizer"])
-            data_rng.bit_generator.state = ck["data_rng"][rank]
-            sample_gen.set_state(ck["sample_gen"][rank])
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:
-            raise HarvestError(
-                f"{where}: last.pt does not fit this run ({_first_line(e)})"
-            ) from None
-        start_update, best_val, metrics = ck["update"], ck["best_val"], ck["metrics"]
-        wall_before = metrics[-1]["wall_s"] if metrics else 0.0
+        start_update, best_val, metrics, wall_before = resume(run)
         if start_update >= cfg.updates:
-            print(
-                f"train: nothing left to do: {where} is at update {start_update} of "
-                f"--updates {cfg.updates} (raise --updates to continue)",
-                file=sys.stderr,
-            )
-            return {
-                "config": asdict(cfg),
-                "updates": start_update,
-                "wall_s": wall_before,
-                "best_val_makespan": best_val,
-                "git_commit": commit,
-                "episodes": metrics[-1]["episodes"] if metrics else 0,
-                "world_size": world,
-                "nothing_left": True,
-            }
-    # The run's files checked against its inputs, before the work (and once --init's and
-    # --resume's files are checked, so a bad one leaves no folder behind).
-    out = run_folder(cfg)
-    loss_mod = PolicyLoss(policy)
-    model = loss_mod
+            return _nothing_left(run, start_update, best_val, metrics, wall_before, commit)
+
+    # 2. The run's folder (checked against its inputs, before the work, and once --init's and
+    # --resume's files are checked, so a bad one leaves no folder behind), the validation sets.
+    run.out = out = run_folder(cfg)
+    model = loss_mod = PolicyLoss(policy)
     if world > 1:
         model = nn.parallel.DistributedDataParallel(loss_mod, find_unused_parameters=True)
     on_pool = pool is not None and cfg.val_on_pool
     val_set = pool[: cfg.val_size] if on_pool else scenario.generate(cfg.val_size, cfg.val_seed)
-    # A mix of sizes validates on a grid of them: the mean over the sets of the greedy mean
-    # makespan divided by nearest neighbour's (scales differ by 20x across the grid).
     mixed = bool(cfg.mix_arms or cfg.mix_targets)
-    (arms_lo, arms_hi), (targets_lo, targets_hi) = mix_sizes(cfg, scenario)
-    val_grid: list[tuple[list, float]] = []
-    if mixed:
-        from marl_harvest.solvers import get_solver
-
-        for sc in validation_grid(cfg, scenario):
-            vs = sc.generate(cfg.val_size, cfg.val_seed)
-            nn_ms = [p.makespan for p in get_solver("nearest_neighbour").solve(vs)]
-            val_grid.append((vs, float(np.mean(nn_ms))))
+    val_grid = _validation_grid(cfg, scenario) if mixed else []
     n_inst = cfg.sample_size // cfg.pomo
     uses_critic = cfg.baseline != "shared"
-    value_norm = policy.value_norm
-
-    def validate_greedy() -> tuple[float, float | str]:
-        """Greedy mean makespan of the validation set, and (with a critic) the critic's
-        explained variance on the held-out states of those rollouts ('' without one)."""
-        policy.eval()
-        if mixed:  # the critic's EV is left out (its states differ in shape across the grid)
-            ratios = [float(rollout(policy, HarvestSim.from_instances(vs, dtype=torch.float32))
-                            .mean()) / nn_mean for vs, nn_mean in val_grid]  # fmt: skip
-            policy.train()
-            return float(np.mean(ratios)), ""
-        sim = HarvestSim.from_instances(val_set, dtype=torch.float32)
-        if not uses_critic:
-            ms = rollout(policy, sim)
-            policy.train()
-            return float(ms.mean()), ""
-        vt = rollout(policy, sim, record=True)
-        with torch.no_grad():
-            values = critic_values(vt)
-        returns = gae(vt, torch.zeros_like(values), cfg.gamma, 1.0)[1]  # Monte-Carlo
-        policy.train()
-        return float(vt.makespan.mean()), round(explained_variance(values, returns, vt.valid), 6)
-
-    def critic_values(tr: Trajectory) -> torch.Tensor:
-        """V (T, B) of every recorded state, in makespan units; embeddings once per instance.
-        One batched call per step: all T * B states at once would hold T * B * n * d floats."""
-        with torch.no_grad():
-            emb = policy.critic_embeddings(tr.xyz.to(device))
-            return torch.stack([policy.value(tr.state[t].to(device), n, m, emb).cpu()
-                                for t in range(tr.state.shape[0])])  # fmt: skip
-
-    def checkpoint(update: int) -> None:
-        rngs = _gather(data_rng.bit_generator.state, world)  # every rank takes part
-        gens = _gather(sample_gen.get_state(), world)
-        if rank:
-            return
-        state = {"model": policy.state_dict(), "optimizer": optimizer.state_dict(),
-                 "data_rng": rngs, "sample_gen": gens, "update": update,
-                 "best_val": best_val, "metrics": metrics, "config": asdict(cfg)}  # fmt: skip
-        atomic_torch_save(out / "last.pt", state)
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=METRICS)
-        w.writeheader()
-        w.writerows(metrics)
-        atomic_text(out / "metrics.csv", buf.getvalue())
-
-    tb = None
-    if rank == 0:
-        try:  # TensorBoard when it is installed; the CSV always
-            from torch.utils.tensorboard import SummaryWriter
-
-            tb = SummaryWriter(str(out / "tensorboard"))
-        except ImportError:
-            tb = None
+    tb = _tensorboard(out) if rank == 0 else None
     t0 = time.perf_counter() - wall_before
     # This process's CPU time: on a shared machine the fair clock for comparing runs.
     c0 = time.process_time() - (float(metrics[-1].get("cpu_s") or 0.0) if metrics else 0.0)
@@ -656,20 +879,8 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
                desc="train", file=sys.stderr, disable=quiet)  # fmt: skip
     update = start_update
     for update in bar:
-        # 1. Instances: n_inst fresh draws, each rolled out pomo times (on its images).
-        if pool is None:
-            drawn = scenario
-            if mixed:  # this update's sizes (drawn only in mixed runs: others stay as they were)
-                m = int(data_rng.integers(arms_lo, arms_hi + 1))
-                n = int(data_rng.integers(targets_lo, targets_hi + 1))
-                drawn = scenario.sized(m, n)
-            seeds = data_rng.integers(0, 2**63 - 1, size=n_inst)
-            base = [drawn.draw(1, int(s))[0] for s in seeds]
-        elif cfg.pool_epochs:
-            at = update * n_inst
-            base = [pool[i] for i in _epoch_draw(len(pool), cfg.seed, rank, at, n_inst)]
-        else:
-            base = [pool[int(i)] for i in data_rng.integers(0, len(pool), size=n_inst)]
+        # 3. Instances: n_inst draws, each rolled out pomo times (on its images).
+        base, n, m = _draw(run, scenario, pool, update, n_inst, n, m)
         copies = [
             transform(inst, v if cfg.augment else 0) for v in range(cfg.pomo) for inst in base
         ]
@@ -680,108 +891,23 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
         enc = None
         if cfg.algo == "reinforce" and world == 1:
             enc = policy.encode(sim.targets.to(device, next(policy.parameters()).dtype))
-        traj = rollout(policy, sim, greedy=False, generator=sample_gen, record=True, first=first,
-                       enc=None if enc is None else enc.detached())  # fmt: skip
-        T, B = traj.valid.shape
-        # Forced first actions (pomo_starts) stay in the loss although they were not sampled:
-        # the shared baseline then ranks the starts, which teaches the greedy first decision
-        # (POMO instead tries every start at inference). Left out, the overfit test stalls.
-        learn = traj.valid
+        traj = rollout(policy, sim, greedy=False, generator=run.sample_gen, record=True,
+                       first=first, enc=None if enc is None else enc.detached())  # fmt: skip
 
-        # 2. Advantages (and the critic's targets, normalised by the updated statistics).
+        # 4. Advantages (and the critic's targets, normalised by the updated statistics).
         progress = max((update + 1) / cfg.updates, elapsed() / (60 * cfg.time_limit_min))
         lr, ent_coef = scheduled(cfg, min(progress, 1.0))
         for group in optimizer.param_groups:
             group["lr"] = lr
-        with torch.no_grad():
-            ret = old_v = torch.zeros(T, B)  # no critic to fit under the shared baseline
-            if cfg.baseline != "critic":
-                ms = traj.makespan.view(cfg.pomo, n_inst)
-                adv_ep = -(ms - ms.mean(0, keepdim=True)).reshape(-1)  # (B,)
-                adv = adv_ep[None, :].expand(T, B) * traj.valid
-                if cfg.baseline == "shared+critic":
-                    adv = normalised(adv, traj.valid)
-            if uses_critic:
-                values = critic_values(traj)
-                gae_adv, ret = gae(traj, values, cfg.gamma, cfg.gae_lambda)
-                if cfg.critic_target == "mc":
-                    ret = gae(traj, values, cfg.gamma, 1.0)[1]
-                if cfg.baseline == "critic":
-                    adv = gae_adv
-                else:
-                    adv = adv + normalised(gae_adv, traj.valid)
-                if value_norm is not None:
-                    value_norm.update(ret[traj.valid])
-                    ret, old_v = value_norm.normalize(ret), value_norm.normalize(values)
-                else:
-                    old_v = values
-            if cfg.norm_adv:
-                adv = normalised(adv, traj.valid)
+        values = critic_values(run, traj, n, m) if uses_critic else None
+        targets = advantages(cfg, traj, n_inst, values, policy.value_norm)
 
-        # 3. Gradient steps on the valid transitions.
-        idx = learn.nonzero()  # (N, 2): t, b
-        tt, bb = idx[:, 0], idx[:, 1]
-        flat = {"row": bb, "inputs": traj.inputs[tt, bb], "state": traj.state[tt, bb],
-                "mask": traj.mask[tt, bb], "action": traj.action[tt, bb],
-                "logp": traj.logp[tt, bb], "adv": adv[tt, bb], "ret": ret[tt, bb],
-                "old_v": old_v[tt, bb]}  # fmt: skip
-        if traj.hidden is not None:  # a recurrent decoder's carry (see PolicyLoss)
-            flat |= {"hidden": traj.hidden[tt, bb], "prev": traj.prev[tt, bb]}
-        steps = 1 if cfg.algo == "reinforce" else (1 if cfg.algo == "a2c" else cfg.ppo_steps)
-        ep_per_mb = B if cfg.algo == "reinforce" else min(cfg.batch_size, B)
-        loss_v = ent_v = gn_v = kl_v = vloss_v = 0.0
-        for _ in range(steps):
-            order = torch.randperm(B, generator=sample_gen)
-            kl_sum = 0.0
-            for lo in range(0, B, ep_per_mb):
-                eps = torch.zeros(B, dtype=torch.bool)
-                eps[order[lo : lo + ep_per_mb]] = True
-                sel = eps[flat["row"]]
-                logp, ent, value = model(traj.xyz, flat["row"][sel], flat["inputs"][sel],
-                                         flat["state"][sel], flat["mask"][sel],
-                                         flat["action"][sel], n, m,
-                                         uses_critic, enc=enc,
-                                         **_carry_rows(flat, sel))  # fmt: skip
-                a = flat["adv"][sel].to(logp.device)
-                if cfg.algo == "reinforce":
-                    # Sum of log-probs per episode times its advantage, averaged over episodes.
-                    pg = -(a * logp).sum() / max(int(eps.sum()), 1)
-                else:
-                    old = flat["logp"][sel].to(logp.device)
-                    ratio = (logp - old).exp()
-                    if cfg.algo == "ppo":
-                        pg = -torch.min(
-                            ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a
-                        ).mean()
-                    else:
-                        pg = -(a * logp).mean()
-                    kl_sum += float(((ratio - 1) - (logp - old)).mean().detach())
-                loss = pg - ent_coef * ent.mean()
-                if uses_critic:
-                    ret_t = flat["ret"][sel].to(value.device)
-                    vloss = (value - ret_t).pow(2)
-                    if cfg.value_clip > 0:  # PPO/MAPPO's clipped value loss
-                        old = flat["old_v"][sel].to(value.device)
-                        v_clip = old + (value - old).clamp(-cfg.value_clip, cfg.value_clip)
-                        vloss = torch.max(vloss, (v_clip - ret_t).pow(2))
-                    vloss = vloss.mean()
-                    loss = loss + cfg.vf_coef * vloss
-                    vloss_v = float(vloss.detach())
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
-                optimizer.step()
-                loss_v, ent_v, gn_v = float(loss.detach()), float(ent.detach().mean()), float(gn)
-            kl_v = kl_sum / max(1, math.ceil(B / ep_per_mb))
-            if cfg.algo == "ppo":
-                kl_t = torch.tensor(kl_v, device=device)
-                if world > 1:
-                    torch.distributed.all_reduce(kl_t)
-                    kl_t /= world
-                if float(kl_t) > cfg.target_kl:
-                    break
+        # 5. Gradient steps on the valid transitions.
+        loss_v, ent_v, gn_v, kl_v, vloss_v = _gradient_steps(
+            run, model, traj, targets, n, m, ent_coef, enc
+        )
 
-        # 4. Metrics, validation, checkpoints.
+        # 6. Metrics, validation, checkpoints.
         row = {"update": update + 1, "episodes": (update + 1) * cfg.sample_size * world,
                "wall_s": round(time.perf_counter() - t0, 3),
                "cpu_s": round(time.process_time() - c0, 3),
@@ -796,7 +922,7 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
             torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
             last = bool(flag)
         if (update + 1) % cfg.val_every == 0 or last:
-            v, row["critic_ev"] = validate_greedy()
+            v, row["critic_ev"] = _validate(run, val_set, val_grid, n, m)
             row["val_makespan"] = round(v, 6)
             if v < best_val and rank == 0:
                 best_val = v
@@ -807,33 +933,17 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
                 if k not in ("update", "episodes") and v != "":
                     tb.add_scalar(k, v, row["episodes"])
         if row["val_makespan"] != "":
-            checkpoint(update + 1)
+            _checkpoint(run, update + 1, best_val, metrics)
             bar.set_postfix(train=f"{row['train_makespan']:.3f}", val=f"{row['val_makespan']:.3f}")
         if last:
             break
+
+    # 7. The last checkpoint and the summary.
     bar.close()
     if tb is not None:
         tb.close()
-    checkpoint(update + 1)
-    summary = {"config": asdict(cfg), "updates": update + 1, "wall_s": metrics[-1]["wall_s"],
-               "best_val_makespan": best_val, "git_commit": commit,
-               "episodes": metrics[-1]["episodes"], "world_size": world}  # fmt: skip
-    if stop.signum is not None:
-        summary["stopped_by"] = stop.name
-    if world > 1:  # the replicas must hold the same parameters after every update
-        flat = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
-        every = [torch.zeros_like(flat) for _ in range(world)]
-        torch.distributed.all_gather(every, flat)
-        summary["replicas_identical"] = all(torch.equal(every[0], x) for x in every[1:])
-    if rank == 0:
-        atomic_text(out / "summary.json", json.dumps(summary, indent=1) + "\n")
-        if stop.signum is not None:
-            print(f"train: stopped by {stop.name} after update {update + 1}: {out}/last.pt and "
-                  f"{out}/summary.json written (continue with --resume {out})",
-                  file=sys.stderr)  # fmt: skip
-    if world > 1:
-        torch.distributed.destroy_process_group()
-    return summary
+    _checkpoint(run, update + 1, best_val, metrics)
+    return _finish(run, stop, update + 1, best_val, metrics, commit)
 
 
 #: The files a run writes in its folder (and ``tensorboard/``).

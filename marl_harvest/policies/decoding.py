@@ -18,12 +18,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 import torch
+from torch import nn
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
 from marl_harvest.policies.model import (
+    Decoder,
     Encoded,
     HarvestPolicy,
     arm_role,
@@ -153,7 +156,7 @@ def rollout(
             live = ~sim.done
             if not bool(live.any()):
                 break
-            state = sim.state().to(dt)
+            state = cast(Tensor, sim.state()).to(dt)  # a torch-backend sim
             if single:
                 mask = sim.pair_mask()
                 inputs = state
@@ -181,7 +184,8 @@ def rollout(
             if record:
                 logp = logits.log_softmax(1).gather(1, a[:, None]).squeeze(1)
                 for k, v in (("inputs", inputs), ("state", state), ("mask", mask), ("action", a),
-                             ("logp", logp), ("reward", r.to(dt)), ("valid", live)):  # fmt: skip
+                             ("logp", logp), ("reward", cast(Tensor, r).to(dt)),
+                             ("valid", live)):  # fmt: skip
                     rec[k].append(v)
                 if carry is not None:
                     rec["hidden"].append(carry.hidden.cpu())
@@ -229,9 +233,9 @@ class GreedyOne:
         self._enc: Encoded | None = None
         # Each decoder's weights, looked up once (nn.Module attribute access is slow); detached
         # views of the parameters, so they follow any later update of the weights.
-        self._weights = []
-        for dec in policy.decoders:
-            lin1, _, lin2 = dec.ctx
+        self._weights: list[tuple[Any, ...]] = []
+        for dec in cast("Sequence[Decoder]", policy.decoders):
+            lin1, _, lin2 = cast("tuple[nn.Linear, nn.Module, nn.Linear]", dec.ctx)
             ws = (lin1.weight, lin1.bias, lin2.weight, lin2.bias, dec.dyn.weight, dec.dyn.bias)
             # (detached: no autograd work per decision, and no grad mode to enter)
             arm_id = None if dec.arm_id is None else dec.arm_id.weight.detach()
@@ -247,7 +251,7 @@ class GreedyOne:
             with torch.inference_mode():
                 self._enc = self.policy.encode(torch.from_numpy(np.array(xyz))[None])
             self._key = key
-        return self._enc
+        return cast(Encoded, self._enc)  # set above for this key
 
     def act(self, obs: np.ndarray, mask: np.ndarray, decision: int | None = None) -> int:
         """Multi-agent: the greedy action of the arm whose observation (obs_dim,) float32 this
@@ -294,7 +298,8 @@ class GreedyOne:
         parts = [rel[k]]
         for nb in (k - 1, k + 1):
             ok = np.float32(0 <= nb < m)
-            parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]
+            # (a numpy scalar indexes like a 0-d array; numpy's stubs say it does not)
+            parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]  # type: ignore[index]
         if self.relative:  # the rail features, by the model's own function on a batch of one
             arms = torch.from_numpy(obs[at["arms"]].reshape(1, m, feat.ARM_FEATURES))
             rail = rail_context(arms, torch.from_numpy(targets), torch.tensor([k]))
@@ -360,7 +365,7 @@ class GreedyOne:
             a = logits.argmax(1)
             n, m = len(xyz), (len(mask) - 1) // len(xyz)
             _check_one(int(a[0]), mask, decision, -1, n, m)
-            return int(a[0]), self.policy.advance(enc, carry, a, m)
+            return int(a[0]), cast(Carry, self.policy.advance(enc, carry, a, m))  # carry in, out
 
 
 def plan_greedy(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Plan:
@@ -380,8 +385,8 @@ def greedy_episode(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Har
         if sim.done[0]:
             break
         if actor.single:
-            mask = sim.pair_mask()[0]
-            state = sim.state()[0].astype(np.float32)
+            mask = cast(np.ndarray, sim.pair_mask())[0]  # a numpy-backend sim
+            state = cast(np.ndarray, sim.state())[0].astype(np.float32)
             if carry is None:
                 one[0] = actor.act_single(state, mask, xyz, step)
             else:
@@ -389,8 +394,8 @@ def greedy_episode(policy: HarvestPolicy | GreedyOne, instance: Instance) -> Har
             sim.step_pair(one)
         else:
             k = int(sim.actor[0])
-            obs = sim.observations()[0, k].astype(np.float32)
-            one[0] = actor.act(obs, sim.action_mask()[0], step)
+            obs = cast(np.ndarray, sim.observations())[0, k].astype(np.float32)
+            one[0] = actor.act(obs, cast(np.ndarray, sim.action_mask())[0], step)
             sim.step(one)
     else:
         raise RuntimeError("decoding did not finish")
@@ -416,7 +421,7 @@ def solve_batched(
     best_dec: list[list[tuple[int, int, float]]] = [[] for _ in instances]
     for greedy, reps in runs:
         sim = HarvestSim.from_instances(copies * reps)
-        ms = rollout(policy, sim, greedy=greedy, generator=gen).to(torch.float64)
+        ms = cast(Tensor, rollout(policy, sim, greedy=greedy, generator=gen)).to(torch.float64)
         per = ms.view(reps, len(instances), views).permute(1, 0, 2).reshape(len(instances), -1)
         i = per.argmin(1)
         for b in range(len(instances)):

@@ -35,8 +35,11 @@ execution).
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Literal, get_args, get_origin, get_type_hints
 
 import torch
 from torch import nn
@@ -52,19 +55,39 @@ from marl_harvest.sim import split_observation, split_state
 Tensor = torch.Tensor
 
 
+#: The choices of the architecture's fields, defined once: the configs check them with
+#: :func:`choice_problem` and the command line lists them (``fields.add_dataclass_arguments``).
+FormulationKind = Literal["multi", "single"]
+EncoderKind = Literal["attention", "nazari"]
+ArmContext = Literal["id", "relative"]
+CriticKind = Literal["pointer", "pointer_shared", "pooled"]
+DecoderKind = Literal["pointer", "gru"]
+
+
+def choice_problem(value: object, kind: object) -> str | None:
+    """None when ``value`` is one of the ``Literal`` type ``kind``'s choices, else what is
+    wrong ("must be one of (...), got ...")."""
+    ok = get_args(kind)
+    if isinstance(value, str) and value in ok:
+        return None
+    return f"must be one of {ok}, got {value!r}"
+
+
 @dataclass
 class Architecture:
     """The network's shape, defined once: :class:`PolicyConfig` (saved in every policy file)
     and the training config both inherit these fields."""
 
-    formulation: str = knob(
+    formulation: FormulationKind = knob(
         "multi",
         "multi: per-arm actors on their own observation | single: the thesis's one "
         "pointer network over (arm, target) pairs",
     )
-    encoder: str = knob("attention", "attention (Kool et al.) | nazari (1-d conv embedding)")
+    encoder: EncoderKind = knob(
+        "attention", "attention (Kool et al.) | nazari (1-d conv embedding)"
+    )
     share_decoders: bool = knob(False, "one decoder with an arm-id embedding, for every arm")
-    arm_context: str = knob(
+    arm_context: ArmContext = knob(
         "id",
         "id: a shared decoder adds an arm-id embedding | relative: no arm id, but where the arm "
         "is on the rail and the free band of heights between its neighbours (any arm count; "
@@ -73,12 +96,12 @@ class Architecture:
     embed_dim: int = knob(128, "width of the target and arm embeddings")
     hidden_dim: int = knob(128, "width of the feed-forward layers")
     n_layers: int = knob(3, "attention layers of the encoder")
-    critic: str = knob(
+    critic: CriticKind = knob(
         "pointer",
         "pointer (attention glimpses over its own encoder's target embeddings) | "
         "pointer_shared (over the actors' encoder) | pooled (the earlier MLP critic)",
     )
-    decoder: str = knob(
+    decoder: DecoderKind = knob(
         "pointer",
         "pointer (the project's) | gru (the thesis's: Nazari et al.'s GRU decoder; single only)",
     )
@@ -98,24 +121,28 @@ class PolicyConfig(Architecture):
             problem = size_problem(key, getattr(self, key))
             if problem:
                 raise ValueError(f"{key}: {problem}")
-        if self.formulation not in ("multi", "single"):
-            raise ValueError(f"formulation must be 'multi' or 'single', got {self.formulation!r}")
-        if self.encoder not in ("attention", "nazari"):
-            raise ValueError(f"encoder must be 'attention' or 'nazari', got {self.encoder!r}")
+        check_choices(self, ValueError)
         if self.embed_dim % self.n_heads:
             raise ValueError("embed_dim must be a multiple of n_heads")
-        if self.critic not in CRITICS:
-            raise ValueError(f"critic must be one of {CRITICS}, got {self.critic!r}")
-        if self.decoder not in ("pointer", "gru"):
-            raise ValueError(f"decoder must be 'pointer' or 'gru', got {self.decoder!r}")
         if self.decoder == "gru":
             thesis.check_config(self)
-        if self.arm_context not in ARM_CONTEXTS:
-            raise ValueError(f"arm_context must be one of {ARM_CONTEXTS}, got {self.arm_context!r}")
-        if self.arm_context == "relative" and not (
-            self.share_decoders or self.formulation == "single"
-        ):
+        if self.arm_context == "relative" and not formulation_of(self).one_decoder(self):
             raise ValueError("arm_context 'relative' needs share_decoders (one decoder, any arm)")
+
+
+@functools.cache
+def _choice_fields(cls: type) -> tuple[tuple[str, object], ...]:
+    """The fields of ``cls`` typed with a ``Literal``, with their types (resolved once)."""
+    return tuple((k, t) for k, t in get_type_hints(cls).items() if get_origin(t) is Literal)
+
+
+def check_choices(cfg: object, error: type[Exception], flag: bool = False) -> None:
+    """``error`` (one line) for the first field of the dataclass ``cfg`` typed with a
+    ``Literal`` whose value is not one of its choices (the ``--flag`` name when ``flag``)."""
+    for key, kind in _choice_fields(type(cfg)):
+        problem = choice_problem(getattr(cfg, key), kind)
+        if problem:
+            raise error(f"--{key.replace('_', '-')}: {problem}" if flag else f"{key} {problem}")
 
 
 #: The documented range (inclusive) of every size of a policy: a config beyond them (a policy
@@ -143,9 +170,9 @@ def size_problem(key: str, value: object) -> str | None:
 
 
 #: The critic architectures (``Architecture.critic``).
-CRITICS = ("pointer", "pointer_shared", "pooled")
+CRITICS = get_args(CriticKind)
 #: How a decoder knows which arm it decides for (``Architecture.arm_context``).
-ARM_CONTEXTS = ("id", "relative")
+ARM_CONTEXTS = get_args(ArmContext)
 
 
 class Encoder(nn.Module):
@@ -540,14 +567,15 @@ class HarvestPolicy(nn.Module):
             self.thesis, self.critic = thesis.ThesisDecoder(cfg), thesis.ThesisCritic(cfg)
             self.decoders, self.wait_head = nn.ModuleList(), None
             return
-        shared = cfg.share_decoders or cfg.formulation == "single"
+        form = formulation_of(cfg)
+        shared = form.one_decoder(cfg)
         n_dec = 1 if shared else cfg.n_arms
         self.decoders = nn.ModuleList(Decoder(cfg, with_arm_id=shared) for _ in range(n_dec))
         if cfg.critic == "pooled":
             self.critic: nn.Module = Critic(cfg)
         else:
             self.critic = PointerCritic(cfg, own_encoder=cfg.critic == "pointer")
-        self.wait_head = nn.Linear(cfg.embed_dim, 1) if cfg.formulation == "single" else None
+        self.wait_head = nn.Linear(cfg.embed_dim, 1) if form.wait_head else None
 
     def encode(self, xyz: Tensor) -> Encoded:
         """Static target embeddings and keys; compute once per episode (per instance)."""
@@ -688,6 +716,46 @@ class HarvestPolicy(nn.Module):
         return feat.arms_in_observation(obs_dim, n)
 
 
+@dataclass(frozen=True)
+class Formulation:
+    """What differs between the two formulations (see the module docstring), chosen once from
+    a config's ``formulation`` by :func:`formulation_of`."""
+
+    name: str
+    #: One decoder queried for every arm, whatever ``share_decoders`` says (the single policy).
+    always_one_decoder: bool
+    #: A learned logit for waiting (the single policy's wait head).
+    wait_head: bool
+    #: The network's logits of a batch of recorded decisions: (policy, enc, inputs, mask, row,
+    #: carry) -> (B, actions); ``inputs`` is an arm's observation (multi) or the state (single).
+    logits: Callable[..., Tensor]
+
+    def one_decoder(self, cfg: Architecture) -> bool:
+        """One decoder serves every arm (an arm-id or relative context tells them apart)."""
+        return self.always_one_decoder or cfg.share_decoders
+
+
+FORMULATIONS = {
+    "multi": Formulation(
+        "multi", False, False,
+        lambda policy, enc, inputs, mask, row, carry=None: policy.actor_logits(
+            enc, inputs, mask, row
+        ),
+    ),
+    "single": Formulation(
+        "single", True, True,
+        lambda policy, enc, inputs, mask, row, carry=None: policy.single_logits(
+            enc, inputs, mask, row, carry=carry
+        ),
+    ),
+}  # fmt: skip
+
+
+def formulation_of(cfg: Architecture) -> Formulation:
+    """The :class:`Formulation` a config names."""
+    return FORMULATIONS[cfg.formulation]
+
+
 def widen_to_relative(weights: dict[str, Tensor], trained_arms: int) -> dict[str, Tensor]:
     """Weights of an ``arm_context="id"`` shared-decoder policy trained on ``trained_arms`` arms
     for the same policy with ``"relative"``: each role embedding starts as the arm id that had
@@ -817,20 +885,27 @@ def _config_from_file(path, raw) -> PolicyConfig:
 
     if not isinstance(raw, dict):
         raise HarvestError(f"{path}: key 'config': expected a mapping, got {type(raw).__name__}")
-    kinds = {f.name: f.type for f in fields(PolicyConfig)}
+    hints = get_type_hints(PolicyConfig)
+    kinds = {f.name: hints[f.name] for f in fields(PolicyConfig)}
     for key, value in raw.items():
         if key not in kinds:
             raise HarvestError(f"{path}: config key {str(key)[:40]!r}: unknown (allowed: "
                                f"{', '.join(kinds)})")  # fmt: skip
-        kind = str(kinds[key])
+        kind = kinds[key]
+        if get_origin(kind) is Literal:  # a choice: a string, one of them
+            if choice_problem(value, kind):
+                alts = " or ".join(map(repr, get_args(kind)))
+                raise HarvestError(f"{path}: config: {key} must be {alts}, got {value!r:.40}")
+            continue
         ok = {
-            "str": isinstance(value, str),
-            "bool": isinstance(value, bool),
-            "int": isinstance(value, int) and not isinstance(value, bool),
-            "float": isinstance(value, int | float) and not isinstance(value, bool),
+            str: isinstance(value, str),
+            bool: isinstance(value, bool),
+            int: isinstance(value, int) and not isinstance(value, bool),
+            float: isinstance(value, int | float) and not isinstance(value, bool),
         }.get(kind, False)
         if not ok:
-            raise HarvestError(f"{path}: config key {key!r}: expected {kind}, got {value!r:.40}")
+            name = getattr(kind, "__name__", str(kind))
+            raise HarvestError(f"{path}: config key {key!r}: expected {name}, got {value!r:.40}")
         problem = size_problem(key, value) if key in (*SIZE_LIMITS, "tanh_clip") else None
         if problem:
             raise HarvestError(f"{path}: config key {key!r}: {problem}")

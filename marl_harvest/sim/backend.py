@@ -17,7 +17,7 @@ import torch
 
 from marl_harvest.errors import HarvestError
 
-Array = Any  # torch.Tensor or np.ndarray, by backend
+Array = torch.Tensor | np.ndarray  # by backend: TorchOps gives tensors, NumpyOps arrays
 
 
 class TorchOps:

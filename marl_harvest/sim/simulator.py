@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import cache
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -81,6 +81,9 @@ def _kernel() -> Any:
 
 class HarvestSim:
     """B harvesting episodes advanced in lock-step. Build with :meth:`from_instances`."""
+
+    B: int  # instances (rows)
+    n: int  # targets per instance
 
     def __init__(
         self,
@@ -263,7 +266,7 @@ class HarvestSim:
 
     def _changed(self) -> None:
         """The state changed: the decision's zones, masks and observations are out of date."""
-        self._decision = None
+        self._decision: tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None = None
         self._obs_fresh = False
 
     def _run(self, fn: Any, names: tuple[str, ...], *args: Any) -> Any:
@@ -277,7 +280,7 @@ class HarvestSim:
                 ops.write_back(d[k], a)
         return out
 
-    def _decide(self) -> tuple[Tensor, ...]:
+    def _decide(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """(busy, lo, hi, legal, wait_ok) of the current decision, computed once per decision."""
         if self._decision is None:
             B, m, n, h, f = self.B, self.m, self.n, self.ops.host, self._host_float
@@ -288,7 +291,8 @@ class HarvestSim:
                 h(self.blocked), h(self.pending), h(self._tz), h(self.margin), self.open_ended,
                 busy, lo, hi, legal, wait_ok,
             )  # fmt: skip
-            self._decision = tuple(map(self.ops.from_host, (busy, lo, hi, legal, wait_ok)))
+            fh = self.ops.from_host
+            self._decision = (fh(busy), fh(lo), fh(hi), fh(legal), fh(wait_ok))
         return self._decision
 
     def zones(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -429,7 +433,8 @@ class HarvestSim:
         legal, _ = self.masks()
         busy = self.zones()[0].any(1)
         pairs = legal.reshape(self.B, -1)
-        wait = (busy | ~pairs.any(1)) & ~self.done
+        # One backend per sim: a tensor with tensors, an array with arrays (mypy sees the mix).
+        wait = (busy | ~pairs.any(1)) & ~self.done  # type: ignore[operator]
         return self.ops.cat([pairs, wait[:, None]], 1)
 
     def step_pair(self, action: Tensor) -> Tensor:
@@ -536,9 +541,12 @@ class HarvestSim:
         """(free, being_picked, picked) bool (B, n), as the observations show them."""
         at = feat.observation_slices(self.n, self.m)["targets"]
         flags = self._features()[:, 0, at].reshape(self.B, self.n, feat.TARGET_FEATURES)
-        return tuple(
-            flags[..., i] > 0
-            for i in (feat.TARGET_FREE, feat.TARGET_BEING_PICKED, feat.TARGET_PICKED)
+        return cast(
+            "tuple[Tensor, Tensor, Tensor]",
+            tuple(
+                flags[..., i] > 0
+                for i in (feat.TARGET_FREE, feat.TARGET_BEING_PICKED, feat.TARGET_PICKED)
+            ),
         )
 
     def _features(self) -> Tensor:

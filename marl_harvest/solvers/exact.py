@@ -75,6 +75,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -422,7 +423,7 @@ class StateBound:
         self,
         sim: HarvestSim,
         ceiling: np.ndarray | float = math.inf,
-        rows: np.ndarray | None = None,
+        rows: np.ndarray | Sequence[int | np.integer] | None = None,
     ) -> np.ndarray:
         """Bounds of the given ``rows`` (default all); where a bound is at least ``ceiling`` the
         result may be ``ceiling`` instead (still a lower bound, and all a search needs)."""
@@ -593,7 +594,7 @@ class ExactSolver:
         for i, inst in enumerate(instances):  # every instance, before any work
             check_size(inst, f"exact: instance {i}")
         self.results, self.last_proven = [], []
-        plans = []
+        plans: list[Plan] = []
         for i, inst in enumerate(instances):
             start = None if initial_plans is None else initial_plans[i]
             res = self.solve_one(inst, where=f"instance {i}", incumbent=start, seed=seed + i)
@@ -706,15 +707,15 @@ class ExactSolver:
                 # The search's share ran out unproven: the anytime planner's turn (class
                 # doc), from the best plan so far; then the search resumes from ``lower``.
                 anytime_done = True
-                plan = self._anytime(inst, best_plan, min(share, deadline - clock()), seed)
-                if _complete(inst, plan) and plan.makespan < best_ms:
-                    best_ms, best_plan = plan.makespan, plan
+                anytime_plan = self._anytime(inst, best_plan, min(share, deadline - clock()), seed)
+                if _complete(inst, anytime_plan) and anytime_plan.makespan < best_ms:
+                    best_ms, best_plan = anytime_plan.makespan, anytime_plan
         if root_bound == -math.inf:  # stopped while building the tables
             dtt = np.where(np.eye(n, dtype=bool), np.inf, _dist(inst))
             root_bound = float(np.maximum(0.0, _cheap_bound(root, inst, dtt))[0]) if n else 0.0
         lower = best_ms if limit_hit is None else min(best_ms, max(lower, root_bound))
         dt = clock() - t0
-        plan = None
+        plan: ExactPlan | None = None
         if best_plan is not None:
             plan = ExactPlan(
                 routes=best_plan.routes,
@@ -827,7 +828,7 @@ class ExactSolver:
             else:
                 keys = None
                 lb[open_] = bound(kids, ceil, open_)
-            masks = kids.action_mask()
+            masks = cast(np.ndarray, kids.action_mask())  # a numpy-backend sim
             order = open_[np.lexsort((kids.makespan[open_], lb[open_]))]
             for c in order:
                 cut = _cut(best_ms)
@@ -851,7 +852,7 @@ class ExactSolver:
             pruned = math.inf
             before = nodes
             try:
-                expand(root, 0, root.action_mask()[0])
+                expand(root, 0, cast(np.ndarray, root.action_mask())[0])
             except _Limit as e:  # hand the search's state on (the bound's carries none)
                 done = e.args[2] if len(e.args) > 2 else nodes
                 raise _Limit(e.args[0], best_plan, done, lower) from None

@@ -192,6 +192,8 @@ def relaxed_plan(inst: Instance, routes: Routes) -> Plan:
 
 
 class _OrtoolsBase:
+    name: str  # each solver's own
+
     def __init__(self, time_limit: float | None = 1.0, solution_limit: int | None = None) -> None:
         if time_limit is None and solution_limit is None:
             raise ValueError("guided local search needs a time_limit or a solution_limit")

@@ -43,6 +43,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -91,13 +92,13 @@ class Budget:
         """The fraction of the budget used so far."""
         if self.evals is not None:
             return self.used / self.evals
-        return (self.clock() - self.t0) / self.time_limit
+        return (self.clock() - self.t0) / cast(float, self.time_limit)  # set when evals isn't
 
     def left(self, until: float = 1.0) -> float:
         """What is left before fraction ``until``: evaluations, or seconds."""
         if self.evals is not None:
             return until * self.evals - self.used
-        return self.t0 + until * self.time_limit - self.clock()
+        return self.t0 + until * cast(float, self.time_limit) - self.clock()
 
     def expired(self) -> bool:
         """Whether the time is up (never, for an evaluation budget: evaluations are counted
@@ -160,19 +161,20 @@ def _decide_logits(policy: HarvestPolicy, sim: HarvestSim) -> Tensor:
     """The policy's logits at the current decision of every row (rows must not be done)."""
     param = next(policy.parameters())
     dt, dev = param.dtype, param.device
-    enc = policy.encode(sim.targets.to(dev, dt))
+    enc = policy.encode(cast(Tensor, sim.targets).to(dev, dt))  # a torch-backend sim
     if policy.cfg.formulation == "single":
-        mask = sim.pair_mask()
-        return policy.single_logits(enc, sim.state().to(dev, dt), mask.to(dev)).cpu()
-    mask = sim.action_mask()
-    obs = sim.observations()[torch.arange(sim.B), sim.actor].to(dev, dt)
+        mask = cast(Tensor, sim.pair_mask())
+        state = cast(Tensor, sim.state())
+        return policy.single_logits(enc, state.to(dev, dt), mask.to(dev)).cpu()
+    mask = cast(Tensor, sim.action_mask())
+    obs = cast(Tensor, sim.observations())[torch.arange(sim.B), sim.actor].to(dev, dt)
     return policy.actor_logits(enc, obs, mask.to(dev)).cpu()
 
 
 def _apply(policy: HarvestPolicy, sim: HarvestSim, action: Tensor) -> None:
     """Step every row of ``sim`` by its ``action``, each pick checked against its mask first."""
     single = policy.cfg.formulation == "single"
-    mask = sim.pair_mask() if single else sim.action_mask()
+    mask = cast(Tensor, sim.pair_mask() if single else sim.action_mask())
     check_picks(mask, action, sim.actor, int(sim.t), sim.n, sim.m if single else None)
     if single:
         sim.step_pair(action)
@@ -326,7 +328,8 @@ class PolicySearchSolver:
                 batch = images * reps
             t = clock()
             sim = HarvestSim.from_instances(batch)
-            ms = rollout(self.policy, sim, greedy=greedy, generator=gen).to(torch.float64)
+            ms = cast(Tensor, rollout(self.policy, sim, greedy=greedy, generator=gen))
+            ms = ms.to(torch.float64)
             budget.charge(len(batch))
             sec_row = (clock() - t) / len(batch)
             pool.add(sim, ms)
@@ -376,7 +379,7 @@ class PolicySearchSolver:
             grp = group[rows]
             fin = child.take(torch.arange(child.B))
             t = budget.clock()
-            ms = rollout(self.policy, fin).to(torch.float64)
+            ms = cast(Tensor, rollout(self.policy, fin)).to(torch.float64)  # makespans
             budget.charge(child.B)
             sec_row = (budget.clock() - t) / child.B
             pool.add(fin, ms)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 
 from marl_harvest.sim import HarvestSim
@@ -12,7 +14,7 @@ class RandomSolver(BatchedRuleSolver):
     name = "random"
 
     def decide(self, sim: HarvestSim, gen: torch.Generator) -> torch.Tensor:
-        legal = sim.action_mask()[:, : sim.n]
+        legal = cast(torch.Tensor, sim.action_mask())[:, : sim.n]  # a torch-backend sim
         has = legal.any(1)
         weights = torch.where(has[:, None], legal, True).to(torch.float64)
         choice = torch.multinomial(weights, 1, generator=gen).squeeze(1)

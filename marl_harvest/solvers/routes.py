@@ -53,7 +53,7 @@ def execute_routes(
         action = np.where(take, nxt, n)
         stuck = ~take & ~mask[:, n] & ~s.done
         for b in np.flatnonzero(stuck):
-            action[b] = _repair(s, table, ptr, b, int(k[b]))
+            action[b] = _repair(s, table, ptr, int(b), int(k[b]))
             repairs[b] += 1
             take[b] = True
         ptr[ar, k] += take
