@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from marl_harvest import harvest_v0
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies.agent import PolicyAgent
 from marl_harvest.policies.model import HarvestPolicy, load_policy
-from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario, load_scenario
 
 POLICIES = Path(__file__).resolve().parents[1] / "policies"

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from marl_harvest.argtypes import ArgumentParser
 from marl_harvest.atomic import exit_on_sigterm
 from marl_harvest.commands import COMMAND_MODULES
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 
 
 def build_parser() -> argparse.ArgumentParser:

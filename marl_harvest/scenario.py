@@ -31,6 +31,7 @@ from typing import Any, cast
 import numpy as np
 
 from marl_harvest.atomic import PLAIN_NAME_RULE, is_plain_name
+from marl_harvest.errors import HarvestError
 from marl_harvest.generators import AppleTreeGenerator, TargetGenerator, UniformBoxGenerator
 from marl_harvest.inputs import (
     MAX_ARMS,
@@ -41,7 +42,7 @@ from marl_harvest.inputs import (
     check_seed,
     load_toml,
 )
-from marl_harvest.problem import HarvestError, Instance, default_homes
+from marl_harvest.problem import Instance, default_homes
 
 
 class ScenarioError(HarvestError):

@@ -18,7 +18,8 @@ from helpers import assert_same_plan
 from marl_harvest import harvest_v0
 from marl_harvest.envs.single_policy import HarvestSingleEnv
 from marl_harvest.envs.vector import HarvestVectorEnv
-from marl_harvest.problem import HarvestError, validate
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import validate
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 

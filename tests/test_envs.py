@@ -16,7 +16,8 @@ from pettingzoo.test import api_test, parallel_api_test, seed_test
 import marl_harvest  # noqa: F401  (registers marl_harvest/Harvest-v0)
 from marl_harvest import harvest_v0
 from marl_harvest.envs.single_policy import HarvestSingleEnv
-from marl_harvest.problem import HarvestError, validate
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import validate
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim
 

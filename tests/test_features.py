@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from marl_harvest import cli
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.decoding import plan_greedy
-from marl_harvest.problem import HarvestError, write_instances
+from marl_harvest.problem import write_instances
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.sim import features as feat

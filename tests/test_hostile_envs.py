@@ -24,7 +24,7 @@ from marl_harvest import harvest_v0
 from marl_harvest.envs.single_policy import HarvestSingleEnv
 from marl_harvest.envs.torchrl_env import GROUP, HarvestTorchRLEnv
 from marl_harvest.envs.vector import HarvestVectorEnv
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 from marl_harvest.scenario import Scenario
 
 SC = Scenario(name="h6", arms=2, targets=6)

@@ -30,9 +30,10 @@ from test_hostile import INST, instances, policy, run_cli, set_key, snapshot, so
 from marl_harvest.backends.analytic import Episode
 from marl_harvest.backends.control import run_episode
 from marl_harvest.cli import main
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies.decoding import GreedyOne, check_picks, rollout, solve_batched
 from marl_harvest.policies.model import HarvestPolicy, PolicyConfig, load_policy
-from marl_harvest.problem import HarvestError, read_instances, validate
+from marl_harvest.problem import read_instances, validate
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers import get_solver

@@ -26,6 +26,7 @@ from mcap.reader import make_reader
 from marl_harvest import harvest_v0
 from marl_harvest import kinematics as kin
 from marl_harvest.cli import main
+from marl_harvest.errors import HarvestError
 from marl_harvest.logging import (
     MeasuredMove,
     RecordEpisode,
@@ -46,7 +47,7 @@ from marl_harvest.logging.layout import foxglove_layout
 from marl_harvest.logging.recorder import FLUSH_EVERY_S, SNAP_BACK_S
 from marl_harvest.logging.render import transforms_at, world_positions
 from marl_harvest.physics.world import PhysicsConfig
-from marl_harvest.problem import HarvestError, Instance, Pick, Plan, validate
+from marl_harvest.problem import Instance, Pick, Plan, validate
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver

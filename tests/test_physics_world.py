@@ -13,10 +13,11 @@ import pytest
 
 pb = pytest.importorskip("pybullet")
 
+from marl_harvest.errors import HarvestError  # noqa: E402
 from marl_harvest.physics.calibrate import calibrate  # noqa: E402
 from marl_harvest.physics.robot import JOINTS, ScaraParams, load_scara, scara_urdf  # noqa: E402
 from marl_harvest.physics.world import MoveResult, PhysicsConfig, PhysicsWorld  # noqa: E402
-from marl_harvest.problem import HarvestError, Instance  # noqa: E402
+from marl_harvest.problem import Instance  # noqa: E402
 from marl_harvest.scenario import load_scenario  # noqa: E402
 
 TREE = Path(__file__).resolve().parent.parent / "scenarios" / "tree_2arm.toml"

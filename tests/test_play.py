@@ -10,7 +10,8 @@ import pytest
 from marl_harvest import harvest_v0
 from marl_harvest.backends.analytic import Episode
 from marl_harvest.backends.play import PlayedPlan, decisions_from_plan, play_plan
-from marl_harvest.problem import HarvestError, Pick, Plan
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Pick, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver

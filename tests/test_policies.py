@@ -15,11 +15,12 @@ from helpers import SCENARIOS_DIR, VECTORS
 
 from marl_harvest import harvest_v0
 from marl_harvest.cli import main
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.agent import PolicyAgent
 from marl_harvest.policies.decoding import GreedyOne, rollout, solve, solve_batched, transform
 from marl_harvest.policies.model import RowGroups, rail_context
-from marl_harvest.problem import HarvestError, read_instances, validate, write_instances
+from marl_harvest.problem import read_instances, validate, write_instances
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers import get_solver

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import marl_harvest.solvers.policy_search as ps
-from marl_harvest.problem import HarvestError, read_instances, validate
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import read_instances, validate
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver, local_search
 from marl_harvest.solvers.policy_search import PolicySearchSolver

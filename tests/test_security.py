@@ -20,9 +20,9 @@ from helpers import SCENARIOS_DIR
 
 from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.cli import main
+from marl_harvest.errors import HarvestError
 from marl_harvest.logging import Recorder, decisions_from_plan
 from marl_harvest.policies import load_policy
-from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver
 from marl_harvest.train import TrainConfig, train

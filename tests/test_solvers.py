@@ -11,7 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from marl_harvest.cli import main
-from marl_harvest.problem import HarvestError, Instance, default_homes, read_instances, validate
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, default_homes, read_instances, validate
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers import get_solver, local_search

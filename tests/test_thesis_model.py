@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from marl_harvest.cli import main
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.decoding import plan_greedy, rollout, solve_batched
 from marl_harvest.policies.thesis import THESIS_WEIGHTS, weight_counts
-from marl_harvest.problem import HarvestError, Instance, validate, write_instances
+from marl_harvest.problem import Instance, validate, write_instances
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers import get_solver

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 

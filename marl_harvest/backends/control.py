@@ -22,7 +22,8 @@ from typing import Any
 import torch
 
 from marl_harvest.backends.analytic import Episode
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.solvers import get_solver
 from marl_harvest.solvers.base import BatchedRuleSolver

@@ -34,8 +34,8 @@ from marl_harvest.argtypes import (
 )
 from marl_harvest.atomic import OutputGate, plain_name
 from marl_harvest.backends.control import is_online, play_in_physics
+from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import MAX_TEXT_BYTES, read_file
-from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import get_solver, is_valid_plan_method, method_file
 

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from marl_harvest.atomic import OutputGate, plain_name
+from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import MAX_TEXT_BYTES, load_json
-from marl_harvest.problem import HarvestError, validate
+from marl_harvest.problem import validate
 from marl_harvest.scenario import Scenario, load_scenario
 
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from marl_harvest.argtypes import non_negative_float
 from marl_harvest.atomic import OutputGate
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 
 
 def add_commands(subparsers: Any) -> None:

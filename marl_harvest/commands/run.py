@@ -25,7 +25,8 @@ from marl_harvest import data
 from marl_harvest.argtypes import non_negative_int, seed, time_limit
 from marl_harvest.atomic import OutputGate, safe_file_name
 from marl_harvest.backends import BACKENDS
-from marl_harvest.problem import HarvestError, Instance, Plan, validate, write_plans
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import get_solver
 

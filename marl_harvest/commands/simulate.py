@@ -14,7 +14,8 @@ from typing import Any
 from marl_harvest.argtypes import seed, time_limit
 from marl_harvest.atomic import OutputGate
 from marl_harvest.backends import BACKENDS
-from marl_harvest.problem import HarvestError, validate, write_plans
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver, is_valid_plan_method, method_file

@@ -61,7 +61,7 @@ from pettingzoo.utils.env import AECIterable, AECIterator
 from pettingzoo.utils.env_logger import EnvLogger
 
 from marl_harvest.envs.base import HarvestEnvBase
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 from marl_harvest.scenario import Scenario
 
 #: What PettingZoo's OrderEnforcingWrapper refuses to show before the first reset().

@@ -34,8 +34,9 @@ from gymnasium import spaces
 
 from marl_harvest.backends import BACKENDS, check_backend, make_episode
 from marl_harvest.envs.views import EpisodeViews
+from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import MAX_SEED
-from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.problem import Instance
 from marl_harvest.scenario import Scenario, resolve_scenario
 from marl_harvest.sim import observation_dim, state_dim
 

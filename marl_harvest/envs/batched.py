@@ -25,9 +25,10 @@ import numpy as np
 import torch
 
 from marl_harvest.envs.base import check_env_args, check_seed, is_integer
+from marl_harvest.errors import HarvestError
 from marl_harvest.generators.uniform import UniformBoxGenerator
 from marl_harvest.inputs import MAX_INSTANCES, MAX_POINTS
-from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.problem import Instance
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.sim.backend import get_ops

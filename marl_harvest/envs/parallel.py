@@ -20,7 +20,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from marl_harvest.envs.base import HarvestEnvBase
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 from marl_harvest.scenario import Scenario
 
 

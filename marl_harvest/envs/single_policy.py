@@ -42,7 +42,7 @@ from marl_harvest.envs.base import (
     is_integer,
 )
 from marl_harvest.envs.views import EpisodeViews
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import state_dim
 

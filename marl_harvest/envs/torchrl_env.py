@@ -43,7 +43,8 @@ from torchrl.envs import EnvBase
 
 from marl_harvest.envs.base import check_action_array, check_env_args, integer_dtype
 from marl_harvest.envs.batched import BatchedEpisodes, check_batch
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim, observation_dim, state_dim
 

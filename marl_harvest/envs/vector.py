@@ -28,7 +28,8 @@ from gymnasium.vector.utils import batch_space
 
 from marl_harvest.envs.base import check_action_array, check_env_args, check_options, check_seed
 from marl_harvest.envs.batched import BatchedEpisodes, check_batch
-from marl_harvest.problem import HarvestError, Plan
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import state_dim
 

@@ -38,6 +38,7 @@ from typing import Any
 
 from marl_harvest.argtypes import seed, time_limit
 from marl_harvest.atomic import OutputGate
+from marl_harvest.errors import HarvestError
 from marl_harvest.experiments import (
     arm_improvement,
     arms,
@@ -61,7 +62,6 @@ from marl_harvest.experiments.common import (
     _machine,
     resolve_policies,
 )
-from marl_harvest.problem import HarvestError
 
 __all__ = [
     "EXPERIMENTS",

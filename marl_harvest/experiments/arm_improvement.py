@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.experiments.common import (
     Options,
     PolicyRef,
@@ -27,7 +28,6 @@ from marl_harvest.experiments.common import (
     resolve_policies,
 )
 from marl_harvest.experiments.plotting import heatmaps, png_path, save_figure
-from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario
 
 VELOCITIES = [round(0.1 * k, 1) for k in range(1, 11)]

@@ -23,9 +23,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.evaluation import solve_with_progress
 from marl_harvest.inputs import MAX_TEXT_BYTES, load_json
-from marl_harvest.problem import HarvestError, Instance, Plan, validate
+from marl_harvest.problem import Instance, Plan, validate
 from marl_harvest.scenario import load_scenario
 from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
 

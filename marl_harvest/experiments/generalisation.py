@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.experiments.common import (
     Options,
     PolicyRef,
@@ -25,7 +26,6 @@ from marl_harvest.experiments.common import (
     resolve_policies,
 )
 from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
-from marl_harvest.problem import HarvestError
 from marl_harvest.scenario import Scenario
 
 GEN_NS = [5, 10, 15, 20, 25, 30]

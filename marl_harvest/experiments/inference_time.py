@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.experiments.common import (
     Options,
     PolicyRef,
@@ -25,7 +26,7 @@ from marl_harvest.experiments.common import (
     resolve_policies,
 )
 from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
-from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.problem import Instance
 from marl_harvest.scenario import Scenario
 from marl_harvest.solvers import Solver, get_solver
 

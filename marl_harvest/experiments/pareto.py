@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.experiments.common import (
     REPO,
     Options,
@@ -33,7 +34,7 @@ from marl_harvest.experiments.common import (
 )
 from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.inputs import MAX_TIME_LIMIT
-from marl_harvest.problem import HarvestError, Instance, validate
+from marl_harvest.problem import Instance, validate
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import Solver
 

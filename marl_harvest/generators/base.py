@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 
 
 class GenerationError(HarvestError, RuntimeError):

@@ -45,9 +45,10 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import DecodeError
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import MAX_ARMS, MAX_NUMBER_LENGTH, MAX_TARGETS, number
 from marl_harvest.logging import topics as tp
-from marl_harvest.problem import HarvestError, Instance, instance_from_json
+from marl_harvest.problem import Instance, instance_from_json
 
 #: Protobuf schema name -> the Foxglove class that decodes it.
 PROTOBUF_CLASSES: dict[str, Any] = {

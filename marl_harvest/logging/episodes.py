@@ -31,11 +31,12 @@ from pettingzoo.utils.wrappers import BaseWrapper
 from marl_harvest.atomic import check_output, safe_file_name
 from marl_harvest.backends import check_backend
 from marl_harvest.backends.play import decisions_from_plan, play_plan
+from marl_harvest.errors import HarvestError
 from marl_harvest.logging.layout import layout_beside, write_layout
 from marl_harvest.logging.motion import MeasuredMove
 from marl_harvest.logging.recorder import CHUNK_SIZE, Recorder, event_token
 from marl_harvest.physics.robot import scara_urdf
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.scenario import Scenario
 
 

@@ -48,6 +48,7 @@ import numpy as np
 from foxglove import messages as fm
 
 from marl_harvest import kinematics as kin
+from marl_harvest.errors import HarvestError
 from marl_harvest.logging import topics as tp
 from marl_harvest.logging.channels import CHUNK_SIZE, LogFile
 from marl_harvest.logging.motion import (
@@ -60,7 +61,7 @@ from marl_harvest.logging.motion import (
 from marl_harvest.logging.scene import PICKED, WAITING, SceneDrawing, scene_update
 from marl_harvest.logging.timeline import TICK, TOL, Timeline
 from marl_harvest.physics.robot import JOINTS, ScaraParams, scara_urdf
-from marl_harvest.problem import PLANS_FORMAT, HarvestError, Instance, Plan, travel_time
+from marl_harvest.problem import PLANS_FORMAT, Instance, Plan, travel_time
 from marl_harvest.version import git_commit, package_version
 
 #: How long after a failed move's contact its arm is drawn back at its start pose.

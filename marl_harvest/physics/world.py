@@ -45,10 +45,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.kinematics import link_lengths, scara_ik
 from marl_harvest.physics.quiet import import_pybullet
 from marl_harvest.physics.robot import JOINTS, ScaraParams, load_scara
-from marl_harvest.problem import HarvestError, Instance
+from marl_harvest.problem import Instance
 
 pb = import_pybullet()
 

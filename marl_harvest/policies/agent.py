@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies.decoding import GreedyOne
 from marl_harvest.policies.model import HarvestPolicy
-from marl_harvest.problem import HarvestError
 
 
 class PolicyAgent:

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (torch's own spelling)
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies.model import (
     Decoder,
     Encoded,
@@ -35,7 +36,7 @@ from marl_harvest.policies.model import (
     rail_context,
 )
 from marl_harvest.policies.thesis import Carry
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
 from marl_harvest.sim import features as feat
 

@@ -51,7 +51,8 @@ from typing import Any, cast
 import numpy as np
 import torch
 
-from marl_harvest.problem import HarvestError, Instance, Pick, Plan
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Pick, Plan
 from marl_harvest.sim import features as feat
 from marl_harvest.sim.backend import Array, get_ops
 from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from marl_harvest.problem import HarvestError
+from marl_harvest.errors import HarvestError
 from marl_harvest.solvers.base import Solver, check_time_limit
 from marl_harvest.solvers.divide import DivideSolver
 from marl_harvest.solvers.local_search import ImprovedSolver

@@ -79,7 +79,8 @@ from typing import cast
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError, Instance, Plan, travel_time, validate
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan, travel_time, validate
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers.base import Clock, Deadline, check_time_limit
 from marl_harvest.solvers.local_search import improve, warm_up

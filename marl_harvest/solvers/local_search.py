@@ -24,7 +24,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError, Instance, Plan, validate
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan, validate
 from marl_harvest.solvers.base import (
     Clock,
     Deadline,

@@ -43,8 +43,9 @@ from collections.abc import Sequence
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import MAX_SEED
-from marl_harvest.problem import HarvestError, Instance, Plan, back_to_back
+from marl_harvest.problem import Instance, Plan, back_to_back
 from marl_harvest.solvers.base import check_time_limit, settle, solve_by_shape, tiny_instance
 from marl_harvest.solvers.routes import Routes, execute_routes
 

@@ -48,6 +48,7 @@ from typing import cast
 import numpy as np
 import torch
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies import load_policy
 from marl_harvest.policies.decoding import (
     GreedyOne,
@@ -57,7 +58,7 @@ from marl_harvest.policies.decoding import (
     transform,
 )
 from marl_harvest.policies.model import HarvestPolicy
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers.base import Clock, check_time_limit, settle, tiny_instance
 from marl_harvest.solvers.local_search import Batches, OutOfTime, neighbours, plan_routes

@@ -14,10 +14,11 @@ from collections.abc import Sequence
 
 import torch
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.policies import load_policy
 from marl_harvest.policies.decoding import GreedyOne, plan_greedy, solve_batched
 from marl_harvest.policies.model import HarvestPolicy
-from marl_harvest.problem import HarvestError, Instance, Plan
+from marl_harvest.problem import Instance, Plan
 from marl_harvest.solvers.base import solve_by_shape
 
 #: The most sampled rollouts per instance (and symmetry): all of them run as one batch.

@@ -30,7 +30,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from marl_harvest.problem import HarvestError, Instance, Plan, back_to_back
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import Instance, Plan, back_to_back
 
 #: Largest n accepted when m <= 2 (Held-Karp: m n 2^n floats; n = 18 takes ~2 s, ~0.3 GB).
 MAX_TARGETS_FEW_ARMS = 18
