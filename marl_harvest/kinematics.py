@@ -57,8 +57,3 @@ def scara_fk(shoulder: float, elbow: float, l1: float, l2: float) -> tuple[float
         l1 * math.cos(shoulder) + l2 * math.cos(shoulder + elbow),
         l1 * math.sin(shoulder) + l2 * math.sin(shoulder + elbow),
     )
-
-
-def yaw_quaternion(angle: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by ``angle`` about the vertical axis."""
-    return 0.0, 0.0, math.sin(angle / 2.0), math.cos(angle / 2.0)

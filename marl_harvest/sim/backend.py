@@ -76,10 +76,6 @@ class TorchOps:
         return (x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2]).sqrt()
 
     @staticmethod
-    def sum_keep(x: torch.Tensor, axis: int) -> torch.Tensor:
-        return x.sum(axis, keepdim=True)
-
-    @staticmethod
     def amin(x: torch.Tensor, axis: int) -> torch.Tensor:
         return x.amin(axis)
 
@@ -92,10 +88,6 @@ class TorchOps:
     @staticmethod
     def copy(x: torch.Tensor) -> torch.Tensor:
         return x.clone()
-
-    @staticmethod
-    def broadcast(x: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
-        return x.expand(shape)
 
     @staticmethod
     def flatnonzero(x: torch.Tensor) -> list[int]:
@@ -160,10 +152,6 @@ class NumpyOps:
         return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] + x[..., 2] * x[..., 2])
 
     @staticmethod
-    def sum_keep(x: np.ndarray, axis: int) -> np.ndarray:
-        return x.sum(axis, keepdims=True)
-
-    @staticmethod
     def amin(x: np.ndarray, axis: int) -> np.ndarray:
         return x.min(axis)  # the method skips np.amin's Python-level dispatch
 
@@ -176,13 +164,6 @@ class NumpyOps:
     @staticmethod
     def copy(x: np.ndarray) -> np.ndarray:
         return x.copy()
-
-    @staticmethod
-    def broadcast(x: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-        for axis, (have, want) in enumerate(zip(x.shape, shape, strict=True)):
-            if have != want:  # np.repeat is much cheaper than np.broadcast_to for tiny arrays
-                x = np.repeat(x, want, axis=axis)
-        return x
 
     @staticmethod
     def flatnonzero(x: np.ndarray) -> list[int]:
