@@ -51,9 +51,32 @@ def publish(
         raise HarvestError("--note: one line of at most 2000 characters")
     plain_name(name, "--name")  # a file name in out_dir, never a path out of it
     from marl_harvest.policies.model import load_policy
-    from marl_harvest.solvers import get_solver
 
     run, out_dir = Path(run), Path(out_dir)
+    summary = read_summary(run)
+    cfg = summary["config"]
+    load_policy(run / "best.pt")  # a one-line error for a bad file, before anything is written
+    scenario = load_scenario(cfg["scenario"]) if cfg.get("scenario") else Scenario()
+    # The outputs, before anything is written: a plain name, in out_dir, none of them a file
+    # of the run (publish RUN --out-dir RUN --name summary would replace its summary.json),
+    # the scenario or a link.
+    gate = OutputGate(cfg.get("scenario")).add_folder_inputs(run)
+    gate.folder(out_dir, "--out-dir")
+    dest = out_dir / f"{name}.pt"
+    for out in (dest, dest.with_suffix(".json"), dest.with_suffix(".md")):
+        gate.check(out, "--name")
+    best = (run / "best.pt").read_bytes()
+    gate.write(dest, lambda f: f.write(best), binary=True)
+    results = policy_test_results(dest, scenario.generate(count, 0))
+    grid = policy_test_grid(cfg, scenario, dest, count)
+    card = model_card(dest, summary, results, grid, count, note)
+    gate.text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
+    gate.text(dest.with_suffix(".md"), card_markdown(name, dest, card, summary, count, note))
+    return dest
+
+
+def read_summary(run: Path) -> dict:
+    """The run's ``summary.json``, checked to hold what a card needs."""
     for f in ("best.pt", "summary.json"):
         if not (run / f).exists():
             raise HarvestError(f"{run}: no {f} (not a finished training run)")
@@ -70,20 +93,13 @@ def publish(
         missing = [f"config.{k}" for k in ("formulation", "seed", "val_size") if k not in config]
     if missing:
         raise HarvestError(f"{run}/summary.json: not a training summary (no {missing[0]!r})")
-    cfg = summary["config"]
-    load_policy(run / "best.pt")  # a one-line error for a bad file, before anything is written
-    scenario = load_scenario(cfg["scenario"]) if cfg.get("scenario") else Scenario()
-    # The outputs, before anything is written: a plain name, in out_dir, none of them a file
-    # of the run (publish RUN --out-dir RUN --name summary would replace its summary.json),
-    # the scenario or a link.
-    gate = OutputGate(cfg.get("scenario")).add_folder_inputs(run)
-    gate.folder(out_dir, "--out-dir")
-    dest = out_dir / f"{name}.pt"
-    for out in (dest, dest.with_suffix(".json"), dest.with_suffix(".md")):
-        gate.check(out, "--name")
-    best = (run / "best.pt").read_bytes()
-    gate.write(dest, lambda f: f.write(best), binary=True)
-    test = scenario.generate(count, 0)
+    return summary
+
+
+def policy_test_results(dest: Path, test: list) -> dict:
+    """The published policy, greedy, and nearest neighbour on the test set."""
+    from marl_harvest.solvers import get_solver
+
     results = {}
     for method in (f"policy:{dest}", "nearest_neighbour"):
         plans = get_solver(method).solve(test)
@@ -93,8 +109,14 @@ def publish(
         t = float(np.mean([p.solve_time_s for p in plans]))
         results[key] = {"mean": float(ms.mean()), "std": float(ms.std()), "all_valid": ok,
                         "time_per_instance_s": t}  # fmt: skip
-    # A run on a mix of sizes: its test set on each scenario of its validation grid too.
-    grid = []
+    return results
+
+
+def policy_test_grid(cfg: dict, scenario: Scenario, dest: Path, count: int) -> list[dict]:
+    """A run on a mix of sizes: its test set on each scenario of its validation grid too."""
+    from marl_harvest.solvers import get_solver
+
+    grid: list[dict] = []
     if cfg.get("mix_arms") or cfg.get("mix_targets"):
         from marl_harvest.train import TrainConfig, validation_grid
 
@@ -106,7 +128,15 @@ def publish(
             grid.append({"arms": sc.arms, "targets": sc.targets,
                          "policy_greedy": float(np.mean(pol_ms)),
                          "nearest_neighbour": float(np.mean(nn_ms))})  # fmt: skip
-    card = {
+    return grid
+
+
+def model_card(
+    dest: Path, summary: dict, results: dict, grid: list[dict], count: int, note: str
+) -> dict:
+    """The card's JSON: the run, its training command, validation and test results."""
+    cfg = summary["config"]
+    return {
         "file": dest.name,
         "formulation": cfg["formulation"],
         "scenario": cfg.get("scenario") or "the default cube, 10 targets, 2 arms",
@@ -130,8 +160,12 @@ def publish(
             f"{cfg['threads']} torch thread(s)" if cfg.get("threads") else "torch's default threads"
         ),
     }
-    gate.text(dest.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
-    pol, nn = results["policy_greedy"], results["nearest_neighbour"]
+
+
+def card_markdown(name: str, dest: Path, card: dict, summary: dict, count: int, note: str) -> str:
+    """The card as Markdown, beside the policy."""
+    cfg, grid = summary["config"], card["test_grid"]
+    pol, nn = card["test_set"]["policy_greedy"], card["test_set"]["nearest_neighbour"]
     note_line = f"- **Note**: {note}\n" if note else ""
     validation_line = (
         f"- **Validation** ({cfg['val_size']} instances, seed {cfg['val_seed']}): best greedy "
@@ -157,7 +191,7 @@ def publish(
             "|---|---|---|---|---|\n"
             f"{rows}\n\n"
         )
-    md = f"""# {name}
+    return f"""# {name}
 
 - **Formulation**: {card["formulation"]}; scenario `{card["scenario"]}`
 - **Trained by**: `{card["training_command"]}`
@@ -170,5 +204,3 @@ def publish(
 {note_line}- Load with `marl_harvest.policies.load_policy("{dest}")` (plain
   `torch.load(weights_only=True)` works too); plan with `marl-harvest solve --method policy:{dest}`.
 """
-    gate.text(dest.with_suffix(".md"), md)
-    return dest
