@@ -47,10 +47,9 @@ def urdf_layer(k: int) -> dict[str, Any]:
     }
 
 
-def foxglove_layout(m: int = 2) -> dict[str, Any]:
-    """The layout for an episode of ``m`` arms."""
-    arms = range(m)
-    three_d = {
+def three_d_panel(arms: range) -> dict[str, Any]:
+    """The 3D panel: /scene, /tf and one URDF layer per arm."""
+    return {
         "cameraState": {
             "perspective": True,
             "distance": 4.0,
@@ -89,7 +88,11 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
             "poseEstimateTopic": "/initialpose",
         },
     }
-    plot = {
+
+
+def picks_panel(arms: range) -> dict[str, Any]:
+    """A plot of each arm's picks over time."""
+    return {
         "foxglovePanelTitle": "picks per arm",
         "paths": [
             {
@@ -110,9 +113,12 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
         "xAxisVal": "timestamp",
         "sidebarDimension": 240,
     }
-    # Every arm's rail height (its /arm_k/joints "rail" joint, at the motion rate) with the zone
-    # it currently keeps (/arm_k/status zone_lo, zone_hi) as a band of the same colour.
-    heights = {
+
+
+def heights_panel(arms: range) -> dict[str, Any]:
+    """Every arm's rail height (its /arm_k/joints "rail" joint, at the motion rate) with the zone
+    it currently keeps (/arm_k/status zone_lo, zone_hi) as a band of the same colour."""
+    return {
         "foxglovePanelTitle": "rail heights and zones",
         "paths": [
             path
@@ -146,6 +152,12 @@ def foxglove_layout(m: int = 2) -> dict[str, Any]:
         "xAxisVal": "timestamp",
         "sidebarDimension": 240,
     }
+
+
+def foxglove_layout(m: int = 2) -> dict[str, Any]:
+    """The layout for an episode of ``m`` arms."""
+    arms = range(m)
+    three_d, plot, heights = three_d_panel(arms), picks_panel(arms), heights_panel(arms)
     states = {
         "paths": [
             {
