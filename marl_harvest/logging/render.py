@@ -96,39 +96,18 @@ def frame_tracks(tf_msgs: Iterable[Any]) -> dict[str, tuple[np.ndarray, list[Any
     return {k: (np.array(times[k]), values[k]) for k in times}
 
 
-def draw_scene(
-    log: EpisodeLog | str | os.PathLike, out: str | os.PathLike, at: float | None = None
-) -> Path:
-    """Write a PNG of the logged scene at sim time ``at`` (default: half the makespan)."""
-    import matplotlib
+class _Bounds:
+    """The box the drawn points span (grown as they are drawn)."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def __init__(self) -> None:
+        self.lo, self.hi = np.full(3, np.inf), np.full(3, -np.inf)
 
-    log = log if isinstance(log, EpisodeLog) else read_log(log)
-    ep = episode_of(log)
-    tf_msgs = log.on(tp.TF)
-    scenes = log.on(tp.SCENE)
-    if not tf_msgs or not scenes:
-        raise ValueError(f"{log.path}: no /tf or /scene messages to draw")
-    end_ns = tf_msgs[-1].log_time
-    if at is None:
-        at_ns = end_ns // 2
-    else:  # after the end: the end (so a huge ``at`` has nanoseconds too)
-        at_ns = min(tp.START_NS + round(min(at, (end_ns - tp.START_NS) / 1e9) * 1e9), end_ns)
-    before = [s for s in scenes if s.log_time <= at_ns]
-    scene = decode(before[-1] if before else scenes[0])
-    frames = world_positions(transforms_at(tf_msgs, at_ns).values())
+    def grow(self, p: np.ndarray) -> None:
+        self.lo, self.hi = np.minimum(self.lo, p.min(0)), np.maximum(self.hi, p.max(0))
 
-    fig = plt.figure(figsize=(13, 6.5), dpi=110)
-    grid = fig.add_gridspec(1, 2, width_ratios=[1.3, 1])
-    ax = fig.add_subplot(grid[0], projection="3d")
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
 
-    def grow(p: np.ndarray) -> None:
-        nonlocal lo, hi
-        lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
-
+def _draw_world(ax: Any, scene: Any, grow: Any) -> None:
+    """The scene's world-frame entities: the tree, routes, apples (arm parts come from /tf)."""
     for e in scene.entities:
         if e.frame_id != tp.WORLD:
             continue  # arm parts: drawn below from /tf
@@ -161,38 +140,10 @@ def draw_scene(
                 depthshade=False,
             )
             grow(np.array([[p.x, p.y, p.z]]))
-    m = ep.instance.n_arms if ep.instance is not None else 0
-    colours = {}
-    for e in scene.entities:
-        if e.id.endswith("_upper") and e.cubes:
-            c = e.cubes[0].color
-            colours[e.id.removesuffix("_upper")] = (c.r, c.g, c.b)
-    for k in range(m):
-        parts = [tp.frame(k, f) for f in ("base", "carriage", "forearm", tp.GRIPPER)]
-        if not all(f in frames for f in parts):
-            continue  # no pose of this arm at ``at`` in the log (a damaged one): not drawn
-        chain = [frames[f] for f in parts]
-        col = colours.get(f"arm_{k}", "C0")
-        ax.plot(*np.stack(chain[1:]).T, color=col, lw=4, solid_capstyle="round")
-        ax.scatter(*chain[1], color=col, s=50, marker="s")
-        ax.scatter(*chain[3], color="k", s=18)
-        grow(np.stack(chain))
-    span = np.maximum(hi - lo, 1e-3)
-    ax.set_box_aspect(tuple(span), zoom=1.15)
-    for axis in (ax.xaxis, ax.yaxis):
-        axis.set_major_locator(plt.MaxNLocator(3))
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_zlabel("z (m)")
-    ax.view_init(elev=18, azim=-60)
-    t_at = (at_ns - tp.START_NS) / 1e9
-    ax.set_title(
-        f"/scene and /tf at t = {t_at:.2f} s\nred: waiting, arm colour: claimed, "
-        "grey: picked; dashed: planned routes",
-        fontsize=9,
-    )
 
-    ax2 = fig.add_subplot(grid[1])
+
+def _draw_carriages(ax2: Any, tf_msgs: list, m: int, colours: dict, t_at: float, ep: Any) -> None:
+    """The right panel: every rail carriage's height over time from /tf."""
     tracks = frame_tracks(tf_msgs)
     for k in range(m):
         times, trs = tracks.get(tp.frame(k, "carriage"), (np.zeros(0), []))
@@ -208,6 +159,69 @@ def draw_scene(
         f"seed {meta.get('seed')}, {ep.backend}",
         fontsize=9,
     )
+
+
+def draw_scene(
+    log: EpisodeLog | str | os.PathLike, out: str | os.PathLike, at: float | None = None
+) -> Path:
+    """Write a PNG of the logged scene at sim time ``at`` (default: half the makespan)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = log if isinstance(log, EpisodeLog) else read_log(log)
+    ep = episode_of(log)
+    tf_msgs = log.on(tp.TF)
+    scenes = log.on(tp.SCENE)
+    if not tf_msgs or not scenes:
+        raise ValueError(f"{log.path}: no /tf or /scene messages to draw")
+    end_ns = tf_msgs[-1].log_time
+    if at is None:
+        at_ns = end_ns // 2
+    else:  # after the end: the end (so a huge ``at`` has nanoseconds too)
+        at_ns = min(tp.START_NS + round(min(at, (end_ns - tp.START_NS) / 1e9) * 1e9), end_ns)
+    before = [s for s in scenes if s.log_time <= at_ns]
+    scene = decode(before[-1] if before else scenes[0])
+    frames = world_positions(transforms_at(tf_msgs, at_ns).values())
+
+    fig = plt.figure(figsize=(13, 6.5), dpi=110)
+    grid = fig.add_gridspec(1, 2, width_ratios=[1.3, 1])
+    ax = fig.add_subplot(grid[0], projection="3d")
+    bounds = _Bounds()
+    _draw_world(ax, scene, bounds.grow)
+    m = ep.instance.n_arms if ep.instance is not None else 0
+    colours = {}
+    for e in scene.entities:
+        if e.id.endswith("_upper") and e.cubes:
+            c = e.cubes[0].color
+            colours[e.id.removesuffix("_upper")] = (c.r, c.g, c.b)
+    for k in range(m):
+        parts = [tp.frame(k, f) for f in ("base", "carriage", "forearm", tp.GRIPPER)]
+        if not all(f in frames for f in parts):
+            continue  # no pose of this arm at ``at`` in the log (a damaged one): not drawn
+        chain = [frames[f] for f in parts]
+        col = colours.get(f"arm_{k}", "C0")
+        ax.plot(*np.stack(chain[1:]).T, color=col, lw=4, solid_capstyle="round")
+        ax.scatter(*chain[1], color=col, s=50, marker="s")
+        ax.scatter(*chain[3], color="k", s=18)
+        bounds.grow(np.stack(chain))
+    span = np.maximum(bounds.hi - bounds.lo, 1e-3)
+    ax.set_box_aspect(tuple(span), zoom=1.15)
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_locator(plt.MaxNLocator(3))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.view_init(elev=18, azim=-60)
+    t_at = (at_ns - tp.START_NS) / 1e9
+    ax.set_title(
+        f"/scene and /tf at t = {t_at:.2f} s\nred: waiting, arm colour: claimed, "
+        "grey: picked; dashed: planned routes",
+        fontsize=9,
+    )
+
+    _draw_carriages(fig.add_subplot(grid[1]), tf_msgs, m, colours, t_at, ep)
     fig.tight_layout()
     out = Path(out)
     fmt = out.suffix.lstrip(".").lower() or "png"  # the format the name asks for, as before

@@ -605,6 +605,10 @@ class HarvestPolicy(nn.Module):
         relative = self.cfg.arm_context == "relative"
         for j, dec in enumerate(self.decoders):  # m is small; each row uses its arm's own
             sel = (k == j).nonzero().squeeze(1) if len(self.decoders) > 1 else None
+            if sel is not None and len(sel) in (0, B):  # (nonzero has read its size already)
+                if len(sel) == 0:
+                    continue  # no row is this arm's
+                sel = None  # every row is (sel is then 0..B-1): them as they are
             oj = o if sel is None else {key: v[sel] for key, v in o.items()}
             kj, rj = (k, r) if sel is None else (k[sel], r[sel])
             groups = None if row is None else RowGroups(rj, enc.emb.shape[0])
