@@ -75,3 +75,20 @@ def test_every_module_has_a_layer():
         if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").is_file()
     }
     assert top - named == set()
+
+
+#: The longest function the package may hold (issue: a house that is easy to change).
+MAX_FUNCTION_LINES = 120
+
+
+def test_no_function_is_longer_than_the_limit():
+    import ast
+
+    long = [
+        f"{p.relative_to(ROOT)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+        for p in sorted((ROOT / "marl_harvest").rglob("*.py"))
+        for n in ast.walk(ast.parse(p.read_text()))
+        if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
+        and n.end_lineno - n.lineno + 1 > MAX_FUNCTION_LINES
+    ]
+    assert long == []

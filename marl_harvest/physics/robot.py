@@ -265,8 +265,19 @@ def scara_urdf(params: ScaraParams, name: str = "scara") -> str:
         '<link name="gripper_tip"><inertial><mass value="0.001"/>'
         '<inertia ixx="1e-7" iyy="1e-7" izz="1e-7" ixy="0" ixz="0" iyz="0"/></inertial></link>'
     )
+    return (
+        f'<?xml version="1.0"?>\n<robot name="{name}">\n'
+        + "\n".join(links + _scara_joints(p, l1, l2))
+        + "\n</robot>\n"
+    )
+
+
+def _scara_joints(p: ScaraParams, l1: float, l2: float) -> list[str]:
+    """The joints of :func:`scara_urdf`: rail, shoulder, elbow, wrist, fingers, gripper tip."""
+    lo, hi = p.rail_range
+    fo = p.finger_open
     vel, frc = p.velocities, p.forces
-    joints = [
+    return [
         _joint("rail", "prismatic", "base", "carriage", "0 0 0", "0 0 1", (lo, hi, frc[0], vel[0])),
         _joint(
             "shoulder",
@@ -315,11 +326,6 @@ def scara_urdf(params: ScaraParams, name: str = "scara") -> str:
         ),
         _joint("gripper", "fixed", "hand", "gripper_tip", "0 0 0"),
     ]
-    return (
-        f'<?xml version="1.0"?>\n<robot name="{name}">\n'
-        + "\n".join(links + joints)
-        + "\n</robot>\n"
-    )
 
 
 def load_scara(

@@ -213,19 +213,15 @@ DYN_IN = feat.width(feat.TARGET_STATUS) + 4
 
 def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
     """(B, ARM_IN): arm k's features and its neighbours', times relative to now."""
-    B, m, _ = arms.shape
-    rel = arms.clone()
-    busy = feat.ARM_BUSY_UNTIL
-    rel[..., busy] = rel[..., busy] - now[:, None]  # busy until -> remaining busy time
-    ar = torch.arange(B, device=arms.device)
-    own = rel[ar, k]
-    parts = [own]
-    for off in (-1, 1):
-        j = k + off
-        ok = (j >= 0) & (j < m)
-        nb = rel[ar, j.clamp(0, m - 1)] * ok[:, None]
-        parts += [nb, ok[:, None].to(arms.dtype)]
-    return torch.cat(parts, 1)
+    B, m, f = arms.shape
+    j = torch.stack([k, k - 1, k + 1], 1)  # the arm, the one below, the one above
+    ok = (j >= 0) & (j < m)
+    rows = arms.gather(1, j.clamp(0, m - 1)[:, :, None].expand(B, 3, f))  # (few ops: this
+    busy = feat.ARM_BUSY_UNTIL  # runs once per decision of the batch-of-one decoder too)
+    rows[..., busy] -= now[:, None]  # busy until -> remaining busy time
+    rows = rows * ok[..., None]  # an absent neighbour's features are 0 (the arm's own: x 1)
+    flags = ok[:, 1:, None].to(arms.dtype)
+    return torch.cat([rows[:, 0], torch.cat([rows[:, 1:], flags], 2).flatten(1)], 1)
 
 
 def rail_context(arms: Tensor, targets: Tensor, k: Tensor) -> Tensor:
