@@ -213,15 +213,19 @@ DYN_IN = feat.width(feat.TARGET_STATUS) + 4
 
 def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
     """(B, ARM_IN): arm k's features and its neighbours', times relative to now."""
-    B, m, f = arms.shape
-    j = torch.stack([k, k - 1, k + 1], 1)  # the arm, the one below, the one above
-    ok = (j >= 0) & (j < m)
-    rows = arms.gather(1, j.clamp(0, m - 1)[:, :, None].expand(B, 3, f))  # (few ops: this
-    busy = feat.ARM_BUSY_UNTIL  # runs once per decision of the batch-of-one decoder too)
-    rows[..., busy] -= now[:, None]  # busy until -> remaining busy time
-    rows = rows * ok[..., None]  # an absent neighbour's features are 0 (the arm's own: x 1)
-    flags = ok[:, 1:, None].to(arms.dtype)
-    return torch.cat([rows[:, 0], torch.cat([rows[:, 1:], flags], 2).flatten(1)], 1)
+    B, m, _ = arms.shape
+    rel = arms.clone()
+    busy = feat.ARM_BUSY_UNTIL
+    rel[..., busy] = rel[..., busy] - now[:, None]  # busy until -> remaining busy time
+    ar = torch.arange(B, device=arms.device)
+    own = rel[ar, k]
+    parts = [own]
+    for off in (-1, 1):
+        j = k + off
+        ok = (j >= 0) & (j < m)
+        nb = rel[ar, j.clamp(0, m - 1)] * ok[:, None]
+        parts += [nb, ok[:, None].to(arms.dtype)]
+    return torch.cat(parts, 1)
 
 
 def rail_context(arms: Tensor, targets: Tensor, k: Tensor) -> Tensor:
@@ -601,10 +605,6 @@ class HarvestPolicy(nn.Module):
         relative = self.cfg.arm_context == "relative"
         for j, dec in enumerate(self.decoders):  # m is small; each row uses its arm's own
             sel = (k == j).nonzero().squeeze(1) if len(self.decoders) > 1 else None
-            if sel is not None and len(sel) in (0, B):  # (nonzero has read its size already)
-                if len(sel) == 0:
-                    continue  # no row is this arm's
-                sel = None  # every row is (sel is then 0..B-1): them as they are
             oj = o if sel is None else {key: v[sel] for key, v in o.items()}
             kj, rj = (k, r) if sel is None else (k[sel], r[sel])
             groups = None if row is None else RowGroups(rj, enc.emb.shape[0])
