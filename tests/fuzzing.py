@@ -1111,12 +1111,10 @@ def mutate_args(b: Builder, slots: list[Slot]) -> list[Slot]:
             if choice == "drop" and s.removable:
                 slots = [x for x in slots if x is not s]
                 b.notes.append(f"drop {s.flag or s.value}")
-            elif choice == "duplicate" and s.flag:
-                value = rng.choice(BAD_NUMBERS)
+            elif choice == "duplicate" and s.flag and s.kind not in ("out", "outdir"):
+                value = rng.choice(BAD_NUMBERS)  # (an output given twice: argparse keeps the last)
                 slots = [*slots, Slot(s.flag, value, "num:real")]
                 b.notes.append(f"duplicate {s.flag} {value[:20]!r}")
-                if s.kind in ("out", "outdir"):  # argparse keeps the last: that is the output
-                    b.outputs += [value, *_siblings(value)]
             else:
                 slots = [*slots, Slot("--bogus-flag", None, "switch")]
                 b.notes.append("unknown flag")

@@ -76,13 +76,16 @@ _SETTLED = False
 def settle() -> None:
     """Pay a fresh process's garbage-collection debt before a budget's clock starts.
 
-    The first full collection after importing torch walks its ~170,000 objects (about 0.1 s)
-    and would otherwise land inside whichever budget runs next; after one, CPython waits for a
-    quarter as many new long-lived objects before the next. Timed solvers' constructors call
-    this; it collects once per process."""
+    A full collection walks every tracked object: after importing torch about 170,000 of them
+    (about 0.1 s), and it recurs whenever enough new objects have survived, so it would land
+    inside some budget now and then (measured: 100-116 ms pauses inside 100 ms budgets of
+    ``+ls``). Timed solvers' constructors call this once per process: one collection, then
+    ``gc.freeze()`` moves the survivors (the imported libraries, the loaded models) to the
+    permanent generation, so later collections walk only what was made after it."""
     global _SETTLED
     if not _SETTLED:
         gc.collect()
+        gc.freeze()
         _SETTLED = True
 
 
