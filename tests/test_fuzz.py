@@ -57,6 +57,7 @@ def worker():
     w.stop()
 
 
+@pytest.mark.slow
 def test_fuzz_every_command_and_env(request, corpus, worker, tmp_path):
     cfg = request.config
     seed = _option(cfg, "--fuzz-seed", "MARL_HARVEST_FUZZ_SEED", 0)
@@ -110,6 +111,7 @@ def _files(root: Path) -> dict:
     return {k: v[:2] for k, v in snapshot(root).items()}
 
 
+@pytest.mark.slow
 def test_a_case_is_the_same_under_its_seed(corpus, tmp_path):
     """(seed, index) alone fixes a case: its command line, its mutation and its files."""
     for i in range(40):
@@ -127,6 +129,7 @@ def test_a_case_is_the_same_under_its_seed(corpus, tmp_path):
     assert other != [make_case(3, i, corpus, tmp_path / "c").argv for i in range(40)]
 
 
+@pytest.mark.slow
 def test_the_corpus_is_the_same_each_session(corpus, tmp_path):
     """The real files (a training run, an MCAP log) come out byte for byte the same."""
     again = build_corpus(tmp_path)
@@ -237,6 +240,7 @@ def test_an_unmutated_case_must_succeed():
     assert check(case, {"code": 0}, IN, IN, "", "") == []
 
 
+@pytest.mark.slow
 def test_the_worker_survives_a_hang_a_crash_and_a_memory_blow_up():
     w = Worker(light=True)
     try:
