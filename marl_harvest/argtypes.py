@@ -13,6 +13,8 @@ from typing import Any, NoReturn
 from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import (
     MAX_ARMS,
+    MAX_BUDGET_EVALS,
+    MAX_CALIBRATION_MOVES,
     MAX_INSTANCES,
     MAX_SEED,
     MAX_TARGETS,
@@ -87,6 +89,16 @@ def target_count(text: str) -> int:
 def target_counts(text: str) -> tuple[int, ...]:
     """Comma-separated target counts ``N,N,...``, each in 1..MAX_TARGETS."""
     return tuple(target_count(part) for part in text.split(","))
+
+
+def budget_evals(text: str) -> int:
+    """Simulator evaluations per instance: 1..MAX_BUDGET_EVALS."""
+    return _arg(text, integer=True, low=1, high=MAX_BUDGET_EVALS)
+
+
+def move_count(text: str) -> int:
+    """Timed moves of a calibration: 1..MAX_CALIBRATION_MOVES."""
+    return _arg(text, integer=True, low=1, high=MAX_CALIBRATION_MOVES)
 
 
 def instance_count(text: str) -> int:

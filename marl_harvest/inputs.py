@@ -59,6 +59,12 @@ MAX_POINTS = 10_000_000
 MAX_SEED = 2**31 - 1
 #: The longest time limit of any method, seconds per instance (one day).
 MAX_TIME_LIMIT = 86_400.0
+#: Simulator evaluations of one ``+search --budget-evals`` instance (about a minute at n = 20).
+MAX_BUDGET_EVALS = 100_000
+#: Timed PyBullet moves of one ``calibrate`` run (a few minutes).
+MAX_CALIBRATION_MOVES = 10_000
+#: Torch threads of a training process.
+MAX_THREADS = 1024
 
 
 # --------------------------------------------------------------------------- files

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import csv
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
 from marl_harvest.atomic import atomic_write
+from marl_harvest.errors import HarvestError
+from marl_harvest.inputs import MAX_DATA_BYTES, read_file
 
 #: The x axes of :func:`plot_training`: metrics column, divisor, label.
 X_AXES = {
@@ -43,16 +46,21 @@ def plot_training(
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     lows = list((references or {}).values())
     for i, run in enumerate(runs):
-        rows = list(csv.DictReader(open(Path(run) / "metrics.csv", encoding="utf-8")))
+        rows = metrics_rows(run)
         label = labels[i] if labels else Path(run).name
         if any(not r.get(column) for r in rows):
             raise ValueError(f"{run}: metrics.csv has no {column!r} column (older run)")
-        t = [float(r[column]) / scale for r in rows]
+        try:
+            t = [float(r[column]) / scale for r in rows]
+            train = [] if ratio else [float(r["train_makespan"]) for r in rows]
+            v = [(ti, float(r["val_makespan"])) for ti, r in zip(t, rows, strict=True)
+                 if r["val_makespan"]]  # fmt: skip
+        except (KeyError, TypeError, ValueError) as e:
+            raise HarvestError(
+                f"{run}/metrics.csv: not a training run's metrics ({e!r:.80})"
+            ) from None
         if not ratio:
-            train = [float(r["train_makespan"]) for r in rows]
             ax.plot(t, train, alpha=0.25, lw=0.8, color=f"C{i}")
-        v = [(ti, float(r["val_makespan"])) for ti, r in zip(t, rows, strict=True)
-             if r["val_makespan"]]  # fmt: skip
         ax.plot(*zip(*v, strict=True), color=f"C{i}", lw=1.8, label=f"{label} (validation, greedy)")
         lows += [y for _, y in v]
     for j, (name, value) in enumerate((references or {}).items()):
@@ -78,3 +86,13 @@ def plot_training(
     finally:
         plt.close(fig)
     return out
+
+
+def metrics_rows(run: str | Path) -> list[dict]:
+    """The rows of ``run/metrics.csv``, read through the input gate (a size limit, UTF-8)."""
+    path = Path(run) / "metrics.csv"
+    data = read_file(path, MAX_DATA_BYTES, "a training run's metrics.csv")
+    try:
+        return list(csv.DictReader(io.StringIO(data.decode("utf-8"))))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise HarvestError(f"{path}: not a training run's metrics ({e!r:.80})") from None

@@ -75,7 +75,7 @@ from tqdm import tqdm
 
 from marl_harvest.atomic import OutputGate, Terminated, atomic_text, atomic_torch_save
 from marl_harvest.fields import add_dataclass_arguments, from_args, knob
-from marl_harvest.inputs import check_seed
+from marl_harvest.inputs import MAX_THREADS, check_seed
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
     Architecture,
@@ -263,6 +263,8 @@ def _check_numbers(cfg: TrainConfig) -> None:
             raise HarvestError(f"{flag}: must be >= {_AT_LEAST[key]}, got {v}")
     for key in ("seed", "val_seed"):  # the one seed bound (OR-Tools' 32 bits, torch's 64)
         check_seed(getattr(cfg, key), "--" + key.replace("_", "-"))
+    if cfg.threads > MAX_THREADS:
+        raise HarvestError(f"--threads: must be <= {MAX_THREADS}, got {cfg.threads}")
     for key in ("gamma", "gae_lambda"):
         if getattr(cfg, key) > 1:
             raise HarvestError(

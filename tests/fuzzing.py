@@ -980,6 +980,7 @@ class Builder:
         self.mutated = False  # one file per case at most, so each finding has one cause
         self.candidates: list[tuple[str, str, bool, float]] = []
         self.baseline = False  # the unmutated case: it must succeed
+        self.exclusive = False  # the template made a hostile variant: no other mutation
 
     def fresh(self, name: str) -> str:
         """``name``, or ``name_2``, ...: a name not yet taken in the working folder."""
@@ -1305,6 +1306,7 @@ def t_evaluate(b: Builder, p: float) -> list[Slot]:
     if not b.baseline and rng.random() < 0.1:  # the input where its results go: ev/<stem>/...
         inst = b.file(rng.choice(INSTANCE_FILES), "ev/instances/instances.json", p)
         b.notes.append("the input inside --out-dir, where its results go")
+        b.exclusive = True
         slots.append(Slot("--instances", inst, "in"))
     elif rng.random() < 0.6:
         slots.append(Slot("--instances", b.file(rng.choice(INSTANCE_FILES), "inst.json", p), "in"))
@@ -1402,6 +1404,7 @@ def t_run(b: Builder, p: float) -> list[Slot]:
         (b.work / "s.toml").write_text(text)
         b.inputs.append("s.toml")
         b.notes.append(f"s.toml: name = {trap!r}, no --policy")
+        b.exclusive = True
         return [Slot("--scenario", "s.toml", "in", False), *slots]
     scn = b.file(scn_name, "s.toml", p)
     pol = _policy_for(b, _arms_of(scn_name), p)
@@ -1507,6 +1510,7 @@ def t_publish(b: Builder, p: float) -> list[Slot]:
         slots[1].value, slots[2].value = rng.choice(RUN_FILE_NAMES), run
         b.outputs.append(run)
         b.notes.append(f"--out-dir {run} --name {slots[1].value}")
+        b.exclusive = True
     if rng.random() < 0.3:
         slots.append(Slot("--note", "a note", "text"))
     return slots
@@ -1776,7 +1780,7 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
     slots = template(b, 1.0)
     if b.baseline:
         b.notes.append("no mutation (the baseline)")
-    else:
+    elif not b.exclusive:  # (a template's own hostile variant is the case's one mutation)
         b.mutate_one(0.0 if focus < 0.35 else 0.9)  # mutate a file ...
         if focus < 0.45 or not b.mutated:  # ... and/or the command line
             slots = mutate_args(b, slots)

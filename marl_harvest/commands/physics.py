@@ -27,8 +27,8 @@ import numpy as np
 from marl_harvest import data
 from marl_harvest.argtypes import (
     instance_count,
+    move_count,
     non_negative_float,
-    positive_int,
     seed,
     time_limit,
 )
@@ -158,7 +158,7 @@ def add_commands(subparsers: Any) -> None:
         "calibrate", help="fit d / v + g to PyBullet moves; write the calibrated scenario"
     )
     k.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
-    k.add_argument("--moves", type=positive_int, default=200, help="single-arm moves to time")
+    k.add_argument("--moves", type=move_count, default=200, help="single-arm moves to time")
     k.add_argument("--seed", type=seed, default=0)
     k.add_argument("--out", help="calibrated scenario TOML (default: print only)")
     k.set_defaults(func=cmd_calibrate)

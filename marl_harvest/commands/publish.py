@@ -93,6 +93,12 @@ def read_summary(run: Path) -> dict:
         missing = [f"config.{k}" for k in ("formulation", "seed", "val_size") if k not in config]
     if missing:
         raise HarvestError(f"{run}/summary.json: not a training summary (no {missing[0]!r})")
+    for key in ("updates", "episodes", "wall_s", "best_val_makespan"):
+        value = summary[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or value != value:
+            raise HarvestError(
+                f"{run}/summary.json: key {key!r}: expected a number, got {value!r:.60}"
+            )
     return summary
 
 

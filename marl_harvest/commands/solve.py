@@ -17,7 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from marl_harvest.argtypes import instance_count, non_negative_int, positive_int, seed, time_limit
+from marl_harvest.argtypes import (
+    budget_evals,
+    instance_count,
+    non_negative_int,
+    seed,
+    time_limit,
+)
 from marl_harvest.atomic import OutputGate, safe_file_name
 from marl_harvest.evaluation import (
     evaluate,
@@ -187,7 +193,7 @@ def add_commands(sub: Any) -> None:
     s.add_argument("--augment", action="store_true", help="policy: also decode the 8 symmetries")
     s.add_argument(
         "--budget-evals",
-        type=positive_int,
+        type=budget_evals,
         help="+search: simulator evaluations per instance instead of --time-limit (reproducible)",
     )
     s.add_argument("--seed", type=seed, default=0)
