@@ -58,6 +58,23 @@ def action_time(distance: Any, velocity: Any, grasp_time: Any) -> Any:
     return travel_time(distance, velocity) + grasp_time
 
 
+def yield_time(dz: Any, velocity: Any) -> Any:
+    """The duration of a yield (``docs/rules.md`` §5): a slide of ``|dz|`` along the rail, at
+    ``velocity``, without a grasp."""
+    return travel_time(abs(dz), velocity)
+
+
+#: How much further than ``margin`` a yielding arm moves from the height it clears
+#: (``docs/rules.md`` §5): a yield to exactly ``margin`` would leave the cleared target on
+#: the rule's boundary, where float rounding decides.
+YIELD_SLACK = 1e-3
+
+
+def yield_step(margin: Any) -> Any:
+    """The spacing a yield keeps between neighbouring arms: ``margin * (1 + YIELD_SLACK)``."""
+    return margin * (1 + YIELD_SLACK)
+
+
 def action_end(start: Any, distance: Any, velocity: Any, grasp_time: Any) -> Any:
     """When an action that starts at ``start`` ends: ``start + travel + grasp``, added in that
     order (the simulator's times, bit for bit)."""
@@ -73,6 +90,8 @@ class Instance:
     velocity: float = 1.0
     grasp_time: float = 1.0
     margin: float = 0.0
+    #: The heights each rail spans, (low, high); unbounded by default (docs/rules.md §2).
+    rail: tuple[float, float] = (-math.inf, math.inf)
     #: Optional tree skeleton (segments (S, 2, 3)) for drawing; not part of the rules.
     skeleton: np.ndarray | None = field(default=None, compare=False)
 
@@ -81,6 +100,7 @@ class Instance:
         object.__setattr__(
             self, "targets", np.asarray(self.targets, dtype=np.float64).reshape(-1, 3)
         )
+        object.__setattr__(self, "rail", tuple(float(x) for x in self.rail))
         check_instance(self)
 
     @property
@@ -114,6 +134,8 @@ class Instance:
             "grasp_time": self.grasp_time,
             "margin": self.margin,
         }
+        if self.rail != (-math.inf, math.inf):
+            d["rail"] = list(self.rail)
         if self.skeleton is not None:
             d["skeleton"] = np.asarray(self.skeleton).tolist()
         return d
@@ -155,6 +177,7 @@ def check_instance(inst: Instance, where: str = "instance") -> None:
             f"{where}: key 'homes': neighbouring homes must be more than margin={inst.margin} "
             f"apart in z (got z = {z.tolist()})"
         )
+    check_rail(inst, where)
     # Every time a plan holds is at most n moves across the whole instance: keep that finite,
     # computed the way the durations are, so no plan can say "makespan": Infinity.
     pts = np.concatenate([inst.homes, inst.targets])
@@ -169,6 +192,43 @@ def check_instance(inst: Instance, where: str = "instance") -> None:
         )
 
 
+def stranded_targets(inst: Instance) -> list[int]:
+    """The targets no arm can reach on its rail while its neighbours stand clear: target j
+    needs some arm c with room for the c arms below it, each ``yield_step(margin)`` apart
+    under ``z_j``, and for the arms above it, over ``z_j``, between the rail's ends
+    (docs/rules.md §2)."""
+    m, step = inst.n_arms, yield_step(inst.margin)
+    lo, hi = inst.rail
+    z = inst.targets[:, 2]
+    c = np.arange(m)[None, :]
+    ok = ((z[:, None] - c * step) >= lo) & ((z[:, None] + (m - 1 - c) * step) <= hi)
+    return np.flatnonzero(~ok.any(1)).tolist()
+
+
+def check_rail(inst: Instance, where: str = "instance") -> None:
+    """Raise HarvestError when the rail's span is malformed, a home or target lies off it, or
+    the margin strands a target (:func:`stranded_targets`)."""
+    lo, hi = inst.rail
+    if math.isnan(lo) or math.isnan(hi) or not lo < hi:
+        raise HarvestError(f"{where}: key 'rail': expected [low, high] with low < high, got "
+                           f"{[lo, hi]}")  # fmt: skip
+    for key, pts in (("homes", inst.homes), ("targets", inst.targets)):
+        off = np.flatnonzero((pts[:, 2] < lo) | (pts[:, 2] > hi))
+        if off.size:
+            raise HarvestError(
+                f"{where}: key '{key}': items {off[:10].tolist()} lie off the rail "
+                f"[{lo:g}, {hi:g}] in z"
+            )
+    bad = stranded_targets(inst)
+    if bad:
+        more = f" (and {len(bad) - 10} more)" if len(bad) > 10 else ""
+        raise HarvestError(
+            f"{where}: key 'margin': margin={inst.margin:g} strands targets {bad[:10]}{more}: "
+            f"no arm can reach them on the rail [{lo:g}, {hi:g}] with its neighbours "
+            f"{inst.margin:g} clear"
+        )
+
+
 def default_homes(m: int) -> np.ndarray:
     """The default homes (docs/rules.md §2): x = 0.5, y = 0, z = (k + 0.5) / m."""
     return np.array([[0.5, 0.0, (k + 0.5) / m] for k in range(m)], dtype=np.float64)
@@ -180,27 +240,68 @@ class Pick:
     start: float
 
 
+@dataclass(frozen=True)
+class Yield:
+    """An arm slides along its rail to height ``z`` at ``start``, before its pick number
+    ``before`` (``len(route)``: after its last pick), without picking (docs/rules.md §5)."""
+
+    before: int
+    start: float
+    z: float
+
+
 @dataclass
 class Plan:
-    """A plan (docs/rules.md §6): ``routes[k]``, arm k's picks in order with their start times."""
+    """A plan (docs/rules.md §6): ``routes[k]``, arm k's picks in order with their start times;
+    ``yields[k]``, arm k's yields in order (empty, or one list per arm)."""
 
     routes: list[list[Pick]]
     makespan: float
     solve_time_s: float = 0.0
+    yields: list[list[Yield]] = field(default_factory=list)
+
+    def yields_of(self, arm: int) -> list[Yield]:
+        return self.yields[arm] if arm < len(self.yields) else []
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "routes": [[{"target": p.target, "start": p.start} for p in r] for r in self.routes],
             "makespan": self.makespan,
             "solve_time_s": self.solve_time_s,
         }
+        if any(self.yields):
+            d["yields"] = [
+                [{"before": y.before, "start": y.start, "z": y.z} for y in ys] for ys in self.yields
+            ]
+        return d
+
+
+def arm_actions(
+    inst: Instance, arm: int, route: Sequence[Pick], yields: Sequence[Yield] = ()
+) -> list[tuple[float, float, np.ndarray, np.ndarray, int]]:
+    """Arm ``arm``'s actions in order as (start, end, from, to, target), its yields (target
+    -1) interleaved with its picks: the one reading of a plan's timeline (the validator's)."""
+    ylds = sorted(yields, key=lambda y: y.before)
+    out, p, yi = [], inst.homes[arm], 0
+    for i in range(len(route) + 1):
+        while yi < len(ylds) and ylds[yi].before <= i:
+            y = ylds[yi]
+            q = np.array([p[0], p[1], y.z])
+            out.append((y.start, y.start + float(yield_time(y.z - p[2], inst.velocity)), p, q, -1))
+            p, yi = q, yi + 1
+        if i < len(route):
+            pick = route[i]
+            q = inst.targets[pick.target]
+            out.append((pick.start, pick.start + inst.duration(p, q), p, q, pick.target))
+            p = q
+    return out
 
 
 @dataclass(frozen=True)
 class Violation:
     """One broken rule: ``rule`` is a stable name, ``reason`` a readable sentence."""
 
-    rule: str  # arms | target | duplicate | missing | early_start | collision | makespan
+    rule: str  # arms | target | duplicate | missing | yield | early_start | collision | makespan
     reason: str
 
     def __str__(self) -> str:
@@ -215,25 +316,22 @@ def _tol(t: float) -> float:
 
 
 def arm_timeline(
-    inst: Instance, arm: int, route: Sequence[Pick]
+    inst: Instance, arm: int, route: Sequence[Pick], yields: Sequence[Yield] = ()
 ) -> list[tuple[float, float, float, float]]:
     """Arm ``arm``'s zones over time as (t0, t1, z_lo, z_hi), half-open in time [t0, t1).
 
-    An action occupies [start, end) with its closed height interval; between actions
-    (and before the first, and forever after the last) the arm is a point at its height.
+    An action (a pick or a yield) occupies [start, end) with its closed height interval;
+    between actions (and before the first, and forever after the last) the arm is a point at
+    its height.
     """
     pieces = []
-    p = inst.homes[arm]
-    t = 0.0
-    for pick in route:
-        q = inst.targets[pick.target]
-        if pick.start > t:
-            pieces.append((t, pick.start, p[2], p[2]))
-        end = pick.start + inst.duration(p, q)
-        lo, hi = min(p[2], q[2]), max(p[2], q[2])
-        pieces.append((pick.start, end, lo, hi))
-        p, t = q, max(end, pick.start)
-    pieces.append((t, math.inf, p[2], p[2]))
+    z, t = inst.homes[arm][2], 0.0
+    for start, end, p, q, _ in arm_actions(inst, arm, route, yields):
+        if start > t:
+            pieces.append((t, start, z, z))
+        pieces.append((start, end, min(p[2], q[2]), max(p[2], q[2])))
+        z, t = q[2], max(end, start)
+    pieces.append((t, math.inf, z, z))
     return pieces
 
 
@@ -241,13 +339,15 @@ def plan_makespan(inst: Instance, plan: Plan) -> float:
     """The largest arm time (end of its last action) of a plan, recomputed from the instance."""
     best = 0.0
     for k, route in enumerate(plan.routes[: inst.n_arms]):
-        p = inst.homes[k]
-        for pick in route:
-            if 0 <= pick.target < inst.n_targets:
-                q = inst.targets[pick.target]
-                best = max(best, pick.start + inst.duration(p, q))
-                p = q
+        if all(0 <= p.target < inst.n_targets for p in route) and _yields_ok(plan, k):
+            for _, end, _, _, _ in arm_actions(inst, k, route, plan.yields_of(k)):
+                best = max(best, end)
     return best
+
+
+def _yields_ok(plan: Plan, k: int) -> bool:
+    n_picks = len(plan.routes[k])
+    return all(0 <= y.before <= n_picks and math.isfinite(y.z) for y in plan.yields_of(k))
 
 
 def back_to_back(inst: Instance, routes: Sequence[Sequence[int]]) -> Plan:
@@ -386,6 +486,27 @@ def _collisions(inst: Instance, lines: list[list[tuple[float, float, float, floa
     return sorted(found, key=_pair_order)
 
 
+def _yield_violations(inst: Instance, plan: Plan) -> list[Violation]:
+    """The yields' own checks: one list per arm, each before a pick of that arm (or after its
+    last), at a finite start >= 0, to a height on the rail."""
+    out: list[Violation] = []
+    if plan.yields and len(plan.yields) != inst.n_arms:
+        return [Violation("yield", f"{len(plan.yields)} yield lists, {inst.n_arms} arms")]
+    lo, hi = inst.rail
+    for k, ys in enumerate(plan.yields):
+        for i, y in enumerate(ys):
+            where = f"arm {k} yield {i}"
+            if not 0 <= y.before <= len(plan.routes[k]):
+                out.append(Violation("yield", f"{where}: before={y.before} is not in "
+                                              f"0..{len(plan.routes[k])}"))  # fmt: skip
+            if not (math.isfinite(y.start) and y.start >= 0):
+                out.append(Violation("yield", f"{where}: start {y.start} < 0"))
+            if not (math.isfinite(y.z) and lo <= y.z <= hi):
+                out.append(Violation("yield", f"{where}: height {y.z} is off the rail "
+                                              f"[{lo:g}, {hi:g}]"))  # fmt: skip
+    return out
+
+
 def validate(inst: Instance, plan: Plan) -> list[Violation]:
     """Every rule of docs/rules.md §6 the plan breaks (empty when valid).
 
@@ -428,24 +549,26 @@ def validate(inst: Instance, plan: Plan) -> list[Violation]:
     if sum(len(r) for r in plan.routes) > n:
         return out  # more picks than targets: the duplicates above; no timeline to check
 
+    out += _yield_violations(inst, plan)
+    if any(v.rule == "yield" for v in out):
+        return out
     # Each start no earlier than the end of the same arm's previous action.
     for k, route in enumerate(plan.routes):
-        p, t = inst.homes[k], 0.0
-        for i, pick in enumerate(route):
-            if pick.start < t - _tol(t):
+        t = 0.0
+        for start, end, _, _, j in arm_actions(inst, k, route, plan.yields_of(k)):
+            what = f"target {j}" if j >= 0 else "a yield"
+            if start < t - _tol(t):
                 out.append(
                     Violation(
                         "early_start",
-                        f"arm {k} pick {i} (target {pick.target}) starts at {pick.start:.9g}, "
-                        f"before its previous action ends at {t:.9g}",
+                        f"arm {k}: {what} starts at {start:.9g}, before its previous action "
+                        f"ends at {t:.9g}",
                     )
                 )
-            q = inst.targets[pick.target]
-            t = pick.start + inst.duration(p, q)
-            p = q
+            t = end
 
     # Collision rule: zones of any two arms more than margin apart at every moment.
-    lines = [arm_timeline(inst, k, r) for k, r in enumerate(plan.routes)]
+    lines = [arm_timeline(inst, k, r, plan.yields_of(k)) for k, r in enumerate(plan.routes)]
     found = _collisions(inst, lines)
     for a, i, b, j in found[:MAX_COLLISIONS_LISTED]:
         s0, e0, lo0, hi0 = lines[a][i]
@@ -573,6 +696,14 @@ def _number(where: str, key: str, value: Any) -> float:
         raise FormatError(str(e)) from None
 
 
+def _rail(where: str, value: Any) -> tuple[float, float]:
+    if value is None:
+        return (-math.inf, math.inf)
+    if not isinstance(value, list) or len(value) != 2:
+        raise FormatError(f"{where}: key 'rail': expected [low, high], got {_short(value)}")
+    return (_number(where, "rail", value[0]), _number(where, "rail", value[1]))
+
+
 def instance_from_json(d: Any, where: str = "instance") -> Instance:
     if not isinstance(d, dict):
         raise FormatError(f"{where}: expected a JSON object")
@@ -587,6 +718,7 @@ def instance_from_json(d: Any, where: str = "instance") -> Instance:
             velocity=_number(where, "velocity", d["velocity"]),
             grasp_time=_number(where, "grasp_time", d["grasp_time"]),
             margin=_number(where, "margin", d.get("margin", 0.0)),
+            rail=_rail(where, d.get("rail")),
             skeleton=None if skeleton is None else _segments(where, "skeleton", skeleton),
         )
     except FormatError:
@@ -651,7 +783,36 @@ def plan_from_json(d: Any, where: str = "plan") -> Plan:
         routes=out,
         makespan=_number(where, "makespan", d["makespan"]),
         solve_time_s=_number(where, "solve_time_s", d.get("solve_time_s", 0.0)),
+        yields=_yields(where, d.get("yields"), len(routes)),
     )
+
+
+def _yields(where: str, value: Any, arms: int) -> list[list[Yield]]:
+    """The optional key ``yields``: one list per arm of {before, start, z}."""
+    if value is None:
+        return []
+    if (
+        not isinstance(value, list)
+        or len(value) != arms
+        or not all(isinstance(ys, list) for ys in value)
+    ):
+        raise FormatError(f"{where}: key 'yields': expected a list of lists (one per arm)")
+    if sum(len(ys) for ys in value) > MAX_PICKS:
+        raise FormatError(f"{where}: key 'yields': more than the limit of {MAX_PICKS} yields")
+    out = []
+    for k, ys in enumerate(value):
+        row = []
+        for i, y in enumerate(ys):
+            w = f"{where}: yields[{k}][{i}]"
+            if not isinstance(y, dict) or not {"before", "start", "z"} <= set(y):
+                raise FormatError(f"{w}: expected an object with keys 'before', 'start' and 'z'")
+            b = y["before"]
+            if isinstance(b, bool) or not isinstance(b, int):
+                raise FormatError(f"{w}: key 'before': expected an integer, got {_short(b)}")
+            row.append(Yield(before=b, start=_number(w, "start", y["start"]),
+                             z=_number(w, "z", y["z"])))  # fmt: skip
+        out.append(row)
+    return out
 
 
 def read_plans(path: str | os.PathLike) -> tuple[str, list[Plan]]:

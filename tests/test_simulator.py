@@ -16,9 +16,11 @@ from marl_harvest.problem import (
     Instance,
     Pick,
     Plan,
+    Yield,
     default_homes,
     read_instances,
     read_plans,
+    yield_step,
 )
 from marl_harvest.problem import validate as validate_plan
 from marl_harvest.sim import HarvestSim, follow_plans
@@ -26,10 +28,14 @@ from marl_harvest.sim import HarvestSim, follow_plans
 BACKENDS = ["torch", "numpy"]
 
 
-def sim_of(targets_z, m=2, margin=0.0, g=1.0, backend="numpy", targets=None) -> HarvestSim:
+def instance_of(targets_z, m=2, margin=0.0, g=1.0, targets=None) -> Instance:
     if targets is None:
         targets = [[0.5, 0.0, z] for z in targets_z]
-    inst = Instance(default_homes(m), np.array(targets, float), grasp_time=g, margin=margin)
+    return Instance(default_homes(m), np.array(targets, float), grasp_time=g, margin=margin)
+
+
+def sim_of(targets_z, m=2, margin=0.0, g=1.0, backend="numpy", targets=None) -> HarvestSim:
+    inst = instance_of(targets_z, m, margin, g, targets)
     return HarvestSim.from_instances([inst], backend=backend)
 
 
@@ -101,13 +107,29 @@ def test_ties_decide_in_arm_index_order_and_see_earlier_choices():
     assert mask(sim) == [0, 0, 1, 0, 1]  # 0.45 is now inside arm 0's zone
 
 
-def test_deadlock_with_margin_truncates():
-    sim = sim_of([0.5], margin=0.3)  # both arms are within 0.3 of the other when at 0.5
+def test_a_stall_with_margin_is_broken_by_a_yield():
+    # Both arms are within 0.3 of the other when at 0.52: once a deadlock, now the taker of
+    # the lowest unpicked target gets room. Arm 1 needs arm 0 at most 0.52 - 0.3003 (0.0303 m
+    # of travel); arm 0 would need arm 1 0.0703 m up: arm 1 takes it, and arm 0's WAIT slides
+    # it down.
+    sim = sim_of([0.52], margin=0.3)
     assert mask(sim) == [0, 1]
+    down = 0.52 - yield_step(0.3)
+    assert float(sim.yields()[0, 0]) == pytest.approx(down)
+    assert np.isnan(float(sim.yields()[0, 1]))
+    step(sim, 1)  # arm 0 yields: 0.0303 m at v = 1
+    assert mask(sim) == [0, 1]  # arm 1 at t = 0: still blocked by arm 0's moving zone
     step(sim, 1)
+    assert float(sim.now[0]) == pytest.approx(0.25 - down)
+    assert int(sim.actor[0]) == 0 and mask(sim) == [0, 1]  # arm 0 waits; arm 1 can take it
     step(sim, 1)
-    assert bool(sim.done[0]) and bool(sim.truncated[0])
-    assert sim.plans()[0].routes == [[], []]
+    assert mask(sim) == [1, 0]
+    step(sim, 0)
+    assert bool(sim.done[0]) and not bool(sim.truncated[0])
+    plan = sim.plans()[0]
+    assert plan.routes[0] == [] and [p.target for p in plan.routes[1]] == [0]
+    assert plan.yields[0] == [Yield(before=0, start=0.0, z=pytest.approx(down))]
+    assert validate_plan(instance_of([0.52], margin=0.3), plan) == []
 
 
 def test_zero_duration_action_decides_again_at_the_same_instant():
@@ -241,7 +263,7 @@ def test_mask_agrees_with_the_validator(inst, seed):
         for j in np.flatnonzero(free):
             routes = [list(r) for r in so_far.routes]
             routes[k].append(Pick(int(j), now))
-            trial = Plan(routes=routes, makespan=0.0)
+            trial = Plan(routes=routes, makespan=0.0, yields=so_far.yields)
             rules = {v.rule for v in validate_plan(inst, trial)}
             assert "early_start" not in rules
             assert bool(mk[j]) == ("collision" not in rules), (j, k, now, rules)

@@ -162,9 +162,10 @@ class BatchedEpisodes:
             def take(x: Any) -> Any:
                 return np.take_along_axis(x, cols, 1)
 
-        sim.log_arm, sim.log_action, sim.log_time = (
+        sim.log_arm, sim.log_action, sim.log_time, sim.log_z = (
             take(sim.log_arm),
             take(sim.log_action),
             take(sim.log_time),
+            take(sim.log_z),
         )
         sim.t = keep

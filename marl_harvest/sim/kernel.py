@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from marl_harvest.problem import action_end, travel_time
+from marl_harvest.problem import action_end, travel_time, yield_time
 
 try:  # the kernels below are plain Python too; numba only makes them fast
     from numba import njit
@@ -42,6 +42,7 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
 # a stale cache).
 register_jitable(travel_time)
 register_jitable(action_end)
+register_jitable(yield_time)
 
 
 @njit(cache=True)
@@ -56,9 +57,61 @@ def _zone(arms, now, pending, open_ended, b, a):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _make_room(
+    arms, waiting, claimed, tz, step, rail_lo, rail_hi, b, yield_z
+):  # pragma: no cover - compiled
+    """A stall in row b (docs/rules.md §5): make room for the lowest-index unpicked target j.
+
+    Its *taker* is the arm c that needs the least rail travel of the others to reach it: the
+    arms below c must stand ``step`` apart under ``z_j``, those above ``step`` apart over it,
+    within the rail (ties: the lowest c). Of the arms not yet where they must be, the lowest
+    below c (else the highest above c) yields now, to its height; that move is always clear,
+    since its outer neighbour already stands where it must. ``yield_z[b, a]`` gets it (NaN
+    elsewhere)."""
+    m = arms.shape[1]
+    n = claimed.shape[1]
+    j = -1
+    for i in range(n):
+        if not claimed[b, i]:
+            j = i
+            break
+    if j < 0:
+        return
+    z = tz[b, j]
+    best = np.inf
+    c = -1
+    for k in range(m):
+        if z - k * step < rail_lo[b] or z + (m - 1 - k) * step > rail_hi[b]:
+            continue
+        cost = 0.0
+        for d in range(m):
+            if d < k:
+                cost += max(0.0, arms[b, d, 2] - (z - (k - d) * step))
+            elif d > k:
+                cost += max(0.0, (z + (d - k) * step) - arms[b, d, 2])
+        if cost < best:
+            best = cost
+            c = k
+    if c < 0:
+        return
+    for d in range(c):
+        u = z - (c - d) * step
+        if arms[b, d, 2] > u:
+            if not waiting[b, d]:
+                yield_z[b, d] = u
+            return
+    for d in range(m - 1, c, -1):
+        u = z + (d - c) * step
+        if arms[b, d, 2] < u:
+            if not waiting[b, d]:
+                yield_z[b, d] = u
+            return
+
+
+@njit(cache=True)
 def decision(
     arms, now, waiting, done, claimed, blocked, pending, tz, margin, open_ended,
-    busy, lo, hi, legal, wait_ok,
+    step, rail_lo, rail_hi, busy, lo, hi, legal, wait_ok, yield_z,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Fill the zones ``busy, lo, hi`` (B, m) and the masks ``legal`` (B, m, n) and ``wait_ok``
     (B, m) of the current decision (see :meth:`HarvestSim.masks`).
@@ -105,6 +158,9 @@ def decision(
             idle = not (busy[b, a] or waiting[b, a] or done[b])
             others = count - (busy[b, a] or ready) > 0
             wait_ok[b, a] = idle and (not ready or others)
+            yield_z[b, a] = np.nan
+        if count == 0 and not done[b] and margin[b] > 0:  # a stall: nobody can move
+            _make_room(arms, waiting, claimed, tz, step[b], rail_lo, rail_hi, b, yield_z)
 
 
 @njit(cache=True)
@@ -161,15 +217,16 @@ def _advance(
 
 @njit(cache=True)
 def step(
-    targets, velocity, grasp_time, action, arm, rows, duration, failed,
+    targets, velocity, grasp_time, action, arm, rows, duration, failed, yield_z,
     has_rows, has_duration, has_failed, open_ended, t, rtol, one_rtol, one, reward,
     arms, current, waiting, claimed, done, truncated, n_left, now, makespan, actor,
-    pending, origin, pending_col, log_arm, log_action, log_time,
+    pending, origin, pending_col, log_arm, log_action, log_time, log_z,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Apply one decision per row (see :meth:`HarvestSim.step`): ``action[b]`` (a target, or
     WAIT = n) of arm ``arm[b]``; rows that are done, or where ``has_rows`` and not ``rows[b]``,
-    are left as they are. Writes the reward (minus the growth of the makespan) into ``reward``
-    and the decision into column ``t`` of the log.
+    are left as they are. WAIT of an arm with a finite ``yield_z[b, arm]`` is a yield to that
+    height (logged as ``YIELD = 2n + 1``, its height in ``log_z``). Writes the reward (minus
+    the growth of the makespan) into ``reward`` and the decision into column ``t`` of the log.
 
     Returns -1, or the first active row whose action or arm is out of range (nothing is written
     then).
@@ -190,15 +247,22 @@ def step(
         if not active:
             log_arm[b, t] = -1
             log_action[b, t] = -1
-        elif a == n:  # WAIT
+        elif a == n and np.isnan(yield_z[b, k]):  # WAIT
             waiting[b, k] = True
             log_arm[b, t] = k
             log_action[b, t] = a
         else:
+            slide = a == n  # a yield: along the rail, no grasp
             px, py, pz = arms[b, k, 0], arms[b, k, 1], arms[b, k, 2]
-            qx, qy, qz = targets[b, a, 0], targets[b, a, 1], targets[b, a, 2]
+            if slide:
+                qx, qy, qz = px, py, yield_z[b, k]
+                log_z[b, t] = qz
+            else:
+                qx, qy, qz = targets[b, a, 0], targets[b, a, 1], targets[b, a, 2]
             if has_duration:
                 end = t0 + duration[b]
+            elif slide:
+                end = t0 + yield_time(qz - pz, velocity[b])
             else:
                 dx, dy, dz = qx - px, qy - py, qz - pz
                 end = action_end(t0, np.sqrt(dx * dx + dy * dy + dz * dz), velocity[b],
@@ -211,23 +275,25 @@ def step(
             arms[b, k, 3] = min(pz, qz)
             arms[b, k, 4] = max(pz, qz)
             arms[b, k, 5] = end
-            current[b, k] = a
+            current[b, k] = a  # n for a yield: no target
             log_arm[b, t] = k
-            log_action[b, t] = a + n + 1 if bad else a
+            code = n + 1 + n if slide else a
+            log_action[b, t] = code + n + 1 if bad else code
             if open_ended:
                 # The move's outcome is the physics' to tell (finish()); ``end`` is only the
                 # analytic estimate that observations show as "busy until".
                 pending[b, k] = True
                 origin[b, k, 0], origin[b, k, 1], origin[b, k, 2] = px, py, pz
                 pending_col[b, k] = t
-                claimed[b, a] = True
+                if not slide:
+                    claimed[b, a] = True
             else:
                 # A zero-duration action is "the next moment some arm finishes an action" for
                 # the arms already waiting at this instant: they wake and decide again.
                 if end <= t0 * one_rtol + rtol:
                     for j in range(m):
                         waiting[b, j] = False
-                if not bad:
+                if not (bad or slide):
                     claimed[b, a] = True
                     n_left[b] -= 1
                 ms = makespan[b]
@@ -282,7 +348,8 @@ def finish(
                     log_action[b, col] += n + 1
             else:
                 success = True
-                n_left[b] -= 1
+                if current[b, a] < n:  # not a yield
+                    n_left[b] -= 1
         if success:  # the world has changed: refused targets may be tried again
             for a in range(m):
                 for j in range(n):

@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from marl_harvest.errors import HarvestError
-from marl_harvest.problem import Instance, Pick, Plan
+from marl_harvest.problem import Instance, Pick, Plan, Yield, yield_step
 from marl_harvest.sim import features as feat
 from marl_harvest.sim.backend import Array, get_ops
 from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)
@@ -65,6 +65,13 @@ from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-export
 )
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
+
+
+def YIELD(n: int) -> int:  # noqa: N802 (a constant of n)
+    """The decision log's code of a yield (targets are 0..n-1, WAIT n, refused moves
+    n + 1 + target, a refused yield YIELD(n) + n + 1)."""
+    return 2 * n + 1
+
 
 #: Relative tolerance under which two action ends count as the same instant (far below the
 #: validator's 1e-9, so plans stay valid).
@@ -97,6 +104,7 @@ class HarvestSim:
         dtype: Any = None,
         device: str | torch.device = "cpu",
         open_ended: bool = False,
+        rail: Tensor | None = None,
     ) -> None:
         self.ops = ops = get_ops(backend, dtype, device)
         self._k = _kernel()
@@ -111,6 +119,9 @@ class HarvestSim:
         self.velocity = ops.asarray(velocity)
         self.grasp_time = ops.asarray(grasp_time)
         self.margin = ops.asarray(margin)
+        # (B, 2): each instance's rail span (docs/rules.md §2), unbounded unless given.
+        span = np.tile([-np.inf, np.inf], (self.B, 1)) if rail is None else rail
+        self.rail = ops.asarray(span)
         self._tz = ops.copy(self.targets[..., 2])  # (B, n) targets' heights, contiguous
         self._eye = ops.asarray(np.eye(self.m))
         self._arm_ids = ops.arange(self.m)[None, :]
@@ -155,6 +166,7 @@ class HarvestSim:
             velocity=np.array([i.velocity for i in instances]),
             grasp_time=np.array([i.grasp_time for i in instances]),
             margin=np.array([i.margin for i in instances]),
+            rail=np.array([i.rail for i in instances]),
             backend=backend,
             dtype=dtype,
             device=device,
@@ -190,6 +202,7 @@ class HarvestSim:
         self.log_arm = ops.full((B, self.max_steps), -1, ops.long)
         self.log_action = ops.full((B, self.max_steps), -1, ops.long)
         self.log_time = ops.zeros((B, self.max_steps))
+        self.log_z = ops.zeros((B, self.max_steps))  # a yield's height (YIELD entries only)
         self.t = 0  # decisions so far (the same for every row; done rows log -1)
         self._obs_buf: np.ndarray | None = None  # see _features()
         self._changed()
@@ -197,10 +210,10 @@ class HarvestSim:
     #: The attributes that change as the episode goes on (``snapshot`` and ``take`` copy them).
     _DYNAMIC = (
         "arms", "waiting", "current", "now", "makespan", "actor", "done", "truncated", "n_left",
-        "claimed", "log_arm", "log_action", "log_time", "pending", "origin", "pending_col",
-        "blocked",
+        "claimed", "log_arm", "log_action", "log_time", "log_z", "pending", "origin",
+        "pending_col", "blocked",
     )  # fmt: skip
-    _STATIC = ("targets", "_tz", "homes", "velocity", "grasp_time", "margin")
+    _STATIC = ("targets", "_tz", "homes", "velocity", "grasp_time", "margin", "rail")
 
     def snapshot(self) -> dict[str, Any]:
         """A copy of the episode state, for search: ``restore`` returns to it."""
@@ -240,6 +253,7 @@ class HarvestSim:
         self.log_arm[at] = -1
         self.log_action[at] = -1
         self.log_time[at] = 0
+        self.log_z[at] = 0
         self._changed()
         if self._obs_buf is not None:  # the observation buffer's rows, static columns included
             fresh._features()
@@ -268,6 +282,7 @@ class HarvestSim:
     def _changed(self) -> None:
         """The state changed: the decision's zones, masks and observations are out of date."""
         self._decision: tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None = None
+        self._yield_z: np.ndarray | None = None  # host (B, m): see _decide()
         self._obs_fresh = False
 
     def _run(self, fn: Any, names: tuple[str, ...], *args: Any) -> Any:
@@ -282,19 +297,31 @@ class HarvestSim:
         return out
 
     def _decide(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """(busy, lo, hi, legal, wait_ok) of the current decision, computed once per decision."""
+        """(busy, lo, hi, legal, wait_ok) of the current decision, computed once per decision;
+        also ``_yield_z`` (host, (B, m)): the height WAIT slides each arm to in a stall, NaN
+        where WAIT only waits (docs/rules.md §5)."""
         if self._decision is None:
             B, m, n, h, f = self.B, self.m, self.n, self.ops.host, self._host_float
             busy, lo, hi = np.empty((B, m), bool), np.empty((B, m), f), np.empty((B, m), f)
             legal, wait_ok = np.empty((B, m, n), bool), np.empty((B, m), bool)
+            yz = np.empty((B, m), f)
+            rail = h(self.rail)
             self._k.decision(
                 h(self.arms), h(self.now), h(self.waiting), h(self.done), h(self.claimed),
                 h(self.blocked), h(self.pending), h(self._tz), h(self.margin), self.open_ended,
-                busy, lo, hi, legal, wait_ok,
+                np.ascontiguousarray(yield_step(h(self.margin))), np.ascontiguousarray(rail[:, 0]),
+                np.ascontiguousarray(rail[:, 1]), busy, lo, hi, legal, wait_ok, yz,
             )  # fmt: skip
             fh = self.ops.from_host
             self._decision = (fh(busy), fh(lo), fh(hi), fh(legal), fh(wait_ok))
+            self._yield_z = yz
         return self._decision
+
+    def yields(self) -> Tensor:
+        """(B, m): where each arm's WAIT would slide it now (a yield, in a stall), NaN where
+        WAIT just waits."""
+        self._decide()
+        return self.ops.from_host(self._yield_z)
 
     def zones(self) -> tuple[Tensor, Tensor, Tensor]:
         """(busy, lo, hi), each (B, m): busy arms occupy their action's interval, others a point."""
@@ -347,6 +374,7 @@ class HarvestSim:
             self.log_arm = ops.cat([self.log_arm, ops.full((self.B, grow), -1, ops.long)], 1)
             self.log_action = ops.cat([self.log_action, ops.full((self.B, grow), -1, ops.long)], 1)
             self.log_time = ops.cat([self.log_time, ops.zeros((self.B, grow))], 1)
+            self.log_z = ops.cat([self.log_z, ops.zeros((self.B, grow))], 1)
         B, ops, f = self.B, self.ops, self._host_float
         h = ops.host
         a = self._rows_arg(action, np.int64)
@@ -355,9 +383,10 @@ class HarvestSim:
         dur = self._no_float if duration is None else self._rows_arg(duration, f)
         bad = self._no_rows if failed is None else self._rows_arg(failed, bool)
         reward = np.empty(B, f)
+        self._decide()
         row = self._run(
             self._k.step, self._STEP,
-            h(self.targets), h(self.velocity), h(self.grasp_time), a, k, r, dur, bad,
+            h(self.targets), h(self.velocity), h(self.grasp_time), a, k, r, dur, bad, self._yield_z,
             rows is not None, duration is not None, failed is not None, self.open_ended,
             self.t, *self._consts, reward,
         )  # fmt: skip
@@ -370,7 +399,7 @@ class HarvestSim:
     #: The state arrays :func:`kernel.step` and :func:`kernel.finish` update, in their order.
     _STEP = ("arms", "current", "waiting", "claimed", "done", "truncated", "n_left", "now",
              "makespan", "actor", "pending", "origin", "pending_col", "log_arm", "log_action",
-             "log_time")  # fmt: skip
+             "log_time", "log_z")  # fmt: skip
     _FINISH = ("arms", "current", "waiting", "claimed", "blocked", "done", "truncated",
                "n_left", "now", "makespan", "actor", "pending", "origin", "pending_col",
                "log_action")  # fmt: skip
@@ -516,13 +545,15 @@ class HarvestSim:
     # ------------------------------------------------------------------ views
 
     def decisions(self, b: int) -> list[tuple[int, int, float]]:
-        """Instance b's decisions so far, in order: (arm, action, time); action n is WAIT.
+        """Instance b's decisions so far, in order: (arm, action, time); action n is WAIT, or a
+        yield where the rules made it one (replaying the decisions repeats it).
 
         For logs and replays: unlike a plan, this keeps the waits.
         """
         np_ = self.ops.numpy
         arm = np_(self.log_arm[b, : self.t])
         act = np_(self.log_action[b, : self.t])
+        act = np.where(act == YIELD(self.n), self.n, act)
         when = np_(self.log_time[b, : self.t])
         return [
             (int(k), int(a), float(t)) for k, a, t in zip(arm, act, when, strict=True) if k >= 0
@@ -600,17 +631,27 @@ class HarvestSim:
         return self.ops.cat([self._features()[:, 0, shared], *(own[name] for name in rest)], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
-        """The plan of each instance so far (routes in pick order, with start times)."""
-        np_ = self.ops.numpy
+        """The plan of each instance so far (routes in pick order, with start times; the yields
+        of each arm, docs/rules.md §5)."""
+        np_, n = self.ops.numpy, self.n
         arm = np_(self.log_arm[:, : self.t])
         act = np_(self.log_action[:, : self.t])
         when = np_(self.log_time[:, : self.t])
+        zs = np_(self.log_z[:, : self.t])
         ms = np_(self.makespan)
         times = [solve_time_s] * self.B if isinstance(solve_time_s, int | float) else solve_time_s
         out = []
         for b in range(self.B):
             routes: list[list[Pick]] = [[] for _ in range(self.m)]
-            for i in np.flatnonzero((act[b] >= 0) & (act[b] < self.n)):
-                routes[arm[b, i]].append(Pick(int(act[b, i]), float(when[b, i])))
-            out.append(Plan(routes=routes, makespan=float(ms[b]), solve_time_s=float(times[b])))
+            yields: list[list[Yield]] = [[] for _ in range(self.m)]
+            for i in np.flatnonzero((act[b] >= 0) & ((act[b] < n) | (act[b] == YIELD(n)))):
+                k = arm[b, i]
+                if act[b, i] < n:
+                    routes[k].append(Pick(int(act[b, i]), float(when[b, i])))
+                else:
+                    yields[k].append(Yield(len(routes[k]), float(when[b, i]), float(zs[b, i])))
+            plan = Plan(routes=routes, makespan=float(ms[b]), solve_time_s=float(times[b]))
+            if any(yields):
+                plan.yields = yields
+            out.append(plan)
         return out
