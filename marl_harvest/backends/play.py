@@ -20,8 +20,9 @@ from marl_harvest.problem import Instance, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 
-#: A decision log: (arm, action, time) in decision order, action ``n`` = WAIT.
-Decisions = list[tuple[int, int, float]]
+#: A decision log: (arm, action, time) in decision order, action ``n`` = WAIT; or
+#: ``HarvestSim.decisions(raw=True)``'s (arm, code, time, z), yields included.
+Decisions = list[tuple[Any, ...]]
 
 
 def decisions_from_plan(instance: Instance, plan: Plan) -> Decisions:
@@ -36,11 +37,11 @@ def decisions_from_plan(instance: Instance, plan: Plan) -> Decisions:
         again = sim.plans()[0]
         same = [[(p.target, p.start) for p in r] for r in again.routes] == [
             [(p.target, p.start) for p in r] for r in plan.routes
-        ]
+        ] and again.yields == plan.yields
     except RuntimeError:
         same = False
     if same:
-        return sim.decisions(0)
+        return sim.decisions(0, raw=True)
     picks = [(p.start, k, p.target) for k, r in enumerate(plan.routes) for p in r]
     return [(k, j, s) for s, k, j in sorted(picks)]
 

@@ -31,6 +31,7 @@ Choices where the issue is silent:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,7 @@ from marl_harvest.backends.analytic import Episode
 from marl_harvest.problem import Instance
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
+from marl_harvest.sim.simulator import YIELD
 
 
 @dataclass
@@ -128,20 +130,34 @@ class PhysicsEpisode(Episode):
         """Some arm is busy, or some idle arm has a legal target it was not just refused (the
         simulator offers refused ones again only when nothing else could move)."""
         legal, _ = self.sim.masks()
-        return bool(self.sim.zones()[0].any()) or bool((legal & ~self.sim.blocked).any())
+        if bool(self.sim.zones()[0].any()) or bool((legal & ~self.sim.blocked).any()):
+            return True
+        return bool(np.isfinite(np.asarray(self.sim.yields())).any())  # a stall the rules break
 
     def step(self, action: int, arm: int | None = None) -> float:
         k = self.actor if arm is None else arm
+        z = float(self.sim.yields()[0, k])  # WAIT in a stall: a yield (docs/rules.md §5)
         r = self._apply(action, arm)
         if int(action) < self.n:
             self.world.begin(k, int(action))
+        elif math.isfinite(z):
+            self.world.begin_yield(k, z)
         return r + self._run_physics()
 
     def step_pair(self, action: int) -> float:
+        before = self.sim.t
         r = self._apply_pair(action)
         if int(action) < self.m * self.n:
             self.world.begin(*divmod(int(action), self.n))
+        else:  # the WAITs of the single policy: any of them may have been a yield
+            self._begin_yields(before)
         return r + self._run_physics()
+
+    def _begin_yields(self, since: int) -> None:
+        sim, code = self.sim, YIELD(self.n)
+        for i in range(since, sim.t):
+            if int(sim.log_action[0, i]) == code:
+                self.world.begin_yield(int(sim.log_arm[0, i]), float(sim.log_z[0, i]))
 
     def _run_physics(self) -> float:
         """Step the physics until some arm can decide (or the episode is over); refresh."""
@@ -153,7 +169,8 @@ class PhysicsEpisode(Episode):
             for mv in results:
                 ends[0, mv.arm] = mv.end
                 failed[0, mv.arm] = mv.failed
-                self._fails[mv.target] += mv.failed
+                if mv.target >= 0:  # not a yield
+                    self._fails[mv.target] += mv.failed
             self.record.moves += results
             f = sim.ops.asarray
             total += float(sim.finish(f(ends), f(failed, sim.ops.bool))[0])

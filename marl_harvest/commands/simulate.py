@@ -15,7 +15,7 @@ from marl_harvest.argtypes import seed, time_limit
 from marl_harvest.atomic import OutputGate
 from marl_harvest.backends import BACKENDS
 from marl_harvest.errors import HarvestError
-from marl_harvest.problem import validate, write_plans
+from marl_harvest.problem import arm_actions, validate, write_plans
 from marl_harvest.scenario import load_scenario
 from marl_harvest.sim import HarvestSim, follow_plans
 from marl_harvest.solvers import get_solver, is_valid_plan_method, method_file
@@ -90,7 +90,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     sim = HarvestSim.from_instances([inst], backend="numpy")
     follow_plans(sim, [plan])
-    decisions = sim.decisions(0)
+    decisions = sim.decisions(0, raw=True)
     played = sim.plans(plan.solve_time_s)[0]
     t2 = time.perf_counter()
     n = inst.n_targets
@@ -98,13 +98,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         f"{scenario.name}, seed {args.seed}: {inst.n_arms} arms, {n} targets; method {args.method}"
     )
     for k, route in enumerate(played.routes):
-        waits = sum(1 for arm, a, _ in decisions if arm == k and a == n)
-        p, end = inst.homes[k], 0.0
-        for pick in route:
-            end = pick.start + inst.duration(p, inst.targets[pick.target])
-            p = inst.targets[pick.target]
+        waits = sum(1 for arm, a, _, _ in decisions if arm == k and a == n)
+        slides = len(played.yields_of(k))
+        end = max((e for _, e, _, _, _ in arm_actions(inst, k, route, played.yields_of(k))),
+                  default=0.0)  # fmt: skip
         order = " ".join(str(pk.target) for pk in route)
-        print(f"  arm_{k}: {len(route)} picks, {waits} waits, done at {end:.3f} s: {order}")
+        also = f", {slides} yields" if slides else ""
+        print(f"  arm_{k}: {len(route)} picks, {waits} waits{also}, done at {end:.3f} s: {order}")
     if [[q.target for q in r] for r in played.routes] != [
         [q.target for q in r] for r in plan.routes
     ]:
@@ -138,12 +138,12 @@ def _report_physics(
 ) -> None:
     from marl_harvest.backends.control import is_online
 
-    n, decisions = inst.n_targets, ep.sim.decisions(0)
+    n, decisions = inst.n_targets, ep.sim.decisions(0, raw=True)
     control = "closed loop" if is_online(args.method) else "following its plan's routes"
     print(f"PyBullet ({control}, safety mask {'off' if args.no_safety_mask else 'on'}):")
     ends = {mv.arm: mv.end for mv in ep.record.moves}
     for k, route in enumerate(ep.plan().routes):
-        waits = sum(1 for arm, a, _ in decisions if arm == k and a == n)
+        waits = sum(1 for arm, a, _, _ in decisions if arm == k and a == n)
         fails = [mv for mv in ep.record.moves if mv.arm == k and mv.failed]
         print(
             f"  arm_{k}: {len(route)} picks, {waits} waits, {len(fails)} failed moves, "

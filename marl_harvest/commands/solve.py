@@ -85,6 +85,13 @@ def cmd_solve(args: argparse.Namespace) -> int:
     )
     instances = read_instances(args.instances)
     plans = solve_with_progress(solver, instances, seed=args.seed)
+    if getattr(solver, "valid_plans", True):  # only complete, valid plans are written
+        for i, (inst, plan) in enumerate(zip(instances, plans, strict=True)):
+            if broken := validate(inst, plan):
+                raise HarvestError(
+                    f"{args.instances}: instance {i}: {method} could not complete a valid plan "
+                    f"({broken[0]}); nothing was written"
+                )
     with gate:
         write_plans(args.out, method, plans)
     s = _summary(instances, plans)

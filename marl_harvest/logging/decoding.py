@@ -513,6 +513,8 @@ def _event_value(kind: str, key: str, text: str) -> None:
         number(text, f"{kind}: 'target'", integer=True, low=0, high=MAX_TARGETS - 1, text=True)
     elif key in tp.EVENT_TIMES:
         number(text, f"{kind}: {key!r}", low=0, high=MAX_TIME_S, text=True)
+    elif key == "z":  # a yield's height: any finite number
+        number(text, f"{kind}: 'z'", text=True)
 
 
 def _check_events(topic: str, msg: Any, seen: set[bytes]) -> None:

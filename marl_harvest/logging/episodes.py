@@ -43,7 +43,7 @@ from marl_harvest.scenario import Scenario
 def record_episode(
     path: str | os.PathLike,
     instance: Instance,
-    decisions: Iterable[tuple[int, int, float]],
+    decisions: Iterable[tuple[Any, ...]],
     *,
     method: str = "",
     seed: int | None = None,
@@ -53,12 +53,13 @@ def record_episode(
     makespan: float | None = None,
     truncated: bool = False,
 ) -> Path:
-    """Write a finished episode from its decision log ((arm, action, time), action n = WAIT)."""
+    """Write a finished episode from its decision log ((arm, action, time), action n = WAIT; or
+    ``HarvestSim.decisions(raw=True)``'s (arm, code, time, z), yields included)."""
     with Recorder(
         path, instance, method=method, seed=seed, scenario=scenario, plan=plan, plan_path=plan_path
     ) as rec:
-        for arm, action, t in decisions:
-            rec.decide(arm, action, t)
+        for arm, action, t, *z in decisions:
+            rec.decide(arm, action, t, z=z[0] if z else None)
         return rec.finish(makespan, truncated=truncated)
 
 
@@ -84,15 +85,18 @@ def record_env_episode(
             path, raw.episode, method=method, seed=seed, scenario=scenario
         )
     with Recorder(path, raw.instance, method=method, seed=seed, scenario=scenario) as rec:
-        for arm, action, t in sim.decisions(0):
-            rec.decide(arm, action, t)
+        for arm, action, t, z in sim.decisions(0, raw=True):
+            rec.decide(arm, action, t, z=z)
         if bool(sim.done[0]) or truncated:
             return rec.finish(float(sim.makespan[0]), truncated=truncated)
     return Path(path)  # unfinished: closed as aborted
 
 
-def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove | None]]:
-    """(arm, target or WAIT, time, measured outcome) of a PhysicsEpisode, in decision order.
+def physics_decisions(
+    episode: Any,
+) -> list[tuple[int, int, float, MeasuredMove | None, float | None]]:
+    """(arm, target or WAIT or YIELD, time, measured outcome, a yield's height) of a
+    PhysicsEpisode, in decision order.
 
     ``episode.sim.decisions(0)`` logs a move the physics rejected as action ``n + 1 + j``, and
     ``episode.record.moves`` holds the MoveResults in the order they ended; an arm has one move
@@ -109,10 +113,20 @@ def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove 
     for mv in reversed(episode.record.moves):
         moves.setdefault(mv.arm, []).append(mv)  # reversed: pop() gives the earliest
     makespan = float(episode.sim.makespan[0])
-    out: list[tuple[int, int, float, MeasuredMove | None]] = []
-    for arm, action, t in episode.sim.decisions(0):
+    out: list[tuple[int, int, float, MeasuredMove | None, float | None]] = []
+    for arm, action, t, z in episode.sim.decisions(0, raw=True):
         if action == n:
-            out.append((arm, n, t, None))
+            out.append((arm, n, t, None, None))
+            continue
+        if action in (2 * n + 1, 3 * n + 2):  # a yield (refused: 3n + 2)
+            queue = moves.get(arm, [])
+            mv = queue.pop() if queue else None
+            end = max(makespan, t) if mv is None else float(mv.end)
+            failed = mv is None or mv.failed
+            measured = MeasuredMove(end, failed_at=end if failed else None,
+                                    reason="truncated" if mv is None else event_token(mv.reason),
+                                    path=() if mv is None else mv.path)  # fmt: skip
+            out.append((arm, 2 * n + 1, t, measured, z))
             continue
         j = action if action < n else action - n - 1
         queue = moves.get(arm, [])
@@ -121,7 +135,9 @@ def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove 
                 raise HarvestError(f"arm {arm}: the move to target {j} at t={t!r} never ended")
             end = max(makespan, t)
             path = world.move_path(arm)
-            out.append((arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated", path=path)))
+            out.append(
+                (arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated", path=path), None)
+            )
             continue
         mv = queue.pop()
         if mv.target != j or mv.failed != (action > n) or abs(mv.start - t) > 1e-6 * max(1, t):
@@ -131,11 +147,11 @@ def physics_decisions(episode: Any) -> list[tuple[int, int, float, MeasuredMove 
             )
         end = float(mv.end)
         if not mv.failed:
-            out.append((arm, j, t, MeasuredMove(end, arrive=mv.arrive, path=mv.path)))
+            out.append((arm, j, t, MeasuredMove(end, arrive=mv.arrive, path=mv.path), None))
             continue
         reason = "collision" if mv.other_arm is not None else event_token(mv.reason)
         out.append(
-            (arm, j, t, MeasuredMove(end, None, mv.failed_at, reason, mv.other_arm, mv.path))
+            (arm, j, t, MeasuredMove(end, None, mv.failed_at, reason, mv.other_arm, mv.path), None)
         )
     left = [mv for q in moves.values() for mv in q]
     if left:
@@ -172,7 +188,7 @@ def record_physics_episode(
         "time_step": float(cfg.time_step),
     }
     name = episode.scenario.name if scenario is None else scenario
-    recorded = all(mv is None or mv.path for _, _, _, mv in decisions)
+    recorded = all(mv is None or mv.path or a == 2 * episode.n + 1 for _, a, _, mv, _ in decisions)
     urdf = scara_urdf(world.robot.with_links(world.l1, world.l2))  # the arm PyBullet ran
     with Recorder(
         path,
@@ -194,8 +210,8 @@ def record_physics_episode(
         flush_every_s=math.inf,
     ) as rec:
         rec.attach("robot.urdf", "application/xml", urdf.encode())  # the arm PyBullet ran
-        for arm, action, t, measured in decisions:
-            rec.decide(arm, action, t, measured)
+        for arm, action, t, measured, z in decisions:
+            rec.decide(arm, action, t, measured, z=z)
         return rec.finish(float(episode.sim.makespan[0]), truncated=bool(episode.truncated))
 
 
@@ -291,7 +307,12 @@ class RecordEpisode(BaseWrapper):
         for i in range(self._seen, sim.t):
             k = int(sim.log_arm[0, i])
             if k >= 0:
-                rec.decide(k, int(sim.log_action[0, i]), float(sim.log_time[0, i]))
+                rec.decide(
+                    k,
+                    int(sim.log_action[0, i]),
+                    float(sim.log_time[0, i]),
+                    z=float(sim.log_z[0, i]),
+                )  # fmt: skip (z: a yield's height)
         self._seen = sim.t
         truncated = any(raw.truncations.values())
         if truncated or all(raw.terminations.values()):

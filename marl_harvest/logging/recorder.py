@@ -61,7 +61,7 @@ from marl_harvest.logging.motion import (
 from marl_harvest.logging.scene import PICKED, WAITING, SceneDrawing, scene_update
 from marl_harvest.logging.timeline import TICK, TOL, Timeline
 from marl_harvest.physics.robot import JOINTS, ScaraParams, scara_urdf
-from marl_harvest.problem import PLANS_FORMAT, Instance, Plan, travel_time
+from marl_harvest.problem import PLANS_FORMAT, Instance, Plan, travel_time, yield_time
 from marl_harvest.version import git_commit, package_version
 
 #: How long after a failed move's contact its arm is drawn back at its start pose.
@@ -218,9 +218,15 @@ class Recorder:
     # ------------------------------------------------------------------ public API
 
     def decide(
-        self, arm: int, action: int, time: float, measured: MeasuredMove | None = None
+        self,
+        arm: int,
+        action: int,
+        time: float,
+        measured: MeasuredMove | None = None,
+        z: float | None = None,
     ) -> None:
-        """Record one decision: ``arm`` starts towards target ``action`` at ``time``, or WAITs.
+        """Record one decision: ``arm`` starts towards target ``action`` at ``time``, or WAITs,
+        or yields (``action`` = the simulator's YIELD code, ``2n + 1``) to height ``z``.
 
         ``measured``: the move's outcome, required by (and only allowed with) a non-analytic
         backend, for every target decision.
@@ -233,6 +239,11 @@ class Recorder:
             raise HarvestError(
                 f"decision at t={t:.9g}: arm {arm} is not in 0..{len(self._arms) - 1}"
             )
+        if action == 2 * n + 1:  # HarvestSim's YIELD code
+            if z is None or not math.isfinite(z):
+                raise HarvestError(f"decision at t={t:.9g}: arm {arm}: a yield needs its height")
+            self._yield(self._arms[arm], t, float(z), measured)
+            return
         if not 0 <= action <= n:
             raise HarvestError(f"decision at t={t:.9g}: arm {arm}: action {action} not in 0..{n}")
         if not (math.isfinite(t) and t >= self._now - _TOL * max(1.0, abs(t))):
@@ -378,6 +389,30 @@ class Recorder:
             last = ts
         return path
 
+    def _yield(self, a: ArmMotion, t: float, z: float, mv: MeasuredMove | None) -> None:
+        """A yield (docs/rules.md §5): the arm slides to height ``z``, picking nothing; a
+        measured one ends when the physics says (a failed one ends where it began)."""
+        if a.action is not None and t < a.action.end - _TOL * max(1.0, a.action.end):
+            raise HarvestError(f"yield at t={t:.9g}: arm {a.k} is busy until t={a.action.end:.9g}")
+        self._advance(t)
+        self._now = max(self._now, t)
+        p = a.rest
+        q = (p[0], p[1], z)
+        if mv is None:
+            end = t + float(yield_time(z - p[2], self.instance.velocity))
+        else:
+            end = max(float(mv.end), t)
+        failed = mv is not None and mv.failed
+        act = Action(-1, t, end, end, end, p, p if failed else q, failed)
+        a.action, a.state = act, "moving"
+        a.moving = (act.start, act.stop)
+        self._timeline.push(act.end, "done", a.k)
+        self._log(t, a.name, tp.format_event("yield_start", t=t, z=z, end=end))
+        a.joints = None
+        self._arm_tf(t, a, a.pose(t))
+        self._send_status(a, t)
+        self._advance(t)
+
     def _start_action(
         self,
         a: ArmMotion,
@@ -480,6 +515,9 @@ class Recorder:
             a.state = "idle"
             a.failed += 1
             self._log(t, a.name, tp.format_event("pick_failed", target=j, t=t, reason=act.reason))
+        elif j < 0:  # a yield
+            a.state, a.rest = "idle", act.q
+            self._log(t, a.name, tp.format_event("yield_done", t=t))
         else:
             a.state, a.rest = "idle", act.q
             a.picks += 1
@@ -521,7 +559,7 @@ class Recorder:
         busy = a.state in ("moving", "grasping", "holding")
         fields = (
             a.state,
-            act.target if act is not None and busy else "null",
+            act.target if act is not None and busy and act.target >= 0 else "null",  # -1: a yield
             float(lo),
             float(hi),
             a.picks,

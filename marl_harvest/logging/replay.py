@@ -51,6 +51,7 @@ from marl_harvest.problem import (
     Instance,
     Pick,
     Plan,
+    Yield,
     validate,
 )
 
@@ -351,14 +352,23 @@ class LoggedEpisode:
             else 1 + max((e.arm() for e in self.events), default=0)
         )
         routes: list[list[Pick]] = [[] for _ in range(m)]
+        yields: list[list[Yield]] = [[] for _ in range(m)]
         ends = []
-        for e in self.picks():
+        for e in self.events:
             k = e.arm()
-            if 0 <= k < m:
+            if not 0 <= k < m or e.kind not in ("pick_start", "yield_start"):
+                continue
+            if e.kind == "pick_start":
                 routes[k].append(Pick(int(e.fields["target"]), float(e.fields["t"])))
-                ends.append(float(e.fields["end"]))
+            else:  # a yield (docs/rules.md §5)
+                t, z = float(e.fields["t"]), float(e.fields["z"])
+                yields[k].append(Yield(len(routes[k]), t, z))
+            ends.append(float(e.fields["end"]))
         ms = self.meta.get("makespan")
-        return Plan(routes=routes, makespan=float(ms) if ms is not None else max(ends, default=0.0))
+        plan = Plan(routes=routes, makespan=float(ms) if ms is not None else max(ends, default=0.0))
+        if any(yields):
+            plan.yields = yields
+        return plan
 
 
 def episode_of(log: EpisodeLog) -> LoggedEpisode:

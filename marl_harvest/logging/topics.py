@@ -187,6 +187,9 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
 #   pick_start target=J t=T arrive=A end=E    the action towards target J begins (and succeeds)
 #   grasp_start target=J t=A                  the gripper is at J; the grasp (g s) begins
 #   pick_done target=J t=E                    J is picked
+#   yield_start t=T z=Z end=E                 the arm slides along its rail to height Z, no pick
+#                                             (docs/rules.md §5: a stall at margin > 0)
+#   yield_done t=E                            it is there
 #   episode_start scenario=S method=M seed=K n=N m=M
 #   episode_done makespan=X                   | episode_aborted t=T error=...
 #
@@ -202,7 +205,7 @@ def schema_bytes(schema: dict[str, Any]) -> bytes:
 #                                             J has been waiting again since C
 
 EVENT_KINDS = (
-    "decide", "wait", "pick_start", "grasp_start", "pick_done",
+    "decide", "wait", "pick_start", "grasp_start", "pick_done", "yield_start", "yield_done",
     "attempt_start", "collision", "rejected", "pick_failed",
     "episode_start", "episode_done", "episode_aborted",
 )  # fmt: skip
@@ -217,6 +220,8 @@ EVENT_FIELDS: dict[str, tuple[str, ...]] = {
     "pick_start": ("target", "t", "arrive", "end"),
     "grasp_start": ("target", "t"),
     "pick_done": ("target", "t"),
+    "yield_start": ("t", "z", "end"),
+    "yield_done": ("t",),
     "attempt_start": ("target", "t", "failed_at", "end"),
     "collision": ("target", "t", "other"),
     "rejected": ("target", "t", "reason"),

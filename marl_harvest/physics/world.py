@@ -582,6 +582,24 @@ class PhysicsWorld:
         self._sample(mv, mv.start)
         self._command(arm, pre_q)
 
+    def begin_yield(self, arm: int, z: float) -> None:
+        """Start arm ``arm``'s yield now (docs/rules.md §5): its rail slides the gripper to
+        height ``z``; shoulder, elbow, wrist and fingers hold. It ends when the tip is there
+        (``MoveResult.target == -1``, reason ``"yielded"``), or fails as any move does."""
+        if not 0 <= arm < self.n_arms:
+            raise ValueError(f"arm {arm} is not in 0..{self.n_arms - 1}")
+        if self._moves[arm] is not None:
+            raise ValueError(f"arm {arm} is already moving (to target {self._moves[arm].target})")
+        if not math.isfinite(z):
+            raise ValueError(f"arm {arm}: yield height {z} is not a finite number")
+        now = self._joint_values(arm)
+        tip = self._tip(arm)
+        point = (float(tip[0]), float(tip[1]), float(z))
+        q = (now[0] + (float(z) - float(tip[2])),) + tuple(now[1:])
+        mv = self._moves[arm] = _Move(arm, -1, self.time, now, point, point, q, phase=_GRASP)
+        self._sample(mv, mv.start)
+        self._command(arm, q)
+
     def place_arm(self, arm: int, point: np.ndarray | tuple[float, float, float]) -> None:
         """Teleport idle arm ``arm``'s gripper to ``point`` (IK, zero velocity, holding there).
 
@@ -700,6 +718,12 @@ class PhysicsWorld:
                 continue  # the grasp pose is checked from the next step on
             if mv.phase == _GRASP:
                 if math.dist(self._tip(k), mv.grasp_point) > cfg.reach_tolerance:
+                    continue
+                if mv.target < 0:  # a yield: there, nothing to grasp
+                    mv.arrive = t
+                    self._sample(mv, t)
+                    out.append(mv.result(t, False, "yielded", None))
+                    moves[k] = None
                     continue
                 mv.phase, mv.until, mv.arrive = _DWELL, t + self.dwell, t
                 self._sample(mv, t)

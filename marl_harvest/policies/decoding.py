@@ -423,6 +423,7 @@ def solve_batched(
     for greedy, reps in runs:
         sim = HarvestSim.from_instances(copies * reps)
         ms = cast(Tensor, rollout(policy, sim, greedy=greedy, generator=gen)).to(torch.float64)
+        ms = torch.where(torch.as_tensor(sim.truncated), float("inf"), ms)  # stranded: no plan
         per = ms.view(reps, len(instances), views).permute(1, 0, 2).reshape(len(instances), -1)
         i = per.argmin(1)
         for b in range(len(instances)):

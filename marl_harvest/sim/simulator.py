@@ -544,17 +544,26 @@ class HarvestSim:
 
     # ------------------------------------------------------------------ views
 
-    def decisions(self, b: int) -> list[tuple[int, int, float]]:
+    def decisions(self, b: int, raw: bool = False) -> list[tuple[Any, ...]]:
         """Instance b's decisions so far, in order: (arm, action, time); action n is WAIT, or a
         yield where the rules made it one (replaying the decisions repeats it).
 
-        For logs and replays: unlike a plan, this keeps the waits.
+        For logs and replays: unlike a plan, this keeps the waits. ``raw``: (arm, code, time,
+        z) with the log's own codes (a yield as ``YIELD(n)``, ``z`` its height; NaN for the
+        other entries).
         """
         np_ = self.ops.numpy
         arm = np_(self.log_arm[b, : self.t])
         act = np_(self.log_action[b, : self.t])
-        act = np.where(act == YIELD(self.n), self.n, act)
         when = np_(self.log_time[b, : self.t])
+        if raw:
+            zs = np.where(act == YIELD(self.n), np_(self.log_z[b, : self.t]), np.nan)
+            return [
+                (int(k), int(a), float(t), float(z))
+                for k, a, t, z in zip(arm, act, when, zs, strict=True)
+                if k >= 0
+            ]
+        act = np.where(act == YIELD(self.n), self.n, act)
         return [
             (int(k), int(a), float(t)) for k, a, t in zip(arm, act, when, strict=True) if k >= 0
         ]

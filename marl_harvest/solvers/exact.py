@@ -419,6 +419,7 @@ class StateBound:
             self._lo, self._hi = _height_range(self._z)
             self._order = np.argsort(-self._z, kind="stable").astype(np.int64)
             self._bits = 1 << np.arange(n, dtype=np.int64)
+            self._points = np.concatenate([tg, inst.homes])  # the tables' start points
 
     def __call__(
         self,
@@ -438,6 +439,11 @@ class StateBound:
         avail = np.maximum(sim.clock[rows], sim.now[rows, None])  # (B, m)
         current = sim.current[rows]
         point = np.where(current < n, current, n + np.arange(m))  # (B, m)
+        # An arm that yielded stands off the tables' points (docs/rules.md §5): starting it from
+        # the point its table row holds, earlier by the time between the two, keeps the bound
+        # a bound (triangle inequality). Zero for every other arm.
+        gap = np.linalg.norm(sim.pos[rows] - self._points[point], axis=-1)
+        avail = avail - travel_time(gap, self.inst.velocity)
         free = (~sim.claimed[rows]).astype(np.int64) @ self._bits  # (B,) the unclaimed
         t0 = self.clock()
         left = self.deadline - t0

@@ -128,11 +128,13 @@ class _Pool:
         return max(ms for ms, _ in self.items.values())
 
     def add(self, sim: HarvestSim, ms: Tensor) -> None:
-        """Offer every finished row of ``sim`` (makespans ``ms``); keep the best distinct."""
+        """Offer every finished row of ``sim`` (makespans ``ms``); keep the best distinct. A row
+        that stranded a target (truncated) is no plan, however short."""
+        ms = torch.where(torch.as_tensor(sim.truncated), float("inf"), ms)
         k = min(self.size, len(ms))
         best = torch.topk(ms, k, largest=False, sorted=True)
         for v, b in zip(best.values.tolist(), best.indices.tolist(), strict=True):
-            if v >= self.worst():
+            if v >= self.worst() or v == float("inf"):
                 break
             dec = sim.decisions(b)
             key = tuple((a, t) for a, t, _ in dec)
