@@ -119,15 +119,20 @@ def test_single_policy_env_runs_on_pybullet():
     env.close()
 
 
-def test_a_safety_margin_that_would_deadlock_is_relaxed_for_that_decision():
+def test_a_stall_under_the_safety_margin_is_broken_by_a_physical_yield():
     # The only apple lies 5 cm from both arms' heights: under the 6 cm safety margin nobody
-    # could ever take it; the instance's margin 0 lets arm 0 take it.
+    # can take it as they stand. The rules' yield (docs/rules.md §5) slides one rail out of
+    # the way in PyBullet, and the margin is never relaxed.
     from marl_harvest.problem import Instance
 
     homes = np.array([[0.5, 0.0, 0.5], [0.5, 0.0, 0.6]])
     inst = Instance(homes, np.array([[0.7, 0.3, 0.55]]))
     ep = PhysicsEpisode(Scenario(name="tight", arms=2, targets=1, homes=homes))
     ep.reset(instance=inst)
-    assert ep.record.relaxed == 1 and ep.actor == 0 and ep.mask(0)[0] == 1
+    assert np.isfinite(np.asarray(ep.sim.yields())).any()
     run_episode(ep, RuleController(get_solver("nearest_neighbour")))
-    assert ep.done and float(ep.sim.margin[0]) == 0.06  # back to the safe margin afterwards
+    assert ep.done and not ep.truncated and ep.record.relaxed == 0
+    assert float(ep.sim.margin[0]) == 0.06 and ep.record.collisions == 0
+    slid = [mv for mv in ep.record.moves if mv.target == -1]
+    assert len(slid) == 1 and not slid[0].failed and slid[0].reason == "yielded"
+    assert any(ep.sim.plans()[0].yields)

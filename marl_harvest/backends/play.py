@@ -40,8 +40,8 @@ def decisions_from_plan(instance: Instance, plan: Plan) -> Decisions:
         ] and again.yields == plan.yields
     except RuntimeError:
         same = False
-    if same:
-        return sim.decisions(0, raw=True)
+    if same:  # the yields' heights ride along only where there are yields
+        return sim.decisions(0, raw=True) if any(again.yields) else sim.decisions(0)
     picks = [(p.start, k, p.target) for k, r in enumerate(plan.routes) for p in r]
     return [(k, j, s) for s, k, j in sorted(picks)]
 

@@ -92,11 +92,9 @@ def record_env_episode(
     return Path(path)  # unfinished: closed as aborted
 
 
-def physics_decisions(
-    episode: Any,
-) -> list[tuple[int, int, float, MeasuredMove | None, float | None]]:
-    """(arm, target or WAIT or YIELD, time, measured outcome, a yield's height) of a
-    PhysicsEpisode, in decision order.
+def physics_decisions(episode: Any) -> list[tuple[Any, ...]]:
+    """(arm, target or WAIT, time, measured outcome) of a PhysicsEpisode, in decision order;
+    a yield is (arm, YIELD = 2n + 1, time, measured outcome, height).
 
     ``episode.sim.decisions(0)`` logs a move the physics rejected as action ``n + 1 + j``, and
     ``episode.record.moves`` holds the MoveResults in the order they ended; an arm has one move
@@ -113,10 +111,10 @@ def physics_decisions(
     for mv in reversed(episode.record.moves):
         moves.setdefault(mv.arm, []).append(mv)  # reversed: pop() gives the earliest
     makespan = float(episode.sim.makespan[0])
-    out: list[tuple[int, int, float, MeasuredMove | None, float | None]] = []
+    out: list[tuple[Any, ...]] = []
     for arm, action, t, z in episode.sim.decisions(0, raw=True):
         if action == n:
-            out.append((arm, n, t, None, None))
+            out.append((arm, n, t, None))
             continue
         if action in (2 * n + 1, 3 * n + 2):  # a yield (refused: 3n + 2)
             queue = moves.get(arm, [])
@@ -135,9 +133,7 @@ def physics_decisions(
                 raise HarvestError(f"arm {arm}: the move to target {j} at t={t!r} never ended")
             end = max(makespan, t)
             path = world.move_path(arm)
-            out.append(
-                (arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated", path=path), None)
-            )
+            out.append((arm, j, t, MeasuredMove(end, failed_at=end, reason="truncated", path=path)))
             continue
         mv = queue.pop()
         if mv.target != j or mv.failed != (action > n) or abs(mv.start - t) > 1e-6 * max(1, t):
@@ -147,11 +143,11 @@ def physics_decisions(
             )
         end = float(mv.end)
         if not mv.failed:
-            out.append((arm, j, t, MeasuredMove(end, arrive=mv.arrive, path=mv.path), None))
+            out.append((arm, j, t, MeasuredMove(end, arrive=mv.arrive, path=mv.path)))
             continue
         reason = "collision" if mv.other_arm is not None else event_token(mv.reason)
         out.append(
-            (arm, j, t, MeasuredMove(end, None, mv.failed_at, reason, mv.other_arm, mv.path), None)
+            (arm, j, t, MeasuredMove(end, None, mv.failed_at, reason, mv.other_arm, mv.path))
         )
     left = [mv for q in moves.values() for mv in q]
     if left:
@@ -188,7 +184,7 @@ def record_physics_episode(
         "time_step": float(cfg.time_step),
     }
     name = episode.scenario.name if scenario is None else scenario
-    recorded = all(mv is None or mv.path or a == 2 * episode.n + 1 for _, a, _, mv, _ in decisions)
+    recorded = all(d[3] is None or d[3].path or d[1] == 2 * episode.n + 1 for d in decisions)
     urdf = scara_urdf(world.robot.with_links(world.l1, world.l2))  # the arm PyBullet ran
     with Recorder(
         path,
@@ -210,8 +206,8 @@ def record_physics_episode(
         flush_every_s=math.inf,
     ) as rec:
         rec.attach("robot.urdf", "application/xml", urdf.encode())  # the arm PyBullet ran
-        for arm, action, t, measured, z in decisions:
-            rec.decide(arm, action, t, measured, z=z)
+        for arm, action, t, measured, *z in decisions:
+            rec.decide(arm, action, t, measured, z=z[0] if z else None)
         return rec.finish(float(episode.sim.makespan[0]), truncated=bool(episode.truncated))
 
 
