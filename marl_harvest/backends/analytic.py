@@ -101,7 +101,7 @@ class Episode:
         """(terminated, truncated, info) after a decision, the same for every API.
 
         Terminated: every target started. Truncated: ``max_cycles`` decisions made, or a
-        deadlock (margin > 0 only). ``info`` has the makespan and, at the end and
+        stall no yield breaks (docs/rules.md §5). ``info`` has the makespan and, at the end and
         ``with_plan``, the plan.
         """
         hit_limit = max_cycles is not None and num_steps >= max_cycles and not self.done

@@ -14,10 +14,11 @@ Choices where the issue is silent:
   thickness, the links are 0.04 m thick, and with margin 0 the rule lets arms pass within a
   few centimetres of each other. Every collision the physics still detects is a disagreement
   between the rule and the physical arms; ``PhysicsConfig(rule_margin=0)`` shows how often
-  that happens with the instance's own margin. A larger margin can deadlock (two arms a little
-  more than the margin apart, the last apples between them): at such a decision, and only
-  then, the instance's own margin applies (``record.relaxed`` counts them; with margin 0 the rules
-  guarantees progress). ``safety_mask=False`` lets an arm take any free target; only the
+  that happens with the instance's own margin. A larger margin makes stalls (two arms a little
+  more than the margin apart, the last apples between them); the rules break them with a
+  yield (docs/rules.md §5), which the world performs as a slide of the rail joint
+  (:meth:`~marl_harvest.physics.world.PhysicsWorld.begin_yield`). Only where no yield is
+  possible does the instance's own margin apply for that decision (``record.relaxed``). ``safety_mask=False`` lets an arm take any free target; only the
   physics then keeps arms apart.
 * After the physics rejects arm k's move to target j, the simulator blocks j for k until some
   move succeeds (the same move in the same world would fail the same way); k may WAIT while
@@ -48,7 +49,7 @@ class PhysicsRecord:
     """What the physics reported during one episode, for tables and logs."""
 
     moves: list = field(default_factory=list)  # every MoveResult, in the order they ended
-    relaxed: int = 0  # decisions where the safety margin would deadlock and the instance's was used
+    relaxed: int = 0  # decisions where no yield could break a stall at the safety margin
 
     @property
     def failed(self) -> int:
@@ -111,7 +112,7 @@ class PhysicsEpisode(Episode):
             sim.set_margin(sim.ops.asarray([safe]))
             self._relaxed = False
         if live and safe != relaxed and not self._can_progress():
-            # The safety margin can deadlock (margin 0 cannot): no arm busy, none with a
+            # A stall at the safety margin that no yield can break: no arm busy, none with a
             # legal target. Only then, for that decision, fall back to the instance's margin.
             sim.set_margin(sim.ops.asarray([relaxed]))
             self._relaxed = True

@@ -173,7 +173,8 @@ def _advance(
     Actions ending within ``rtol`` of the next instant end *at* it, so float rounding does
     not decide who is idle at the same instant. Pending moves (open-ended) end only through
     :func:`finish`, so they hold time still. A row where nothing can ever happen again (no arm
-    busy, every idle arm waited) is truncated: a deadlock, margin > 0 only.
+    busy, every idle arm waited, no yield possible) is truncated: margin > 0 only, and only
+    for an instance no yield can complete.
     """
     m = arms.shape[1]
     inf = np.inf

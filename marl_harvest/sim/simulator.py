@@ -19,13 +19,14 @@ Choices where the rules are silent (docs/rules.md §7):
   lowest-index one (the thesis's single policy chooses the arm). Zones at one
   instant are disjoint pairwise whichever order the arms decide in, so this
   reaches exactly the plans of the arm-index order.
-* With ``margin > 0`` an instance can deadlock (no arm busy, no arm with a legal
-  target while targets remain). The episode then ends with ``truncated`` set and
-  an incomplete plan.
+* With ``margin > 0`` the arms can stall (no arm busy, no arm with a legal target while
+  targets remain). Then one arm's WAIT is a *yield* (docs/rules.md §5): it slides along its
+  rail to make room for the taker of the lowest unpicked target (``yields()`` says where).
+  Only a stall no yield can break (an instance built around the checks) ends the episode
+  with ``truncated`` set and an incomplete plan.
 * A zero-duration action (target at the arm's point, ``g = 0``) ends at the instant
   it starts: the arm is idle and undecided again, and the arms that already chose WAIT
-  at this instant wake up (it is "the next moment some arm finishes an action"), so with
-  margin 0 an episode still never deadlocks.
+  at this instant wake up (it is "the next moment some arm finishes an action").
 
 ``dtype`` float64 (default) gives plans that pass the validator; float32 is faster
 and fine for training rollouts, but its start times are too coarse for the validator's
@@ -438,7 +439,7 @@ class HarvestSim:
 
     def set_margin(self, margin: Tensor) -> None:
         """Change the instances' margins (B,) between decisions, e.g. a physics backend that keeps
-        a larger clearance than the instance's and relaxes it where that would deadlock."""
+        a larger clearance than the instance's and relaxes it where no yield could break a stall."""
         self.margin = self.ops.asarray(margin)
         self._changed()
 
@@ -458,7 +459,7 @@ class HarvestSim:
     def pair_mask(self) -> Tensor:
         """(B, m * n + 1) for the thesis's single policy: action ``k * n + j`` starts idle,
         undecided arm k on target j; the last, WAIT, makes every undecided arm wait, which is
-        legal when some arm is busy (or when no pair is legal: a deadlock, margin > 0 only).
+        legal when some arm is busy (or when no pair is legal: a stall, where one WAIT yields).
         Done rows have no legal action."""
         legal, _ = self.masks()
         busy = self.zones()[0].any(1)

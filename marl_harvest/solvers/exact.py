@@ -728,6 +728,7 @@ class ExactSolver:
                 routes=best_plan.routes,
                 makespan=best_plan.makespan,
                 solve_time_s=dt,
+                yields=best_plan.yields,
                 proven_optimal=limit_hit is None,
             )
         res = ExactResult(

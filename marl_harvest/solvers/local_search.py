@@ -168,7 +168,7 @@ def _descend(plan: Plan, batches: Batches, max_neighbours: int, rng) -> Plan:
             break
         if len(cands) > max_neighbours:
             cands = [cands[i] for i in rng.choice(len(cands), max_neighbours, replace=False)]
-        # An incomplete plan (a deadlock, margin > 0 only) is no candidate, however short.
+        # An incomplete plan (fixed routes that strand a target) is no candidate, however short.
         found, whole = batches.best(cands)
         if found is None or found.makespan >= best.makespan - 1e-12:
             break
@@ -229,7 +229,7 @@ def improve(
 
 def _kept(plan: Plan, deadline: Deadline) -> Plan:
     """A copy of ``plan``, with the time spent here added to its own."""
-    kept = Plan(routes=plan.routes, makespan=plan.makespan)
+    kept = Plan(routes=plan.routes, makespan=plan.makespan, yields=plan.yields)
     kept.solve_time_s = plan.solve_time_s + deadline.elapsed()
     return kept
 

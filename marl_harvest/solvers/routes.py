@@ -7,7 +7,8 @@ other arm is busy or able to) but its next target lies beyond another arm on the
 the route is *repaired*: of the targets the arm can reach now, it takes the one that is
 cheapest to insert before its next target (usually another arm's blocked apple), which is
 removed from its old route. Every returned plan is therefore valid, and complete unless
-the instance deadlocks (only possible with margin > 0): ``complete`` says which are.
+the instance stalls in a way no yield breaks (docs/rules.md §5; only for an instance built
+around the checks): ``complete`` says which are.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def execute_routes(
     instances: Sequence[Instance], routes: Sequence[Routes]
 ) -> tuple[list[Plan], np.ndarray, np.ndarray]:
     """Plans (with start times) for the given routes, the number of repairs per instance, and
-    whether each plan is complete (False: the instance deadlocked, margin > 0).
+    whether each plan is complete (False: a target was stranded).
 
     All instances must have the same shape; they run as one batch. ``solve_time_s`` of the
     plans is the batch's execution time divided by its size.
