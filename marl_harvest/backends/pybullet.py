@@ -18,7 +18,8 @@ Choices where the issue is silent:
   more than the margin apart, the last apples between them); the rules break them with a
   yield (docs/rules.md §5), which the world performs as a slide of the rail joint
   (:meth:`~marl_harvest.physics.world.PhysicsWorld.begin_yield`). Only where no yield is
-  possible does the instance's own margin apply for that decision (``record.relaxed``). ``safety_mask=False`` lets an arm take any free target; only the
+  possible does the instance's own margin apply for that decision (``record.relaxed``).
+  ``safety_mask=False`` lets an arm take any free target; only the
   physics then keeps arms apart.
 * After the physics rejects arm k's move to target j, the simulator blocks j for k until some
   move succeeds (the same move in the same world would fail the same way); k may WAIT while
