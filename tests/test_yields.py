@@ -213,3 +213,41 @@ def test_pick_entries_with_yields_before_every_pick_are_validated_in_order():
     assert validate(inst, plan) == []
     early = Plan(routes=[[Pick(0, 0.3)]], makespan=1.3, yields=[[Yield(0, 0.0, 0.9)]])
     assert "early_start" in {v.rule for v in validate(inst, early)}
+
+
+def _instances_file(path, **change):
+    d = {
+        "homes": [[0.5, 0, 0.41], [0.5, 0, 0.59]],
+        "targets": [[0.5, 0, 0.42], [0.5, 0, 0.5]],
+        "velocity": 1,
+        "grasp_time": 1,
+        "margin": 0.15,
+        "rail": [0.4, 0.6],
+    }
+    d.update(change)
+    path.write_text(json.dumps({"format": "marl-harvest/instances@1", "instances": [d]}))
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "change,says",
+    [
+        ({}, "margin=0.15 strands targets [1]"),
+        ({"rail": "up"}, "key 'rail': expected [low, high]"),
+        ({"rail": [0.45, 0.6]}, "key 'homes': items [0] lie off the rail"),
+        ({"margin": 0.2}, "neighbouring homes must be more than margin=0.2 apart"),
+    ],
+)
+def test_an_infeasible_instance_is_one_line_exit_2_and_nothing_is_written(
+    change, says, tmp_path, capsys
+):
+    from test_hostile import run_cli
+
+    src = _instances_file(tmp_path / "i.json", **change)
+    out = tmp_path / "o.json"
+    code, err = run_cli(
+        ["solve", "--instances", src, "--method", "nearest_neighbour", "--out", str(out)],
+        tmp_path, capsys, False,
+    )  # fmt: skip
+    assert code == 2 and len(err.strip().splitlines()) == 1 and says in err, err
+    assert not out.exists()

@@ -26,8 +26,8 @@ shares ``S_k``, each arm visiting its share in the best order, and the relaxed v
 least time to pick all of S starting at p (open-path Held-Karp, one table per instance for
 every start point, built by a compiled kernel in increasing mask order).
 
-Which partitions are admissible comes from the rail: zones are disjoint and ordered by arm at
-every moment (docs/rules.md §4), so while arm k picks target j, arm k+1's zone lies more than
+Which partitions are admissible comes from the rail (with ``margin = 0`` only: see below):
+zones are disjoint and ordered by arm at every moment (docs/rules.md §4), so while arm k picks target j, arm k+1's zone lies more than
 ``margin`` above ``z_j`` and arm k-1's more than ``margin`` below. Each of those zones holds
 one of that arm's route points from now on: ``pos`` (the end of its current action, which
 is in its current zone) or a target of its share (every later zone is a point or an action
@@ -41,7 +41,9 @@ simulator's own ``z - hi > margin`` form, monotone under rounding), its arms sta
 than ``avail_k``, from the same points, with the same action times, so each arm's last end is
 at least ``avail_k + C[pos_k, S_k]``; waiting only adds time, actions already started are
 never undone, and the makespan is a max. An arm given nothing contributes ``avail_k``, which
-is not above the makespan so far. With the geometric test off it is the collision-free
+is not above the makespan so far. With ``margin > 0`` the test is off: a yield
+(docs/rules.md §5) slides an arm to a height that is none of its route points, so the
+argument above fails there. With the geometric test off it is the collision-free
 relaxation of :mod:`~marl_harvest.solvers.relaxed_bound`. The kernel places the free targets
 one by one from the highest down and cuts a branch once its partial max reaches the best
 value so far, which starts at the search's current cut (a bound at or above it only needs to
@@ -403,7 +405,10 @@ class StateBound:
         clock: Clock | None = None,
     ) -> None:
         self.inst = inst
-        self.geometric = geometric
+        # The rail's partition test holds where every later zone of an arm lies between its
+        # route points; a yield (docs/rules.md §5, margin > 0 only) slides an arm beyond them,
+        # so with a margin the bound is the collision-free relaxation alone.
+        self.geometric = geometric and inst.margin == 0
         self.deadline = deadline
         self.clock = clock or time.perf_counter
         self._rate = STEPS_PER_S
