@@ -29,8 +29,8 @@ every start point, built by a compiled kernel in increasing mask order).
 Which partitions are admissible comes from the rail (with ``margin = 0`` only: see below):
 zones are disjoint and ordered by arm at every moment (docs/rules.md §4), so while arm k
 picks target j, arm k+1's zone lies more than ``margin`` above ``z_j`` and arm k-1's more
-than ``margin`` below. Each of those zones holds one of that arm's route points from now on: ``pos`` (the end of its current action, which
-is in its current zone) or a target of its share (every later zone is a point or an action
+than ``margin`` below. Each of those zones holds one of that arm's route points from now
+on: ``pos`` (the end of its current action, which is in its current zone) or a target of its share (every later zone is a point or an action
 between two of them). So a partition is kept only if, for every pair of neighbours k, k+1,
 ``max(z(pos_{k+1}), max z(S_{k+1})) - max z(S_k) > margin`` and
 ``min z(S_{k+1}) - min(z(pos_k), min z(S_k)) > margin`` (an empty share drops its own
