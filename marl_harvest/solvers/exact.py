@@ -29,26 +29,26 @@ every start point, built by a compiled kernel in increasing mask order).
 Which partitions are admissible comes from the rail (with ``margin = 0`` only: see below):
 zones are disjoint and ordered by arm at every moment (docs/rules.md §4), so while arm k
 picks target j, arm k+1's zone lies more than ``margin`` above ``z_j`` and arm k-1's more
-than ``margin`` below. Each of those zones holds one of that arm's route points from now
-on: ``pos`` (the end of its current action, which is in its current zone) or a target of its share (every later zone is a point or an action
-between two of them). So a partition is kept only if, for every pair of neighbours k, k+1,
-``max(z(pos_{k+1}), max z(S_{k+1})) - max z(S_k) > margin`` and
-``min z(S_{k+1}) - min(z(pos_k), min z(S_k)) > margin`` (an empty share drops its own
-condition): e.g. the highest free target goes to the top arm unless that arm stands above it.
-Admissible: every completion of the state under the collision rule assigns each free target
-to the arm that picks it; that partition passes these tests (the comparisons are the
-simulator's own ``z - hi > margin`` form, monotone under rounding), its arms start no earlier
-than ``avail_k``, from the same points, with the same action times, so each arm's last end is
-at least ``avail_k + C[pos_k, S_k]``; waiting only adds time, actions already started are
-never undone, and the makespan is a max. An arm given nothing contributes ``avail_k``, which
-is not above the makespan so far. With ``margin > 0`` the test is off: a yield
-(docs/rules.md §5) slides an arm to a height that is none of its route points, so the
-argument above fails there. With the geometric test off it is the collision-free
-relaxation of :mod:`~marl_harvest.solvers.relaxed_bound`. The kernel places the free targets
-one by one from the highest down and cuts a branch once its partial max reaches the best
-value so far, which starts at the search's current cut (a bound at or above it only needs to
-be known as such; the result is then the cut, still a lower bound). Bounds are memoised by
-state, with the cut they were computed under.
+than ``margin`` below. Each of those zones holds one of that arm's route points from now on:
+``pos`` (the end of its current action, which is in its current zone) or a target of its
+share (every later zone is a point or an action between two of them). So a partition is kept
+only if, for every pair of neighbours k, k+1, ``max(z(pos_{k+1}), max z(S_{k+1})) - max
+z(S_k) > margin`` and ``min z(S_{k+1}) - min(z(pos_k), min z(S_k)) > margin`` (an empty
+share drops its own condition): e.g. the highest free target goes to the top arm unless that
+arm stands above it. Admissible: every completion of the state under the collision rule
+assigns each free target to the arm that picks it; that partition passes these tests (the
+comparisons are the simulator's own ``z - hi > margin`` form, monotone under rounding), its
+arms start no earlier than ``avail_k``, from the same points, with the same action times, so
+each arm's last end is at least ``avail_k + C[pos_k, S_k]``; waiting only adds time, actions
+already started are never undone, and the makespan is a max. An arm given nothing
+contributes ``avail_k``, which is not above the makespan so far. With ``margin > 0`` the
+test is off: a yield (docs/rules.md §5) slides an arm to a height that is none of its route
+points, so the argument above fails there. With the geometric test off it is the
+collision-free relaxation of :mod:`~marl_harvest.solvers.relaxed_bound`. The kernel places
+the free targets one by one from the highest down and cuts a branch once its partial max
+reaches the best value so far, which starts at the search's current cut (a bound at or above
+it only needs to be known as such; the result is then the cut, still a lower bound). Bounds
+are memoised by state, with the cut they were computed under.
 
 Beyond ``bound_max_n`` targets (the table is ``(n + m) 2^n`` floats) a cheaper bound is used:
 the max of, for each unclaimed target j, ``min_k(avail_k + d(pos_k, j) / v) + g`` (triangle
