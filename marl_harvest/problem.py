@@ -833,7 +833,10 @@ def read_plans(path: str | os.PathLike) -> tuple[str, list[Plan]]:
     return method, [plan_from_json(d, f"{path}: plan {i}") for i, d in enumerate(items)]
 
 
+def plans_to_json(method: str, plans: Sequence[Plan]) -> dict[str, Any]:
+    """A plans file's document (docs/rules.md §6)."""
+    return {"format": PLANS_FORMAT, "method": method, "plans": [p.to_json() for p in plans]}
+
+
 def write_plans(path: str | os.PathLike, method: str, plans: Sequence[Plan]) -> None:
-    _atomic_write_json(
-        path, {"format": PLANS_FORMAT, "method": method, "plans": [p.to_json() for p in plans]}
-    )
+    _atomic_write_json(path, plans_to_json(method, plans))

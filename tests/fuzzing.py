@@ -856,6 +856,30 @@ def _record_log(scenario: Path, path: Path) -> None:
     record_plan(path, inst, plan, method="nearest_neighbour", seed=0, scenario="cube10_2arm")
 
 
+def _yield_files() -> dict[str, bytes]:
+    """Instances with a margin and a bounded rail, and nearest neighbour's plans of them,
+    which hold yields (docs/rules.md §5): the keys ``rail`` and ``yields`` get mutated too."""
+    import numpy as np
+
+    from marl_harvest.problem import Instance, default_homes, plans_to_json
+    from marl_harvest.solvers import get_solver
+
+    rng = np.random.default_rng(7)
+    insts = [
+        Instance(default_homes(2), [[0.5, 0.0, 0.52], [0.3, 0.6, 0.4]], margin=0.3,
+                 rail=(0.0, 1.0)),  # fmt: skip
+        Instance(default_homes(2), rng.random((5, 3)), margin=0.25, rail=(-0.5, 1.5)),
+    ]
+    plans = get_solver("nearest_neighbour").solve(insts, 0)
+    for p in plans:
+        p.solve_time_s = 0.0
+    doc = {"format": "marl-harvest/instances@1", "instances": [i.to_json() for i in insts]}
+    return {
+        "y_m2.json": json.dumps(doc).encode(),
+        "y_m2_plans.json": json.dumps(plans_to_json("nearest_neighbour", plans)).encode(),
+    }
+
+
 def build_corpus(where: Path) -> Corpus:
     """The session's real files: vectors, scenarios, three tiny policies, a run folder of a real
     one-update ``train`` and a ``simulate --log``. Times in the run folder are set to 1 s, so
@@ -874,6 +898,7 @@ def build_corpus(where: Path) -> Corpus:
         plans = json.loads((VECTORS / f"{name}_optimal_plans.json").read_text())
         plans["plans"] = plans["plans"][:2]
         files[f"{name}_plans.json"] = json.dumps(plans).encode()
+    files.update(_yield_files())
     bad = json.loads((VECTORS / "n6_m2_invalid_plans.json").read_text())
     good = json.loads(files["n6_m2_plans.json"])
     for i, item in enumerate(p for p in bad["plans"] if p["instance_index"] == 0):
@@ -1239,7 +1264,7 @@ def _siblings(path: str) -> list[str]:
 
 # --------------------------------------------------------------------------- command templates
 
-INSTANCE_FILES = ["n6_m2.json", "n6_m3.json", "n7_m1.json", "n8_m2.json"]
+INSTANCE_FILES = ["n6_m2.json", "n6_m3.json", "n7_m1.json", "n8_m2.json", "y_m2.json"]
 SMALL_SCENARIOS = ["cube10_2arm.toml", "cube10_1arm.toml", "cube10_3arm.toml", "tree_2arm.toml"]
 CHEAP_METHODS = ["nearest_neighbour", "random", "divide", "relaxed_bound"]
 
@@ -1327,7 +1352,8 @@ def t_evaluate(b: Builder, p: float) -> list[Slot]:
 
 def t_validate(b: Builder, p: float) -> list[Slot]:
     rng = b.rng
-    name = rng.choice(["n6_m2", "n6_m3", "n7_m1", "n8_m2"] + ([] if b.baseline else ["bad"]))
+    names = ["n6_m2", "n6_m3", "n7_m1", "n8_m2", "y_m2"]
+    name = rng.choice(names + ([] if b.baseline else ["bad"]))
     if name == "bad":
         inst = b.file("n6_m2.json", "inst.json", p / 2)
         bad = [f for f in b.corpus.files if f.startswith("n6_m2_bad")]

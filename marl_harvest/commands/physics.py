@@ -1,15 +1,17 @@
 """The thesis's sim-to-physics experiment (its section 7.4.3), and the duration-model calibration.
 
   marl-harvest physics-compare --scenario S [--count 20] [--seed 0] [--methods a,b,c]
-  marl-harvest calibrate --scenario S [--moves 200] [--seed 0] [--out FILE.toml]
+  marl-harvest calibrate --scenario S [--moves 200] [--encounters 1000] [--seed 0] [--out FILE.toml]
 
 ``physics-compare``: for each method, every instance is solved in the analytic model (its plan's
 makespan) and played in PyBullet by the method's closed-loop controller
 (:mod:`marl_harvest.backends.control`): makespans in both, their ratio, the collisions the physics
 detected and the moves it rejected, as a Markdown table (and JSON beside it with ``--out``).
 
-``calibrate``: fit ``d / v + g`` to single-arm moves in PyBullet and write the calibrated
-scenario (the same scenario with the fitted velocity and grasp time).
+``calibrate``: fit ``d / v + g`` to single-arm moves in PyBullet, and the least margin at which
+the physical arms never touch while the rule keeps them that far apart (two-arm encounters,
+times a safety factor: :func:`marl_harvest.physics.calibrate.fit_margin`), and write the
+calibrated scenario (the same scenario with the fitted velocity, grasp time and margin).
 """
 
 from __future__ import annotations
@@ -159,6 +161,12 @@ def add_commands(subparsers: Any) -> None:
     )
     k.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
     k.add_argument("--moves", type=move_count, default=200, help="single-arm moves to time")
+    k.add_argument(
+        "--encounters",
+        type=move_count,
+        default=1000,
+        help="two-arm encounters the margin is measured on (default 1000)",
+    )
     k.add_argument("--seed", type=seed, default=0)
     k.add_argument("--out", help="calibrated scenario TOML (default: print only)")
     k.set_defaults(func=cmd_calibrate)
@@ -203,7 +211,7 @@ def cmd_physics_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from marl_harvest.physics.calibrate import calibrate
+    from marl_harvest.physics.calibrate import calibrate, fit_margin
     from marl_harvest.physics.world import PhysicsConfig, PhysicsWorld
 
     source = args.scenario or str(data.scenario_path("tree_2arm"))
@@ -214,9 +222,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     scenario = load_scenario(source)
     inst = scenario.generate(1, args.seed)[0]
     t0 = time.perf_counter()
-    cal = calibrate(
-        lambda: PhysicsWorld(inst, PhysicsConfig(), skeleton=inst.skeleton), args.moves, args.seed
-    )
+
+    def world() -> PhysicsWorld:
+        return PhysicsWorld(inst, PhysicsConfig(), skeleton=inst.skeleton)
+
+    cal = calibrate(world, args.moves, args.seed)
     print(
         f"{scenario.name}: {args.moves} single-arm moves in PyBullet "
         f"({time.perf_counter() - t0:.0f} s): duration = d / {cal.velocity:.4f} + "
@@ -225,19 +235,27 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"{cal.mae:.4f} s, mean rel error {100 * cal.mre:.2f} %); scenario has v = "
         f"{scenario.velocity:g}, g = {scenario.grasp_time:g}"
     )
+    fit = None
+    if inst.n_arms > 1:  # one arm meets nobody: its margin stays
+        t0 = time.perf_counter()
+        fit = fit_margin(world, args.encounters, args.seed, progress=True)
+        print(
+            f"{scenario.name}: {fit.encounters} two-arm encounters ({time.perf_counter() - t0:.0f}"
+            f" s, {fit.touching} touching at equal heights): the arms touch up to "
+            f"{fit.touch:.4f} m apart in height; margin = {fit.safety:g} x that = "
+            f"{fit.margin:g} m; scenario has margin {scenario.margin:g}"
+        )
     if args.out:
         with gate:
-            write_calibrated_scenario(source, args.out, cal)
+            write_calibrated_scenario(source, args.out, cal, fit)
         print(f"wrote {args.out}")
     return 0
 
 
-def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
-    """Copy the scenario TOML with velocity and grasp_time replaced by the fit, and the margin
-    raised to the physics' ``rule_margin`` (so plans made on it keep the links apart)."""
-    from marl_harvest.physics.world import PhysicsConfig
-
-    rule_margin = PhysicsConfig().rule_margin
+def write_calibrated_scenario(src: str, out: str, cal: Any, fit: Any = None) -> None:
+    """Copy the scenario TOML with velocity and grasp_time replaced by the fit ``cal``, and the
+    margin raised to the fitted one ``fit.margin`` (a :class:`MarginFit`; None keeps it), so
+    plans made on it keep the physical arms apart."""
     text = read_file(src, MAX_TEXT_BYTES, "a scenario").decode("utf-8", errors="replace")
     lines, done = [], set()
     for line in text.splitlines():
@@ -248,14 +266,23 @@ def write_calibrated_scenario(src: str, out: str, cal: Any) -> None:
             line = f"{key} = {cal.velocity if key == 'velocity' else cal.grasp_time:.6g}"
             done.add(key)
         elif key == "margin":
-            line = f"margin = {max(float(line.split('=')[1]), rule_margin):g}"
+            if fit is not None:
+                line = f"margin = {max(float(line.split('=')[1].split('#')[0]), fit.margin):g}"
             done.add(key)
         lines.append(line)
     if done != {"velocity", "grasp_time", "margin"}:
         raise HarvestError(f"{src}: needs velocity, grasp_time and margin lines to calibrate")
+    if fit is None:
+        why = "margin kept (one arm)"
+    else:
+        why = (
+            f"margin at least {fit.margin:g} m =\n# {fit.safety:g} (safety factor) x "
+            f"{fit.touch:.4f} m, the largest height difference at which the arms touched in "
+            f"{fit.encounters} two-arm encounters"
+        )
     head = (
         f"# Calibrated against PyBullet by `marl-harvest calibrate --scenario {src} --out {out}`:"
         f"\n# d / v + g fit to timed single-arm moves, R^2 {cal.r2:.4f}, mean abs error "
-        f"{cal.mae:.4f} s; margin raised to the physics' rule_margin ({rule_margin:g} m).\n"
+        f"{cal.mae:.4f} s; {why}.\n"
     )
     OutputGate(src).text(out, head + "\n".join(lines) + "\n")  # never over its source

@@ -11,10 +11,22 @@ to a random unpicked apple it can reach. ``d`` is the Euclidean distance from th
 start to the apple, the duration is what :meth:`PhysicsWorld.advance` reports. Moves that fail
 (they should not) are left out of the fit and counted. A world whose apples usable by the
 sampling run out is replaced by a fresh one from the factory.
+
+:func:`fit_margin` measures the other figure the rules need, the margin: the least vertical
+clearance (docs/rules.md §4) at which the physical arms never touch, whatever their horizontal
+poses. The rule keeps two neighbouring arms' heights more than ``margin`` apart and nothing
+else, so any two poses whose heights differ by more than the margin may meet. Each
+*encounter* is one such pair: a random pair of neighbouring arms, each gripper teleported to a
+random point (uniform in the box of the apples and homes, within reach), the lower arm at
+mid-rail; the height difference at which they stop touching is found on a grid, then by
+bisection. The margin is the largest of these over all encounters times a safety factor (for
+what static poses do not show: the rail lagging or overshooting its target), rounded up to
+0.1 mm.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -163,3 +175,105 @@ def calibrate(
         samples=tuple(samples),
         failed=failed,
     )
+
+
+#: What :func:`fit_margin` multiplies the largest touching height difference by.
+MARGIN_SAFETY = 1.2
+#: Grid step (m) of :func:`fit_margin`'s scan before the bisection.
+_MARGIN_STEP = 0.005
+
+
+@dataclass(frozen=True)
+class MarginFit:
+    """The least margin at which the physical arms never touch (see :func:`fit_margin`)."""
+
+    #: ``safety * touch``, rounded up to 0.1 mm (m).
+    margin: float
+    #: The largest height difference (m) at which the arms of some encounter still touched.
+    touch: float
+    safety: float
+    encounters: int
+    #: Encounters whose arms touch at equal heights (the others never meet whatever the margin).
+    touching: int
+
+
+def _touch_height(world: PhysicsWorld, low: int, xy_low: tuple, xy_high: tuple, z0: float) -> float:
+    """The largest height difference (>= 0) at which ``low`` (at ``z0``) and the arm above it
+    touch, 0 where they never do; within 1e-6 m. Raises ValueError for an unreachable pose."""
+    high, top = low + 1, world.clearance  # the pair pre-filter's bound: beyond it, no contact
+
+    def touches(h: float) -> bool:
+        world.place_arm(high, (*xy_high, z0 + h))
+        return world.arms_touch(low, high)
+
+    world.place_arm(low, (*xy_low, z0))
+    if touches(top):
+        raise RuntimeError(f"arms {low} and {high} touch {top} m apart: the pre-filter is wrong")
+    steps = math.ceil(top / _MARGIN_STEP)
+    grid = [top * i / steps for i in range(steps, -1, -1)]  # from the top down
+    hit = next((i for i, h in enumerate(grid) if touches(h)), None)
+    if hit is None:
+        return 0.0
+    lo, hi = grid[hit], grid[hit - 1]  # touching at lo, not at hi
+    while hi - lo > 1e-6:
+        mid = (lo + hi) / 2.0
+        lo, hi = (mid, hi) if touches(mid) else (lo, mid)
+    return hi
+
+
+def fit_margin(
+    instance_or_world_factory: Instance | WorldFactory,
+    encounters: int,
+    seed: int,
+    config: PhysicsConfig | None = None,
+    safety: float = MARGIN_SAFETY,
+    progress: bool = False,
+) -> MarginFit:
+    """Measure ``encounters`` two-arm encounters (see module doc) and return the margin fit.
+
+    ``instance_or_world_factory`` is as for :func:`calibrate`; ``progress`` shows a bar.
+    """
+    from tqdm import tqdm
+
+    if encounters < 1:
+        raise ValueError(f"encounters must be >= 1, got {encounters}")
+    if not (math.isfinite(safety) and safety >= 1):
+        raise ValueError(f"safety must be >= 1, got {safety}")
+    if isinstance(instance_or_world_factory, Instance):
+        inst = instance_or_world_factory
+        world = PhysicsWorld(inst, config)
+    else:
+        world = instance_or_world_factory()
+    rng = np.random.default_rng(seed)
+    worst, touching, done = 0.0, 0, 0
+    try:
+        if world.n_arms < 2:
+            raise ValueError("a margin needs at least two arms")
+        pts = np.vstack([world.instance.targets, world.instance.homes])
+        box_lo, box_hi = pts.min(0), pts.max(0)
+        rail_lo, rail_hi = world.robot.rail_range
+        z0 = (rail_lo + rail_hi - world.clearance) / 2.0
+        with tqdm(
+            total=encounters, desc="margin", unit="encounter", disable=not progress, leave=False
+        ) as bar:
+            attempts = 0
+            while done < encounters:
+                attempts += 1
+                if attempts > 100 * encounters:
+                    raise RuntimeError(
+                        f"found only {done} reachable encounters in {attempts} tries"
+                    )
+                low = int(rng.integers(world.n_arms - 1))
+                a, b = rng.uniform(box_lo, box_hi), rng.uniform(box_lo, box_hi)
+                try:
+                    h = _touch_height(world, low, tuple(a[:2]), tuple(b[:2]), z0)
+                except ValueError:
+                    continue  # a pose out of reach: draw again
+                worst = max(worst, h)
+                touching += h > 0
+                done += 1
+                bar.update()
+    finally:
+        world.close()
+    margin = math.ceil(round(safety * worst * 1e4, 6)) / 1e4
+    return MarginFit(margin, worst, safety, encounters, touching)

@@ -14,13 +14,15 @@ it runs the moves it is given and says when each ended, and whether it failed.
   apple), *dwell* (fingers close, hold ``dwell`` seconds; then the apple is removed). Angle
   targets are the 2-pi equivalents nearest the current angle, so no arm turns the long way.
 * **Collisions.** Only link against link of two different arms counts, checked every step
-  with ``getClosestPoints`` at the safety margin (pairs whose rail heights are too far apart
-  to touch are skipped). Contacts never act on the dynamics: the world decides what they
-  mean. An arm in an active move that touches another fails (``"collision with arm_j"``), is
-  put back to the pose where its move began, and its failed move ends at
-  ``contact time + collision_penalty``. The arms have thickness, so two arms whose reaches
-  overlap horizontally touch when their heights differ by less than about a link's thickness:
-  a legal plan with ``margin = 0`` can fail here (hence ``PhysicsConfig.rule_margin``).
+  with ``getClosestPoints`` at ``PhysicsConfig.contact_distance`` (0: the links' surfaces
+  touch; pairs whose rail heights are too far apart to touch are skipped). The instance's
+  margin plays no part here: it is the rule's clearance between heights (docs/rules.md §4).
+  Contacts never act on the dynamics: the world decides what they mean. An arm in an active
+  move that touches another fails (``"collision with arm_j"``), is put back to the pose where
+  its move began, and its failed move ends at ``contact time + collision_penalty``. The arms
+  have thickness, so two arms whose reaches overlap horizontally touch when their heights
+  differ by less than about a link's thickness: a legal plan with ``margin = 0`` can fail
+  here (hence ``PhysicsConfig.rule_margin``).
 * **Nothing else collides.** Apples, the tree and the rail columns are visual only, created at
   the first :meth:`PhysicsWorld.render` (passive bodies still cost PyBullet time every step).
 * **Reach.** ``reachable`` (m, n) says which arm reaches which apple (horizontal distance,
@@ -82,8 +84,12 @@ class PhysicsConfig:
     collision_penalty: float = 1.0
     #: A move still active this long after it began fails with reason "timeout" (s).
     move_timeout: float = 30.0
-    #: Arm-vs-arm distance (m) below which two arms are in contact; None: the instance's margin.
-    margin: float | None = None
+    #: Arm-vs-arm surface distance (m) at or below which two arms are in contact (0: touching).
+    #: Not the instance's margin: that is a clearance between the rule's zones (grasp-point
+    #: heights), while this is measured between the links' surfaces, which are thick. Keeping
+    #: zones ``margin`` apart leaves the surfaces only ``margin - thickness`` apart, so using the
+    #: margin here would call every close but legal pass a collision.
+    contact_distance: float = 0.0
     #: When True, any (arm, apple) pair out of reach is an error at construction; when False,
     #: only apples no arm can reach are, and :meth:`PhysicsWorld.begin` refuses the others.
     require_all_reachable: bool = True
@@ -118,11 +124,12 @@ class PhysicsConfig:
             "apple_radius",
             "branch_radius",
             "motion_rate",
+            "contact_distance",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0, got {v}")
-        for name in ("rail_spacing", "dwell", "margin"):
+        for name in ("rail_spacing", "dwell"):
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0 or None, got {v}")
@@ -221,7 +228,8 @@ class PhysicsWorld:
         self.client: int | None = None
         m, n = instance.n_arms, instance.n_targets
         self.n_arms, self.n_targets = m, n
-        self.margin = float(instance.margin if cfg.margin is None else cfg.margin)
+        #: Surface distance (m) at or below which two arms touch (see ``PhysicsConfig``).
+        self.contact_distance = float(cfg.contact_distance)
         self.dwell = float(instance.grasp_time if cfg.dwell is None else cfg.dwell)
         spacing = cfg.robot.rail_spacing if cfg.rail_spacing is None else cfg.rail_spacing
         offsets = (np.arange(m) - (m - 1) / 2.0) * spacing
@@ -295,7 +303,7 @@ class PhysicsWorld:
                 pb.setCollisionFilterGroupMask(b, link, 0, 0, physicsClientId=c)
         # Vertical half-thickness of an arm's collision shapes, for the pair pre-filter.
         half = max(robot.carriage_size / 2.0, robot.link_radius)
-        self._z_skip = 2.0 * half + self.margin + Z_SLACK
+        self._z_skip = 2.0 * half + self.contact_distance + Z_SLACK
         #: Rail-height difference (m) beyond which two arms cannot touch (the pair pre-filter).
         self.clearance = self._z_skip
         self._moves: list[_Move | None] = [None] * m
@@ -323,12 +331,13 @@ class PhysicsWorld:
         for a in range(m):
             for b in range(a + 1, m):
                 if pb.getClosestPoints(
-                    self.bodies[a], self.bodies[b], self.margin, physicsClientId=c
+                    self.bodies[a], self.bodies[b], self.contact_distance, physicsClientId=c
                 ):
                     z = instance.homes[[a, b], 2].tolist()
                     raise HarvestError(
                         f"arms {a} and {b} touch at their homes (heights {z}; the arms are "
-                        f"{2 * half:.3f} m thick, margin {self.margin}): every move would fail"
+                        f"{2 * half:.3f} m thick, contact distance {self.contact_distance} m): "
+                        "every move would fail"
                     )
         self._apple_ids: list[int] = []  # body per apple, -1 when picked (once visuals exist)
         self._visuals = False
@@ -614,6 +623,17 @@ class PhysicsWorld:
             raise ValueError(f"point {list(pt)} is outside the workspace of arm {arm}")
         self._reset_to(arm, q)
 
+    def arms_touch(self, a: int, b: int) -> bool:
+        """Whether arms ``a`` and ``b`` touch in their current poses (surfaces within
+        ``PhysicsConfig.contact_distance``), the test every physics step applies."""
+        for k in (a, b):
+            if not 0 <= k < self.n_arms:
+                raise ValueError(f"arm {k} is not in 0..{self.n_arms - 1}")
+        pts = pb.getClosestPoints(
+            self.bodies[a], self.bodies[b], self.contact_distance, physicsClientId=self.client
+        )
+        return bool(pts)
+
     def advance(self, until: float | None = None) -> list[MoveResult]:
         """Step until at least one move ends (or the world time reaches ``until``); return the
         moves that ended at that step, by arm. Without moves and without ``until``: []."""
@@ -749,7 +769,9 @@ class PhysicsWorld:
             for b in range(a + 1, m):
                 if not (active[a] or active[b]) or abs(z[a] - z[b]) > self._z_skip:
                     continue
-                if pb.getClosestPoints(bodies[a], bodies[b], self.margin, physicsClientId=c):
+                if pb.getClosestPoints(
+                    bodies[a], bodies[b], self.contact_distance, physicsClientId=c
+                ):
                     touching.add((a, b))
         if not touching and not self._in_contact:
             return
