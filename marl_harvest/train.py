@@ -506,7 +506,7 @@ def warm_start(cfg: TrainConfig, policy: HarvestPolicy) -> None:
     (a shared decoder: any arm count; an arm-id shared decoder widens to a relative one; a
     different critic starts fresh)."""
     pcfg = policy.cfg
-    src = load_policy(cfg.init)
+    src = load_policy(cfg.init, upgrade=True)  # a layout-1 file: its margin weights start at 0
     # A shared decoder serves any arm count up to its arm-id table: n_arms may differ.
     # The critic may differ: the actors are what is fine-tuned, a new critic starts fresh.
     ignore = ({"n_arms"} if pcfg.share_decoders else set()) | {"critic"}

@@ -866,8 +866,9 @@ def _yield_files() -> dict[str, bytes]:
 
     rng = np.random.default_rng(7)
     insts = [
-        Instance(default_homes(2), [[0.5, 0.0, 0.52], [0.3, 0.6, 0.4]], margin=0.3,
-                 rail=(0.0, 1.0)),  # fmt: skip
+        Instance(
+            default_homes(2), [[0.5, 0.0, 0.52], [0.3, 0.6, 0.4]], margin=0.3, rail=(0.0, 1.0)
+        ),  # fmt: skip
         Instance(default_homes(2), rng.random((5, 3)), margin=0.25, rail=(-0.5, 1.5)),
     ]
     plans = get_solver("nearest_neighbour").solve(insts, 0)

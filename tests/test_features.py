@@ -3,6 +3,7 @@ really emits, and the layout version that every policy file carries."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +14,14 @@ from marl_harvest import cli
 from marl_harvest.errors import HarvestError
 from marl_harvest.policies import HarvestPolicy, PolicyConfig, load_policy, save_policy
 from marl_harvest.policies.decoding import plan_greedy
+from marl_harvest.policies.model import ARM_IN
 from marl_harvest.problem import write_instances
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 from marl_harvest.sim import features as feat
+
+#: The margin's column in a decoder's context input (the last of the arm context).
+ARM_IN_MARGIN = ARM_IN - 1
 
 BACKENDS = ["torch", "numpy"]
 SHAPES = [(1, 1, 0.0), (5, 1, 0.0), (7, 2, 0.0), (9, 3, 0.05), (12, 4, 0.0), (6, 5, 0.02)]
@@ -129,7 +134,7 @@ def rewrite(path: Path, **changes) -> None:
 def test_policy_files_record_the_layout_version(tmp_path):
     save_policy(tmp_path / "p.pt", tiny_policy())
     blob = torch.load(tmp_path / "p.pt", weights_only=True)
-    assert blob["observation_layout"] == feat.OBSERVATION_LAYOUT_VERSION == 1
+    assert blob["observation_layout"] == feat.OBSERVATION_LAYOUT_VERSION == 2
     assert load_policy(tmp_path / "p.pt").cfg == tiny_policy().cfg
 
 
@@ -159,26 +164,64 @@ def test_the_command_line_refuses_it_with_exit_2(tmp_path, capsys):
     assert len(err) == 1 and "observation layout" in err[0]
 
 
-def test_a_policy_file_without_the_version_loads_as_version_1(tmp_path):
-    policy = tiny_policy(formulation="single")
+def _as_layout_1(path):
+    """Rewrite a layout-2 policy file as the layout-1 file it upgrades from: without the
+    version key, and without the margin's column in each decoder's context weights."""
+    from marl_harvest.policies.model import ARM_IN
+
+    blob = torch.load(path, weights_only=True)
+    del blob["observation_layout"]
+    for k, v in blob["state_dict"].items():
+        if k.endswith(".ctx.0.weight"):
+            blob["state_dict"][k] = torch.cat([v[:, : ARM_IN - 1], v[:, ARM_IN:]], 1)
+    torch.save(blob, path)
+
+
+@pytest.mark.parametrize("formulation", ["multi", "single"])
+def test_a_layout_1_file_is_refused_naming_the_upgrade(tmp_path, formulation):
+    path = tmp_path / "old.pt"
+    save_policy(path, tiny_policy(formulation=formulation))
+    _as_layout_1(path)
+    with pytest.raises(HarvestError) as e:
+        load_policy(path)
+    msg = str(e.value)
+    assert "\n" not in msg and "before the margin feature" in msg
+    assert f"marl-harvest upgrade-policy {path}" in msg
+
+
+@pytest.mark.parametrize("formulation", ["multi", "single"])
+def test_an_upgraded_policy_decides_as_its_layout_1_self(tmp_path, formulation, capsys):
+    from marl_harvest.cli import main
+
+    policy = tiny_policy(formulation=formulation)
+    with torch.no_grad():  # the margin's weights at zero: what layout 1 could not see
+        for dec in policy.decoders:
+            dec.ctx[0].weight[:, ARM_IN_MARGIN] = 0.0
     path = tmp_path / "old.pt"
     save_policy(path, policy)
-    rewrite(path, observation_layout=None)
-    assert "observation_layout" not in torch.load(path, weights_only=True)
+    _as_layout_1(path)
+    (tmp_path / "old.json").write_text('{"file": "old.pt"}')
+    (tmp_path / "old.md").write_text("# old\n")
+    assert main(["upgrade-policy", str(path)]) == 0
+    assert "observation layout 2" in capsys.readouterr().out
     back = load_policy(path)
-    inst = Scenario(targets=8, arms=2).generate(1, 3)[0]
-    assert plan_greedy(back, inst).to_json() == plan_greedy(policy, inst).to_json()
+    for margin in (0.0, 0.1):
+        inst = Scenario(targets=8, arms=2, margin=margin).generate(1, 3)[0]
+        assert plan_greedy(back, inst).to_json() == plan_greedy(policy, inst).to_json()
+    assert "upgraded" in json.loads((tmp_path / "old.json").read_text())
+    assert "**Upgraded**" in (tmp_path / "old.md").read_text()
+    assert main(["upgrade-policy", str(path)]) == 0  # a second time: nothing to do
+    assert "nothing to do" in capsys.readouterr().out
 
 
-def test_shipped_policies_are_layout_1():
-    # Saved before the version existed; they load as layout 1 and must stay that way.
+def test_shipped_policies_are_the_current_layout():
     for path in sorted((ROOT / "policies").glob("*.pt")):
         blob = torch.load(path, map_location="cpu", weights_only=True)
-        assert blob.get("observation_layout", 1) == 1, path.name
+        assert blob.get("observation_layout", 1) == feat.OBSERVATION_LAYOUT_VERSION, path.name
 
 
-#: Layout 1, spelled out: the positions every policy file without a version was trained on.
-LAYOUT_1 = {
+#: Layout 2, spelled out: layout 1 (every policy file without a version) plus the margin.
+LAYOUT_2 = {
     "TARGET_FIELDS": ("x", "y", "z", "free", "being_picked", "picked"),
     "TARGET_XYZ": slice(0, 3),
     "TARGET_FREE": 3,
@@ -190,20 +233,27 @@ LAYOUT_1 = {
     "ARM_ZONE_LOW": 3,
     "ARM_ZONE_HIGH": 4,
     "ARM_BUSY_UNTIL": 5,
-    "OBSERVATION_BLOCKS": (("targets", "n", 6), ("arms", "m", 6), ("me", "m", 1), ("now", 1, 1)),
+    "OBSERVATION_BLOCKS": (
+        ("targets", "n", 6),
+        ("arms", "m", 6),
+        ("me", "m", 1),
+        ("now", 1, 1),
+        ("margin", 1, 1),
+    ),
     "STATE_BLOCKS": (
         ("targets", "n", 6),
         ("arms", "m", 6),
         ("waiting", "m", 1),
         ("actor", "m", 1),
         ("now", 1, 1),
+        ("margin", 1, 1),
     ),
 }
 
 
-@pytest.mark.skipif(feat.OBSERVATION_LAYOUT_VERSION != 1, reason="a later layout")
-def test_layout_1_is_frozen():
-    for name, value in LAYOUT_1.items():
+@pytest.mark.skipif(feat.OBSERVATION_LAYOUT_VERSION != 2, reason="a later layout")
+def test_layout_2_is_frozen():
+    for name, value in LAYOUT_2.items():
         assert getattr(feat, name) == value, f"{name} changed: bump OBSERVATION_LAYOUT_VERSION"
-    assert feat.observation_dim(10, 2) == 6 * 10 + 7 * 2 + 1
-    assert feat.state_dim(10, 2) == 6 * 10 + 8 * 2 + 1
+    assert feat.observation_dim(10, 2) == 6 * 10 + 7 * 2 + 2
+    assert feat.state_dim(10, 2) == 6 * 10 + 8 * 2 + 2

@@ -25,6 +25,7 @@ from helpers import SCENARIOS_DIR, VECTORS
 
 from marl_harvest.cli import main
 from marl_harvest.policies.model import HarvestPolicy, PolicyConfig
+from marl_harvest.sim.features import OBSERVATION_LAYOUT_VERSION
 
 REPO = Path(__file__).resolve().parents[1]
 INST = VECTORS / "n6_m2_instances.json"  # 20 instances, 6 targets, 2 arms
@@ -71,7 +72,8 @@ def policy(tmp: Path, edit: Callable[[dict], object] | None = None, **cfg) -> st
     torch.manual_seed(0)
     kw = {"embed_dim": 8, "hidden_dim": 8, "n_layers": 1, "n_heads": 2} | cfg
     net = HarvestPolicy(PolicyConfig(**kw))
-    blob = {"config": asdict(net.cfg), "state_dict": net.state_dict(), "extra": {}}
+    blob = {"config": asdict(net.cfg), "state_dict": net.state_dict(), "extra": {},
+            "observation_layout": OBSERVATION_LAYOUT_VERSION}  # fmt: skip
     if edit is not None:
         edit(blob)
     path = tmp / "pol.pt"

@@ -12,6 +12,7 @@ from pettingzoo.test import api_test
 from marl_harvest import harvest_v0
 from marl_harvest.backends.control import RouteFollower, RuleController, run_episode
 from marl_harvest.backends.pybullet import PhysicsEpisode
+from marl_harvest.physics.world import PhysicsConfig
 from marl_harvest.scenario import Scenario, load_scenario
 from marl_harvest.solvers import get_solver
 
@@ -38,12 +39,18 @@ def test_same_spaces_observations_and_state_as_the_analytic_backend():
     a.reset(seed=3)
     p.reset(seed=3)
     assert a.possible_agents == p.possible_agents
+    # The same, except the margin the rules apply: PyBullet's safety margin (docs/physics.md).
+    rule = float(PhysicsConfig().rule_margin)
     for agent in a.possible_agents:
         assert a.observation_space(agent) == p.observation_space(agent)
-        oa, op = a.observe(agent), p.observe(agent)
-        np.testing.assert_array_equal(oa["observation"], op["observation"])
-        np.testing.assert_array_equal(oa["action_mask"], op["action_mask"])
-    np.testing.assert_array_equal(a.state(), p.state())
+        oa, op = a.observe(agent)["observation"], p.observe(agent)["observation"]
+        np.testing.assert_array_equal(oa[:-1], op[:-1])
+        assert (oa[-1], op[-1]) == (0.0, np.float32(rule))
+        np.testing.assert_array_equal(
+            a.observe(agent)["action_mask"], p.observe(agent)["action_mask"]
+        )
+    np.testing.assert_array_equal(a.state()[:-1], p.state()[:-1])
+    assert a.state()[-1] == 0.0 and p.state()[-1] == np.float32(rule)
     img = p.render()
     assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8 and img.std() > 0
     p.close()

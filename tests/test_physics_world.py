@@ -14,7 +14,7 @@ import pytest
 pb = pytest.importorskip("pybullet")
 
 from marl_harvest.errors import HarvestError  # noqa: E402
-from marl_harvest.physics.calibrate import calibrate  # noqa: E402
+from marl_harvest.physics.calibrate import calibrate, fit_margin  # noqa: E402
 from marl_harvest.physics.robot import JOINTS, ScaraParams, load_scara, scara_urdf  # noqa: E402
 from marl_harvest.physics.world import MoveResult, PhysicsConfig, PhysicsWorld  # noqa: E402
 from marl_harvest.problem import Instance  # noqa: E402
@@ -240,3 +240,38 @@ def test_calibrate_fits(tree):
     assert cal.predict(cal.distances).shape == cal.durations.shape
     again = calibrate(tree, moves=12, seed=3)
     assert again.velocity == cal.velocity and np.array_equal(again.durations, cal.durations)
+
+
+def test_the_instance_margin_is_no_contact_distance(tree):
+    # Contacts are touching links, whatever margin the rule keeps: two arms reaching over each
+    # other a little more than their thickness apart in height do not touch, margin or not.
+    gap = 2 * ScaraParams().carriage_size
+    for margin in (0.0, gap):
+        inst = Instance(tree.homes, tree.targets, tree.velocity, tree.grasp_time, margin)
+        with PhysicsWorld(inst) as w:
+            assert w.contact_distance == 0.0
+            w.place_arm(0, (0.5, 0.3, 1.0))
+            w.place_arm(1, (0.5, 0.3, 1.0 + gap))
+            assert not w.arms_touch(0, 1)
+            w.place_arm(1, (0.5, 0.3, 1.0))
+            assert w.arms_touch(0, 1)
+    with PhysicsWorld(tree, PhysicsConfig(contact_distance=gap)) as w:
+        w.place_arm(0, (0.5, 0.3, 1.0))
+        w.place_arm(1, (0.5, 0.3, 1.0 + gap))
+        assert w.arms_touch(0, 1)
+    with pytest.raises(ValueError, match="contact_distance"):
+        PhysicsConfig(contact_distance=-1.0)
+
+
+def test_fit_margin_covers_the_thickness_and_repeats(tree):
+    fit = fit_margin(tree, encounters=40, seed=5)
+    assert fit.encounters == 40 and 0 < fit.touching <= 40
+    robot = ScaraParams()
+    with PhysicsWorld(tree) as w:
+        clearance = w.clearance
+    # Links crossing touch up to the arm's thickness apart; nothing touches past the pre-filter.
+    assert 2 * robot.link_radius - 1e-3 <= fit.touch < clearance
+    assert fit.margin >= fit.safety * fit.touch and fit.margin - fit.safety * fit.touch < 1e-4
+    assert fit_margin(tree, encounters=40, seed=5) == fit
+    with pytest.raises(ValueError, match="encounters"):
+        fit_margin(tree, encounters=0, seed=5)

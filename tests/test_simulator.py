@@ -296,17 +296,17 @@ def test_observation_and_state_layout():
     assert float(sim.now[0]) == pytest.approx(1.15)
     obs = np.asarray(sim.observations())[0]
     n, m = 3, 2
-    assert obs.shape == (m, 6 * n + 7 * m + 1)
+    assert obs.shape == (m, 6 * n + 7 * m + 2)
     t = obs[0, : 6 * n].reshape(n, 6)
     np.testing.assert_allclose(t[:, 2], [0.1, 0.9, 0.5])
     assert [t[j, 3:].tolist() for j in range(n)] == [[1, 0, 0], [0, 0, 1], [0, 1, 0]]
     arms = obs[0, 6 * n : 6 * n + 6 * m].reshape(m, 6)
     np.testing.assert_allclose(arms[0], [0.5, 0.0, 0.5, 0.25, 0.5, 1.25])  # busy, its zone
     np.testing.assert_allclose(arms[1], [0.5, 0.0, 0.9, 0.9, 0.9, 1.15])  # idle: a point
-    assert obs[0, -1] == pytest.approx(1.15)
+    assert obs[0, -2] == pytest.approx(1.15) and obs[0, -1] == 0.0  # the time, the margin
     assert obs[:, 6 * n + 6 * m : 6 * n + 7 * m].tolist() == [[1, 0], [0, 1]]  # who observes
     state = np.asarray(sim.state())[0]
-    assert state.shape == (6 * n + 8 * m + 1,)
+    assert state.shape == (6 * n + 8 * m + 2,)
     np.testing.assert_array_equal(state[: 6 * n + 6 * m], obs[0, : 6 * n + 6 * m])
 
 

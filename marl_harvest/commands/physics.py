@@ -201,7 +201,8 @@ def cmd_physics_compare(args: argparse.Namespace) -> int:
     rows = compare(scenario, methods, args.count, args.seed, args.time_limit, config)
     print(
         f"{scenario.name}: {args.count} instances (seed {args.seed}), PyBullet with the analytic "
-        f"rule as safety mask (margin {config.rule_margin:g} m); {time.perf_counter() - t0:.0f} s"
+        f"rule as safety mask (margin {max(scenario.margin, config.rule_margin):g} m); "
+        f"{time.perf_counter() - t0:.0f} s"
     )
     print(format_compare(rows))
     if args.out:

@@ -56,6 +56,48 @@ def cmd_publish(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_upgrade_policy(args: argparse.Namespace) -> int:
+    """A layout-1 policy file (from before the margin feature) rewritten as layout 2, in place
+    or to ``--out``; its model card (``.json``/``.md`` beside it) says so."""
+    import json
+
+    import torch
+
+    from marl_harvest.atomic import OutputGate, atomic_text, atomic_torch_save
+    from marl_harvest.policies.model import load_policy, upgrade_policy
+    from marl_harvest.sim.features import OBSERVATION_LAYOUT_VERSION
+
+    src = Path(args.policy)
+    out = Path(args.out) if args.out else src
+    gate = OutputGate(*([] if out == src else [src]))
+    gate.check(out, "--out")
+    load_policy(src, upgrade=True)  # checked by content first: a one-line error, nothing written
+    blob = torch.load(src, map_location="cpu", weights_only=True)
+    if blob.get("observation_layout", 1) == OBSERVATION_LAYOUT_VERSION:
+        print(f"{src}: already observation layout {OBSERVATION_LAYOUT_VERSION}; nothing to do")
+        return 0
+    note = (
+        f"upgraded from observation layout 1 to {OBSERVATION_LAYOUT_VERSION} by "
+        f"`marl-harvest upgrade-policy`: the margin's input weights are zero, so it decides as "
+        "it did; it has not been trained to use the margin"
+    )
+    card_json, card_md = out.with_suffix(".json"), out.with_suffix(".md")
+    src_json, src_md = src.with_suffix(".json"), src.with_suffix(".md")
+    with gate:
+        atomic_torch_save(out, upgrade_policy(blob, src))
+        if src_json.is_file():
+            card = json.loads(src_json.read_text())
+            card["upgraded"] = note
+            gate.check(card_json, "the model card")
+            atomic_text(card_json, json.dumps(card, indent=1) + "\n")
+        if src_md.is_file():
+            gate.check(card_md, "the model card")
+            atomic_text(card_md, src_md.read_text().rstrip("\n") + f"\n- **Upgraded**: {note}.\n")
+    load_policy(out)  # the result loads as a current policy
+    print(f"wrote {out} (observation layout {OBSERVATION_LAYOUT_VERSION})")
+    return 0
+
+
 def add_commands(sub: Any) -> None:
     t = sub.add_parser("train", help="train a policy (see marl_harvest/train.py)")
     from marl_harvest.train import add_arguments
@@ -81,3 +123,11 @@ def add_commands(sub: Any) -> None:
     pb.add_argument("--note", help="a line for the card: what the config does not say (e.g. a "
                     "resumed interruption, where the run started from)")  # fmt: skip
     pb.set_defaults(func=cmd_publish)
+    up = sub.add_parser(
+        "upgrade-policy",
+        help="rewrite a policy file from before the margin feature (observation layout 1) as "
+        "the current layout; it decides the same (its margin weights are zero)",
+    )
+    up.add_argument("policy", help="a policy file (.pt)")
+    up.add_argument("--out", help="write here instead of in place")
+    up.set_defaults(func=cmd_upgrade_policy)

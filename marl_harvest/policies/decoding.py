@@ -292,7 +292,7 @@ class GreedyOne:
         w1, b1, w2, b2, wd, bd, wait, arm_id, scale, clip = self._weights[j]
         targets = obs[at["targets"]].reshape(1, n, feat.TARGET_FEATURES)
         # The arm context (model._arm_context): own features and both neighbours', with
-        # "busy until" made relative to now.
+        # "busy until" made relative to now, then the margin.
         rel = obs[at["arms"]].reshape(m, feat.ARM_FEATURES).copy()
         busy = feat.ARM_BUSY_UNTIL
         rel[:, busy] = rel[:, busy] - obs[at["now"]]
@@ -301,6 +301,7 @@ class GreedyOne:
             ok = np.float32(0 <= nb < m)
             # (a numpy scalar indexes like a 0-d array; numpy's stubs say it does not)
             parts += [rel[min(max(nb, 0), m - 1)] * ok, ok[None]]  # type: ignore[index]
+        parts.append(obs[at["margin"]])
         if self.relative:  # the rail features, by the model's own function on a batch of one
             arms = torch.from_numpy(obs[at["arms"]].reshape(1, m, feat.ARM_FEATURES))
             rail = rail_context(arms, torch.from_numpy(targets), torch.tensor([k]))

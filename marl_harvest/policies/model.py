@@ -203,16 +203,20 @@ class Encoder(nn.Module):
         return h
 
 
-#: Own features, then the neighbour below and above (features + a present flag).
-ARM_IN = feat.ARM_FEATURES + 2 * (feat.ARM_FEATURES + 1)
+#: Own features, then the neighbour below and above (features + a present flag), then the
+#: margin (observation layout 2 on).
+ARM_IN = feat.ARM_FEATURES + 2 * (feat.ARM_FEATURES + 1) + 1
+#: Where layout 1's arm context ended: the margin's column is inserted there on upgrade.
+_ARM_IN_LAYOUT_1 = ARM_IN - 1
 #: The relative arm context's rail features (see :func:`rail_context`).
 RAIL_IN = 4
 #: The target's status (free, being picked, picked), legal, dz, horizontal distance, distance.
 DYN_IN = feat.width(feat.TARGET_STATUS) + 4
 
 
-def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
-    """(B, ARM_IN): arm k's features and its neighbours', times relative to now."""
+def _arm_context(arms: Tensor, k: Tensor, now: Tensor, margin: Tensor) -> Tensor:
+    """(B, ARM_IN): arm k's features and its neighbours', times relative to now, and the
+    margin (B,)."""
     B, m, _ = arms.shape
     rel = arms.clone()
     busy = feat.ARM_BUSY_UNTIL
@@ -225,6 +229,7 @@ def _arm_context(arms: Tensor, k: Tensor, now: Tensor) -> Tensor:
         ok = (j >= 0) & (j < m)
         nb = rel[ar, j.clamp(0, m - 1)] * ok[:, None]
         parts += [nb, ok[:, None].to(arms.dtype)]
+    parts.append(margin[:, None].to(arms.dtype))
     return torch.cat(parts, 1)
 
 
@@ -608,7 +613,7 @@ class HarvestPolicy(nn.Module):
             oj = o if sel is None else {key: v[sel] for key, v in o.items()}
             kj, rj = (k, r) if sel is None else (k[sel], r[sel])
             groups = None if row is None else RowGroups(rj, enc.emb.shape[0])
-            arm_ctx = _arm_context(oj["arms"], kj, oj["now"][:, 0])
+            arm_ctx = _arm_context(oj["arms"], kj, oj["now"][:, 0], oj["margin"][:, 0])
             if relative:
                 arm_ctx = torch.cat([arm_ctx, rail_context(oj["arms"], oj["targets"], kj)], 1)
             me = oj["arms"][torch.arange(len(kj)), kj, feat.ARM_XYZ]
@@ -654,7 +659,7 @@ class HarvestPolicy(nn.Module):
         out, qs = [], []
         for k in range(m):
             kk = torch.full((B,), k, dtype=torch.long, device=emb.device)
-            arm_ctx = _arm_context(s["arms"], kk, s["now"][:, 0])
+            arm_ctx = _arm_context(s["arms"], kk, s["now"][:, 0], s["margin"][:, 0])
             if self.cfg.arm_context == "relative":
                 arm_ctx = torch.cat([arm_ctx, rail_context(s["arms"], s["targets"], kk)], 1)
             q = dec.query(emb, arm_ctx, free, kk, m)
@@ -775,6 +780,30 @@ def widen_to_relative(weights: dict[str, Tensor], trained_arms: int) -> dict[str
     return out
 
 
+def upgrade_policy(blob: dict, path: object = "policy") -> dict:
+    """A layout-1 policy file's content (before the margin feature, marl_harvest/sim/features.py)
+    as layout 2: the margin's input weight of every decoder's context starts at zero, so the
+    upgraded policy decides exactly as before and can be fine-tuned over margins. Other layouts
+    raise HarvestError."""
+    layout = blob.get("observation_layout", 1)
+    if layout == feat.OBSERVATION_LAYOUT_VERSION:
+        return blob
+    if layout != 1:
+        raise HarvestError(f"{path}: observation layout {layout!r:.40}: only layout 1 upgrades")
+    weights = {}
+    for k, v in blob["state_dict"].items():
+        if (
+            k.startswith("decoders.")
+            and k.endswith(".ctx.0.weight")
+            and isinstance(v, Tensor)
+            and v.dim() == 2
+        ):
+            at = _ARM_IN_LAYOUT_1
+            v = torch.cat([v[:, :at], v.new_zeros(v.shape[0], 1), v[:, at:]], 1)
+        weights[k] = v
+    return {**blob, "state_dict": weights, "observation_layout": feat.OBSERVATION_LAYOUT_VERSION}
+
+
 def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
     """Weights and config in one small file, loadable with ``torch.load(weights_only=True)``.
 
@@ -787,7 +816,7 @@ def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
     atomic_torch_save(path, blob)
 
 
-def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
+def load_policy(path, map_location: str = "cpu", upgrade: bool = False) -> HarvestPolicy:
     """A policy file's model, in eval mode; a file that does not fit raises one-line HarvestError.
 
     One schema, checked by content: the config field by field (types, and the documented
@@ -795,7 +824,8 @@ def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
     weight against the config's model (:func:`check_weights`: names, shapes,
     dense floating-point CPU tensors, finite), so a hostile file cannot allocate a huge model,
     end in a traceback, or load weights that decode to NaN. The checked model then moves to
-    ``map_location``."""
+    ``map_location``. ``upgrade``: accept a layout-1 file (:func:`upgrade_policy`), as
+    ``train --init`` and ``upgrade-policy`` do; elsewhere it is refused, naming the fix."""
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)  # checked there
     except FileNotFoundError:
@@ -811,7 +841,16 @@ def load_policy(path, map_location: str = "cpu") -> HarvestPolicy:
             f"{layout!r:.60} ({type(layout).__name__}); this code has layout "
             f"{feat.OBSERVATION_LAYOUT_VERSION}"
         )
-    if layout != feat.OBSERVATION_LAYOUT_VERSION:
+    if layout == 1 and upgrade:
+        blob = upgrade_policy(blob, path)
+    elif layout == 1:
+        raise HarvestError(
+            f"{path}: made before the margin feature (observation layout 1, this code has "
+            f"{feat.OBSERVATION_LAYOUT_VERSION}), so it cannot see the margin: upgrade it with "
+            f"'marl-harvest upgrade-policy {path}' (the same decisions, margin weights at zero) "
+            "or retrain it"
+        )
+    elif layout != feat.OBSERVATION_LAYOUT_VERSION:
         raise HarvestError(
             f"{path}: trained on observation layout {layout!r}, this code has layout "
             f"{feat.OBSERVATION_LAYOUT_VERSION} (see marl_harvest/sim/features.py): retrain it"

@@ -10,11 +10,15 @@ Observation of one arm (the same layout for every arm), flat, in this order:
 * ``targets`` (n, TARGET_FEATURES): x, y, z, free, being picked, picked;
 * ``arms`` (m, ARM_FEATURES), in index order: x, y, z, zone low, zone high, busy until;
 * ``me`` (m): a one-hot of the observing arm;
-* ``now`` (1): the current time.
+* ``now`` (1): the current time;
+* ``margin`` (1): the instance's margin (layout 2 on), so one policy plans at any margin.
 
 State (for centralised critics and the single policy): ``targets`` and ``arms`` as in the
 observation, then ``waiting`` (m, 1 = the arm chose WAIT at this instant), ``actor`` (m, a
-one-hot of the arm that decides now) and ``now`` (1).
+one-hot of the arm that decides now), ``now`` (1) and ``margin`` (1).
+
+Layouts: 1, without ``margin``; 2, with it (``policies.model.upgrade_policy`` turns a layout-1
+policy into a layout-2 one that decides the same, its margin input weights at zero).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from functools import lru_cache
 from typing import Any
 
 #: Bump on any change below; saved in every policy file (see ``policies.model.load_policy``).
-OBSERVATION_LAYOUT_VERSION = 1
+OBSERVATION_LAYOUT_VERSION = 2
 
 # ---------------------------------------------------------------- per target
 TARGET_FIELDS = ("x", "y", "z", "free", "being_picked", "picked")
@@ -52,6 +56,7 @@ OBSERVATION_BLOCKS = (
     ("arms", "m", ARM_FEATURES),
     ("me", "m", 1),
     ("now", 1, 1),
+    ("margin", 1, 1),
 )
 STATE_BLOCKS = (
     ("targets", "n", TARGET_FEATURES),
@@ -59,6 +64,7 @@ STATE_BLOCKS = (
     ("waiting", "m", 1),
     ("actor", "m", 1),
     ("now", 1, 1),
+    ("margin", 1, 1),
 )
 
 

@@ -441,6 +441,9 @@ class HarvestSim:
         """Change the instances' margins (B,) between decisions, e.g. a physics backend that keeps
         a larger clearance than the instance's and relaxes it where no yield could break a stall."""
         self.margin = self.ops.asarray(margin)
+        if self._obs_buf is not None:  # a static column of the observations
+            at = feat.observation_slices(self.n, self.m)["margin"]
+            self._obs_buf[:, :, at] = self.ops.host(self.margin)[:, None, None]
         self._changed()
 
     def truncate(self, rows: Tensor) -> None:
@@ -607,6 +610,7 @@ class HarvestSim:
             tv = buf[:, :, at["targets"]].reshape(B, m, n, feat.TARGET_FEATURES)
             tv[..., feat.TARGET_XYZ] = self.ops.host(self.targets)[:, None]
             buf[:, :, at["me"]] = np.eye(m)[None]
+            buf[:, :, at["margin"]] = self.ops.host(self.margin)[:, None, None]
             self._obs_buf, self._obs_fresh = buf, False
             self._obs = self.ops.from_host(buf)
         if not self._obs_fresh:
@@ -637,7 +641,8 @@ class HarvestSim:
         """
         shared, rest = feat.shared_prefix(self.n, self.m)
         f = self.ops.to_float
-        own = {"waiting": f(self.waiting), "actor": self._eye[self.actor], "now": self.now[:, None]}
+        own = {"waiting": f(self.waiting), "actor": self._eye[self.actor], "now": self.now[:, None],
+               "margin": self.ops.to_float(self.margin)[:, None]}  # fmt: skip
         return self.ops.cat([self._features()[:, 0, shared], *(own[name] for name in rest)], 1)
 
     def plans(self, solve_time_s: float | Sequence[float] = 0.0) -> list[Plan]:
