@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -66,7 +67,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -124,6 +125,11 @@ class TrainConfig(Architecture):
     )
     mix_targets: str = knob(
         "", "LO-HI: each update draws its target count from this range; '' : the scenario's"
+    )
+    mix_margins: str = knob(
+        "",
+        "LO-HI (metres): each instance draws its margin uniformly from this range, and the "
+        "validation set spreads evenly over it; '' : the scenario's margin",
     )
     pool_epochs: bool = knob(
         False, "--instances: go through the pool in shuffled epochs (thesis 7.2), not at random"
@@ -196,6 +202,8 @@ class TrainConfig(Architecture):
                                "--share-decoders")  # fmt: skip
         arms = _range("--mix-arms", self.mix_arms, 1, MAX_ARMS)
         _range("--mix-targets", self.mix_targets, 1, MAX_TARGETS)
+        if margin_range(self.mix_margins) and self.instances:
+            raise HarvestError("--mix-margins draws fresh instances: not with --instances")
         if (self.mix_arms or self.mix_targets) and self.instances:
             raise HarvestError(
                 "--mix-arms/--mix-targets draw fresh instances: not with --instances"
@@ -220,6 +228,44 @@ def _range(flag: str, text: str, low: int, high: int) -> tuple[int, int] | None:
     if not (low <= lo <= hi <= high):
         raise HarvestError(f"{flag}: expected LO-HI with {low} <= LO <= HI <= {high}, got {text!r}")
     return lo, hi
+
+
+#: The largest margin ``--mix-margins`` may draw (the issue's physical range is 0 to 0.15 m).
+MAX_MIX_MARGIN = 1.0
+
+
+def margin_range(text: str) -> tuple[float, float] | None:
+    """``--mix-margins`` 'LO-HI' as floats in [0, MAX_MIX_MARGIN]; '' is None."""
+    if not text:
+        return None
+    parts = text.split("-")
+    try:
+        lo, hi = (float(parts[0]), float(parts[-1])) if len(parts) <= 2 else (0.0, -1.0)
+    except ValueError:
+        lo, hi = 0.0, -1.0
+    if not (0.0 <= lo <= hi <= MAX_MIX_MARGIN):  # NaN fails too
+        raise HarvestError(
+            f"--mix-margins: expected LO-HI with 0 <= LO <= HI <= {MAX_MIX_MARGIN:g}, got {text!r}"
+        )
+    return lo, hi
+
+
+def with_margins(instances: list, margins: Any) -> list:
+    """The instances with these margins (one each); an instance whose homes are too close for
+    its margin raises HarvestError naming it (the rules refuse it)."""
+    try:
+        return [dataclasses.replace(inst, margin=float(g))
+                for inst, g in zip(instances, margins, strict=True)]  # fmt: skip
+    except HarvestError as e:
+        raise HarvestError(f"--mix-margins: {str(e).removeprefix('instance: ')}") from None
+
+
+def spread_margins(cfg: TrainConfig, instances: list) -> list:
+    """A validation set under ``--mix-margins``: margins evenly from LO to HI over the set."""
+    span = margin_range(cfg.mix_margins)
+    if span is None:
+        return instances
+    return with_margins(instances, np.linspace(span[0], span[1], len(instances)))
 
 
 def mix_sizes(cfg: TrainConfig, scenario: Scenario) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -592,7 +638,10 @@ def _draw(run: _Run, scenario: Scenario, pool: list | None, update: int, n_inst:
         n = int(rng.integers(targets_lo, targets_hi + 1))
         drawn = scenario.sized(m, n)
     seeds = rng.integers(0, 2**63 - 1, size=n_inst)
-    return [drawn.draw(1, int(s))[0] for s in seeds], n, m
+    out = [drawn.draw(1, int(s))[0] for s in seeds]
+    if span := margin_range(cfg.mix_margins):  # drawn only then: other runs stay as they were
+        out = with_margins(out, rng.uniform(span[0], span[1], size=n_inst))
+    return out, n, m
 
 
 def critic_values(run: _Run, tr: Trajectory, n: int, m: int) -> torch.Tensor:
@@ -745,7 +794,7 @@ def _validation_grid(cfg: TrainConfig, scenario: Scenario) -> list[tuple[list, f
 
     grid = []
     for sc in validation_grid(cfg, scenario):
-        vs = sc.generate(cfg.val_size, cfg.val_seed)
+        vs = spread_margins(cfg, sc.generate(cfg.val_size, cfg.val_seed))
         nn_ms = [p.makespan for p in get_solver("nearest_neighbour").solve(vs)]
         grid.append((vs, float(np.mean(nn_ms))))
     return grid
@@ -863,6 +912,7 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
         model = nn.parallel.DistributedDataParallel(loss_mod, find_unused_parameters=True)
     on_pool = pool is not None and cfg.val_on_pool
     val_set = pool[: cfg.val_size] if on_pool else scenario.generate(cfg.val_size, cfg.val_seed)
+    val_set = spread_margins(cfg, val_set)
     mixed = bool(cfg.mix_arms or cfg.mix_targets)
     val_grid = _validation_grid(cfg, scenario) if mixed else []
     n_inst = cfg.sample_size // cfg.pomo
