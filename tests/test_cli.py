@@ -85,7 +85,9 @@ def test_run_is_the_main_job(tmp_path, capsys):
     argv = ["run", "--samples", "2", "--time-limit", "0.2", "--out-dir", str(tmp_path)]
     assert main([*argv, "--log", str(log)]) == 0
     out = capsys.readouterr().out
-    assert "tree_2arm, seed 0: 30 apples, 2 arms" in out
+    assert "planning on the calibrated model" in out  # what PyBullet executes (the issue)
+    assert "tree_2arm_calibrated, seed 0: 30 apples, 2 arms" in out and "margin 0.0721 m" in out
+    assert " x analytic), 0 collisions" in out
     assert "| nearest_neighbour |" in out and "| ortools |" in out and "arm_1:" in out
     assert "arms are" in out and "PyBullet: makespan" in out and str(log) in out
     _, plans = read_plans(tmp_path / "plan.json")

@@ -144,7 +144,8 @@ def add_commands(subparsers: Any) -> None:
     c.add_argument(
         "--methods",
         help="comma-separated methods; policy files that do not exist are skipped with a note "
-        "(default: nearest_neighbour, ortools and the shipped tree_2arm_multi.pt)",
+        "(default: nearest_neighbour, ortools and the shipped <scenario>_multi.pt, else the "
+        "general policy)",
     )
     c.add_argument("--time-limit", type=time_limit, help="seconds per instance for ortools and +ls")
     c.add_argument(
@@ -154,6 +155,12 @@ def add_commands(subparsers: Any) -> None:
         "0 keeps the instance's zones; collisions count where the rule and the arms disagree)",
     )
     c.add_argument("--out", help="also write the rows as JSON here")
+    c.add_argument(
+        "--uncalibrated",
+        action="store_true",
+        help="plan on the scenario as given, not on its calibrated twin (<name>_calibrated.toml "
+        "beside it, when there is one)",
+    )
     c.set_defaults(func=cmd_physics_compare)
 
     k = subparsers.add_parser(
@@ -185,8 +192,13 @@ def _methods(spec: str) -> list[str]:
 
 def cmd_physics_compare(args: argparse.Namespace) -> int:
     source = args.scenario or data.scenario_path("tree_2arm")
+    twin = None if args.uncalibrated else data.calibrated_beside(source)
+    if twin is not None and Path(twin) != Path(source):
+        print(f"planning on the calibrated model {twin} (--uncalibrated: on {source} itself)")
+        source = twin
     scenario = load_scenario(source)
-    shipped = data.policy_path("tree_2arm_multi")
+    base = scenario.name.removesuffix(data.CALIBRATED)  # one policy serves both
+    shipped = data.policy_path(f"{base}_multi") or data.policy_path("general_multi")
     default = "nearest_neighbour,ortools" + (f",policy:{shipped}" if shipped else "")
     methods = _methods(args.methods or default)
     gate = OutputGate(source, *(method_file(m) for m in methods))

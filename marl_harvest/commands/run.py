@@ -58,6 +58,12 @@ def add_commands(subparsers: Any) -> None:
     )
     r.add_argument("--time-limit", type=time_limit, default=1.0, help="seconds for ortools")
     r.add_argument(
+        "--uncalibrated",
+        action="store_true",
+        help="plan on the scenario as given, not on its calibrated twin "
+        "(<name>_calibrated.toml beside it: v, g and margin fitted to PyBullet)",
+    )
+    r.add_argument(
         "--backend",
         choices=BACKENDS,
         default="pybullet",
@@ -83,9 +89,15 @@ def cmd_run(args: argparse.Namespace) -> int:
             "--backend pybullet: pybullet is not installed (or use --backend analytic)"
         )
     scenario_path = args.scenario or data.scenario_path(DEFAULT_SCENARIO)
+    twin = None if args.uncalibrated else data.calibrated_beside(scenario_path)
+    if twin is not None and Path(twin) != Path(scenario_path):
+        print(f"planning on the calibrated model {_rel(Path(twin))} (--uncalibrated: on "
+              f"{_rel(Path(scenario_path))} itself)")  # fmt: skip
+        scenario_path = twin
     scenario = load_scenario(scenario_path)
     backend = args.backend
-    policy = args.policy or data.policy_path(f"{scenario.name}_multi")
+    base = scenario.name.removesuffix(data.CALIBRATED)  # one policy serves both
+    policy = args.policy or data.policy_path(f"{base}_multi")
     if policy is not None and not Path(policy).is_file():
         raise HarvestError(f"--policy {policy}: no such policy file")
     # Every output, before the work, against every input: the scenario and the policy.
@@ -102,7 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     inst = scenario.generate(1, args.seed)[0]
     print(
         f"{scenario.name}, seed {args.seed}: {inst.n_targets} apples, {inst.n_arms} arms, "
-        f"v = {inst.velocity:g} m/s, g = {inst.grasp_time:g} s"
+        f"v = {inst.velocity:g} m/s, g = {inst.grasp_time:g} s, margin {inst.margin:g} m"
     )
     methods = []
     if policy is not None:

@@ -53,6 +53,21 @@ def scenario_path(name: str) -> Path:
     return path
 
 
+#: The suffix of a scenario calibrated against PyBullet (``marl-harvest calibrate``).
+CALIBRATED = "_calibrated"
+
+
+def calibrated_beside(path: str | Path) -> Path | None:
+    """The calibrated twin of a scenario file (``tree_2arm.toml`` ->
+    ``tree_2arm_calibrated.toml`` in the same folder) when it exists, else None; a calibrated
+    scenario is its own twin."""
+    p = Path(path)
+    if p.stem.endswith(CALIBRATED):
+        return p
+    twin = p.with_name(f"{p.stem}{CALIBRATED}{p.suffix}")
+    return twin if twin.is_file() else None
+
+
 def shipped_scenarios() -> list[Path]:
     return sorted(_folder("scenarios").glob("*.toml"))
 
