@@ -65,14 +65,17 @@ def yield_time(dz: Any, velocity: Any) -> Any:
 
 
 #: How much further than ``margin`` a yielding arm moves from the height it clears
-#: (``docs/rules.md`` §5): a yield to exactly ``margin`` would leave the cleared target on
-#: the rule's boundary, where float rounding decides.
+#: (``docs/rules.md`` §5), relative and absolute (m): a yield to exactly ``margin`` would
+#: leave the cleared target on the rule's boundary, where float rounding decides (float32
+#: rounds heights near 1 m to 6e-8 m).
 YIELD_SLACK = 1e-3
+YIELD_SLACK_M = 1e-6
 
 
 def yield_step(margin: Any) -> Any:
-    """The spacing a yield keeps between neighbouring arms: ``margin * (1 + YIELD_SLACK)``."""
-    return margin * (1 + YIELD_SLACK)
+    """The spacing a yield keeps between neighbouring arms:
+    ``margin * (1 + YIELD_SLACK) + YIELD_SLACK_M``."""
+    return margin * (1 + YIELD_SLACK) + YIELD_SLACK_M
 
 
 def action_end(start: Any, distance: Any, velocity: Any, grasp_time: Any) -> Any:

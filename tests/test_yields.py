@@ -251,3 +251,27 @@ def test_an_infeasible_instance_is_one_line_exit_2_and_nothing_is_written(
     )  # fmt: skip
     assert code == 2 and len(err.strip().splitlines()) == 1 and says in err, err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("arms", [2, 4, 6])
+def test_float32_training_batches_at_random_margins_always_finish(arms):
+    """Training's float32 simulator: a yield's bound is compared as stored, so every yield
+    moves and no episode loops (it once did, yielding to where it stood)."""
+    import torch
+
+    from marl_harvest.train import with_margins
+
+    insts = Scenario(name="t", arms=arms, targets=20).generate(128, 1)
+    rng = np.random.default_rng(0)
+    sim = HarvestSim.from_instances(
+        with_margins(insts, rng.uniform(0, 0.15, len(insts))), dtype=torch.float32
+    )
+    gen = torch.Generator().manual_seed(0)
+    steps = 0
+    while not bool(sim.done.all()):
+        weights = sim.action_mask().to(torch.float32)  # uniform over the legal actions
+        weights[:, -1] += sim.done.to(torch.float32)  # done rows: any action, ignored
+        sim.step(torch.multinomial(weights, 1, generator=gen)[:, 0])
+        steps += 1
+        assert steps <= sim.max_steps
+    assert not bool(sim.truncated.any())

@@ -94,18 +94,22 @@ def _make_room(
             c = k
     if c < 0:
         return
+    # Each bound is compared as stored, in the arrays' dtype (float32 in training), so an arm
+    # that yielded to its bound stands exactly at it, and every yield moves.
     for d in range(c):
-        u = z - (c - d) * step
-        if arms[b, d, 2] > u:
-            if not waiting[b, d]:
-                yield_z[b, d] = u
+        yield_z[b, d] = z - (c - d) * step
+        if arms[b, d, 2] > yield_z[b, d]:
+            if waiting[b, d]:
+                yield_z[b, d] = np.nan
             return
+        yield_z[b, d] = np.nan
     for d in range(m - 1, c, -1):
-        u = z + (d - c) * step
-        if arms[b, d, 2] < u:
-            if not waiting[b, d]:
-                yield_z[b, d] = u
+        yield_z[b, d] = z + (d - c) * step
+        if arms[b, d, 2] < yield_z[b, d]:
+            if waiting[b, d]:
+                yield_z[b, d] = np.nan
             return
+        yield_z[b, d] = np.nan
 
 
 @njit(cache=True)
