@@ -53,7 +53,8 @@ class ScenarioError(HarvestError):
 #: documented ones of :mod:`marl_harvest.inputs`, for every path in; named here as before.
 MAX_COUNT = MAX_INSTANCES
 
-_TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution"}
+_TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution",
+             "physics_dwell"}  # fmt: skip
 _DIST_KEYS = {
     "uniform": {"kind", "low", "high"},
     "apple_tree": {"kind", "offset", "apple_radius"},
@@ -72,6 +73,9 @@ class Scenario:
     margin: float = 0.0
     homes: np.ndarray | None = None
     generator: TargetGenerator = field(default_factory=UniformBoxGenerator)
+    #: PyBullet's grasp hold (s), where it is not ``grasp_time``: a calibrated scenario's
+    #: ``grasp_time`` is the model's fit, the robot's own hold stays the source scenario's.
+    physics_dwell: float | None = None
 
     def __post_init__(self) -> None:
         for what, value, high in (
@@ -237,6 +241,9 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
     velocity = _get_float(path, d, "velocity", 1.0, strict=True)
     grasp = _get_float(path, d, "grasp_time", 1.0, strict=False)
     margin = _get_float(path, d, "margin", 0.0, strict=False)
+    dwell = (
+        _get_float(path, d, "physics_dwell", 0.0, strict=False) if "physics_dwell" in d else None
+    )
     homes = None
     if "homes" in d:
         raw = d["homes"]
@@ -258,6 +265,7 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
             margin=margin,
             homes=homes,
             generator=_generator(path, d.get("distribution")),
+            physics_dwell=dwell,
         )
     except ScenarioError:
         raise

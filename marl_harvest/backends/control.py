@@ -19,6 +19,7 @@ import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 
 from marl_harvest.backends.analytic import Episode
@@ -148,6 +149,43 @@ def run_episode(
     else:
         raise RuntimeError(f"the episode did not end within {limit} decisions")
     return ep.sim.decisions(0)
+
+
+def episode_moves(scenario: Scenario, moves: int, seed: int = 0, progress: bool = False) -> Any:
+    """A :class:`~marl_harvest.physics.calibrate.Calibration` of the moves real episodes make:
+    nearest neighbour plays the scenario's instances (seeds ``seed``, ``seed + 1``, ...) closed
+    loop in PyBullet until ``moves`` picks succeeded; each pick's distance runs from where its
+    gripper started (the physics' own sample) to its apple. Episodes move between neighbouring
+    apples, from grasp poses, which random single moves (``calibrate.calibrate``) do not show."""
+    from tqdm import tqdm
+
+    from marl_harvest.physics.calibrate import fit_moves
+
+    dist: list[float] = []
+    dur: list[float] = []
+    samples: list[Any] = []
+    failed = 0
+    bar = tqdm(total=moves, unit="move", desc="episodes", disable=not progress, leave=False)
+    k = seed
+    while len(samples) < moves:
+        inst = scenario.generate(1, k)[0]
+        k += 1
+        ep = play_in_physics(scenario, inst, "nearest_neighbour", k)
+        try:
+            for mv in ep.record.moves:
+                if mv.target < 0 or len(samples) >= moves:  # a yield, or enough
+                    continue
+                if mv.failed:
+                    failed += 1
+                    continue
+                dist.append(float(np.linalg.norm(inst.targets[mv.target] - mv.path[0].tip)))
+                dur.append(mv.duration)
+                samples.append(mv)
+                bar.update(1)
+        finally:
+            ep.close()
+    bar.close()
+    return fit_moves(dist, dur, samples, failed)
 
 
 def play_in_physics(

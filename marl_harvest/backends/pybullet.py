@@ -85,6 +85,8 @@ class PhysicsEpisode(Episode):
         from marl_harvest.physics.world import PhysicsConfig
 
         self.config = physics if physics is not None else PhysicsConfig()
+        if self.config.dwell is None and scenario.physics_dwell is not None:  # the robot's own
+            self.config = dataclasses.replace(self.config, dwell=scenario.physics_dwell)
         self.safety_mask = safety_mask
         self.max_failures = max_failures
         self.world = None

@@ -167,7 +167,15 @@ def add_commands(subparsers: Any) -> None:
         "calibrate", help="fit d / v + g to PyBullet moves; write the calibrated scenario"
     )
     k.add_argument("--scenario", help="scenario TOML (default: the shipped tree_2arm.toml)")
-    k.add_argument("--moves", type=move_count, default=200, help="single-arm moves to time")
+    k.add_argument("--moves", type=move_count, default=200, help="moves to time")
+    k.add_argument(
+        "--moves-from",
+        choices=("episodes", "random"),
+        default="episodes",
+        help="episodes (default): the picks of nearest-neighbour episodes in PyBullet, the "
+        "moves plans are made of; random: single-arm moves from random points, the others "
+        "parked",
+    )
     k.add_argument(
         "--encounters",
         type=move_count,
@@ -239,9 +247,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     def world() -> PhysicsWorld:
         return PhysicsWorld(inst, PhysicsConfig(), skeleton=inst.skeleton)
 
-    cal = calibrate(world, args.moves, args.seed)
+    if args.moves_from == "episodes":
+        from marl_harvest.backends.control import episode_moves
+
+        cal = episode_moves(scenario, args.moves, args.seed, progress=True)
+        what = "picks of nearest-neighbour episodes"
+    else:
+        cal = calibrate(world, args.moves, args.seed)
+        what = "single-arm moves"
     print(
-        f"{scenario.name}: {args.moves} single-arm moves in PyBullet "
+        f"{scenario.name}: {args.moves} {what} in PyBullet "
         f"({time.perf_counter() - t0:.0f} s): duration = d / {cal.velocity:.4f} + "
         f"{cal.grasp_time:.4f}  "
         f"(R^2 {cal.r2:.4f}, mean abs error "
@@ -260,22 +275,33 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     if args.out:
         with gate:
-            write_calibrated_scenario(source, args.out, cal, fit)
+            write_calibrated_scenario(source, args.out, cal, fit, what, args.moves_from)
         print(f"wrote {args.out}")
     return 0
 
 
-def write_calibrated_scenario(src: str, out: str, cal: Any, fit: Any = None) -> None:
+def write_calibrated_scenario(
+    src: str,
+    out: str,
+    cal: Any,
+    fit: Any = None,
+    what: str = "single-arm moves",
+    moves_from: str = "random",
+) -> None:
     """Copy the scenario TOML with velocity and grasp_time replaced by the fit ``cal``, and the
     margin raised to the fitted one ``fit.margin`` (a :class:`MarginFit`; None keeps it), so
     plans made on it keep the physical arms apart."""
     text = read_file(src, MAX_TEXT_BYTES, "a scenario").decode("utf-8", errors="replace")
     lines, done = [], set()
+    has_dwell = any(ln.split("=")[0].strip() == "physics_dwell" for ln in text.splitlines())
     for line in text.splitlines():
         key = line.split("=")[0].strip()
         if key == "name":
             line = f'name = "{Path(out).stem}"'
         elif key in ("velocity", "grasp_time"):
+            if key == "grasp_time" and not has_dwell:  # the fit replaces the model's g only
+                dwell = float(line.split("=")[1].split("#")[0])
+                lines.append(f"physics_dwell = {dwell:g}  # PyBullet's grasp hold (s), as in {src}")
             line = f"{key} = {cal.velocity if key == 'velocity' else cal.grasp_time:.6g}"
             done.add(key)
         elif key == "margin":
@@ -294,8 +320,9 @@ def write_calibrated_scenario(src: str, out: str, cal: Any, fit: Any = None) -> 
             f"{fit.encounters} two-arm encounters"
         )
     head = (
-        f"# Calibrated against PyBullet by `marl-harvest calibrate --scenario {src} --out {out}`:"
-        f"\n# d / v + g fit to timed single-arm moves, R^2 {cal.r2:.4f}, mean abs error "
+        f"# Calibrated against PyBullet by `marl-harvest calibrate --scenario {src} --moves-from "
+        f"{moves_from} --out {out}`:\n# d / v + g fit to {len(cal.durations)} timed {what}, "
+        f"R^2 {cal.r2:.4f}, mean abs error "
         f"{cal.mae:.4f} s; {why}.\n"
     )
     OutputGate(src).text(out, head + "\n".join(lines) + "\n")  # never over its source

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -160,10 +161,15 @@ def calibrate(
             dur.append(result.duration)
     finally:
         world.close()
-    d, y = np.asarray(dist), np.asarray(dur)
+    return fit_moves(dist, dur, samples, failed)
+
+
+def fit_moves(distances: Any, durations: Any, samples: Any = (), failed: int = 0) -> Calibration:
+    """The :class:`Calibration` of timed moves: ``distances`` (m) from each move's start to its
+    apple, ``durations`` (s) as the physics measured them."""
+    d, y = np.asarray(distances, dtype=np.float64), np.asarray(durations, dtype=np.float64)
     v, g, r2 = fit_duration(d, y)
-    pred = d / v + g
-    err = np.abs(pred - y)
+    err = np.abs(d / v + g - y)
     return Calibration(
         velocity=v,
         grasp_time=g,
