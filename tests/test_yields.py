@@ -275,3 +275,65 @@ def test_float32_training_batches_at_random_margins_always_finish(arms):
         steps += 1
         assert steps <= sim.max_steps
     assert not bool(sim.truncated.any())
+
+
+STALLING = Scenario(name="stall4", arms=4, targets=20, margin=0.15)
+
+
+def test_the_aec_and_parallel_envs_complete_every_episode_at_a_margin():
+    from marl_harvest import harvest_v0
+
+    rng = np.random.default_rng(0)
+    yielded = 0
+    for seed in range(6):
+        env = harvest_v0.env(scenario=STALLING)
+        env.reset(seed=seed)
+        for agent in env.agent_iter():
+            obs, _, term, trunc, _ = env.last()
+            assert not trunc
+            action = None if term else int(rng.choice(np.flatnonzero(obs["action_mask"])))
+            env.step(action)
+        plan = env.unwrapped.plan()
+        _complete_and_valid(env.unwrapped.instance, plan)
+        yielded += any(plan.yields)
+    assert yielded  # the margin made some episode stall, and a yield broke it
+    par = harvest_v0.parallel_env(scenario=STALLING)
+    obs, _ = par.reset(seed=1)
+    while par.agents:
+        acts = {a: int(rng.choice(np.flatnonzero(o["action_mask"]))) for a, o in obs.items()}
+        obs, _, _, truncs, _ = par.step(acts)
+        assert not any(truncs.values())
+
+
+def test_the_single_policy_and_batched_envs_complete_at_a_margin():
+    import torch
+
+    from marl_harvest.envs.single_policy import HarvestSingleEnv
+    from marl_harvest.envs.torchrl_env import GROUP, HarvestTorchRLEnv
+
+    rng = np.random.default_rng(0)
+    env = HarvestSingleEnv(STALLING)
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            obs, _, term, trunc, info = env.step(
+                int(rng.choice(np.flatnonzero(obs["action_mask"])))
+            )
+            done, _ = term or trunc, (not trunc) or pytest.fail("truncated")
+    tr = HarvestTorchRLEnv(STALLING, batch_size=8, seed=0)
+    td = tr.reset()
+    gen = torch.Generator().manual_seed(0)
+    finished = torch.zeros(8, dtype=torch.bool)
+    for _ in range(2000):
+        mask = td[GROUP, "action_mask"].to(torch.float32)  # (B, m, n + 1)
+        flat = mask.reshape(-1, mask.shape[-1])
+        flat[:, -1] += (flat.sum(1) == 0).to(torch.float32)
+        act = torch.multinomial(flat, 1, generator=gen).reshape(mask.shape[:2])
+        td[GROUP, "action"] = act
+        td = tr.step(td)["next"]
+        finished |= td["done"].reshape(8)
+        assert not td["truncated"].any()
+        if bool(finished.all()):
+            break
+    assert bool(finished.all())
