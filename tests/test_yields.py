@@ -288,7 +288,7 @@ def test_the_aec_and_parallel_envs_complete_every_episode_at_a_margin():
     for seed in range(6):
         env = harvest_v0.env(scenario=STALLING)
         env.reset(seed=seed)
-        for agent in env.agent_iter():
+        for _agent in env.agent_iter():
             obs, _, term, trunc, _ = env.last()
             assert not trunc
             action = None if term else int(rng.choice(np.flatnonzero(obs["action_mask"])))
