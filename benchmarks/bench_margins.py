@@ -16,6 +16,11 @@ Part 2: at margin 0.06, n = 10, m = 2, the exact solver proves the optimum of ea
 and ``+search`` with ``policies/cube10_2arm_multi.pt`` gets ``--time-limit`` s: the mean and
 the worst gap.
 
+Part 3 (``--compare SCENARIO:OLD.pt:NEW.pt,...``): the greedy mean makespan of two policy
+files on the same ``--count`` instances of a shipped scenario at margins 0, 0.06 and 0.15, e.g.
+a policy before and after ``train --mix-margins`` (an old file from git:
+``git show REV:policies/X.pt > /tmp/X_old.pt``). Parts 1 and 2 are skipped then.
+
 ``--quick``: two instances and 0.05 s (a check that it runs, not the figures).
 """
 
@@ -89,6 +94,28 @@ def part_two(args: argparse.Namespace) -> None:
           f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
 
 
+def part_three(args: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from marl_harvest import data
+    from marl_harvest.scenario import load_scenario
+
+    print(f"Part 3: greedy mean makespan, {args.count} instances (seed {args.seed}) per cell")
+    print("| scenario | margin | old | new | change |\n|---|---|---|---|---|")
+    for item in args.compare.split(","):
+        name, old, new = item.split(":")
+        base = load_scenario(data.scenario_path(name))
+        for margin in (0.0, 0.06, 0.15):
+            insts = replace(base, margin=margin).generate(args.count, args.seed)
+            ms = []
+            for path in (old, new):
+                plans = get_solver(f"policy:{path}").solve(insts, 0)
+                assert all(not validate(i, p) for i, p in zip(insts, plans, strict=True))
+                ms.append(float(np.mean([p.makespan for p in plans])))
+            print(f"| {name} | {margin:g} | {ms[0]:.4f} | {ms[1]:.4f} | "
+                  f"{100 * (ms[1] / ms[0] - 1):+.2f} % |", flush=True)  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--count", type=positive_int, default=20)
@@ -96,11 +123,15 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=1.0)
     ap.add_argument("--margins", type=_floats, default=[0.06, 0.15])
     ap.add_argument("--arms", type=_ints, default=[2, 4])
+    ap.add_argument("--compare", default="", help="SCENARIO:OLD.pt:NEW.pt,... (part 3 only)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
         args.count, args.time_limit = 2, 0.05
     torch.set_num_threads(1)
+    if args.compare:
+        part_three(args)
+        return
     part_one(args)
     part_two(args)
 
