@@ -39,7 +39,7 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Literal, get_args, get_origin, get_type_hints
+from typing import Any, Literal, cast, get_args, get_origin, get_type_hints
 
 import torch
 from torch import nn
@@ -139,7 +139,7 @@ def _choice_fields(cls: type) -> tuple[tuple[str, object], ...]:
 def check_choices(cfg: object, error: type[Exception], flag: bool = False) -> None:
     """``error`` (one line) for the first field of the dataclass ``cfg`` typed with a
     ``Literal`` whose value is not one of its choices (the ``--flag`` name when ``flag``)."""
-    for key, kind in _choice_fields(type(cfg)):
+    for key, kind in _choice_fields(cast(Any, type(cfg))):
         problem = choice_problem(getattr(cfg, key), kind)
         if problem:
             raise error(f"--{key.replace('_', '-')}: {problem}" if flag else f"{key} {problem}")
@@ -160,7 +160,8 @@ def size_problem(key: str, value: object) -> str | None:
     float or a tensor where an int belongs is wrong, whatever its value."""
     if key == "tanh_clip":
         number = isinstance(value, int | float) and not isinstance(value, bool)
-        if not (number and math.isfinite(value) and 0 < value <= TANH_CLIP_MAX):
+        v = cast(float, value)
+        if not (number and math.isfinite(v) and 0 < v <= TANH_CLIP_MAX):
             return f"must be a finite number in (0, {TANH_CLIP_MAX:g}], got {value!r:.40}"
         return None
     lo, hi = SIZE_LIMITS[key]
@@ -433,6 +434,10 @@ class Critic(nn.Module):
 
 
 class ValueNorm(nn.Module):
+    mean: Tensor  # buffers (register_buffer below)
+    mean_sq: Tensor
+    debias: Tensor
+
     """Running mean and variance of the critic's targets (MAPPO's value normalisation): the
     critic learns targets of unit scale whatever the makespans' scale, and its outputs are
     mapped back to makespan units for the advantages. Debiased exponential averages, saved
@@ -561,6 +566,10 @@ class Encoded:
 
 
 class HarvestPolicy(nn.Module):
+    critic: nn.Module
+    thesis: thesis.ThesisDecoder | None
+    wait_head: nn.Linear | None
+
     """Actor(s) and critic of either formulation; see the module docstring."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
@@ -577,17 +586,22 @@ class HarvestPolicy(nn.Module):
         n_dec = 1 if shared else cfg.n_arms
         self.decoders = nn.ModuleList(Decoder(cfg, with_arm_id=shared) for _ in range(n_dec))
         if cfg.critic == "pooled":
-            self.critic: nn.Module = Critic(cfg)
+            self.critic = Critic(cfg)
         else:
             self.critic = PointerCritic(cfg, own_encoder=cfg.critic == "pointer")
         self.wait_head = nn.Linear(cfg.embed_dim, 1) if form.wait_head else None
+
+    @property
+    def decoder_list(self) -> list[Decoder]:
+        """The decoders, typed (a ModuleList's items are plain Modules to a type checker)."""
+        return cast("list[Decoder]", list(self.decoders))
 
     def encode(self, xyz: Tensor) -> Encoded:
         """Static target embeddings and keys; compute once per episode (per instance)."""
         emb = self.encoder(xyz)
         if self.thesis is not None:
             return Encoded(emb, self.thesis.encode(emb, xyz))
-        return Encoded(emb, [dec.key(emb) for dec in self.decoders])
+        return Encoded(emb, [dec.key(emb) for dec in self.decoder_list])
 
     def actor_logits(
         self, enc: Encoded, obs: Tensor, mask: Tensor, row: Tensor | None = None
@@ -608,7 +622,7 @@ class HarvestPolicy(nn.Module):
         out = torch.empty(B, n + 1, dtype=enc.emb.dtype, device=enc.emb.device)
         r = torch.arange(B, device=obs.device) if row is None else row
         relative = self.cfg.arm_context == "relative"
-        for j, dec in enumerate(self.decoders):  # m is small; each row uses its arm's own
+        for j, dec in enumerate(self.decoder_list):  # m is small; each row uses its own
             sel = (k == j).nonzero().squeeze(1) if len(self.decoders) > 1 else None
             oj = o if sel is None else {key: v[sel] for key, v in o.items()}
             kj, rj = (k, r) if sel is None else (k[sel], r[sel])
@@ -653,7 +667,7 @@ class HarvestPolicy(nn.Module):
         B, n, _ = emb.shape
         m = (mask.shape[-1] - 1) // n
         s = split_state(state, n, m)
-        dec = self.decoders[0]
+        dec = self.decoder_list[0]
         free = s["targets"][..., feat.TARGET_FREE]
         pair = mask[:, : m * n].view(B, m, n)
         out, qs = [], []
@@ -666,6 +680,7 @@ class HarvestPolicy(nn.Module):
             dyn = _dynamic(s["targets"], s["arms"][:, k, feat.ARM_XYZ], pair[:, k])
             out.append(dec.logits(q, keys, dyn)[:, :n])
             qs.append(q)
+        assert self.wait_head is not None  # the single formulation has one
         wait = dec.clip * torch.tanh(self.wait_head(torch.stack(qs, 1).mean(1)))
         return masked_logits(torch.cat(out + [wait], 1), mask)
 
@@ -801,7 +816,9 @@ def upgrade_policy(blob: dict, path: object = "policy") -> dict:
             at = _ARM_IN_LAYOUT_1
             v = torch.cat([v[:, :at], v.new_zeros(v.shape[0], 1), v[:, at:]], 1)
         weights[k] = v
-    return {**blob, "state_dict": weights, "observation_layout": feat.OBSERVATION_LAYOUT_VERSION}
+    out: dict[str, Any] = {**blob, "state_dict": weights}
+    out["observation_layout"] = feat.OBSERVATION_LAYOUT_VERSION
+    return out
 
 
 def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
@@ -811,7 +828,8 @@ def save_policy(path, policy: HarvestPolicy, extra: dict | None = None) -> None:
     """
     from marl_harvest.atomic import atomic_torch_save
 
-    blob = {"config": asdict(policy.cfg), "state_dict": policy.state_dict(), "extra": extra or {}}
+    blob: dict[str, Any] = {"config": asdict(policy.cfg), "state_dict": policy.state_dict(),
+                            "extra": extra or {}}  # fmt: skip
     blob["observation_layout"] = feat.OBSERVATION_LAYOUT_VERSION
     atomic_torch_save(path, blob)
 

@@ -132,7 +132,8 @@ class ThesisDecoder(nn.Module):
         self, enc: Any, embed: nn.Module, state: Tensor, mask: Tensor, carry: Carry
     ) -> Tensor:
         """Logits (B, m * n + 1) over (arm, target) pairs and WAIT; illegal ones -inf."""
-        emb, att_keys, ptr_keys, _ = enc.emb, *enc.keys
+        emb = enc.emb
+        att_keys, ptr_keys, _ = enc.keys
         B, n, d = emb.shape
         m = (mask.shape[-1] - 1) // n
         h = self._step(enc, carry)
@@ -184,7 +185,7 @@ class ThesisCritic(nn.Module):
         return self.head(x).squeeze(-1)
 
 
-def weight_counts(policy: nn.Module) -> dict[str, int]:
+def weight_counts(policy: Any) -> dict[str, int]:
     """Weights of a gru-decoder ``HarvestPolicy``: all, the actor, the critic, and the
     thesis-comparable core (the actor less what the pair action adds: W_p's arm columns, the
     start vector and the WAIT embedding), which is 165,888 at Table 4's sizes."""
