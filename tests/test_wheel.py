@@ -60,4 +60,5 @@ def test_the_wheel_runs_the_main_job_outside_the_repository(tmp_path):
     )  # fmt: skip
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     assert "tree_2arm_multi.pt" in run.stdout and "valid" in run.stdout
-    assert list((work / "logs").glob("run_tree_2arm_s0.mcap"))
+    assert "planning on the calibrated model" in run.stdout  # the wheel ships the twin
+    assert list((work / "logs").glob("run_tree_2arm_calibrated_s0.mcap"))
