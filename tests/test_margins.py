@@ -68,3 +68,39 @@ def test_every_shipped_scenario_finds_its_calibrated_twin():
         "tree_4arm_calibrated.toml"
     )
     assert data.calibrated_beside(SCENARIOS_DIR / "cube20_2arm.toml") is None
+
+
+@pytest.mark.parametrize(
+    "setup,says",
+    [
+        (lambda t: ["missing.pt"], "policy file not found"),
+        (lambda t: [str(_write(t / "x.pt", b"x"))], "nothing in it was run"),
+        (lambda t: [str(_copy_policy(t)), "--out", str(_link(t))], "is a symbolic link"),
+        (lambda t: [str(_copy_policy(t)), "--out", str(_folder(t))], "is a directory"),
+    ],
+)
+def test_upgrade_policy_refuses_bad_files_in_one_line(setup, says, tmp_path, capsys):
+    argv = ["upgrade-policy", *setup(tmp_path)]
+    code, err = run_cli(argv, tmp_path, capsys, False)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and says in err, err
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path
+
+
+def _copy_policy(tmp):
+    return _write(
+        tmp / "p.pt", (SCENARIOS_DIR.parent / "policies" / "cube10_2arm_multi.pt").read_bytes()
+    )
+
+
+def _link(tmp):
+    (tmp / "l.pt").symlink_to(tmp / "elsewhere.pt")
+    return tmp / "l.pt"
+
+
+def _folder(tmp):
+    (tmp / "d.pt").mkdir()
+    return tmp / "d.pt"

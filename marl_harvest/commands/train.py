@@ -70,7 +70,7 @@ def cmd_upgrade_policy(args: argparse.Namespace) -> int:
     src = Path(args.policy)
     out = Path(args.out) if args.out else src
     gate = OutputGate(*([] if out == src else [src]))
-    gate.check(out, "--out")
+    gate.check(out, "--out" if args.out else "the policy file")
     load_policy(src, upgrade=True)  # checked by content first: a one-line error, nothing written
     blob = torch.load(src, map_location="cpu", weights_only=True)
     if blob.get("observation_layout", 1) == OBSERVATION_LAYOUT_VERSION:

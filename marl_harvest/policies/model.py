@@ -932,6 +932,8 @@ def check_weights(where: str, weights: object, expected: dict[str, Tensor]) -> d
 
 def _first_line(e: BaseException) -> str:
     text = str(e).strip().splitlines()
+    if text and text[0].startswith("Weights only load failed"):  # torch's advice is unsafe here
+        return "not a torch file of plain tensors and values; nothing in it was run"
     return text[0][:200] if text else type(e).__name__
 
 
