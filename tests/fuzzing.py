@@ -1002,6 +1002,9 @@ class Builder:
         self.outputs: list[str] = []
         self.notes: list[str] = []
         self.must_refuse: str | None = None
+        #: The refusal each output slot's last mutation asked for (a slot mutated twice keeps
+        #: only its last: a symlink renamed to a plain new path must be accepted).
+        self.slot_refusals: dict[int, str] = {}
         self.env: dict[str, str] = {}
         self.mutated = False  # one file per case at most, so each finding has one cause
         self.candidates: list[tuple[str, str, bool, float]] = []
@@ -1216,6 +1219,25 @@ def _bad_output_path(b: Builder, s: Slot, slots: list[Slot]) -> str:
     op = rng.choice(ops)
     old = s.value
     new: str
+    stale = b.slot_refusals.pop(id(s), None)  # this slot's earlier mutation no longer holds
+    if stale is not None and b.must_refuse == stale:
+        b.must_refuse = next(iter(b.slot_refusals.values()), None)
+    before = b.must_refuse
+    new = _output_mutation(b, s, op, old, inputs)
+    if b.must_refuse is not None and b.must_refuse is not before:
+        b.slot_refusals[id(s)] = b.must_refuse
+    b.outputs.append(new)
+    for extra in _siblings(new):
+        b.outputs.append(extra)
+    b.notes.append(f"output {old!r} -> {new!r}")
+    return new
+
+
+def _output_mutation(b: Builder, s: Slot, op: str, old: str | None, inputs: list[str]) -> str:
+    """The new value of output slot ``s`` for mutation ``op`` (setting ``b.must_refuse`` where
+    the command must refuse it)."""
+    rng, work = b.rng, b.work
+    new: str
     if op == "input" and inputs:
         new, b.must_refuse = rng.choice(inputs), "an output that is an input"
     elif op == "hardlink" and inputs:
@@ -1251,10 +1273,6 @@ def _bad_output_path(b: Builder, s: Slot, slots: list[Slot]) -> str:
         new = "../escape_" + (Path(old).name if old else "out")
     else:
         new = "new/deeper/" + (Path(old).name if old else "out")
-    b.outputs.append(new)
-    for extra in _siblings(new):
-        b.outputs.append(extra)
-    b.notes.append(f"output {old!r} -> {new!r}")
     return new
 
 
