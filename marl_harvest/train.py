@@ -888,6 +888,13 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     pool = read_instances(cfg.instances) if cfg.instances else None
     if pool is not None:
         n, m = pool[0].n_targets, pool[0].n_arms
+        for i, inst in enumerate(pool):  # one batch shape: checked before any folder is made
+            if (inst.n_targets, inst.n_arms) != (n, m):
+                raise HarvestError(
+                    f"--instances {cfg.instances}: instance {i} has {inst.n_arms} arms and "
+                    f"{inst.n_targets} targets; training needs the shape of instance 0 "
+                    f"({m} arms, {n} targets)"
+                )
 
     # 1. The network, its optimiser and the random streams: fresh, warm-started or resumed.
     torch.manual_seed(cfg.seed)

@@ -907,6 +907,8 @@ def build_corpus(where: Path) -> Corpus:
         files[f"n6_m2_bad{i}_plans.json"] = json.dumps(doc).encode()
     for path in sorted((repo / "scenarios").glob("*.toml")):
         files[f"{path.stem}.toml"] = path.read_bytes()
+    _tiny_policy(where / "init.pt", n_heads=8)  # train's own heads: what --init can start from
+    files["init.pt"] = (where / "init.pt").read_bytes()
     for name, cfg in (
         ("multi", {}),
         ("single", {"formulation": "single"}),
@@ -1196,6 +1198,8 @@ def _bad_input_path(b: Builder, value: str | None) -> str:
         (work / new).write_bytes(b"")
     else:
         new = op if op.startswith("/") else "/dev/zero"
+    if value in b.inputs:  # no longer an argument: the command may write it (as an output)
+        b.inputs.remove(value)
     b.notes.append(f"input {value!r} -> {new!r}")
     return new
 
@@ -1512,8 +1516,8 @@ def t_train(b: Builder, p: float) -> list[Slot]:
         return slots
     slots.append(Slot("--out", "out", "outdir", False))
     b.outputs.append("out")
-    if mode == "init":
-        slots.append(Slot("--init", b.file("multi.pt", "pol.pt", p, read=True), "in"))
+    if mode == "init":  # a tiny policy with the run's architecture (8 heads, train's own)
+        slots.append(Slot("--init", b.file("init.pt", "pol.pt", p, read=True), "in"))
     elif mode == "instances":
         slots.append(Slot("--instances", b.file("n6_m2.json", "inst.json", p), "in"))
     elif mode == "scenario":
@@ -1829,6 +1833,10 @@ def make_case(seed: int, index: int, corpus: Corpus, root: Path) -> Case:
         b.mutate_one(0.0 if focus < 0.35 else 0.9)  # mutate a file ...
         if focus < 0.45 or not b.mutated:  # ... and/or the command line
             slots = mutate_args(b, slots)
+    if b.must_refuse == "an output that is an input" and not any(
+        s.kind in ("out", "outdir") and s.value in b.inputs for s in slots
+    ):  # the input it named was itself replaced: it is a plain output now
+        b.must_refuse = None
     exit_ok = (0, 2)
     if command == "validate" or (command == "replay" and "--check" in _slots_argv(slots)):
         exit_ok = (0, 1, 2)

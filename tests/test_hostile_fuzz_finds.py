@@ -1,4 +1,5 @@
-"""What the fuzzer's long run (2,000 cases) still found after the hardening pass, one row each:
+"""What the fuzzer's long runs (2,000 cases of seed 0; 1,500 of seed 11) still found after the
+hardening pass, one row each:
 a one-line error, exit 2, and the working folder unchanged."""
 
 from __future__ import annotations
@@ -39,7 +40,44 @@ def _summary_nested(tmp: Path) -> list[str]:
     return ["publish", str(run), "--name", "p", "--out-dir", str(tmp / "pol")]
 
 
+def _pool_of_two_shapes(tmp: Path) -> list[str]:
+    doc = json.loads((VECTORS / "n6_m2_instances.json").read_text())
+    doc["instances"] = doc["instances"][:2]
+    del doc["instances"][1]["targets"][5]  # seed 11 case 461: a folder was left behind
+    (tmp / "inst.json").write_text(json.dumps(doc))
+    return ["train", "--instances", str(tmp / "inst.json"), "--updates", "1", "--out",
+            str(tmp / "out")]  # fmt: skip
+
+
+def _a_log_of_a_day(tmp: Path) -> list[str]:
+    text = (Path(__file__).parents[1] / "scenarios" / "cube10_3arm.toml").read_text()
+    (tmp / "s.toml").write_text(text.replace("grasp_time = 1.0", "grasp_time = 100000.0"))
+    return [
+        "simulate",
+        "--scenario",
+        str(tmp / "s.toml"),
+        "--method",
+        "nearest_neighbour",
+        "--log",
+        str(tmp / "l.mcap"),
+    ]  # fmt: skip (seed 11 case 341: 528 MB in 95 s)
+
+
+def _plot_over_a_hard_link(tmp: Path) -> list[str]:
+    run = tmp / "run"
+    run.mkdir()
+    (run / "metrics.csv").write_text(
+        "update,wall_s,cpu_s,train_makespan,val_makespan\n1,0.5,0.4,7,\n"
+    )
+    (run / "summary.json").write_text("{}")
+    (tmp / "fig.png").hardlink_to(run / "summary.json")  # seed 11 case 1265
+    return ["plot-training", str(run), "--out", str(tmp / "fig.png")]
+
+
 ROWS = {
+    "train --instances of two shapes": (_pool_of_two_shapes, "instance 1 has 2 arms and 5"),
+    "simulate --log of a 400,000 s episode": (_a_log_of_a_day, "a log holds at most 3600 s"),
+    "plot-training over a hard link to summary.json": (_plot_over_a_hard_link, "output is the input"),
     "plot-training: metrics.csv cut short": (_metrics_cut, "metrics.csv"),
     "plot-training: metrics.csv without a column": (_metrics_no_column, "metrics.csv"),
     "publish: a summary number that is a list": (_summary_nested, "'wall_s'"),

@@ -116,6 +116,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     )
     for v in violations:
         print(f"  {v}")
+    if path is not None and args.backend == "analytic":  # before anything is written
+        from marl_harvest.logging.recorder import check_log_length
+
+        check_log_length(played.makespan, path)
     with gate:  # every write below is held to the inputs too
         if args.plan_out:
             write_plans(args.plan_out, args.method, [played])

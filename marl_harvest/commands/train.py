@@ -37,7 +37,7 @@ def cmd_plot_training(args: argparse.Namespace) -> int:
         raise HarvestError(f"--labels: {len(labels)} labels for {len(args.runs)} runs")
     from marl_harvest.atomic import OutputGate
 
-    gate = OutputGate([Path(r) / "metrics.csv" for r in args.runs])
+    gate = OutputGate([Path(r) / f for r in args.runs for f in ("metrics.csv", "summary.json")])
     gate.check(args.out, "--out")  # before any drawing
     try:
         with gate:

@@ -106,6 +106,20 @@ def event_token(text: str) -> str:
     return "_".join(text.split()) or "-"
 
 
+#: The most simulated time one log holds: an episode's ticks are written at ``rate_hz``, so a
+#: plan of 400,000 s (a grasp time of a day, say) would write half a gigabyte.
+MAX_LOG_SECONDS = 3600.0
+
+
+def check_log_length(seconds: float, path: object) -> None:
+    """HarvestError when an episode of ``seconds`` is longer than a log holds."""
+    if not seconds <= MAX_LOG_SECONDS:  # NaN too
+        raise HarvestError(
+            f"{path}: the episode lasts {seconds:g} s of simulated time; a log holds at most "
+            f"{MAX_LOG_SECONDS:g} s (run it without --log)"
+        )
+
+
 class Recorder:
     """One episode streamed to ``path`` (see the module docstring). Use as a context manager.
 
@@ -167,6 +181,8 @@ class Recorder:
             **(extra or {}),
         }
         self.rate_hz = float(rate_hz)
+        if plan is not None:  # before the file exists: a refused log leaves nothing behind
+            check_log_length(plan.makespan, self.path)
         self.links = kin.link_lengths(instance) if links is None else tuple(map(float, links))
         self.rails = rails
         #: The arms' URDF on /urdf: the default arm with these links unless given.
@@ -466,6 +482,8 @@ class Recorder:
 
     def _advance(self, t: float) -> None:
         """Write every event at or before ``t`` and every tick before ``t``, in time order."""
+        if t > MAX_LOG_SECONDS:
+            check_log_length(t, self.path)
         arms, push = self._arms, self._timeline.push
         for kind, te, k in self._timeline.due(t):
             if kind == "pose":  # a recorded sample: the hot path of a physics log
