@@ -77,7 +77,10 @@ def _plot_over_a_hard_link(tmp: Path) -> list[str]:
 ROWS = {
     "train --instances of two shapes": (_pool_of_two_shapes, "instance 1 has 2 arms and 5"),
     "simulate --log of a 400,000 s episode": (_a_log_of_a_day, "a log holds at most 3600 s"),
-    "plot-training over a hard link to summary.json": (_plot_over_a_hard_link, "output is the input"),
+    "plot-training over a hard link to summary.json": (
+        _plot_over_a_hard_link,
+        "output is the input",
+    ),
     "plot-training: metrics.csv cut short": (_metrics_cut, "metrics.csv"),
     "plot-training: metrics.csv without a column": (_metrics_no_column, "metrics.csv"),
     "publish: a summary number that is a list": (_summary_nested, "'wall_s'"),
