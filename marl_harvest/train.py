@@ -621,6 +621,20 @@ def _nothing_left(run: _Run, update: int, best_val: float, metrics: list, wall: 
     }
 
 
+def _pool_shape(cfg: TrainConfig, pool: list) -> tuple[int, int]:
+    """(targets, arms) of an ``--instances`` pool, which must all have one shape (checked
+    before any folder is made)."""
+    n, m = pool[0].n_targets, pool[0].n_arms
+    for i, inst in enumerate(pool):
+        if (inst.n_targets, inst.n_arms) != (n, m):
+            raise HarvestError(
+                f"--instances {cfg.instances}: instance {i} has {inst.n_arms} arms and "
+                f"{inst.n_targets} targets; training needs the shape of instance 0 "
+                f"({m} arms, {n} targets)"
+            )
+    return n, m
+
+
 def _draw(run: _Run, scenario: Scenario, pool: list | None, update: int, n_inst: int,
           n: int, m: int) -> tuple[list, int, int]:  # fmt: skip
     """One update's ``n_inst`` instances, and their (targets, arms): fresh draws (a mixed run
@@ -887,14 +901,7 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     n, m = scenario.targets, scenario.arms
     pool = read_instances(cfg.instances) if cfg.instances else None
     if pool is not None:
-        n, m = pool[0].n_targets, pool[0].n_arms
-        for i, inst in enumerate(pool):  # one batch shape: checked before any folder is made
-            if (inst.n_targets, inst.n_arms) != (n, m):
-                raise HarvestError(
-                    f"--instances {cfg.instances}: instance {i} has {inst.n_arms} arms and "
-                    f"{inst.n_targets} targets; training needs the shape of instance 0 "
-                    f"({m} arms, {n} targets)"
-                )
+        n, m = _pool_shape(cfg, pool)
 
     # 1. The network, its optimiser and the random streams: fresh, warm-started or resumed.
     torch.manual_seed(cfg.seed)
