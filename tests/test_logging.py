@@ -332,7 +332,11 @@ def test_any_random_legal_episode_logs_and_checks(tmp_path, inst):
         sim.step(np.array([random_legal(sim.action_mask()[0], rng)]))
     plan, truncated = sim.plans()[0], bool(sim.truncated[0])
     path = record_episode(
-        tmp_path / "h.mcap", inst, sim.decisions(0), makespan=plan.makespan, truncated=truncated
+        tmp_path / "h.mcap",
+        inst,
+        sim.decisions(0, raw=True),
+        makespan=plan.makespan,
+        truncated=truncated,
     )
     problems = check_log(read_log(path))
     assert (problems != []) == truncated, problems  # a deadlocked episode misses apples
