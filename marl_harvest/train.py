@@ -67,7 +67,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Any, Literal, cast, get_args
 
 import numpy as np
 import torch
@@ -76,7 +76,17 @@ from tqdm import tqdm
 
 from marl_harvest.atomic import OutputGate, Terminated, atomic_text, atomic_torch_save
 from marl_harvest.fields import add_dataclass_arguments, from_args, knob
-from marl_harvest.inputs import MAX_THREADS, check_seed
+from marl_harvest.improve import (
+    MAX_BUFFER,
+    Key,
+    PlanBuffer,
+    best_rollouts,
+    imitable,
+    pool_instance,
+    propose,
+    teacher_plans,
+)
+from marl_harvest.inputs import MAX_BUDGET_EVALS, MAX_THREADS, check_seed
 from marl_harvest.policies.decoding import Trajectory, rollout, transform
 from marl_harvest.policies.model import (
     Architecture,
@@ -95,14 +105,15 @@ from marl_harvest.policies.model import (
 from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import HarvestError, read_instances
 from marl_harvest.scenario import MAX_ARMS, MAX_TARGETS, Scenario, load_scenario
-from marl_harvest.sim import HarvestSim
+from marl_harvest.sim import HarvestSim, PlanTeacher
 from marl_harvest.version import git_commit
 
 METRICS = ["update", "episodes", "wall_s", "train_makespan", "val_makespan", "loss", "entropy",
-           "grad_norm", "kl", "lr", "value_loss", "critic_ev", "cpu_s"]  # fmt: skip
+           "grad_norm", "kl", "lr", "value_loss", "critic_ev", "cpu_s", "teacher_makespan",
+           "imitated"]  # fmt: skip
 
 #: The choices of the training's own fields (the network's are in policies.model).
-Algo = Literal["reinforce", "a2c", "ppo"]
+Algo = Literal["reinforce", "a2c", "ppo", "improve"]
 #: The baselines (``--baseline``): all but ``shared`` train the critic.
 Baseline = Literal["shared", "critic", "shared+critic"]
 BASELINES = get_args(Baseline)
@@ -137,7 +148,19 @@ class TrainConfig(Architecture):
     val_on_pool: bool = knob(
         True, "--instances: validate on the pool's first instances (else the scenario's draws)"
     )
-    algo: Algo = knob("reinforce", "reinforce | a2c | ppo")
+    algo: Algo = knob(
+        "reinforce", "reinforce | a2c | ppo | improve (imitate the best plan found so far)"
+    )
+    improve_pool: int = knob(
+        4096, "--algo improve: instances per size in the pool (each keeps its best plan)"
+    )
+    improve_evals: int = knob(
+        0, "--algo improve: local-search evaluations per instance and update (0: samples alone)"
+    )
+    improve_pomo: float = knob(0.0, "--algo improve: weight of the POMO loss added to imitation")
+    improve_steps: int = knob(
+        1, "--algo improve: gradient steps per update, each on a shuffled share of its episodes"
+    )
     baseline: Baseline = knob("shared", "shared (POMO group mean) | critic | shared+critic (both)")
     critic_target: CriticTarget = knob(
         "gae", "what the critic regresses on: gae (lambda) returns | mc"
@@ -191,6 +214,9 @@ class TrainConfig(Architecture):
             raise HarvestError("--decoder gru: the GRU starts from the embeddings, so "
                                "--hidden-dim must equal --embed-dim")  # fmt: skip
         _check_device(self.device)
+        if self.algo == "improve" and self.baseline != "shared":
+            raise HarvestError("--algo improve imitates plans: its optional POMO term "
+                               "(--improve-pomo) uses --baseline shared, no critic")  # fmt: skip
         if self.baseline != "critic" and self.pomo < 2:
             raise HarvestError(
                 f"--baseline {self.baseline} needs --pomo >= 2 (a group mean of one is 0)"
@@ -292,7 +318,8 @@ ARCHITECTURE = tuple(f.name for f in fields(Architecture))
 _AT_LEAST = {"updates": 1, "sample_size": 1, "pomo": 1, "batch_size": 1, "ppo_steps": 1,
              "val_size": 1, "val_every": 1, "val_seed": 0, "seed": 0, "threads": 0,
              "gamma": 0.0, "gae_lambda": 0.0, "ent_coef": 0.0, "vf_coef": 0.0, "lr": 0.0,
-             "value_clip": 0.0, "lr_final": 0.0, "ent_final": 0.0}  # fmt: skip
+             "value_clip": 0.0, "lr_final": 0.0, "ent_final": 0.0, "improve_pool": 1,
+             "improve_evals": 0, "improve_pomo": 0.0, "improve_steps": 1}  # fmt: skip
 _POSITIVE = ("time_limit_min", "clip", "target_kl", "max_grad_norm")
 
 
@@ -309,6 +336,11 @@ def _check_numbers(cfg: TrainConfig) -> None:
             raise HarvestError(f"{flag}: must be >= {_AT_LEAST[key]}, got {v}")
     for key in ("seed", "val_seed"):  # the one seed bound (OR-Tools' 32 bits, torch's 64)
         check_seed(getattr(cfg, key), "--" + key.replace("_", "-"))
+    for key, most in (("improve_pool", MAX_BUFFER), ("improve_evals", MAX_BUDGET_EVALS),
+                      ("improve_pomo", 1000.0), ("improve_steps", 1000)):  # fmt: skip
+        if getattr(cfg, key) > most:
+            raise HarvestError(f"--{key.replace('_', '-')}: must be <= {most:g}, got "
+                               f"{getattr(cfg, key)}")  # fmt: skip
     if cfg.threads > MAX_THREADS:
         raise HarvestError(f"--threads: must be <= {MAX_THREADS}, got {cfg.threads}")
     for key in ("gamma", "gae_lambda"):
@@ -527,6 +559,7 @@ class _Run:
     data_rng: np.random.Generator  # instance draws, per rank
     sample_gen: torch.Generator  # sampling and minibatch order, per rank
     out: Path = Path()
+    buffer: PlanBuffer | None = None  # --algo improve: the best plan per pool instance
 
 
 def _join(cfg: TrainConfig) -> tuple[int, int, torch.device]:
@@ -593,6 +626,8 @@ def resume(run: _Run) -> tuple[int, float, list, float]:
         run.optimizer.load_state_dict(ck["optimizer"])
         run.data_rng.bit_generator.state = ck["data_rng"][rank]
         run.sample_gen.set_state(ck["sample_gen"][rank])
+        if cfg.algo == "improve":
+            run.buffer = ck["improve_buffer"][rank]
     except (RuntimeError, ValueError, KeyError, TypeError) as e:
         raise HarvestError(
             f"--resume {cfg.resume}: last.pt does not fit this run ({_first_line(e)})"
@@ -636,26 +671,59 @@ def _pool_shape(cfg: TrainConfig, pool: list) -> tuple[int, int]:
 
 
 def _draw(run: _Run, scenario: Scenario, pool: list | None, update: int, n_inst: int,
-          n: int, m: int) -> tuple[list, int, int]:  # fmt: skip
-    """One update's ``n_inst`` instances, and their (targets, arms): fresh draws (a mixed run
-    draws this update's sizes first), or from the pool (at random, or in shuffled epochs)."""
+          n: int, m: int) -> tuple[list, list[Key], int, int]:  # fmt: skip
+    """One update's ``n_inst`` instances, their keys (``--algo improve``'s buffer: (arms,
+    targets, index in the pool); [] for the other algorithms' fresh draws) and their (targets,
+    arms): fresh draws (a mixed run draws this update's sizes first), from ``--instances`` (at
+    random, or in shuffled epochs), or from the improve pool of this update's size."""
     cfg, rng = run.cfg, run.data_rng
     if pool is not None and cfg.pool_epochs:
         at = update * n_inst
-        return [pool[i] for i in _epoch_draw(len(pool), cfg.seed, run.rank, at, n_inst)], n, m
+        idx = _epoch_draw(len(pool), cfg.seed, run.rank, at, n_inst)
+        return [pool[i] for i in idx], [(m, n, i) for i in idx], n, m
     if pool is not None:
-        return [pool[int(i)] for i in rng.integers(0, len(pool), size=n_inst)], n, m
+        idx = [int(i) for i in rng.integers(0, len(pool), size=n_inst)]
+        return [pool[i] for i in idx], [(m, n, i) for i in idx], n, m
     drawn = scenario
     if cfg.mix_arms or cfg.mix_targets:  # drawn only in mixed runs: others stay as they were
         (arms_lo, arms_hi), (targets_lo, targets_hi) = mix_sizes(cfg, scenario)
         m = int(rng.integers(arms_lo, arms_hi + 1))
         n = int(rng.integers(targets_lo, targets_hi + 1))
         drawn = scenario.sized(m, n)
+    span = margin_range(cfg.mix_margins)
+    if cfg.algo == "improve":  # a finite pool per size: instances come back to their plans
+        keys = [(m, n, int(i)) for i in rng.integers(0, cfg.improve_pool, size=n_inst)]
+        return [pool_instance(scenario, cfg.seed, k, span) for k in keys], keys, n, m
     seeds = rng.integers(0, 2**63 - 1, size=n_inst)
     out = [drawn.draw(1, int(s))[0] for s in seeds]
-    if span := margin_range(cfg.mix_margins):  # drawn only then: other runs stay as they were
+    if span:  # drawn only then: other runs stay as they were
         out = with_margins(out, rng.uniform(span[0], span[1], size=n_inst))
-    return out, n, m
+    return out, [], n, m
+
+
+def _instances(run: _Run, scenario: Scenario, pool: list | None, update: int, n_inst: int,
+               n: int, m: int) -> tuple[list, list[Key], list, HarvestSim, int, int]:  # fmt: skip
+    """One update's instances (:func:`_draw`), their ``pomo`` copies (on the symmetric images
+    with ``--augment``), copy-major, and the simulator of the copies."""
+    base, keys, n, m = _draw(run, scenario, pool, update, n_inst, n, m)
+    views = range(run.cfg.pomo)
+    copies = [transform(inst, v if run.cfg.augment else 0) for v in views for inst in base]
+    return base, keys, copies, HarvestSim.from_instances(copies, dtype=torch.float32), n, m
+
+
+def _sample(run: _Run, sim: HarvestSim, n_inst: int) -> tuple[Encoded | None, Trajectory | None]:
+    """The update's sampled rollouts of ``sim``, recorded unless ``--algo improve`` has no POMO
+    term, and (reinforce, improve; one process) the encoding the loss differentiates: the
+    rollout's own, kept with its graph (one encoder pass per update, not two)."""
+    cfg, policy = run.cfg, run.policy
+    first = torch.arange(sim.B) // n_inst if cfg.pomo_starts else None
+    enc = None
+    if cfg.algo in ("reinforce", "improve") and run.world == 1:
+        enc = policy.encode(sim.targets.to(run.device, next(policy.parameters()).dtype))
+    record = cfg.algo != "improve" or cfg.improve_pomo > 0
+    traj = rollout(policy, sim, greedy=False, generator=run.sample_gen, first=first,
+                   record=record, enc=None if enc is None else enc.detached())  # fmt: skip
+    return enc, traj if isinstance(traj, Trajectory) else None
 
 
 def critic_values(run: _Run, tr: Trajectory, n: int, m: int) -> torch.Tensor:
@@ -802,6 +870,78 @@ def _gradient_steps(run: _Run, model: nn.Module, traj: Trajectory, targets: tupl
     return loss_v, ent_v, gn_v, kl_v, vloss_v
 
 
+def _imitation_data(
+    run: _Run, keys: list[Key], base: list, copies: list, sim: HarvestSim, update: int,
+    enc: Encoded | None,
+) -> tuple[Trajectory, torch.Tensor, float]:  # fmt: skip
+    """``--algo improve``: the buffer takes this update's proposals (the best sampled rollout of
+    each instance, polished with ``--improve-evals``), then the simulator follows the kept
+    plans on the update's copies, recording what the policy sees. Returns that trajectory, the
+    rows that may be imitated (:func:`~marl_harvest.improve.imitable`) and the mean makespan of
+    the kept plans."""
+    cfg, buffer = run.cfg, cast(PlanBuffer, run.buffer)
+    rng = np.random.default_rng([cfg.seed, run.rank, update])
+    propose(buffer, keys, base, best_rollouts(sim, base), cfg.improve_evals, rng)
+    plans = teacher_plans(buffer, keys, len(copies) // len(base))
+    follow = HarvestSim.from_instances(copies)  # float64, as the plans (their start times)
+    teacher = PlanTeacher(follow, plans)
+    demo = cast(Trajectory, rollout(run.policy, follow, record=True, teacher=teacher,
+                                    enc=None if enc is None else enc.detached()))  # fmt: skip
+    ok = imitable(follow, plans, torch.as_tensor(teacher.off), base)
+    kept = [p.makespan for p in plans[: len(base)] if math.isfinite(p.makespan)]
+    return demo, ok, float(np.mean(kept)) if kept else math.inf
+
+
+def _imitation_step(run: _Run, model: nn.Module, demo: Trajectory, ok: torch.Tensor,
+                    traj: Trajectory | None, adv: torch.Tensor | None, n: int, m: int,
+                    ent_coef: float, enc: Encoded | None) -> tuple[float, ...]:  # fmt: skip
+    """The gradient steps of ``--algo improve`` (``--improve-steps``, each on a shuffled share of
+    the update's episodes): the mean cross-entropy of the followed plans' decisions on the
+    imitable rows, plus ``--improve-pomo`` times the POMO loss of the sampled rollouts
+    (``traj``, ``adv``), in one pass (the two share the update's copies). Returns the last
+    step's (cross-entropy, entropy, gradient norm) and (0, 0), like :func:`_gradient_steps`."""
+    cfg, policy, optimizer = run.cfg, run.policy, run.optimizer
+    parts = []
+    for tr, w in ((demo, None), (traj, adv)):
+        if tr is None:
+            continue
+        valid = tr.valid & ok[None, :] if w is None else tr.valid
+        tt, bb = valid.nonzero(as_tuple=True)
+        part = {"row": bb, "inputs": tr.inputs[tt, bb], "state": tr.state[tt, bb],
+                "mask": tr.mask[tt, bb], "action": tr.action[tt, bb],
+                "demo": torch.full((len(bb),), w is None),
+                "adv": cfg.improve_pomo * w[tt, bb] if w is not None
+                else torch.zeros(len(bb))}  # fmt: skip
+        if tr.hidden is not None:  # a recurrent decoder's carry (see PolicyLoss)
+            part |= {"hidden": tr.hidden[tt, bb], "prev": cast(torch.Tensor, tr.prev)[tt, bb]}
+        parts.append(part)
+    flat = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    B, steps = demo.valid.shape[1], cfg.improve_steps
+    order = torch.randperm(B, generator=run.sample_gen) if steps > 1 else torch.arange(B)
+    out: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    for i in range(steps):
+        eps = torch.zeros(B, dtype=torch.bool)
+        eps[order[i * B // steps : (i + 1) * B // steps]] = True
+        sel = eps[flat["row"]]
+        if not bool(sel.any()):  # nothing to imitate here (and no POMO term): no step
+            continue
+        d = flat["demo"][sel]
+        carry = {k: flat[k][sel] for k in ("hidden", "prev") if k in flat}
+        logp, ent, _ = model(demo.xyz, flat["row"][sel], flat["inputs"][sel], flat["state"][sel],
+                             flat["mask"][sel], flat["action"][sel], n, m, False,
+                             enc=enc if steps == 1 else None, **carry)  # fmt: skip
+        w = torch.where(d, 1.0 / max(int(d.sum()), 1), flat["adv"][sel] / int(eps.sum()))
+        loss = -(w.to(logp.device) * logp).sum() - ent_coef * ent.mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+        optimizer.step()
+        dd = d.to(logp.device)
+        ce = float(-logp[dd].detach().mean()) if bool(d.any()) else 0.0
+        out = (ce, float(ent[dd].detach().mean()) if bool(d.any()) else 0.0, float(gn), 0.0, 0.0)
+    return out
+
+
 def _validation_grid(cfg: TrainConfig, scenario: Scenario) -> list[tuple[list, float]]:
     """A mixed run's validation sets, each with nearest neighbour's mean makespan on it."""
     from marl_harvest.solvers import get_solver
@@ -845,11 +985,14 @@ def _checkpoint(run: _Run, update: int, best_val: float, metrics: list) -> None:
     """``last.pt`` (every rank's random streams: each takes part) and ``metrics.csv``."""
     rngs = _gather(run.data_rng.bit_generator.state, run.world)
     gens = _gather(run.sample_gen.get_state(), run.world)
+    bufs = _gather(run.buffer.state(), run.world) if run.buffer is not None else None
     if run.rank:
         return
     state = {"model": run.policy.state_dict(), "optimizer": run.optimizer.state_dict(),
              "data_rng": rngs, "sample_gen": gens, "update": update,
              "best_val": best_val, "metrics": metrics, "config": asdict(run.cfg)}  # fmt: skip
+    if bufs is not None:
+        state["improve_buffer"] = bufs
     atomic_torch_save(run.out / "last.pt", state)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=METRICS)
@@ -911,6 +1054,7 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     run = _Run(cfg, world, rank, device, policy, optimizer, np.random.default_rng([cfg.seed, rank]),
                torch.Generator().manual_seed(cfg.seed * 1000 + rank))  # fmt: skip
     start_update, best_val, metrics, wall_before = 0, math.inf, [], 0.0
+    run.buffer = PlanBuffer() if cfg.algo == "improve" else None
     if cfg.init and not cfg.resume:
         warm_start(cfg, policy)
     if cfg.resume:
@@ -946,41 +1090,39 @@ def _train(cfg: TrainConfig, stop: StopRequest) -> dict:
     update = start_update
     for update in bar:
         # 3. Instances: n_inst draws, each rolled out pomo times (on its images).
-        base, n, m = _draw(run, scenario, pool, update, n_inst, n, m)
-        copies = [
-            transform(inst, v if cfg.augment else 0) for v in range(cfg.pomo) for inst in base
-        ]
-        sim = HarvestSim.from_instances(copies, dtype=torch.float32)
-        first = torch.arange(len(copies)) // n_inst if cfg.pomo_starts else None
-        # One gradient step over the whole batch (reinforce): the rollout's encoding, kept
-        # with its graph, is the one the loss differentiates (one encoder pass, not two).
-        enc = None
-        if cfg.algo == "reinforce" and world == 1:
-            enc = policy.encode(sim.targets.to(device, next(policy.parameters()).dtype))
-        traj = rollout(policy, sim, greedy=False, generator=run.sample_gen, record=True,
-                       first=first, enc=None if enc is None else enc.detached())  # fmt: skip
+        base, keys, copies, sim, n, m = _instances(run, scenario, pool, update, n_inst, n, m)
+        enc, traj = _sample(run, sim, n_inst)
+        train_ms = float(sim.makespan.mean())
 
         # 4. Advantages (and the critic's targets, normalised by the updated statistics).
         progress = max((update + 1) / cfg.updates, elapsed() / (60 * cfg.time_limit_min))
         lr, ent_coef = scheduled(cfg, min(progress, 1.0))
         for group in optimizer.param_groups:
             group["lr"] = lr
-        values = critic_values(run, traj, n, m) if uses_critic else None
-        targets = advantages(cfg, traj, n_inst, values, policy.value_norm)
+        values = critic_values(run, traj, n, m) if uses_critic and traj is not None else None
+        targets = advantages(cfg, traj, n_inst, values, policy.value_norm) if traj else None
 
-        # 5. Gradient steps on the valid transitions.
-        loss_v, ent_v, gn_v, kl_v, vloss_v = _gradient_steps(
-            run, model, traj, targets, n, m, ent_coef, enc
-        )
+        # 5. Gradient steps on the valid transitions (improve: on the kept plans' decisions).
+        if cfg.algo == "improve":
+            demo, ok, kept = _imitation_data(run, keys, base, copies, sim, update, enc)
+            imitated, teacher_ms = round(float(ok.float().mean()), 6), round(kept, 6)
+            adv = targets[0] if targets else None
+            steps = _imitation_step(run, model, demo, ok, traj, adv, n, m, ent_coef, enc)
+        else:
+            imitated = teacher_ms = ""
+            steps = _gradient_steps(run, model, cast(Trajectory, traj), cast(tuple, targets), n,
+                                    m, ent_coef, enc)  # fmt: skip
+        loss_v, ent_v, gn_v, kl_v, vloss_v = steps
 
         # 6. Metrics, validation, checkpoints.
         row = {"update": update + 1, "episodes": (update + 1) * cfg.sample_size * world,
                "wall_s": round(time.perf_counter() - t0, 3),
                "cpu_s": round(time.process_time() - c0, 3),
-               "train_makespan": round(float(traj.makespan.mean()), 6), "val_makespan": "",
+               "train_makespan": round(train_ms, 6), "val_makespan": "",
                "loss": round(loss_v, 6), "entropy": round(ent_v, 6), "grad_norm": round(gn_v, 6),
                "kl": round(kl_v, 6), "lr": lr, "value_loss": round(vloss_v, 6) if uses_critic
-               else "", "critic_ev": ""}  # fmt: skip
+               else "", "critic_ev": "", "teacher_makespan": teacher_ms,
+               "imitated": imitated}  # fmt: skip
         last = update + 1 == cfg.updates or elapsed() > 60 * cfg.time_limit_min
         last = last or stop.signum is not None  # a SIGTERM/SIGINT: stop as at the time limit
         if world > 1:  # every rank stops at the same update (clocks differ, signals too)
@@ -1100,6 +1242,13 @@ def load_checkpoint(
         _check_numpy_rng(f"{where} 'data_rng': rank {i}", st)
     for i, st in enumerate(ck["sample_gen"]):
         _check_torch_rng(f"{where} 'sample_gen': rank {i}", st)
+    if cfg.algo == "improve":  # the buffers of best plans, one per rank
+        bufs = ck.get("improve_buffer")
+        if not isinstance(bufs, list) or len(bufs) != world:
+            raise HarvestError(f"{where} 'improve_buffer': missing or not one per rank (was "
+                               "this an --algo improve run?)")  # fmt: skip
+        ck["improve_buffer"] = [PlanBuffer.from_state(f"{where} 'improve_buffer': rank {i}", b)
+                                for i, b in enumerate(bufs)]  # fmt: skip
     if policy is not None:
         ck["model"] = check_weights(f"{where} 'model'", ck["model"], policy.state_dict())
         if optimizer is not None:

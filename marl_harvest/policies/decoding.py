@@ -37,7 +37,7 @@ from marl_harvest.policies.model import (
 )
 from marl_harvest.policies.thesis import Carry
 from marl_harvest.problem import Instance, Plan
-from marl_harvest.sim import HarvestSim
+from marl_harvest.sim import HarvestSim, PlanTeacher
 from marl_harvest.sim import features as feat
 
 Tensor = torch.Tensor
@@ -132,13 +132,17 @@ def rollout(
     record: bool = False,
     first: Tensor | None = None,
     enc: Encoded | None = None,
+    teacher: PlanTeacher | None = None,
 ) -> Trajectory | Tensor:
     """Decode every instance of ``sim`` to the end. Returns the makespans (B,), or the
     :class:`Trajectory` when ``record``. No gradients are kept (learning re-evaluates).
 
     ``first`` (B,) forces each row's first decision to its ``first[b] % L``-th legal action
     (L legal actions): POMO's diverse starts, so copies of one instance explore apart.
-    ``enc``: the policy's encoding of ``sim``'s targets, when the caller already has it."""
+    ``enc``: the policy's encoding of ``sim``'s targets, when the caller already has it.
+    ``teacher``: the decisions are the teacher's (its plans, :class:`~marl_harvest.sim.
+    PlanTeacher`), not the policy's: what the policy sees on the way is recorded (imitation
+    learning), with log-probabilities 0; rows the teacher could not follow are in its ``off``."""
     single = policy.cfg.formulation == "single"
     B = sim.B
     param = next(policy.parameters())
@@ -165,27 +169,20 @@ def rollout(
                 mask = sim.action_mask()
                 inputs = sim.observations()[ar, sim.actor].to(dt)
             mask = mask | ~live[:, None] & (torch.arange(mask.shape[1]) == mask.shape[1] - 1)
-            logits = (
-                policy.single_logits(enc, inputs.to(dev), mask.to(dev), carry=carry)
-                if single
-                else policy.actor_logits(enc, inputs.to(dev), mask.to(dev))
-            ).cpu()
-            if greedy:
-                a = logits.argmax(1)
+            if teacher is not None:  # the teacher's decisions (legal: it checks its own)
+                a = teacher.pair(sim, mask) if single else teacher.action(sim, mask)
+                logp = torch.zeros(B, dtype=dt)
             else:
-                try:
-                    a = torch.multinomial(logits.softmax(1), 1, generator=generator).squeeze(1)
-                except RuntimeError:  # only a row with no legal action has no distribution:
-                    a = logits.argmax(1)  # its pick is illegal, and check_picks names it
-            if first is not None and step == 0:
-                want = first % mask.sum(1).clamp(min=1)
-                a = ((mask.cumsum(1) == (want + 1)[:, None]) & mask).int().argmax(1)
-            check_picks(mask, a, sim.actor, step, sim.n, sim.m if single else None)
+                a, logp = _choose(policy, enc, inputs.to(dev), mask, carry, greedy, generator)
+                if first is not None and step == 0:
+                    want = first % mask.sum(1).clamp(min=1)
+                    a = ((mask.cumsum(1) == (want + 1)[:, None]) & mask).int().argmax(1)
+                check_picks(mask, a, sim.actor, step, sim.n, sim.m if single else None)
             r = sim.step_pair(a) if single else sim.step(a)
             if record:
-                logp = logits.log_softmax(1).gather(1, a[:, None]).squeeze(1)
                 for k, v in (("inputs", inputs), ("state", state), ("mask", mask), ("action", a),
-                             ("logp", logp), ("reward", cast(Tensor, r).to(dt)),
+                             ("logp", logp.gather(1, a[:, None]).squeeze(1) if logp.ndim == 2
+                              else logp), ("reward", cast(Tensor, r).to(dt)),
                              ("valid", live)):  # fmt: skip
                     rec[k].append(v)
                 if carry is not None:
@@ -201,6 +198,34 @@ def rollout(
     return Trajectory(
         xyz=xyz.cpu(), makespan=makespan.to(dt), **{k: torch.stack(v) for k, v in rec.items()}
     )
+
+
+def _choose(
+    policy: HarvestPolicy,
+    enc: Encoded,
+    inputs: Tensor,
+    mask: Tensor,
+    carry: Carry | None,
+    greedy: bool,
+    generator: torch.Generator | None,
+) -> tuple[Tensor, Tensor]:
+    """The policy's actions (B,) at one decision, greedy or sampled, and the log-probabilities
+    (B, A) of all actions."""
+    dev = inputs.device
+    single = policy.cfg.formulation == "single"
+    logits = (
+        policy.single_logits(enc, inputs, mask.to(dev), carry=carry)
+        if single
+        else policy.actor_logits(enc, inputs, mask.to(dev))
+    ).cpu()
+    if greedy:
+        a = logits.argmax(1)
+    else:
+        try:
+            a = torch.multinomial(logits.softmax(1), 1, generator=generator).squeeze(1)
+        except RuntimeError:  # only a row with no legal action has no distribution:
+            a = logits.argmax(1)  # its pick is illegal, and check_picks names it
+    return a, logits.log_softmax(1)
 
 
 def solve(
@@ -432,14 +457,21 @@ def solve_batched(
                 best_ms[b] = per[b, i[b]]
                 r, v = divmod(int(i[b]), views)
                 best_dec[b] = sim.decisions(r * len(copies) + b * views + v)
+    return replay(instances, best_dec)
+
+
+def replay(instances: Sequence[Instance], decisions: Sequence[Sequence[tuple]]) -> list[Plan]:
+    """The plans the simulator makes (float64) when each instance's decisions ((arm, action,
+    ...) in order, from :meth:`HarvestSim.decisions`, of the instance or any of its images)
+    are replayed on it. The actions are not checked: decisions from another precision can
+    differ at a tie, so a plan meant to be trusted goes through the validator."""
     sim = HarvestSim.from_instances(list(instances))
-    actions = _decisions_to_steps(best_dec, sim.n)
-    for a, k in actions:
+    for a, k in _decisions_to_steps(decisions, sim.n):
         sim.step(a, k)
     return sim.plans()
 
 
-def _decisions_to_steps(decs: list[list[tuple[int, int, float]]], n: int):
+def _decisions_to_steps(decs: Sequence[Sequence[tuple]], n: int):
     """Column-wise (action, arm) tensors replaying each instance's decisions; padded rows
     that are already done ignore their entries."""
     T = max(len(d) for d in decs)

@@ -8,12 +8,13 @@ from marl_harvest.sim.features import (
     split_state,
     state_dim,
 )
-from marl_harvest.sim.rollout import follow_plans, rollout
+from marl_harvest.sim.rollout import PlanTeacher, follow_plans, rollout
 from marl_harvest.sim.simulator import HarvestSim
 
 __all__ = [
     "HarvestSim",
     "OBSERVATION_LAYOUT_VERSION",
+    "PlanTeacher",
     "follow_plans",
     "observation_dim",
     "rollout",

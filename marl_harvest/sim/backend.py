@@ -94,6 +94,16 @@ class TorchOps:
         return x.flatten().nonzero().flatten().tolist()
 
     @staticmethod
+    def first_true(x: torch.Tensor) -> torch.Tensor:
+        """(B,) the index of each row's first True of a (B, A) bool array (0 where none)."""
+        return x.to(torch.uint8).argmax(1)
+
+    @staticmethod
+    def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``x[b, idx[b, i]]`` for a (B, A) array and (B, I) indices."""
+        return x.gather(1, idx)
+
+    @staticmethod
     def numpy(x: torch.Tensor) -> np.ndarray:
         return x.detach().cpu().numpy()
 
@@ -168,6 +178,16 @@ class NumpyOps:
     @staticmethod
     def flatnonzero(x: np.ndarray) -> list[int]:
         return np.flatnonzero(x).tolist()
+
+    @staticmethod
+    def first_true(x: np.ndarray) -> np.ndarray:
+        """(B,) the index of each row's first True of a (B, A) bool array (0 where none)."""
+        return x.argmax(1)
+
+    @staticmethod
+    def gather(x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """``x[b, idx[b, i]]`` for a (B, A) array and (B, I) indices."""
+        return np.take_along_axis(x, idx, 1)
 
     @staticmethod
     def numpy(x: np.ndarray) -> np.ndarray:

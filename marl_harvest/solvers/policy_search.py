@@ -351,7 +351,7 @@ class PolicySearchSolver:
             best = first
         else:
             starts = _replay(inst, pool.best(max(cfg.polish, 1) if budget.left() > 0 else 1))
-            best = _polish(inst, starts, budget, rng, cfg) if cfg.polish > 0 else starts[0]
+            best = polish(inst, starts, budget, rng, cfg) if cfg.polish > 0 else starts[0]
         best.solve_time_s = clock() - budget.t0
         self.stats["evals"] += budget.used
         return best
@@ -396,7 +396,7 @@ class PolicySearchSolver:
             beam, group = child.take(keep), grp[keep]
 
 
-def _polish(
+def polish(
     inst: Instance, starts: list[Plan], budget: Budget, rng: np.random.Generator, cfg: SearchConfig
 ) -> Plan:
     """Descend from each start, then iterated local search from the best, within the budget.
