@@ -23,6 +23,12 @@ Learning rules (``--algo``, ``--baseline``):
   POMO advantage of its episode and its normalised GAE advantage; the critic is trained too.
 * ``--critic-target mc``: the critic regresses on the Monte-Carlo returns of the pomo
   rollouts instead of the GAE (lambda) returns.
+* ``improve``: self-improvement (:mod:`marl_harvest.improve`): instances come from a finite
+  pool per size (``--improve-pool``), each keeping the best plan found so far (the best of
+  its pomo rollouts, polished by ``--improve-evals`` of the planner's local search, checked
+  by the validator); the policy imitates it (cross-entropy on each decision, recorded by the
+  simulator following the plan), plus ``--improve-pomo`` times the POMO loss. The buffer of
+  plans is in the checkpoint.
 
 With a critic, every validation also reports the critic's explained variance on the held-out
 states of the greedy validation rollouts (``critic_ev`` in ``metrics.csv``).
