@@ -6,7 +6,10 @@
 # Usage: ALGO=improve|reinforce benchmarks/retrain_policies.sh LANE [MINUTES]
 #   compare-4arm, compare-2arm, compare-general: the equal-CPU comparisons, POMO and improve
 #     from the same weights, one lane each (run two lanes at a time on the 2-core machine);
-#   rest-A, rest-B: the other shipped policies with $ALGO;
+#   cube10_2arm, cube10_3arm, cube20_3arm: the other shipped policies with $ALGO (this
+#     session: POMO for the 2-arm one, improve for the 3-arm ones: the comparisons' winners
+#     at that arm count);
+#   continue-4arm: 10 more minutes of improve from the published cube20_4arm_multi.pt;
 #   single: cube20_2arm_single with $ALGO (the formulations compared at equal CPU time).
 # A lane only trains; `publish NAME RUN` publishes a run (the comparisons decide which).
 set -euo pipefail
@@ -31,16 +34,17 @@ case "${1:?lane}" in
   compare-2arm-improve) train_one cube20_2arm_improve policies/cube20_2arm_multi.pt cube20_2arm "${IMPROVE[@]}" ;;
   compare-general-pomo) train_one general_pomo policies/general_multi.pt cube20_2arm "${GENERAL[@]}" ;;
   compare-general-improve) train_one general_improve policies/general_multi.pt cube20_2arm "${GENERAL[@]}" "${IMPROVE[@]}" ;;
-  rest-A)
+  cube10_2arm)
     # shellcheck disable=SC2046
-    train_one "cube10_2arm_$ALGO" policies/cube10_2arm_multi.pt cube10_2arm $(flags "$ALGO")
+    train_one "cube10_2arm_$ALGO" policies/cube10_2arm_multi.pt cube10_2arm $(flags "$ALGO") ;;
+  cube10_3arm)
     # shellcheck disable=SC2046
-    train_one "cube10_3arm_$ALGO" policies/cube10_3arm_multi.pt cube10_3arm --share-decoders $(flags "$ALGO")
-    ;;
-  rest-B)
+    train_one "cube10_3arm_$ALGO" policies/cube10_3arm_multi.pt cube10_3arm --share-decoders $(flags "$ALGO") ;;
+  cube20_3arm)
     # shellcheck disable=SC2046
-    train_one "cube20_3arm_$ALGO" policies/cube20_3arm_multi.pt cube20_3arm --share-decoders $(flags "$ALGO")
-    ;;
+    train_one "cube20_3arm_$ALGO" policies/cube20_3arm_multi.pt cube20_3arm --share-decoders $(flags "$ALGO") ;;
+  continue-4arm)  # a longer schedule: more of the winner, from its published file
+    train_one cube20_4arm_improve2 policies/cube20_4arm_multi.pt cube20_4arm --share-decoders "${IMPROVE[@]}" ;;
   single)
     # shellcheck disable=SC2046
     train_one "cube20_2arm_single_$ALGO" policies/cube20_2arm_single.pt cube20_2arm --formulation single $(flags "$ALGO")

@@ -47,8 +47,10 @@ from marl_harvest.solvers.policy_search import Budget, SearchConfig, polish
 
 Key = tuple[int, int, int]  # (arms, targets, index in the pool of that size)
 
-#: The most plans a buffer holds (a checkpoint with more is refused).
+#: The most plans a buffer holds, and picks over all its plans (a checkpoint with more is
+#: refused).
 MAX_BUFFER = 1_000_000
+MAX_BUFFER_PICKS = 50_000_000
 #: How far a followed plan's makespan may be from the plan's (relative).
 REPLAY_TOLERANCE = 1e-9
 
@@ -107,7 +109,7 @@ class PlanBuffer:
         if plan is None:
             return False
         kept = self.plans.get(key)
-        if kept is not None and plan.makespan >= kept.makespan - 1e-9 * (1 + kept.makespan):
+        if kept is not None and plan.makespan >= kept.makespan * (1 - REPLAY_TOLERANCE):
             return False
         if not acceptable(inst, plan):
             self.rejected += 1
@@ -124,21 +126,21 @@ class PlanBuffer:
         are not kept: following a plan repeats them."""
         keys = sorted(self.plans)
         width = max((k[1] for k in keys), default=0)
-        arm = torch.full((len(keys), width), -1, dtype=torch.long)
-        target = torch.full((len(keys), width), -1, dtype=torch.long)
-        start = torch.full((len(keys), width), math.inf, dtype=torch.float64)
+        arm = np.full((len(keys), width), -1, dtype=np.int64)
+        target = np.full((len(keys), width), -1, dtype=np.int64)
+        start = np.full((len(keys), width), math.inf)
         for i, key in enumerate(keys):
-            j = 0
-            for k, route in enumerate(self.plans[key].routes):
-                for p in route:
-                    arm[i, j], target[i, j], start[i, j] = k, p.target, p.start
-                    j += 1
+            routes = self.plans[key].routes
+            picks = [(k, p.target, p.start) for k, r in enumerate(routes) for p in r]
+            if picks:
+                a, t, st = zip(*picks, strict=True)
+                arm[i, : len(a)], target[i, : len(a)], start[i, : len(a)] = a, t, st
         return {
             "keys": torch.tensor(keys, dtype=torch.long).reshape(-1, 3),
             "makespan": torch.tensor([self.plans[k].makespan for k in keys], dtype=torch.float64),
-            "arm": arm,
-            "target": target,
-            "start": start,
+            "arm": torch.from_numpy(arm),
+            "target": torch.from_numpy(target),
+            "start": torch.from_numpy(start),
         }
 
     @classmethod
@@ -152,8 +154,11 @@ class PlanBuffer:
         for k in names:
             t = state[k]
             want = torch.float64 if k in ("makespan", "start") else torch.long
-            if not isinstance(t, torch.Tensor) or t.layout != torch.strided or t.dtype != want:
-                raise HarvestError(f"{where}: {k!r} must be a dense {want} tensor")
+            ok = isinstance(t, torch.Tensor) and t.layout == torch.strided and t.dtype == want
+            ok = ok and t.device.type == "cpu" and t.is_contiguous()  # (no zero-stride views)
+            if not ok or t.untyped_storage().nbytes() < t.numel() * t.element_size():
+                raise HarvestError(f"{where}: {k!r} must be a dense, contiguous {want} CPU "
+                                   "tensor")  # fmt: skip
         keys, ms = state["keys"], state["makespan"]
         K = keys.shape[0] if keys.ndim == 2 else -1
         if keys.ndim != 2 or keys.shape[1] != 3 or not 0 <= K <= MAX_BUFFER:
@@ -162,6 +167,8 @@ class PlanBuffer:
         for k in ("arm", "target", "start"):
             if tuple(state[k].shape) != (K, width) or width > MAX_TARGETS:
                 raise HarvestError(f"{where}: {k!r} must be (K, N) like 'arm', N <= {MAX_TARGETS}")
+        if K * max(width, 0) > MAX_BUFFER_PICKS:
+            raise HarvestError(f"{where}: more than {MAX_BUFFER_PICKS} picks in all")
         if tuple(ms.shape) != (K,) or not bool((torch.isfinite(ms) & (ms >= 0)).all()):
             raise HarvestError(f"{where}: 'makespan' must be K finite numbers >= 0")
         m, n, idx = keys[:, 0], keys[:, 1], keys[:, 2]

@@ -220,6 +220,9 @@ class TrainConfig(Architecture):
             raise HarvestError("--decoder gru: the GRU starts from the embeddings, so "
                                "--hidden-dim must equal --embed-dim")  # fmt: skip
         _check_device(self.device)
+        if self.algo == "improve" and self.improve_steps > self.sample_size:
+            raise HarvestError(f"--improve-steps: at most --sample-size ({self.sample_size}) "
+                               "steps, each on a share of the update's episodes")  # fmt: skip
         if self.algo == "improve" and self.baseline != "shared":
             raise HarvestError("--algo improve imitates plans: its optional POMO term "
                                "(--improve-pomo) uses --baseline shared, no critic")  # fmt: skip
@@ -724,11 +727,13 @@ def _sample(run: _Run, sim: HarvestSim, n_inst: int) -> tuple[Encoded | None, Tr
     cfg, policy = run.cfg, run.policy
     first = torch.arange(sim.B) // n_inst if cfg.pomo_starts else None
     enc = None
-    if cfg.algo in ("reinforce", "improve") and run.world == 1:
+    one_step = cfg.algo == "reinforce" or cfg.algo == "improve" and cfg.improve_steps == 1
+    if one_step and run.world == 1:
         enc = policy.encode(sim.targets.to(run.device, next(policy.parameters()).dtype))
     record = cfg.algo != "improve" or cfg.improve_pomo > 0
     traj = rollout(policy, sim, greedy=False, generator=run.sample_gen, first=first,
-                   record=record, enc=None if enc is None else enc.detached())  # fmt: skip
+                   record=record, enc=None if enc is None else enc.detached(),
+                   keep_state=cfg.baseline != "shared")  # fmt: skip
     return enc, traj if isinstance(traj, Trajectory) else None
 
 
@@ -820,7 +825,7 @@ def _gradient_steps(run: _Run, model: nn.Module, traj: Trajectory, targets: tupl
     """The update's gradient steps on its valid transitions: one (reinforce, a2c) or up to
     ``ppo_steps`` epochs of minibatches (PPO stops past ``target_kl``). Returns the last
     step's (loss, entropy, gradient norm), the last epoch's KL and the last value loss."""
-    cfg, policy, optimizer, sample_gen = run.cfg, run.policy, run.optimizer, run.sample_gen
+    cfg, sample_gen = run.cfg, run.sample_gen
     adv, ret, old_v = targets
     uses_critic = cfg.baseline != "shared"
     T, B = traj.valid.shape
@@ -860,11 +865,8 @@ def _gradient_steps(run: _Run, model: nn.Module, traj: Trajectory, targets: tupl
                 vloss = value_loss(cfg, value, ret_t, old_t)
                 loss = loss + cfg.vf_coef * vloss
                 vloss_v = float(vloss.detach())
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
-            optimizer.step()
-            loss_v, ent_v, gn_v = float(loss.detach()), float(ent.detach().mean()), float(gn)
+            gn_v = _step(run, loss)
+            loss_v, ent_v = float(loss.detach()), float(ent.detach().mean())
         kl_v = kl_sum / max(1, math.ceil(B / ep_per_mb))
         if cfg.algo == "ppo":
             kl_t = torch.tensor(kl_v, device=run.device)
@@ -892,8 +894,11 @@ def _imitation_data(
     follow = HarvestSim.from_instances(copies)  # float64, as the plans (their start times)
     teacher = PlanTeacher(follow, plans)
     demo = cast(Trajectory, rollout(run.policy, follow, record=True, teacher=teacher,
-                                    enc=None if enc is None else enc.detached()))  # fmt: skip
+                                    enc=None if enc is None else enc.detached(),
+                                    keep_state=False))  # fmt: skip
     ok = imitable(follow, plans, torch.as_tensor(teacher.off), base)
+    for i in (~ok[: len(base)]).nonzero().flatten().tolist():  # a kept plan that fails goes
+        buffer.plans.pop(keys[i], None)  # (e.g. from a crafted checkpoint): the key is free
     kept = [p.makespan for p in plans[: len(base)] if math.isfinite(p.makespan)]
     return demo, ok, float(np.mean(kept)) if kept else math.inf
 
@@ -906,16 +911,17 @@ def _imitation_step(run: _Run, model: nn.Module, demo: Trajectory, ok: torch.Ten
     imitable rows, plus ``--improve-pomo`` times the POMO loss of the sampled rollouts
     (``traj``, ``adv``), in one pass (the two share the update's copies). Returns the last
     step's (cross-entropy, entropy, gradient norm) and (0, 0), like :func:`_gradient_steps`."""
-    cfg, policy, optimizer = run.cfg, run.policy, run.optimizer
+    cfg = run.cfg
     parts = []
     for tr, w in ((demo, None), (traj, adv)):
         if tr is None:
             continue
-        valid = tr.valid & ok[None, :] if w is None else tr.valid
-        tt, bb = valid.nonzero(as_tuple=True)
+        # Every recorded decision takes part (a row left out has weight 0), so every share of
+        # episodes has rows and every rank of a data-parallel run takes the same steps.
+        tt, bb = tr.valid.nonzero(as_tuple=True)
         part = {"row": bb, "inputs": tr.inputs[tt, bb], "state": tr.state[tt, bb],
                 "mask": tr.mask[tt, bb], "action": tr.action[tt, bb],
-                "demo": torch.full((len(bb),), w is None),
+                "imitate": ok[bb] if w is None else torch.zeros(len(bb), dtype=torch.bool),
                 "adv": cfg.improve_pomo * w[tt, bb] if w is not None
                 else torch.zeros(len(bb))}  # fmt: skip
         if tr.hidden is not None:  # a recurrent decoder's carry (see PolicyLoss)
@@ -925,27 +931,31 @@ def _imitation_step(run: _Run, model: nn.Module, demo: Trajectory, ok: torch.Ten
     B, steps = demo.valid.shape[1], cfg.improve_steps
     order = torch.randperm(B, generator=run.sample_gen) if steps > 1 else torch.arange(B)
     out: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    for i in range(steps):
+    for i in range(steps):  # (steps <= episodes, checked with the config: no share is empty)
         eps = torch.zeros(B, dtype=torch.bool)
         eps[order[i * B // steps : (i + 1) * B // steps]] = True
         sel = eps[flat["row"]]
-        if not bool(sel.any()):  # nothing to imitate here (and no POMO term): no step
-            continue
-        d = flat["demo"][sel]
-        carry = {k: flat[k][sel] for k in ("hidden", "prev") if k in flat}
+        d = flat["imitate"][sel]
         logp, ent, _ = model(demo.xyz, flat["row"][sel], flat["inputs"][sel], flat["state"][sel],
                              flat["mask"][sel], flat["action"][sel], n, m, False,
-                             enc=enc if steps == 1 else None, **carry)  # fmt: skip
+                             enc=enc if steps == 1 else None, **_carry_rows(flat, sel))  # fmt: skip
         w = torch.where(d, 1.0 / max(int(d.sum()), 1), flat["adv"][sel] / int(eps.sum()))
         loss = -(w.to(logp.device) * logp).sum() - ent_coef * ent.mean()
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        gn = nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
-        optimizer.step()
+        gn = _step(run, loss)
         dd = d.to(logp.device)
         ce = float(-logp[dd].detach().mean()) if bool(d.any()) else 0.0
-        out = (ce, float(ent[dd].detach().mean()) if bool(d.any()) else 0.0, float(gn), 0.0, 0.0)
+        out = (ce, float(ent[dd].detach().mean()) if bool(d.any()) else 0.0, gn, 0.0, 0.0)
     return out
+
+
+def _step(run: _Run, loss: torch.Tensor) -> float:
+    """One optimiser step on ``loss`` (gradients clipped to ``--max-grad-norm``); returns the
+    gradient norm before clipping."""
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    gn = nn.utils.clip_grad_norm_(run.policy.parameters(), run.cfg.max_grad_norm)
+    run.optimizer.step()
+    return float(gn)
 
 
 def _validation_grid(cfg: TrainConfig, scenario: Scenario) -> list[tuple[list, float]]:
@@ -1248,11 +1258,19 @@ def load_checkpoint(
         _check_numpy_rng(f"{where} 'data_rng': rank {i}", st)
     for i, st in enumerate(ck["sample_gen"]):
         _check_torch_rng(f"{where} 'sample_gen': rank {i}", st)
-    if cfg.algo == "improve":  # the buffers of best plans, one per rank
+    if cfg.algo == "improve":  # the buffers of best plans, one per rank, keyed by the pool
         bufs = ck.get("improve_buffer")
         if not isinstance(bufs, list) or len(bufs) != world:
             raise HarvestError(f"{where} 'improve_buffer': missing or not one per rank (was "
                                "this an --algo improve run?)")  # fmt: skip
+        pool_keys = ("seed", "scenario", "instances", "mix_arms", "mix_targets", "mix_margins",
+                     "improve_pool")  # fmt: skip
+        moved = {k: (theirs.get(k), ours[k]) for k in pool_keys if theirs.get(k) != ours[k]}
+        if moved:
+            raise HarvestError(
+                f"{where} 'improve_buffer': its plans belong to the run's pool of instances, "
+                f"which these flags change (file, run): {moved}"
+            )
         ck["improve_buffer"] = [PlanBuffer.from_state(f"{where} 'improve_buffer': rank {i}", b)
                                 for i, b in enumerate(bufs)]  # fmt: skip
     if policy is not None:

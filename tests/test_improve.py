@@ -140,6 +140,10 @@ def _state():
         (lambda s: s["arm"].__setitem__((0, 0), 5), "by an arm of the instance"),
         (lambda s: s["start"].__setitem__((0, 0), -1.0), "at finite start times"),
         (lambda s: s.__setitem__("keys", torch.zeros(2, 2, dtype=torch.long)), "'keys' must be"),
+        (lambda s: s.__setitem__("makespan", torch.empty(1, dtype=torch.float64, device="meta")),
+         "'makespan' must be a dense, contiguous"),
+        (lambda s: s.__setitem__("arm", torch.zeros(1, dtype=torch.long).expand(1, 10)),
+         "'arm' must be a dense, contiguous"),
     ],
 )  # fmt: skip
 def test_a_hostile_buffer_state_is_one_line(change, words):
@@ -294,6 +298,17 @@ def test_resuming_a_run_without_a_buffer_as_improve_is_refused(tmp_path, capsys)
             "--n-layers", "1", "--out", str(tmp_path / "r")]  # fmt: skip
     assert main(argv) == 2
     assert "'improve_buffer': missing" in capsys.readouterr().err
+
+
+def test_resuming_with_another_pool_is_refused(tmp_path, capsys):
+    train(_small(tmp_path, "p", updates=2))
+    argv = ["train", "--algo", "improve", "--resume", str(tmp_path / "p"), "--updates", "4",
+            "--sample-size", "32", "--pomo", "4", "--embed-dim", "32", "--hidden-dim", "32",
+            "--n-layers", "1", "--improve-pool", "16", "--seed", "1",
+            "--out", str(tmp_path / "p")]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "its plans belong to the run's pool" in err and "'seed': (0, 1)" in err
 
 
 @pytest.mark.slow

@@ -133,6 +133,7 @@ def rollout(
     first: Tensor | None = None,
     enc: Encoded | None = None,
     teacher: PlanTeacher | None = None,
+    keep_state: bool = True,
 ) -> Trajectory | Tensor:
     """Decode every instance of ``sim`` to the end. Returns the makespans (B,), or the
     :class:`Trajectory` when ``record``. No gradients are kept (learning re-evaluates).
@@ -142,7 +143,9 @@ def rollout(
     ``enc``: the policy's encoding of ``sim``'s targets, when the caller already has it.
     ``teacher``: the decisions are the teacher's (its plans, :class:`~marl_harvest.sim.
     PlanTeacher`), not the policy's: what the policy sees on the way is recorded (imitation
-    learning), with log-probabilities 0; rows the teacher could not follow are in its ``off``."""
+    learning), with log-probabilities 0; rows the teacher could not follow are in its ``off``.
+    ``keep_state=False``: the recorded ``state`` is (T, B, 0) (no critic reads it; at n = 100 it
+    is the largest record)."""
     single = policy.cfg.formulation == "single"
     B = sim.B
     param = next(policy.parameters())
@@ -180,7 +183,8 @@ def rollout(
                 check_picks(mask, a, sim.actor, step, sim.n, sim.m if single else None)
             r = sim.step_pair(a) if single else sim.step(a)
             if record:
-                for k, v in (("inputs", inputs), ("state", state), ("mask", mask), ("action", a),
+                kept = state if keep_state else state[:, :0]
+                for k, v in (("inputs", inputs), ("state", kept), ("mask", mask), ("action", a),
                              ("logp", logp.gather(1, a[:, None]).squeeze(1) if logp.ndim == 2
                               else logp), ("reward", cast(Tensor, r).to(dt)),
                              ("valid", live)):  # fmt: skip
