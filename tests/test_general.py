@@ -103,13 +103,13 @@ def test_the_shipped_general_policy_plans_valid_routes_for_one_to_six_arms():
 
 def test_the_general_policy_card_lists_its_grid():
     card = json.loads(GENERAL.with_suffix(".json").read_text())
-    assert "--mix-arms 1-4" in card["training_command"]
-    assert {(g["arms"], g["targets"]) for g in card["test_grid"]} >= {(1, 10), (4, 30)}
+    assert "--mix-arms 1-6 --mix-targets 10-100" in card["training_command"]  # issue 28's mix
+    assert {(g["arms"], g["targets"]) for g in card["test_grid"]} >= {(1, 10), (6, 100)}
     # the card says where it started: stage 1 (the command), or, fine-tuned over margins, the
     # previous general policy (copied beside the run, the note names it)
     started = card["training_command"].split("--init ")[1].split()[0]
     assert started == "policies/general_multi_stage1.pt" or (
-        "general_multi" in started and "previous general_multi.pt" in card["note"]
+        started.startswith("logs/train/") and "previous general_multi.pt" in card["note"]
     )
     assert (ROOT / "policies" / "general_multi_stage1.pt").is_file()
 

@@ -173,7 +173,7 @@ def rollout(
                 inputs = sim.observations()[ar, sim.actor].to(dt)
             mask = mask | ~live[:, None] & (torch.arange(mask.shape[1]) == mask.shape[1] - 1)
             if teacher is not None:  # the teacher's decisions (legal: it checks its own)
-                a = teacher.pair(sim, mask) if single else teacher.action(sim, mask)
+                a = cast(Tensor, teacher.pair(sim, mask) if single else teacher.action(sim, mask))
                 logp = torch.zeros(B, dtype=dt)
             else:
                 a, logp = _choose(policy, enc, inputs.to(dev), mask, carry, greedy, generator)
