@@ -5,8 +5,8 @@ targets (homes recomputed for each m), for the baselines and the policies that c
 that arm count, relative to one arm (the ideal improvement is m - 1).
 
 When the general policy (``general_multi``: one relative-context decoder trained on a mix of
-1-4 arms and 10-50 targets) is there, a second part measures it against its goals: each
-specialist on the specialist's own scenario, 5 and 6 arms (never trained on) against nearest
+sizes, the mix its card names) is there, a second part measures it against its goals: each
+specialist on the specialist's own scenario, 5 and 6 arms against nearest
 neighbour and against nearest_neighbour+ls given the time its sampling takes, and 100 targets
 against the 20-target specialist.
 """
@@ -51,7 +51,7 @@ SPECIALISTS = [
     ("cube20_2arm_multi", 2, 20),
     ("cube20_4arm_multi", 4, 20),
 ]
-UNSEEN = [(5, 20), (5, 30), (6, 20), (6, 30)]  # (arms, targets) it never trained on
+UNSEEN = [(5, 20), (5, 30), (6, 20), (6, 30)]  # (arms, targets) beyond the first mix (1-4 arms)
 LARGE = (2, 100, "cube20_2arm_multi")  # (arms, targets, the specialist it is compared with)
 SAMPLES = "+s8+aug"  # the general policy's sampling on the unseen arm counts (8 x 8 rollouts)
 BASELINES = ["nearest_neighbour", "nearest_neighbour+ls", "ortools", "ortools_relaxed"]
@@ -202,8 +202,8 @@ def report(data: Arms, opts: Options) -> tuple[str, dict[str, Any]]:
           Shared-decoder policies with arm ids act with any count up to their table, but an arm
           index at or beyond the trained count uses an arm-id embedding that training never
           updated; {GENERAL} has no arm ids (a relative context: its rail position, its
-          neighbours and the free band of heights between them) and was trained on a mix of
-          1-4 arms and 10-50 (then 10-30) targets, so 5 and 6 arms are generalisation for it.
+          neighbours and the free band of heights between them) and serves the arm counts of
+          the mix it was trained on (its row names it; from its card) and beyond.
         - nearest_neighbour+ls and ortools: {opts.limit():g} s per instance; ortools_relaxed
           ignores the collision rule (a reference, not a valid plan). Both searches stop at a
           wall-clock limit, so on a loaded machine their results vary slightly run to run.
@@ -253,7 +253,7 @@ def _general_tables(g: dict[str, Any], count: int, seed: int) -> list[str]:
     for r in g["specialists"]:
         md.append(f"| cube{r['targets']}_{r['arms']}arm | {r['specialist']} | {r['general']:.3f} "
                   f"| {r['specialist_mean']:.3f} | {_pct(r['gap'])} |")  # fmt: skip
-    md += ["", f"Arm counts it never trained on (goal: greedy at least 8 % better than nearest "
+    md += ["", f"5 and 6 arms (goal: greedy at least 8 % better than nearest "
            f"neighbour; `{SAMPLES}` at least as good as nearest_neighbour+ls given its time):",
            "", "| arms | targets | nearest neighbour | general (greedy) | gain vs nn | "
            f"general {SAMPLES} | its time / instance | nn+ls in that time |",
