@@ -10,7 +10,7 @@ and its best plan with it; :func:`pool_instance`):
    evaluations: deterministic, no clock) polishes it, starting from the better of it and the
    plan kept so far.
 2. **The buffer** (:class:`PlanBuffer`) keeps the best plan per instance. A proposal enters it
-   only if it is complete (every target once) and the independent validator
+   only if the independent validator
    (:func:`~marl_harvest.problem.validate`) finds nothing wrong with it.
 3. **Imitation.** The simulator follows the kept plan on the same images
    (:class:`~marl_harvest.sim.PlanTeacher`): what the policy sees at each of the plan's decisions
@@ -80,15 +80,10 @@ def pool_instance(
     return inst
 
 
-def complete(inst: Instance, plan: Plan) -> bool:
-    """Every target picked exactly once, by an arm of the instance."""
-    picks = [p.target for r in plan.routes for p in r]
-    return len(plan.routes) == inst.n_arms and sorted(picks) == list(range(inst.n_targets))
-
-
 def acceptable(inst: Instance, plan: Plan) -> bool:
-    """A plan the loop may imitate: finite, complete, and the validator finds nothing."""
-    return math.isfinite(plan.makespan) and complete(inst, plan) and not validate(inst, plan)
+    """A plan the loop may imitate: a finite makespan, and the validator finds nothing (it also
+    checks every target is picked once, by an arm of the instance)."""
+    return math.isfinite(plan.makespan) and not validate(inst, plan)
 
 
 class PlanBuffer:
@@ -96,7 +91,7 @@ class PlanBuffer:
 
     def __init__(self) -> None:
         self.plans: dict[Key, Plan] = {}
-        self.rejected = 0  # proposals the validator (or completeness) refused
+        self.rejected = 0  # proposals the validator refused
 
     def __len__(self) -> int:
         return len(self.plans)

@@ -244,38 +244,17 @@ def test_pool_instances_come_back_the_same():
     assert pool_instance(sc, 3, (3, 12, 0)).n_arms == 3
 
 
-@pytest.mark.slow
-def test_improve_resumes_exactly_with_its_buffer(tmp_path):
-    kw = {"improve_evals": 20, "improve_pomo": 0.5}
-    straight = train(_small(tmp_path, "a", **kw))
-    half = _small(tmp_path, "b", **kw)
-    half.updates = 2
-    train(half)
-    resumed = train(_small(tmp_path, "b", resume=str(tmp_path / "b"), **kw))
-    assert resumed["updates"] == straight["updates"] == 4
-    a = torch.load(tmp_path / "a" / "last.pt", weights_only=True)
-    b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
-    for k in a["improve_buffer"][0]:
-        assert torch.equal(a["improve_buffer"][0][k], b["improve_buffer"][0][k]), k
-    assert len(a["improve_buffer"][0]["keys"]) > 0
-    strip = [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in a["metrics"]]
-    assert strip == [
-        {k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in b["metrics"]
-    ]
-    assert all(r["imitated"] == 1.0 for r in a["metrics"])
-
-
 def test_a_mixed_single_policy_run_imitates(tmp_path):
     s = train(_small(tmp_path, "mix", formulation="single", mix_arms="1-3", mix_targets="4-8",
                      share_decoders=True, arm_context="relative", mix_margins="0-0.1"))  # fmt: skip
-    rows = list(json.loads((tmp_path / "mix" / "summary.json").read_text()).items())
-    assert s["updates"] == 4 and rows
+    assert s["updates"] == 4
     import csv
 
     metrics = list(csv.DictReader(open(tmp_path / "mix" / "metrics.csv")))
-    assert all(float(r["imitated"]) > 0.9 and float(r["teacher_makespan"]) > 0 for r in metrics)
+    assert len(metrics) == 4 and all(float(r["imitated"]) > 0.9 for r in metrics)
+    # the kept plans are at least as good as the update's mean sampled rollout (their best)
+    assert all(float(r["teacher_makespan"]) <= float(r["train_makespan"]) * (1 + 1e-6)
+               for r in metrics)  # fmt: skip
 
 
 def test_improve_flags_are_checked(tmp_path, capsys):

@@ -118,8 +118,9 @@ def _small(tmp_path, name, **kw) -> TrainConfig:
 @pytest.mark.parametrize(
     "kw",
     [{}, {"algo": "ppo", "baseline": "critic", "ppo_steps": 3, "batch_size": 8},
-     {"algo": "a2c", "baseline": "critic", "formulation": "single"}],
-    ids=["reinforce-shared", "ppo-critic", "a2c-single"],
+     {"algo": "a2c", "baseline": "critic", "formulation": "single"},
+     {"algo": "improve", "improve_evals": 20, "improve_pomo": 0.5, "improve_pool": 16}],
+    ids=["reinforce-shared", "ppo-critic", "a2c-single", "improve-buffer"],
 )  # fmt: skip
 @pytest.mark.slow
 def test_resume_continues_exactly(tmp_path, kw):
@@ -133,6 +134,11 @@ def test_resume_continues_exactly(tmp_path, kw):
     b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
+    if kw.get("algo") == "improve":  # the buffer of best plans resumes too
+        assert len(a["improve_buffer"][0]["keys"]) > 0
+        for k, v in a["improve_buffer"][0].items():
+            assert torch.equal(v, b["improve_buffer"][0][k]), k
+        assert all(r["imitated"] == 1.0 for r in a["metrics"])
     strip = [{k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in a["metrics"]]
     assert strip == [
         {k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for r in b["metrics"]
