@@ -84,6 +84,97 @@ def action_end(start: Any, distance: Any, velocity: Any, grasp_time: Any) -> Any
     return start + travel_time(distance, velocity) + grasp_time
 
 
+#: The outcome model's version (docs/rules.md §8): the ``uncertainty`` table of scenarios and
+#: instances, and the trace files.
+UNCERTAINTY_FORMAT = 1
+#: An apple's attempts whose outcomes are drawn; attempt ``MAX_ATTEMPTS`` and later succeed at
+#: the nominal duration, so every episode ends (docs/rules.md §8).
+MAX_ATTEMPTS = 256
+#: The chance that some apple of an instance needs more than its drawn attempts, at most.
+ATTEMPTS_TAIL = 1e-12
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """The outcome model (docs/rules.md §8): each grasp fails with probability
+    ``grasp_failure``, and each action's duration is its nominal one times a lognormal factor
+    of mean 1 and coefficient of variation ``duration_noise``."""
+
+    grasp_failure: float = 0.0
+    duration_noise: float = 0.0
+
+    def __post_init__(self) -> None:
+        p, s = self.grasp_failure, self.duration_noise
+        if not (isinstance(p, int | float) and not isinstance(p, bool) and 0 <= p < 1):
+            raise HarvestError(f"key 'uncertainty.grasp_failure': must be in [0, 1), got {p!r}")
+        if not (
+            isinstance(s, int | float) and not isinstance(s, bool) and math.isfinite(s) and s >= 0
+        ):
+            raise HarvestError(
+                f"key 'uncertainty.duration_noise': must be a finite number >= 0, got {s!r}"
+            )
+        if s > MAX_DURATION_NOISE:
+            raise HarvestError(
+                f"key 'uncertainty.duration_noise': at most {MAX_DURATION_NOISE:g}, got {s!r}"
+            )
+        object.__setattr__(self, "grasp_failure", float(p))
+        object.__setattr__(self, "duration_noise", float(s))
+
+    @property
+    def deterministic(self) -> bool:
+        return self.grasp_failure == 0 and self.duration_noise == 0
+
+    def attempts(self) -> int:
+        """How many attempts per apple get drawn outcomes: enough that some apple of the
+        largest instance needs more with chance below ``ATTEMPTS_TAIL`` (capped)."""
+        p = self.grasp_failure
+        if p == 0:
+            return 1
+        k = math.ceil(math.log(ATTEMPTS_TAIL / MAX_TARGETS) / math.log(p))
+        return int(min(MAX_ATTEMPTS, max(1, k)))
+
+    def to_json(self) -> dict[str, float]:
+        return {"grasp_failure": self.grasp_failure, "duration_noise": self.duration_noise}
+
+
+#: The largest coefficient of variation of the duration noise (a factor's spread beyond this
+#: says more about a broken robot than about an orchard).
+MAX_DURATION_NOISE = 3.0
+
+
+def noise_factor(normal: Any, cv: Any) -> Any:
+    """The duration model's noise (docs/rules.md §8): ``exp(sigma z - sigma^2 / 2)`` of a
+    standard normal ``z``, with ``sigma^2 = log(1 + cv^2)``: lognormal, mean 1, coefficient of
+    variation ``cv``; 1 exactly where ``cv = 0``."""
+    sigma2 = np.log1p(np.square(cv))
+    return np.exp(np.sqrt(sigma2) * normal - 0.5 * sigma2)
+
+
+@dataclass(frozen=True)
+class Outcomes:
+    """The drawn outcomes of one instance's grasps (docs/rules.md §8): ``failed[j, a]`` and
+    ``factor[j, a]`` of attempt ``a`` on apple ``j`` (``(n, A)`` each); attempts from ``A`` on
+    succeed with factor 1."""
+
+    failed: np.ndarray  # (n, A) bool
+    factor: np.ndarray  # (n, A) float64 > 0
+
+
+def draw_outcomes(model: Uncertainty, n: int, rng: np.random.Generator) -> Outcomes:
+    """The outcomes of ``n`` apples' attempts, from ``rng`` alone (common random numbers: the
+    same generator state gives the same luck to every method)."""
+    a = model.attempts()
+    u = rng.random((n, a))
+    z = rng.standard_normal((n, a))
+    return Outcomes(failed=u < model.grasp_failure, factor=noise_factor(z, model.duration_noise))
+
+
+def outcome_rng(outcome_seed: int, instance: int) -> np.random.Generator:
+    """The generator of instance ``instance``'s outcomes under ``outcome_seed``: its own stream,
+    so instance i has the same luck whatever else is drawn, and under every method."""
+    return np.random.default_rng([int(outcome_seed), int(instance), 0x0C0E])
+
+
 @dataclass(frozen=True)
 class Instance:
     """One harvesting problem: ``m`` arm homes (strictly increasing z) and ``n`` targets."""
@@ -97,6 +188,8 @@ class Instance:
     rail: tuple[float, float] = (-math.inf, math.inf)
     #: Optional tree skeleton (segments (S, 2, 3)) for drawing; not part of the rules.
     skeleton: np.ndarray | None = field(default=None, compare=False)
+    #: The outcome model (docs/rules.md §8); None: every grasp succeeds at its nominal time.
+    uncertainty: Uncertainty | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "homes", np.asarray(self.homes, dtype=np.float64).reshape(-1, 3))
@@ -141,6 +234,8 @@ class Instance:
             d["rail"] = list(self.rail)
         if self.skeleton is not None:
             d["skeleton"] = np.asarray(self.skeleton).tolist()
+        if self.uncertainty is not None:
+            d["uncertainty"] = self.uncertainty.to_json()
         return d
 
 
@@ -707,6 +802,27 @@ def _rail(where: str, value: Any) -> tuple[float, float]:
     return (_number(where, "rail", value[0]), _number(where, "rail", value[1]))
 
 
+def uncertainty_from_json(value: Any, where: str = "instance") -> Uncertainty | None:
+    """The optional ``uncertainty`` object of an instance (docs/rules.md §8); None if absent."""
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise FormatError(
+            f"{where}: key 'uncertainty': expected an object "
+            f'{{"grasp_failure": p, "duration_noise": s}}, got {_short(value)}'
+        )
+    unknown = sorted(set(value) - {"grasp_failure", "duration_noise"})
+    if unknown:
+        raise FormatError(
+            f"{where}: key 'uncertainty.{unknown[0]}': unknown key (allowed: grasp_failure, "
+            "duration_noise)"
+        )
+    try:
+        return Uncertainty(value.get("grasp_failure", 0.0), value.get("duration_noise", 0.0))
+    except HarvestError as e:
+        raise FormatError(f"{where}: {e}") from None
+
+
 def instance_from_json(d: Any, where: str = "instance") -> Instance:
     if not isinstance(d, dict):
         raise FormatError(f"{where}: expected a JSON object")
@@ -723,6 +839,7 @@ def instance_from_json(d: Any, where: str = "instance") -> Instance:
             margin=_number(where, "margin", d.get("margin", 0.0)),
             rail=_rail(where, d.get("rail")),
             skeleton=None if skeleton is None else _segments(where, "skeleton", skeleton),
+            uncertainty=uncertainty_from_json(d.get("uncertainty"), where),
         )
     except FormatError:
         raise

@@ -15,6 +15,10 @@ Example (``scenarios/cube10_2arm.toml``)::
     low = [0.0, 0.0, 0.0]
     high = [1.0, 1.0, 1.0]
 
+    # [uncertainty]           # optional (docs/rules.md §8); absent: deterministic rules
+    # grasp_failure = 0.1     # each grasp fails with this probability, in [0, 1)
+    # duration_noise = 0.1    # coefficient of variation of each action's duration factor
+
 Instance ``i`` of ``generate(count, seed)`` depends only on ``(seed, i)``, so the first
 10 of 100 instances equal the 10 of a shorter run.
 """
@@ -42,7 +46,7 @@ from marl_harvest.inputs import (
     check_seed,
     load_toml,
 )
-from marl_harvest.problem import Instance, default_homes
+from marl_harvest.problem import Instance, Uncertainty, default_homes
 
 
 class ScenarioError(HarvestError):
@@ -54,7 +58,7 @@ class ScenarioError(HarvestError):
 MAX_COUNT = MAX_INSTANCES
 
 _TOP_KEYS = {"name", "arms", "targets", "velocity", "grasp_time", "margin", "homes", "distribution",
-             "physics_dwell"}  # fmt: skip
+             "physics_dwell", "uncertainty"}  # fmt: skip
 _DIST_KEYS = {
     "uniform": {"kind", "low", "high"},
     "apple_tree": {"kind", "offset", "apple_radius"},
@@ -76,6 +80,8 @@ class Scenario:
     #: PyBullet's grasp hold (s), where it is not ``grasp_time``: a calibrated scenario's
     #: ``grasp_time`` is the model's fit, the robot's own hold stays the source scenario's.
     physics_dwell: float | None = None
+    #: The outcome model (docs/rules.md §8) its instances carry; None: deterministic.
+    uncertainty: Uncertainty | None = None
 
     def __post_init__(self) -> None:
         for what, value, high in (
@@ -140,6 +146,7 @@ class Scenario:
                     grasp_time=self.grasp_time,
                     margin=self.margin,
                     skeleton=sample.skeleton,
+                    uncertainty=self.uncertainty,
                 )
             except HarvestError as e:  # e.g. targets so far apart that times overflow
                 raise ScenarioError(
@@ -227,6 +234,22 @@ def _generator(path: str, d: Any) -> TargetGenerator:
     return AppleTreeGenerator(offset=offset, apple_radius=radius)
 
 
+def _uncertainty(path: str, d: Any) -> Uncertainty | None:
+    """The optional ``[uncertainty]`` table (docs/rules.md §8)."""
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        raise _err(path, "uncertainty", "expected a table with grasp_failure and duration_noise")
+    unknown = sorted(set(d) - {"grasp_failure", "duration_noise"})
+    if unknown:
+        raise _err(path, f"uncertainty.{unknown[0]}",
+                   "unknown key; allowed keys: ['duration_noise', 'grasp_failure']")  # fmt: skip
+    try:
+        return Uncertainty(d.get("grasp_failure", 0.0), d.get("duration_noise", 0.0))
+    except HarvestError as e:
+        raise ScenarioError(f"{path}: {e}") from None
+
+
 def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
     unknown = set(d) - _TOP_KEYS
     if unknown:
@@ -266,6 +289,7 @@ def scenario_from_dict(d: dict[str, Any], path: str = "<scenario>") -> Scenario:
             homes=homes,
             generator=_generator(path, d.get("distribution")),
             physics_dwell=dwell,
+            uncertainty=_uncertainty(path, d.get("uncertainty")),
         )
     except ScenarioError:
         raise

@@ -44,6 +44,11 @@ register_jitable(travel_time)
 register_jitable(action_end)
 register_jitable(yield_time)
 
+#: ``miss`` codes (docs/rules.md §8): the arm's current attempt will fail (its apple is held
+#: until the attempt ends), or has failed (the apple is free again; the arm stands at it).
+FAILING = 1
+MISSED = 2
+
 
 @njit(cache=True)
 def _zone(arms, now, pending, open_ended, b, a):  # pragma: no cover - compiled
@@ -115,7 +120,7 @@ def _make_room(
 @njit(cache=True)
 def decision(
     arms, now, waiting, done, claimed, blocked, pending, tz, margin, open_ended,
-    step, rail_lo, rail_hi, busy, lo, hi, legal, wait_ok, yield_z,
+    step, rail_lo, rail_hi, retry_at_once, miss, current, busy, lo, hi, legal, wait_ok, yield_z,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Fill the zones ``busy, lo, hi`` (B, m) and the masks ``legal`` (B, m, n) and ``wait_ok``
     (B, m) of the current decision (see :meth:`HarvestSim.masks`).
@@ -150,6 +155,16 @@ def decision(
             for a in range(m):
                 for j in range(n):
                     legal[b, a, j] = legal[b, a, j] and not blocked[b, a, j]
+        if retry_at_once:  # docs/rules.md §8: a failed grasp is retried by its arm, at once
+            for a in range(m):
+                if miss[b, a] == MISSED and current[b, a] < n:
+                    j0 = current[b, a]
+                    for j in range(n):
+                        if j != j0:
+                            legal[b, a, j] = False
+                    for c in range(m):
+                        if c != a:
+                            legal[b, c, j0] = False
         count = 0
         for a in range(m):
             ready = False
@@ -161,7 +176,8 @@ def decision(
             ready = wait_ok[b, a]
             idle = not (busy[b, a] or waiting[b, a] or done[b])
             others = count - (busy[b, a] or ready) > 0
-            wait_ok[b, a] = idle and (not ready or others)
+            must_retry = retry_at_once and ready and miss[b, a] == MISSED
+            wait_ok[b, a] = idle and (not ready or others) and not must_retry
             yield_z[b, a] = np.nan
         if count == 0 and not done[b] and margin[b] > 0:  # a stall: nobody can move
             _make_room(arms, waiting, claimed, tz, step[b], rail_lo, rail_hi, b, yield_z)
@@ -224,8 +240,10 @@ def _advance(
 def step(
     targets, velocity, grasp_time, action, arm, rows, duration, failed, yield_z,
     has_rows, has_duration, has_failed, open_ended, t, rtol, one_rtol, one, reward,
+    has_outcomes, outcome_failed, outcome_factor,
     arms, current, waiting, claimed, done, truncated, n_left, now, makespan, actor,
     pending, origin, pending_col, log_arm, log_action, log_time, log_z,
+    attempts, miss, shown, log_end, log_missed,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Apply one decision per row (see :meth:`HarvestSim.step`): ``action[b]`` (a target, or
     WAIT = n) of arm ``arm[b]``; rows that are done, or where ``has_rows`` and not ``rows[b]``,
@@ -233,9 +251,16 @@ def step(
     height (logged as ``YIELD = 2n + 1``, its height in ``log_z``). Writes the reward (minus
     the growth of the makespan) into ``reward`` and the decision into column ``t`` of the log.
 
+    With ``has_outcomes`` (docs/rules.md §8) a pick's attempt ``attempts[b, a]`` on its apple
+    takes ``outcome_factor`` times its nominal duration and fails where ``outcome_failed`` says
+    so: the arm ends at the apple, which stays claimed until the attempt ends (:func:`_release`)
+    and is not counted as picked. ``shown`` gets the nominal end (what observations show),
+    ``log_end`` the realised one, ``log_missed`` the failure.
+
     Returns -1, or the first active row whose action or arm is out of range (nothing is written
     then).
     """
+    attempts_drawn = outcome_failed.shape[2]
     B, m, _ = arms.shape
     n = claimed.shape[1]
     for b in range(B):
@@ -273,6 +298,17 @@ def step(
                 end = action_end(t0, np.sqrt(dx * dx + dy * dy + dz * dz), velocity[b],
                                  grasp_time[b])  # fmt: skip
             bad = has_failed and failed[b]
+            shown[b, k] = end
+            missed = False
+            if has_outcomes and not (slide or bad):
+                at = attempts[b, a]
+                attempts[b, a] = at + 1
+                if at < attempts_drawn:
+                    end = t0 + (end - t0) * outcome_factor[b, a, at]
+                    missed = outcome_failed[b, a, at]
+            miss[b, k] = FAILING if missed else 0
+            log_end[b, t] = end
+            log_missed[b, t] = missed
             if bad:  # a rejected move ends where it began
                 qx, qy = px, py
             arms[b, k, 0], arms[b, k, 1] = qx, qy
@@ -300,21 +336,35 @@ def step(
                         waiting[b, j] = False
                 if not (bad or slide):
                     claimed[b, a] = True
-                    n_left[b] -= 1
+                    if not missed:
+                        n_left[b] -= 1
                 ms = makespan[b]
                 new_ms = ms if ms >= end else end
                 reward[b] = ms - new_ms
                 makespan[b] = new_ms
         _advance(arms, waiting, pending, now, actor, done, truncated, n_left, open_ended, b,
                  active, rtol, one)  # fmt: skip
+        if has_outcomes:
+            _release(arms, now, pending, miss, current, claimed, b)
     return -1
+
+
+@njit(cache=True)
+def _release(arms, now, pending, miss, current, claimed, b):  # pragma: no cover - compiled
+    """Row b: every arm whose failing attempt has ended lets its apple go (docs/rules.md §8)."""
+    n = claimed.shape[1]
+    for a in range(arms.shape[1]):
+        if miss[b, a] == FAILING and not pending[b, a] and arms[b, a, 5] <= now[b]:
+            if current[b, a] < n:
+                claimed[b, current[b, a]] = False
+            miss[b, a] = MISSED
 
 
 @njit(cache=True)
 def finish(
     end, failed, rtol, one_rtol, one, reward,
     arms, current, waiting, claimed, blocked, done, truncated, n_left, now, makespan, actor,
-    pending, origin, pending_col, log_action,
+    pending, origin, pending_col, log_action, attempts, miss, shown, log_end, log_missed,
 ):  # fmt: skip  # pragma: no cover - compiled
     """End open-ended moves (see :meth:`HarvestSim.finish`): ``end[b, a]`` is when arm a's
     pending move ended (inf: still going), ``failed[b, a]`` whether the physics rejected it (the
@@ -333,7 +383,12 @@ def finish(
                 continue
             e = end[b, a]
             arms[b, a, 5] = e
+            shown[b, a] = e
             pending[b, a] = False
+            col = pending_col[b, a]
+            logged = 0 <= col < log_action.shape[1]  # (a log compacted since: not there)
+            if logged:
+                log_end[b, col] = e
             if e > new_ms:
                 new_ms = e
             if e <= t0 * one_rtol + rtol:
@@ -348,9 +403,17 @@ def finish(
                 if j < n:
                     claimed[b, j] = False
                     blocked[b, a, j] = True
-                col = pending_col[b, a]
-                if 0 <= col < log_action.shape[1]:  # (a log compacted since: not there)
+                    if attempts[b, j] > 0:  # drawn at the start: the grasp never happened
+                        attempts[b, j] -= 1
+                miss[b, a] = 0
+                if logged:
                     log_action[b, col] += n + 1
+                    log_missed[b, col] = False
+            elif miss[b, a] == FAILING:  # it got there, and the grasp failed (§8)
+                success = True
+                if current[b, a] < n:
+                    claimed[b, current[b, a]] = False
+                miss[b, a] = MISSED
             else:
                 success = True
                 if current[b, a] < n:  # not a yield
@@ -373,7 +436,7 @@ def finish(
 
 @njit(cache=True)
 def features(
-    arms, now, pending, open_ended, claimed, current, obs,
+    arms, now, pending, open_ended, claimed, current, shown, obs,
     at_targets, target_width, free_at, picking_at, picked_at,
     at_arms, arm_width, xyz_at, zone_low_at, zone_high_at, busy_until_at, at_now,
 ):  # fmt: skip  # pragma: no cover - compiled
@@ -391,7 +454,8 @@ def features(
             busy, lo, hi = _zone(arms, now, pending, open_ended, b, a)
             if busy and current[b, a] < n:
                 picking[current[b, a]] = True
-            c = arms[b, a, 5]
+            c = shown[b, a]  # the nominal end: a realised one is not known in advance (§8)
+            c = c if busy and c > t else t
             for r in range(m):
                 at = at_arms + a * arm_width
                 obs[b, r, at + xyz_at] = arms[b, a, 0]
@@ -399,7 +463,7 @@ def features(
                 obs[b, r, at + xyz_at + 2] = arms[b, a, 2]
                 obs[b, r, at + zone_low_at] = lo
                 obs[b, r, at + zone_high_at] = hi
-                obs[b, r, at + busy_until_at] = c if c > t else t
+                obs[b, r, at + busy_until_at] = c
         for j in range(n):
             at = at_targets + j * target_width
             cl = claimed[b, j]

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from marl_harvest.errors import HarvestError
-from marl_harvest.problem import Instance, Pick, Plan, Yield, yield_step
+from marl_harvest.problem import Instance, Outcomes, Pick, Plan, Yield, yield_step
 from marl_harvest.sim import features as feat
 from marl_harvest.sim.backend import Array, get_ops
 from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)
@@ -106,6 +106,8 @@ class HarvestSim:
         device: str | torch.device = "cpu",
         open_ended: bool = False,
         rail: Tensor | None = None,
+        outcomes: tuple[np.ndarray, np.ndarray] | None = None,
+        retry_at_once: bool = False,
     ) -> None:
         self.ops = ops = get_ops(backend, dtype, device)
         self._k = _kernel()
@@ -124,6 +126,22 @@ class HarvestSim:
         span = np.tile([-np.inf, np.inf], (self.B, 1)) if rail is None else rail
         self.rail = ops.asarray(span)
         self._tz = ops.copy(self.targets[..., 2])  # (B, n) targets' heights, contiguous
+        # docs/rules.md §8: per row, apple and attempt, whether the grasp fails and the factor on
+        # its duration (B, n, A); absent: one attempt per apple, at its nominal time.
+        self.has_outcomes = outcomes is not None
+        self.retry_at_once = bool(retry_at_once)
+        fail, factor = (
+            (np.zeros((self.B, self.n, 1), bool), np.ones((self.B, self.n, 1)))
+            if outcomes is None
+            else outcomes
+        )
+        if np.shape(fail) != np.shape(factor) or np.shape(fail)[:2] != (self.B, self.n):
+            raise HarvestError(
+                f"HarvestSim: outcomes of shape {np.shape(fail)} and {np.shape(factor)}; expected "
+                f"({self.B}, {self.n}, attempts) each"
+            )
+        self.outcome_failed = ops.asarray(np.ascontiguousarray(fail, bool), ops.bool)
+        self.outcome_factor = ops.asarray(np.ascontiguousarray(factor, np.float64))
         self._eye = ops.asarray(np.eye(self.m))
         self._arm_ids = ops.arange(self.m)[None, :]
         # The kernels' floating constants in the simulator's dtype (a float32 simulator
@@ -150,7 +168,13 @@ class HarvestSim:
         dtype: Any = None,
         device: str | torch.device = "cpu",
         open_ended: bool = False,
+        outcomes: Sequence[Outcomes] | None = None,
+        retry_at_once: bool = False,
     ) -> HarvestSim:
+        """``outcomes``: one :class:`~marl_harvest.problem.Outcomes` per instance (docs/rules.md
+        §8, e.g. ``draw_outcomes``); None: every grasp succeeds at its nominal time.
+        ``retry_at_once``: an arm whose grasp failed must retry that apple next (the hindsight
+        search's class of plans, and open-loop execution)."""
         if not instances:
             raise HarvestError("HarvestSim needs at least one instance")
         n, m = instances[0].n_targets, instances[0].n_arms
@@ -161,6 +185,23 @@ class HarvestSim:
                     f"needs the same shape as instance 0 ({m} arms, {n} targets)"
                 )
 
+        tables = None
+        if outcomes is not None:
+            if len(outcomes) != len(instances):
+                raise HarvestError(
+                    f"HarvestSim: {len(outcomes)} outcome tables for {len(instances)} instances"
+                )
+            depth = max(o.failed.shape[1] for o in outcomes)
+            fail = np.zeros((len(instances), n, depth), bool)
+            factor = np.ones((len(instances), n, depth))
+            for i, o in enumerate(outcomes):
+                if o.failed.shape[0] != n:
+                    raise HarvestError(
+                        f"instance {i}: outcomes for {o.failed.shape[0]} apples, it has {n}"
+                    )
+                a = o.failed.shape[1]
+                fail[i, :, :a], factor[i, :, :a] = o.failed, o.factor
+            tables = (fail, factor)
         return cls(
             targets=np.stack([i.targets for i in instances]),
             homes=np.stack([i.homes for i in instances]),
@@ -172,6 +213,8 @@ class HarvestSim:
             dtype=dtype,
             device=device,
             open_ended=open_ended,
+            outcomes=tables,
+            retry_at_once=retry_at_once,
         )
 
     def reset(self) -> None:
@@ -196,14 +239,24 @@ class HarvestSim:
         self.pending_col = ops.zeros((B, m), ops.long)  # its column in the decision log
         # (B, m, n): targets the backend just refused to an arm (see finish()).
         self.blocked = ops.zeros((B, m, n), ops.bool)
+        # docs/rules.md §8: attempts so far per apple; per arm, whether its attempt fails or
+        # failed (kernel.FAILING, kernel.MISSED, else 0), and its action's nominal end, which
+        # the observations show (a realised end is not known in advance).
+        self.attempts = ops.zeros((B, n), ops.long)
+        self.miss = ops.zeros((B, m), ops.long)
+        self.shown = ops.zeros((B, m))
         # Decision log, one column per step: who decided, what (n = WAIT, -1 = episode over), when.
         # n picks, and at most m waits per instant; instants are time 0, the ends of actions
         # (<= n) and the re-decisions after zero-duration actions (<= n).
         self.max_steps = n + m * (2 * n + 1) + 1
+        if self.has_outcomes:  # a failed attempt is one more pick, and one more instant
+            self.max_steps += int(self.ops.numpy(self.outcome_failed).sum(2).max()) * (m + 2)
         self.log_arm = ops.full((B, self.max_steps), -1, ops.long)
         self.log_action = ops.full((B, self.max_steps), -1, ops.long)
         self.log_time = ops.zeros((B, self.max_steps))
         self.log_z = ops.zeros((B, self.max_steps))  # a yield's height (YIELD entries only)
+        self.log_end = ops.zeros((B, self.max_steps))  # when the action ended (realised)
+        self.log_missed = ops.zeros((B, self.max_steps), ops.bool)  # its grasp failed (§8)
         self.t = 0  # decisions so far (the same for every row; done rows log -1)
         self._obs_buf: np.ndarray | None = None  # see _features()
         self._changed()
@@ -212,9 +265,10 @@ class HarvestSim:
     _DYNAMIC = (
         "arms", "waiting", "current", "now", "makespan", "actor", "done", "truncated", "n_left",
         "claimed", "log_arm", "log_action", "log_time", "log_z", "pending", "origin",
-        "pending_col", "blocked",
+        "pending_col", "blocked", "attempts", "miss", "shown", "log_end", "log_missed",
     )  # fmt: skip
-    _STATIC = ("targets", "_tz", "homes", "velocity", "grasp_time", "margin", "rail")
+    _STATIC = ("targets", "_tz", "homes", "velocity", "grasp_time", "margin", "rail",
+               "outcome_failed", "outcome_factor")  # fmt: skip
 
     def snapshot(self) -> dict[str, Any]:
         """A copy of the episode state, for search: ``restore`` returns to it."""
@@ -255,6 +309,8 @@ class HarvestSim:
         self.log_action[at] = -1
         self.log_time[at] = 0
         self.log_z[at] = 0
+        self.log_end[at] = 0
+        self.log_missed[at] = False
         self._changed()
         if self._obs_buf is not None:  # the observation buffer's rows, static columns included
             fresh._features()
@@ -311,7 +367,8 @@ class HarvestSim:
                 h(self.arms), h(self.now), h(self.waiting), h(self.done), h(self.claimed),
                 h(self.blocked), h(self.pending), h(self._tz), h(self.margin), self.open_ended,
                 np.ascontiguousarray(yield_step(h(self.margin))), np.ascontiguousarray(rail[:, 0]),
-                np.ascontiguousarray(rail[:, 1]), busy, lo, hi, legal, wait_ok, yz,
+                np.ascontiguousarray(rail[:, 1]), self.retry_at_once, h(self.miss),
+                h(self.current), busy, lo, hi, legal, wait_ok, yz,
             )  # fmt: skip
             fh = self.ops.from_host
             self._decision = (fh(busy), fh(lo), fh(hi), fh(legal), fh(wait_ok))
@@ -376,6 +433,8 @@ class HarvestSim:
             self.log_action = ops.cat([self.log_action, ops.full((self.B, grow), -1, ops.long)], 1)
             self.log_time = ops.cat([self.log_time, ops.zeros((self.B, grow))], 1)
             self.log_z = ops.cat([self.log_z, ops.zeros((self.B, grow))], 1)
+            self.log_end = ops.cat([self.log_end, ops.zeros((self.B, grow))], 1)
+            self.log_missed = ops.cat([self.log_missed, ops.zeros((self.B, grow), ops.bool)], 1)
         B, ops, f = self.B, self.ops, self._host_float
         h = ops.host
         a = self._rows_arg(action, np.int64)
@@ -389,7 +448,8 @@ class HarvestSim:
             self._k.step, self._STEP,
             h(self.targets), h(self.velocity), h(self.grasp_time), a, k, r, dur, bad, self._yield_z,
             rows is not None, duration is not None, failed is not None, self.open_ended,
-            self.t, *self._consts, reward,
+            self.t, *self._consts, reward, self.has_outcomes, h(self.outcome_failed),
+            h(self.outcome_factor),
         )  # fmt: skip
         if row >= 0:
             raise HarvestError(self.explain(row, int(k[row]), int(a[row])))
@@ -400,10 +460,11 @@ class HarvestSim:
     #: The state arrays :func:`kernel.step` and :func:`kernel.finish` update, in their order.
     _STEP = ("arms", "current", "waiting", "claimed", "done", "truncated", "n_left", "now",
              "makespan", "actor", "pending", "origin", "pending_col", "log_arm", "log_action",
-             "log_time", "log_z")  # fmt: skip
+             "log_time", "log_z", "attempts", "miss", "shown", "log_end",
+             "log_missed")  # fmt: skip
     _FINISH = ("arms", "current", "waiting", "claimed", "blocked", "done", "truncated",
                "n_left", "now", "makespan", "actor", "pending", "origin", "pending_col",
-               "log_action")  # fmt: skip
+               "log_action", "attempts", "miss", "shown", "log_end", "log_missed")  # fmt: skip
 
     def _rows_arg(self, x: Any, dtype: Any) -> np.ndarray:
         """A per-row argument as a contiguous (B,) host array of ``dtype``."""
@@ -617,7 +678,7 @@ class HarvestSim:
             h = self.ops.host
             self._k.features(
                 h(self.arms), h(self.now), h(self.pending), self.open_ended, h(self.claimed),
-                h(self.current), buf,
+                h(self.current), h(self.shown), buf,
                 at["targets"].start, feat.TARGET_FEATURES, feat.TARGET_FREE,
                 feat.TARGET_BEING_PICKED, feat.TARGET_PICKED,
                 at["arms"].start, feat.ARM_FEATURES, feat.ARM_XYZ.start, feat.ARM_ZONE_LOW,
@@ -656,10 +717,12 @@ class HarvestSim:
         ms = np_(self.makespan)
         times = [solve_time_s] * self.B if isinstance(solve_time_s, int | float) else solve_time_s
         out = []
+        missed = np_(self.log_missed[:, : self.t])
         for b in range(self.B):
             routes: list[list[Pick]] = [[] for _ in range(self.m)]
             yields: list[list[Yield]] = [[] for _ in range(self.m)]
-            for i in np.flatnonzero((act[b] >= 0) & ((act[b] < n) | (act[b] == YIELD(n)))):
+            keep = (act[b] >= 0) & (((act[b] < n) & ~missed[b]) | (act[b] == YIELD(n)))
+            for i in np.flatnonzero(keep):
                 k = arm[b, i]
                 if act[b, i] < n:
                     routes[k].append(Pick(int(act[b, i]), float(when[b, i])))
