@@ -8,11 +8,13 @@ from marl_harvest.sim.features import (
     split_state,
     state_dim,
 )
-from marl_harvest.sim.rollout import PlanTeacher, follow_plans, rollout
+from marl_harvest.sim.rollout import OpenLoop, PlanTeacher, execute_open_loop, follow_plans, rollout
 from marl_harvest.sim.simulator import HarvestSim
 
 __all__ = [
     "HarvestSim",
+    "OpenLoop",
+    "execute_open_loop",
     "OBSERVATION_LAYOUT_VERSION",
     "PlanTeacher",
     "follow_plans",

@@ -56,6 +56,7 @@ from marl_harvest.errors import HarvestError
 from marl_harvest.problem import Instance, Outcomes, Pick, Plan, Yield, yield_step
 from marl_harvest.sim import features as feat
 from marl_harvest.sim.backend import Array, get_ops
+from marl_harvest.traces import Attempt, Slide, Trace
 from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)
     ARM_FEATURES,
     TARGET_FEATURES,
@@ -632,6 +633,28 @@ class HarvestSim:
         return [
             (int(k), int(a), float(t)) for k, a, t in zip(arm, act, when, strict=True) if k >= 0
         ]
+
+    def trace(self, b: int, meta: dict[str, Any] | None = None) -> Trace:
+        """Instance b's attempts so far as a :class:`~marl_harvest.traces.Trace` (docs/rules.md
+        §8): every pick with its realised end and whether its grasp failed, and the yields.
+        Moves a physics backend rejected are left out (they are not the plan's)."""
+        np_, n = self.ops.numpy, self.n
+        arm, act = np_(self.log_arm[b, : self.t]), np_(self.log_action[b, : self.t])
+        start, end = np_(self.log_time[b, : self.t]), np_(self.log_end[b, : self.t])
+        missed, zs = np_(self.log_missed[b, : self.t]), np_(self.log_z[b, : self.t])
+        tz = np_(self.targets[b, :, 2])
+        z = [float(v) for v in np_(self.homes[b, :, 2])]
+        attempts, slides = [], []
+        for i in np.flatnonzero((arm >= 0) & ((act < n) | (act == YIELD(n)))):
+            k, a = int(arm[i]), int(act[i])
+            to = float(tz[a]) if a < n else float(zs[i])
+            if a < n:
+                attempts.append(Attempt(k, a, float(start[i]), float(end[i]), not bool(missed[i]),
+                                        z[k], to))  # fmt: skip
+            else:
+                slides.append(Slide(k, float(start[i]), float(end[i]), z[k], to))
+            z[k] = to
+        return Trace(float(self.margin[b]), float(self.makespan[b]), attempts, slides, meta or {})
 
     def picks_per_arm(self) -> Tensor:
         """(B, m) long: how many targets each arm has started so far."""
