@@ -82,7 +82,7 @@ from typing import cast
 import numpy as np
 
 from marl_harvest.errors import HarvestError
-from marl_harvest.problem import Instance, Plan, travel_time, validate
+from marl_harvest.problem import Instance, Outcomes, Plan, travel_time, validate
 from marl_harvest.sim import HarvestSim
 from marl_harvest.solvers.base import Clock, Deadline, check_time_limit
 from marl_harvest.solvers.local_search import improve, warm_up
@@ -343,7 +343,12 @@ def _partition_bounds(
 
 
 def _build_table(
-    inst: Instance, deadline: float, buffer: np.ndarray | None, clock: Clock = time.perf_counter
+    inst: Instance,
+    deadline: float,
+    buffer: np.ndarray | None,
+    clock: Clock = time.perf_counter,
+    tau_t: np.ndarray | None = None,
+    monotone: bool = False,
 ) -> np.ndarray:
     """``C[S, p]`` for every mask S and point p (targets, then homes), by the kernel above,
     into ``buffer`` where it has the right shape (a new table costs page faults); ``clock``
@@ -351,7 +356,8 @@ def _build_table(
     n = inst.n_targets
     m = inst.n_arms
     # tau_t[j, p]: the action time into target j from point p (the targets, then the homes).
-    tau_t = np.ascontiguousarray(inst.travel_times()[np.r_[m : m + n, 0:m]].T)
+    if tau_t is None:
+        tau_t = np.ascontiguousarray(inst.travel_times()[np.r_[m : m + n, 0:m]].T)
     shape = (1 << n, n + m)
     cost = buffer if buffer is not None and buffer.shape == shape else np.empty(shape)
     lo, chunk = 0, 64
@@ -363,6 +369,11 @@ def _build_table(
         lo += chunk
         if clock() - t < 0.005:  # chunks of a few milliseconds
             chunk = min(2 * chunk, TABLE_CHUNK)
+    if monotone:  # C[S, p] := min over supersets T of S of C[T, p]: still no more than C
+        masks = np.arange(1 << n)
+        for i in range(n):
+            low = masks[(masks >> i) & 1 == 0]
+            np.minimum(cost[low], cost[low | (1 << i)], out=cost[low])
     return cost
 
 
@@ -403,8 +414,10 @@ class StateBound:
         deadline: float = math.inf,
         buffer: np.ndarray | None = None,
         clock: Clock | None = None,
+        outcomes: Outcomes | None = None,
     ) -> None:
         self.inst = inst
+        self.hindsight = None if outcomes is None else Hindsight(inst, outcomes)
         # The rail's partition test holds where every later zone of an arm lies between its
         # route points; a yield (docs/rules.md §5, margin > 0 only) slides an arm beyond them,
         # so with a margin the bound is the collision-free relaxation alone.
@@ -418,8 +431,11 @@ class StateBound:
         np.fill_diagonal(dtt, np.inf)
         self._dtt = dtt
         self.exact_relaxation = n <= max_dp_n
+        if self.hindsight is not None and not self.exact_relaxation:
+            raise HarvestError(f"exact: the hindsight search needs n <= {max_dp_n} targets")
         if self.exact_relaxation:
-            self._cost = _build_table(inst, deadline, buffer, self.clock)
+            tau = None if self.hindsight is None else self.hindsight.tau_t
+            self._cost = _build_table(inst, deadline, buffer, self.clock, tau, tau is not None)
             self._z = np.ascontiguousarray(tg[:, 2], dtype=np.float64)
             self._lo, self._hi = _height_range(self._z)
             self._order = np.argsort(-self._z, kind="stable").astype(np.int64)
@@ -449,7 +465,10 @@ class StateBound:
         # a bound (triangle inequality). Zero for every other arm.
         gap = np.linalg.norm(sim.pos[rows] - self._points[point], axis=-1)
         avail = avail - travel_time(gap, self.inst.velocity)
-        free = (~sim.claimed[rows]).astype(np.int64) @ self._bits  # (B,) the unclaimed
+        free_rows = ~sim.claimed[rows]
+        if self.hindsight is not None:
+            avail, free_rows = self.hindsight.owed(sim, rows, avail, free_rows)
+        free = free_rows.astype(np.int64) @ self._bits  # (B,) the unclaimed
         t0 = self.clock()
         left = self.deadline - t0
         budget = int(min(left * 0.5 * self._rate, 2**62)) if left < math.inf else 2**62
@@ -479,6 +498,48 @@ class StateBound:
         return np.maximum(makespan, relaxed)
 
 
+class Hindsight:
+    """The bound's view of known outcomes (docs/rules.md §8), for the hindsight optimum.
+
+    With retries at once, apple j costs its first attempt, ``(d / v + g) f_j0``, plus
+    ``R_j = g (f_j1 + ... + f_jF)`` for the retries up to its first success F. Scaled times
+    break the triangle inequality, so an open path through more apples can be shorter; the
+    table is then made monotone (each entry the least over supersets of its share), which keeps
+    it a lower bound and sound for the partition search's pruning. An arm whose grasp failed,
+    or is failing, owes its apple's remaining retries, added to when it is free; a failed apple
+    is its arm's alone (retries at once)."""
+
+    def __init__(self, inst: Instance, outcomes: Outcomes) -> None:
+        n, m, g = inst.n_targets, inst.n_arms, inst.grasp_time
+        fail = np.concatenate([outcomes.failed, np.zeros((n, 1), bool)], 1)
+        factor = np.concatenate([outcomes.factor, np.ones((n, 1))], 1)
+        first_win = np.argmin(fail, 1)  # attempt F_j: the first that succeeds
+        upto = np.arange(fail.shape[1])[None] <= first_win[:, None]
+        # owed[j, a]: g times the factors of attempts a..F_j (0 beyond F_j).
+        w = np.where(upto, g * factor, 0.0)
+        self.owed_from = np.cumsum(w[:, ::-1], 1)[:, ::-1]
+        self.owed_from = np.concatenate([self.owed_from, np.zeros((n, 1))], 1)
+        f0 = factor[:, 0]
+        tau = inst.travel_times() * f0[None] + self.owed_from[None, :, 1]  # (m + n, n)
+        self.tau_t = np.ascontiguousarray(tau[np.r_[m : m + n, 0:m]].T)
+
+    def owed(
+        self, sim: HarvestSim, rows: np.ndarray, avail: np.ndarray, free: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(avail, free) with each failing or failed arm's retries added and its apple taken
+        out of the free set."""
+        n = sim.n
+        miss = sim.miss[rows]  # (B, m)
+        current = np.minimum(sim.current[rows], n - 1)
+        att = np.take_along_axis(sim.attempts[rows], current, 1)
+        att = np.minimum(att, self.owed_from.shape[1] - 1)
+        extra = np.where(miss != 0, self.owed_from[current, att], 0.0)
+        free = free.copy()
+        r, k = np.nonzero(miss != 0)
+        free[r, current[r, k]] = False
+        return avail + extra, free
+
+
 def _state_keys(sim: HarvestSim) -> list[bytes]:
     """Per row, the bytes of every attribute the future of the episode depends on."""
     parts = [
@@ -489,6 +550,8 @@ def _state_keys(sim: HarvestSim) -> list[bytes]:
         sim.waiting.astype(np.float64),
         sim.actor[:, None].astype(np.float64),
         sim.done[:, None].astype(np.float64),
+        sim.attempts.astype(np.float64),
+        sim.miss.astype(np.float64),
     ]
     flat = np.ascontiguousarray(np.concatenate(parts, 1))
     return [row.tobytes() for row in flat]
@@ -512,6 +575,19 @@ def _compile() -> None:
         inst = Instance(default_homes(2), np.array([[0.2, 0.3, 0.1], [0.4, 0.1, 0.9]]))
         StateBound(inst)(HarvestSim.from_instances([inst], backend="numpy"))
         _WARM = True
+
+
+def _nearest_under(inst: Instance, outcomes: Outcomes) -> Plan:
+    """Nearest neighbour's plan (successful picks) and makespan under known outcomes, closed
+    loop, failed grasps retried at once: the hindsight search's first incumbent."""
+    import torch
+
+    from marl_harvest.sim import rollout
+
+    sim = HarvestSim.from_instances([inst], outcomes=[outcomes], retry_at_once=True)
+    rule, gen = NearestNeighbourSolver(), torch.Generator().manual_seed(0)
+    rollout(sim, lambda s: rule.decide(s, gen))
+    return sim.plans()[0]
 
 
 def _complete(inst: Instance, plan: Plan) -> bool:
@@ -647,8 +723,13 @@ class ExactSolver:
         where: str = "instance",
         incumbent: Plan | None = None,
         seed: int = 0,
+        outcomes: Outcomes | None = None,
     ) -> ExactResult:
-        """Search one instance; raise :class:`SearchLimitExceeded` per ``on_limit``."""
+        """Search one instance; raise :class:`SearchLimitExceeded` per ``on_limit``.
+
+        ``outcomes`` (docs/rules.md §8): the *hindsight* optimum, the best makespan of every
+        decision sequence given these outcomes, a failed grasp retried at once by its arm; its
+        plan holds the successful picks only. The anytime planner and local search are off."""
         check_size(inst, where)
         _compile()
         clock = self.clock
@@ -656,14 +737,17 @@ class ExactSolver:
         deadline = math.inf if self.time_limit is None else t0 + self.time_limit
         n = inst.n_targets
         best_ms, best_plan = math.inf, None
-        starts = [NearestNeighbourSolver().solve([inst])[0]]
+        starts = [NearestNeighbourSolver().solve([inst])[0] if outcomes is None else
+                  _nearest_under(inst, outcomes)]  # fmt: skip
+        if outcomes is not None and incumbent is not None:
+            raise HarvestError(f"{where}: the hindsight search takes no initial plan")
         if incumbent is not None:
             bad = validate(inst, incumbent)
             if bad:
                 raise HarvestError(f"{where}: the initial plan is invalid: {bad[0]}")
             starts.append(incumbent)
         starts = [p for p in starts if _complete(inst, p)]
-        budget = self._ls_budget(deadline - clock())
+        budget = self._ls_budget(deadline - clock()) if outcomes is None else 0.0
         if starts and budget > 0:
             first = min(starts, key=lambda p: p.makespan)
             ls_deadline = Deadline(budget, clock)
@@ -675,8 +759,11 @@ class ExactSolver:
         # The anytime planner's turn (class doc): after the first share, for the next one.
         share = self.anytime_share * self.time_limit if self.time_limit is not None else 0.0
         anytime_at = t0 + share
-        anytime_done = share <= 0
-        root = HarvestSim.from_instances([inst], backend="numpy")
+        anytime_done = share <= 0 or outcomes is not None
+        root = HarvestSim.from_instances(
+            [inst], backend="numpy", outcomes=None if outcomes is None else [outcomes],
+            retry_at_once=outcomes is not None,
+        )  # fmt: skip
         nodes = 0
         limit_hit = None
         root_bound = lower = -math.inf
@@ -691,6 +778,7 @@ class ExactSolver:
                         deadline=deadline,
                         buffer=self._buffer,
                         clock=clock,
+                        outcomes=outcomes,
                     )
                     self._buffer = getattr(bound, "_cost", self._buffer)
                 if root_bound == -math.inf:
