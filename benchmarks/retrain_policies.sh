@@ -10,7 +10,10 @@
 #     session: POMO for the 2-arm one, improve for the 3-arm ones: the comparisons' winners
 #     at that arm count);
 #   continue-4arm: 10 more minutes of improve from the published cube20_4arm_multi.pt;
-#   single: cube20_2arm_single with $ALGO (the formulations compared at equal CPU time).
+#   single: cube20_2arm_single with $ALGO (the formulations compared at equal CPU time);
+#   robust-2arm, robust-4arm: POMO under --noise 0.3,0.3 (domain randomisation over the outcome
+#     model, docs/rules.md §8) on the 10-target cubes, margin 0, from the shipped 2-arm and
+#     4-arm policies; published as cube10_{2,4}arm_robust.
 # A lane only trains; `publish NAME RUN` publishes a run (the comparisons decide which).
 set -euo pipefail
 ALGO=${ALGO:-improve}
@@ -21,6 +24,14 @@ train_one() {  # RUN INIT SCENARIO ALGO_FLAGS... -- EXTRA FLAGS...
   mkdir -p logs/train
   [ -f "logs/train/$run.init.pt" ] || cp "$init" "logs/train/$run.init.pt"
   marl-harvest train --scenario "scenarios/$scen.toml" --mix-margins 0-0.15 --updates 100000 \
+    --time-limit-min "$MIN" --clock cpu --lr 2e-4 --threads 1 \
+    --init "logs/train/$run.init.pt" --out "logs/train/$run" "$@" > "logs/train/$run.log" 2>&1
+}
+train_robust() {  # RUN INIT SCENARIO EXTRA FLAGS...
+  local run=$1 init=$2 scen=$3; shift 3
+  mkdir -p logs/train
+  [ -f "logs/train/$run.init.pt" ] || cp "$init" "logs/train/$run.init.pt"
+  marl-harvest train --scenario "scenarios/$scen.toml" --noise 0.3,0.3 --updates 100000 \
     --time-limit-min "$MIN" --clock cpu --lr 2e-4 --threads 1 \
     --init "logs/train/$run.init.pt" --out "logs/train/$run" "$@" > "logs/train/$run.log" 2>&1
 }
@@ -49,5 +60,7 @@ case "${1:?lane}" in
     # shellcheck disable=SC2046
     train_one "cube20_2arm_single_$ALGO" policies/cube20_2arm_single.pt cube20_2arm --formulation single $(flags "$ALGO")
     ;;
+  robust-2arm) train_robust cube10_2arm_robust policies/cube10_2arm_multi.pt cube10_2arm ;;
+  robust-4arm) train_robust cube10_4arm_robust policies/cube20_4arm_multi.pt cube10_4arm --share-decoders ;;
   *) echo "unknown lane $1" >&2; exit 2 ;;
 esac

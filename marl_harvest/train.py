@@ -109,7 +109,13 @@ from marl_harvest.policies.model import (
     widen_to_relative,
 )
 from marl_harvest.policies.thesis import Carry
-from marl_harvest.problem import HarvestError, read_instances
+from marl_harvest.problem import (
+    HarvestError,
+    Uncertainty,
+    draw_outcomes,
+    outcome_rng,
+    read_instances,
+)
 from marl_harvest.scenario import MAX_ARMS, MAX_TARGETS, Scenario, load_scenario
 from marl_harvest.sim import HarvestSim, PlanTeacher
 from marl_harvest.version import git_commit
@@ -147,6 +153,12 @@ class TrainConfig(Architecture):
         "",
         "LO-HI (metres): each instance draws its margin uniformly from this range, and the "
         "validation set spreads evenly over it; '' : the scenario's margin",
+    )
+    noise: str = knob(
+        "",
+        "P,S: train under the outcome model (docs/rules.md §8), domain-randomised: each "
+        "instance draws its grasp-failure probability uniformly in [0, P] and its duration "
+        "noise in [0, S], and its outcomes; validation runs at (P, S); '' : deterministic",
     )
     pool_epochs: bool = knob(
         False, "--instances: go through the pool in shuffled epochs (thesis 7.2), not at random"
@@ -237,6 +249,9 @@ class TrainConfig(Architecture):
                                "--share-decoders")  # fmt: skip
         arms = _range("--mix-arms", self.mix_arms, 1, MAX_ARMS)
         _range("--mix-targets", self.mix_targets, 1, MAX_TARGETS)
+        if noise_levels(self.noise) and self.algo == "improve":
+            raise HarvestError("--noise: plans are not kept under outcomes; not with --algo "
+                               "improve")  # fmt: skip
         if margin_range(self.mix_margins) and self.instances:
             raise HarvestError("--mix-margins draws fresh instances: not with --instances")
         if (self.mix_arms or self.mix_targets) and self.instances:
@@ -283,6 +298,41 @@ def margin_range(text: str) -> tuple[float, float] | None:
             f"--mix-margins: expected LO-HI with 0 <= LO <= HI <= {MAX_MIX_MARGIN:g}, got {text!r}"
         )
     return lo, hi
+
+
+def noise_levels(text: str) -> Uncertainty | None:
+    """``--noise`` 'P,S' as the outcome model at its top levels; '' is None."""
+    if not text:
+        return None
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return Uncertainty(float(parts[0]), float(parts[1]))
+    except (ValueError, HarvestError) as e:
+        why = str(e).removeprefix("key 'uncertainty.") if str(e) else "expected P,S"
+        raise HarvestError(f"--noise: {why} (got {text!r}; P in [0, 1), S >= 0)") from None
+
+
+def draw_noise(cfg: TrainConfig, instances: list, rng: np.random.Generator) -> list | None:
+    """Each instance's outcomes under ``--noise`` (levels drawn uniformly up to its top)."""
+    top = noise_levels(cfg.noise)
+    if top is None:
+        return None
+    p = rng.uniform(0, top.grasp_failure, len(instances))
+    s = rng.uniform(0, top.duration_noise, len(instances))
+    return [draw_outcomes(Uncertainty(float(a), float(b)), inst.n_targets, rng)
+            for inst, a, b in zip(instances, p, s, strict=True)]  # fmt: skip
+
+
+def validation_noise(cfg: TrainConfig, instances: list) -> list | None:
+    """The validation set's outcomes at the top levels of ``--noise``, instance i from
+    ``outcome_rng(val_seed, i)``: the same every validation."""
+    top = noise_levels(cfg.noise)
+    if top is None:
+        return None
+    return [draw_outcomes(top, inst.n_targets, outcome_rng(cfg.val_seed, i))
+            for i, inst in enumerate(instances)]  # fmt: skip
 
 
 def with_margins(instances: list, margins: Any) -> list:
@@ -717,7 +767,10 @@ def _instances(run: _Run, scenario: Scenario, pool: list | None, update: int, n_
     base, keys, n, m = _draw(run, scenario, pool, update, n_inst, n, m)
     views = range(run.cfg.pomo)
     copies = [transform(inst, v if run.cfg.augment else 0) for v in views for inst in base]
-    return base, keys, copies, HarvestSim.from_instances(copies, dtype=torch.float32), n, m
+    luck = draw_noise(run.cfg, base, run.data_rng)  # a copy shares its instance's luck
+    outcomes = None if luck is None else [o for _ in views for o in luck]
+    sim = HarvestSim.from_instances(copies, dtype=torch.float32, outcomes=outcomes)
+    return base, keys, copies, sim, n, m
 
 
 def _sample(run: _Run, sim: HarvestSim, n_inst: int) -> tuple[Encoded | None, Trajectory | None]:
@@ -984,7 +1037,9 @@ def _validate(
                         .mean()) / nn_mean for vs, nn_mean in val_grid]  # fmt: skip
         policy.train()
         return float(np.mean(ratios)), ""
-    sim = HarvestSim.from_instances(val_set, dtype=torch.float32)
+    sim = HarvestSim.from_instances(
+        val_set, dtype=torch.float32, outcomes=validation_noise(cfg, val_set)
+    )
     if cfg.baseline == "shared":
         ms = rollout(policy, sim)
         policy.train()

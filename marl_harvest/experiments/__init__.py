@@ -13,6 +13,8 @@
 * ``pareto`` (beyond the thesis): the quality-time front, every method at the budgets it
   supports (greedy, 10 ms ... 10 s per instance) on eight scenarios, gap to the best known
   (``--budgets``, ``--scenarios``, ``--exact-limit``, ``--jobs``; ``--instances`` is ``--count``).
+* ``uncertainty`` (beyond the thesis): failed grasps and noisy durations (docs/rules.md §8);
+  closed-loop policies against plans executed open loop, replanning and the hindsight optimum.
 
 Each writes ``NAME.png`` (and sometimes a second figure), ``NAME.json`` and ``NAME.md`` into
 ``--out-dir`` (default ``docs/experiments``), atomically, and prints the Markdown. Instances
@@ -46,6 +48,7 @@ from marl_harvest.experiments import (
     inference_time,
     pareto,
     tree,
+    uncertainty,
 )
 from marl_harvest.experiments.common import (
     DEFAULT_OUT_DIR,
@@ -87,6 +90,7 @@ EXPERIMENTS: dict[str, ModuleType] = {
     "tree": tree,
     "arms": arms,
     "pareto": pareto,
+    "uncertainty": uncertainty,
 }
 #: The options only some experiments take (Options field -> its flag), and which take them.
 ONLY_SOME = {

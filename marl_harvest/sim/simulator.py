@@ -298,6 +298,25 @@ class HarvestSim:
         new._changed()
         return new
 
+    def nominal_view(self) -> HarvestSim:
+        """A copy of the episodes as a planner knows them (docs/rules.md §8): outcomes are not
+        known in advance, so the copy has none; a busy arm ends at its action's nominal end (at
+        once, where it has overrun that); an attempt that will fail looks like a pick."""
+        xp = self.xp
+        new = self.take(self.ops.arange(self.B))
+        new.has_outcomes = False
+        busy = new.zones()[0]
+        now = new.now[:, None]
+        soon = now + 1e-9 * (abs(now) + 1.0)
+        end = xp.where(busy, xp.maximum(new.shown, soon), new.arms[..., 5])
+        new.arms[..., 5] = end
+        failing = new.miss == 1  # kernel.FAILING
+        new.n_left = new.n_left - self.ops.to_long(failing).sum(1)
+        new.miss = new.miss * 0
+        new.done = new.done | (new.n_left == 0)
+        new._changed()
+        return new
+
     def replace_rows(self, rows: Any, fresh: HarvestSim) -> None:
         """Start ``fresh``'s episodes (one row each) in the rows ``rows`` (indices) of this
         simulator, whose other rows go on: auto-reset for vector environments. The restarted

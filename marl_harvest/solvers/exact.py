@@ -724,12 +724,16 @@ class ExactSolver:
         incumbent: Plan | None = None,
         seed: int = 0,
         outcomes: Outcomes | None = None,
+        upper: float = math.inf,
     ) -> ExactResult:
         """Search one instance; raise :class:`SearchLimitExceeded` per ``on_limit``.
 
         ``outcomes`` (docs/rules.md §8): the *hindsight* optimum, the best makespan of every
         decision sequence given these outcomes, a failed grasp retried at once by its arm; its
-        plan holds the successful picks only. The anytime planner and local search are off."""
+        plan holds the successful picks only. The anytime planner and local search are off.
+        ``upper``: a makespan some decision sequence is known to reach under ``outcomes``; the
+        search only looks below it, and where it finds nothing lower the result's makespan is
+        ``upper`` (its plan then nearest neighbour's)."""
         check_size(inst, where)
         _compile()
         clock = self.clock
@@ -755,6 +759,8 @@ class ExactSolver:
         for p in starts:
             if _complete(inst, p) and p.makespan < best_ms:
                 best_ms, best_plan = p.makespan, p
+        if outcomes is not None:
+            best_ms = min(best_ms, upper)
         start_ms = best_ms
         # The anytime planner's turn (class doc): after the first share, for the next one.
         share = self.anytime_share * self.time_limit if self.time_limit is not None else 0.0
