@@ -196,28 +196,36 @@ def _moves(trace: Trace, m: int) -> list[list[tuple[float, float, float, float, 
     return out
 
 
-def validate_trace(inst: Instance, trace: Trace) -> list[Violation]:
-    """Every rule the trace breaks for ``inst`` (empty when it keeps them all; module doc)."""
+def check_trace_instance(inst: Instance, trace: Trace) -> None:
+    """Raise :class:`FormatError` (one line) when the trace cannot be of ``inst``: another
+    margin, an arm or target out of range, a ``z_to`` that is not its target's height, or an
+    arm whose first move does not start at its home."""
     m, n = inst.n_arms, inst.n_targets
-    out: list[Violation] = []
+    head = "the trace is not of this instance:"
     if abs(trace.margin - inst.margin) > Z_TOL:
-        out.append(Violation("instance", f"trace margin {trace.margin:g}, instance margin "
-                                         f"{inst.margin:g}: a trace of another instance?"))  # fmt: skip
+        raise FormatError(f"{head} its margin is {trace.margin:g}, the instance's {inst.margin:g}")
     for i, a in enumerate(trace.attempts):
         if a.arm >= m or a.target >= n:
-            out.append(Violation("instance", f"attempt {i}: arm {a.arm} / target {a.target} out "
-                                             f"of range ({m} arms, {n} targets): a trace of "
-                                             "another instance?"))  # fmt: skip
+            raise FormatError(f"{head} attempt {i} names arm {a.arm} and target {a.target}; the "
+                              f"instance has {m} arms and {n} targets")  # fmt: skip
+        if abs(a.z_to - inst.targets[a.target, 2]) > Z_TOL:
+            raise FormatError(f"{head} attempt {i}'s z_to {a.z_to:.9g} is not target "
+                              f"{a.target}'s height {inst.targets[a.target, 2]:.9g}")  # fmt: skip
     for i, y in enumerate(trace.yields):
         if y.arm >= m:
-            out.append(Violation("instance", f"yield {i}: arm {y.arm} out of range ({m} arms)"))
-    if out:
-        return out
-    for i, a in enumerate(trace.attempts):
-        if abs(a.z_to - inst.targets[a.target, 2]) > Z_TOL:
-            out.append(Violation("instance", f"attempt {i}: z_to {a.z_to:.9g} is not target "
-                                             f"{a.target}'s height {inst.targets[a.target, 2]:.9g}"
-                                             ": a trace of another instance?"))  # fmt: skip
+            raise FormatError(f"{head} yield {i} names arm {y.arm}; the instance has {m} arms")
+    for k, moves in enumerate(_moves(trace, m)):
+        if moves and abs(moves[0][2] - inst.homes[k, 2]) > Z_TOL:
+            raise FormatError(f"{head} arm {k}'s first move starts at height {moves[0][2]:.9g}, "
+                              f"its home is at {inst.homes[k, 2]:.9g}")  # fmt: skip
+
+
+def validate_trace(inst: Instance, trace: Trace) -> list[Violation]:
+    """Every rule the trace breaks for ``inst`` (empty when it keeps them all; module doc).
+    A trace of another instance raises :class:`FormatError` (:func:`check_trace_instance`)."""
+    m, n = inst.n_arms, inst.n_targets
+    check_trace_instance(inst, trace)
+    out: list[Violation] = []
     lines = []
     for k, moves in enumerate(_moves(trace, m)):
         z, t, pieces = float(inst.homes[k, 2]), 0.0, []

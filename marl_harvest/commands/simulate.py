@@ -2,6 +2,15 @@
 
 marl-harvest simulate --scenario S --method M [--seed N] [--log [PATH]] [--plan-out FILE]
                       [--backend pybullet [--gif OUT.gif] [--no-safety-mask]]
+marl-harvest simulate --scenario S --method M --seed K --outcome-seed J [--trace FILE]
+
+With ``--outcome-seed`` the episode runs under the scenario's outcome model (its
+``[uncertainty]`` table, docs/rules.md §8; without one every grasp succeeds at its nominal
+time): the outcomes of instance K come from ``outcome_rng(J, K)``, the same for every method.
+Policies (greedy) and decision rules act closed loop; a method that makes a plan (``exact``,
+``ortools``, ``+search``, ...) plans on the nominal instance and its plan is executed open
+loop (each arm its route, a failed grasp retried at once, the plan's order of conflicting
+actions kept). ``--trace`` writes every attempt, which ``validate --trace`` checks.
 """
 
 from __future__ import annotations
@@ -37,6 +46,13 @@ def add_commands(subparsers: Any) -> None:
     )
     s.add_argument("--plan-out", metavar="FILE", help="also write the plan (plans JSON)")
     s.add_argument(
+        "--outcome-seed",
+        type=seed,
+        help="run under the scenario's outcome model ([uncertainty]), outcomes drawn from this "
+        "seed (docs/rules.md §8); analytic backend",
+    )
+    s.add_argument("--trace", metavar="FILE", help="with --outcome-seed: write the trace (JSON)")
+    s.add_argument(
         "--backend",
         choices=BACKENDS,
         default="analytic",
@@ -57,6 +73,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if args.backend != "pybullet" and (args.gif or args.no_safety_mask):  # before the work
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
+    if args.trace and args.outcome_seed is None:
+        raise HarvestError("--trace needs --outcome-seed (the trace of a deterministic episode "
+                           "is its plan: use --plan-out)")  # fmt: skip
+    if args.outcome_seed is not None:
+        return _simulate_outcomes(args)
     for wanted, module, package in (
         (args.backend == "pybullet", "pybullet", "pybullet"),
         (bool(args.gif), "PIL", "Pillow"),
@@ -175,3 +196,55 @@ def _report_physics(
             binary=True,
         )
         print(f"wrote {args.gif} ({len(images)} frames)")
+
+
+def _simulate_outcomes(args: argparse.Namespace) -> int:
+    """``--outcome-seed``: one episode under the outcome model (module doc)."""
+    from marl_harvest.backends.control import is_online
+    from marl_harvest.experiments.uncertainty import closed_loop_policy, closed_loop_rule, open_loop
+    from marl_harvest.problem import Uncertainty, draw_outcomes, outcome_rng
+    from marl_harvest.traces import validate_trace, write_trace
+
+    if args.backend != "analytic" or args.log is not None or args.plan_out:
+        raise HarvestError("--outcome-seed runs the analytic backend and writes --trace only "
+                           "(no --backend pybullet, --log or --plan-out)")  # fmt: skip
+    scenario = load_scenario(args.scenario)
+    gate = OutputGate(args.scenario, method_file(args.method))
+    if args.trace:
+        gate.check(args.trace, "--trace")
+    model = scenario.uncertainty or Uncertainty()
+    inst = scenario.generate(1, args.seed)[0]
+    luck = [draw_outcomes(model, inst.n_targets, outcome_rng(args.outcome_seed, args.seed))]
+    t0 = time.perf_counter()
+    if args.method.startswith("policy:") and is_online(args.method):
+        sim = closed_loop_policy(args.method.removeprefix("policy:"), [inst], luck)
+        how = "closed loop"
+    elif is_online(args.method):
+        sim = closed_loop_rule(args.method, [inst], luck, args.seed)
+        how = "closed loop"
+    else:
+        solver = get_solver(args.method, args.time_limit)
+        if not is_valid_plan_method(solver):
+            raise HarvestError(f"method {args.method!r} ignores the collision rule, so its plan "
+                               "cannot be played; choose a method whose plans are valid")  # fmt: skip
+        plan = solver.solve([inst], seed=args.seed)[0]
+        sim = open_loop([inst], [plan], luck)
+        how = f"its plan (nominal makespan {plan.makespan:.4f} s) open loop"
+    wall = time.perf_counter() - t0
+    trace = sim.trace(0, meta={"scenario": scenario.name, "method": args.method,
+                               "seed": args.seed, "outcome_seed": args.outcome_seed,
+                               "uncertainty": model.to_json()})  # fmt: skip
+    violations = validate_trace(inst, trace)
+    fails = sum(not a.success for a in trace.attempts)
+    print(f"{scenario.name}, seed {args.seed}, outcome seed {args.outcome_seed} (grasp failure "
+          f"{model.grasp_failure:g}, duration noise {model.duration_noise:g}): method "
+          f"{args.method}, {how}")  # fmt: skip
+    print(f"makespan {trace.makespan:.4f} s; {len(trace.attempts)} attempts, {fails} failed; "
+          f"trace {'valid' if not violations else 'INVALID'}; {1e3 * wall:.1f} ms")
+    for v in violations:
+        print(f"  {v}")
+    if args.trace:
+        with gate:
+            write_trace(args.trace, trace)
+        print(f"wrote {args.trace}")
+    return 0 if not violations else 1

@@ -155,6 +155,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    if (args.plans is None) == (args.trace is None):
+        raise HarvestError("validate: give --plans (with --instances) or --trace")
+    if args.trace is not None:
+        return _validate_trace(args)
+    if args.instances is None:
+        raise HarvestError("validate --plans needs --instances")
     instances = read_instances(args.instances)
     method, plans = read_plans(args.plans)
     if len(plans) != len(instances):
@@ -174,6 +180,33 @@ def cmd_validate(args: argparse.Namespace) -> int:
         f"mean makespan {ms:.4f}"
     )
     return 0 if bad == 0 else 1
+
+
+def _validate_trace(args: argparse.Namespace) -> int:
+    """``validate --trace``: the trace's instance from --scenario/--seed or --instances/--index."""
+    from marl_harvest.scenario import load_scenario
+    from marl_harvest.traces import read_trace, validate_trace
+
+    if (args.scenario is None) == (args.instances is None):
+        raise HarvestError("validate --trace: name its instance with --scenario (and --seed) or "
+                           "--instances (and --index)")  # fmt: skip
+    if args.scenario is not None:
+        inst = load_scenario(args.scenario).generate(1, args.seed)[0]
+        where = f"{args.scenario} seed {args.seed}"
+    else:
+        instances = read_instances(args.instances)
+        if args.index >= len(instances):
+            raise HarvestError(f"--index {args.index}: {args.instances} has {len(instances)} "
+                               "instances")  # fmt: skip
+        inst, where = instances[args.index], f"{args.instances} instance {args.index}"
+    trace = read_trace(args.trace)
+    violations = validate_trace(inst, trace)
+    for v in violations:
+        print(f"{args.trace}: {v}")
+    fails = sum(not a.success for a in trace.attempts)
+    print(f"{args.trace} on {where}: {'valid' if not violations else 'INVALID'}; "
+          f"{len(trace.attempts)} attempts ({fails} failed), makespan {trace.makespan:.4f}")
+    return 0 if not violations else 1
 
 
 def add_commands(sub: Any) -> None:
@@ -221,7 +254,14 @@ def add_commands(sub: Any) -> None:
     e.add_argument("--out-dir", default="logs/evaluate")
     e.set_defaults(func=cmd_evaluate)
 
-    v = sub.add_parser("validate", help="check plans against their instances (exit 1 if invalid)")
-    v.add_argument("--instances", required=True)
-    v.add_argument("--plans", required=True)
+    v = sub.add_parser(
+        "validate", help="check plans, or a trace, against their instances (exit 1 if invalid)"
+    )
+    v.add_argument("--instances", help="instances JSON (for --plans, or a --trace's instance)")
+    v.add_argument("--plans", help="plans JSON, one plan per instance")
+    v.add_argument("--trace", help="a trace JSON (simulate --trace): checked on its instance")
+    v.add_argument("--index", type=non_negative_int, default=0,
+                   help="--trace --instances: which instance of the file (default 0)")  # fmt: skip
+    v.add_argument("--scenario", help="--trace: the instance is this scenario's --seed draw")
+    v.add_argument("--seed", type=seed, default=0, help="--trace --scenario: its seed")
     v.set_defaults(func=cmd_validate)
