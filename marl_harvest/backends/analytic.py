@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from marl_harvest.errors import HarvestError
-from marl_harvest.problem import Instance, Plan
+from marl_harvest.problem import Instance, Outcomes, Plan
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 
@@ -24,8 +24,18 @@ class Episode:
         self._rng = np.random.default_rng()
         self.instance: Instance | None = None
         self.sim: HarvestSim | None = None
+        #: The outcomes of the current episode (docs/rules.md §8); None: deterministic.
+        self.outcomes: Outcomes | None = None
 
-    def reset(self, seed: int | None = None, instance: Instance | None = None) -> None:
+    def reset(
+        self,
+        seed: int | None = None,
+        instance: Instance | None = None,
+        outcomes: Outcomes | None = None,
+    ) -> None:
+        """A new episode: ``instance``, or a draw of the scenario; ``outcomes`` (docs/rules.md
+        §8) the luck it meets, None for the deterministic rules."""
+        self.outcomes = outcomes
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         if instance is None:
@@ -40,7 +50,8 @@ class Episode:
         self._refresh()
 
     def _make_sim(self, instance: Instance) -> HarvestSim:
-        return HarvestSim.from_instances([instance], backend="numpy")
+        luck = None if self.outcomes is None else [self.outcomes]
+        return HarvestSim.from_instances([instance], backend="numpy", outcomes=luck)
 
     def _refresh(self) -> None:
         sim = self.sim

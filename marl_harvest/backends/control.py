@@ -198,6 +198,7 @@ def play_in_physics(
     safety_mask: bool = True,
     plan=None,
     frames: list | None = None,
+    outcomes=None,
 ):
     """Play ``inst`` with ``method``'s controller in PyBullet; return the finished episode.
 
@@ -206,7 +207,7 @@ def play_in_physics(
     from marl_harvest.backends.pybullet import PhysicsEpisode
 
     ep = PhysicsEpisode(scenario, physics, safety_mask)
-    ep.reset(instance=inst)
+    ep.reset(instance=inst, outcomes=outcomes)  # outcomes: injected grasp failures (§8)
     controller = controller_for(method, inst, seed, time_limit, plan)
     if frames is not None:
         frames.append(ep.rgb())

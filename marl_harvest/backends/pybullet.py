@@ -105,7 +105,8 @@ class PhysicsEpisode(Episode):
         self._margins = (max(instance.margin, margin), instance.margin)  # safe, relaxed
         rules = dataclasses.replace(instance, margin=self._margins[0])
         # torch, so the batched decision rules (nearest neighbour, ...) can act on it directly.
-        return HarvestSim.from_instances([rules], backend="torch", open_ended=True)
+        luck = None if self.outcomes is None else [self.outcomes]
+        return HarvestSim.from_instances([rules], backend="torch", open_ended=True, outcomes=luck)
 
     def _refresh(self) -> None:
         sim = self.sim
@@ -142,8 +143,8 @@ class PhysicsEpisode(Episode):
         k = self.actor if arm is None else arm
         z = float(self.sim.yields()[0, k])  # WAIT in a stall: a yield (docs/rules.md §5)
         r = self._apply(action, arm)
-        if int(action) < self.n:
-            self.world.begin(k, int(action))
+        if int(action) < self.n:  # the simulator drew the grasp's outcome (docs/rules.md §8)
+            self.world.begin(k, int(action), grasp_fails=int(self.sim.miss[0, k]) == 1)
         elif math.isfinite(z):
             self.world.begin_yield(k, z)
         return r + self._run_physics()
@@ -152,7 +153,8 @@ class PhysicsEpisode(Episode):
         before = self.sim.t
         r = self._apply_pair(action)
         if int(action) < self.m * self.n:
-            self.world.begin(*divmod(int(action), self.n))
+            k, j = divmod(int(action), self.n)
+            self.world.begin(k, j, grasp_fails=int(self.sim.miss[0, k]) == 1)
         else:  # the WAITs of the single policy: any of them may have been a yield
             self._begin_yields(before)
         return r + self._run_physics()

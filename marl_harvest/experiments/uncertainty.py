@@ -69,6 +69,12 @@ SAA_SAMPLES = 29  # sampled policy plans among the candidates (with 3 others: 32
 #: Outcome seeds of the expected-plan optimisation start here, far from the test seeds.
 SAA_SEED_BASE = 1_000_000
 FIGURES = ("",)
+#: PyBullet part: the calibrated tree, grasp failures injected (no duration noise: physics
+#: keeps its own durations), two closed-loop methods.
+PHYSICS_SCENARIO = "tree_2arm_calibrated"
+PHYSICS_FAILURE = 0.3
+PHYSICS_METHODS = ("nearest_neighbour", "tree_2arm_multi")
+PHYSICS_COUNT = 10
 
 
 @dataclass
@@ -78,6 +84,7 @@ class Data:
     skipped: list[str] = field(default_factory=list)
     policies: dict[str, dict[str, str]] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    physics: list[dict[str, Any]] = field(default_factory=list)
     ok: bool = True
 
 
@@ -292,7 +299,53 @@ def compute(opts: Options) -> Data:
                         _per_decision_time(path, reals[:5], luck[:5])
                     )
     bar.close()
+    physics_part(opts, data, 1 if opts.quick else PHYSICS_COUNT)
     return data
+
+
+def physics_part(opts: Options, data: Data, count: int) -> None:
+    """The calibrated tree in PyBullet with grasp failures injected, against the analytic
+    episode on the same outcomes: makespan, failed grasps, collisions, per method."""
+    import importlib.util
+
+    from marl_harvest.backends.control import play_in_physics
+
+    if importlib.util.find_spec("pybullet") is None:
+        data.skipped.append("the PyBullet part: pybullet is not installed")
+        return
+    scenario = load_scenario(repository_file(f"scenarios/{PHYSICS_SCENARIO}.toml")
+                             or PHYSICS_SCENARIO)  # fmt: skip
+    model = Uncertainty(PHYSICS_FAILURE, 0.0)
+    insts = scenario.generate(count, opts.seed)
+    for label in PHYSICS_METHODS:
+        method = label
+        if label.endswith("_multi"):
+            path = _policy(opts, label, data.skipped)
+            if path is None:
+                continue
+            method = f"policy:{path}"
+        for i, inst in enumerate(insts):
+            luck = draw_outcomes(model, inst.n_targets, outcome_rng(0, i))
+            ep = play_in_physics(scenario, inst, method, opts.seed, outcomes=luck)
+            try:
+                trace = ep.sim.trace(0)
+                bad = validate_trace(inst, trace)
+                data.counts["physics_trace_violations"] = (
+                    data.counts.get("physics_trace_violations", 0) + len(bad)
+                )
+                analytic = (closed_loop_policy(method.removeprefix("policy:"), [inst], [luck])
+                            if method.startswith("policy:") else
+                            closed_loop_rule(method, [inst], [luck], opts.seed))  # fmt: skip
+                data.physics.append({
+                    "method": label, "instance": i, "makespan": float(ep.sim.makespan[0]),
+                    "analytic_makespan": float(analytic.makespan[0]),
+                    "failed_grasps": sum(not a.success for a in trace.attempts),
+                    "picked": sum(a.success for a in trace.attempts),
+                    "collisions": int(ep.record.collisions), "truncated": bool(ep.truncated),
+                    "rejected_moves": int(ep.record.failed), "trace_violations": len(bad),
+                })  # fmt: skip
+            finally:
+                ep.close()
 
 
 # ----------------------------------------------------------------------------- report
@@ -369,7 +422,22 @@ def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
         " (their best plan is used: an upper bound on the optimum).\n"
         + "".join(f"\nSkipped: {s}." for s in data.skipped)
     )
-    obj = {"summary": table, "decision_s": data.decision_s, "counts": data.counts,
+    if data.physics:
+        body += ("\n\nPyBullet, {PHYSICS_SCENARIO}, {pf:.0f} % of grasps failing (injected; "
+                 "physical durations), the same outcomes in the analytic simulation:\n\n"
+                 "| method | episodes | makespan, PyBullet | analytic | failed grasps | "
+                 "collisions | rejected moves | truncated |\n|---|---|---|---|---|---|---|---|\n"
+                 ).format(PHYSICS_SCENARIO=PHYSICS_SCENARIO, pf=100 * PHYSICS_FAILURE)
+        for label in PHYSICS_METHODS:
+            rs = [r for r in data.physics if r["method"] == label]
+            if rs:
+                body += (f"| {label} | {len(rs)} | {np.mean([r['makespan'] for r in rs]):.3f} | "
+                         f"{np.mean([r['analytic_makespan'] for r in rs]):.3f} | "
+                         f"{sum(r['failed_grasps'] for r in rs)} | "
+                         f"{sum(r['collisions'] for r in rs)} | "
+                         f"{sum(r['rejected_moves'] for r in rs)} | "
+                         f"{sum(r['truncated'] for r in rs)} |\n")  # fmt: skip
+    obj = {"summary": table, "physics": data.physics, "decision_s": data.decision_s, "counts": data.counts,
            "levels": LEVELS, "policies": data.policies, "skipped": data.skipped,
            "runs": data.rows}  # fmt: skip
     return body, obj

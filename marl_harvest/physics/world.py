@@ -196,6 +196,7 @@ class _Move:
     arrive: float | None = None
     failed_at: float | None = None
     path: list[MotionSample] = field(default_factory=list)
+    grasp_fails: bool = False  # an injected failed grasp (docs/rules.md §8)
 
     def result(self, end: float, failed: bool, reason: str, other: int | None) -> MoveResult:
         return MoveResult(
@@ -560,8 +561,10 @@ class PhysicsWorld:
             "fingers": (q[4] + q[5]) / 2.0,
         }
 
-    def begin(self, arm: int, target: int) -> None:
-        """Start arm ``arm``'s move to apple ``target`` now (phases in the module doc)."""
+    def begin(self, arm: int, target: int, grasp_fails: bool = False) -> None:
+        """Start arm ``arm``'s move to apple ``target`` now (phases in the module doc).
+        ``grasp_fails`` (the outcome model, docs/rules.md §8): the move runs as any other, but
+        when the dwell ends the apple stays on the tree (reason ``"missed"``)."""
         if not 0 <= arm < self.n_arms:
             raise ValueError(f"arm {arm} is not in 0..{self.n_arms - 1}")
         if not 0 <= target < self.n_targets:
@@ -587,7 +590,8 @@ class PhysicsWorld:
         grasp_q = self._ik(arm, q, pre_q, toward=(ux, uy))
         if pre_q is None or grasp_q is None:  # reachable says otherwise: a bug, not an input
             raise RuntimeError(f"no IK for arm {arm} target {target}")
-        mv = self._moves[arm] = _Move(arm, target, self.time, now, pre, q, grasp_q)
+        mv = self._moves[arm] = _Move(arm, target, self.time, now, pre, q, grasp_q,
+                                      grasp_fails=bool(grasp_fails))  # fmt: skip
         self._sample(mv, mv.start)
         self._command(arm, pre_q)
 
@@ -751,8 +755,10 @@ class PhysicsWorld:
                 self._command(k, mv.grasp_q[:4] + (closed, closed))
             if mv.phase == _DWELL and t >= mv.until - eps:
                 self._sample(mv, t)
-                out.append(mv.result(t, False, "picked", None))
+                out.append(mv.result(t, False, "missed" if mv.grasp_fails else "picked", None))
                 moves[k] = None
+                if mv.grasp_fails:
+                    continue
                 self.picked[mv.target] = True
                 self._picked_count += 1
                 if self._visuals and self._apple_ids[mv.target] >= 0:
