@@ -15,8 +15,8 @@ re-derives the rules from the trace alone, with plain Python (the simulator is n
 * the makespan is the last end, within the validator's tolerance.
 
 File: ``{"format": "marl-harvest-trace/1", "margin": M, "makespan": T, "attempts": [...]}``,
-and ``"yields"`` (the §5 slides, ``{"arm", "start", "end", "z_from", "z_to"}``) where there
-were any.
+``"yields"`` (the §5 slides, ``{"arm", "start", "end", "z_from", "z_to"}``) where there were
+any, and ``"arms"``, ``"targets"`` (the instance's counts, optional).
 """
 
 from __future__ import annotations
@@ -85,11 +85,15 @@ class Trace:
     yields: list[Slide] = field(default_factory=list)
     #: Free-form facts for people (method, seeds); not checked.
     meta: dict[str, Any] = field(default_factory=dict)
+    #: The instance's arm and target counts (optional keys ``arms`` and ``targets``), which
+    #: tell a trace of another instance apart.
+    shape: dict[str, int] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         d: dict[str, Any] = {"format": TRACE_FORMAT, "margin": self.margin,
                              "makespan": self.makespan,
                              "attempts": [a.to_json() for a in self.attempts]}  # fmt: skip
+        d.update(self.shape)
         if self.yields:
             d["yields"] = [y.to_json() for y in self.yields]
         if self.meta:
@@ -172,7 +176,8 @@ def trace_from_json(d: Any, path: Any = "trace") -> Trace:
                   _num(w, "z_from", y["z_from"]), _num(w, "z_to", y["z_to"]))  # fmt: skip
         )
     meta = d.get("meta", {})
-    return Trace(margin, makespan, attempts, slides, meta if isinstance(meta, dict) else {})
+    shape = {k: _int(str(path), k, d[k]) for k in ("arms", "targets") if k in d}
+    return Trace(margin, makespan, attempts, slides, meta if isinstance(meta, dict) else {}, shape)
 
 
 def read_trace(path: str | os.PathLike) -> Trace:
@@ -198,8 +203,8 @@ def _moves(trace: Trace, m: int) -> list[list[tuple[float, float, float, float, 
 
 def check_trace_instance(inst: Instance, trace: Trace) -> None:
     """Raise :class:`FormatError` (one line) when the trace cannot be of ``inst``: another
-    margin, an arm or target out of range, a ``z_to`` that is not its target's height, or an
-    arm whose first move does not start at its home."""
+    margin, arm or target count, an arm or target out of range, or a ``z_to`` that is not its
+    target's height."""
     m, n = inst.n_arms, inst.n_targets
     head = "the trace is not of this instance:"
     if abs(trace.margin - inst.margin) > Z_TOL:
@@ -214,10 +219,10 @@ def check_trace_instance(inst: Instance, trace: Trace) -> None:
     for i, y in enumerate(trace.yields):
         if y.arm >= m:
             raise FormatError(f"{head} yield {i} names arm {y.arm}; the instance has {m} arms")
-    for k, moves in enumerate(_moves(trace, m)):
-        if moves and abs(moves[0][2] - inst.homes[k, 2]) > Z_TOL:
-            raise FormatError(f"{head} arm {k}'s first move starts at height {moves[0][2]:.9g}, "
-                              f"its home is at {inst.homes[k, 2]:.9g}")  # fmt: skip
+    for key, have in (("arms", m), ("targets", n)):
+        said = trace.shape.get(key)
+        if said is not None and said != have:
+            raise FormatError(f"{head} it has {said} {key}, the instance {have}")
 
 
 def validate_trace(inst: Instance, trace: Trace) -> list[Violation]:

@@ -673,7 +673,8 @@ class HarvestSim:
             else:
                 slides.append(Slide(k, float(start[i]), float(end[i]), z[k], to))
             z[k] = to
-        return Trace(float(self.margin[b]), float(self.makespan[b]), attempts, slides, meta or {})
+        return Trace(float(self.margin[b]), float(self.makespan[b]), attempts, slides, meta or {},
+                     {"arms": self.m, "targets": self.n})  # fmt: skip
 
     def picks_per_arm(self) -> Tensor:
         """(B, m) long: how many targets each arm has started so far."""
