@@ -161,9 +161,15 @@ def trace_from_json(d: Any, path: Any = "trace") -> Trace:
         if not isinstance(a["success"], bool):
             raise FormatError(f"{w}: 'success' must be true or false, got {a['success']!r:.40}")
         attempts.append(
-            Attempt(_int(w, "arm", a["arm"]), _int(w, "target", a["target"]),
-                    _num(w, "start", a["start"]), _num(w, "end", a["end"]), a["success"],
-                    _num(w, "z_from", a["z_from"]), _num(w, "z_to", a["z_to"]))  # fmt: skip
+            Attempt(
+                _int(w, "arm", a["arm"]),
+                _int(w, "target", a["target"]),
+                _num(w, "start", a["start"]),
+                _num(w, "end", a["end"]),
+                a["success"],
+                _num(w, "z_from", a["z_from"]),
+                _num(w, "z_to", a["z_to"]),
+            )  # fmt: skip
         )
     slides = []
     for i, y in enumerate(_items(path, d, "yields", False)):
@@ -172,8 +178,13 @@ def trace_from_json(d: Any, path: Any = "trace") -> Trace:
             if key not in y:
                 raise FormatError(f"{w}: missing key '{key}'")
         slides.append(
-            Slide(_int(w, "arm", y["arm"]), _num(w, "start", y["start"]), _num(w, "end", y["end"]),
-                  _num(w, "z_from", y["z_from"]), _num(w, "z_to", y["z_to"]))  # fmt: skip
+            Slide(
+                _int(w, "arm", y["arm"]),
+                _num(w, "start", y["start"]),
+                _num(w, "end", y["end"]),
+                _num(w, "z_from", y["z_from"]),
+                _num(w, "z_to", y["z_to"]),
+            )  # fmt: skip
         )
     meta = d.get("meta", {})
     shape = {k: _int(str(path), k, d[k]) for k in ("arms", "targets") if k in d}
@@ -239,8 +250,13 @@ def validate_trace(inst: Instance, trace: Trace) -> list[Violation]:
                 out.append(Violation("early_start", f"arm {k}: {what} runs from {start:.9g} "
                                                     f"to {end:.9g}"))  # fmt: skip
             if start < t - _tol(t):
-                out.append(Violation("early_start", f"arm {k}: {what} starts at {start:.9g}, "
-                                                    f"before its previous move ends at {t:.9g}"))
+                out.append(
+                    Violation(
+                        "early_start",
+                        f"arm {k}: {what} starts at {start:.9g}, "
+                        f"before its previous move ends at {t:.9g}",
+                    )
+                )
             if abs(z0 - z) > Z_TOL:
                 out.append(Violation("teleport", f"arm {k}: {what} starts at height {z0:.9g}, "
                                                  f"the arm stands at {z:.9g}"))  # fmt: skip

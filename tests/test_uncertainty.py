@@ -130,7 +130,9 @@ def test_a_failed_apple_is_free_unless_retries_are_at_once():
     """By the rules the arm that failed may do anything next (and any arm may take the apple
     once it has left); with ``retry_at_once`` (open loop, hindsight) it must retry."""
     inst = Instance(default_homes(2), [[0.5, 0.0, 0.5], [0.5, 0.0, 0.9], [0.5, 0.0, 0.1]])
-    luck = _table(3, [[True, False], [False, False], [False, False]], [[2.0, 1.0]] + [[1.0, 1.0]] * 2)
+    luck = _table(
+        3, [[True, False], [False, False], [False, False]], [[2.0, 1.0]] + [[1.0, 1.0]] * 2
+    )
     for at_once in (False, True):
         sim = HarvestSim.from_instances([inst], backend="numpy", outcomes=[luck],
                                         retry_at_once=at_once)  # fmt: skip
@@ -467,9 +469,7 @@ def test_pybullet_injected_failures_leave_the_apple_on_the_tree():
             sum(np.argmin(np.c_[luck.failed, np.zeros(inst.n_targets, bool)], 1))
         )
         assert ep.world.picked.all() and ep.record.collisions == 0
-        assert sorted(a.target for a in trace.attempts if a.success) == list(
-            range(inst.n_targets)
-        )
+        assert sorted(a.target for a in trace.attempts if a.success) == list(range(inst.n_targets))
         assert any(mv.reason == "missed" for mv in ep.record.moves)
     finally:
         ep.close()

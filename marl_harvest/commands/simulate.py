@@ -225,8 +225,10 @@ def _simulate_outcomes(args: argparse.Namespace) -> int:
     else:
         solver = get_solver(args.method, args.time_limit)
         if not is_valid_plan_method(solver):
-            raise HarvestError(f"method {args.method!r} ignores the collision rule, so its plan "
-                               "cannot be played; choose a method whose plans are valid")  # fmt: skip
+            raise HarvestError(
+                f"method {args.method!r} ignores the collision rule, so its plan cannot be "
+                "played; choose a method whose plans are valid"
+            )
         plan = solver.solve([inst], seed=args.seed)[0]
         sim = open_loop([inst], [plan], luck)
         how = f"its plan (nominal makespan {plan.makespan:.4f} s) open loop"
@@ -239,8 +241,10 @@ def _simulate_outcomes(args: argparse.Namespace) -> int:
     print(f"{scenario.name}, seed {args.seed}, outcome seed {args.outcome_seed} (grasp failure "
           f"{model.grasp_failure:g}, duration noise {model.duration_noise:g}): method "
           f"{args.method}, {how}")  # fmt: skip
-    print(f"makespan {trace.makespan:.4f} s; {len(trace.attempts)} attempts, {fails} failed; "
-          f"trace {'valid' if not violations else 'INVALID'}; {1e3 * wall:.1f} ms")
+    print(
+        f"makespan {trace.makespan:.4f} s; {len(trace.attempts)} attempts, {fails} failed; "
+        f"trace {'valid' if not violations else 'INVALID'}; {1e3 * wall:.1f} ms"
+    )
     for v in violations:
         print(f"  {v}")
     if args.trace:

@@ -204,8 +204,10 @@ def _validate_trace(args: argparse.Namespace) -> int:
     for v in violations:
         print(f"{args.trace}: {v}")
     fails = sum(not a.success for a in trace.attempts)
-    print(f"{args.trace} on {where}: {'valid' if not violations else 'INVALID'}; "
-          f"{len(trace.attempts)} attempts ({fails} failed), makespan {trace.makespan:.4f}")
+    print(
+        f"{args.trace} on {where}: {'valid' if not violations else 'INVALID'}; "
+        f"{len(trace.attempts)} attempts ({fails} failed), makespan {trace.makespan:.4f}"
+    )
     return 0 if not violations else 1
 
 

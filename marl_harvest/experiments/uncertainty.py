@@ -235,9 +235,16 @@ def _record(data: Data, sims: dict[str, HarvestSim], insts: list, meta: list, na
             data.ok = data.ok and not bad
             data.counts["traces"] = data.counts.get("traces", 0) + 1
             data.counts["trace_violations"] = data.counts.get("trace_violations", 0) + len(bad)
-            data.rows.append({"scenario": name, "method": method, "instance": i, "outcome_seed": r,
-                              "makespan": float(sim.makespan[b]),
-                              "failed_grasps": int(np.asarray(sim.log_missed).sum(1)[b])})
+            data.rows.append(
+                {
+                    "scenario": name,
+                    "method": method,
+                    "instance": i,
+                    "outcome_seed": r,
+                    "makespan": float(sim.makespan[b]),
+                    "failed_grasps": int(np.asarray(sim.log_missed).sum(1)[b]),
+                }
+            )
 
 
 def compute(opts: Options) -> Data:
@@ -258,8 +265,10 @@ def compute(opts: Options) -> Data:
         insts = scenario.generate(count, opts.seed)
         exact = get_solver("exact", 30.0).solve(insts, seed=opts.seed)
         nn = get_solver("nearest_neighbour").solve(insts, seed=opts.seed)
-        pool = [[exact[i], nn[i]] + (_sampled_plans(nominal, inst, samples, opts.seed + i)
-                                     if nominal else []) for i, inst in enumerate(insts)]  # fmt: skip
+        pool = [[exact[i], nn[i]] for i in range(count)]
+        if nominal:
+            for i, inst in enumerate(insts):
+                pool[i] += _sampled_plans(nominal, inst, samples, opts.seed + i)
         for label, p, s in LEVELS:
             level = Uncertainty(p, s)
             tag = f"{name}|{label}"
@@ -330,9 +339,9 @@ def physics_part(opts: Options, data: Data, count: int) -> None:
             try:
                 trace = ep.sim.trace(0)
                 bad = validate_trace(inst, trace)
-                data.counts["physics_trace_violations"] = (
-                    data.counts.get("physics_trace_violations", 0) + len(bad)
-                )
+                data.counts["physics_trace_violations"] = data.counts.get(
+                    "physics_trace_violations", 0
+                ) + len(bad)
                 analytic = (closed_loop_policy(method.removeprefix("policy:"), [inst], [luck])
                             if method.startswith("policy:") else
                             closed_loop_rule(method, [inst], [luck], opts.seed))  # fmt: skip
@@ -391,6 +400,10 @@ def _goals(table: dict[str, dict[str, dict[str, float]]]) -> list[str]:
     return lines
 
 
+def _cell(r: dict[str, float]) -> str:
+    return f"{r['mean']:.3f} / {r['p90']:.3f} ({100 * (r['ratio'] - 1):+.1f} %)"
+
+
 def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
     table = summary(data)
     cols = [m for m in METHODS if any(m in row for row in table.values())]
@@ -398,8 +411,7 @@ def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
     lines = [head, "|" + "---|" * (len(cols) + 2)]
     for tag, row in table.items():
         name, label = tag.split("|")
-        cells = [f"{row[m]['mean']:.3f} / {row[m]['p90']:.3f} ({100 * (row[m]['ratio'] - 1):+.1f} %)"
-                 if m in row else "" for m in cols]  # fmt: skip
+        cells = [_cell(row[m]) if m in row else "" for m in cols]
         lines.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
     times = ["| scenario | noise | replanning, s per event | policy, s per decision |",
              "|---|---|---|---|"]  # fmt: skip
@@ -423,11 +435,12 @@ def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
         + "".join(f"\nSkipped: {s}." for s in data.skipped)
     )
     if data.physics:
-        body += ("\n\nPyBullet, {PHYSICS_SCENARIO}, {pf:.0f} % of grasps failing (injected; "
-                 "physical durations), the same outcomes in the analytic simulation:\n\n"
-                 "| method | episodes | makespan, PyBullet | analytic | failed grasps | "
-                 "collisions | rejected moves | truncated |\n|---|---|---|---|---|---|---|---|\n"
-                 ).format(PHYSICS_SCENARIO=PHYSICS_SCENARIO, pf=100 * PHYSICS_FAILURE)
+        body += (
+            f"\n\nPyBullet, {PHYSICS_SCENARIO}, {100 * PHYSICS_FAILURE:.0f} % of grasps failing "
+            "(injected; physical durations), the same outcomes in the analytic simulation:\n\n"
+            "| method | episodes | makespan, PyBullet | analytic | failed grasps | "
+            "collisions | rejected moves | truncated |\n|---|---|---|---|---|---|---|---|\n"
+        )
         for label in PHYSICS_METHODS:
             rs = [r for r in data.physics if r["method"] == label]
             if rs:
@@ -437,9 +450,9 @@ def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
                          f"{sum(r['collisions'] for r in rs)} | "
                          f"{sum(r['rejected_moves'] for r in rs)} | "
                          f"{sum(r['truncated'] for r in rs)} |\n")  # fmt: skip
-    obj = {"summary": table, "physics": data.physics, "decision_s": data.decision_s, "counts": data.counts,
-           "levels": LEVELS, "policies": data.policies, "skipped": data.skipped,
-           "runs": data.rows}  # fmt: skip
+    obj = {"summary": table, "physics": data.physics, "decision_s": data.decision_s,
+           "counts": data.counts, "levels": LEVELS, "policies": data.policies,
+           "skipped": data.skipped, "runs": data.rows}  # fmt: skip
     return body, obj
 
 

@@ -56,7 +56,6 @@ from marl_harvest.errors import HarvestError
 from marl_harvest.problem import Instance, Outcomes, Pick, Plan, Yield, yield_step
 from marl_harvest.sim import features as feat
 from marl_harvest.sim.backend import Array, get_ops
-from marl_harvest.traces import Attempt, Slide, Trace
 from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-exported)
     ARM_FEATURES,
     TARGET_FEATURES,
@@ -65,6 +64,7 @@ from marl_harvest.sim.features import (  # noqa: F401 (their old home: re-export
     split_state,
     state_dim,
 )
+from marl_harvest.traces import Attempt, Slide, Trace
 
 Tensor = Array  # a torch.Tensor or a np.ndarray, by backend
 
