@@ -492,3 +492,30 @@ def test_validate_of_a_plan_ignores_the_outcome_model():
     inst = sc.generate(1, 0)[0]
     plan = get_solver("nearest_neighbour").solve([inst])[0]
     assert validate(inst, plan) == []
+
+
+def test_pettingzoo_env_plays_the_outcome_model():
+    """A scenario with [uncertainty]: the AEC env passes PettingZoo's API test, and the same
+    seed and outcome seed replay the same episode (failed grasps included)."""
+    from pettingzoo.test import api_test
+
+    import marl_harvest.harvest_v0 as harvest
+
+    api_test(harvest.env(scenario=NOISY), num_cycles=100)
+
+    def play(outcome_seed: int) -> tuple[float, int]:
+        env = harvest.env(scenario=NOISY)
+        env.reset(seed=4, options={"outcome_seed": outcome_seed})
+        steps = 0
+        for _ in env.agent_iter():
+            obs, _, term, trunc, info = env.last()
+            if term or trunc:
+                env.step(None)
+                continue
+            env.step(int(np.flatnonzero(obs["action_mask"])[0]))
+            steps += 1
+        return info["makespan"], steps
+
+    assert play(3) == play(3)
+    assert play(3) != play(4)
+    assert play(3)[1] > 10  # more decisions than apples: some grasps failed

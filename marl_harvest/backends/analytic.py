@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from marl_harvest.errors import HarvestError
-from marl_harvest.problem import Instance, Outcomes, Plan
+from marl_harvest.problem import Instance, Outcomes, Plan, draw_outcomes, outcome_rng
 from marl_harvest.scenario import Scenario
 from marl_harvest.sim import HarvestSim
 
@@ -32,10 +32,12 @@ class Episode:
         seed: int | None = None,
         instance: Instance | None = None,
         outcomes: Outcomes | None = None,
+        outcome_seed: int | None = None,
     ) -> None:
-        """A new episode: ``instance``, or a draw of the scenario; ``outcomes`` (docs/rules.md
-        §8) the luck it meets, None for the deterministic rules."""
-        self.outcomes = outcomes
+        """A new episode: ``instance``, or a draw of the scenario. ``outcomes`` (docs/rules.md
+        §8) the luck it meets; without them, an instance with an outcome model draws its luck
+        from ``outcome_rng(outcome_seed, 0)``, or without that from the episode's generator;
+        otherwise the deterministic rules."""
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         if instance is None:
@@ -46,6 +48,11 @@ class Episode:
                 f"targets; this environment was built for {self.m} arms and {self.n} targets"
             )
         self.instance = instance
+        model = instance.uncertainty
+        if outcomes is None and model is not None:
+            rng = self._rng if outcome_seed is None else outcome_rng(outcome_seed, 0)
+            outcomes = draw_outcomes(model, instance.n_targets, rng)
+        self.outcomes = outcomes
         self.sim = self._make_sim(instance)
         self._refresh()
 

@@ -250,12 +250,19 @@ def _ignored(value: Any) -> None:
     return None
 
 
+def _outcome_seed(value: Any) -> int | None:
+    return check_seed(value)
+
+
 def episode_options(n: int, m: int) -> dict[str, Callable[[Any], Any]]:
     """The ``reset(options=...)`` keys of the AEC, parallel and single-policy envs:
-    ``instance`` (an Instance of the env's shape, played instead of a drawn one) and
+    ``instance`` (an Instance of the env's shape, played instead of a drawn one),
+    ``outcome_seed`` (under an outcome model, docs/rules.md §8: the episode's luck is
+    ``outcome_rng(outcome_seed, 0)``'s, instead of the env's own generator's) and
     ``options``, accepted and ignored (PettingZoo's ``api_test`` sends
     ``options={"options": 1}`` to see that reset takes options at all)."""
-    return {"instance": instance_option(n, m), "options": _ignored}
+    return {"instance": instance_option(n, m), "outcome_seed": _outcome_seed,
+            "options": _ignored}  # fmt: skip
 
 
 class HarvestEnvBase(EpisodeViews):
@@ -310,7 +317,7 @@ class HarvestEnvBase(EpisodeViews):
 
     def _reset_episode(self, seed: Any, options: dict[str, Any] | None) -> None:
         seed, opts = check_seed(seed), check_options(options, self._options)
-        self._episode.reset(seed, opts.get("instance"))
+        self._episode.reset(seed, opts.get("instance"), outcome_seed=opts.get("outcome_seed"))
         self._has_reset = True
 
     def _need_reset(self, what: str) -> None:

@@ -103,7 +103,7 @@ class HarvestSingleEnv(EpisodeViews, gym.Env):
     ) -> tuple[dict, dict]:
         seed, opts = check_seed(seed), check_options(options, self._options)
         super().reset(seed=seed)
-        self._episode.reset(seed, opts.get("instance"))
+        self._episode.reset(seed, opts.get("instance"), outcome_seed=opts.get("outcome_seed"))
         self.num_steps = 0
         return self._obs(), {"makespan": 0.0}
 

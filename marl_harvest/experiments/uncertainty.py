@@ -163,7 +163,7 @@ def replan_episode(
 ) -> tuple[HarvestSim, int, float]:
     """Replanning (module doc): (the finished episode, events planned at, seconds planning)."""
     from marl_harvest.backends.control import _policy as cached_policy
-    from marl_harvest.policies.decoding import rollout
+    from marl_harvest.policies.decoding import Trajectory, rollout
 
     policy = cached_policy(path)
     gen = torch.Generator().manual_seed(seed)
@@ -182,6 +182,7 @@ def replan_episode(
                 while True:
                     rows = view.take(one.repeat(batch))
                     tr = rollout(policy, rows, greedy=batch == 1, generator=gen, record=True)
+                    assert isinstance(tr, Trajectory)
                     b = int(torch.argmin(tr.makespan))
                     if float(tr.makespan[b]) < best:
                         best = float(tr.makespan[b])
@@ -195,7 +196,7 @@ def replan_episode(
         mask = sim.action_mask()[0]
         a = plan.pop(0) if plan else sim.n
         if not bool(mask[a]):  # the plan's next decision no longer fits: its first legal move
-            a = int(torch.flatnonzero(mask)[0]) if not bool(mask[sim.n]) else sim.n
+            a = int(torch.nonzero(mask)[0, 0]) if not bool(mask[sim.n]) else sim.n
             plan = []
         sim.step(torch.tensor([a]))
     return sim, events, thinking
