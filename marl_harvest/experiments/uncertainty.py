@@ -368,13 +368,19 @@ def summary(data: Data) -> dict[str, dict[str, dict[str, float]]]:
     for tag in tags:
         rows = [r for r in data.rows if r["scenario"] == tag]
         ref = np.mean([r["makespan"] for r in rows if r["method"] == "hindsight"])
+        best = {(r["instance"], r["outcome_seed"]): r["makespan"] for r in rows
+                if r["method"] == "hindsight"}  # fmt: skip
         out[tag] = {}
         for method in METHODS:
             ms = [r["makespan"] for r in rows if r["method"] == method]
+            # Runs that beat the hindsight optimum's class (closed loop may defer a retry).
+            below = sum(r["makespan"] < best[(r["instance"], r["outcome_seed"])] - 1e-9
+                        for r in rows if r["method"] == method)  # fmt: skip
             if ms:
                 out[tag][method] = {"mean": float(np.mean(ms)),
                                     "p90": float(np.percentile(ms, 90)),
-                                    "ratio": float(np.mean(ms) / ref), "runs": len(ms)}  # fmt: skip
+                                    "ratio": float(np.mean(ms) / ref), "runs": len(ms),
+                                    "below_hindsight": int(below)}  # fmt: skip
     return out
 
 
@@ -422,6 +428,7 @@ def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
         times.append(f"| {name} | {label} | {d.get('replan_per_event', math.nan):.4f} | "
                      f"{pol:.5f} |")  # fmt: skip
     c = data.counts
+    below = sum(r.get("below_hindsight", 0) for t in table.values() for r in t.values())
     body = (
         "Mean / 90th percentile makespan (s), and the mean's distance from the hindsight "
         "optimum's. Noise: grasp failure / duration noise, in %.\n\n"
@@ -432,8 +439,9 @@ def report(data: Data, opts: Options) -> tuple[str, dict[str, Any]]:
         + "\n".join(_goals(table))
         + f"\n\nTraces checked: {c.get('traces', 0)}, violations: {c.get('trace_violations', 0)}."
         f" Hindsight searches stopped unproven at their limit: {c.get('hindsight_unproven', 0)}"
-        " (their best plan is used: an upper bound on the optimum).\n"
-        + "".join(f"\nSkipped: {s}." for s in data.skipped)
+        " (their best plan is used: an upper bound on the optimum). Runs below the hindsight "
+        f"optimum (a closed-loop arm may leave a failed apple for later, which the hindsight "
+        f"class does not): {below}.\n" + "".join(f"\nSkipped: {s}." for s in data.skipped)
     )
     if data.physics:
         body += (
