@@ -28,6 +28,12 @@ Choices where the rules are silent (docs/rules.md §7):
   it starts: the arm is idle and undecided again, and the arms that already chose WAIT
   at this instant wake up (it is "the next moment some arm finishes an action").
 
+Outcomes (docs/rules.md §8): built with ``outcomes`` (per row, apple and attempt: whether the
+grasp fails and the factor on its duration), a pick is an attempt that takes its realised time
+and may leave the apple on the tree; observations show nominal ends (``shown``), the log keeps
+realised ends and failures (``trace``), and ``nominal_view`` is the state as a planner knows it.
+Without outcomes every array and result is what it was before, to the bit.
+
 ``dtype`` float64 (default) gives plans that pass the validator; float32 is faster
 and fine for training rollouts, but its start times are too coarse for the validator's
 1e-9 tolerance. ``backend="torch"`` (default) holds torch tensors; ``backend="numpy"`` numpy
