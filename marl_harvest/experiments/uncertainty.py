@@ -22,6 +22,9 @@ seed r draws its outcomes from ``outcome_rng(r, i)`` (common random numbers). Me
   sees;
 * ``nearest_neighbour``: the rule, closed loop.
 
+``--policy P`` (once or twice): P serves as ``policy`` (and the second as ``policy_robust``) on
+every scenario, instead of the shipped ones.
+
 Every run's trace goes through the independent checker (:func:`validate_trace`).
 """
 
@@ -30,12 +33,19 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from marl_harvest.experiments.common import Options, _show, progress_bar, repository_file
+from marl_harvest.experiments.common import (
+    Options,
+    _show,
+    progress_bar,
+    repository_file,
+    resolve_policies,
+)
 from marl_harvest.experiments.plotting import png_path, pyplot, save_figure
 from marl_harvest.problem import (
     Instance,
@@ -258,10 +268,17 @@ def compute(opts: Options) -> Data:
     draws, samples = (4, 3) if opts.quick else (SAA_DRAWS, SAA_SAMPLES)
     scenarios = SCENARIOS[:1] if opts.quick else SCENARIOS
     bar = progress_bar(len(scenarios) * len(LEVELS) * count * seeds, "uncertainty")
+    named = [r.path for r in resolve_policies(opts, [], data.skipped)] if opts.policies else []
     for name, nominal_name, robust_name in scenarios:
         scenario = load_scenario(repository_file(f"scenarios/{name}.toml") or name)
-        nominal = _policy(opts, nominal_name, data.skipped)
-        robust = _policy(opts, robust_name, data.skipped)
+        if named:  # --policy: the nominal one, then the robust one, for every scenario
+            nominal: str | None = named[0]
+            robust = named[1] if len(named) > 1 else None
+            nominal_name = Path(named[0]).stem
+            robust_name = Path(robust).stem if robust else ""
+        else:
+            nominal = _policy(opts, nominal_name, data.skipped)
+            robust = _policy(opts, robust_name, data.skipped)
         data.policies[name] = {"policy": nominal_name, "policy_robust": robust_name}
         insts = scenario.generate(count, opts.seed)
         exact = get_solver("exact", 30.0).solve(insts, seed=opts.seed)
