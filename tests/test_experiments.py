@@ -226,7 +226,7 @@ def test_pareto_picks_the_policy_of_the_closest_arm_count():
         scen, _ = load_case(name)
         assert pick_policy(scen, refs).label == label, name
     scen, source = load_case("cube10_4arm")
-    assert (scen.arms, scen.targets) == (4, 10) and "built in code" in source
+    assert (scen.arms, scen.targets) == (4, 10)  # scenarios/cube10_4arm.toml since issue 29
 
 
 @pytest.mark.parametrize(

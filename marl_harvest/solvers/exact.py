@@ -717,6 +717,37 @@ class ExactSolver:
         deadline = Deadline(seconds, self.clock)
         return improve(inst, start, rng=np.random.default_rng(seed), deadline=deadline)
 
+    def _first_plans(
+        self,
+        inst: Instance,
+        where: str,
+        incumbent: Plan | None,
+        outcomes: Outcomes | None,
+        deadline: float,
+    ) -> tuple[float, Plan | None]:
+        """The first incumbent: nearest neighbour (under ``outcomes``, closed loop), the plan
+        passed in, and ``ls_time`` of local search on the better one (not under outcomes)."""
+        starts = [NearestNeighbourSolver().solve([inst])[0] if outcomes is None else
+                  _nearest_under(inst, outcomes)]  # fmt: skip
+        if outcomes is not None and incumbent is not None:
+            raise HarvestError(f"{where}: the hindsight search takes no initial plan")
+        if incumbent is not None:
+            bad = validate(inst, incumbent)
+            if bad:
+                raise HarvestError(f"{where}: the initial plan is invalid: {bad[0]}")
+            starts.append(incumbent)
+        starts = [p for p in starts if _complete(inst, p)]
+        budget = self._ls_budget(deadline - self.clock()) if outcomes is None else 0.0
+        if starts and budget > 0:
+            first = min(starts, key=lambda p: p.makespan)
+            ls_deadline = Deadline(budget, self.clock)
+            starts.append(improve(inst, first, rng=np.random.default_rng(0), deadline=ls_deadline))
+        best_ms, best_plan = math.inf, None
+        for p in starts:
+            if _complete(inst, p) and p.makespan < best_ms:
+                best_ms, best_plan = p.makespan, p
+        return best_ms, best_plan
+
     def solve_one(
         self,
         inst: Instance,
@@ -740,25 +771,7 @@ class ExactSolver:
         t0 = clock()
         deadline = math.inf if self.time_limit is None else t0 + self.time_limit
         n = inst.n_targets
-        best_ms, best_plan = math.inf, None
-        starts = [NearestNeighbourSolver().solve([inst])[0] if outcomes is None else
-                  _nearest_under(inst, outcomes)]  # fmt: skip
-        if outcomes is not None and incumbent is not None:
-            raise HarvestError(f"{where}: the hindsight search takes no initial plan")
-        if incumbent is not None:
-            bad = validate(inst, incumbent)
-            if bad:
-                raise HarvestError(f"{where}: the initial plan is invalid: {bad[0]}")
-            starts.append(incumbent)
-        starts = [p for p in starts if _complete(inst, p)]
-        budget = self._ls_budget(deadline - clock()) if outcomes is None else 0.0
-        if starts and budget > 0:
-            first = min(starts, key=lambda p: p.makespan)
-            ls_deadline = Deadline(budget, clock)
-            starts.append(improve(inst, first, rng=np.random.default_rng(0), deadline=ls_deadline))
-        for p in starts:
-            if _complete(inst, p) and p.makespan < best_ms:
-                best_ms, best_plan = p.makespan, p
+        best_ms, best_plan = self._first_plans(inst, where, incumbent, outcomes, deadline)
         if outcomes is not None:
             best_ms = min(best_ms, upper)
         start_ms = best_ms
