@@ -16,13 +16,22 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from marl_harvest.atomic import atomic_text, safe_file_name
-from marl_harvest.problem import Instance, Plan, validate, write_instances, write_plans
-from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method
+from marl_harvest.errors import HarvestError
+from marl_harvest.problem import (
+    Instance,
+    Plan,
+    plan_from_json,
+    validate,
+    write_instances,
+    write_plans,
+)
+from marl_harvest.solvers import Solver, get_solver, is_valid_plan_method, method_file
 
 
 def solve_with_progress(
@@ -33,8 +42,7 @@ def solve_with_progress(
     Batched methods (``solver.batched``) get all instances in one call, so their per-instance
     time is what a batch costs, as the user would run them.
     """
-    whole = getattr(solver, "batched", False)
-    chunk = max(1, len(instances) if whole else len(instances) // 20)
+    chunk = _chunk(solver, len(instances))
     plans: list[Plan] = []
     totals: dict[str, int] = {}
     with tqdm(
@@ -68,21 +76,99 @@ class MethodResult:
     notes: str = ""  # solver statistics, e.g. how many routes needed a repair
 
 
+def _chunk(solver: Solver, count: int) -> int:
+    """Instances per call: all at once for batched methods, else twentieths (one seed each)."""
+    return max(1, count if getattr(solver, "batched", False) else count // 20)
+
+
+def evaluate_task(
+    name: str, shipped: Any, part: list[Instance], seed: int, time_limit: float | None
+) -> dict[str, Any]:
+    """One ``--ray`` task (on a worker): ``name`` on a chunk of instances, as
+    :func:`solve_with_progress` calls it locally (the chunk's first instance's seed)."""
+    from marl_harvest.cluster import local_copy
+
+    path = method_file(name)
+    if path is not None and shipped is not None:
+        name = name.replace(path, local_copy(shipped), 1)
+    solver = get_solver(name, time_limit)
+    plans = solver.solve(part, seed=seed)
+    stats = {k: int(v) for k, v in (getattr(solver, "stats", None) or {}).items()}
+    return {"plans": [p.to_json() for p in plans], "stats": stats}
+
+
+def _solve_on_ray(
+    instances: Sequence[Instance],
+    methods: Sequence[str],
+    seed: int,
+    time_limit: float | None,
+    address: str,
+    resume: Path | None,
+) -> tuple[dict[str, list[Plan]], dict[str, dict[str, int]]]:
+    """Every method's plans from Ray tasks (:mod:`marl_harvest.cluster`): the same chunks and
+    seeds as a local run, so deterministic methods give the same plans."""
+    from marl_harvest.cluster import JobFolder, Task, connect, run_tasks, ship_file
+
+    ray = connect(address)
+    try:
+        tasks, owners, shipped = [], [], {}
+        for name in methods:
+            path = method_file(name)
+            if path is not None and path not in shipped:
+                shipped[path] = ship_file(ray, path)
+            chunk = _chunk(get_solver(name, time_limit), len(instances))
+            for i in range(0, len(instances), chunk):
+                part = list(instances[i : i + chunk])
+                sent = shipped.get(path) if path is not None else None
+                tasks.append(Task(f"{safe_file_name(name)}__{i}",
+                                  f"{name} on instances {i}..{i + len(part) - 1}", len(part),
+                                  (name, sent, part, seed + i, time_limit)))  # fmt: skip
+                owners.append(name)
+        job = {"command": "evaluate", "instances": [i.to_json() for i in instances[:1]],
+               "count": len(instances), "seed": seed, "time_limit": time_limit,
+               "tasks": [t.key for t in tasks],
+               "policies": {p: v[1] for p, v in shipped.items()}}  # fmt: skip
+        folder = JobFolder(resume, job) if resume is not None else None
+        total = sum(t.size for t in tasks)
+        with tqdm(total=total, desc="evaluate (ray)", unit="inst", file=sys.stderr,
+                  disable=not sys.stderr.isatty(), leave=False) as bar:  # fmt: skip
+            results = run_tasks(ray, evaluate_task, tasks, folder, bar)
+    finally:
+        ray.shutdown()
+    plans: dict[str, list[Plan]] = {name: [] for name in methods}
+    stats: dict[str, dict[str, int]] = {name: {} for name in methods}
+    for name, res in zip(owners, results, strict=True):
+        plans[name] += [plan_from_json(p, f"{name} plan") for p in res["plans"]]
+        for k, v in res["stats"].items():
+            stats[name][k] = stats[name].get(k, 0) + int(v)
+    return plans, stats
+
+
 def evaluate(
     instances: Sequence[Instance],
     methods: Sequence[str],
     seed: int = 0,
     time_limit: float | None = None,
+    ray: str | None = None,
+    resume: Path | None = None,
 ) -> tuple[list[MethodResult], dict[str, list[Plan]], str | None]:
-    """Run every method; return the rows, the plans by method, and the reference's name."""
+    """Run every method; return the rows, the plans by method, and the reference's name.
+    ``ray``: on a Ray cluster (None: here; "" a local Ray; "auto" or HOST:PORT), with
+    ``resume`` the folder of its finished tasks."""
     plans: dict[str, list[Plan]] = {}
     valid_kind: dict[str, bool] = {}
     notes: dict[str, str] = {}
+    remote: dict[str, dict[str, int]] = {}
+    if ray is not None:
+        plans, remote = _solve_on_ray(instances, methods, seed, time_limit, ray, resume)
+    elif resume is not None:
+        raise HarvestError("--resume DIR: the finished tasks of a --ray run; add --ray")
     for name in methods:
         solver = get_solver(name, time_limit)
-        plans[name] = solve_with_progress(solver, instances, seed, desc=name)
+        if ray is None:
+            plans[name] = solve_with_progress(solver, instances, seed, desc=name)
         valid_kind[name] = is_valid_plan_method(solver)
-        st = getattr(solver, "stats_total", None)
+        st = getattr(solver, "stats_total", None) or remote.get(name)
         if st and "repaired" in st:
             notes[name] = (
                 f"{st['repaired']}/{st.get('instances', len(instances))} instances repaired"

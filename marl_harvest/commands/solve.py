@@ -140,7 +140,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if twice is not None:  # two methods whose labels make one file name
         raise HarvestError(f"--methods: two methods would write {out / twice}; name each once")
     t0 = time.perf_counter()
-    rows, plans, ref = evaluate(instances, methods, seed=args.seed, time_limit=args.time_limit)
+    rows, plans, ref = evaluate(
+        instances,
+        methods,
+        seed=args.seed,
+        time_limit=args.time_limit,
+        ray=args.ray,
+        resume=Path(args.resume) if args.resume else None,
+    )
     meta = {"test_set": name, "instances": len(instances), "arms": m, "targets": n,
             "seed": args.seed, "methods": methods, "time_limit": args.time_limit,
             "reference": ref, "command": " ".join(["marl-harvest", *sys.argv[1:]])}  # fmt: skip
@@ -254,6 +261,17 @@ def add_commands(sub: Any) -> None:
         help="seconds per instance (ortools, exact, +ls, +search)",
     )
     e.add_argument("--out-dir", default="logs/evaluate")
+    e.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        metavar="ADDRESS",
+        help="solve on Ray (pip install 'marl-harvest[ray]'): alone, a local Ray on this "
+        "machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT of a head",
+    )
+    e.add_argument(
+        "--resume", metavar="DIR", help="--ray: keep each finished task in DIR; skip those there"
+    )
     e.set_defaults(func=cmd_evaluate)
 
     v = sub.add_parser(

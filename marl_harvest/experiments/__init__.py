@@ -98,8 +98,10 @@ ONLY_SOME = {
     "scenarios": "--scenarios",
     "exact_limit": "--exact-limit",
     "jobs": "--jobs",
+    "ray": "--ray",
+    "resume": "--resume",
 }
-TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs"}}
+TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs", "ray", "resume"}}
 
 
 def experiment_outputs(opts: Options, experiment: ModuleType) -> OutputGate:
@@ -183,6 +185,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         scenarios=args.scenarios.split(",") if args.scenarios is not None else None,
         exact_limit=args.exact_limit,
         jobs=args.jobs,
+        ray=args.ray,
+        resume=Path(args.resume) if args.resume else None,
     )
     out = run_experiment(opts)
     print(out.markdown)
@@ -243,5 +247,18 @@ def add_experiment_command(subparsers: Any) -> None:
         type=int,
         help="pareto: run the scenarios in this many processes, one thread each (default 1; "
         "a scenario's methods always share one process, so their ratios hold)",
+    )
+    x.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        metavar="ADDRESS",
+        help="pareto: run the tasks on Ray (pip install 'marl-harvest[ray]'): alone, a local Ray "
+        "on this machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT of a head",
+    )
+    x.add_argument(
+        "--resume",
+        metavar="DIR",
+        help="pareto --ray: keep each finished task's result in DIR, and skip those already there",
     )
     x.set_defaults(func=cmd_experiment)

@@ -54,6 +54,8 @@ class Options:
     scenarios: list[str] | None = None
     exact_limit: float | None = None
     jobs: int | None = None  # processes (one thread each) the scenarios are shared among
+    ray: str | None = None  # --ray: None not at all, "" a local Ray, "auto" or HOST:PORT
+    resume: Path | None = None  # --resume DIR: the finished tasks of a --ray run
 
     def n(self, default: int, quick: int) -> int:
         if self.count is not None:
@@ -339,6 +341,10 @@ def _command(opts: Options) -> str:
         parts += ["--exact-limit", f"{opts.exact_limit:g}"]
     if opts.jobs is not None:
         parts += ["--jobs", str(opts.jobs)]
+    if opts.ray is not None:
+        parts += ["--ray"] + ([opts.ray] if opts.ray else [])
+    if opts.resume is not None:
+        parts += ["--resume", str(opts.resume)]
     if opts.out_dir != Path(DEFAULT_OUT_DIR):
         parts += ["--out-dir", str(opts.out_dir)]
     return " ".join(parts)

@@ -440,11 +440,103 @@ def _run_case(
                 file=sys.stderr,
                 flush=True,
             )
+    return _finish_case(name, scen, source, ref, points, count)
+
+
+def _finish_case(
+    name: str, scen: Scenario, source: str, ref: PolicyRef | None, points: list[Point], count: int
+) -> Case:
+    """The case of these points: the reference per instance, and every point's gaps to it."""
     reference, proven, below = _reference(points, count)
     for p in points:
         if p.error is None:
             p.gaps = p.makespans / reference - 1
     return Case(name, source, scen.arms, scen.targets, ref, points, reference, proven, below)
+
+
+# ----------------------------------------------------------------------------- on Ray
+
+#: Instances per Ray task (small enough to balance; a budget is per instance either way).
+RAY_CHUNK = 5
+
+
+def _point_json(p: Point) -> dict[str, Any]:
+    return {"makespans": p.makespans.tolist(), "times": p.times.tolist(),
+            "cpu": None if p.cpu is None else p.cpu.tolist(), "invalid": p.invalid,
+            "error": p.error,
+            "proven": None if p.proven is None else p.proven.tolist()}  # fmt: skip
+
+
+def ray_task(method: str, b: str, ref: PolicyRef | None, shipped: Any, insts: list[Instance],
+             seed: int, limit: float) -> dict[str, Any]:  # fmt: skip
+    """One Ray task (on a worker): one method at one budget on a chunk of instances, the first
+    of which is instance ``seed - opts.seed`` of the case (so instance i keeps seed + i)."""
+    import dataclasses
+
+    from marl_harvest.cluster import local_copy
+
+    def tick(k: int, where: str = "") -> None:
+        pass
+
+    if method == "exact":
+        return _point_json(_solve_exact(insts, limit, tick))
+    if ref is not None and shipped is not None:
+        ref = dataclasses.replace(ref, path=local_copy(shipped))
+    solver = make_solver(method, b, ref)
+    if b == "greedy":  # compile / cache warm-up outside the timing, as run locally
+        solver.solve([insts[0]], seed=seed)
+    return _point_json(_solve_point(solver, method, b, insts, seed, tick))
+
+
+def _cat(parts: list[dict[str, Any]], key: str) -> np.ndarray:
+    """One point's ``key`` over its chunks, in instance order."""
+    return np.concatenate([np.asarray(r[key]) for r in parts])
+
+
+def _run_cases_on_ray(plan: list, count: int, opts: Options, limit: float, bar: Any) -> list[Case]:
+    """The job's tasks on Ray (:mod:`marl_harvest.cluster`), then each case as locally."""
+    from marl_harvest.cluster import JobFolder, Task, chunks, connect, run_tasks, ship_file
+
+    ray = connect(opts.ray)
+    try:
+        shipped = {r.path: ship_file(ray, r.path) for *_, r, _, _ in plan if r is not None}
+        tasks, keys = [], []
+        for name, scen, _, ref, jobs, run_exact in plan:
+            insts = scen.generate(count, opts.seed)
+            for method, b in jobs + ([("exact", "exact")] if run_exact else []):
+                for part in chunks(count, RAY_CHUNK):
+                    what = f"{name} {method} {b} on instances {part.start}..{part.stop - 1}"
+                    key = f"{name}__{method}__{b}__{part.start}".replace(" ", "_")
+                    sent = shipped.get(ref.path) if ref is not None else None
+                    args = (method, b, ref, sent, [insts[i] for i in part], opts.seed + part.start,
+                            limit)  # fmt: skip
+                    tasks.append(Task(key, what, len(part), args))
+                    keys.append((name, method, b))
+        job = {"experiment": "pareto", "count": count, "seed": opts.seed, "exact_limit": limit,
+               "tasks": [t.key for t in tasks],
+               "policies": {p: v[1] for p, v in shipped.items()}}  # fmt: skip
+        folder = JobFolder(opts.resume, job) if opts.resume is not None else None
+        results = run_tasks(ray, ray_task, tasks, folder, bar)
+    finally:
+        ray.shutdown()
+    by_point: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for key, res in zip(keys, results, strict=True):
+        by_point.setdefault(key, []).append(res)
+    cases = []
+    for name, scen, source, ref, jobs, run_exact in plan:
+        points = []
+        for method, b in jobs + ([("exact", "exact")] if run_exact else []):
+            parts = by_point[(name, method, b)]
+            err = next((r["error"] for r in parts if r["error"]), None)
+            if err is not None:
+                points.append(Point(method, b, np.array([]), np.array([]), error=err))
+                continue
+            proven = _cat(parts, "proven").astype(bool) if parts[0]["proven"] is not None else None
+            points.append(Point(method, b, _cat(parts, "makespans"), _cat(parts, "times"),
+                                sum(r["invalid"] for r in parts), None, proven, None,
+                                _cat(parts, "cpu")))  # fmt: skip
+        cases.append(_finish_case(name, scen, source, ref, points, count))
+    return cases
 
 
 def _case_in_process(args: tuple, progress: Any) -> Case:
@@ -509,8 +601,14 @@ def compute(opts: Options) -> Pareto:
         plan.append((name, scen, source, ref, _jobs(budget_list, ref), run_exact))
     total = count * sum(len(jobs) + run_exact for *_, jobs, run_exact in plan)
     workers = _workers(opts, len(plan))
+    if opts.resume is not None and opts.ray is None:
+        raise HarvestError("--resume DIR: the finished tasks of a --ray run; add --ray")
     with progress_bar(total, "pareto") as bar:
-        if workers == 1:
+        if opts.ray is not None:
+            if opts.jobs is not None:
+                raise HarvestError("--jobs and --ray: choose one (Ray uses the cluster's CPUs)")
+            cases = _run_cases_on_ray(plan, count, opts, limit, bar)
+        elif workers == 1:
 
             def tick(k: int, where: str = "") -> None:
                 bar.update(k)
