@@ -82,9 +82,13 @@ def _reachable(address: str) -> None:
 
 def connect(address: str | None, num_cpus: int | None = None, package: str = "marl_harvest") -> Any:
     """Start or join Ray (module doc) and check that its workers run this project's version;
-    returns the ``ray`` module. ``package``: what the workers must import (tests name a
-    missing one to see the error)."""
+    returns the ``ray`` module (:func:`disconnect` ends it). A Ray this process already runs
+    is used as it is when no address is given. ``package``: what the workers must import
+    (tests name a missing one to see the error)."""
     ray = _ray()
+    global _STARTED
+    if ray.is_initialized() and address in (None, "") and num_cpus is None and not _STARTED:
+        return ray  # this process's own Ray (an API user, a benchmark): use it, leave it up
     if ray.is_initialized():
         ray.shutdown()
     if address not in (None, "", "auto"):
@@ -103,21 +107,34 @@ def connect(address: str | None, num_cpus: int | None = None, package: str = "ma
 
     here = str(marl_harvest.__version__)
 
+    _STARTED = True
     probe = ray.remote(num_cpus=0, max_retries=0)(_probe)
     try:
         there = ray.get(probe.remote(package), timeout=120)
     except Exception as e:  # a worker that cannot import the project, or never starts
-        ray.shutdown()
+        disconnect(ray)
         first = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         raise HarvestError(
             f"--ray: the cluster's workers cannot run {package} ({first}); install the project "
             "on every node (pip install 'marl-harvest[ray]')"
         ) from None
     if package == "marl_harvest" and there != here:
-        ray.shutdown()
+        disconnect(ray)
         raise HarvestError(f"--ray: the cluster runs marl-harvest {there}, this is {here}; "
                            "install the same version on every node")  # fmt: skip
     return ray
+
+
+def disconnect(ray: Any) -> None:
+    """Shut down the Ray that :func:`connect` started (not one the process had already)."""
+    global _STARTED
+    if _STARTED:
+        ray.shutdown()
+        _STARTED = False
+
+
+#: Whether :func:`connect` started (or joined) the Ray this process runs.
+_STARTED = False
 
 
 def _probe(package: str) -> str:

@@ -107,7 +107,7 @@ def _solve_on_ray(
 ) -> tuple[dict[str, list[Plan]], dict[str, dict[str, int]]]:
     """Every method's plans from Ray tasks (:mod:`marl_harvest.cluster`): the same chunks and
     seeds as a local run, so deterministic methods give the same plans."""
-    from marl_harvest.cluster import JobFolder, Task, connect, run_tasks, ship_file
+    from marl_harvest.cluster import JobFolder, Task, connect, disconnect, run_tasks, ship_file
 
     ray = connect(address)
     try:
@@ -134,7 +134,7 @@ def _solve_on_ray(
                   disable=not sys.stderr.isatty(), leave=False) as bar:  # fmt: skip
             results = run_tasks(ray, evaluate_task, tasks, folder, bar)
     finally:
-        ray.shutdown()
+        disconnect(ray)
     plans: dict[str, list[Plan]] = {name: [] for name in methods}
     stats: dict[str, dict[str, int]] = {name: {} for name in methods}
     for name, res in zip(owners, results, strict=True):

@@ -495,7 +495,15 @@ def _cat(parts: list[dict[str, Any]], key: str) -> np.ndarray:
 
 def _run_cases_on_ray(plan: list, count: int, opts: Options, limit: float, bar: Any) -> list[Case]:
     """The job's tasks on Ray (:mod:`marl_harvest.cluster`), then each case as locally."""
-    from marl_harvest.cluster import JobFolder, Task, chunks, connect, run_tasks, ship_file
+    from marl_harvest.cluster import (
+        JobFolder,
+        Task,
+        chunks,
+        connect,
+        disconnect,
+        run_tasks,
+        ship_file,
+    )
 
     ray = connect(opts.ray)
     try:
@@ -518,7 +526,7 @@ def _run_cases_on_ray(plan: list, count: int, opts: Options, limit: float, bar: 
         folder = JobFolder(opts.resume, job) if opts.resume is not None else None
         results = run_tasks(ray, ray_task, tasks, folder, bar)
     finally:
-        ray.shutdown()
+        disconnect(ray)
     by_point: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for key, res in zip(keys, results, strict=True):
         by_point.setdefault(key, []).append(res)
