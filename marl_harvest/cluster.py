@@ -219,14 +219,20 @@ def run_tasks(
     tasks: Sequence[Task],
     folder: JobFolder | None,
     bar: Any,
+    check: Callable[[Any, Task], str | None] | None = None,
 ) -> list[Any]:
     """Every task's JSON result, in order: from ``folder`` where done, else from Ray (one CPU
-    each, retried where a worker dies); ``bar`` advances by each task's size."""
+    each, retried where a worker dies); ``bar`` advances by each task's size. ``check(result,
+    task)``: what is wrong with a result read back from the folder (None: nothing)."""
     results: list[Any] = [None] * len(tasks)
     remote = ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)(_call)
     pending: dict[Any, int] = {}
     for i, t in enumerate(tasks):
         got = folder.done(t) if folder is not None else None
+        why = check(got, t) if got is not None and check is not None else None
+        if why is not None and folder is not None:
+            raise HarvestError(f"--resume {folder.dir}: {t.key}.json: {why}; remove it to run "
+                               "that task again")  # fmt: skip
         if got is not None:
             results[i] = got
             bar.update(t.size)

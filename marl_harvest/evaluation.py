@@ -97,6 +97,25 @@ def evaluate_task(
     return {"plans": [p.to_json() for p in plans], "stats": stats}
 
 
+def _check_plans_json(res: Any, task: Any) -> str | None:
+    """What is wrong with a chunk's plans read back from a --resume folder (None: nothing)."""
+    if not isinstance(res, dict) or not isinstance(res.get("plans"), list):
+        return "expected an object with a list 'plans'"
+    if len(res["plans"]) != task.size:
+        return f"{len(res['plans'])} plans for {task.size} instances"
+    stats = res.get("stats")
+    if not isinstance(stats, dict) or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in stats.values()
+    ):
+        return "expected an object 'stats' of integers"
+    try:
+        for i, p in enumerate(res["plans"]):
+            plan_from_json(p, f"plan {i}")
+    except HarvestError as e:
+        return str(e)
+    return None
+
+
 def _solve_on_ray(
     instances: Sequence[Instance],
     methods: Sequence[str],
@@ -132,7 +151,7 @@ def _solve_on_ray(
         total = sum(t.size for t in tasks)
         with tqdm(total=total, desc="evaluate (ray)", unit="inst", file=sys.stderr,
                   disable=not sys.stderr.isatty(), leave=False) as bar:  # fmt: skip
-            results = run_tasks(ray, evaluate_task, tasks, folder, bar)
+            results = run_tasks(ray, evaluate_task, tasks, folder, bar, _check_plans_json)
     finally:
         disconnect(ray)
     plans: dict[str, list[Plan]] = {name: [] for name in methods}

@@ -49,6 +49,11 @@ def test_pareto_and_evaluate_on_ray_match_a_local_run(tmp_path):
     assert main([*ray_job[:-5], "--out-dir", str(tmp_path / "again"), "--ray", "--resume",
                  str(folder)]) == 0  # fmt: skip
     assert _points(tmp_path / "again") == local
+    # A finished task's file that was tampered with is one line, exit 2, naming it.
+    victim = sorted(folder.glob("*__*.json"))[0]
+    victim.write_text('{"makespans": "x"}')
+    assert main([*ray_job[:-5], "--out-dir", str(tmp_path / "bad"), "--ray", "--resume",
+                 str(folder)]) == 2  # fmt: skip
     ev = ["evaluate", "--count", "12", "--methods",
           "nearest_neighbour,random,policy:policies/cube10_2arm_multi.pt"]  # fmt: skip
     assert main([*ev, "--out-dir", str(tmp_path / "ev_local")]) == 0

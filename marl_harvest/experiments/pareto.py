@@ -488,6 +488,33 @@ def ray_task(method: str, b: str, ref: PolicyRef | None, shipped: Any, insts: li
     return _point_json(_solve_point(solver, method, b, insts, seed, tick))
 
 
+def _check_point_json(res: Any, task: Any) -> str | None:
+    """What is wrong with a chunk's result read back from a --resume folder (None: nothing)."""
+    keys = ("makespans", "times", "cpu", "invalid", "error", "proven")
+    if not isinstance(res, dict) or any(k not in res for k in keys):
+        return f"expected an object with the keys {', '.join(keys)}"
+    if res["error"] is not None:
+        return None if isinstance(res["error"], str) else "'error' must be a string or null"
+    for k in ("makespans", "times", "cpu"):
+        v = res[k]
+        if (
+            not isinstance(v, list)
+            or len(v) != task.size
+            or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v
+            )
+        ):
+            return f"'{k}' must be {task.size} finite numbers"
+    if not isinstance(res["invalid"], int) or isinstance(res["invalid"], bool):
+        return "'invalid' must be an integer"
+    p = res["proven"]
+    if p is not None and not (isinstance(p, list) and len(p) == task.size
+                              and all(isinstance(x, bool) for x in p)):  # fmt: skip
+        return f"'proven' must be null or {task.size} booleans"
+    return None
+
+
 def _cat(parts: list[dict[str, Any]], key: str) -> np.ndarray:
     """One point's ``key`` over its chunks, in instance order."""
     return np.concatenate([np.asarray(r[key]) for r in parts])
@@ -524,7 +551,7 @@ def _run_cases_on_ray(plan: list, count: int, opts: Options, limit: float, bar: 
                "tasks": [t.key for t in tasks],
                "policies": {p: v[1] for p, v in shipped.items()}}  # fmt: skip
         folder = JobFolder(opts.resume, job) if opts.resume is not None else None
-        results = run_tasks(ray, ray_task, tasks, folder, bar)
+        results = run_tasks(ray, ray_task, tasks, folder, bar, _check_point_json)
     finally:
         disconnect(ray)
     by_point: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
