@@ -86,9 +86,12 @@ def connect(address: str | None, num_cpus: int | None = None, package: str = "ma
     is used as it is when no address is given. ``package``: what the workers must import
     (tests name a missing one to see the error)."""
     ray = _ray()
-    global _STARTED
-    if ray.is_initialized() and address in (None, "") and num_cpus is None and not _STARTED:
-        return ray  # this process's own Ray (an API user, a benchmark): use it, leave it up
+    global _STARTED, _ADDRESS
+    if ray.is_initialized() and num_cpus is None and package == "marl_harvest":
+        if not _STARTED and address in (None, ""):
+            return ray  # this process's own Ray (an API user, a benchmark): use it, leave it up
+        if _STARTED and address == _ADDRESS:
+            return ray  # the one this job started for an earlier part
     if ray.is_initialized():
         ray.shutdown()
     if address not in (None, "", "auto"):
@@ -107,7 +110,7 @@ def connect(address: str | None, num_cpus: int | None = None, package: str = "ma
 
     here = str(marl_harvest.__version__)
 
-    _STARTED = True
+    _STARTED, _ADDRESS = True, address
     probe = ray.remote(num_cpus=0, max_retries=0)(_probe)
     try:
         there = ray.get(probe.remote(package), timeout=120)
@@ -133,8 +136,9 @@ def disconnect(ray: Any) -> None:
         _STARTED = False
 
 
-#: Whether :func:`connect` started (or joined) the Ray this process runs.
+#: Whether :func:`connect` started (or joined) the Ray this process runs, and at which address.
 _STARTED = False
+_ADDRESS: str | None = None
 
 
 def _probe(package: str) -> str:

@@ -155,3 +155,18 @@ def test_ray_without_the_extra_is_one_line(tmp_path, capsys, monkeypatch):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pip install 'marl-harvest[ray]'" in err[0]
+
+
+@pytest.mark.slow
+def test_uncertainty_on_ray_matches_a_local_run(tmp_path):
+    """The slow parts (replanning, the hindsight search) as Ray tasks: the same hindsight
+    optima, and every trace still checked."""
+    base = ["experiment", "uncertainty", "--quick"]
+    assert main([*base, "--out-dir", str(tmp_path / "local")]) == 0
+    assert main([*base, "--out-dir", str(tmp_path / "ray"), "--ray"]) == 0
+    runs = [json.loads((tmp_path / d / "uncertainty.json").read_text()) for d in ("local", "ray")]
+    keep = ("hindsight", "nominal_plan", "expected_plan", "policy", "nearest_neighbour")
+    a, b = ([(r["scenario"], r["method"], r["makespan"]) for r in d["runs"] if r["method"] in keep]
+            for d in runs)  # fmt: skip
+    assert a == b and len(a) > 10
+    assert runs[1]["counts"]["trace_violations"] == 0

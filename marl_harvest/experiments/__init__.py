@@ -101,7 +101,8 @@ ONLY_SOME = {
     "ray": "--ray",
     "resume": "--resume",
 }
-TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs", "ray", "resume"}}
+TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs", "ray", "resume"},
+         "uncertainty": {"ray", "resume"}}  # fmt: skip
 
 
 def experiment_outputs(opts: Options, experiment: ModuleType) -> OutputGate:
@@ -253,12 +254,12 @@ def add_experiment_command(subparsers: Any) -> None:
         nargs="?",
         const="",
         metavar="ADDRESS",
-        help="pareto: run the tasks on Ray (pip install 'marl-harvest[ray]'): alone, a local Ray "
-        "on this machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT of a head",
+        help="pareto, uncertainty: run the tasks on Ray (pip install 'marl-harvest[ray]'): alone, "
+        "a local Ray on this machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT",
     )
     x.add_argument(
         "--resume",
         metavar="DIR",
-        help="pareto --ray: keep each finished task's result in DIR, and skip those already there",
+        help="--ray: keep each finished task's result in DIR, and skip those already there",
     )
     x.set_defaults(func=cmd_experiment)

@@ -235,6 +235,63 @@ def _per_decision_time(path: str, insts: list[Instance], outcomes: list[Outcomes
     return t / max(decisions, 1)
 
 
+def realisation(
+    nominal: str | None, inst: Instance, luck: Outcomes, upper: float, limit: float, seed: int
+) -> dict[str, Any]:
+    """One realisation's slow methods: replanning (its trace checked) and the hindsight search
+    (``upper``: the open-loop runs' best makespan, plans of its class). JSON-able."""
+    replan = None
+    if nominal:
+        sim, ev, th = replan_episode(nominal, inst, luck, REPLAN_BUDGET, seed)
+        trace = sim.trace(0)
+        replan = {"makespan": float(sim.makespan[0]), "events": ev, "thinking": th,
+                  "violations": len(validate_trace(inst, trace)),
+                  "failed_grasps": sum(not a.success for a in trace.attempts)}  # fmt: skip
+    ms, proven, lower = hindsight(inst, luck, limit, upper)
+    return {"replan": replan, "hindsight": {"makespan": ms, "proven": proven, "lower": lower}}
+
+
+def realisation_task(shipped: Any, work: list[tuple]) -> list[dict[str, Any]]:
+    """One ``--ray`` task (on a worker): :func:`realisation` for a chunk of realisations."""
+    from marl_harvest.cluster import local_copy
+
+    path = local_copy(shipped) if shipped is not None else None
+    return [realisation(path, *args[1:]) for args in work]
+
+
+#: Realisations per Ray task.
+RAY_CHUNK = 4
+
+
+def _realisations_on_ray(opts: Options, tag: str, work: list[tuple], bar: Any) -> list[dict]:
+    from marl_harvest.cluster import JobFolder, Task, chunks, connect, run_tasks, ship_file
+
+    ray = connect(opts.ray)  # left up for the next level (a local Ray ends with the process)
+    nominal = work[0][0]
+    shipped = ship_file(ray, nominal) if nominal else None
+    tasks = []
+    for part in chunks(len(work), RAY_CHUNK):
+        key = f"{tag}__{part.start}".replace("|", "_").replace("/", "-")
+        tasks.append(Task(key, f"{tag} realisations {part.start}..{part.stop - 1}", len(part),
+                          (shipped, [work[b] for b in part])))  # fmt: skip
+    job = {"experiment": "uncertainty", "tag": tag, "count": len(work), "seed": opts.seed,
+           "tasks": [t.key for t in tasks]}  # fmt: skip
+    folder = None
+    if opts.resume is not None:
+        folder = JobFolder(Path(opts.resume) / tag.replace("|", "_").replace("/", "-"), job)
+    out = run_tasks(ray, realisation_task, tasks, folder, bar, _check_realisations)
+    return [r for chunk in out for r in chunk]
+
+
+def _check_realisations(res: Any, task: Any) -> str | None:
+    ok = isinstance(res, list) and len(res) == task.size and all(
+        isinstance(r, dict) and isinstance(r.get("hindsight"), dict)
+        and all(k in r["hindsight"] for k in ("makespan", "proven", "lower"))
+        for r in res
+    )  # fmt: skip
+    return None if ok else f"expected {task.size} realisation results"
+
+
 # ----------------------------------------------------------------------------- compute
 
 
@@ -303,21 +360,37 @@ def compute(opts: Options) -> Data:
                 if path:
                     sims[method] = closed_loop_policy(path, reals, luck)
             _record(data, sims, insts, meta, tag)
+            uppers = [min(float(sims[m].makespan[b]) for m in OPEN_LOOP) for b in range(len(meta))]
+            work = [
+                (nominal, reals[b], luck[b], uppers[b], limit, i) for b, (i, _) in enumerate(meta)
+            ]
+            if opts.ray is None:
+                done = []
+                for args in work:
+                    done.append(realisation(*args))
+                    bar.update(1)
+            else:
+                done = _realisations_on_ray(opts, tag, work, bar)
             events = thinking = 0.0
-            for b, (i, r) in enumerate(meta):
-                if nominal:
-                    sim, ev, th = replan_episode(nominal, reals[b], luck[b], REPLAN_BUDGET, i)
-                    events, thinking = events + ev, thinking + th
-                    _record(data, {"replan": sim}, insts, [(i, r)], tag)
-                upper = min(float(sims[m].makespan[b]) for m in OPEN_LOOP)
-                ms, proven, lower = hindsight(reals[b], luck[b], limit, upper)
+            for (i, r), res in zip(meta, done, strict=True):
+                if res["replan"] is not None:
+                    rp = res["replan"]
+                    events, thinking = events + rp["events"], thinking + rp["thinking"]
+                    data.ok = data.ok and rp["violations"] == 0
+                    data.counts["traces"] = data.counts.get("traces", 0) + 1
+                    data.counts["trace_violations"] = (
+                        data.counts.get("trace_violations", 0) + rp["violations"]
+                    )
+                    data.rows.append({"scenario": tag, "method": "replan", "instance": i,
+                                      "outcome_seed": r, "makespan": rp["makespan"],
+                                      "failed_grasps": rp["failed_grasps"]})  # fmt: skip
+                h = res["hindsight"]
                 data.rows.append({"scenario": tag, "method": "hindsight", "instance": i,
-                                  "outcome_seed": r, "makespan": ms, "proven": proven,
-                                  "lower_bound": lower})  # fmt: skip
+                                  "outcome_seed": r, "makespan": h["makespan"],
+                                  "proven": h["proven"], "lower_bound": h["lower"]})  # fmt: skip
                 data.counts["hindsight_unproven"] = data.counts.get("hindsight_unproven", 0) + (
-                    not proven
+                    not h["proven"]
                 )
-                bar.update(1)
             if nominal and events:
                 data.decision_s.setdefault(tag, {})["replan_per_event"] = thinking / events
             for method, path in (("policy", nominal), ("policy_robust", robust)):
@@ -326,6 +399,12 @@ def compute(opts: Options) -> Data:
                         _per_decision_time(path, reals[:5], luck[:5])
                     )
     bar.close()
+    if opts.ray is not None:
+        import ray
+
+        from marl_harvest.cluster import disconnect
+
+        disconnect(ray)
     physics_part(opts, data, 1 if opts.quick else PHYSICS_COUNT)
     return data
 
