@@ -13,7 +13,8 @@
 #   single: cube20_2arm_single with $ALGO (the formulations compared at equal CPU time);
 #   robust-2arm, robust-4arm: POMO under --noise 0.3,0.3 (domain randomisation over the outcome
 #     model, docs/rules.md §8) on the 10-target cubes, margin 0, from the shipped 2-arm and
-#     4-arm policies; published as cube10_{2,4}arm_robust.
+#     4-arm policies; published as cube10_{2,4}arm_robust; robust-2arm-more continues the
+#     published 2-arm one.
 # A lane only trains; `publish NAME RUN` publishes a run (the comparisons decide which).
 set -euo pipefail
 ALGO=${ALGO:-improve}
@@ -61,6 +62,7 @@ case "${1:?lane}" in
     train_one "cube20_2arm_single_$ALGO" policies/cube20_2arm_single.pt cube20_2arm --formulation single $(flags "$ALGO")
     ;;
   robust-2arm) train_robust cube10_2arm_robust policies/cube10_2arm_multi.pt cube10_2arm ;;
+  robust-2arm-more) train_robust cube10_2arm_robust2 policies/cube10_2arm_robust.pt cube10_2arm ;;
   robust-4arm) train_robust cube10_4arm_robust policies/cube20_4arm_multi.pt cube10_4arm --share-decoders ;;
   *) echo "unknown lane $1" >&2; exit 2 ;;
 esac
