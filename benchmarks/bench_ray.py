@@ -23,7 +23,7 @@ from marl_harvest.experiments import Options, run_experiment
 
 def _job(args: argparse.Namespace, out: Path, use_ray: bool) -> tuple[float, dict]:
     opts = Options("pareto", count=args.count, out_dir=out, budgets=args.budgets.split(","),
-                   scenarios=args.scenarios.split(","), ray="" if use_ray else None,
+                   scenarios=args.scenarios.split(","), ray="local" if use_ray else None,
                    jobs=None if use_ray else 1)  # fmt: skip
     t0 = time.perf_counter()
     run_experiment(opts)

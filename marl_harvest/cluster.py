@@ -22,12 +22,14 @@ same results bit for bit and timed ones the same budgets.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import socket
+import sys
 import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +39,8 @@ from marl_harvest.errors import HarvestError
 from marl_harvest.inputs import MAX_TEXT_BYTES, load_json
 
 RAY_PIN = "ray==2.61.0"
+#: ``--ray`` alone (or ``--ray local``): a Ray started here, on this machine's CPUs.
+LOCAL = "local"
 #: Retries of a task whose worker died (a task that raises is not retried: it would again).
 MAX_RETRIES = 3
 #: Seconds to wait for a TCP answer from a named head before calling it unreachable.
@@ -68,15 +72,17 @@ def _ray() -> Any:
 
 def _reachable(address: str) -> None:
     host, _, port = address.rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise HarvestError(f"--ray {address!r}: expected auto, or HOST:PORT of a Ray head")
+    shown = repr(address) if len(address) <= 80 else repr(address[:77] + "...")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536 or len(host) > 253:
+        raise HarvestError(f"--ray {shown}: expected local, auto, or HOST:PORT of a Ray head")
     try:
-        with socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT):
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT):
             pass
-    except OSError as e:
+    except (OSError, UnicodeError, ValueError) as e:
+        why = getattr(e, "strerror", None) or str(e)[:80]
         raise HarvestError(
-            f"--ray {address}: nothing answers there ({e.strerror or e}); start a head with "
-            "`ray start --head` and pass its address, or --ray auto on a node of the cluster"
+            f"--ray {shown}: nothing answers there ({why}); start a head with `ray start "
+            "--head` and pass its address, or --ray auto on a node of the cluster"
         ) from None
 
 
@@ -88,21 +94,22 @@ def connect(address: str | None, num_cpus: int | None = None, package: str = "ma
     ray = _ray()
     global _STARTED, _ADDRESS
     if ray.is_initialized() and num_cpus is None and package == "marl_harvest":
-        if not _STARTED and address in (None, ""):
+        if not _STARTED and address in (None, LOCAL):
             return ray  # this process's own Ray (an API user, a benchmark): use it, leave it up
         if _STARTED and address == _ADDRESS:
             return ray  # the one this job started for an earlier part
     if ray.is_initialized():
         ray.shutdown()
-    if address not in (None, "", "auto"):
+    if address not in (None, LOCAL, "auto"):
         _reachable(address)
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                               "configure_logging": False}  # fmt: skip
     try:
-        if address in (None, ""):
+        if address in (None, LOCAL):
             ray.init(num_cpus=num_cpus, **kwargs)
         else:
-            ray.init(address=address, **kwargs)
+            with _quiet_stderr():  # Ray's C++ warnings while it retries a head that is not one
+                ray.init(address=address, **kwargs)
     except (ConnectionError, RuntimeError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise HarvestError(f"--ray {address}: could not join the cluster: {first}") from None
@@ -128,6 +135,26 @@ def connect(address: str | None, num_cpus: int | None = None, package: str = "ma
     return ray
 
 
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """File descriptor 2 to a temporary file for the block (what C++ code prints as well), so
+    a failure is the one line the caller raises; written back if the block succeeds."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        ok = False
+        try:
+            yield
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                sys.stderr.write(held.read().decode(errors="replace")[-4000:])
+
+
 def disconnect(ray: Any) -> None:
     """Shut down the Ray that :func:`connect` started (not one the process had already)."""
     global _STARTED
@@ -149,6 +176,11 @@ def _probe(package: str) -> str:
 
 
 # ----------------------------------------------------------------------------- policy files
+
+
+def file_digest(path: str) -> str:
+    """The SHA-256 of a file (what identifies a shipped policy, and a job's policies)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def ship_file(ray: Any, path: str) -> tuple[str, str, Any]:
@@ -206,6 +238,15 @@ class JobFolder:
                                    f"(its {JOB_FILE} differs); use a new folder")  # fmt: skip
         else:
             atomic_text(mine, json.dumps(job, indent=1) + "\n")
+
+    def verify(self, tasks: Sequence[Task], check: Callable[[Any, Task], str | None]) -> None:
+        """Check every finished task's file before any work (one line naming a bad one)."""
+        for t in tasks:
+            got = self.done(t)
+            why = check(got, t) if got is not None else None
+            if why is not None:
+                raise HarvestError(f"--resume {self.dir}: {t.key}.json: {why}; remove it to run "
+                                   "that task again")  # fmt: skip
 
     def done(self, task: Task) -> Any | None:
         p = self.dir / f"{task.key}.json"

@@ -109,10 +109,17 @@ def _check_plans_json(res: Any, task: Any) -> str | None:
     ):
         return "expected an object 'stats' of integers"
     try:
-        for i, p in enumerate(res["plans"]):
-            plan_from_json(p, f"plan {i}")
+        plans = [plan_from_json(p, f"plan {i}") for i, p in enumerate(res["plans"])]
     except HarvestError as e:
         return str(e)
+    for i, (inst, plan) in enumerate(zip(task.args[2], plans, strict=True)):
+        ok = len(plan.routes) == inst.n_arms and all(
+            0 <= p.target < inst.n_targets for r in plan.routes for p in r
+        )
+        if not ok:
+            return (
+                f"plan {i} does not fit its instance ({inst.n_arms} arms, {inst.n_targets} targets)"
+            )
     return None
 
 
@@ -126,28 +133,42 @@ def _solve_on_ray(
 ) -> tuple[dict[str, list[Plan]], dict[str, dict[str, int]]]:
     """Every method's plans from Ray tasks (:mod:`marl_harvest.cluster`): the same chunks and
     seeds as a local run, so deterministic methods give the same plans."""
-    from marl_harvest.cluster import JobFolder, Task, connect, disconnect, run_tasks, ship_file
+    import dataclasses
 
+    from marl_harvest.cluster import (
+        JobFolder,
+        Task,
+        connect,
+        disconnect,
+        file_digest,
+        run_tasks,
+        ship_file,
+    )
+
+    tasks, owners, paths = [], [], {}
+    for name in methods:
+        path = method_file(name)
+        if path is not None:
+            paths[path] = file_digest(path)
+        chunk = _chunk(get_solver(name, time_limit), len(instances))
+        for i in range(0, len(instances), chunk):
+            part = list(instances[i : i + chunk])
+            tasks.append(Task(f"{safe_file_name(name)}__{i}",
+                              f"{name} on instances {i}..{i + len(part) - 1}", len(part),
+                              (name, path, part, seed + i, time_limit)))  # fmt: skip
+            owners.append(name)
+    job = {"command": "evaluate", "instances": [i.to_json() for i in instances[:1]],
+           "count": len(instances), "seed": seed, "time_limit": time_limit,
+           "tasks": [t.key for t in tasks], "policies": paths}  # fmt: skip
+    folder = JobFolder(resume, job) if resume is not None else None
+    if folder is not None:  # a bad folder is one line before Ray starts
+        folder.verify(tasks, _check_plans_json)
     ray = connect(address)
     try:
-        tasks, owners, shipped = [], [], {}
-        for name in methods:
-            path = method_file(name)
-            if path is not None and path not in shipped:
-                shipped[path] = ship_file(ray, path)
-            chunk = _chunk(get_solver(name, time_limit), len(instances))
-            for i in range(0, len(instances), chunk):
-                part = list(instances[i : i + chunk])
-                sent = shipped.get(path) if path is not None else None
-                tasks.append(Task(f"{safe_file_name(name)}__{i}",
-                                  f"{name} on instances {i}..{i + len(part) - 1}", len(part),
-                                  (name, sent, part, seed + i, time_limit)))  # fmt: skip
-                owners.append(name)
-        job = {"command": "evaluate", "instances": [i.to_json() for i in instances[:1]],
-               "count": len(instances), "seed": seed, "time_limit": time_limit,
-               "tasks": [t.key for t in tasks],
-               "policies": {p: v[1] for p, v in shipped.items()}}  # fmt: skip
-        folder = JobFolder(resume, job) if resume is not None else None
+        shipped = {p: ship_file(ray, p) for p in paths}
+        tasks = [dataclasses.replace(t, args=(t.args[0], shipped.get(t.args[1]) if t.args[1]
+                                              else None, *t.args[2:]))
+                 for t in tasks]  # fmt: skip
         total = sum(t.size for t in tasks)
         with tqdm(total=total, desc="evaluate (ray)", unit="inst", file=sys.stderr,
                   disable=not sys.stderr.isatty(), leave=False) as bar:  # fmt: skip

@@ -106,16 +106,16 @@ class Uncertainty:
     def __post_init__(self) -> None:
         p, s = self.grasp_failure, self.duration_noise
         if not (isinstance(p, int | float) and not isinstance(p, bool) and 0 <= p < 1):
-            raise HarvestError(f"key 'uncertainty.grasp_failure': must be in [0, 1), got {p!r}")
-        if not (
-            isinstance(s, int | float) and not isinstance(s, bool) and math.isfinite(s) and s >= 0
-        ):
             raise HarvestError(
-                f"key 'uncertainty.duration_noise': must be a finite number >= 0, got {s!r}"
+                f"key 'uncertainty.grasp_failure': must be in [0, 1), got {_short(p)}"
+            )
+        if not (isinstance(s, int | float) and not isinstance(s, bool) and s >= 0 and s < math.inf):
+            raise HarvestError(
+                f"key 'uncertainty.duration_noise': must be a finite number >= 0, got {_short(s)}"
             )
         if s > MAX_DURATION_NOISE:
             raise HarvestError(
-                f"key 'uncertainty.duration_noise': at most {MAX_DURATION_NOISE:g}, got {s!r}"
+                f"key 'uncertainty.duration_noise': at most {MAX_DURATION_NOISE:g}, got {_short(s)}"
             )
         object.__setattr__(self, "grasp_failure", float(p))
         object.__setattr__(self, "duration_noise", float(s))

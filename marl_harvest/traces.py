@@ -114,14 +114,17 @@ def _where(path: Any, key: str, i: int | None = None) -> str:
 
 
 def _num(where: str, key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
-        raise FormatError(f"{where}: '{key}' must be a finite number, got {v!r:.40}")
+    ok = not isinstance(v, bool) and isinstance(v, int | float) and -math.inf < v < math.inf
+    if ok and isinstance(v, int) and abs(v) > 1e300:  # an integer beyond float range
+        ok = False
+    if not ok:
+        raise FormatError(f"{where}: '{key}' must be a finite number, got {repr(v)[:40]}")
     return float(v)
 
 
 def _int(where: str, key: str, v: Any) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-        raise FormatError(f"{where}: '{key}' must be an integer >= 0, got {v!r:.40}")
+        raise FormatError(f"{where}: '{key}' must be an integer >= 0, got {repr(v)[:40]}")
     return v
 
 
@@ -159,7 +162,9 @@ def trace_from_json(d: Any, path: Any = "trace") -> Trace:
             if key not in a:
                 raise FormatError(f"{w}: missing key '{key}'")
         if not isinstance(a["success"], bool):
-            raise FormatError(f"{w}: 'success' must be true or false, got {a['success']!r:.40}")
+            raise FormatError(
+                f"{w}: 'success' must be true or false, got {repr(a['success'])[:40]}"
+            )
         attempts.append(
             Attempt(
                 _int(w, "arm", a["arm"]),

@@ -309,9 +309,14 @@ def noise_levels(text: str) -> Uncertainty | None:
         if len(parts) != 2:
             raise ValueError
         return Uncertainty(float(parts[0]), float(parts[1]))
-    except (ValueError, HarvestError) as e:
-        why = str(e).removeprefix("key 'uncertainty.") if str(e) else "expected P,S"
-        raise HarvestError(f"--noise: {why} (got {text!r}; P in [0, 1), S >= 0)") from None
+    except HarvestError as e:
+        why = str(e).removeprefix("key 'uncertainty.").replace("':", ":", 1)
+        raise HarvestError(f"--noise {text!r}: {why}") from None
+    except ValueError:
+        raise HarvestError(
+            f"--noise {text!r}: expected P,S: two numbers, the grasp-failure "
+            "probability in [0, 1) and the duration noise >= 0"
+        ) from None
 
 
 def draw_noise(cfg: TrainConfig, instances: list, rng: np.random.Generator) -> list | None:

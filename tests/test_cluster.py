@@ -135,7 +135,10 @@ def _closed_port() -> int:
     "extra,message",
     [
         (["--ray", f"127.0.0.1:{_closed_port()}"], "nothing answers there"),
-        (["--ray", "nonsense"], "expected auto, or HOST:PORT"),
+        (["--ray", "nonsense"], "expected local, auto, or HOST:PORT"),
+        (["--ray", ""], "expected local, auto, or HOST:PORT"),
+        (["--ray", "a" * 5000 + ":1"], "expected local, auto, or HOST:PORT"),
+        (["--ray", "--resume", ""], "--resume: an empty path"),
         (["--resume", "d"], "add --ray"),
         (["--ray", "--jobs", "2"], "choose one"),
     ],

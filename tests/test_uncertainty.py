@@ -519,3 +519,39 @@ def test_pettingzoo_env_plays_the_outcome_model():
     assert play(3) == play(3)
     assert play(3) != play(4)
     assert play(3)[1] > 10  # more decisions than apples: some grasps failed
+
+
+def test_hostile_finds_of_the_outcome_model(tmp_path, capsys):
+    """What a hostile-input sweep found: integers beyond float range, a grasp that nearly
+    always fails, empty output paths, flags that do not apply."""
+    with pytest.raises(HarvestError, match="duration_noise"):
+        Uncertainty(0.1, 10**400)
+    inst = Scenario().generate(1, 0)[0].to_json()
+    inst["uncertainty"] = {"duration_noise": 10**400}
+    with pytest.raises(FormatError, match="duration_noise"):
+        instance_from_json(inst)
+    _, trace = _a_trace(tmp_path)
+    d = trace.to_json()
+    d["attempts"][0]["start"] = 10**400
+    with pytest.raises(FormatError, match="'start' must be a finite number"):
+        trace_from_json(d)
+    scen = tmp_path / "often.toml"
+    scen.write_text('name = "often"\n[uncertainty]\ngrasp_failure = 0.99\n')
+    for method in ("nearest_neighbour", "exact"):  # about 100 attempts per apple: it ends
+        assert main(["simulate", "--scenario", str(scen), "--method", method,
+                     "--outcome-seed", "1"]) == 0  # fmt: skip
+    capsys.readouterr()
+    path = tmp_path / "t.json"
+    main(["simulate", "--scenario", str(NOISY), "--method", "nearest_neighbour", "--outcome-seed",
+          "1", "--trace", str(path)])  # fmt: skip
+    for argv, message in (
+        (["simulate", "--scenario", str(NOISY), "--method", "nearest_neighbour",
+          "--outcome-seed", "1", "--trace", ""], "--trace: an empty path"),
+        (["validate", "--trace", str(path), "--instances", str(path), "--seed", "1"],
+         "--seed is for --scenario"),
+        (["validate", "--trace", str(path), "--scenario", str(NOISY), "--index", "0"],
+         "--index is for --instances"),
+    ):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0]

@@ -73,6 +73,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     if args.backend != "pybullet" and (args.gif or args.no_safety_mask):  # before the work
         raise HarvestError("--gif and --no-safety-mask need --backend pybullet")
+    for flag, value in (("--trace", args.trace), ("--plan-out", args.plan_out)):
+        if value is not None and not value.strip():
+            raise HarvestError(f"{flag}: an empty path; name the file to write")
     if args.trace and args.outcome_seed is None:
         raise HarvestError("--trace needs --outcome-seed (the trace of a deterministic episode "
                            "is its plan: use --plan-out)")  # fmt: skip

@@ -140,6 +140,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if twice is not None:  # two methods whose labels make one file name
         raise HarvestError(f"--methods: two methods would write {out / twice}; name each once")
     t0 = time.perf_counter()
+    if args.resume is not None and not args.resume.strip():
+        raise HarvestError("--resume: an empty path; name the folder of the finished tasks")
     rows, plans, ref = evaluate(
         instances,
         methods,
@@ -197,6 +199,11 @@ def _validate_trace(args: argparse.Namespace) -> int:
     if (args.scenario is None) == (args.instances is None):
         raise HarvestError("validate --trace: name its instance with --scenario (and --seed) or "
                            "--instances (and --index)")  # fmt: skip
+    if args.scenario is not None and args.index is not None:
+        raise HarvestError("validate --trace --scenario: --index is for --instances; use --seed")
+    if args.instances is not None and args.seed is not None:
+        raise HarvestError("validate --trace --instances: --seed is for --scenario; use --index")
+    args.seed, args.index = args.seed or 0, args.index or 0
     if args.scenario is not None:
         inst = load_scenario(args.scenario).generate(1, args.seed)[0]
         where = f"{args.scenario} seed {args.seed}"
@@ -264,7 +271,7 @@ def add_commands(sub: Any) -> None:
     e.add_argument(
         "--ray",
         nargs="?",
-        const="",
+        const="local",
         metavar="ADDRESS",
         help="solve on Ray (pip install 'marl-harvest[ray]'): alone, a local Ray on this "
         "machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT of a head",
@@ -280,8 +287,8 @@ def add_commands(sub: Any) -> None:
     v.add_argument("--instances", help="instances JSON (for --plans, or a --trace's instance)")
     v.add_argument("--plans", help="plans JSON, one plan per instance")
     v.add_argument("--trace", help="a trace JSON (simulate --trace): checked on its instance")
-    v.add_argument("--index", type=non_negative_int, default=0,
+    v.add_argument("--index", type=non_negative_int, default=None,
                    help="--trace --instances: which instance of the file (default 0)")  # fmt: skip
     v.add_argument("--scenario", help="--trace: the instance is this scenario's --seed draw")
-    v.add_argument("--seed", type=seed, default=0, help="--trace --scenario: its seed")
+    v.add_argument("--seed", type=seed, default=None, help="--trace --scenario: its seed (0)")
     v.set_defaults(func=cmd_validate)

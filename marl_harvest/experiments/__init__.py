@@ -172,6 +172,12 @@ def run_experiment(opts: Options) -> Output:
     return Output(obj, markdown, figures, ok=bool(data.ok))
 
 
+def _resume(text: str | None) -> Path | None:
+    if text is not None and not text.strip():
+        raise HarvestError("--resume: an empty path; name the folder of the finished tasks")
+    return Path(text) if text is not None else None
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     opts = Options(
         name=args.name,
@@ -187,7 +193,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         exact_limit=args.exact_limit,
         jobs=args.jobs,
         ray=args.ray,
-        resume=Path(args.resume) if args.resume else None,
+        resume=_resume(args.resume),
     )
     out = run_experiment(opts)
     print(out.markdown)
@@ -252,7 +258,7 @@ def add_experiment_command(subparsers: Any) -> None:
     x.add_argument(
         "--ray",
         nargs="?",
-        const="",
+        const="local",
         metavar="ADDRESS",
         help="pareto, uncertainty: run the tasks on Ray (pip install 'marl-harvest[ray]'): alone, "
         "a local Ray on this machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT",

@@ -54,7 +54,7 @@ class Options:
     scenarios: list[str] | None = None
     exact_limit: float | None = None
     jobs: int | None = None  # processes (one thread each) the scenarios are shared among
-    ray: str | None = None  # --ray: None not at all, "" a local Ray, "auto" or HOST:PORT
+    ray: str | None = None  # --ray: None not at all, "local", "auto" or HOST:PORT
     resume: Path | None = None  # --resume DIR: the finished tasks of a --ray run
 
     def n(self, default: int, quick: int) -> int:
@@ -342,7 +342,7 @@ def _command(opts: Options) -> str:
     if opts.jobs is not None:
         parts += ["--jobs", str(opts.jobs)]
     if opts.ray is not None:
-        parts += ["--ray"] + ([opts.ray] if opts.ray else [])
+        parts += ["--ray"] + ([opts.ray] if opts.ray != "local" else [])
     if opts.resume is not None:
         parts += ["--resume", str(opts.resume)]
     if opts.out_dir != Path(DEFAULT_OUT_DIR):

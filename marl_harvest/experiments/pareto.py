@@ -522,35 +522,43 @@ def _cat(parts: list[dict[str, Any]], key: str) -> np.ndarray:
 
 def _run_cases_on_ray(plan: list, count: int, opts: Options, limit: float, bar: Any) -> list[Case]:
     """The job's tasks on Ray (:mod:`marl_harvest.cluster`), then each case as locally."""
+    import dataclasses
+
     from marl_harvest.cluster import (
         JobFolder,
         Task,
         chunks,
         connect,
         disconnect,
+        file_digest,
         run_tasks,
         ship_file,
     )
 
+    tasks, keys = [], []
+    for name, scen, _, ref, jobs, run_exact in plan:
+        insts = scen.generate(count, opts.seed)
+        for method, b in jobs + ([("exact", "exact")] if run_exact else []):
+            for part in chunks(count, RAY_CHUNK):
+                what = f"{name} {method} {b} on instances {part.start}..{part.stop - 1}"
+                key = f"{name}__{method}__{b}__{part.start}".replace(" ", "_")
+                args = (method, b, ref, None, [insts[i] for i in part], opts.seed + part.start,
+                        limit)  # fmt: skip
+                tasks.append(Task(key, what, len(part), args))
+                keys.append((name, method, b))
+    paths = sorted({r.path for *_, r, _, _ in plan if r is not None})
+    job = {"experiment": "pareto", "count": count, "seed": opts.seed, "exact_limit": limit,
+           "tasks": [t.key for t in tasks],
+           "policies": {p: file_digest(p) for p in paths}}  # fmt: skip
+    folder = JobFolder(opts.resume, job) if opts.resume is not None else None
+    if folder is not None:  # a bad folder is one line before Ray starts
+        folder.verify(tasks, _check_point_json)
     ray = connect(opts.ray)
     try:
-        shipped = {r.path: ship_file(ray, r.path) for *_, r, _, _ in plan if r is not None}
-        tasks, keys = [], []
-        for name, scen, _, ref, jobs, run_exact in plan:
-            insts = scen.generate(count, opts.seed)
-            for method, b in jobs + ([("exact", "exact")] if run_exact else []):
-                for part in chunks(count, RAY_CHUNK):
-                    what = f"{name} {method} {b} on instances {part.start}..{part.stop - 1}"
-                    key = f"{name}__{method}__{b}__{part.start}".replace(" ", "_")
-                    sent = shipped.get(ref.path) if ref is not None else None
-                    args = (method, b, ref, sent, [insts[i] for i in part], opts.seed + part.start,
-                            limit)  # fmt: skip
-                    tasks.append(Task(key, what, len(part), args))
-                    keys.append((name, method, b))
-        job = {"experiment": "pareto", "count": count, "seed": opts.seed, "exact_limit": limit,
-               "tasks": [t.key for t in tasks],
-               "policies": {p: v[1] for p, v in shipped.items()}}  # fmt: skip
-        folder = JobFolder(opts.resume, job) if opts.resume is not None else None
+        shipped = {p: ship_file(ray, p) for p in paths}
+        tasks = [dataclasses.replace(t, args=(*t.args[:3], shipped.get(t.args[2].path)
+                                              if t.args[2] is not None else None, *t.args[4:]))
+                 for t in tasks]  # fmt: skip
         results = run_tasks(ray, ray_task, tasks, folder, bar, _check_point_json)
     finally:
         disconnect(ray)

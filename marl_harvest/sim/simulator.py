@@ -255,15 +255,16 @@ class HarvestSim:
         # Decision log, one column per step: who decided, what (n = WAIT, -1 = episode over), when.
         # n picks, and at most m waits per instant; instants are time 0, the ends of actions
         # (<= n) and the re-decisions after zero-duration actions (<= n).
-        self.max_steps = n + m * (2 * n + 1) + 1
+        width = self.max_steps = n + m * (2 * n + 1) + 1
         if self.has_outcomes:  # a failed attempt is one more pick, and one more instant
-            self.max_steps += int(self.ops.numpy(self.outcome_failed).sum(2).max()) * (m + 2)
-        self.log_arm = ops.full((B, self.max_steps), -1, ops.long)
-        self.log_action = ops.full((B, self.max_steps), -1, ops.long)
-        self.log_time = ops.zeros((B, self.max_steps))
-        self.log_z = ops.zeros((B, self.max_steps))  # a yield's height (YIELD entries only)
-        self.log_end = ops.zeros((B, self.max_steps))  # when the action ended (realised)
-        self.log_missed = ops.zeros((B, self.max_steps), ops.bool)  # its grasp failed (§8)
+            fails = int(self.ops.numpy(self.outcome_failed).sum((1, 2)).max())
+            self.max_steps += fails * (m + 2)  # the bound; the log grows as it is needed
+        self.log_arm = ops.full((B, width), -1, ops.long)
+        self.log_action = ops.full((B, width), -1, ops.long)
+        self.log_time = ops.zeros((B, width))
+        self.log_z = ops.zeros((B, width))  # a yield's height (YIELD entries only)
+        self.log_end = ops.zeros((B, width))  # when the action ended (realised)
+        self.log_missed = ops.zeros((B, width), ops.bool)  # its grasp failed (§8)
         self.t = 0  # decisions so far (the same for every row; done rows log -1)
         self._obs_buf: np.ndarray | None = None  # see _features()
         self._changed()
