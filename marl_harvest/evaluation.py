@@ -123,16 +123,18 @@ def _check_plans_json(res: Any, task: Any) -> str | None:
     return None
 
 
-def _solve_on_ray(
+def solve_on_ray(
     instances: Sequence[Instance],
     methods: Sequence[str],
     seed: int,
     time_limit: float | None,
     address: str,
     resume: Path | None,
+    keep: bool = False,
 ) -> tuple[dict[str, list[Plan]], dict[str, dict[str, int]]]:
     """Every method's plans from Ray tasks (:mod:`marl_harvest.cluster`): the same chunks and
-    seeds as a local run, so deterministic methods give the same plans."""
+    seeds as a local run, so deterministic methods give the same plans. ``keep``: leave Ray up
+    for the caller's next call (which then ends it with ``cluster.disconnect``)."""
     import dataclasses
 
     from marl_harvest.cluster import (
@@ -174,7 +176,8 @@ def _solve_on_ray(
                   disable=not sys.stderr.isatty(), leave=False) as bar:  # fmt: skip
             results = run_tasks(ray, evaluate_task, tasks, folder, bar, _check_plans_json)
     finally:
-        disconnect(ray)
+        if not keep:
+            disconnect(ray)
     plans: dict[str, list[Plan]] = {name: [] for name in methods}
     stats: dict[str, dict[str, int]] = {name: {} for name in methods}
     for name, res in zip(owners, results, strict=True):
@@ -200,7 +203,7 @@ def evaluate(
     notes: dict[str, str] = {}
     remote: dict[str, dict[str, int]] = {}
     if ray is not None:
-        plans, remote = _solve_on_ray(instances, methods, seed, time_limit, ray, resume)
+        plans, remote = solve_on_ray(instances, methods, seed, time_limit, ray, resume)
     elif resume is not None:
         raise HarvestError("--resume DIR: the finished tasks of a --ray run; add --ray")
     for name in methods:

@@ -173,3 +173,21 @@ def test_uncertainty_on_ray_matches_a_local_run(tmp_path):
             for d in runs)  # fmt: skip
     assert a == b and len(a) > 10
     assert runs[1]["counts"]["trace_violations"] == 0
+
+
+@pytest.mark.slow
+def test_arms_on_ray_matches_a_local_run(tmp_path):
+    """The experiments built on Runner (arms, arm_improvement, generalisation, tree): each run
+    of a named method goes to Ray in the local chunks; untimed methods agree to the bit."""
+    base = ["experiment", "arms", "--quick"]
+    assert main([*base, "--out-dir", str(tmp_path / "local")]) == 0
+    assert main([*base, "--out-dir", str(tmp_path / "ray"), "--ray"]) == 0
+    a, b = (
+        json.loads((tmp_path / d / "arms.json").read_text())["results"] for d in ("local", "ray")
+    )
+    untimed = [m for m in a if m in ("nearest_neighbour", "cube20_2arm_multi", "general_multi")]
+    keep = ("mean", "std", "invalid")
+    for m in untimed:
+        for k, row in a[m]["by_arms"].items():
+            assert {x: row[x] for x in keep} == {x: b[m]["by_arms"][k][x] for x in keep}, (m, k)
+    assert untimed

@@ -102,7 +102,8 @@ ONLY_SOME = {
     "resume": "--resume",
 }
 TAKES = {"pareto": {"budgets", "scenarios", "exact_limit", "jobs", "ray", "resume"},
-         "uncertainty": {"ray", "resume"}}  # fmt: skip
+         "uncertainty": {"ray", "resume"}, "arms": {"ray"}, "arm_improvement": {"ray"},
+         "generalisation": {"ray"}, "tree": {"ray"}}  # fmt: skip
 
 
 def experiment_outputs(opts: Options, experiment: ModuleType) -> OutputGate:
@@ -142,6 +143,15 @@ def run_experiment(opts: Options) -> Output:
         wall = time.perf_counter() - t0
     finally:
         torch.set_num_threads(threads)
+        if opts.ray is not None:  # a Ray the runs left up (Runner keeps it between runs)
+            import importlib.util
+
+            if importlib.util.find_spec("ray") is not None:
+                import ray
+
+                from marl_harvest.cluster import disconnect
+
+                disconnect(ray)
     out_dir = Path(opts.out_dir)
     with gate:  # every figure is held to the inputs when written, too
         figures = experiment.figures(data, out_dir / opts.name)
@@ -260,8 +270,9 @@ def add_experiment_command(subparsers: Any) -> None:
         nargs="?",
         const="local",
         metavar="ADDRESS",
-        help="pareto, uncertainty: run the tasks on Ray (pip install 'marl-harvest[ray]'): alone, "
-        "a local Ray on this machine's CPUs; 'auto', the cluster `ray start` made; or HOST:PORT",
+        help="all but inference_time: run the work on Ray (pip install 'marl-harvest[ray]'): "
+        "alone, a local Ray on this machine's CPUs; 'auto', the cluster `ray start` made; or "
+        "HOST:PORT (--resume: pareto and uncertainty)",
     )
     x.add_argument(
         "--resume",

@@ -108,7 +108,7 @@ def compute(opts: Options) -> ArmImprovement:
         for m in (1, 2)
     }
     assert all(np.array_equal(a.targets, b.targets) for a, b in zip(base[1], base[2], strict=True))
-    runner = Runner(opts.limit(), opts.seed)
+    runner = Runner(opts.limit(), opts.seed, opts.ray)
     shape = (len(vs), len(gs))
     res: dict[str, dict[str, np.ndarray]] = {
         k: {q: np.full(shape, np.nan) for q in ("ms1", "ms2", "improvement", "ratio_mean")}

@@ -82,7 +82,7 @@ def compute(opts: Options) -> Arms:
     ms = [1, 2] if opts.quick else ARM_COUNTS
     skipped: list[str] = []
     refs = resolve_policies(opts, ARM_POLICIES, skipped)
-    runner = Runner(opts.limit(), opts.seed)
+    runner = Runner(opts.limit(), opts.seed, opts.ray)
     methods = BASELINES + [r.label for r in refs]
     res: dict[str, dict[int, Run]] = {k: {} for k in methods}
     tasks = len(ms) * len(BASELINES) + sum(r.serves(m) for r in refs for m in ms)
@@ -137,7 +137,7 @@ def compute(opts: Options) -> Arms:
 
 def general_goals(gen: PolicyRef, opts: Options, count: int, skipped: list[str]) -> dict[str, Any]:
     """The general policy's figures for its goals, on test sets of ``count`` instances."""
-    runner = Runner(opts.limit(), opts.seed)
+    runner = Runner(opts.limit(), opts.seed, opts.ray)
     out: dict[str, Any] = {"specialists": [], "unseen": [], "large": None, "invalid": 0}
 
     def sets(m: int, n: int):

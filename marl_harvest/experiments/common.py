@@ -208,9 +208,10 @@ class Run:
 class Runner:
     """Solvers built once per name and reused; every run validated."""
 
-    def __init__(self, time_limit: float, seed: int) -> None:
+    def __init__(self, time_limit: float, seed: int, ray: str | None = None) -> None:
         self.time_limit = time_limit
         self.seed = seed
+        self.ray = ray  # --ray: runs of a method named by a string go to Ray, in chunks
         self._solvers: dict[str, Solver] = {}
 
     def solver(self, method: str) -> Solver:
@@ -220,7 +221,15 @@ class Runner:
 
     def run(self, method: str | Solver, instances: Sequence[Instance]) -> Run:
         solver = self.solver(method) if isinstance(method, str) else method
-        plans = solve_with_progress(solver, instances, self.seed)
+        stats = None
+        if self.ray is not None and isinstance(method, str):  # the same chunks and seeds
+            from marl_harvest.evaluation import solve_on_ray
+
+            got, remote = solve_on_ray(instances, [method], self.seed, self.time_limit,
+                                       self.ray, None, keep=True)  # fmt: skip
+            plans, stats = got[method], remote[method]
+        else:
+            plans = solve_with_progress(solver, instances, self.seed)
         bad = 0
         if is_valid_plan_method(solver):
             bad = sum(1 for i, p in zip(instances, plans, strict=True) if validate(i, p))
@@ -229,7 +238,7 @@ class Runner:
             time_s=float(np.mean([p.solve_time_s for p in plans])),
             invalid=bad,
             plans=plans,
-            stats=dict(getattr(solver, "stats_total", None) or {}),
+            stats=dict(stats if stats is not None else getattr(solver, "stats_total", None) or {}),
         )
 
 

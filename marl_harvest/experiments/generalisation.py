@@ -73,7 +73,7 @@ def compute(opts: Options) -> Generalisation:
     for r in refs:
         if not r.serves(2):
             raise HarvestError(f"{r.path}: cannot act with 2 arms (trained for {r.n_arms})")
-    runner = Runner(opts.limit(), opts.seed)
+    runner = Runner(opts.limit(), opts.seed, opts.ray)
     methods = BASELINES + [r.label for r in refs]
     rows: dict[str, dict[int, dict[str, float]]] = {k: {} for k in methods}
     invalid = 0

@@ -73,7 +73,7 @@ def compute(opts: Options) -> Tree:
     lo, hi = pts.min(0), pts.max(0)
     scale = float((hi - lo).max())
     centre = (lo + hi) / 2
-    runner = Runner(opts.limit(), opts.seed)
+    runner = Runner(opts.limit(), opts.seed, opts.ray)
     plan: list[tuple[str, str, Solver | str]] = [(k, "baseline", k) for k in BASELINES]
     for r in refs:
         cube = not r.label.startswith("tree")
