@@ -16,6 +16,10 @@
 * ``uncertainty`` (beyond the thesis): failed grasps and noisy durations (docs/rules.md §8);
   closed-loop policies against plans executed open loop, replanning and the hindsight optimum.
 
+``--ray [ADDRESS]`` (all but ``inference_time``) sends the work to Ray as tasks, with the seeds
+and chunks of a local run (:mod:`marl_harvest.cluster`); ``--resume DIR`` (pareto,
+uncertainty) keeps the finished tasks.
+
 Each writes ``NAME.png`` (and sometimes a second figure), ``NAME.json`` and ``NAME.md`` into
 ``--out-dir`` (default ``docs/experiments``), atomically, and prints the Markdown. Instances
 and solvers are seeded (``--seed``, default 0, the thesis's test-set seed); the seeds, the
