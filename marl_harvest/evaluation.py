@@ -159,9 +159,13 @@ def solve_on_ray(
                               f"{name} on instances {i}..{i + len(part) - 1}", len(part),
                               (name, path, part, seed + i, time_limit)))  # fmt: skip
             owners.append(name)
-    job = {"command": "evaluate", "instances": [i.to_json() for i in instances[:1]],
-           "count": len(instances), "seed": seed, "time_limit": time_limit,
-           "tasks": [t.key for t in tasks], "policies": paths}  # fmt: skip
+    import hashlib
+    import json
+
+    digest = hashlib.sha256(json.dumps([i.to_json() for i in instances]).encode()).hexdigest()
+    job = {"command": "evaluate", "instances": digest, "count": len(instances), "seed": seed,
+           "time_limit": time_limit, "tasks": [t.key for t in tasks],
+           "policies": paths}  # fmt: skip
     folder = JobFolder(resume, job) if resume is not None else None
     if folder is not None:  # a bad folder is one line before Ray starts
         folder.verify(tasks, _check_plans_json)

@@ -219,17 +219,25 @@ def test_open_loop_refuses_plans_with_yields():
     pytest.skip("no plan with yields drawn")
 
 
-@pytest.mark.parametrize("m,n,p,s", [(2, 4, 0.5, 0.3), (2, 5, 0.3, 0.5), (3, 4, 0.4, 0.4)])
-def test_hindsight_is_the_optimum_of_every_decision_sequence(m, n, p, s):
-    """The exact search under known outcomes equals brute force over the same tree."""
-    sc = Scenario().sized(m, n)
-    for i, inst in enumerate(sc.generate(3, 9)):
+@pytest.mark.parametrize(
+    "m,n,p,s,g,margin",
+    [(2, 4, 0.5, 0.3, 1.0, 0.0), (2, 5, 0.3, 0.5, 1.0, 0.0), (3, 4, 0.4, 0.4, 1.0, 0.0),
+     # A short grasp and a wide spread: scaled times break the triangle inequality.
+     (2, 5, 0.3, 0.8, 0.1, 0.0), (3, 4, 0.3, 0.8, 0.1, 0.0), (3, 4, 0.3, 0.8, 0.1, 0.15)],
+)  # fmt: skip
+def test_hindsight_is_the_optimum_of_every_decision_sequence(m, n, p, s, g, margin):
+    """The exact search under known outcomes equals brute force over the same tree, and its
+    root bound is no more than it."""
+    homes = default_homes(m) if margin == 0 else np.array([[0.5, 0, z] for z in (0.1, 0.5, 0.9)])
+    sc = Scenario(arms=m, targets=n, grasp_time=g, margin=margin, homes=homes)
+    for i, inst in enumerate(sc.generate(4, 9)):
         luck = draw_outcomes(Uncertainty(p, s), n, outcome_rng(3, i))
         res = ExactSolver().solve_one(inst, outcomes=luck)
         start = HarvestSim.from_instances([inst], backend="numpy", outcomes=[luck],
                                           retry_at_once=True)  # fmt: skip
         best, _ = brute_force(inst, start=start)
         assert res.optimal and res.makespan == pytest.approx(best, rel=1e-12)
+        assert res.root_bound <= best + 1e-9
 
 
 def test_hindsight_without_luck_is_the_nominal_optimum_and_bounds_open_loop():

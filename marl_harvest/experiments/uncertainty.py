@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from marl_harvest.errors import HarvestError
 from marl_harvest.experiments.common import (
     Options,
     _show,
@@ -183,7 +184,7 @@ def replan_episode(
     one = torch.zeros(1, dtype=torch.long)
     while not bool(sim.done[0]):
         now = float(sim.now[0])
-        if now != planned_at or not plan:
+        if now != planned_at:
             t0 = time.perf_counter()
             view = sim.nominal_view()
             plan = []
@@ -274,8 +275,20 @@ def _realisations_on_ray(opts: Options, tag: str, work: list[tuple], bar: Any) -
         key = f"{tag}__{part.start}".replace("|", "_").replace("/", "-")
         tasks.append(Task(key, f"{tag} realisations {part.start}..{part.stop - 1}", len(part),
                           (shipped, [work[b] for b in part])))  # fmt: skip
+    import hashlib
+    import json
+
+    from marl_harvest.cluster import file_digest
+
+    luck = hashlib.sha256()
+    for args in work:  # the instances, their luck and the upper bounds: what the tasks compute
+        luck.update(json.dumps(args[1].to_json()).encode())
+        luck.update(args[2].failed.tobytes() + args[2].factor.tobytes())
+        luck.update(repr(args[3]).encode())
     job = {"experiment": "uncertainty", "tag": tag, "count": len(work), "seed": opts.seed,
-           "tasks": [t.key for t in tasks]}  # fmt: skip
+           "tasks": [t.key for t in tasks], "hindsight_limit": work[0][4],
+           "replan_budget": REPLAN_BUDGET, "work": luck.hexdigest(),
+           "policy": file_digest(nominal) if nominal else None}  # fmt: skip
     folder = None
     if opts.resume is not None:
         folder = JobFolder(Path(opts.resume) / tag.replace("|", "_").replace("/", "-"), job)
@@ -318,6 +331,8 @@ def _record(data: Data, sims: dict[str, HarvestSim], insts: list, meta: list, na
 def compute(opts: Options) -> Data:
     from marl_harvest.solvers import get_solver
 
+    if opts.resume is not None and opts.ray is None:
+        raise HarvestError("--resume DIR: the finished tasks of a --ray run; add --ray")
     data = Data()
     count = opts.n(20, 2)
     seeds = 1 if opts.quick else OUTCOME_SEEDS

@@ -314,9 +314,12 @@ class HarvestSim:
         new.has_outcomes = False
         busy = new.zones()[0]
         now = new.now[:, None]
-        soon = now + 1e-9 * (abs(now) + 1.0)
+        eps = float(np.finfo(self._host_float).eps)
+        soon = now + max(1e-9, 8 * eps) * (abs(now) + 1.0)  # later than now in its dtype
         end = xp.where(busy, xp.maximum(new.shown, soon), new.arms[..., 5])
         new.arms[..., 5] = end
+        # The makespan so far from what is known: ends that happened, and the nominal ones.
+        new.makespan = xp.amax(end, 1)
         failing = new.miss == 1  # kernel.FAILING
         new.n_left = new.n_left - self.ops.to_long(failing).sum(1)
         new.miss = new.miss * 0

@@ -373,7 +373,7 @@ def _build_table(
         masks = np.arange(1 << n)
         for i in range(n):
             low = masks[(masks >> i) & 1 == 0]
-            np.minimum(cost[low], cost[low | (1 << i)], out=cost[low])
+            cost[low] = np.minimum(cost[low], cost[low | (1 << i)])  # (indexing copies: assign)
     return cost
 
 
@@ -464,7 +464,10 @@ class StateBound:
         # the point its table row holds, earlier by the time between the two, keeps the bound
         # a bound (triangle inequality). Zero for every other arm.
         gap = np.linalg.norm(sim.pos[rows] - self._points[point], axis=-1)
-        avail = avail - travel_time(gap, self.inst.velocity)
+        slack = travel_time(gap, self.inst.velocity)
+        if self.hindsight is not None:  # the table's first moves are scaled by their factor
+            slack = slack * self.hindsight.first_max
+        avail = avail - slack
         free_rows = ~sim.claimed[rows]
         if self.hindsight is not None:
             avail, free_rows = self.hindsight.owed(sim, rows, avail, free_rows)
@@ -520,6 +523,7 @@ class Hindsight:
         self.owed_from = np.cumsum(w[:, ::-1], 1)[:, ::-1]
         self.owed_from = np.concatenate([self.owed_from, np.zeros((n, 1))], 1)
         f0 = factor[:, 0]
+        self.first_max = max(1.0, float(f0.max()))  # bounds the yield correction's scale
         tau = inst.travel_times() * f0[None] + self.owed_from[None, :, 1]  # (m + n, n)
         self.tau_t = np.ascontiguousarray(tau[np.r_[m : m + n, 0:m]].T)
 
@@ -829,6 +833,8 @@ class ExactSolver:
                 anytime_plan = self._anytime(inst, best_plan, min(share, deadline - clock()), seed)
                 if _complete(inst, anytime_plan) and anytime_plan.makespan < best_ms:
                     best_ms, best_plan = anytime_plan.makespan, anytime_plan
+        if root_bound == -math.inf and outcomes is not None:  # nominal times bound nothing
+            root_bound = 0.0
         if root_bound == -math.inf:  # stopped while building the tables
             dtt = np.where(np.eye(n, dtype=bool), np.inf, _dist(inst))
             root_bound = float(np.maximum(0.0, _cheap_bound(root, inst, dtt))[0]) if n else 0.0
@@ -841,7 +847,8 @@ class ExactSolver:
                 makespan=best_plan.makespan,
                 solve_time_s=dt,
                 yields=best_plan.yields,
-                proven_optimal=limit_hit is None,
+                # Where ``upper`` won, the plan kept is not the optimum's (its makespan says so).
+                proven_optimal=limit_hit is None and best_plan.makespan <= best_ms,
             )
         res = ExactResult(
             plan=plan,
