@@ -271,6 +271,11 @@ def validate_trace(inst: Instance, trace: Trace) -> list[Violation]:
             z, t = z1, max(t, end)
         pieces.append((t, math.inf, z, z))
         lines.append(pieces)
+    lo, hi = inst.rail
+    for i, y in enumerate(trace.yields):
+        if not lo <= y.z_to <= hi:
+            out.append(Violation("yield", f"yield {i} of arm {y.arm} slides to {y.z_to:.9g}, off "
+                                          f"the rail [{lo:g}, {hi:g}]"))  # fmt: skip
     out += _picked_once(trace, n)
     for a, i, b, j in _collisions(inst, lines)[:10]:
         s0, e0, lo0, hi0 = lines[a][i]

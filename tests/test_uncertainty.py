@@ -563,3 +563,14 @@ def test_hostile_finds_of_the_outcome_model(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and message in err[0]
+
+
+def test_checker_keeps_yields_on_the_rail():
+    from marl_harvest.traces import Attempt, Slide
+
+    inst = Instance(default_homes(2), [[0.5, 0.0, 0.3], [0.5, 0.0, 0.7]], rail=(0.0, 1.0))
+    picks = [Attempt(0, 0, 0.0, 1.05, True, 0.25, 0.3), Attempt(1, 1, 0.0, 1.05, True, 0.75, 0.7)]
+    ok = Trace(0.0, 2.0, picks, [Slide(1, 1.05, 2.0, 0.7, 0.9)])
+    assert validate_trace(inst, ok) == []
+    off = Trace(0.0, 2.05, picks, [Slide(1, 1.05, 2.05, 0.7, 1.5)])
+    assert [v.rule for v in validate_trace(inst, off)] == ["yield"]
