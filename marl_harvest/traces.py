@@ -21,6 +21,7 @@ any, and ``"arms"``, ``"targets"`` (the instance's counts, optional).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass, field
@@ -56,8 +57,7 @@ class Attempt:
     z_to: float
 
     def to_json(self) -> dict[str, Any]:
-        return {"arm": self.arm, "target": self.target, "start": self.start, "end": self.end,
-                "success": self.success, "z_from": self.z_from, "z_to": self.z_to}  # fmt: skip
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -71,8 +71,7 @@ class Slide:
     z_to: float
 
     def to_json(self) -> dict[str, Any]:
-        return {"arm": self.arm, "start": self.start, "end": self.end, "z_from": self.z_from,
-                "z_to": self.z_to}  # fmt: skip
+        return dataclasses.asdict(self)
 
 
 @dataclass
